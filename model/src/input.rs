@@ -1,0 +1,157 @@
+//! Per-tree inputs in the local frame: x east, y north, z up, metres; the origin is the tree's
+//! apex on the ground (z = 0 is the ground under the apex).
+
+use image::RgbImage;
+
+/// A north-up grid of canopy heights above ground around one tree, with the cells that the
+/// segmentation gave to this tree's crown.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeightPatch {
+    /// Cell size in metres (square cells).
+    pub cell_m: f32,
+    /// Number of columns.
+    pub width: usize,
+    /// Number of rows; row 0 is the northernmost.
+    pub height: usize,
+    /// Local (x, y) of the patch's north-west corner.
+    pub origin: [f32; 2],
+    /// Row-major canopy heights above ground in metres (`width * height` values).
+    pub heights: Vec<f32>,
+    /// Row-major: `true` where the cell belongs to this tree's crown.
+    pub crown: Vec<bool>,
+}
+
+impl HeightPatch {
+    /// Local (x, y) of the centre of cell (`col`, `row`).
+    pub fn cell_centre(&self, col: usize, row: usize) -> [f32; 2] {
+        [
+            self.origin[0] + (col as f32 + 0.5) * self.cell_m,
+            self.origin[1] - (row as f32 + 0.5) * self.cell_m,
+        ]
+    }
+
+    /// The height at local (x, y), bilinear between cell centres, clamped at the patch edge.
+    pub fn sample(&self, x: f32, y: f32) -> f32 {
+        let fc = ((x - self.origin[0]) / self.cell_m - 0.5).clamp(0.0, (self.width - 1) as f32);
+        let fr = ((self.origin[1] - y) / self.cell_m - 0.5).clamp(0.0, (self.height - 1) as f32);
+        let (c0, r0) = (fc.floor() as usize, fr.floor() as usize);
+        let (c1, r1) = ((c0 + 1).min(self.width - 1), (r0 + 1).min(self.height - 1));
+        let (tx, ty) = (fc - c0 as f32, fr - r0 as f32);
+        let h = |c: usize, r: usize| self.heights[r * self.width + c];
+        let top = h(c0, r0) * (1.0 - tx) + h(c1, r0) * tx;
+        let bottom = h(c0, r1) * (1.0 - tx) + h(c1, r1) * tx;
+        top * (1.0 - ty) + bottom * ty
+    }
+
+    /// Checks the invariants the reconstructors rely on.
+    pub fn validate(&self) -> Result<(), String> {
+        let n = self.width * self.height;
+        if self.width == 0 || self.height == 0 {
+            return Err("empty height patch".into());
+        }
+        if self.heights.len() != n || self.crown.len() != n {
+            return Err(format!(
+                "height patch {}x{} holds {} heights and {} mask cells",
+                self.width,
+                self.height,
+                self.heights.len(),
+                self.crown.len()
+            ));
+        }
+        if !(self.cell_m > 0.0 && self.cell_m.is_finite()) {
+            return Err(format!("cell size {} m", self.cell_m));
+        }
+        if self.heights.iter().any(|h| !h.is_finite()) {
+            return Err("non-finite canopy height".into());
+        }
+        Ok(())
+    }
+}
+
+/// Everything a reconstructor gets for one tree.
+#[derive(Debug, Clone)]
+pub struct TreeInput {
+    /// Stable tree id (unique within the dataset).
+    pub id: u64,
+    /// Apex height above ground, metres.
+    pub height_m: f32,
+    /// Largest horizontal distance from the apex to a crown cell, metres.
+    pub crown_radius_m: f32,
+    /// North-up orthophoto crop centred on the apex.
+    pub ortho: RgbImage,
+    /// The crop covers local x and y in `[-ortho_half_extent_m, ortho_half_extent_m]`.
+    pub ortho_half_extent_m: f32,
+    /// Canopy heights above ground around the crown.
+    pub chm: HeightPatch,
+}
+
+impl TreeInput {
+    /// The orthophoto colour at local (x, y) (nearest pixel, clamped at the crop edge).
+    pub fn ortho_colour(&self, x: f32, y: f32) -> [u8; 3] {
+        let (w, h) = self.ortho.dimensions();
+        let e = self.ortho_half_extent_m;
+        let px = ((x + e) / (2.0 * e) * w as f32)
+            .floor()
+            .clamp(0.0, (w - 1) as f32) as u32;
+        let py = ((e - y) / (2.0 * e) * h as f32)
+            .floor()
+            .clamp(0.0, (h - 1) as f32) as u32;
+        self.ortho.get_pixel(px, py).0
+    }
+
+    /// Checks the invariants the reconstructors rely on.
+    pub fn validate(&self) -> Result<(), crate::ModelError> {
+        let bad = |reason: String| crate::ModelError::InvalidInput {
+            tree: self.id,
+            reason,
+        };
+        self.chm.validate().map_err(bad)?;
+        if self.ortho.width() == 0 || self.ortho.height() == 0 {
+            return Err(bad("empty orthophoto crop".into()));
+        }
+        if !(self.ortho_half_extent_m > 0.0 && self.height_m > 0.0 && self.crown_radius_m >= 0.0) {
+            return Err(bad(format!(
+                "extent {} m, height {} m, crown radius {} m",
+                self.ortho_half_extent_m, self.height_m, self.crown_radius_m
+            )));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn patch() -> HeightPatch {
+        HeightPatch {
+            cell_m: 1.0,
+            width: 2,
+            height: 2,
+            origin: [-1.0, 1.0],
+            heights: vec![0.0, 2.0, 4.0, 6.0],
+            crown: vec![true; 4],
+        }
+    }
+
+    #[test]
+    fn bilinear_sample_between_centres() {
+        let p = patch();
+        assert_eq!(p.cell_centre(0, 0), [-0.5, 0.5]);
+        assert_eq!(p.sample(-0.5, 0.5), 0.0);
+        assert_eq!(p.sample(0.5, -0.5), 6.0);
+        assert!((p.sample(0.0, 0.0) - 3.0).abs() < 1e-6);
+        // clamped outside
+        assert_eq!(p.sample(-10.0, 10.0), 0.0);
+    }
+
+    #[test]
+    fn validate_catches_size_mismatch() {
+        let mut p = patch();
+        p.crown.pop();
+        assert!(p.validate().is_err());
+        let mut p = patch();
+        p.heights[0] = f32::NAN;
+        assert!(p.validate().is_err());
+    }
+}

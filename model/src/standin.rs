@@ -1,0 +1,188 @@
+//! The geometric stand-in for the TreeON network: crown points lifted from the canopy height
+//! model and coloured from the orthophoto, a flatter shaded underside, and a trunk.
+
+use glam::Vec3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::{ModelError, ModelInfo, Reconstructor, TreeCloud, TreeInput};
+
+/// A plain geometric reconstruction, deterministic per tree id.
+#[derive(Debug, Clone)]
+pub struct GeometricStandIn {
+    info: ModelInfo,
+    /// Crown-surface samples per square metre of crown (each gives a top and an underside point).
+    pub points_per_m2: f32,
+    /// Height of the crown base as a fraction of the tree height.
+    pub crown_base_fraction: f32,
+    /// Trunk samples per square metre of trunk surface.
+    pub trunk_points_per_m2: f32,
+}
+
+const BARK: [u8; 3] = [92, 74, 58];
+
+impl Default for GeometricStandIn {
+    fn default() -> Self {
+        Self {
+            info: ModelInfo {
+                name: "standin-geometric".into(),
+                version: "1".into(),
+                is_network: false,
+                backend: "cpu".into(),
+            },
+            points_per_m2: 24.0,
+            crown_base_fraction: 0.35,
+            trunk_points_per_m2: 40.0,
+        }
+    }
+}
+
+impl GeometricStandIn {
+    fn one(&self, t: &TreeInput) -> Result<TreeCloud, ModelError> {
+        t.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(t.id ^ 0x7472_6565_6f6e);
+        let mut cloud = TreeCloud {
+            id: t.id,
+            ..Default::default()
+        };
+        let p = &t.chm;
+        let base = self.crown_base_fraction * t.height_m;
+        let per_cell = (self.points_per_m2 * p.cell_m * p.cell_m).round().max(1.0) as usize;
+        let g = 0.5 * p.cell_m;
+        for row in 0..p.height {
+            for col in 0..p.width {
+                if !p.crown[row * p.width + col] {
+                    continue;
+                }
+                let [cx, cy] = p.cell_centre(col, row);
+                for _ in 0..per_cell {
+                    let x = cx + rng.random_range(-g..g);
+                    let y = cy + rng.random_range(-g..g);
+                    let top = p.sample(x, y).min(t.height_m);
+                    if top <= base {
+                        continue;
+                    }
+                    // Surface normal from the canopy gradient.
+                    let dx = (p.sample(x + g, y) - p.sample(x - g, y)) / p.cell_m;
+                    let dy = (p.sample(x, y + g) - p.sample(x, y - g)) / p.cell_m;
+                    let colour = t.ortho_colour(x, y);
+                    cloud.push_point(Vec3::new(x, y, top), colour, Vec3::new(-dx, -dy, 1.0));
+                    // The underside: a flatter mirror of the top, darker (in the crown's shade).
+                    let under = base + (t.height_m - top) * 0.25 * rng.random::<f32>();
+                    let shade = colour.map(|c| (c as f32 * 0.55) as u8);
+                    cloud.push_point(
+                        Vec3::new(x, y, under.min(top)),
+                        shade,
+                        Vec3::new(x, y, -1.0),
+                    );
+                }
+            }
+        }
+        // Trunk: a cylinder from the ground to the crown base.
+        let radius = (0.1 + 0.04 * t.crown_radius_m).min(0.8);
+        let area = std::f32::consts::TAU * radius * base;
+        let n = (area * self.trunk_points_per_m2).round() as usize;
+        for _ in 0..n {
+            let a = rng.random_range(0.0..std::f32::consts::TAU);
+            let z = rng.random_range(0.0..base.max(1e-3));
+            let (s, c) = a.sin_cos();
+            cloud.push_point(
+                Vec3::new(radius * c, radius * s, z),
+                BARK,
+                Vec3::new(c, s, 0.0),
+            );
+        }
+        Ok(cloud)
+    }
+}
+
+impl Reconstructor for GeometricStandIn {
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn reconstruct(&self, batch: &[TreeInput]) -> Result<Vec<TreeCloud>, ModelError> {
+        batch.iter().map(|t| self.one(t)).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::HeightPatch;
+    use image::RgbImage;
+
+    /// A cone-shaped crown of radius 3 m, 10 m tall, on a 1 m grid.
+    fn cone_tree(id: u64) -> TreeInput {
+        let (w, h) = (9, 9);
+        let origin = [-4.5, 4.5];
+        let mut heights = vec![0.0; w * h];
+        let mut crown = vec![false; w * h];
+        for r in 0..h {
+            for c in 0..w {
+                let x = origin[0] + c as f32 + 0.5;
+                let y = origin[1] - r as f32 - 0.5;
+                let d = (x * x + y * y).sqrt();
+                if d <= 3.0 {
+                    heights[r * w + c] = 10.0 - 2.0 * d;
+                    crown[r * w + c] = true;
+                }
+            }
+        }
+        TreeInput {
+            id,
+            height_m: 10.0,
+            crown_radius_m: 3.0,
+            ortho: RgbImage::from_pixel(32, 32, image::Rgb([40, 120, 30])),
+            ortho_half_extent_m: 8.0,
+            chm: HeightPatch {
+                cell_m: 1.0,
+                width: w,
+                height: h,
+                origin,
+                heights,
+                crown,
+            },
+        }
+    }
+
+    #[test]
+    fn points_lie_inside_the_crown_and_under_the_apex() {
+        let model = GeometricStandIn::default();
+        let out = model.reconstruct(&[cone_tree(7)]).unwrap();
+        assert_eq!(out.len(), 1);
+        let c = &out[0];
+        assert_eq!(c.id, 7);
+        assert!(c.len() > 500, "{} points", c.len());
+        assert_eq!(c.colours.len(), c.len());
+        assert_eq!(c.normals.len(), c.len());
+        for (p, n) in c.positions.iter().zip(&c.normals) {
+            let r = (p[0] * p[0] + p[1] * p[1]).sqrt();
+            assert!(r <= 3.0 + 0.75, "point {p:?} outside the crown");
+            assert!((0.0..=10.0).contains(&p[2]), "point {p:?} above the apex");
+            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            assert!((len - 1.0).abs() < 1e-4);
+        }
+        // Crown points take the orthophoto's colour, trunk points bark.
+        assert!(c.colours.contains(&[40, 120, 30]));
+        assert!(c.colours.contains(&BARK));
+    }
+
+    #[test]
+    fn deterministic_per_tree_id() {
+        let model = GeometricStandIn::default();
+        let a = model.reconstruct(&[cone_tree(1)]).unwrap();
+        let b = model.reconstruct(&[cone_tree(1)]).unwrap();
+        let c = model.reconstruct(&[cone_tree(2)]).unwrap();
+        assert_eq!(a, b);
+        assert_ne!(a[0].positions, c[0].positions);
+    }
+
+    #[test]
+    fn invalid_input_is_an_error() {
+        let mut t = cone_tree(3);
+        t.chm.heights.pop();
+        let err = GeometricStandIn::default().reconstruct(&[t]).unwrap_err();
+        assert!(err.to_string().contains("tree 3"));
+    }
+}
