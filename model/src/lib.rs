@@ -49,10 +49,45 @@ impl ModelInfo {
     }
 }
 
+/// How per-tree inputs are cut out of the rasters: the network was trained on inputs made
+/// this way, so the tile pipeline must make them the same way.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct InputSpec {
+    /// Side of the square orthophoto crop, pixels.
+    pub image_px: u32,
+    /// The crop's side is this many times the crown's largest horizontal extent (diameter),
+    /// as the reference implementation does (4.75).
+    pub footprint_factor: f32,
+    /// Smallest crop side, metres (small crowns still get some context).
+    pub min_footprint_m: f32,
+}
+
+impl Default for InputSpec {
+    fn default() -> Self {
+        Self {
+            image_px: 224,
+            footprint_factor: 4.75,
+            min_footprint_m: 10.0,
+        }
+    }
+}
+
+impl InputSpec {
+    /// Half the side of the orthophoto crop for a crown of radius `r` metres.
+    pub fn half_extent_m(&self, crown_radius_m: f32) -> f32 {
+        (self.footprint_factor * 2.0 * crown_radius_m).max(self.min_footprint_m) * 0.5
+    }
+}
+
 /// The reconstruction stage: the trained network and any stand-in implement this.
 pub trait Reconstructor: Send + Sync {
     /// Identity and version of the model.
     fn info(&self) -> &ModelInfo;
+
+    /// How the tile pipeline must cut this model's inputs.
+    fn input_spec(&self) -> InputSpec {
+        InputSpec::default()
+    }
 
     /// Reconstructs every tree of one batch (one tile). The output has one cloud per input,
     /// in the same order, in the same local frame as the input.

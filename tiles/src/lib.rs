@@ -1,1 +1,25 @@
+//! # treeon-tiles — the geo stages of the pipeline
+//!
+//! Pipeline stage: everything between a tile request and the reconstruction, and between the
+//! reconstruction and the bytes: XYZ tile math and CRS transforms through PROJ ([`tile`],
+//! [`crs`]), windowed raster reads through GDAL ([`raster`]), the validated dataset
+//! ([`dataset`]), the canopy height model and individual-tree segmentation ([`segment`]),
+//! the per-tile pipeline that cuts each tree's inputs out of the rasters and places the
+//! reconstructed clouds back in the map ([`pipeline`]), and the encoders ([`las`]).
+//!
+//! Depends on: `treeon-model` for the per-tree input/output types and the
+//! [`treeon_model::Reconstructor`] trait; GDAL, PROJ, las. Knows nothing of HTTP.
 
+pub mod crs;
+pub mod dataset;
+mod error;
+pub mod las;
+pub mod pipeline;
+pub mod raster;
+pub mod segment;
+pub mod tile;
+
+pub use dataset::{Dataset, DatasetConfig, TreeSelection};
+pub use error::TilesError;
+pub use pipeline::{StageTimings, TileOutput, TileTree, compute_tile};
+pub use tile::{Bounds, TileId};

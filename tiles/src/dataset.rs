@@ -1,0 +1,403 @@
+//! A dataset: an orthophoto with its heights (DSM + DTM, or a CHM), validated at open.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::crs::{self, WEB_MERCATOR, WGS84};
+use crate::raster::{RasterKind, RasterSource};
+use crate::segment::SegmentationParams;
+use crate::{Bounds, TilesError};
+
+/// Which of the segmented trees are reconstructed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TreeSelection {
+    /// Only trees flagged isolated, as the TreeON method intends.
+    #[default]
+    Isolated,
+    /// Every segmented tree.
+    All,
+}
+
+fn default_min_zoom() -> u8 {
+    15
+}
+fn default_max_zoom() -> u8 {
+    21
+}
+fn default_max_crown_radius() -> f64 {
+    12.0
+}
+
+/// One `[[datasets]]` entry of the configuration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetConfig {
+    /// URL-safe name: letters, digits, `-` and `_`.
+    pub name: String,
+    /// RGB orthophoto (8-bit, 3 or 4 bands).
+    pub orthophoto: PathBuf,
+    /// Digital surface model; needs `dtm`.
+    #[serde(default)]
+    pub dsm: Option<PathBuf>,
+    /// Digital terrain model; needs `dsm`.
+    #[serde(default)]
+    pub dtm: Option<PathBuf>,
+    /// Canopy height model (heights above ground), instead of `dsm` + `dtm`.
+    #[serde(default)]
+    pub chm: Option<PathBuf>,
+    /// Shallowest zoom served (tiles above it hold too many trees).
+    #[serde(default = "default_min_zoom")]
+    pub min_zoom: u8,
+    /// Deepest zoom served.
+    #[serde(default = "default_max_zoom")]
+    pub max_zoom: u8,
+    /// `isolated` (default) or `all`.
+    #[serde(default)]
+    pub trees: TreeSelection,
+    /// Largest crown radius expected, metres: caps crowns and sets how far reads reach past
+    /// a tile's edge.
+    #[serde(default = "default_max_crown_radius")]
+    pub max_crown_radius_m: f64,
+    #[serde(default)]
+    pub segmentation: SegmentationParams,
+}
+
+impl DatasetConfig {
+    /// A DSM + DTM dataset with default settings.
+    pub fn new(name: &str, orthophoto: &Path, dsm: &Path, dtm: &Path) -> Self {
+        Self {
+            name: name.to_owned(),
+            orthophoto: orthophoto.to_owned(),
+            dsm: Some(dsm.to_owned()),
+            dtm: Some(dtm.to_owned()),
+            chm: None,
+            min_zoom: default_min_zoom(),
+            max_zoom: default_max_zoom(),
+            trees: TreeSelection::default(),
+            max_crown_radius_m: default_max_crown_radius(),
+            segmentation: SegmentationParams::default(),
+        }
+    }
+}
+
+/// Where the heights come from.
+#[derive(Debug, Clone)]
+pub enum Heights {
+    /// Surface and terrain: CHM = DSM − DTM, ground from the DTM.
+    SurfaceAndTerrain {
+        dsm: RasterSource,
+        dtm: RasterSource,
+    },
+    /// A canopy height model: z is height above ground.
+    Canopy { chm: RasterSource },
+}
+
+impl Heights {
+    /// The raster whose grid the CHM is computed on.
+    pub fn primary(&self) -> &RasterSource {
+        match self {
+            Heights::SurfaceAndTerrain { dsm, .. } => dsm,
+            Heights::Canopy { chm } => chm,
+        }
+    }
+}
+
+/// A validated dataset, ready to serve.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    pub config: DatasetConfig,
+    pub orthophoto: RasterSource,
+    pub heights: Heights,
+    /// The CRS of all its rasters, as WKT.
+    pub wkt: String,
+    /// Its EPSG code, where it has one.
+    pub epsg: Option<u32>,
+    /// The area all rasters cover, in the dataset CRS.
+    pub bounds: Bounds,
+    /// The same in EPSG:3857 and in WGS84 degrees.
+    pub bounds_mercator: Bounds,
+    pub bounds_lonlat: Bounds,
+    /// Fingerprint of the rasters (path, size, modification time) and of the settings that
+    /// change the output: part of every cache key.
+    pub data_version: String,
+}
+
+impl Dataset {
+    /// Opens every raster of the configuration and checks that they fit together.
+    pub fn open(config: DatasetConfig) -> Result<Self, TilesError> {
+        let problem = |p: String| TilesError::Config {
+            dataset: config.name.clone(),
+            problem: p,
+        };
+        if config.name.is_empty()
+            || !config
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return Err(problem(format!(
+                "name {:?} must be letters, digits, '-' or '_'",
+                config.name
+            )));
+        }
+        if config.min_zoom > config.max_zoom || config.max_zoom > 24 {
+            return Err(problem(format!(
+                "zoom range {}..{} must satisfy min ≤ max ≤ 24",
+                config.min_zoom, config.max_zoom
+            )));
+        }
+        if !(config.max_crown_radius_m > 0.0 && config.max_crown_radius_m <= 50.0) {
+            return Err(problem(format!(
+                "max_crown_radius_m {} must be in (0, 50]",
+                config.max_crown_radius_m
+            )));
+        }
+        let orthophoto = RasterSource::open("orthophoto", &config.orthophoto, RasterKind::Rgb)?;
+        let heights = match (&config.dsm, &config.dtm, &config.chm) {
+            (Some(dsm), Some(dtm), None) => Heights::SurfaceAndTerrain {
+                dsm: RasterSource::open("DSM", dsm, RasterKind::Heights)?,
+                dtm: RasterSource::open("DTM", dtm, RasterKind::Heights)?,
+            },
+            (None, None, Some(chm)) => Heights::Canopy {
+                chm: RasterSource::open("CHM", chm, RasterKind::Heights)?,
+            },
+            (Some(_), None, None) => {
+                return Err(problem("a DSM needs a DTM (or give a CHM instead); estimating the ground from a DSM alone is not supported yet".into()));
+            }
+            (None, Some(_), None) => return Err(problem("a DTM needs a DSM".into())),
+            (None, None, None) => return Err(problem("no heights: give dsm + dtm, or chm".into())),
+            _ => return Err(problem("give either dsm + dtm or chm, not both".into())),
+        };
+        let mut rasters = vec![&orthophoto];
+        match &heights {
+            Heights::SurfaceAndTerrain { dsm, dtm } => rasters.extend([dsm, dtm]),
+            Heights::Canopy { chm } => rasters.push(chm),
+        }
+
+        let srs = |r: &RasterSource| {
+            gdal::spatial_ref::SpatialRef::from_wkt(&r.wkt).map_err(|e| TilesError::Raster {
+                role: r.role,
+                path: r.path.clone(),
+                problem: format!("unreadable CRS: {e}"),
+            })
+        };
+        let base = srs(heights.primary())?;
+        for r in &rasters {
+            if srs(r)? != base {
+                return Err(TilesError::Raster {
+                    role: r.role,
+                    path: r.path.clone(),
+                    problem: format!(
+                        "CRS differs from the {} ({}); reproject with gdalwarp so all rasters share one CRS",
+                        heights.primary().role,
+                        heights.primary().path.display()
+                    ),
+                });
+            }
+        }
+        let mut bounds = heights.primary().bounds();
+        for r in &rasters {
+            bounds = bounds
+                .intersection(&r.bounds())
+                .ok_or_else(|| TilesError::Raster {
+                    role: r.role,
+                    path: r.path.clone(),
+                    problem: format!(
+                        "extent {:?} does not overlap the other rasters' common extent {:?}",
+                        r.bounds(),
+                        bounds
+                    ),
+                })?;
+        }
+        let wkt = heights.primary().wkt.clone();
+        let epsg = base.auth_code().ok().and_then(|c| u32::try_from(c).ok());
+        let bounds_mercator = crs::transform_bounds(&wkt, WEB_MERCATOR, bounds)?;
+        let bounds_lonlat = crs::transform_bounds(&wkt, WGS84, bounds)?;
+        let data_version = fingerprint(&config, &rasters);
+        Ok(Self {
+            config,
+            orthophoto,
+            heights,
+            wkt,
+            epsg,
+            bounds,
+            bounds_mercator,
+            bounds_lonlat,
+            data_version,
+        })
+    }
+
+    pub fn name(&self) -> &str {
+        &self.config.name
+    }
+
+    /// Checks that every raster can still be opened and read (for readiness probes).
+    pub fn check_readable(&self) -> Result<(), TilesError> {
+        let c = self.bounds.centre();
+        let probe = Bounds::new(c[0] - 1.0, c[1] - 1.0, c[0] + 1.0, c[1] + 1.0);
+        match &self.heights {
+            Heights::SurfaceAndTerrain { dsm, dtm } => {
+                dsm.read_heights(probe)?;
+                dtm.read_heights(probe)?;
+            }
+            Heights::Canopy { chm } => {
+                chm.read_heights(probe)?;
+            }
+        }
+        self.orthophoto.read_rgb(probe, 2)?;
+        Ok(())
+    }
+}
+
+fn fingerprint(config: &DatasetConfig, rasters: &[&RasterSource]) -> String {
+    let mut h = Sha256::new();
+    for r in rasters {
+        h.update(r.path.to_string_lossy().as_bytes());
+        if let Ok(meta) = std::fs::metadata(&r.path) {
+            h.update(meta.len().to_le_bytes());
+            if let Ok(t) = meta.modified().and_then(|t| {
+                t.duration_since(std::time::UNIX_EPOCH)
+                    .map_err(std::io::Error::other)
+            }) {
+                h.update(t.as_nanos().to_le_bytes());
+            }
+        }
+    }
+    let settings = serde_json::json!({
+        "trees": config.trees,
+        "max_crown_radius_m": config.max_crown_radius_m,
+        "segmentation": config.segmentation,
+    });
+    h.update(settings.to_string().as_bytes());
+    let digest = h.finalize();
+    digest.iter().take(8).map(|b| format!("{b:02x}")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::raster::tests::write_tif;
+
+    const GEO: [f64; 6] = [638_500.0, 1.0, 0.0, 524_200.0, 0.0, -1.0];
+
+    fn files(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+        let (o, s, t) = (dir.join("o.tif"), dir.join("dsm.tif"), dir.join("dtm.tif"));
+        write_tif(
+            &o,
+            30,
+            30,
+            3,
+            &[100u8; 900],
+            [638_500.0, 0.5, 0.0, 524_200.0, 0.0, -0.5],
+            Some(31287),
+            None,
+        );
+        write_tif(
+            &s,
+            20,
+            20,
+            1,
+            &[210.0f32; 400],
+            GEO,
+            Some(31287),
+            Some(-9999.0),
+        );
+        write_tif(
+            &t,
+            20,
+            20,
+            1,
+            &[200.0f32; 400],
+            GEO,
+            Some(31287),
+            Some(-9999.0),
+        );
+        (o, s, t)
+    }
+
+    #[test]
+    fn opens_and_reports_bounds() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (o, s, t) = files(tmp.path());
+        let ds = Dataset::open(DatasetConfig::new("demo", &o, &s, &t)).unwrap();
+        assert_eq!(ds.epsg, Some(31287));
+        // The orthophoto covers 15 m, the DSM 20 m: the common part is 15 m.
+        assert_eq!(
+            ds.bounds,
+            Bounds::new(638_500.0, 524_185.0, 638_515.0, 524_200.0)
+        );
+        assert!(
+            (ds.bounds_lonlat.min_x - 16.566).abs() < 0.01,
+            "{:?}",
+            ds.bounds_lonlat
+        );
+        assert!(
+            (ds.bounds_lonlat.min_y - 48.572).abs() < 0.01,
+            "{:?}",
+            ds.bounds_lonlat
+        );
+        assert_eq!(ds.data_version.len(), 16);
+        ds.check_readable().unwrap();
+    }
+
+    #[test]
+    fn bad_combinations_are_refused() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (o, s, t) = files(tmp.path());
+        let mut c = DatasetConfig::new("demo", &o, &s, &t);
+        c.dtm = None;
+        assert!(
+            Dataset::open(c.clone())
+                .unwrap_err()
+                .to_string()
+                .contains("needs a DTM")
+        );
+        c.chm = Some(s.clone());
+        c.dsm = None;
+        Dataset::open(c).unwrap();
+        let mut c = DatasetConfig::new("bad name!", &o, &s, &t);
+        assert!(Dataset::open(c.clone()).is_err());
+        c.name = "ok".into();
+        c.min_zoom = 22;
+        c.max_zoom = 18;
+        assert!(
+            Dataset::open(c)
+                .unwrap_err()
+                .to_string()
+                .contains("zoom range")
+        );
+    }
+
+    #[test]
+    fn mismatched_rasters_name_the_file() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (o, s, _) = files(tmp.path());
+        let far = tmp.path().join("far.tif");
+        write_tif(
+            &far,
+            20,
+            20,
+            1,
+            &[1.0f32; 400],
+            [100.0, 1.0, 0.0, 100.0, 0.0, -1.0],
+            Some(31287),
+            None,
+        );
+        let e = Dataset::open(DatasetConfig::new("d", &o, &s, &far))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("far.tif") && e.contains("does not overlap"),
+            "{e}"
+        );
+        let utm = tmp.path().join("utm.tif");
+        write_tif(&utm, 20, 20, 1, &[1.0f32; 400], GEO, Some(32633), None);
+        let e = Dataset::open(DatasetConfig::new("d", &o, &s, &utm))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("utm.tif") && e.contains("CRS differs"), "{e}");
+    }
+}

@@ -1,0 +1,38 @@
+use std::path::PathBuf;
+use thiserror::Error;
+
+/// Errors of the geo stages. Raster errors name the file and the problem.
+#[derive(Debug, Error)]
+pub enum TilesError {
+    /// A tile address that does not exist.
+    #[error("invalid tile {z}/{x}/{y}: {reason}")]
+    InvalidTile {
+        z: u64,
+        x: u64,
+        y: u64,
+        reason: String,
+    },
+    /// A raster that cannot be used, with the file and the problem.
+    #[error("{role} raster {path}: {problem}")]
+    Raster {
+        role: &'static str,
+        path: PathBuf,
+        problem: String,
+    },
+    /// A dataset configuration that cannot work.
+    #[error("dataset {dataset}: {problem}")]
+    Config { dataset: String, problem: String },
+    /// PROJ could not build or run a transformation.
+    #[error("CRS transformation {from} -> {to}: {problem}")]
+    Crs {
+        from: String,
+        to: String,
+        problem: String,
+    },
+    /// The reconstruction stage failed.
+    #[error(transparent)]
+    Model(#[from] treeon_model::ModelError),
+    /// The LAS/LAZ encoder failed.
+    #[error("LAS encoding: {0}")]
+    Las(String),
+}

@@ -1,0 +1,161 @@
+//! LAS 1.4 / LAZ encoding of a tile: point format 7 (RGB), the dataset CRS as an OGC WKT
+//! VLR, classification 5 (high vegetation), and the tree id as an extra-bytes dimension
+//! `tree_id` (u64) that laspy, PDAL and LAStools read by name.
+
+use std::io::Cursor;
+
+use las::point::{Classification, Format};
+use las::{Builder, Color, Point, Transform, Vector, Version, Vlr, Writer};
+
+use crate::{TileOutput, TilesError};
+
+/// Bytes of the extra-bytes dimension per point.
+const EXTRA_BYTES: u16 = 8;
+
+/// One LAS 1.4 "Extra Bytes" descriptor (192 bytes, LAS 1.4 R15 §2.6.2) for `tree_id`.
+/// Written by hand: the las crate reads and writes the per-point extra bytes but has no
+/// builder for their descriptor record.
+fn tree_id_descriptor() -> Vlr {
+    let mut d = vec![0u8; 192];
+    d[2] = 5; // data type 5 = unsigned long long (u64)
+    d[3] = 0; // options: no no_data / min / max / scale / offset
+    let name = b"tree_id";
+    d[4..4 + name.len()].copy_from_slice(name);
+    let description = b"treeon tree id";
+    d[160..160 + description.len()].copy_from_slice(description);
+    Vlr {
+        user_id: "LASF_Spec".into(),
+        record_id: 4,
+        description: "Extra Bytes Record".into(),
+        data: d,
+    }
+}
+
+/// Encodes the trees of a tile as LAS 1.4 (or LAZ when `compress`), coordinates in the
+/// dataset CRS at millimetre resolution.
+pub fn encode(out: &TileOutput, wkt: &str, compress: bool) -> Result<Vec<u8>, TilesError> {
+    let err = |e: las::Error| TilesError::Las(e.to_string());
+    let mut format = Format::new(7).map_err(err)?;
+    format.extra_bytes = EXTRA_BYTES;
+    format.is_compressed = compress;
+    let mut builder = Builder::from(Version::new(1, 4));
+    builder.point_format = format;
+    builder.generating_software = format!("treeon {}", env!("CARGO_PKG_VERSION"));
+    builder.system_identifier = "treeon tile".into();
+    let offset = out.bounds.map(|b| b.centre()).unwrap_or([0.0, 0.0]);
+    let z_offset = out.trees.first().map(|t| t.ground_z.round()).unwrap_or(0.0);
+    let t = |o: f64| Transform {
+        scale: 0.001,
+        offset: o.round(),
+    };
+    builder.transforms = Vector {
+        x: t(offset[0]),
+        y: t(offset[1]),
+        z: t(z_offset),
+    };
+    builder.vlrs.push(tree_id_descriptor());
+    let mut header = builder.into_header().map_err(err)?;
+    header.set_wkt_crs(wkt.as_bytes().to_vec()).map_err(err)?;
+
+    let mut writer = Writer::new(Cursor::new(Vec::new()), header).map_err(err)?;
+    for (tree, cloud) in out.trees.iter().zip(&out.clouds) {
+        let extra = tree.id.to_le_bytes().to_vec();
+        for (p, c) in cloud.positions.iter().zip(&cloud.colours) {
+            let point = Point {
+                x: tree.x + p[0] as f64,
+                y: tree.y + p[1] as f64,
+                z: tree.ground_z + p[2] as f64,
+                return_number: 1,
+                number_of_returns: 1,
+                classification: Classification::HighVegetation,
+                color: Some(Color::new(
+                    c[0] as u16 * 257,
+                    c[1] as u16 * 257,
+                    c[2] as u16 * 257,
+                )),
+                gps_time: Some(0.0),
+                extra_bytes: extra.clone(),
+                ..Default::default()
+            };
+            writer.write_point(point).map_err(err)?;
+        }
+    }
+    writer.close().map_err(err)?;
+    Ok(writer.into_inner().map_err(err)?.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Bounds, TileTree};
+    use treeon_model::TreeCloud;
+
+    fn output() -> TileOutput {
+        TileOutput {
+            bounds: Some(Bounds::new(638_500.0, 523_700.0, 638_600.0, 523_800.0)),
+            trees: vec![TileTree {
+                id: 4242,
+                x: 638_550.0,
+                y: 523_750.0,
+                ground_z: 201.5,
+                height_m: 12.0,
+                crown_area_m2: 50.0,
+                crown_diameter_m: 8.0,
+                crown_radius_m: 4.0,
+                isolated: true,
+                confidence: 0.9,
+            }],
+            clouds: vec![TreeCloud {
+                id: 4242,
+                positions: vec![[1.0, -2.0, 10.0], [0.0, 0.0, 12.0]],
+                colours: vec![[10, 200, 30], [255, 0, 0]],
+                normals: vec![[0.0, 0.0, 1.0]; 2],
+            }],
+            ..Default::default()
+        }
+    }
+
+    fn read(bytes: Vec<u8>) -> (las::Header, Vec<Point>) {
+        let mut r = las::Reader::new(Cursor::new(bytes)).unwrap();
+        let pts = r
+            .read_all()
+            .unwrap()
+            .points()
+            .collect::<Result<Vec<_>, _>>()
+            .unwrap();
+        (r.header().clone(), pts)
+    }
+
+    #[test]
+    fn round_trip_las_and_laz() {
+        for compress in [false, true] {
+            let bytes = encode(&output(), "PROJCS[\"MGI / Austria Lambert\"]", compress).unwrap();
+            let (header, pts) = read(bytes);
+            assert_eq!(header.version(), Version::new(1, 4));
+            assert_eq!(header.point_format().to_u8().unwrap(), 7);
+            assert_eq!(
+                header.get_wkt_crs_bytes().unwrap(),
+                b"PROJCS[\"MGI / Austria Lambert\"]"
+            );
+            assert_eq!(pts.len(), 2);
+            assert!((pts[0].x - 638_551.0).abs() < 1e-3 && (pts[0].y - 523_748.0).abs() < 1e-3);
+            assert!((pts[0].z - 211.5).abs() < 1e-3);
+            assert_eq!(
+                pts[0].color,
+                Some(Color::new(10 * 257, 200 * 257, 30 * 257))
+            );
+            assert_eq!(
+                u64::from_le_bytes(pts[1].extra_bytes[..8].try_into().unwrap()),
+                4242
+            );
+        }
+    }
+
+    #[test]
+    fn empty_tile_is_a_valid_file() {
+        let empty = TileOutput::default();
+        let (header, pts) = read(encode(&empty, "PROJCS[\"x\"]", false).unwrap());
+        assert_eq!(header.number_of_points(), 0);
+        assert!(pts.is_empty());
+    }
+}

@@ -1,0 +1,435 @@
+//! Raster sources read through GDAL: validated at open, read in windows.
+//!
+//! A [`RasterSource`] holds what was learnt when the file was opened; every read opens its
+//! own GDAL handle, so reads on different threads never share one.
+
+use std::path::{Path, PathBuf};
+
+use gdal::Dataset as GdalDataset;
+use gdal::raster::{GdalDataType, ResampleAlg};
+use image::RgbImage;
+
+use crate::{Bounds, TilesError};
+
+/// What kind of raster a role needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RasterKind {
+    /// One band of heights (any numeric type, read as Float32).
+    Heights,
+    /// Three or four bands of 8-bit RGB(A).
+    Rgb,
+}
+
+/// An opened, validated raster.
+#[derive(Debug, Clone)]
+pub struct RasterSource {
+    /// What the raster is for (`orthophoto`, `DSM`, …): errors name it.
+    pub role: &'static str,
+    pub path: PathBuf,
+    pub width: usize,
+    pub height: usize,
+    /// The GDAL geotransform (north-up: elements 2 and 4 are zero).
+    pub geo: [f64; 6],
+    /// The CRS as WKT.
+    pub wkt: String,
+    pub nodata: Option<f64>,
+    pub kind: RasterKind,
+}
+
+/// A north-up window of heights. Nodata cells are NaN.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grid {
+    /// Easting of the west edge and northing of the north edge.
+    pub west: f64,
+    pub north: f64,
+    /// Cell width and height (both positive), CRS units.
+    pub res_x: f64,
+    pub res_y: f64,
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+    /// Position of cell (0, 0) in the source raster, for ids that are stable across windows.
+    pub col0: usize,
+    pub row0: usize,
+}
+
+impl Grid {
+    pub fn at(&self, col: usize, row: usize) -> f32 {
+        self.data[row * self.width + col]
+    }
+
+    pub fn cell_centre(&self, col: usize, row: usize) -> (f64, f64) {
+        (
+            self.west + (col as f64 + 0.5) * self.res_x,
+            self.north - (row as f64 + 0.5) * self.res_y,
+        )
+    }
+
+    pub fn bounds(&self) -> Bounds {
+        Bounds::new(
+            self.west,
+            self.north - self.height as f64 * self.res_y,
+            self.west + self.width as f64 * self.res_x,
+            self.north,
+        )
+    }
+
+    /// Bilinear value at (x, y) between cell centres, clamped at the edges; NaN where a
+    /// contributing cell is nodata.
+    pub fn sample(&self, x: f64, y: f64) -> f32 {
+        let fc = ((x - self.west) / self.res_x - 0.5).clamp(0.0, (self.width - 1) as f64);
+        let fr = ((self.north - y) / self.res_y - 0.5).clamp(0.0, (self.height - 1) as f64);
+        let (c0, r0) = (fc.floor() as usize, fr.floor() as usize);
+        let (c1, r1) = ((c0 + 1).min(self.width - 1), (r0 + 1).min(self.height - 1));
+        let (tx, ty) = ((fc - c0 as f64) as f32, (fr - r0 as f64) as f32);
+        let top = self.at(c0, r0) * (1.0 - tx) + self.at(c1, r0) * tx;
+        let bottom = self.at(c0, r1) * (1.0 - tx) + self.at(c1, r1) * tx;
+        top * (1.0 - ty) + bottom * ty
+    }
+}
+
+fn is_virtual(path: &Path) -> bool {
+    path.to_string_lossy().starts_with("/vsi")
+}
+
+impl RasterSource {
+    /// Opens and validates a raster: it must exist, be a raster GDAL reads, carry a projected
+    /// CRS in metres, be north-up, and have the bands `kind` needs.
+    pub fn open(role: &'static str, path: &Path, kind: RasterKind) -> Result<Self, TilesError> {
+        let bad = |problem: String| TilesError::Raster {
+            role,
+            path: path.to_owned(),
+            problem,
+        };
+        if !is_virtual(path) && !path.exists() {
+            return Err(bad("file not found".into()));
+        }
+        if !is_virtual(path) && path.is_dir() {
+            return Err(bad("is a folder, not a raster file".into()));
+        }
+        let ds = GdalDataset::open(path)
+            .map_err(|e| bad(format!("not a raster GDAL can read ({e})")))?;
+        let bands = ds.raster_count();
+        if bands == 0 {
+            return Err(bad("has no raster bands (a vector file?)".into()));
+        }
+        let wkt = ds.projection();
+        if wkt.trim().is_empty() {
+            return Err(bad(
+                "has no CRS; assign one, e.g. gdal_edit.py -a_srs EPSG:…".into(),
+            ));
+        }
+        let srs = ds
+            .spatial_ref()
+            .map_err(|e| bad(format!("unreadable CRS: {e}")))?;
+        if !srs.is_projected() {
+            return Err(bad("CRS is not projected; treeon needs a projected CRS in metres (reproject with gdalwarp -t_srs)".into()));
+        }
+        let unit = srs.linear_units();
+        if (unit - 1.0).abs() > 1e-9 {
+            return Err(bad(format!("CRS unit is {unit} m, not metres")));
+        }
+        let geo = ds
+            .geo_transform()
+            .map_err(|e| bad(format!("has no geotransform ({e})")))?;
+        if geo[2] != 0.0 || geo[4] != 0.0 || geo[1] <= 0.0 || geo[5] >= 0.0 {
+            return Err(bad(
+                "is not a north-up raster (rotated or flipped geotransform); warp it first".into(),
+            ));
+        }
+        let band = ds.rasterband(1).map_err(|e| bad(e.to_string()))?;
+        let band_type = band.band_type();
+        match kind {
+            RasterKind::Heights => {
+                if bands != 1 {
+                    return Err(bad(format!(
+                        "has {bands} bands; a height raster must have exactly 1"
+                    )));
+                }
+                if !matches!(
+                    band_type,
+                    GdalDataType::Float32
+                        | GdalDataType::Float64
+                        | GdalDataType::Int16
+                        | GdalDataType::UInt16
+                        | GdalDataType::Int32
+                        | GdalDataType::UInt32
+                ) {
+                    return Err(bad(format!(
+                        "band type {band_type:?} cannot hold heights; use Float32"
+                    )));
+                }
+            }
+            RasterKind::Rgb => {
+                if !(3..=4).contains(&bands) {
+                    return Err(bad(format!(
+                        "has {bands} bands; an orthophoto must be RGB (3 bands, or 4 with alpha)"
+                    )));
+                }
+                if band_type != GdalDataType::UInt8 {
+                    return Err(bad(format!(
+                        "band type {band_type:?}; an orthophoto must be 8-bit (Byte)"
+                    )));
+                }
+            }
+        }
+        let nodata = band.no_data_value();
+        let (width, height) = ds.raster_size();
+        Ok(Self {
+            role,
+            path: path.to_owned(),
+            width,
+            height,
+            geo,
+            wkt,
+            nodata,
+            kind,
+        })
+    }
+
+    /// The raster's extent in its CRS.
+    pub fn bounds(&self) -> Bounds {
+        let g = self.geo;
+        Bounds::new(
+            g[0],
+            g[3] + self.height as f64 * g[5],
+            g[0] + self.width as f64 * g[1],
+            g[3],
+        )
+    }
+
+    /// Cell size (x, y), positive.
+    pub fn pixel_size(&self) -> (f64, f64) {
+        (self.geo[1], -self.geo[5])
+    }
+
+    fn err(&self, problem: impl ToString) -> TilesError {
+        TilesError::Raster {
+            role: self.role,
+            path: self.path.clone(),
+            problem: problem.to_string(),
+        }
+    }
+
+    fn handle(&self) -> Result<GdalDataset, TilesError> {
+        GdalDataset::open(&self.path)
+            .map_err(|e| self.err(format!("cannot be opened any more: {e}")))
+    }
+
+    /// Whole-cell window (col, row, width, height) covering `b`, clipped to the raster.
+    fn window(&self, b: Bounds) -> Option<(usize, usize, usize, usize)> {
+        let (px, py) = self.pixel_size();
+        let c0 = ((b.min_x - self.geo[0]) / px).floor().max(0.0);
+        let c1 = ((b.max_x - self.geo[0]) / px).ceil().min(self.width as f64);
+        let r0 = ((self.geo[3] - b.max_y) / py).floor().max(0.0);
+        let r1 = ((self.geo[3] - b.min_y) / py)
+            .ceil()
+            .min(self.height as f64);
+        (c1 > c0 && r1 > r0).then(|| {
+            (
+                c0 as usize,
+                r0 as usize,
+                (c1 - c0) as usize,
+                (r1 - r0) as usize,
+            )
+        })
+    }
+
+    /// Reads the heights covering `b` (whole cells, clipped to the raster); `None` when `b`
+    /// misses the raster.
+    pub fn read_heights(&self, b: Bounds) -> Result<Option<Grid>, TilesError> {
+        let Some((c0, r0, w, h)) = self.window(b) else {
+            return Ok(None);
+        };
+        let ds = self.handle()?;
+        let band = ds.rasterband(1).map_err(|e| self.err(e))?;
+        let buf = band
+            .read_as::<f32>((c0 as isize, r0 as isize), (w, h), (w, h), None)
+            .map_err(|e| self.err(format!("read of window {c0},{r0} {w}x{h} failed: {e}")))?;
+        let (_, mut data) = buf.into_shape_and_vec();
+        if let Some(nd) = self.nodata {
+            let nd = nd as f32;
+            for v in &mut data {
+                if *v == nd {
+                    *v = f32::NAN;
+                }
+            }
+        }
+        let (px, py) = self.pixel_size();
+        Ok(Some(Grid {
+            west: self.geo[0] + c0 as f64 * px,
+            north: self.geo[3] - r0 as f64 * py,
+            res_x: px,
+            res_y: py,
+            width: w,
+            height: h,
+            data,
+            col0: c0,
+            row0: r0,
+        }))
+    }
+
+    /// Reads the RGB image of `b` resampled (bilinear) to `size × size` pixels. Parts of `b`
+    /// outside the raster are black.
+    pub fn read_rgb(&self, b: Bounds, size: u32) -> Result<RgbImage, TilesError> {
+        let mut img = RgbImage::new(size, size);
+        let (px, py) = self.pixel_size();
+        // Fractional pixel coordinates of the requested square, then the part inside.
+        let (fc0, fc1) = ((b.min_x - self.geo[0]) / px, (b.max_x - self.geo[0]) / px);
+        let (fr0, fr1) = ((self.geo[3] - b.max_y) / py, (self.geo[3] - b.min_y) / py);
+        let (c0, c1) = (fc0.max(0.0).floor(), fc1.min(self.width as f64).ceil());
+        let (r0, r1) = (fr0.max(0.0).floor(), fr1.min(self.height as f64).ceil());
+        if c1 <= c0 || r1 <= r0 {
+            return Ok(img);
+        }
+        let sx = size as f64 / (fc1 - fc0);
+        let sy = size as f64 / (fr1 - fr0);
+        let ox0 = ((c0 - fc0) * sx).round().clamp(0.0, size as f64) as u32;
+        let ox1 = ((c1 - fc0) * sx).round().clamp(0.0, size as f64) as u32;
+        let oy0 = ((r0 - fr0) * sy).round().clamp(0.0, size as f64) as u32;
+        let oy1 = ((r1 - fr0) * sy).round().clamp(0.0, size as f64) as u32;
+        let (ow, oh) = ((ox1 - ox0) as usize, (oy1 - oy0) as usize);
+        if ow == 0 || oh == 0 {
+            return Ok(img);
+        }
+        let ds = self.handle()?;
+        let window = (c0 as isize, r0 as isize);
+        let window_size = ((c1 - c0) as usize, (r1 - r0) as usize);
+        for band_no in 0..3 {
+            let band = ds.rasterband(band_no + 1).map_err(|e| self.err(e))?;
+            let buf = band
+                .read_as::<u8>(window, window_size, (ow, oh), Some(ResampleAlg::Bilinear))
+                .map_err(|e| self.err(format!("read failed: {e}")))?;
+            for (i, v) in buf.data().iter().enumerate() {
+                let (x, y) = (ox0 + (i % ow) as u32, oy0 + (i / ow) as u32);
+                img.get_pixel_mut(x, y).0[band_no] = *v;
+            }
+        }
+        Ok(img)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use gdal::DriverManager;
+    use gdal::raster::Buffer;
+
+    /// Writes a GeoTIFF with `bands` bands of type `T` in EPSG:31287 (or without a CRS).
+    pub fn write_tif<T: gdal::raster::GdalType + Copy>(
+        path: &Path,
+        w: usize,
+        h: usize,
+        bands: usize,
+        data: &[T],
+        geo: [f64; 6],
+        epsg: Option<u32>,
+        nodata: Option<f64>,
+    ) {
+        let driver = DriverManager::get_driver_by_name("GTiff").unwrap();
+        let mut ds = driver
+            .create_with_band_type::<T, _>(path, w, h, bands)
+            .unwrap();
+        ds.set_geo_transform(&geo).unwrap();
+        if let Some(code) = epsg {
+            let srs = gdal::spatial_ref::SpatialRef::from_epsg(code).unwrap();
+            ds.set_projection(&srs.to_wkt().unwrap()).unwrap();
+        }
+        for b in 1..=bands {
+            let mut band = ds.rasterband(b).unwrap();
+            band.set_no_data_value(nodata).unwrap();
+            let mut buf = Buffer::new((w, h), data.to_vec());
+            band.write((0, 0), (w, h), &mut buf).unwrap();
+        }
+    }
+
+    const GEO: [f64; 6] = [1000.0, 1.0, 0.0, 2000.0, 0.0, -1.0];
+
+    #[test]
+    fn windowed_read_with_nodata() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("h.tif");
+        let data: Vec<f32> = (0..100)
+            .map(|i| if i == 55 { -9999.0 } else { i as f32 })
+            .collect();
+        write_tif(&p, 10, 10, 1, &data, GEO, Some(31287), Some(-9999.0));
+        let r = RasterSource::open("DSM", &p, RasterKind::Heights).unwrap();
+        assert_eq!(r.bounds(), Bounds::new(1000.0, 1990.0, 1010.0, 2000.0));
+        let g = r
+            .read_heights(Bounds::new(1002.5, 1993.5, 1006.5, 1996.0))
+            .unwrap()
+            .unwrap();
+        assert_eq!((g.col0, g.row0, g.width, g.height), (2, 4, 5, 3));
+        assert_eq!(g.at(0, 0), 42.0);
+        assert!(g.at(3, 1).is_nan()); // cell 55
+        assert_eq!(g.cell_centre(0, 0), (1002.5, 1995.5));
+        // Outside: nothing.
+        assert!(
+            r.read_heights(Bounds::new(0.0, 0.0, 10.0, 10.0))
+                .unwrap()
+                .is_none()
+        );
+        // Partly outside: clipped.
+        let g = r
+            .read_heights(Bounds::new(1008.0, 1998.0, 1020.0, 2010.0))
+            .unwrap()
+            .unwrap();
+        assert_eq!((g.col0, g.row0, g.width, g.height), (8, 0, 2, 2));
+    }
+
+    #[test]
+    fn rgb_crop_partly_outside_is_black_there() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("o.tif");
+        write_tif(&p, 10, 10, 3, &[200u8; 100], GEO, Some(31287), None);
+        let r = RasterSource::open("orthophoto", &p, RasterKind::Rgb).unwrap();
+        // Left half outside the raster.
+        let img = r
+            .read_rgb(Bounds::new(995.0, 1992.0, 1005.0, 2002.0), 20)
+            .unwrap();
+        assert_eq!(img.get_pixel(2, 10).0, [0, 0, 0]);
+        assert_eq!(img.get_pixel(15, 10).0, [200, 200, 200]);
+    }
+
+    #[test]
+    fn bad_rasters_name_the_file_and_the_problem() {
+        let tmp = tempfile::tempdir().unwrap();
+        let check = |p: &Path, kind, needle: &str| {
+            let e = RasterSource::open("DSM", p, kind).unwrap_err().to_string();
+            assert!(e.contains(&p.display().to_string()), "{e}");
+            assert!(e.contains(needle), "{e} lacks {needle}");
+        };
+        check(
+            &tmp.path().join("missing.tif"),
+            RasterKind::Heights,
+            "file not found",
+        );
+        let txt = tmp.path().join("notes.tif");
+        std::fs::write(&txt, "this is not a raster").unwrap();
+        check(&txt, RasterKind::Heights, "not a raster");
+        let nocrs = tmp.path().join("nocrs.tif");
+        write_tif(&nocrs, 4, 4, 1, &[1.0f32; 16], GEO, None, None);
+        check(&nocrs, RasterKind::Heights, "no CRS");
+        let geographic = tmp.path().join("ll.tif");
+        write_tif(
+            &geographic,
+            4,
+            4,
+            1,
+            &[1.0f32; 16],
+            [16.0, 0.001, 0.0, 48.0, 0.0, -0.001],
+            Some(4326),
+            None,
+        );
+        check(&geographic, RasterKind::Heights, "not projected");
+        let three = tmp.path().join("three.tif");
+        write_tif(&three, 4, 4, 3, &[1.0f32; 16], GEO, Some(31287), None);
+        check(&three, RasterKind::Heights, "3 bands");
+        let gray = tmp.path().join("gray.tif");
+        write_tif(&gray, 4, 4, 1, &[1u8; 16], GEO, Some(31287), None);
+        check(&gray, RasterKind::Rgb, "1 bands");
+        let float_rgb = tmp.path().join("frgb.tif");
+        write_tif(&float_rgb, 4, 4, 3, &[1.0f32; 16], GEO, Some(31287), None);
+        check(&float_rgb, RasterKind::Rgb, "8-bit");
+    }
+}

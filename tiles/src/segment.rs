@@ -1,0 +1,384 @@
+//! Individual-tree segmentation on a canopy height model.
+//!
+//! 1. Gaussian smoothing of the CHM (σ configurable).
+//! 2. Treetops: local maxima of the smoothed CHM above a minimum height, within a circular
+//!    window whose diameter grows with the height (lidR `lmf` style; the function
+//!    `ws(h) = 3 + 2.6 · (1 − e^(−0.08 (h − 2)))` metres).
+//! 3. Crowns: marker-controlled region growing (a watershed from the treetops): cells are
+//!    taken in descending height order by the first crown that reaches them, if they are
+//!    above the minimum height and a fraction of that crown's apex height, and within the
+//!    maximum crown radius of its apex.
+//! 4. Per crown: apex (highest raw cell), height, area, diameter of the circle of equal area,
+//!    the largest apex-to-cell distance, an `isolated` flag and a confidence (see
+//!    [`Segment`]).
+
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::raster::Grid;
+
+/// Tunables of the segmentation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegmentationParams {
+    /// Cells lower than this are ground, not tree (metres).
+    pub min_height_m: f32,
+    /// σ of the Gaussian smoothing before treetop detection (metres; 0 turns it off).
+    pub smoothing_sigma_m: f32,
+    /// A cell joins a crown only above this fraction of the crown's apex height.
+    pub crown_height_fraction: f32,
+    /// Crowns smaller than this are dropped (square metres).
+    pub min_crown_area_m2: f32,
+}
+
+impl Default for SegmentationParams {
+    fn default() -> Self {
+        Self {
+            min_height_m: 2.0,
+            smoothing_sigma_m: 0.7,
+            crown_height_fraction: 0.3,
+            min_crown_area_m2: 4.0,
+        }
+    }
+}
+
+/// Treetop search window diameter (metres) for a tree of height `h` metres.
+pub fn window_diameter_m(h: f32) -> f32 {
+    3.0 + 2.6 * (1.0 - (-0.08 * (h - 2.0).max(0.0)).exp())
+}
+
+/// One segmented crown, in the cells of the grid it was found in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    /// Apex cell (highest CHM cell of the crown).
+    pub apex: (usize, usize),
+    pub height_m: f32,
+    /// Row-major indices of the crown's cells.
+    pub cells: Vec<usize>,
+    pub area_m2: f64,
+    /// Diameter of the circle with the crown's area.
+    pub diameter_m: f64,
+    /// Largest distance from the apex to the far edge of a crown cell.
+    pub radius_max_m: f64,
+    /// No cell of the crown touches another crown, nodata, or the edge of the window.
+    pub isolated: bool,
+    /// In [0, 1]: the share of the crown's outline that borders open ground, times its
+    /// compactness (area over the area of the circle of radius `radius_max_m`).
+    pub confidence: f32,
+}
+
+fn gaussian_smooth(data: &[f32], w: usize, h: usize, sigma_cells: f32) -> Vec<f32> {
+    let clean: Vec<f32> = data
+        .iter()
+        .map(|v| if v.is_finite() { *v } else { 0.0 })
+        .collect();
+    if sigma_cells <= 0.0 {
+        return clean;
+    }
+    let r = (3.0 * sigma_cells).ceil() as isize;
+    let kernel: Vec<f32> = (-r..=r)
+        .map(|i| (-(i * i) as f32 / (2.0 * sigma_cells * sigma_cells)).exp())
+        .collect();
+    let pass = |src: &[f32], horizontal: bool| {
+        let mut out = vec![0.0; w * h];
+        for row in 0..h {
+            for col in 0..w {
+                let (mut s, mut norm) = (0.0, 0.0);
+                for (k, kv) in kernel.iter().enumerate() {
+                    let d = k as isize - r;
+                    let (c, rr) = if horizontal {
+                        (col as isize + d, row as isize)
+                    } else {
+                        (col as isize, row as isize + d)
+                    };
+                    if c >= 0 && rr >= 0 && (c as usize) < w && (rr as usize) < h {
+                        s += kv * src[rr as usize * w + c as usize];
+                        norm += kv;
+                    }
+                }
+                out[row * w + col] = s / norm;
+            }
+        }
+        out
+    };
+    pass(&pass(&clean, true), false)
+}
+
+#[derive(PartialEq)]
+struct Frontier {
+    h: f32,
+    idx: usize,
+    label: u32,
+}
+impl Eq for Frontier {}
+impl PartialOrd for Frontier {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Frontier {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.h.total_cmp(&o.h).then_with(|| o.idx.cmp(&self.idx))
+    }
+}
+
+const NEIGHBOURS: [(isize, isize); 8] = [
+    (-1, -1),
+    (0, -1),
+    (1, -1),
+    (-1, 0),
+    (1, 0),
+    (-1, 1),
+    (0, 1),
+    (1, 1),
+];
+
+/// Segments the trees of a CHM grid (heights above ground; NaN = nodata).
+pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> Vec<Segment> {
+    let (w, h) = (chm.width, chm.height);
+    let res = chm.res_x.min(chm.res_y);
+    let smooth = gaussian_smooth(&chm.data, w, h, p.smoothing_sigma_m / res as f32);
+
+    // Treetops.
+    let mut seeds = Vec::new();
+    for row in 0..h {
+        for col in 0..w {
+            let i = row * w + col;
+            let v = smooth[i];
+            if v < p.min_height_m || !chm.data[i].is_finite() {
+                continue;
+            }
+            let rad = window_diameter_m(v) as f64 * 0.5;
+            let rc = (rad / res).floor() as isize;
+            let mut is_max = true;
+            'win: for dr in -rc..=rc {
+                for dc in -rc..=rc {
+                    if (dr == 0 && dc == 0) || ((dr * dr + dc * dc) as f64 * res * res) > rad * rad
+                    {
+                        continue;
+                    }
+                    let (c, r) = (col as isize + dc, row as isize + dr);
+                    if c < 0 || r < 0 || c as usize >= w || r as usize >= h {
+                        continue;
+                    }
+                    let j = r as usize * w + c as usize;
+                    // Ties go to the first cell in raster order.
+                    if smooth[j] > v || (smooth[j] == v && j < i) {
+                        is_max = false;
+                        break 'win;
+                    }
+                }
+            }
+            if is_max {
+                seeds.push(i);
+            }
+        }
+    }
+
+    // Crowns: a watershed from the treetops on the raw CHM.
+    let raw = |i: usize| {
+        if chm.data[i].is_finite() {
+            chm.data[i]
+        } else {
+            0.0
+        }
+    };
+    let mut label = vec![0u32; w * h];
+    let mut heap = BinaryHeap::new();
+    let mut apex_h = vec![0.0f32];
+    for (k, &i) in seeds.iter().enumerate() {
+        label[i] = k as u32 + 1;
+        apex_h.push(raw(i).max(smooth[i]));
+        heap.push(Frontier {
+            h: raw(i),
+            idx: i,
+            label: k as u32 + 1,
+        });
+    }
+    let max_r2 = max_crown_radius_m * max_crown_radius_m;
+    while let Some(Frontier { idx, label: l, .. }) = heap.pop() {
+        let (col, row) = ((idx % w) as isize, (idx / w) as isize);
+        let seed = seeds[l as usize - 1];
+        let (sc, sr) = ((seed % w) as f64, (seed / w) as f64);
+        for (dc, dr) in NEIGHBOURS {
+            let (c, r) = (col + dc, row + dr);
+            if c < 0 || r < 0 || c as usize >= w || r as usize >= h {
+                continue;
+            }
+            let j = r as usize * w + c as usize;
+            if label[j] != 0 || !chm.data[j].is_finite() {
+                continue;
+            }
+            let v = raw(j);
+            let d2 = ((c as f64 - sc).powi(2) + (r as f64 - sr).powi(2)) * res * res;
+            if v >= p.min_height_m
+                && v >= p.crown_height_fraction * apex_h[l as usize]
+                && d2 <= max_r2
+            {
+                label[j] = l;
+                heap.push(Frontier {
+                    h: v,
+                    idx: j,
+                    label: l,
+                });
+            }
+        }
+    }
+
+    // Per-crown properties.
+    let mut cells: Vec<Vec<usize>> = vec![Vec::new(); seeds.len() + 1];
+    for (i, &l) in label.iter().enumerate() {
+        if l != 0 {
+            cells[l as usize].push(i);
+        }
+    }
+    let cell_area = chm.res_x * chm.res_y;
+    let mut out = Vec::new();
+    for (l, crown) in cells.into_iter().enumerate().skip(1) {
+        let area = crown.len() as f64 * cell_area;
+        if area < p.min_crown_area_m2 as f64 {
+            continue;
+        }
+        let apex_idx = *crown
+            .iter()
+            .max_by(|a, b| raw(**a).total_cmp(&raw(**b)).then(b.cmp(a)))
+            .expect("crown has cells");
+        let (ac, ar) = (apex_idx % w, apex_idx / w);
+        let (mut ground, mut others, mut isolated) = (0usize, 0usize, true);
+        let mut radius_max: f64 = 0.0;
+        for &i in &crown {
+            let (col, row) = ((i % w) as isize, (i / w) as isize);
+            let d = (((col - ac as isize).pow(2) + (row - ar as isize).pow(2)) as f64).sqrt() * res
+                + 0.5 * res;
+            radius_max = radius_max.max(d);
+            for (dc, dr) in NEIGHBOURS {
+                let (c, r) = (col + dc, row + dr);
+                if c < 0 || r < 0 || c as usize >= w || r as usize >= h {
+                    isolated = false;
+                    continue;
+                }
+                let j = r as usize * w + c as usize;
+                match label[j] {
+                    x if x == l as u32 => {}
+                    0 if chm.data[j].is_finite() && raw(j) < p.min_height_m => ground += 1,
+                    0 => {
+                        // Tree-high but unclaimed (below the crown fraction) or nodata.
+                        others += 1;
+                        if !chm.data[j].is_finite() {
+                            isolated = false;
+                        }
+                    }
+                    _ => {
+                        others += 1;
+                        isolated = false;
+                    }
+                }
+            }
+        }
+        let contact = if ground + others == 0 {
+            0.0
+        } else {
+            ground as f64 / (ground + others) as f64
+        };
+        let compact = (area / (std::f64::consts::PI * radius_max * radius_max)).min(1.0);
+        out.push(Segment {
+            apex: (ac, ar),
+            height_m: raw(apex_idx),
+            cells: crown,
+            area_m2: area,
+            diameter_m: 2.0 * (area / std::f64::consts::PI).sqrt(),
+            radius_max_m: radius_max,
+            isolated,
+            confidence: (contact * compact).clamp(0.0, 1.0) as f32,
+        });
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(w: usize, h: usize, f: impl Fn(f64, f64) -> f32) -> Grid {
+        let mut data = Vec::with_capacity(w * h);
+        for r in 0..h {
+            for c in 0..w {
+                data.push(f(c as f64 + 0.5, r as f64 + 0.5));
+            }
+        }
+        Grid {
+            west: 0.0,
+            north: h as f64,
+            res_x: 1.0,
+            res_y: 1.0,
+            width: w,
+            height: h,
+            data,
+            col0: 0,
+            row0: 0,
+        }
+    }
+
+    fn dome(x: f64, y: f64, cx: f64, cy: f64, r: f64, hgt: f64) -> f32 {
+        let d2 = ((x - cx).powi(2) + (y - cy).powi(2)) / (r * r);
+        if d2 < 1.0 {
+            (hgt * (0.4 + 0.6 * (1.0 - d2).sqrt())) as f32
+        } else {
+            0.0
+        }
+    }
+
+    #[test]
+    fn window_grows_with_height() {
+        assert!((window_diameter_m(2.0) - 3.0).abs() < 1e-6);
+        assert!(window_diameter_m(10.0) < window_diameter_m(30.0));
+        assert!(window_diameter_m(60.0) < 5.6);
+    }
+
+    #[test]
+    fn isolated_domes_are_found_once_each() {
+        let g = grid(60, 40, |x, y| {
+            dome(x, y, 15.0, 20.0, 5.0, 12.0).max(dome(x, y, 42.0, 18.0, 4.0, 9.0))
+        });
+        let s = segment(&g, &SegmentationParams::default(), 12.0);
+        assert_eq!(s.len(), 2, "{s:?}");
+        let a = s.iter().find(|t| t.height_m > 11.0).unwrap();
+        assert!((a.apex.0 as f64 - 14.5).abs() <= 1.0 && (a.apex.1 as f64 - 19.5).abs() <= 1.0);
+        assert!((a.diameter_m - 10.0).abs() < 1.5, "{}", a.diameter_m);
+        assert!(s.iter().all(|t| t.isolated && t.confidence > 0.6), "{s:?}");
+    }
+
+    #[test]
+    fn touching_crowns_are_split_and_not_isolated() {
+        let g = grid(50, 30, |x, y| {
+            dome(x, y, 18.0, 15.0, 5.0, 12.0).max(dome(x, y, 26.0, 15.0, 5.0, 11.0))
+        });
+        let s = segment(&g, &SegmentationParams::default(), 12.0);
+        assert_eq!(s.len(), 2, "{s:?}");
+        assert!(s.iter().all(|t| !t.isolated));
+        assert!(s.iter().all(|t| t.confidence < 0.95));
+    }
+
+    #[test]
+    fn low_vegetation_and_nodata_are_not_trees() {
+        let g = grid(30, 30, |x, y| {
+            if x < 10.0 {
+                f32::NAN
+            } else {
+                (1.5 * dome(x, y, 20.0, 15.0, 4.0, 1.0)) as f32
+            }
+        });
+        assert!(segment(&g, &SegmentationParams::default(), 12.0).is_empty());
+    }
+
+    #[test]
+    fn crown_radius_is_capped() {
+        // A huge flat-topped blob: no crown may extend beyond the cap.
+        let g = grid(80, 80, |x, y| dome(x, y, 40.0, 40.0, 35.0, 20.0));
+        for t in segment(&g, &SegmentationParams::default(), 8.0) {
+            assert!(t.radius_max_m <= 8.0 + 1.5, "{}", t.radius_max_m);
+        }
+    }
+}

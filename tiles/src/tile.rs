@@ -1,0 +1,223 @@
+//! Web-mercator XYZ tiles (the OSM/Google scheme: y grows southwards) and their bounds.
+
+use serde::Serialize;
+
+use crate::TilesError;
+
+/// Half the circumference of the web-mercator sphere: π · 6 378 137 m.
+pub const HALF_WORLD_M: f64 = std::f64::consts::PI * 6_378_137.0;
+/// Deepest zoom level accepted.
+pub const MAX_ZOOM: u8 = 30;
+
+/// An axis-aligned rectangle (west, south, east, north) in some CRS.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Bounds {
+    pub min_x: f64,
+    pub min_y: f64,
+    pub max_x: f64,
+    pub max_y: f64,
+}
+
+impl Bounds {
+    pub fn new(min_x: f64, min_y: f64, max_x: f64, max_y: f64) -> Self {
+        Self {
+            min_x,
+            min_y,
+            max_x,
+            max_y,
+        }
+    }
+
+    pub fn width(&self) -> f64 {
+        self.max_x - self.min_x
+    }
+
+    pub fn height(&self) -> f64 {
+        self.max_y - self.min_y
+    }
+
+    /// `true` when the two rectangles share more than an edge.
+    pub fn intersects(&self, o: &Bounds) -> bool {
+        self.min_x < o.max_x && o.min_x < self.max_x && self.min_y < o.max_y && o.min_y < self.max_y
+    }
+
+    /// The common part, if any.
+    pub fn intersection(&self, o: &Bounds) -> Option<Bounds> {
+        self.intersects(o).then(|| {
+            Bounds::new(
+                self.min_x.max(o.min_x),
+                self.min_y.max(o.min_y),
+                self.max_x.min(o.max_x),
+                self.max_y.min(o.max_y),
+            )
+        })
+    }
+
+    /// Grown by `m` on every side.
+    pub fn expand(&self, m: f64) -> Bounds {
+        Bounds::new(
+            self.min_x - m,
+            self.min_y - m,
+            self.max_x + m,
+            self.max_y + m,
+        )
+    }
+
+    pub fn contains(&self, x: f64, y: f64) -> bool {
+        x >= self.min_x && x <= self.max_x && y >= self.min_y && y <= self.max_y
+    }
+
+    pub fn centre(&self) -> [f64; 2] {
+        [
+            (self.min_x + self.max_x) * 0.5,
+            (self.min_y + self.max_y) * 0.5,
+        ]
+    }
+}
+
+/// One XYZ tile.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct TileId {
+    pub z: u8,
+    pub x: u32,
+    pub y: u32,
+}
+
+impl std::fmt::Display for TileId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}/{}", self.z, self.x, self.y)
+    }
+}
+
+impl TileId {
+    /// A validated tile: `z ≤ 30` and `x, y < 2^z`.
+    pub fn new(z: u64, x: u64, y: u64) -> Result<TileId, TilesError> {
+        let bad = |reason: String| TilesError::InvalidTile { z, x, y, reason };
+        if z > MAX_ZOOM as u64 {
+            return Err(bad(format!("zoom must be at most {MAX_ZOOM}")));
+        }
+        let n = 1u64 << z;
+        if x >= n || y >= n {
+            return Err(bad(format!("x and y must be below 2^{z} = {n}")));
+        }
+        Ok(TileId {
+            z: z as u8,
+            x: x as u32,
+            y: y as u32,
+        })
+    }
+
+    /// Edge length of a tile at zoom `z`, metres of web mercator.
+    pub fn size_m(z: u8) -> f64 {
+        2.0 * HALF_WORLD_M / (1u64 << z) as f64
+    }
+
+    /// Bounds in EPSG:3857.
+    pub fn mercator_bounds(&self) -> Bounds {
+        let s = Self::size_m(self.z);
+        let west = -HALF_WORLD_M + self.x as f64 * s;
+        let north = HALF_WORLD_M - self.y as f64 * s;
+        Bounds::new(west, north - s, west + s, north)
+    }
+
+    /// Bounds in WGS84 longitude/latitude degrees (spherical mercator inverse).
+    pub fn lonlat_bounds(&self) -> Bounds {
+        let b = self.mercator_bounds();
+        let (w, s) = mercator_to_lonlat(b.min_x, b.min_y);
+        let (e, n) = mercator_to_lonlat(b.max_x, b.max_y);
+        Bounds::new(w, s, e, n)
+    }
+
+    /// The tile at zoom `z` that owns the web-mercator point: west and north edges belong
+    /// to a tile, east and south edges to its neighbours, so every point has exactly one.
+    pub fn containing(z: u8, mx: f64, my: f64) -> Option<TileId> {
+        if !(mx.is_finite() && my.is_finite()) || z > MAX_ZOOM {
+            return None;
+        }
+        let s = Self::size_m(z);
+        let fx = ((mx + HALF_WORLD_M) / s).floor();
+        let fy = ((HALF_WORLD_M - my) / s).floor();
+        let n = (1u64 << z) as f64;
+        (fx >= 0.0 && fy >= 0.0 && fx < n && fy < n).then(|| TileId {
+            z,
+            x: fx as u32,
+            y: fy as u32,
+        })
+    }
+
+    /// `true` when this tile owns the web-mercator point.
+    pub fn owns(&self, mx: f64, my: f64) -> bool {
+        Self::containing(self.z, mx, my) == Some(*self)
+    }
+}
+
+/// Spherical web-mercator metres to WGS84 degrees.
+pub fn mercator_to_lonlat(mx: f64, my: f64) -> (f64, f64) {
+    let lon = mx / HALF_WORLD_M * 180.0;
+    let lat = (2.0 * (my / 6_378_137.0).exp().atan() - std::f64::consts::FRAC_PI_2).to_degrees();
+    (lon, lat)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zoom_zero_is_the_world() {
+        let b = TileId::new(0, 0, 0).unwrap().mercator_bounds();
+        assert_eq!(
+            b,
+            Bounds::new(-HALF_WORLD_M, -HALF_WORLD_M, HALF_WORLD_M, HALF_WORLD_M)
+        );
+        let ll = TileId::new(0, 0, 0).unwrap().lonlat_bounds();
+        assert!((ll.max_y - 85.051_128_779_806_59).abs() < 1e-9);
+        assert!((ll.min_x + 180.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn known_tile_bounds() {
+        // z18 tile over Mistelbach, Lower Austria; reference values from the XYZ formulas
+        // evaluated with gdaltransform (EPSG:3857 -> EPSG:4326).
+        // gdaltransform -s_srs EPSG:3857 -t_srs EPSG:4326 of its north-west corner gives
+        // 16.5687561035156 48.5702465727671.
+        let t = TileId::new(18, 143_137, 90_501).unwrap();
+        let b = t.mercator_bounds();
+        assert!((b.min_x - 1_844_425.492_521).abs() < 1e-3, "{}", b.min_x);
+        assert!((b.max_y - 6_202_253.349_116).abs() < 1e-3, "{}", b.max_y);
+        assert!((b.width() - 152.874_057).abs() < 1e-5);
+        let ll = t.lonlat_bounds();
+        assert!(
+            (ll.min_x - 16.568_756_103_515_6).abs() < 1e-9,
+            "{}",
+            ll.min_x
+        );
+        assert!(
+            (ll.max_y - 48.570_246_572_767_1).abs() < 1e-9,
+            "{}",
+            ll.max_y
+        );
+    }
+
+    #[test]
+    fn every_point_has_exactly_one_owner() {
+        let t = TileId::new(18, 143_137, 90_501).unwrap();
+        let b = t.mercator_bounds();
+        assert!(t.owns(b.min_x, b.max_y)); // north-west corner
+        assert!(!t.owns(b.max_x, b.max_y)); // east edge: the neighbour's
+        assert!(!t.owns(b.min_x, b.min_y)); // south edge: the neighbour's
+        assert_eq!(TileId::containing(18, b.max_x, b.max_y).unwrap().x, t.x + 1);
+        assert_eq!(TileId::containing(18, b.min_x, b.min_y).unwrap().y, t.y + 1);
+        let c = b.centre();
+        assert!(t.owns(c[0], c[1]));
+    }
+
+    #[test]
+    fn invalid_tiles_are_refused() {
+        assert!(TileId::new(31, 0, 0).is_err());
+        assert!(TileId::new(3, 8, 0).is_err());
+        assert!(TileId::new(3, 0, 8).is_err());
+        assert!(TileId::new(3, 7, 7).is_ok());
+        assert_eq!(TileId::containing(2, f64::NAN, 0.0), None);
+        assert_eq!(TileId::containing(2, 2.0 * HALF_WORLD_M, 0.0), None);
+    }
+}
