@@ -227,38 +227,30 @@ fn write_region(spec: &RegionSpec, dir: &Path) -> Result<(), SynthError> {
         .map_err(|e| SynthError::InvalidSpec(format!("EPSG:{}: {e}", spec.epsg)))?;
     let top = spec.origin[1] + spec.size_m;
 
-    let n = render::cells(spec.size_m, spec.dsm_res_m);
-    let dtm = render::dtm(&scene, spec.dsm_res_m);
+    let heights_at = Placement {
+        n: render::cells(spec.size_m, spec.dsm_res_m),
+        west: spec.origin[0],
+        north: top,
+        res: spec.dsm_res_m,
+        wkt: &wkt,
+    };
     write_f32(
         &dir.join("dtm.tif"),
-        n,
-        &dtm,
-        spec.origin[0],
-        top,
-        spec.dsm_res_m,
-        &wkt,
+        &heights_at,
+        &render::dtm(&scene, spec.dsm_res_m),
     )?;
-    let dsm = render::dsm(&scene, spec.dsm_res_m);
     write_f32(
         &dir.join("dsm.tif"),
-        n,
-        &dsm,
-        spec.origin[0],
-        top,
-        spec.dsm_res_m,
-        &wkt,
+        &heights_at,
+        &render::dsm(&scene, spec.dsm_res_m),
     )?;
-    let n = render::cells(spec.size_m, spec.ortho_res_m);
+    let ortho_at = Placement {
+        n: render::cells(spec.size_m, spec.ortho_res_m),
+        res: spec.ortho_res_m,
+        ..heights_at
+    };
     let rgb = render::ortho(&scene, spec.ortho_res_m, &mut rng);
-    write_rgb(
-        &dir.join("ortho.tif"),
-        n,
-        rgb,
-        spec.origin[0],
-        top,
-        spec.ortho_res_m,
-        &wkt,
-    )?;
+    write_rgb(&dir.join("ortho.tif"), &ortho_at, rgb)?;
 
     let truth: Vec<TreeTruth> = scene
         .trees
@@ -305,69 +297,59 @@ fn gdal_err(path: &Path) -> impl Fn(gdal::errors::GdalError) -> SynthError + '_ 
     }
 }
 
-fn create<T: gdal::raster::GdalType>(
-    path: &Path,
+/// Where a square raster lies: `n × n` cells of `res` metres from the north-west corner.
+struct Placement<'a> {
     n: usize,
-    bands: usize,
-    options: &[&str],
     west: f64,
     north: f64,
     res: f64,
-    wkt: &str,
+    wkt: &'a str,
+}
+
+fn create<T: gdal::raster::GdalType>(
+    path: &Path,
+    at: &Placement,
+    bands: usize,
+    options: &[&str],
 ) -> Result<gdal::Dataset, SynthError> {
     let err = gdal_err(path);
     let driver = DriverManager::get_driver_by_name("GTiff").map_err(&err)?;
     let opts = RasterCreationOptions::from_iter(options.iter().copied());
     let mut ds = driver
-        .create_with_band_type_with_options::<T, _>(path, n, n, bands, &opts)
+        .create_with_band_type_with_options::<T, _>(path, at.n, at.n, bands, &opts)
         .map_err(&err)?;
-    ds.set_geo_transform(&[west, res, 0.0, north, 0.0, -res])
+    ds.set_geo_transform(&[at.west, at.res, 0.0, at.north, 0.0, -at.res])
         .map_err(&err)?;
-    ds.set_projection(wkt).map_err(&err)?;
+    ds.set_projection(at.wkt).map_err(&err)?;
     Ok(ds)
 }
 
-fn write_f32(
-    path: &Path,
-    n: usize,
-    data: &[f32],
-    west: f64,
-    north: f64,
-    res: f64,
-    wkt: &str,
-) -> Result<(), SynthError> {
+fn write_f32(path: &Path, at: &Placement, data: &[f32]) -> Result<(), SynthError> {
     let options = ["TILED=YES", "COMPRESS=DEFLATE", "PREDICTOR=3"];
-    let ds = create::<f32>(path, n, 1, &options, west, north, res, wkt)?;
+    let ds = create::<f32>(path, at, 1, &options)?;
     let err = gdal_err(path);
-    let mut band = ds.rasterband(1).map_err(&err)?;
-    band.set_no_data_value(Some(-9999.0)).map_err(&err)?;
-    let mut buf = Buffer::new((n, n), data.to_vec());
-    band.write((0, 0), (n, n), &mut buf).map_err(&err)?;
-    drop(band);
+    {
+        let mut band = ds.rasterband(1).map_err(&err)?;
+        band.set_no_data_value(Some(-9999.0)).map_err(&err)?;
+        let mut buf = Buffer::new((at.n, at.n), data.to_vec());
+        band.write((0, 0), (at.n, at.n), &mut buf).map_err(&err)?;
+    }
     ds.close().map_err(&err)
 }
 
-fn write_rgb(
-    path: &Path,
-    n: usize,
-    bands: [Vec<u8>; 3],
-    west: f64,
-    north: f64,
-    res: f64,
-    wkt: &str,
-) -> Result<(), SynthError> {
+fn write_rgb(path: &Path, at: &Placement, bands: [Vec<u8>; 3]) -> Result<(), SynthError> {
     let options = [
         "TILED=YES",
         "COMPRESS=DEFLATE",
         "PREDICTOR=2",
         "PHOTOMETRIC=RGB",
     ];
-    let ds = create::<u8>(path, n, 3, &options, west, north, res, wkt)?;
+    let ds = create::<u8>(path, at, 3, &options)?;
     let err = gdal_err(path);
     for (i, data) in bands.into_iter().enumerate() {
         let mut band = ds.rasterband(i + 1).map_err(&err)?;
-        let mut buf = Buffer::new((n, n), data);
-        band.write((0, 0), (n, n), &mut buf).map_err(&err)?;
+        let mut buf = Buffer::new((at.n, at.n), data);
+        band.write((0, 0), (at.n, at.n), &mut buf).map_err(&err)?;
     }
     ds.close().map_err(&err)
 }

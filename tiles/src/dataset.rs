@@ -115,6 +115,8 @@ pub struct Dataset {
     pub wkt: String,
     /// Its EPSG code, where it has one.
     pub epsg: Option<u32>,
+    /// Its name, e.g. `MGI / Austria Lambert`.
+    pub crs_name: String,
     /// The area all rasters cover, in the dataset CRS.
     pub bounds: Bounds,
     /// The same in EPSG:3857 and in WGS84 degrees.
@@ -214,6 +216,7 @@ impl Dataset {
         }
         let wkt = heights.primary().wkt.clone();
         let epsg = base.auth_code().ok().and_then(|c| u32::try_from(c).ok());
+        let crs_name = base.name().unwrap_or_default();
         let bounds_mercator = crs::transform_bounds(&wkt, WEB_MERCATOR, bounds)?;
         let bounds_lonlat = crs::transform_bounds(&wkt, WGS84, bounds)?;
         let data_version = fingerprint(&config, &rasters);
@@ -223,6 +226,7 @@ impl Dataset {
             heights,
             wkt,
             epsg,
+            crs_name,
             bounds,
             bounds_mercator,
             bounds_lonlat,
@@ -324,6 +328,7 @@ mod tests {
         let (o, s, t) = files(tmp.path());
         let ds = Dataset::open(DatasetConfig::new("demo", &o, &s, &t)).unwrap();
         assert_eq!(ds.epsg, Some(31287));
+        assert_eq!(ds.crs_name, "MGI / Austria Lambert");
         // The orthophoto covers 15 m, the DSM 20 m: the common part is 15 m.
         assert_eq!(
             ds.bounds,

@@ -17,7 +17,7 @@ const EXTRA_BYTES: u16 = 8;
 /// builder for their descriptor record.
 fn tree_id_descriptor() -> Vlr {
     let mut d = vec![0u8; 192];
-    d[2] = 5; // data type 5 = unsigned long long (u64)
+    d[2] = 7; // data type 7 = unsigned long long (u64); 5 would be u32
     d[3] = 0; // options: no no_data / min / max / scale / offset
     let name = b"tree_id";
     d[4..4 + name.len()].copy_from_slice(name);

@@ -225,7 +225,7 @@ impl RasterSource {
         let r1 = ((self.geo[3] - b.min_y) / py)
             .ceil()
             .min(self.height as f64);
-        (c1 > c0 && r1 > r0).then(|| {
+        (c1 > c0 && r1 > r0).then_some({
             (
                 c0 as usize,
                 r0 as usize,
@@ -315,6 +315,7 @@ pub(crate) mod tests {
     use gdal::DriverManager;
     use gdal::raster::Buffer;
 
+    #[allow(clippy::too_many_arguments)]
     /// Writes a GeoTIFF with `bands` bands of type `T` in EPSG:31287 (or without a CRS).
     pub fn write_tif<T: gdal::raster::GdalType + Copy>(
         path: &Path,

@@ -367,7 +367,7 @@ mod tests {
             if x < 10.0 {
                 f32::NAN
             } else {
-                (1.5 * dome(x, y, 20.0, 15.0, 4.0, 1.0)) as f32
+                1.5 * dome(x, y, 20.0, 15.0, 4.0, 1.0)
             }
         });
         assert!(segment(&g, &SegmentationParams::default(), 12.0).is_empty());

@@ -138,7 +138,7 @@ impl TileId {
         let fx = ((mx + HALF_WORLD_M) / s).floor();
         let fy = ((HALF_WORLD_M - my) / s).floor();
         let n = (1u64 << z) as f64;
-        (fx >= 0.0 && fy >= 0.0 && fx < n && fy < n).then(|| TileId {
+        (fx >= 0.0 && fy >= 0.0 && fx < n && fy < n).then_some(TileId {
             z,
             x: fx as u32,
             y: fy as u32,

@@ -1,0 +1,46 @@
+# treeon: the two commands are `make demo` and `make test` (see README.md).
+# Both install what they need (Debian 12, as root or with sudo) and are safe to rerun.
+
+SHELL := /bin/bash
+APT_RUNTIME := build-essential pkg-config libgdal-dev libproj-dev libclang-dev clang gdal-bin proj-bin mesa-vulkan-drivers ca-certificates
+APT_TEST := python3 python3-venv
+VENV := .venv
+PY := $(VENV)/bin/python
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+LISTEN ?= 127.0.0.1:8080
+DATA_DIR ?= treeon-data
+
+.PHONY: demo test deps deps-test build-release lint
+
+## Builds the release binary and serves the embedded demo region (prints the URL).
+demo: deps build-release
+	./target/release/treeon serve --listen $(LISTEN) --data-dir $(DATA_DIR)
+
+## Runs every test: Rust unit and integration tests, then the end-to-end suite.
+test: deps deps-test
+	cargo build --workspace --all-targets --locked
+	cargo test --workspace --locked
+	TREEON_BIN=$(CURDIR)/target/debug/treeon $(PY) -m pytest -q tests/e2e
+
+build-release:
+	cargo build --release --locked -p treeon-server -p treeon-trainer
+
+## System packages (only the missing ones trigger apt).
+deps:
+	@missing=""; for p in $(APT_RUNTIME); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing:$$missing"; \
+	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+	@command -v cargo >/dev/null || { echo "cargo not found: install Rust (rustup) first"; exit 1; }
+
+## The Python readers the end-to-end tests check outputs with, in a virtualenv.
+deps-test:
+	@python3 -m venv --help >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $(APT_TEST); }
+	@[ -x $(PY) ] || python3 -m venv $(VENV)
+	@$(PY) -m pip install -q --disable-pip-version-check -r tests/requirements.txt
+
+## Formatting and lints (run before committing).
+lint:
+	cargo fmt --all -- --check
+	cargo clippy --workspace --all-targets --locked -- -D warnings

@@ -1,0 +1,380 @@
+//! The HTTP application: state, routes and handlers.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::body::Body;
+use axum::extract::{MatchedPath, Path, Request, State};
+use axum::http::{HeaderName, HeaderValue, StatusCode, header};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use serde_json::json;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::trace::TraceLayer;
+use treeon_model::Reconstructor;
+use treeon_tiles::{Dataset, TileId};
+
+use crate::error::ApiError;
+use crate::metrics::Metrics;
+
+/// Shared by every request.
+pub struct AppState {
+    /// The first dataset also answers the short routes (`/trees/…`).
+    pub datasets: Vec<Arc<Dataset>>,
+    pub model: Arc<dyn Reconstructor>,
+    pub metrics: Metrics,
+    pub data_dir: PathBuf,
+}
+
+pub type SharedState = Arc<AppState>;
+
+static X_TREEON_MODEL: HeaderName = HeaderName::from_static("x-treeon-model");
+static X_TREEON_TREES: HeaderName = HeaderName::from_static("x-treeon-trees");
+static X_REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
+
+/// Output formats of `/trees/{z}/{x}/{y}.{format}`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TileFormat {
+    Las,
+    Laz,
+}
+
+impl TileFormat {
+    fn parse(ext: &str) -> Option<Self> {
+        match ext {
+            "las" => Some(Self::Las),
+            "laz" => Some(Self::Laz),
+            _ => None,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Las => "las",
+            Self::Laz => "laz",
+        }
+    }
+
+    fn content_type(self) -> &'static str {
+        match self {
+            Self::Las => "application/vnd.las",
+            Self::Laz => "application/vnd.laszip",
+        }
+    }
+}
+
+/// Parses `z`, `x` and `y.ext` into a tile and a format, with errors a client can act on.
+pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), ApiError> {
+    let (y, ext) = file.rsplit_once('.').ok_or_else(|| {
+        ApiError::bad_request(
+            "missing_format",
+            format!("{file:?} has no format extension; use .las or .laz"),
+        )
+    })?;
+    let num = |name: &str, v: &str| {
+        v.parse::<u64>().map_err(|_| {
+            ApiError::bad_request(
+                "invalid_tile",
+                format!("{name} must be a non-negative integer, got {v:?}"),
+            )
+        })
+    };
+    let (z, x, y) = (num("z", z)?, num("x", x)?, num("y", y)?);
+    let format = TileFormat::parse(ext).ok_or_else(|| {
+        ApiError::bad_request(
+            "unknown_format",
+            format!("unknown format {ext:?}; supported: las, laz"),
+        )
+    })?;
+    let tile =
+        TileId::new(z, x, y).map_err(|e| ApiError::bad_request("invalid_tile", e.to_string()))?;
+    Ok((tile, format))
+}
+
+/// Builds the router with every route, the metrics middleware, request ids and tracing.
+pub fn router(state: SharedState) -> Router {
+    let request_id = |req: &Request<Body>| {
+        let id = req
+            .headers()
+            .get(&X_REQUEST_ID)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("-")
+            .to_owned();
+        tracing::info_span!("request", method = %req.method(), uri = %req.uri(), request_id = %id)
+    };
+    Router::new()
+        .route("/trees/{z}/{x}/{file}", get(default_tile))
+        .route("/datasets/{name}/trees/{z}/{x}/{file}", get(dataset_tile))
+        .route("/datasets", get(datasets))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .fallback(not_found)
+        .layer(middleware::from_fn_with_state(state.clone(), track))
+        .layer(PropagateRequestIdLayer::new(X_REQUEST_ID.clone()))
+        .layer(TraceLayer::new_for_http().make_span_with(request_id))
+        .layer(SetRequestIdLayer::new(
+            X_REQUEST_ID.clone(),
+            MakeRequestUuid,
+        ))
+        .with_state(state)
+}
+
+/// Counts and times every request by its route template (bounded label values).
+async fn track(State(state): State<SharedState>, req: Request, next: Next) -> Response {
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|m| m.as_str().to_owned())
+        .unwrap_or_else(|| "unmatched".into());
+    let start = Instant::now();
+    let resp = next.run(req).await;
+    let m = &state.metrics;
+    m.latency
+        .with_label_values(&[&route])
+        .observe(start.elapsed().as_secs_f64());
+    m.requests
+        .with_label_values(&[&route, resp.status().as_str()])
+        .inc();
+    resp
+}
+
+async fn not_found(req: Request) -> ApiError {
+    ApiError::not_found(
+        "not_found",
+        format!("no route for {} {}", req.method(), req.uri().path()),
+    )
+}
+
+async fn default_tile(
+    State(state): State<SharedState>,
+    Path((z, x, file)): Path<(String, String, String)>,
+) -> Result<Response, ApiError> {
+    let ds = state
+        .datasets
+        .first()
+        .cloned()
+        .ok_or_else(|| ApiError::not_found("no_dataset", "no dataset is configured"))?;
+    tile(state, ds, &z, &x, &file).await
+}
+
+async fn dataset_tile(
+    State(state): State<SharedState>,
+    Path((name, z, x, file)): Path<(String, String, String, String)>,
+) -> Result<Response, ApiError> {
+    let ds = state
+        .datasets
+        .iter()
+        .find(|d| d.name() == name)
+        .cloned()
+        .ok_or_else(|| {
+            ApiError::not_found(
+                "unknown_dataset",
+                format!("no dataset named {name:?}; see /datasets"),
+            )
+        })?;
+    tile(state, ds, &z, &x, &file).await
+}
+
+async fn tile(
+    state: SharedState,
+    ds: Arc<Dataset>,
+    z: &str,
+    x: &str,
+    file: &str,
+) -> Result<Response, ApiError> {
+    let (tile, format) = parse_tile(z, x, file)?;
+    let (min, max) = (ds.config.min_zoom, ds.config.max_zoom);
+    if tile.z < min || tile.z > max {
+        return Err(ApiError::not_found(
+            "zoom_out_of_range",
+            format!(
+                "dataset {:?} serves zoom {min} to {max}, not {}",
+                ds.name(),
+                tile.z
+            ),
+        ));
+    }
+    let st = state.clone();
+    let dataset = ds.clone();
+    let result = tokio::task::spawn_blocking(move || {
+        let out = treeon_tiles::compute_tile(&dataset, tile, st.model.as_ref())?;
+        let t = Instant::now();
+        let bytes = treeon_tiles::las::encode(&out, &dataset.wkt, format == TileFormat::Laz)?;
+        Ok::<_, treeon_tiles::TilesError>((out, bytes, t.elapsed()))
+    })
+    .await
+    .map_err(|e| {
+        state.metrics.errors.with_label_values(&["panic"]).inc();
+        tracing::error!(error = %e, %tile, "tile task failed");
+        ApiError::internal("internal", "the tile computation failed unexpectedly")
+    })?;
+    let (out, bytes, encode) = result.map_err(|e| {
+        state.metrics.errors.with_label_values(&["tile"]).inc();
+        tracing::error!(error = %e, %tile, dataset = ds.name(), "tile failed");
+        ApiError::internal("tile_failed", format!("tile {tile}: {e}"))
+    })?;
+    let m = &state.metrics;
+    let t = out.timings;
+    for (stage, d) in [
+        ("read", t.read),
+        ("segment", t.segment),
+        ("prepare", t.prepare),
+        ("infer", t.infer),
+        ("encode", encode),
+    ] {
+        m.stages
+            .with_label_values(&[stage])
+            .observe(d.as_secs_f64());
+    }
+    m.tiles.with_label_values(&[ds.name(), format.name()]).inc();
+    m.trees
+        .with_label_values(&[ds.name()])
+        .inc_by(out.trees.len() as u64);
+    m.points
+        .with_label_values(&[ds.name()])
+        .inc_by(out.point_count() as u64);
+    tracing::info!(%tile, dataset = ds.name(), trees = out.trees.len(), points = out.point_count(), bytes = bytes.len(), "tile computed");
+    let model = HeaderValue::from_str(&state.model.info().header_value())
+        .unwrap_or(HeaderValue::from_static("unknown"));
+    Ok((
+        [
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static(format.content_type()),
+            ),
+            (X_TREEON_MODEL.clone(), model),
+            (X_TREEON_TREES.clone(), HeaderValue::from(out.trees.len())),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+async fn datasets(State(state): State<SharedState>) -> Json<serde_json::Value> {
+    let info = state.model.info();
+    let list: Vec<_> = state
+        .datasets
+        .iter()
+        .map(|d| {
+            let b = d.bounds_lonlat;
+            json!({
+                "name": d.name(),
+                "crs": {
+                    "epsg": d.epsg,
+                    "name": d.crs_name,
+                    "wkt": d.wkt,
+                },
+                "bounds": [b.min_x, b.min_y, b.max_x, b.max_y],
+                "bounds_crs": [d.bounds.min_x, d.bounds.min_y, d.bounds.max_x, d.bounds.max_y],
+                "min_zoom": d.config.min_zoom,
+                "max_zoom": d.config.max_zoom,
+                "trees": d.config.trees,
+                "model_version": format!("{}/{}", info.name, info.version),
+                "model_is_network": info.is_network,
+                "data_version": d.data_version,
+                "tiles": format!("/datasets/{}/trees/{{z}}/{{x}}/{{y}}.las", d.name()),
+            })
+        })
+        .collect();
+    Json(json!({ "datasets": list }))
+}
+
+async fn healthz() -> Json<serde_json::Value> {
+    Json(json!({ "status": "ok" }))
+}
+
+/// Ready when every dataset's rasters read, the model is loaded and the data dir is writable.
+async fn readyz(State(state): State<SharedState>) -> Response {
+    let st = state.clone();
+    let checks = tokio::task::spawn_blocking(move || {
+        let mut checks = Vec::new();
+        for d in &st.datasets {
+            let r = d.check_readable().map_err(|e| e.to_string());
+            checks.push(("rasters", d.name().to_owned(), r));
+        }
+        let info = st.model.info();
+        checks.push((
+            "model",
+            format!("{}/{} on {}", info.name, info.version, info.backend),
+            Ok(()),
+        ));
+        let probe = st.data_dir.join(".readyz-probe");
+        let w = std::fs::write(&probe, b"ok")
+            .and_then(|_| std::fs::remove_file(&probe))
+            .map_err(|e| format!("{}: {e}", st.data_dir.display()));
+        checks.push(("data_dir_writable", st.data_dir.display().to_string(), w));
+        checks
+    })
+    .await
+    .unwrap_or_else(|e| vec![("readiness", "probe".into(), Err(e.to_string()))]);
+    let failed: Vec<String> = checks
+        .iter()
+        .filter_map(|(k, what, r)| r.as_ref().err().map(|e| format!("{k} {what}: {e}")))
+        .collect();
+    let body: Vec<_> = checks
+        .iter()
+        .map(|(k, what, r)| json!({"check": k, "target": what, "ok": r.is_ok(), "error": r.as_ref().err()}))
+        .collect();
+    let model = state.model.info();
+    let model_json = json!({"name": model.name, "version": model.version, "backend": model.backend, "is_network": model.is_network});
+    if failed.is_empty() {
+        (
+            StatusCode::OK,
+            Json(json!({"status": "ready", "model": model_json, "checks": body})),
+        )
+            .into_response()
+    } else {
+        state.metrics.errors.with_label_values(&["not_ready"]).inc();
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(json!({"error": "not_ready", "message": failed.join("; "), "model": model_json, "checks": body})),
+        )
+            .into_response()
+    }
+}
+
+async fn metrics(State(state): State<SharedState>) -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        state.metrics.render(),
+    )
+        .into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tile_paths() {
+        assert_eq!(
+            parse_tile("18", "143137", "90501.las").unwrap().1,
+            TileFormat::Las
+        );
+        assert_eq!(
+            parse_tile("18", "143137", "90501.laz").unwrap().1,
+            TileFormat::Laz
+        );
+        for (z, x, f, code) in [
+            ("a", "1", "1.las", "invalid_tile"),
+            ("1", "-1", "1.las", "invalid_tile"),
+            ("1", "1", "x.las", "invalid_tile"),
+            ("1", "2", "0.las", "invalid_tile"),
+            ("31", "0", "0.las", "invalid_tile"),
+            ("99999999999999999999", "0", "0.las", "invalid_tile"),
+            ("1", "1", "1.png", "unknown_format"),
+            ("1", "1", "1", "missing_format"),
+        ] {
+            let e = parse_tile(z, x, f).unwrap_err();
+            assert_eq!(e.code, code, "{z}/{x}/{f}");
+            assert_eq!(e.status, StatusCode::BAD_REQUEST);
+        }
+    }
+}

@@ -1,0 +1,17 @@
+//! # treeon-server — the HTTP tile service and the `treeon` command line
+//!
+//! Pipeline stage: the front door. Parses requests, applies configuration, runs each tile
+//! through `treeon-tiles` (rasters → trees → clouds → bytes) with a `treeon-model`
+//! reconstructor, and reports health, readiness and metrics.
+//!
+//! Depends on: `treeon-tiles`, `treeon-model`, and `treeon-synth` for the embedded demo
+//! region. Nothing depends on it.
+
+pub mod app;
+pub mod demo;
+pub mod error;
+pub mod metrics;
+pub mod options;
+
+pub use app::{AppState, SharedState, router};
+pub use options::{Config, LogFormat, ServeOptions};

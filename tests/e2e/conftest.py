@@ -1,0 +1,133 @@
+"""Fixtures for the end-to-end tests: a real `treeon serve` process on a loopback port.
+
+The binary is target/debug/treeon unless TREEON_BIN names another. Each server gets its
+own data dir; the demo region is generated once per session and shared by copying the
+data dir, which keeps the suite fast.
+"""
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+BIN = Path(os.environ.get("TREEON_BIN", ROOT / "target" / "debug" / "treeon"))
+ARTIFACTS = ROOT / "tests" / "artifacts"
+
+
+class Server:
+    def __init__(self, proc, url, data_dir, log_path):
+        self.proc = proc
+        self.url = url
+        self.data_dir = data_dir
+        self.log_path = log_path
+
+    def get(self, path, headers=None):
+        """GET path: (status, headers, body bytes) — 4xx/5xx do not raise."""
+        req = urllib.request.Request(self.url + path, headers=headers or {})
+        try:
+            with urllib.request.urlopen(req, timeout=120) as r:
+                return r.status, dict(r.headers), r.read()
+        except urllib.error.HTTPError as e:
+            return e.code, dict(e.headers), e.read()
+
+    def get_json(self, path):
+        status, headers, body = self.get(path)
+        return status, json.loads(body)
+
+    def log(self):
+        return Path(self.log_path).read_text(errors="replace")
+
+    def stop(self, timeout=20):
+        """SIGTERM, then wait: returns the exit code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+                raise AssertionError("server did not stop within %ss of SIGTERM" % timeout)
+        return self.proc.returncode
+
+
+def start_server(data_dir, args=(), env=None, expect_start=True, timeout=180, pass_data_dir=True):
+    """Starts `treeon serve` on an ephemeral port and waits for its URL line."""
+    assert BIN.exists(), f"{BIN} missing: build it first (make test does)"
+    data_dir = Path(data_dir)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    log_path = data_dir.parent / (data_dir.name + ".stderr.log")
+    full_env = dict(os.environ)
+    full_env.setdefault("TREEON_LOG", "info")
+    full_env.update(env or {})
+    cmd = [str(BIN), "serve", *args]
+    if "TREEON_LISTEN" not in full_env and "--listen" not in args:
+        cmd += ["--listen", "127.0.0.1:0"]
+    if pass_data_dir and "TREEON_DATA_DIR" not in full_env and "--data-dir" not in args:
+        cmd += ["--data-dir", str(data_dir)]
+    stderr = open(log_path, "w")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, env=full_env, text=True)
+    if not expect_start:
+        out, _ = proc.communicate(timeout=timeout)
+        stderr.close()
+        return proc.returncode, out, Path(log_path).read_text()
+    deadline = time.time() + timeout
+    url = None
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            if proc.poll() is not None:
+                break
+            continue
+        m = re.search(r"listening on (http://[^/\s]+)", line)
+        if m:
+            url = m.group(1)
+            break
+    if url is None:
+        proc.kill()
+        raise AssertionError("server did not start:\n" + Path(log_path).read_text())
+    return Server(proc, url, data_dir, log_path)
+
+
+@pytest.fixture(scope="session")
+def demo_data(tmp_path_factory):
+    """A data dir holding the generated demo region (made by a first server start)."""
+    d = tmp_path_factory.mktemp("demo-data") / "data"
+    s = start_server(d)
+    assert s.stop() == 0
+    return d
+
+
+@pytest.fixture(scope="session")
+def server(demo_data, tmp_path_factory):
+    """A running server on the demo region, shared by the read-only tests."""
+    d = tmp_path_factory.mktemp("shared") / "data"
+    shutil.copytree(demo_data, d)
+    s = start_server(d)
+    yield s
+    code = s.stop()
+    assert code == 0, "server did not exit cleanly on SIGTERM:\n" + s.log()
+
+
+@pytest.fixture(scope="session")
+def demo_region(demo_data):
+    """The demo region folder and its ground truth."""
+    dirs = [p for p in demo_data.iterdir() if p.is_dir() and p.name.startswith("demo-region")]
+    assert len(dirs) == 1, dirs
+    region = dirs[0]
+    trees = json.loads((region / "trees.json").read_text())
+    return region, trees
+
+
+@pytest.fixture(scope="session")
+def artifacts():
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    return ARTIFACTS

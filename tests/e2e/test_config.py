@@ -1,0 +1,90 @@
+"""Configuration through a TOML file and TREEON_* variables, user rasters, readiness failures
+and bad rasters — each with its own server process."""
+
+import shutil
+
+from conftest import start_server
+
+
+def copy_rasters(demo_region, dest):
+    region, _ = demo_region
+    dest.mkdir(parents=True)
+    for f in ["ortho.tif", "dsm.tif", "dtm.tif"]:
+        shutil.copy(region / f, dest / f)
+    return dest
+
+
+def test_config_file_and_env_serve_user_rasters(demo_region, tmp_path):
+    rasters = copy_rasters(demo_region, tmp_path / "mine")
+    cfg = tmp_path / "treeon.toml"
+    cfg.write_text(
+        f"""
+data_dir = "{tmp_path / 'state'}"
+[[datasets]]
+name = "weinviertel"
+orthophoto = "mine/ortho.tif"
+dsm = "mine/dsm.tif"
+dtm = "{rasters / 'dtm.tif'}"
+min_zoom = 16
+max_zoom = 20
+trees = "all"
+"""
+    )
+    s = start_server(tmp_path / "unused", env={"TREEON_CONFIG": str(cfg), "TREEON_LISTEN": "127.0.0.1:0"}, pass_data_dir=False)
+    try:
+        status, body = s.get_json("/datasets")
+        assert status == 200
+        [ds] = body["datasets"]
+        assert ds["name"] == "weinviertel" and ds["min_zoom"] == 16 and ds["max_zoom"] == 20 and ds["trees"] == "all"
+        assert (tmp_path / "state").is_dir(), "data_dir from the file was not used"
+        assert not any((tmp_path / "state").glob("demo-region*")), "a configured server must not make the demo"
+        assert s.get("/trees/21/0/0.las")[0] == 404
+        assert s.get_json("/readyz")[0] == 200
+        # The raster disappears: not ready, naming the file.
+        (rasters / "dsm.tif").unlink()
+        status, body = s.get_json("/readyz")
+        assert status == 503
+        assert body["error"] == "not_ready" and "dsm.tif" in body["message"]
+    finally:
+        assert s.stop() == 0
+
+
+def test_flags_override_env(demo_data, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(demo_data, data)
+    s = start_server(data, args=["--listen", "127.0.0.1:0"], env={"TREEON_LISTEN": "127.0.0.1:1"})
+    try:
+        assert s.get_json("/healthz")[0] == 200
+    finally:
+        assert s.stop() == 0
+
+
+def test_bad_raster_stops_startup_naming_the_file(tmp_path):
+    bad = tmp_path / "dsm.tif"
+    bad.write_text("not a raster")
+    ortho = tmp_path / "ortho.tif"
+    ortho.write_text("")
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(
+        f"""
+[[datasets]]
+name = "broken"
+orthophoto = "{ortho}"
+dsm = "{bad}"
+dtm = "{tmp_path / 'missing-dtm.tif'}"
+"""
+    )
+    code, out, err = start_server(tmp_path / "d", args=["--config", str(cfg)], expect_start=False)
+    assert code != 0
+    assert "ortho.tif" in err and "not a raster" in err, err
+    # Fix the orthophoto by pointing at a missing DTM: the message names that file.
+    cfg.write_text(cfg.read_text().replace(str(ortho), str(tmp_path / "missing-ortho.tif")))
+    code, out, err = start_server(tmp_path / "d", args=["--config", str(cfg)], expect_start=False)
+    assert code != 0 and "missing-ortho.tif" in err and "file not found" in err, err
+
+
+def test_unknown_config_key_is_refused(tmp_path):
+    cfg = tmp_path / "typo.toml"
+    cfg.write_text('listen = "127.0.0.1:0"\nlisten_addr = "x"\n')
+    code, out, err = start_server(tmp_path / "d", args=["--config", str(cfg)], expect_start=False)
+    assert code != 0 and "typo.toml" in err and "listen_addr" in err, err
