@@ -88,3 +88,71 @@ def test_unknown_config_key_is_refused(tmp_path):
     cfg.write_text('listen = "127.0.0.1:0"\nlisten_addr = "x"\n')
     code, out, err = start_server(tmp_path / "d", args=["--config", str(cfg)], expect_start=False)
     assert code != 0 and "typo.toml" in err and "listen_addr" in err, err
+
+
+def real_data():
+    import os
+    from pathlib import Path
+
+    import pytest
+
+    root = os.environ.get("TREEON_REAL_DATA")
+    if not root:
+        pytest.skip("TREEON_REAL_DATA not set (.ci/run sets it to ../shared/data/real)")
+    root = Path(root)
+    assert root.is_dir(), f"TREEON_REAL_DATA={root} is not a folder"
+    return root
+
+
+def test_real_drone_survey_in_chm_mode(tmp_path):
+    """Kootenay (British Columbia, EPSG:32611): a real orthophoto with a photogrammetric
+    Float64 CHM — CHM-only input, a UTM CRS, nodata in one corner."""
+    import io
+
+    import laspy
+    import numpy as np
+    import pyproj
+
+    root = real_data() / "kootenay"
+    cfg = tmp_path / "k.toml"
+    cfg.write_text(
+        f"""
+[[datasets]]
+name = "kootenay"
+orthophoto = "{root / 'kootenayOrtho.tif'}"
+chm = "{root / 'kootenayCHM.tif'}"
+trees = "all"
+max_crown_radius_m = 6
+"""
+    )
+    s = start_server(tmp_path / "d", args=["--config", str(cfg)])
+    try:
+        status, body = s.get_json("/datasets")
+        [ds] = body["datasets"]
+        assert ds["crs"]["epsg"] == 32611
+        w, so, e, n = ds["bounds"]
+        merc = pyproj.Transformer.from_crs(4326, 3857, always_xy=True)
+        import math
+
+        half = math.pi * 6378137.0
+        z = 19
+        size = 2 * half / 2**z
+        (mw, mn), (me, ms) = merc.transform(w, n), merc.transform(e, so)
+        total_trees, total_points = 0, 0
+        for x in range(int((mw + half) // size), int((me + half) // size) + 1):
+            for y in range(int((half - mn) // size), int((half - ms) // size) + 1):
+                status, headers, body = s.get(f"/datasets/kootenay/trees/{z}/{x}/{y}.las")
+                assert status == 200, body[:200]
+                las = laspy.read(io.BytesIO(body))
+                total_trees += int(headers["x-treeon-trees"])
+                total_points += len(las.points)
+                if len(las.points):
+                    assert las.header.parse_crs().to_epsg() == 32611
+                    zs = np.asarray(las.z)
+                    # CHM mode: z is height above ground; the survey's trees are under 40 m.
+                    assert zs.min() >= -0.01 and zs.max() < 40
+        # A dense regrowth stand of small conifers: dozens of trees over ~1.6 ha.
+        assert total_trees >= 20, total_trees
+        assert total_points > 10_000
+    finally:
+        assert s.stop() == 0

@@ -247,12 +247,12 @@ impl RasterSource {
             .read_as::<f32>((c0 as isize, r0 as isize), (w, h), (w, h), None)
             .map_err(|e| self.err(format!("read of window {c0},{r0} {w}x{h} failed: {e}")))?;
         let (_, mut data) = buf.into_shape_and_vec();
-        if let Some(nd) = self.nodata {
-            let nd = nd as f32;
-            for v in &mut data {
-                if *v == nd {
-                    *v = f32::NAN;
-                }
+        // GDAL clamps values outside Float32's range when it converts (a Float64 nodata
+        // of -1.7e308 arrives as -f32::MAX), so compare against the clamped value.
+        let nd = self.nodata.map(|nd| nd.clamp(f32::MIN as f64, f32::MAX as f64) as f32);
+        for v in &mut data {
+            if Some(*v) == nd || !v.is_finite() {
+                *v = f32::NAN;
             }
         }
         let (px, py) = self.pixel_size();
