@@ -9,6 +9,9 @@ PY := $(VENV)/bin/python
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 LISTEN ?= 127.0.0.1:8080
 DATA_DIR ?= treeon-data
+# Real datasets for the tests that use them (CI sets the same).
+TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
+export TREEON_REAL_DATA
 
 .PHONY: demo test deps deps-test build-release lint
 

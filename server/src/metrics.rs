@@ -1,6 +1,7 @@
 //! Prometheus metrics: requests by route and status, latency histograms, tiles computed,
 //! trees reconstructed, per-stage times, errors, and which model serves.
 
+use prometheus::core::Collector;
 use prometheus::{
     Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGaugeVec, Opts, Registry, TextEncoder,
 };
@@ -18,102 +19,82 @@ pub struct Metrics {
     pub errors: IntCounterVec,
 }
 
+/// Registers a collector built from static names; a failure is a programming error.
+fn register<C: Collector + Clone + 'static>(
+    registry: &Registry,
+    c: Result<C, prometheus::Error>,
+) -> C {
+    let c = c.expect("static metric definition");
+    registry
+        .register(Box::new(c.clone()))
+        .expect("metric names are unique");
+    c
+}
+
+const LATENCY_BUCKETS: [f64; 15] = [
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
+];
+
 impl Metrics {
     pub fn new(model: &ModelInfo) -> Self {
         let registry = Registry::new_custom(Some("treeon".into()), None).expect("static prefix");
-        let requests = IntCounterVec::new(
-            Opts::new(
-                "http_requests_total",
-                "HTTP requests by route template and status code",
-            ),
+        let r = &registry;
+        let counter = |name: &str, help: &str, labels: &[&str]| {
+            register(r, IntCounterVec::new(Opts::new(name, help), labels))
+        };
+        let histogram = |name: &str, help: &str, labels: &[&str]| {
+            let opts = HistogramOpts::new(name, help).buckets(LATENCY_BUCKETS.to_vec());
+            register(r, HistogramVec::new(opts, labels))
+        };
+        let gauge = |name: &str, help: &str, labels: &[&str]| {
+            register(r, IntGaugeVec::new(Opts::new(name, help), labels))
+        };
+        let requests = counter(
+            "http_requests_total",
+            "HTTP requests by route template and status code",
             &["route", "status"],
-        )
-        .expect("static metric");
-        let latency = HistogramVec::new(
-            HistogramOpts::new(
-                "http_request_duration_seconds",
-                "HTTP request latency by route template",
-            )
-            .buckets(vec![
-                0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0,
-                10.0, 30.0,
-            ]),
+        );
+        let latency = histogram(
+            "http_request_duration_seconds",
+            "HTTP request latency by route template",
             &["route"],
-        )
-        .expect("static metric");
-        let tiles = IntCounterVec::new(
-            Opts::new(
-                "tiles_computed_total",
-                "Tiles computed by dataset and format",
-            ),
+        );
+        let tiles = counter(
+            "tiles_computed_total",
+            "Tiles computed by dataset and format",
             &["dataset", "format"],
-        )
-        .expect("static metric");
-        let trees = IntCounterVec::new(
-            Opts::new(
-                "trees_reconstructed_total",
-                "Trees reconstructed by dataset",
-            ),
+        );
+        let trees = counter(
+            "trees_reconstructed_total",
+            "Trees reconstructed by dataset",
             &["dataset"],
-        )
-        .expect("static metric");
-        let points = IntCounterVec::new(
-            Opts::new(
-                "points_generated_total",
-                "Points written into tiles by dataset",
-            ),
+        );
+        let points = counter(
+            "points_generated_total",
+            "Points written into tiles by dataset",
             &["dataset"],
-        )
-        .expect("static metric");
-        let stages = HistogramVec::new(
-            HistogramOpts::new(
-                "tile_stage_duration_seconds",
-                "Time per tile in each pipeline stage",
-            )
-            .buckets(vec![
-                0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
-            ]),
+        );
+        let stages = histogram(
+            "tile_stage_duration_seconds",
+            "Time per tile in each pipeline stage",
             &["stage"],
-        )
-        .expect("static metric");
-        let errors = IntCounterVec::new(Opts::new("errors_total", "Errors by kind"), &["kind"])
-            .expect("static metric");
-        let model_info = IntGaugeVec::new(
-            Opts::new(
-                "model_info",
-                "The reconstruction model in service (always 1)",
-            ),
+        );
+        let errors = counter("errors_total", "Errors by kind", &["kind"]);
+        gauge(
+            "model_info",
+            "The reconstruction model in service (always 1)",
             &["name", "version", "backend", "is_network"],
         )
-        .expect("static metric");
-        model_info
-            .with_label_values(&[
-                &model.name,
-                &model.version,
-                &model.backend,
-                &model.is_network.to_string(),
-            ])
+        .with_label_values(&[
+            &model.name,
+            &model.version,
+            &model.backend,
+            &model.is_network.to_string(),
+        ])
+        .set(1);
+        gauge("build_info", "treeon build (always 1)", &["version"])
+            .with_label_values(&[env!("CARGO_PKG_VERSION")])
             .set(1);
-        let build = IntGaugeVec::new(
-            Opts::new("build_info", "treeon build (always 1)"),
-            &["version"],
-        )
-        .expect("static metric");
-        build.with_label_values(&[env!("CARGO_PKG_VERSION")]).set(1);
-        for c in [&requests, &tiles, &trees, &points, &errors] {
-            registry
-                .register(Box::new(c.clone()))
-                .expect("unique metric");
-        }
-        for h in [&latency, &stages] {
-            registry
-                .register(Box::new(h.clone()))
-                .expect("unique metric");
-        }
-        registry
-            .register(Box::new(model_info))
-            .expect("unique metric");
-        registry.register(Box::new(build)).expect("unique metric");
         Self {
             registry,
             requests,
@@ -133,5 +114,30 @@ impl Metrics {
             .encode(&self.registry.gather(), &mut buf)
             .expect("text encoding into memory");
         String::from_utf8(buf).expect("prometheus text is UTF-8")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn renders_model_info_and_counters() {
+        let info = ModelInfo {
+            name: "m".into(),
+            version: "7".into(),
+            is_network: false,
+            backend: "cpu".into(),
+        };
+        let m = Metrics::new(&info);
+        m.requests.with_label_values(&["/healthz", "200"]).inc();
+        let text = m.render();
+        assert!(
+            text.contains(
+                r#"treeon_model_info{backend="cpu",is_network="false",name="m",version="7"} 1"#
+            ),
+            "{text}"
+        );
+        assert!(text.contains(r#"treeon_http_requests_total{route="/healthz",status="200"} 1"#));
     }
 }

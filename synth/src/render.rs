@@ -136,54 +136,45 @@ pub(crate) fn cells(size: f64, res: f64) -> usize {
     (size / res).round() as usize
 }
 
-/// DTM: terrain height at each cell centre.
-pub(crate) fn dtm(scene: &Scene, res: f64) -> Vec<f32> {
-    let n = cells(scene.size, res);
+/// Evaluates `f(x, y)` at every cell centre of the north-up `n × n` raster, row by row.
+fn per_cell<T>(size: f64, res: f64, mut f: impl FnMut(f64, f64) -> T) -> Vec<T> {
+    let n = cells(size, res);
     let mut out = Vec::with_capacity(n * n);
     for r in 0..n {
-        let y = scene.size - (r as f64 + 0.5) * res;
+        let y = size - (r as f64 + 0.5) * res;
         for c in 0..n {
-            out.push(scene.ground((c as f64 + 0.5) * res, y) as f32);
+            out.push(f((c as f64 + 0.5) * res, y));
         }
     }
     out
 }
 
+/// DTM: terrain height at each cell centre.
+pub(crate) fn dtm(scene: &Scene, res: f64) -> Vec<f32> {
+    per_cell(scene.size, res, |x, y| scene.ground(x, y) as f32)
+}
+
 /// DSM: terrain plus the highest crown surface over 3 × 3 samples in each cell (a first-return
 /// surface model keeps the highest point per cell).
 pub(crate) fn dsm(scene: &Scene, res: f64) -> Vec<f32> {
-    let n = cells(scene.size, res);
-    let mut out = Vec::with_capacity(n * n);
-    for r in 0..n {
-        let y0 = scene.size - (r as f64 + 0.5) * res;
-        for c in 0..n {
-            let x0 = (c as f64 + 0.5) * res;
-            let mut h: f64 = 0.0;
-            for sy in [-1.0, 0.0, 1.0] {
-                for sx in [-1.0, 0.0, 1.0] {
-                    h = h.max(scene.canopy(x0 + sx * res / 3.0, y0 + sy * res / 3.0).0);
-                }
+    per_cell(scene.size, res, |x0, y0| {
+        let mut h: f64 = 0.0;
+        for sy in [-1.0, 0.0, 1.0] {
+            for sx in [-1.0, 0.0, 1.0] {
+                h = h.max(scene.canopy(x0 + sx * res / 3.0, y0 + sy * res / 3.0).0);
             }
-            out.push((scene.ground(x0, y0) + h) as f32);
         }
-    }
-    out
+        (scene.ground(x0, y0) + h) as f32
+    })
 }
 
 /// The orthophoto as three band-sequential channels.
 pub(crate) fn ortho(scene: &Scene, res: f64, rng: &mut ChaCha8Rng) -> [Vec<u8>; 3] {
     let n = cells(scene.size, res);
     // Canopy height field at pixel resolution.
-    let mut height = vec![0.0f32; n * n];
-    let mut owner = vec![u32::MAX; n * n];
-    for r in 0..n {
-        let y = scene.size - (r as f64 + 0.5) * res;
-        for c in 0..n {
-            let (h, t) = scene.canopy((c as f64 + 0.5) * res, y);
-            height[r * n + c] = h as f32;
-            owner[r * n + c] = t.unwrap_or(u32::MAX);
-        }
-    }
+    let field = per_cell(scene.size, res, |x, y| scene.canopy(x, y));
+    let height: Vec<f32> = field.iter().map(|(h, _)| *h as f32).collect();
+    let owner: Vec<u32> = field.iter().map(|(_, t)| t.unwrap_or(u32::MAX)).collect();
     let max_h = height.iter().cloned().fold(0.0f32, f32::max) as f64;
 
     // Cast shadows: march from each pixel's surface towards the sun through the height field.

@@ -249,7 +249,9 @@ impl RasterSource {
         let (_, mut data) = buf.into_shape_and_vec();
         // GDAL clamps values outside Float32's range when it converts (a Float64 nodata
         // of -1.7e308 arrives as -f32::MAX), so compare against the clamped value.
-        let nd = self.nodata.map(|nd| nd.clamp(f32::MIN as f64, f32::MAX as f64) as f32);
+        let nd = self
+            .nodata
+            .map(|nd| nd.clamp(f32::MIN as f64, f32::MAX as f64) as f32);
         for v in &mut data {
             if Some(*v) == nd || !v.is_finite() {
                 *v = f32::NAN;
