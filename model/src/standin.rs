@@ -47,7 +47,8 @@ impl GeometricStandIn {
         };
         let p = &t.chm;
         let base = self.crown_base_fraction * t.height_m;
-        let per_cell = (self.points_per_m2 * p.cell_m * p.cell_m).round().max(1.0) as usize;
+        // Samples per cell from the density; fine grids get a fraction of a sample per cell.
+        let per_cell_f = self.points_per_m2 * p.cell_m * p.cell_m;
         let g = 0.5 * p.cell_m;
         for row in 0..p.height {
             for col in 0..p.width {
@@ -55,7 +56,9 @@ impl GeometricStandIn {
                     continue;
                 }
                 let [cx, cy] = p.cell_centre(col, row);
-                for _ in 0..per_cell {
+                let n = per_cell_f.floor() as usize
+                    + usize::from(rng.random::<f32>() < per_cell_f.fract());
+                for _ in 0..n {
                     let x = cx + rng.random_range(-g..g);
                     let y = cy + rng.random_range(-g..g);
                     let top = p.sample(x, y).min(t.height_m);
@@ -73,7 +76,7 @@ impl GeometricStandIn {
                     cloud.push_point(
                         Vec3::new(x, y, under.min(top)),
                         shade,
-                        Vec3::new(x, y, -1.0),
+                        Vec3::new(dx, dy, -1.0),
                     );
                 }
             }

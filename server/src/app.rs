@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::body::Body;
+use axum::extract::rejection::PathRejection;
 use axum::extract::{MatchedPath, Path, Request, State};
 use axum::http::{HeaderName, HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
@@ -27,6 +28,8 @@ pub struct AppState {
     pub model: Arc<dyn Reconstructor>,
     pub metrics: Metrics,
     pub data_dir: PathBuf,
+    /// Bounds the tiles computed at once (CPU- and memory-heavy); further requests wait.
+    pub compute_slots: tokio::sync::Semaphore,
 }
 
 pub type SharedState = Arc<AppState>;
@@ -74,13 +77,20 @@ pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), 
             format!("{file:?} has no format extension; use .las or .laz"),
         )
     })?;
+    // Canonical decimal only: no sign, no leading zeros (one tile, one URL).
     let num = |name: &str, v: &str| {
-        v.parse::<u64>().map_err(|_| {
-            ApiError::bad_request(
-                "invalid_tile",
-                format!("{name} must be a non-negative integer, got {v:?}"),
-            )
-        })
+        let canonical = !v.is_empty()
+            && v.bytes().all(|b| b.is_ascii_digit())
+            && (v == "0" || !v.starts_with('0'));
+        canonical
+            .then_some(())
+            .and_then(|_| v.parse::<u64>().ok())
+            .ok_or_else(|| {
+                ApiError::bad_request(
+                    "invalid_tile",
+                    format!("{name} must be a non-negative integer, got {v:?}"),
+                )
+            })
     };
     let (z, x, y) = (num("z", z)?, num("x", x)?, num("y", y)?);
     let format = TileFormat::parse(ext).ok_or_else(|| {
@@ -113,6 +123,7 @@ pub fn router(state: SharedState) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), track))
         .layer(PropagateRequestIdLayer::new(X_REQUEST_ID.clone()))
         .layer(TraceLayer::new_for_http().make_span_with(request_id))
@@ -142,6 +153,23 @@ async fn track(State(state): State<SharedState>, req: Request, next: Next) -> Re
     resp
 }
 
+async fn method_not_allowed(req: Request) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!(
+            "{} is not allowed on {}; use GET",
+            req.method(),
+            req.uri().path()
+        ),
+    )
+}
+
+/// Path segments that are not valid UTF-8 (or otherwise unparseable) are client errors too.
+fn path_error(e: PathRejection) -> ApiError {
+    ApiError::bad_request("invalid_path", e.body_text())
+}
+
 async fn not_found(req: Request) -> ApiError {
     ApiError::not_found(
         "not_found",
@@ -151,8 +179,9 @@ async fn not_found(req: Request) -> ApiError {
 
 async fn default_tile(
     State(state): State<SharedState>,
-    Path((z, x, file)): Path<(String, String, String)>,
+    path: Result<Path<(String, String, String)>, PathRejection>,
 ) -> Result<Response, ApiError> {
+    let Path((z, x, file)) = path.map_err(path_error)?;
     let ds = state
         .datasets
         .first()
@@ -163,8 +192,9 @@ async fn default_tile(
 
 async fn dataset_tile(
     State(state): State<SharedState>,
-    Path((name, z, x, file)): Path<(String, String, String, String)>,
+    path: Result<Path<(String, String, String, String)>, PathRejection>,
 ) -> Result<Response, ApiError> {
+    let Path((name, z, x, file)) = path.map_err(path_error)?;
     let ds = state
         .datasets
         .iter()
@@ -198,6 +228,13 @@ async fn tile(
             ),
         ));
     }
+    let _slot = state.compute_slots.acquire().await.map_err(|_| {
+        ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "shutting_down",
+            "the server is shutting down",
+        )
+    })?;
     let st = state.clone();
     let dataset = ds.clone();
     let result = tokio::task::spawn_blocking(move || {
@@ -213,6 +250,9 @@ async fn tile(
         ApiError::internal("internal", "the tile computation failed unexpectedly")
     })?;
     let (out, bytes, encode) = result.map_err(|e| {
+        if let treeon_tiles::TilesError::TileTooLarge { .. } = e {
+            return ApiError::bad_request("tile_too_large", e.to_string());
+        }
         state.metrics.errors.with_label_values(&["tile"]).inc();
         tracing::error!(error = %e, %tile, dataset = ds.name(), "tile failed");
         ApiError::internal("tile_failed", format!("tile {tile}: {e}"))
@@ -302,7 +342,11 @@ async fn readyz(State(state): State<SharedState>) -> Response {
             format!("{}/{} on {}", info.name, info.version, info.backend),
             Ok(()),
         ));
-        let probe = st.data_dir.join(".readyz-probe");
+        static PROBE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = PROBE.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let probe = st
+            .data_dir
+            .join(format!(".readyz-probe-{}-{n}", std::process::id()));
         let w = std::fs::write(&probe, b"ok")
             .and_then(|_| std::fs::remove_file(&probe))
             .map_err(|e| format!("{}: {e}", st.data_dir.display()));
@@ -371,6 +415,9 @@ mod tests {
             ("99999999999999999999", "0", "0.las", "invalid_tile"),
             ("1", "1", "1.png", "unknown_format"),
             ("1", "1", "1", "missing_format"),
+            ("+1", "1", "1.las", "invalid_tile"),
+            ("01", "1", "1.las", "invalid_tile"),
+            ("1", "1", ".las", "invalid_tile"),
         ] {
             let e = parse_tile(z, x, f).unwrap_err();
             assert_eq!(e.code, code, "{z}/{x}/{f}");

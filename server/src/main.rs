@@ -86,6 +86,11 @@ async fn serve(config: Config) -> anyhow::Result<()> {
         datasets,
         model,
         data_dir: config.data_dir.clone(),
+        compute_slots: tokio::sync::Semaphore::new(
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(2),
+        ),
     });
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await

@@ -19,5 +19,5 @@ mod render;
 mod trees;
 
 pub use error::SynthError;
-pub use region::{GeneratedRegion, RegionSpec, TREES_FILE, generate_region};
+pub use region::{GENERATOR_VERSION, GeneratedRegion, RegionSpec, TREES_FILE, generate_region};
 pub use trees::{CrownShape, Layout, TreeTruth};

@@ -54,6 +54,7 @@ def test_flags_override_env(demo_data, tmp_path):
     shutil.copytree(demo_data, data)
     s = start_server(data, args=["--listen", "127.0.0.1:0"], env={"TREEON_LISTEN": "127.0.0.1:1"})
     try:
+        assert not s.url.endswith(":1"), "the environment won over the flag: " + s.url
         assert s.get_json("/healthz")[0] == 200
     finally:
         assert s.stop() == 0

@@ -3,6 +3,7 @@
 import io
 import json
 import math
+import urllib.error
 
 import laspy
 import numpy as np
@@ -139,6 +140,39 @@ def test_empty_tile_is_a_valid_las(server):
     assert headers["x-treeon-trees"] == "0"
 
 
+def test_treeless_tile_inside_the_region_is_empty(server, demo_region):
+    # A z20 tile inside the region whose neighbourhood holds no ground-truth tree.
+    _, trees = demo_region
+    w, s, e, n = (min(t["x"] for t in trees), min(t["y"] for t in trees), max(t["x"] for t in trees), max(t["y"] for t in trees))
+    for gx in range(10):
+        for gy in range(10):
+            px, py = w + (e - w) * gx / 9, s + (n - s) * gy / 9
+            if all(math.hypot(t["x"] - px, t["y"] - py) > 60 for t in trees):
+                z, x, y = tile_of(*to_merc.transform(px, py), 20)
+                status, headers, body = server.get(f"/trees/{z}/{x}/{y}.las")
+                assert status == 200
+                assert headers["x-treeon-trees"] == "0"
+                las = read_las(body)
+                assert len(las.points) == 0
+                assert las.header.mins.tolist() == [0.0, 0.0, 0.0] and las.header.maxs.tolist() == [0.0, 0.0, 0.0]
+                return
+    pytest.fail("no treeless spot in the demo region")
+
+
+def test_other_methods_and_bad_bytes_give_json_errors(server):
+    import urllib.request
+
+    req = urllib.request.Request(server.url + "/trees/18/143137/90501.las", method="POST", data=b"x")
+    try:
+        urllib.request.urlopen(req, timeout=30)
+        raise AssertionError("POST succeeded")
+    except urllib.error.HTTPError as e:
+        assert e.code == 405
+        assert json.loads(e.read())["error"] == "method_not_allowed"
+    status, headers, body = server.get("/trees/18/%FF/1.las")
+    assert status == 400 and json.loads(body)["error"] == "invalid_path"
+
+
 @pytest.mark.parametrize(
     "path,status,code",
     [
@@ -150,6 +184,8 @@ def test_empty_tile_is_a_valid_las(server):
         ("/trees/18/99999999999999999999999/0.las", 400, "invalid_tile"),
         ("/trees/18/143137/90501.png", 400, "unknown_format"),
         ("/trees/18/143137/90501", 400, "missing_format"),
+        ("/trees/018/143137/90501.las", 400, "invalid_tile"),
+        ("/trees/+18/143137/90501.las", 400, "invalid_tile"),
         ("/trees/5/17/11.las", 404, "zoom_out_of_range"),
         ("/trees/23/0/0.las", 404, "zoom_out_of_range"),
         ("/datasets/nope/trees/18/1/1.las", 404, "unknown_dataset"),

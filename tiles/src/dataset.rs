@@ -30,6 +30,9 @@ fn default_max_zoom() -> u8 {
 fn default_max_crown_radius() -> f64 {
     12.0
 }
+fn default_max_window_cells() -> u64 {
+    16_000_000
+}
 
 /// One `[[datasets]]` entry of the configuration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -63,6 +66,10 @@ pub struct DatasetConfig {
     pub max_crown_radius_m: f64,
     #[serde(default)]
     pub segmentation: SegmentationParams,
+    /// Most height cells one tile may read (memory and time guard); `min_zoom` is raised at
+    /// open until a tile's window fits.
+    #[serde(default = "default_max_window_cells")]
+    pub max_window_cells: u64,
 }
 
 impl DatasetConfig {
@@ -79,6 +86,7 @@ impl DatasetConfig {
             trees: TreeSelection::default(),
             max_crown_radius_m: default_max_crown_radius(),
             segmentation: SegmentationParams::default(),
+            max_window_cells: default_max_window_cells(),
         }
     }
 }
@@ -129,7 +137,7 @@ pub struct Dataset {
 
 impl Dataset {
     /// Opens every raster of the configuration and checks that they fit together.
-    pub fn open(config: DatasetConfig) -> Result<Self, TilesError> {
+    pub fn open(mut config: DatasetConfig) -> Result<Self, TilesError> {
         let problem = |p: String| TilesError::Config {
             dataset: config.name.clone(),
             problem: p,
@@ -219,6 +227,36 @@ impl Dataset {
         let crs_name = base.name().unwrap_or_default();
         let bounds_mercator = crs::transform_bounds(&wkt, WEB_MERCATOR, bounds)?;
         let bounds_lonlat = crs::transform_bounds(&wkt, WGS84, bounds)?;
+        // Raise min_zoom until a tile's read window (tile + two crown radii on each side)
+        // fits the cell limit at the dataset's latitude.
+        let (res, _) = heights.primary().pixel_size();
+        let lat = bounds_lonlat.centre()[1].to_radians();
+        let cells_at = |z: u8| {
+            let side = crate::TileId::size_m(z) * lat.cos() + 4.0 * config.max_crown_radius_m;
+            ((side / res).ceil() as u64).pow(2)
+        };
+        let first =
+            (config.min_zoom..=config.max_zoom).find(|&z| cells_at(z) <= config.max_window_cells);
+        match first {
+            Some(z) if z > config.min_zoom => {
+                tracing::warn!(
+                    dataset = %config.name,
+                    from = config.min_zoom,
+                    to = z,
+                    "min_zoom raised: shallower tiles would read more than max_window_cells"
+                );
+                config.min_zoom = z;
+            }
+            Some(_) => {}
+            None => {
+                return Err(problem(format!(
+                    "even zoom {} tiles read {} cells at {res} m, more than max_window_cells = {}",
+                    config.max_zoom,
+                    cells_at(config.max_zoom),
+                    config.max_window_cells
+                )));
+            }
+        }
         let data_version = fingerprint(&config, &rasters);
         Ok(Self {
             config,
@@ -236,6 +274,12 @@ impl Dataset {
 
     pub fn name(&self) -> &str {
         &self.config.name
+    }
+
+    /// Height cells a read of `b` would cover (before clipping to the raster).
+    pub fn window_cells(&self, b: &Bounds) -> u64 {
+        let (px, py) = self.heights.primary().pixel_size();
+        ((b.width() / px).ceil().max(0.0) as u64) * ((b.height() / py).ceil().max(0.0) as u64)
     }
 
     /// Checks that every raster can still be opened and read (for readiness probes).
@@ -275,6 +319,7 @@ fn fingerprint(config: &DatasetConfig, rasters: &[&RasterSource]) -> String {
         "max_crown_radius_m": config.max_crown_radius_m,
         "segmentation": config.segmentation,
     });
+    // (min_zoom and max_window_cells only decide which tiles are served, not their content.)
     h.update(settings.to_string().as_bytes());
     let digest = h.finalize();
     digest.iter().take(8).map(|b| format!("{b:02x}")).collect()
@@ -346,6 +391,25 @@ mod tests {
         );
         assert_eq!(ds.data_version.len(), 16);
         ds.check_readable().unwrap();
+    }
+
+    #[test]
+    fn min_zoom_rises_until_a_window_fits() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (o, s, t) = files(tmp.path());
+        let mut c = DatasetConfig::new("demo", &o, &s, &t);
+        c.min_zoom = 10;
+        c.max_window_cells = 1_000_000; // 1000 × 1000 cells of 1 m
+        let ds = Dataset::open(c.clone()).unwrap();
+        // z15 tiles are ~810 m wide at 48.6° N (+48 m margin): the first that fits.
+        assert_eq!(ds.config.min_zoom, 15);
+        c.max_window_cells = 100;
+        assert!(
+            Dataset::open(c)
+                .unwrap_err()
+                .to_string()
+                .contains("max_window_cells")
+        );
     }
 
     #[test]

@@ -19,6 +19,15 @@ pub enum TilesError {
         path: PathBuf,
         problem: String,
     },
+    /// A tile whose read window would hold more cells than the dataset allows.
+    #[error(
+        "tile {tile} needs {cells} height cells, more than the limit of {limit}; ask for a deeper zoom"
+    )]
+    TileTooLarge {
+        tile: String,
+        cells: u64,
+        limit: u64,
+    },
     /// A dataset configuration that cannot work.
     #[error("dataset {dataset}: {problem}")]
     Config { dataset: String, problem: String },

@@ -42,16 +42,26 @@ pub fn encode(out: &TileOutput, wkt: &str, compress: bool) -> Result<Vec<u8>, Ti
     builder.point_format = format;
     builder.generating_software = format!("treeon {}", env!("CARGO_PKG_VERSION"));
     builder.system_identifier = "treeon tile".into();
-    let offset = out.bounds.map(|b| b.centre()).unwrap_or([0.0, 0.0]);
-    let z_offset = out.trees.first().map(|t| t.ground_z.round()).unwrap_or(0.0);
-    let t = |o: f64| Transform {
-        scale: 0.001,
-        offset: o.round(),
+    // Offset at the centre of the points, scale 1 mm unless the points span more than the
+    // ±2^31 mm that i32 coordinates reach (very shallow zooms).
+    let (lo, hi) = point_extent(out);
+    let centre = |a: f64, b: f64| {
+        if a.is_finite() {
+            ((a + b) * 0.5).round()
+        } else {
+            0.0
+        }
     };
+    let span = (0..3)
+        .map(|i| hi[i] - lo[i])
+        .filter(|d| d.is_finite())
+        .fold(0.0, f64::max);
+    let scale = if span < 4.0e6 * 0.001 { 0.001 } else { 0.01 };
+    let t = |offset: f64| Transform { scale, offset };
     builder.transforms = Vector {
-        x: t(offset[0]),
-        y: t(offset[1]),
-        z: t(z_offset),
+        x: t(centre(lo[0], hi[0])),
+        y: t(centre(lo[1], hi[1])),
+        z: t(centre(lo[2], hi[2])),
     };
     builder.vlrs.push(tree_id_descriptor());
     let mut header = builder.into_header().map_err(err)?;
@@ -81,7 +91,32 @@ pub fn encode(out: &TileOutput, wkt: &str, compress: bool) -> Result<Vec<u8>, Ti
         }
     }
     writer.close().map_err(err)?;
-    Ok(writer.into_inner().map_err(err)?.into_inner())
+    let mut bytes = writer.into_inner().map_err(err)?.into_inner();
+    if out.point_count() == 0 {
+        // The las crate writes ±infinity bounds for an empty file; LAS readers and
+        // validators expect zeros (max/min x, y, z are the f64s at bytes 179..227).
+        bytes[179..227].fill(0);
+    }
+    Ok(bytes)
+}
+
+/// Smallest and largest x, y, z of the points of a tile, in the dataset CRS.
+fn point_extent(out: &TileOutput) -> ([f64; 3], [f64; 3]) {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for (tree, cloud) in out.trees.iter().zip(&out.clouds) {
+        for p in &cloud.positions {
+            let v = [
+                tree.x + p[0] as f64,
+                tree.y + p[1] as f64,
+                tree.ground_z + p[2] as f64,
+            ];
+            for i in 0..3 {
+                lo[i] = lo[i].min(v[i]);
+                hi[i] = hi[i].max(v[i]);
+            }
+        }
+    }
+    (lo, hi)
 }
 
 #[cfg(test)]
@@ -152,9 +187,24 @@ mod tests {
     }
 
     #[test]
+    fn far_apart_points_stay_exact() {
+        // Two trees 30 km apart (a zoom-11 tile): beyond what 1 mm i32 coordinates reach.
+        let mut o = output();
+        let mut far = o.trees[0].clone();
+        far.x += 30_000.0;
+        o.trees.push(far);
+        o.clouds.push(o.clouds[0].clone());
+        let (_, pts) = read(encode(&o, "PROJCS[\"x\"]", false).unwrap());
+        assert_eq!(pts.len(), 4);
+        assert!((pts[2].x - 668_551.0).abs() < 0.01, "{}", pts[2].x);
+    }
+
+    #[test]
     fn empty_tile_is_a_valid_file() {
         let empty = TileOutput::default();
-        let (header, pts) = read(encode(&empty, "PROJCS[\"x\"]", false).unwrap());
+        let bytes = encode(&empty, "PROJCS[\"x\"]", false).unwrap();
+        assert!(bytes[179..227].iter().all(|b| *b == 0), "bounds not zeroed");
+        let (header, pts) = read(bytes);
         assert_eq!(header.number_of_points(), 0);
         assert!(pts.is_empty());
     }

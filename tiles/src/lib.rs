@@ -21,5 +21,5 @@ pub mod tile;
 
 pub use dataset::{Dataset, DatasetConfig, TreeSelection};
 pub use error::TilesError;
-pub use pipeline::{StageTimings, TileOutput, TileTree, compute_tile};
+pub use pipeline::{StageTimings, TileOutput, TileTree, compute_tile, detect_trees};
 pub use tile::{Bounds, TileId};

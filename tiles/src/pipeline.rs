@@ -58,12 +58,18 @@ impl TileOutput {
     }
 }
 
+/// Heights below ground are clamped to it; nodata (NaN) stays nodata (`f32::max` would turn
+/// it into 0, i.e. open ground).
+fn non_negative(v: f32) -> f32 {
+    if v.is_nan() { v } else { v.max(0.0) }
+}
+
 /// Reads the CHM (and the ground) over `b`.
 fn read_chm(ds: &Dataset, b: Bounds) -> Result<Option<(Grid, Option<Grid>)>, TilesError> {
     match &ds.heights {
         Heights::Canopy { chm } => Ok(chm.read_heights(b)?.map(|mut g| {
             for v in &mut g.data {
-                *v = v.max(0.0);
+                *v = non_negative(*v);
             }
             (g, None)
         })),
@@ -84,7 +90,7 @@ fn read_chm(ds: &Dataset, b: Bounds) -> Result<Option<(Grid, Option<Grid>)>, Til
                     let g = terrain.sample(x, y);
                     let i = row * surface.width + col;
                     ground.data[i] = g;
-                    surface.data[i] = (surface.data[i] - g).max(0.0); // NaN stays NaN
+                    surface.data[i] = non_negative(surface.data[i] - g);
                 }
             }
             Ok(Some((surface, Some(ground))))
@@ -95,6 +101,7 @@ fn read_chm(ds: &Dataset, b: Bounds) -> Result<Option<(Grid, Option<Grid>)>, Til
 /// The network input of one segmented tree.
 fn tree_input(
     ds: &Dataset,
+    ortho: &gdal::Dataset,
     chm: &Grid,
     seg: &Segment,
     id: u64,
@@ -132,7 +139,7 @@ fn tree_input(
         apex.0 + e as f64,
         apex.1 + e as f64,
     );
-    let ortho = ds.orthophoto.read_rgb(crop, spec.image_px)?;
+    let ortho = ds.orthophoto.read_rgb_with(ortho, crop, spec.image_px)?;
     Ok(TreeInput {
         id,
         height_m: seg.height_m,
@@ -150,17 +157,92 @@ fn tree_input(
     })
 }
 
+/// A segmented tree with its record.
+struct Found {
+    seg: Segment,
+    tree: TileTree,
+}
+
+/// Reads and segments the heights over `window` and keeps the selected trees (isolated
+/// ones unless the dataset says `all`) whose apex lies inside the dataset and whose ground
+/// is known.
+fn detect(
+    ds: &Dataset,
+    window: Bounds,
+    timings: &mut StageTimings,
+) -> Result<Option<(Grid, Vec<Found>)>, TilesError> {
+    let t0 = Instant::now();
+    let Some((chm, ground)) = read_chm(ds, window)? else {
+        return Ok(None);
+    };
+    timings.read = t0.elapsed();
+    let t1 = Instant::now();
+    let raster_width = ds.heights.primary().width as u64;
+    let mut found = Vec::new();
+    for seg in segment::segment(&chm, &ds.config.segmentation, ds.config.max_crown_radius_m) {
+        if ds.config.trees == TreeSelection::Isolated && !seg.isolated {
+            continue;
+        }
+        let (x, y) = chm.cell_centre(seg.apex.0, seg.apex.1);
+        let ground_z = match &ground {
+            Some(g) => g.at(seg.apex.0, seg.apex.1) as f64,
+            None => 0.0,
+        };
+        if !ds.bounds.contains(x, y) || !ground_z.is_finite() {
+            continue;
+        }
+        let id = 1 + (chm.row0 + seg.apex.1) as u64 * raster_width + (chm.col0 + seg.apex.0) as u64;
+        let tree = TileTree {
+            id,
+            x,
+            y,
+            ground_z,
+            height_m: seg.height_m as f64,
+            crown_area_m2: seg.area_m2,
+            crown_diameter_m: seg.diameter_m,
+            crown_radius_m: seg.radius_max_m,
+            isolated: seg.isolated,
+            confidence: seg.confidence,
+        };
+        found.push(Found { seg, tree });
+    }
+    timings.segment = t1.elapsed();
+    Ok(Some((chm, found)))
+}
+
+/// Every selected tree whose apex lies in `area` (dataset CRS), segmented in one piece with
+/// the same margin as tiles get. For whole-area analyses (accuracy checks, inventories).
+pub fn detect_trees(ds: &Dataset, area: Bounds) -> Result<Vec<TileTree>, TilesError> {
+    let window = area.expand(2.0 * ds.config.max_crown_radius_m);
+    Ok(detect(ds, window, &mut StageTimings::default())?
+        .map(|(_, found)| {
+            found
+                .into_iter()
+                .map(|f| f.tree)
+                .filter(|t| area.contains(t.x, t.y))
+                .collect()
+        })
+        .unwrap_or_default())
+}
+
 /// Computes the trees of one tile. A tile outside the dataset gives an empty output.
 pub fn compute_tile(
     ds: &Dataset,
     tile: TileId,
     model: &dyn Reconstructor,
 ) -> Result<TileOutput, TilesError> {
-    let t0 = Instant::now();
     let mut out = TileOutput {
         tile: Some(tile),
         ..Default::default()
     };
+    // Plain spherical math first: a tile far away may lie outside the dataset CRS's domain,
+    // where PROJ cannot transform it at all.
+    if !tile
+        .lonlat_bounds()
+        .intersects(&ds.bounds_lonlat.expand(0.01))
+    {
+        return Ok(out);
+    }
     let bounds = crs::transform_bounds(WEB_MERCATOR, &ds.wkt, tile.mercator_bounds())?;
     out.bounds = Some(bounds);
     if !bounds.intersects(&ds.bounds) {
@@ -169,55 +251,44 @@ pub fn compute_tile(
     // Reach past the tile far enough that a crown whose apex is inside is read whole, and
     // its neighbours too, so the segmentation near the edge matches the neighbour tile's.
     let window = bounds.expand(2.0 * ds.config.max_crown_radius_m);
-    let Some((chm, ground)) = read_chm(ds, window)? else {
+    let cells = ds.window_cells(&window);
+    if cells > ds.config.max_window_cells {
+        return Err(TilesError::TileTooLarge {
+            tile: tile.to_string(),
+            cells,
+            limit: ds.config.max_window_cells,
+        });
+    }
+    let Some((chm, found)) = detect(ds, window, &mut out.timings)? else {
         return Ok(out);
     };
-    out.timings.read = t0.elapsed();
 
+    // The tile owns the trees whose apex lies in it (in web mercator).
     let t1 = Instant::now();
-    let segments = segment::segment(&chm, &ds.config.segmentation, ds.config.max_crown_radius_m);
-    let segments: Vec<Segment> = segments
-        .into_iter()
-        .filter(|s| ds.config.trees == TreeSelection::All || s.isolated)
-        .collect();
-    let mut apexes: Vec<(f64, f64)> = segments
-        .iter()
-        .map(|s| chm.cell_centre(s.apex.0, s.apex.1))
-        .collect();
-    let mut mercator = apexes.clone();
+    let mut mercator: Vec<(f64, f64)> = found.iter().map(|f| (f.tree.x, f.tree.y)).collect();
     crs::transform_points(&ds.wkt, WEB_MERCATOR, &mut mercator)?;
-    let raster_width = ds.heights.primary().width as u64;
-    let mut owned = Vec::new();
-    for ((seg, apex), m) in segments.iter().zip(apexes.drain(..)).zip(&mercator) {
-        if tile.owns(m.0, m.1) && ds.bounds.contains(apex.0, apex.1) {
-            let id =
-                1 + (chm.row0 + seg.apex.1) as u64 * raster_width + (chm.col0 + seg.apex.0) as u64;
-            owned.push((seg, apex, id));
-        }
-    }
-    out.timings.segment = t1.elapsed();
+    let owned: Vec<Found> = found
+        .into_iter()
+        .zip(&mercator)
+        .filter(|(_, m)| tile.owns(m.0, m.1))
+        .map(|(f, _)| f)
+        .collect();
+    out.timings.segment += t1.elapsed();
 
     let t2 = Instant::now();
+    let ortho = ds.orthophoto.handle()?;
     let mut inputs = Vec::with_capacity(owned.len());
-    for (seg, apex, id) in &owned {
-        inputs.push(tree_input(ds, &chm, seg, *id, *apex, model)?);
-        let ground_z = ground
-            .as_ref()
-            .map(|g| g.at(seg.apex.0, seg.apex.1) as f64)
-            .filter(|v| v.is_finite())
-            .unwrap_or(0.0);
-        out.trees.push(TileTree {
-            id: *id,
-            x: apex.0,
-            y: apex.1,
-            ground_z,
-            height_m: seg.height_m as f64,
-            crown_area_m2: seg.area_m2,
-            crown_diameter_m: seg.diameter_m,
-            crown_radius_m: seg.radius_max_m,
-            isolated: seg.isolated,
-            confidence: seg.confidence,
-        });
+    for f in owned {
+        inputs.push(tree_input(
+            ds,
+            &ortho,
+            &chm,
+            &f.seg,
+            f.tree.id,
+            (f.tree.x, f.tree.y),
+            model,
+        )?);
+        out.trees.push(f.tree);
     }
     out.timings.prepare = t2.elapsed();
 

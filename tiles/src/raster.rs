@@ -137,6 +137,12 @@ impl RasterSource {
                 "is not a north-up raster (rotated or flipped geotransform); warp it first".into(),
             ));
         }
+        if kind == RasterKind::Heights && ((geo[1] + geo[5]).abs() > 1e-6 * geo[1]) {
+            return Err(bad(format!(
+                "cells are {} × {} m; height rasters need square cells (gdalwarp -tr)",
+                geo[1], -geo[5]
+            )));
+        }
         let band = ds.rasterband(1).map_err(|e| bad(e.to_string()))?;
         let band_type = band.band_type();
         match kind {
@@ -211,7 +217,8 @@ impl RasterSource {
         }
     }
 
-    fn handle(&self) -> Result<GdalDataset, TilesError> {
+    /// A fresh GDAL handle on the file, for a series of reads on one thread.
+    pub fn handle(&self) -> Result<GdalDataset, TilesError> {
         GdalDataset::open(&self.path)
             .map_err(|e| self.err(format!("cannot be opened any more: {e}")))
     }
@@ -274,6 +281,16 @@ impl RasterSource {
     /// Reads the RGB image of `b` resampled (bilinear) to `size × size` pixels. Parts of `b`
     /// outside the raster are black.
     pub fn read_rgb(&self, b: Bounds, size: u32) -> Result<RgbImage, TilesError> {
+        self.read_rgb_with(&self.handle()?, b, size)
+    }
+
+    /// [`RasterSource::read_rgb`] through a handle from [`RasterSource::handle`].
+    pub fn read_rgb_with(
+        &self,
+        ds: &GdalDataset,
+        b: Bounds,
+        size: u32,
+    ) -> Result<RgbImage, TilesError> {
         let mut img = RgbImage::new(size, size);
         let (px, py) = self.pixel_size();
         // Fractional pixel coordinates of the requested square, then the part inside.
@@ -294,7 +311,6 @@ impl RasterSource {
         if ow == 0 || oh == 0 {
             return Ok(img);
         }
-        let ds = self.handle()?;
         let window = (c0 as isize, r0 as isize);
         let window_size = ((c1 - c0) as usize, (r1 - r0) as usize);
         for band_no in 0..3 {

@@ -374,10 +374,26 @@ mod tests {
     }
 
     #[test]
+    fn crowns_touching_nodata_are_not_isolated() {
+        let g = grid(40, 40, |x, y| {
+            if x > 22.0 && x < 25.0 && (y - 20.0).abs() < 2.0 {
+                f32::NAN // a void in the DSM at the crown's edge
+            } else {
+                dome(x, y, 20.0, 20.0, 5.0, 12.0)
+            }
+        });
+        let s = segment(&g, &SegmentationParams::default(), 12.0);
+        assert_eq!(s.len(), 1);
+        assert!(!s[0].isolated);
+    }
+
+    #[test]
     fn crown_radius_is_capped() {
         // A huge flat-topped blob: no crown may extend beyond the cap.
         let g = grid(80, 80, |x, y| dome(x, y, 40.0, 40.0, 35.0, 20.0));
-        for t in segment(&g, &SegmentationParams::default(), 8.0) {
+        let s = segment(&g, &SegmentationParams::default(), 8.0);
+        assert!(!s.is_empty());
+        for t in s {
             assert!(t.radius_max_m <= 8.0 + 1.5, "{}", t.radius_max_m);
         }
     }

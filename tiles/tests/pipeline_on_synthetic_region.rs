@@ -6,7 +6,9 @@ use std::collections::HashMap;
 use treeon_model::GeometricStandIn;
 use treeon_synth::{Layout, RegionSpec, generate_region};
 use treeon_tiles::crs::{WEB_MERCATOR, transform_points};
-use treeon_tiles::{Dataset, DatasetConfig, TileId, TreeSelection, compute_tile};
+use treeon_tiles::{
+    Bounds, Dataset, DatasetConfig, TileId, TreeSelection, compute_tile, detect_trees,
+};
 
 #[test]
 fn every_tree_once_in_the_tile_owning_its_apex() {
@@ -65,6 +67,30 @@ fn every_tree_once_in_the_tile_owning_its_apex() {
             }
         }
     }
+    // The tiles together hold exactly the trees that segmenting the whole region in one
+    // piece finds (an independent path: one window, no tile ownership).
+    let whole = detect_trees(&ds, ds.bounds).unwrap();
+    let mut whole_ids: Vec<u64> = whole.iter().map(|t| t.id).collect();
+    let mut tile_ids: Vec<u64> = seen.keys().copied().collect();
+    whole_ids.sort_unstable();
+    tile_ids.sort_unstable();
+    assert_eq!(tile_ids, whole_ids);
+    for t in &whole {
+        let f = found.iter().find(|f| f.id == t.id).unwrap();
+        assert_eq!(
+            f, t,
+            "tree {} differs between its tile and the whole-region run",
+            t.id
+        );
+    }
+    let inner = Bounds::new(
+        ds.bounds.min_x + 50.0,
+        ds.bounds.min_y + 50.0,
+        ds.bounds.max_x - 50.0,
+        ds.bounds.max_y - 50.0,
+    );
+    assert!(detect_trees(&ds, inner).unwrap().len() < whole.len());
+
     // Every isolated ground-truth tree is detected within 1.5 m, with its height within 1 m.
     let isolated: Vec<_> = region
         .trees
