@@ -13,10 +13,14 @@
 //! spec, and rendering is plain sequential arithmetic.
 
 mod error;
+pub mod growth;
 mod noise;
 mod region;
 mod render;
+pub mod sampling;
+pub mod species;
 mod trees;
+pub mod views;
 
 pub use error::SynthError;
 pub use region::{GENERATOR_VERSION, GeneratedRegion, RegionSpec, TREES_FILE, generate_region};

@@ -1,0 +1,200 @@
+//! Ground-truth point clouds: dense area-weighted samples over bark and foliage, thinned to
+//! a Poisson-disk set by greedy elimination on a hash grid (every kept point at least `r`
+//! from every other), with `r` found by bisection so that about the requested count remains.
+//! Written here: the generator needs it deterministic and fast on ~40k candidates, which is
+//! a few dozen lines.
+
+use std::collections::HashMap;
+
+use glam::DVec3;
+use rand::Rng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+use crate::growth::TreeModel;
+
+/// A coloured point with its surface normal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ColouredPoint {
+    pub p: DVec3,
+    pub n: DVec3,
+    pub colour: [u8; 3],
+    /// `true` for bark, `false` for foliage.
+    pub wood: bool,
+}
+
+fn unit_sphere(rng: &mut ChaCha8Rng) -> DVec3 {
+    let z: f64 = rng.random_range(-1.0..1.0);
+    let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    let s = (1.0 - z * z).sqrt();
+    DVec3::new(s * a.cos(), s * a.sin(), z)
+}
+
+/// `n` dense samples over the tree's surfaces, proportional to area.
+pub fn dense_samples(tree: &TreeModel, n: usize, rng: &mut ChaCha8Rng) -> Vec<ColouredPoint> {
+    // Areas: foliage clusters as ellipsoids (approximate), wood as cylinder mantles.
+    let blob_area: Vec<f64> = tree
+        .foliage
+        .iter()
+        .map(|b| 4.0 * std::f64::consts::PI * (b.rh * b.rh * 2.0 + b.rh * b.rv) / 3.0)
+        .collect();
+    let wood_area: Vec<f64> = tree
+        .wood
+        .iter()
+        .map(|c| std::f64::consts::PI * (c.ra + c.rb) * (c.b - c.a).length())
+        .collect();
+    let total: f64 = blob_area.iter().sum::<f64>() + wood_area.iter().sum::<f64>();
+    let mut out = Vec::with_capacity(n + tree.foliage.len() + tree.wood.len());
+    let per_area = n as f64 / total.max(1e-9);
+    let apex = tree.height.max(1.0);
+    for (b, a) in tree.foliage.iter().zip(&blob_area) {
+        let k = a * per_area;
+        let count = k.floor() as usize + usize::from(rng.random::<f64>() < k.fract());
+        // Inner foliage is darker: light falls off towards the crown's core.
+        for _ in 0..count {
+            let d = unit_sphere(rng);
+            let depth = rng.random_range(0.7..1.0);
+            let p = b.c + DVec3::new(d.x * b.rh, d.y * b.rh, d.z * b.rv) * depth;
+            let outer = (p.truncate().length() / tree.crown_radius.max(0.5)).min(1.0) * 0.6
+                + (p.z / apex).min(1.0) * 0.4;
+            let shade = (0.7 + 0.35 * outer) * rng.random_range(0.92..1.08);
+            let colour = b.colour.map(|c| (c as f64 * shade).clamp(0.0, 255.0) as u8);
+            out.push(ColouredPoint {
+                p,
+                n: d,
+                colour,
+                wood: false,
+            });
+        }
+    }
+    for (c, a) in tree.wood.iter().zip(&wood_area) {
+        let k = a * per_area;
+        let count = k.floor() as usize + usize::from(rng.random::<f64>() < k.fract());
+        let axis = c.b - c.a;
+        if axis.length() < 1e-9 {
+            continue;
+        }
+        let dir = axis.normalize();
+        let helper = if dir.z.abs() < 0.9 {
+            DVec3::Z
+        } else {
+            DVec3::X
+        };
+        let u = dir.cross(helper).normalize();
+        let v = dir.cross(u);
+        for _ in 0..count {
+            let t: f64 = rng.random();
+            let ang: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            let r = c.ra + (c.rb - c.ra) * t;
+            let n = u * ang.cos() + v * ang.sin();
+            let p = c.a + axis * t + n * r;
+            let shade = rng.random_range(0.85..1.1);
+            let colour = tree
+                .bark
+                .map(|ch| (ch as f64 * shade).clamp(0.0, 255.0) as u8);
+            out.push(ColouredPoint {
+                p,
+                n,
+                colour,
+                wood: true,
+            });
+        }
+    }
+    out
+}
+
+fn key(p: DVec3, cell: f64) -> (i64, i64, i64) {
+    (
+        (p.x / cell).floor() as i64,
+        (p.y / cell).floor() as i64,
+        (p.z / cell).floor() as i64,
+    )
+}
+
+/// Greedy Poisson-disk elimination in the given (shuffled) order.
+fn thin(points: &[ColouredPoint], r: f64) -> Vec<usize> {
+    let mut grid: HashMap<(i64, i64, i64), Vec<usize>> = HashMap::new();
+    let mut kept = Vec::new();
+    let r2 = r * r;
+    for (i, pt) in points.iter().enumerate() {
+        let (kx, ky, kz) = key(pt.p, r);
+        let mut ok = true;
+        'n: for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(list) = grid.get(&(kx + dx, ky + dy, kz + dz)) {
+                        if list
+                            .iter()
+                            .any(|&j| points[j].p.distance_squared(pt.p) < r2)
+                        {
+                            ok = false;
+                            break 'n;
+                        }
+                    }
+                }
+            }
+        }
+        if ok {
+            grid.entry((kx, ky, kz)).or_default().push(i);
+            kept.push(i);
+        }
+    }
+    kept
+}
+
+/// About `target` Poisson-disk samples over the tree (from 6 × as many candidates).
+pub fn poisson_cloud(tree: &TreeModel, target: usize, rng: &mut ChaCha8Rng) -> Vec<ColouredPoint> {
+    let mut cand = dense_samples(tree, target * 6, rng);
+    cand.shuffle(rng);
+    if cand.len() <= target {
+        return cand;
+    }
+    // Bisection on the disk radius: kept(r) falls as r grows.
+    let (lo_b, hi_b) = tree.bounds();
+    let ext = hi_b - lo_b;
+    let mut hi = ext.max_element().max(1e-3);
+    let mut lo = 0.0;
+    let mut best = thin(&cand, hi);
+    for _ in 0..14 {
+        let mid = 0.5 * (lo + hi);
+        let kept = thin(&cand, mid);
+        let n = kept.len();
+        if n >= target {
+            lo = mid;
+            best = kept;
+            if n <= target + target / 50 {
+                break;
+            }
+        } else {
+            hi = mid;
+        }
+    }
+    best.truncate(target.max(1));
+    best.into_iter().map(|i| cand[i]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::growth::grow;
+    use rand::SeedableRng;
+
+    #[test]
+    fn about_six_thousand_well_spread_points_of_bark_and_foliage() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let tree = grow(0, &mut rng);
+        let cloud = poisson_cloud(&tree, 6000, &mut rng);
+        assert!((5800..=6000).contains(&cloud.len()), "{}", cloud.len());
+        let wood = cloud.iter().filter(|p| p.wood).count();
+        assert!(wood > 50 && wood < cloud.len() / 2, "{wood} bark points");
+        // Poisson property: the closest pair is not much closer than the typical spacing.
+        let sample: Vec<_> = cloud.iter().take(400).collect();
+        let mut min = f64::INFINITY;
+        for (i, a) in sample.iter().enumerate() {
+            for b in &cloud[i + 1..] {
+                min = min.min(a.p.distance(b.p));
+            }
+        }
+        assert!(min > 0.02, "points closer than 2 cm: {min}");
+    }
+}
