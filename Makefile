@@ -13,7 +13,7 @@ DATA_DIR ?= treeon-data
 TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
 export TREEON_REAL_DATA
 
-.PHONY: demo test deps deps-test build-release lint
+.PHONY: demo test deps deps-test build-release lint bench-synth
 
 ## Builds the release binary and serves the embedded demo region (prints the URL).
 demo: deps build-release
@@ -47,3 +47,10 @@ deps-test:
 lint:
 	cargo fmt --all -- --check
 	cargo clippy --workspace --all-targets --locked -- -D warnings
+
+## Synthetic training-set throughput (docs/benchmarks.md): TREES samples into target/bench-synth.
+TREES ?= 3000
+bench-synth: deps
+	cargo build --release --locked -p treeon-trainer
+	rm -rf target/bench-synth
+	./target/release/treeon-train synth --trees $(TREES) --seed 1 --out target/bench-synth

@@ -12,12 +12,15 @@
 //! Same spec → same bytes: every random choice comes from a ChaCha8 stream seeded from the
 //! spec, and rendering is plain sequential arithmetic.
 
+pub mod dataset;
 mod error;
 pub mod growth;
 mod noise;
 mod region;
 mod render;
+pub mod sample;
 pub mod sampling;
+pub mod scene;
 pub mod species;
 mod trees;
 pub mod views;

@@ -103,72 +103,118 @@ pub fn dense_samples(tree: &TreeModel, n: usize, rng: &mut ChaCha8Rng) -> Vec<Co
     out
 }
 
-fn key(p: DVec3, cell: f64) -> (i64, i64, i64) {
-    (
+/// A multiplicative hash for packed cell keys (the std SipHash is several times slower
+/// here and needs no DoS resistance).
+#[derive(Default, Clone, Copy)]
+struct CellHasher(u64);
+
+impl std::hash::Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.0 = (self.0 ^ *b as u64).wrapping_mul(0x100_0000_01B3);
+        }
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (v ^ (v >> 29)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+}
+
+/// Kept points per grid cell: a cube of side r holds at most 8 points that are pairwise at
+/// least r apart (its corners), so a fixed array suffices and nothing is allocated per cell.
+type CellMap = HashMap<u64, ([u32; 8], u8), std::hash::BuildHasherDefault<CellHasher>>;
+
+fn key(p: DVec3, cell: f64) -> [i64; 3] {
+    [
         (p.x / cell).floor() as i64,
         (p.y / cell).floor() as i64,
         (p.z / cell).floor() as i64,
-    )
+    ]
+}
+
+fn pack(k: [i64; 3]) -> u64 {
+    let f = |v: i64| (v + (1 << 20)) as u64 & 0x1F_FFFF;
+    f(k[0]) | f(k[1]) << 21 | f(k[2]) << 42
 }
 
 /// Greedy Poisson-disk elimination in the given (shuffled) order.
 fn thin(points: &[ColouredPoint], r: f64) -> Vec<usize> {
-    let mut grid: HashMap<(i64, i64, i64), Vec<usize>> = HashMap::new();
+    let mut grid = CellMap::with_capacity_and_hasher(points.len() / 2, Default::default());
     let mut kept = Vec::new();
     let r2 = r * r;
+    let cell = r.max(1e-6);
     for (i, pt) in points.iter().enumerate() {
-        let (kx, ky, kz) = key(pt.p, r);
+        let k = key(pt.p, cell);
         let mut ok = true;
         'n: for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    if let Some(list) = grid.get(&(kx + dx, ky + dy, kz + dz)) {
-                        if list
+                    if let Some((list, n)) = grid.get(&pack([k[0] + dx, k[1] + dy, k[2] + dz]))
+                        && list[..*n as usize]
                             .iter()
-                            .any(|&j| points[j].p.distance_squared(pt.p) < r2)
-                        {
-                            ok = false;
-                            break 'n;
-                        }
+                            .any(|&j| points[j as usize].p.distance_squared(pt.p) < r2)
+                    {
+                        ok = false;
+                        break 'n;
                     }
                 }
             }
         }
         if ok {
-            grid.entry((kx, ky, kz)).or_default().push(i);
+            let (list, n) = grid.entry(pack(k)).or_insert(([0; 8], 0));
+            if (*n as usize) < list.len() {
+                list[*n as usize] = i as u32;
+                *n += 1;
+            }
             kept.push(i);
         }
     }
     kept
 }
 
-/// About `target` Poisson-disk samples over the tree (from 6 × as many candidates).
+/// About `target` Poisson-disk samples over the tree (from 3 × as many candidates).
 pub fn poisson_cloud(tree: &TreeModel, target: usize, rng: &mut ChaCha8Rng) -> Vec<ColouredPoint> {
-    let mut cand = dense_samples(tree, target * 6, rng);
+    let mut cand = dense_samples(tree, target * 3, rng);
     cand.shuffle(rng);
     if cand.len() <= target {
         return cand;
     }
-    // Bisection on the disk radius: kept(r) falls as r grows.
+    // The kept count falls roughly as r^-k on surfaces (k ≈ 2, then estimated from the
+    // tries): start from the spacing of `target` points over the tree's extent, correct, and
+    // keep the first radius that leaves between `target` and 1.25 × `target` points.
     let (lo_b, hi_b) = tree.bounds();
-    let ext = hi_b - lo_b;
-    let mut hi = ext.max_element().max(1e-3);
-    let mut lo = 0.0;
-    let mut best = thin(&cand, hi);
-    for _ in 0..14 {
-        let mid = 0.5 * (lo + hi);
-        let kept = thin(&cand, mid);
+    let ext = (hi_b - lo_b).max_element().max(1e-3);
+    let mut r = ext / (target as f64).sqrt();
+    let mut best: Option<Vec<usize>> = None;
+    let mut prev: Option<(f64, usize)> = None;
+    for _ in 0..8 {
+        let kept = thin(&cand, r);
         let n = kept.len();
+        // The local exponent of n(r) from the last two tries (2 for a surface at first).
+        let k = match prev {
+            Some((pr, pn)) if pn != n && (pr - r).abs() > 1e-12 && n > 0 && pn > 0 => {
+                ((pn as f64 / n as f64).ln() / (r / pr).ln()).clamp(0.5, 4.0)
+            }
+            _ => 2.0,
+        };
+        prev = Some((r, n));
+        let step = ((n.max(1) as f64) / target as f64).powf(1.0 / k);
         if n >= target {
-            lo = mid;
-            best = kept;
-            if n <= target + target / 50 {
+            // Any subset of a Poisson-disk set keeps its minimum distance, so an overshoot
+            // of up to a quarter is thinned at random rather than paid for with more passes.
+            let close = n <= target + target / 4;
+            best = Some(kept);
+            if close {
                 break;
             }
+            r *= step.min(1.6) * 0.995;
         } else {
-            hi = mid;
+            r *= step.max(0.6) * 0.95;
         }
     }
+    let mut best = best.unwrap_or_else(|| (0..cand.len()).collect());
     best.truncate(target.max(1));
     best.into_iter().map(|i| cand[i]).collect()
 }

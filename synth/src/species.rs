@@ -76,6 +76,9 @@ pub struct Species {
     pub cluster_flatness: f64,
 }
 
+/// One table row: the arguments are the fields of [`Species`] in order, so the table below
+/// reads as a table.
+#[allow(clippy::too_many_arguments)]
 const fn sp(
     name: &'static str,
     conifer: bool,

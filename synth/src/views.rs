@@ -78,18 +78,30 @@ pub fn silhouette(points: &[DVec3], view: View, size: usize, sigma_px: f64) -> G
     let mut acc = vec![0.0f64; size * size];
     let r = (3.0 * sigma_px).ceil() as i64;
     let inv = 1.0 / (2.0 * sigma_px * sigma_px);
+    let taps = (2 * r + 1) as usize;
+    let mut wx = vec![0.0; taps];
+    let mut wy = vec![0.0; taps];
     for q in points {
         let (u, v, _) = view.project(*q);
         let (px, py) = (u * size as f64 - 0.5, (1.0 - v) * size as f64 - 0.5);
         let (cx, cy) = (px.round() as i64, py.round() as i64);
-        for dy in -r..=r {
-            for dx in -r..=r {
-                let (x, y) = (cx + dx, cy + dy);
-                if x < 0 || y < 0 || x >= size as i64 || y >= size as i64 {
+        // The Gaussian is separable: 2 × (2r + 1) exponentials per point, not (2r + 1)².
+        for k in 0..taps {
+            let d = k as i64 - r;
+            wx[k] = (-((cx + d) as f64 - px).powi(2) * inv).exp();
+            wy[k] = (-((cy + d) as f64 - py).powi(2) * inv).exp();
+        }
+        for (ky, wyk) in wy.iter().enumerate() {
+            let y = cy + ky as i64 - r;
+            if y < 0 || y >= size as i64 {
+                continue;
+            }
+            for (kx, wxk) in wx.iter().enumerate() {
+                let x = cx + kx as i64 - r;
+                if x < 0 || x >= size as i64 {
                     continue;
                 }
-                let d2 = (x as f64 - px).powi(2) + (y as f64 - py).powi(2);
-                acc[y as usize * size + x as usize] += (-d2 * inv).exp();
+                acc[y as usize * size + x as usize] += wxk * wyk;
             }
         }
     }

@@ -1,8 +1,9 @@
 //! # treeon-train — treeon's offline tools
 //!
-//! Pipeline stage: offline, before any tile is served. Today it writes synthetic regions
-//! (`treeon-train region`), the data the demo, the segmentation checks and the end-to-end
-//! tests run on. Training and evaluation of the network join it here.
+//! Pipeline stage: offline, before any tile is served. It writes the synthetic training set
+//! (`treeon-train synth`, `contact-sheet`) and synthetic regions (`treeon-train region`),
+//! the data the demo, the segmentation checks and the end-to-end tests run on. Training and
+//! evaluation of the network join it here.
 //!
 //! Depends on: `treeon-synth` (the generator) and `treeon-model` (the network, once trained
 //! here). Never on the server or HTTP.
@@ -10,7 +11,12 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use clap::{Parser, Subcommand};
+use std::time::Instant;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use treeon_synth::dataset::{contact_sheet, generate_dataset};
+use treeon_synth::sample::{Footprint, SampleSpec};
 use treeon_synth::{RegionSpec, generate_region};
 
 #[derive(Parser)]
@@ -24,8 +30,86 @@ struct Cli {
     command: Command,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum FootprintKind {
+    /// FACTOR × the crown diameter (at least 10 m), as the reference implementation.
+    Scaled,
+    /// A fixed square of SIDE metres.
+    Fixed,
+}
+
+/// Options shared by `synth` and `contact-sheet`.
+#[derive(clap::Args)]
+struct SampleArgs {
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Ground-truth points per tree.
+    #[arg(long, default_value_t = 6000)]
+    points: usize,
+    /// DSM points per tree.
+    #[arg(long, default_value_t = 6000)]
+    dsm_points: usize,
+    /// Orthophotos (sun directions) per tree.
+    #[arg(long, default_value_t = 10)]
+    suns: usize,
+    #[arg(long, default_value_t = 0.3)]
+    ortho_res_m: f64,
+    #[arg(long, default_value_t = 1.0)]
+    dsm_res_m: f64,
+    #[arg(long, value_enum, default_value_t = FootprintKind::Scaled)]
+    footprint: FootprintKind,
+    /// Crown diameters per footprint side (scaled footprints).
+    #[arg(long, default_value_t = 4.75)]
+    footprint_factor: f64,
+    /// Side of a fixed footprint, metres.
+    #[arg(long, default_value_t = 30.0)]
+    footprint_side_m: f64,
+}
+
+impl SampleArgs {
+    fn spec(&self) -> SampleSpec {
+        SampleSpec {
+            seed: self.seed,
+            points: self.points,
+            dsm_points: self.dsm_points,
+            suns: self.suns,
+            ortho_res_m: self.ortho_res_m,
+            dsm_res_m: self.dsm_res_m,
+            footprint: match self.footprint {
+                FootprintKind::Scaled => Footprint::Scaled {
+                    factor: self.footprint_factor,
+                    min_m: 10.0,
+                },
+                FootprintKind::Fixed => Footprint::Fixed {
+                    side_m: self.footprint_side_m,
+                },
+            },
+            ..SampleSpec::default()
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
+    /// Writes a synthetic training set: per tree a ground-truth cloud, orthophotos under ten
+    /// suns with shadow masks, the DSM, DSM points and silhouettes. Resumable.
+    Synth {
+        /// Number of trees.
+        #[arg(long)]
+        trees: usize,
+        #[command(flatten)]
+        sample: SampleArgs,
+        /// Output folder (new, or a dataset made with the same settings to resume/extend).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Renders one tree per species (orthophoto, DSM, side view) into one PNG.
+    ContactSheet {
+        #[command(flatten)]
+        sample: SampleArgs,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Writes a synthetic landscape as GeoTIFF orthophoto, DSM and DTM with its ground-truth trees.
     Region {
         /// Side of the square region in metres.
@@ -54,6 +138,20 @@ enum Command {
     },
 }
 
+fn dir_size(dir: &std::path::Path) -> u64 {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .flatten()
+        .map(|e| match e.metadata() {
+            Ok(m) if m.is_dir() => dir_size(&e.path()),
+            Ok(m) => m.len(),
+            Err(_) => 0,
+        })
+        .sum()
+}
+
 fn parse_pair(s: &str) -> Result<[f64; 2], String> {
     let (a, b) = s.split_once(',').ok_or("expected EASTING,NORTHING")?;
     let p = |v: &str| v.trim().parse::<f64>().map_err(|e| format!("{v}: {e}"));
@@ -68,6 +166,35 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
+        Command::Synth { trees, sample, out } => {
+            let spec = sample.spec();
+            let bar = ProgressBar::new(trees as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "{elapsed_precise} [{bar:40}] {pos}/{len} trees {per_sec} eta {eta}",
+                )
+                .expect("static template"),
+            );
+            let start = Instant::now();
+            let run = generate_dataset(&spec, trees, &out, &|| bar.inc(1))
+                .with_context(|| format!("writing the dataset to {}", out.display()))?;
+            bar.finish_and_clear();
+            let secs = start.elapsed().as_secs_f64();
+            let bytes = dir_size(&out.join("samples"));
+            println!(
+                "{} samples made, {} already there, in {secs:.1} s ({:.1} made/s); {:.0} KiB per sample; {}",
+                run.made,
+                run.skipped,
+                run.made as f64 / secs.max(1e-9),
+                bytes as f64 / trees as f64 / 1024.0,
+                out.display()
+            );
+        }
+        Command::ContactSheet { sample, out } => {
+            contact_sheet(&sample.spec(), &out)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!("wrote {}", out.display());
+        }
         Command::Region {
             size_m,
             trees,
