@@ -23,7 +23,7 @@ demo: deps build-release
 test: deps deps-test
 	cargo build --workspace --all-targets --locked
 	cargo test --workspace --locked
-	TREEON_BIN=$(CURDIR)/target/debug/treeon $(PY) -m pytest -q tests/e2e
+	TREEON_BIN=$(CURDIR)/target/debug/treeon TREEON_TRAIN_BIN=$(CURDIR)/target/debug/treeon-train $(PY) -m pytest -q tests/e2e
 
 build-release:
 	cargo build --release --locked -p treeon-server -p treeon-trainer

@@ -356,6 +356,51 @@ pub fn grow(species: usize, rng: &mut ChaCha8Rng) -> TreeModel {
 }
 
 impl TreeModel {
+    /// The tree scaled by `f` about its foot (habit and proportions kept).
+    pub fn scaled(&self, f: f64) -> TreeModel {
+        TreeModel {
+            height: self.height * f,
+            crown_radius: self.crown_radius * f,
+            crown_base: self.crown_base * f,
+            wood: self
+                .wood
+                .iter()
+                .map(|c| Capsule {
+                    a: c.a * f,
+                    b: c.b * f,
+                    ra: c.ra * f,
+                    rb: c.rb * f,
+                })
+                .collect(),
+            foliage: self
+                .foliage
+                .iter()
+                .map(|b| Blob {
+                    c: b.c * f,
+                    rh: b.rh * f,
+                    rv: b.rv * f,
+                    ..*b
+                })
+                .collect(),
+            ..self.clone()
+        }
+    }
+
+    /// Largest horizontal distance of the crown from the trunk axis, and the top.
+    pub fn reach(&self) -> (f64, f64) {
+        let r = self
+            .foliage
+            .iter()
+            .map(|b| b.c.truncate().length() + b.rh)
+            .fold(0.0, f64::max);
+        let top = self
+            .foliage
+            .iter()
+            .map(|b| b.c.z + b.rv)
+            .fold(0.0, f64::max);
+        (r, top)
+    }
+
     /// Axis-aligned bounds of wood and foliage: (min, max).
     pub fn bounds(&self) -> (DVec3, DVec3) {
         let mut lo = DVec3::splat(f64::INFINITY);

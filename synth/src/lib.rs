@@ -27,4 +27,4 @@ pub mod views;
 
 pub use error::SynthError;
 pub use region::{GENERATOR_VERSION, GeneratedRegion, RegionSpec, TREES_FILE, generate_region};
-pub use trees::{CrownShape, Layout, TreeTruth};
+pub use trees::{Layout, TreeTruth};

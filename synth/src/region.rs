@@ -11,12 +11,19 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::SynthError;
+use glam::DVec3;
+use rayon::prelude::*;
+
 use crate::noise::Noise;
-use crate::render::{self, Scene};
+use crate::render::{self, RegionGround};
+use crate::sample::write_las;
+use crate::sampling::poisson_cloud;
+use crate::scene::{self, Ground, Sun};
+use crate::species::SPECIES;
 use crate::trees::{self, TreeTruth};
 
 /// Bumped whenever the generator's output for a given spec changes.
-pub const GENERATOR_VERSION: u32 = 1;
+pub const GENERATOR_VERSION: u32 = 2;
 /// Name of the ground-truth tree list inside a region folder.
 pub const TREES_FILE: &str = "trees.json";
 const MANIFEST_FILE: &str = "region.json";
@@ -203,30 +210,37 @@ pub fn generate_region(spec: &RegionSpec, dir: &Path) -> Result<GeneratedRegion,
 
 fn write_region(spec: &RegionSpec, dir: &Path) -> Result<(), SynthError> {
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
-    let local = trees::place(&mut rng, spec.trees, spec.size_m);
-    let scene = Scene::new(
-        spec.size_m,
-        local,
-        Noise::new(rng.random(), 400.0, 4),
-        rng.random_range(180.0..320.0),
-        rng.random_range(2.0..8.0),
-        [rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02)],
-        Noise::new(rng.random(), 120.0, 3),
-        Noise::new(rng.random(), 1.5, 3),
-        rng.random_range(110.0..250.0),
-        rng.random_range(40.0..65.0),
-    );
+    let placed = trees::place(&mut rng, spec.trees, spec.size_m);
+    let ground = RegionGround {
+        terrain: Noise::new(rng.random(), 400.0, 4),
+        base_elevation: rng.random_range(180.0..320.0),
+        relief_m: rng.random_range(2.0..8.0),
+        tilt: [rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02)],
+        fields: Noise::new(rng.random(), 120.0, 3),
+        texture: Noise::new(rng.random(), 1.5, 3),
+    };
+    let sun = Sun {
+        azimuth_deg: rng.random_range(110.0..250.0),
+        elevation_deg: rng.random_range(40.0..65.0),
+        angular_diameter_deg: rng.random_range(0.53..2.0),
+    };
     tracing::info!(
-        trees = scene.trees.len(),
+        trees = placed.len(),
         size_m = spec.size_m,
         "rendering synthetic region"
     );
+    let mut splats = Vec::new();
+    let mut feet = Vec::with_capacity(placed.len());
+    for (i, t) in placed.iter().enumerate() {
+        let foot = DVec3::new(t.x, t.y, ground.height(t.x, t.y));
+        splats.extend(scene::splats(&t.model, foot, i as u16 + 1));
+        feet.push(foot);
+    }
 
     let wkt = SpatialRef::from_epsg(spec.epsg)
         .and_then(|s| s.to_wkt())
         .map_err(|e| SynthError::InvalidSpec(format!("EPSG:{}: {e}", spec.epsg)))?;
     let top = spec.origin[1] + spec.size_m;
-
     let heights_at = Placement {
         n: render::cells(spec.size_m, spec.dsm_res_m),
         west: spec.origin[0],
@@ -237,42 +251,76 @@ fn write_region(spec: &RegionSpec, dir: &Path) -> Result<(), SynthError> {
     write_f32(
         &dir.join("dtm.tif"),
         &heights_at,
-        &render::dtm(&scene, spec.dsm_res_m),
+        &render::dtm(&ground, spec.size_m, spec.dsm_res_m),
     )?;
     write_f32(
         &dir.join("dsm.tif"),
         &heights_at,
-        &render::dsm(&scene, spec.dsm_res_m),
+        &render::dsm(&splats, &ground, spec.size_m, spec.dsm_res_m),
     )?;
     let ortho_at = Placement {
         n: render::cells(spec.size_m, spec.ortho_res_m),
         res: spec.ortho_res_m,
         ..heights_at
     };
-    let rgb = render::ortho(&scene, spec.ortho_res_m, &mut rng);
+    let rgb = render::ortho(
+        &splats,
+        &ground,
+        spec.size_m,
+        spec.ortho_res_m,
+        sun,
+        &mut rng,
+    );
     write_rgb(&dir.join("ortho.tif"), &ortho_at, rgb)?;
 
-    let truth: Vec<TreeTruth> = scene
-        .trees
-        .iter()
+    // Per-tree ground-truth clouds in the region CRS, each from its own stream.
+    let clouds = dir.join("trees");
+    fs::create_dir_all(&clouds).map_err(io_err(&clouds))?;
+    let truth: Vec<TreeTruth> = placed
+        .par_iter()
+        .zip(feet.par_iter())
         .enumerate()
-        .map(|(i, t)| TreeTruth {
-            id: i as u32 + 1,
-            x: spec.origin[0] + t.x,
-            y: spec.origin[1] + t.y,
-            ground_z: scene.ground(t.x, t.y),
-            height_m: t.height,
-            crown_radius_m: t.radius,
-            crown_base_m: t.base,
-            shape: t.shape,
-            layout: t.layout,
-            colour: t.colour,
+        .map(|(i, (t, foot))| {
+            let id = i as u32 + 1;
+            let mut trng = ChaCha8Rng::seed_from_u64(
+                spec.seed ^ (0xC10D_0000 + id as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
+            let cloud = poisson_cloud(&t.model, 6000, &mut trng);
+            let name = format!("trees/{id:04}.las");
+            let origin = DVec3::new(spec.origin[0], spec.origin[1], 0.0) + *foot;
+            let pts: Vec<_> = cloud
+                .iter()
+                .map(|p| (p.p + origin, Some(p.colour), p.wood))
+                .collect();
+            write_las(&dir.join(&name), &pts)?;
+            let sp = &SPECIES[t.model.species];
+            let apex = pts
+                .iter()
+                .map(|p| p.0)
+                .fold(DVec3::splat(f64::NEG_INFINITY), |a, p| {
+                    if p.z > a.z { p } else { a }
+                });
+            Ok(TreeTruth {
+                apex: apex.to_array(),
+                id,
+                species: sp.name.to_owned(),
+                conifer: sp.conifer,
+                x: spec.origin[0] + t.x,
+                y: spec.origin[1] + t.y,
+                ground_z: foot.z,
+                height_m: apex.z - foot.z,
+                crown_radius_m: t.radius,
+                crown_base_m: t.model.crown_base,
+                layout: t.layout,
+                cloud: name,
+            })
         })
-        .collect();
+        .collect::<Result<_, SynthError>>()?;
     write_json(&dir.join(TREES_FILE), &truth)?;
-    let files = ["ortho.tif", "dsm.tif", "dtm.tif", TREES_FILE]
+    let mut files = ["ortho.tif", "dsm.tif", "dtm.tif", TREES_FILE]
         .map(String::from)
         .to_vec();
+    files.extend(truth.iter().map(|t| t.cloud.clone()));
     let manifest = Manifest {
         generator_version: GENERATOR_VERSION,
         spec: spec.clone(),

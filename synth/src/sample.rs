@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::SynthError;
 use crate::growth::{TreeModel, grow};
 use crate::sampling::{ColouredPoint, poisson_cloud};
-use crate::scene::{Grid, ShadowMap, Sun, Terrain, TerrainKind, spin, splats, top_down};
+use crate::scene::{Grid, ShadowMap, Sun, Terrain, TerrainKind, shade, spin, splats, top_down};
 use crate::species::SPECIES;
 use crate::views::{UnitCube, View, silhouette};
 
@@ -204,10 +204,10 @@ fn pick_species(rng: &mut ChaCha8Rng, conifer_share: f64) -> usize {
 /// Per-pixel sensor noise: xorshift64* (seeded from the sample's stream, so still
 /// deterministic) drawing approximately standard normal values (Irwin–Hall: three 21-bit
 /// uniforms from one 64-bit draw). ChaCha per pixel and channel cost a third of the render.
-struct PixelNoise(u64);
+pub(crate) struct PixelNoise(pub(crate) u64);
 
 impl PixelNoise {
-    fn normal(&mut self) -> f64 {
+    pub(crate) fn normal(&mut self) -> f64 {
         self.0 ^= self.0 >> 12;
         self.0 ^= self.0 << 25;
         self.0 ^= self.0 >> 27;
@@ -305,7 +305,6 @@ pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> 
         let tan_half = sun.tan_half();
         let mut img = RgbImage::new(ortho_n as u32, ortho_n as u32);
         let mut shadow = GrayImage::new(ortho_n as u32, ortho_n as u32);
-        let sky = [0.34, 0.37, 0.44];
         for row in 0..ortho_n {
             for col in 0..ortho_n {
                 // Shading per sub-sample, the shadow once per pixel at the mean surface point.
@@ -317,9 +316,9 @@ pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> 
                 let lit = map.lit(DVec3::new(x, y, z), tan_half, 0.3, twirl);
                 let mut acc = [0.0; 3];
                 for &i in &subs {
-                    let diffuse = fine.normal[i].dot(v).max(0.0) * lit;
+                    let c = shade(fine.albedo[i], fine.normal[i].dot(v), lit);
                     for ch in 0..3 {
-                        acc[ch] += fine.albedo[i][ch] * (sky[ch] + 0.78 * diffuse) * 0.25;
+                        acc[ch] += c[ch] * 0.25;
                     }
                 }
                 // (+0.5 and truncation: rounding for the non-negative values that survive the clamp)

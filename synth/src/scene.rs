@@ -59,6 +59,23 @@ pub fn splats(tree: &TreeModel, at: DVec3, owner: u16) -> Vec<Splat> {
     out
 }
 
+/// What the top-down renderer needs of the ground.
+pub trait Ground {
+    /// Absolute height at local (x, y).
+    fn height(&self, x: f64, y: f64) -> f64;
+    /// sRGB albedo (0–255 scale) at local (x, y).
+    fn albedo(&self, x: f64, y: f64) -> [f64; 3];
+}
+
+impl Ground for Terrain {
+    fn height(&self, x: f64, y: f64) -> f64 {
+        Terrain::height(self, x, y)
+    }
+    fn albedo(&self, x: f64, y: f64) -> [f64; 3] {
+        Terrain::albedo(self, x, y)
+    }
+}
+
 /// Terrain kinds of the per-tree patches.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -173,7 +190,7 @@ pub struct TopDown {
 }
 
 /// Rasterises the splats' top surfaces over the terrain (colours only `with_albedo`).
-pub fn top_down(splats: &[Splat], terrain: &Terrain, grid: Grid, with_albedo: bool) -> TopDown {
+pub fn top_down(splats: &[Splat], terrain: &impl Ground, grid: Grid, with_albedo: bool) -> TopDown {
     let n = grid.n;
     // Terrain heights vary over tens of metres: evaluate them on a 1 m lattice and
     // interpolate; the ground texture (sub-metre detail) is evaluated per cell.
@@ -303,8 +320,10 @@ impl ShadowMap {
         if splats.is_empty() {
             (a0, b0, a1, b1) = (0.0, 0.0, res, res);
         }
-        let w = (((a1 - a0) / res).ceil() as usize + 2).min(4096);
-        let h = (((b1 - b0) / res).ceil() as usize + 2).min(4096);
+        // At most 4096 cells a side: large scenes get coarser cells, never less coverage.
+        let res = res.max((a1 - a0).max(b1 - b0) / 4094.0);
+        let w = ((a1 - a0) / res).ceil() as usize + 2;
+        let h = ((b1 - b0) / res).ceil() as usize + 2;
         let mut depth = vec![f32::NEG_INFINITY; w * h];
         for s in splats {
             // The ellipsoid seen along the sun: approximated by a sphere of the mean radius.
@@ -501,6 +520,14 @@ impl Sun {
         );
         DVec3::new(az.sin() * el.cos(), az.cos() * el.cos(), el.sin())
     }
+}
+
+/// Lambert shading with sky light: the colour of a surface of `albedo` whose normal makes
+/// `cos_sun` with the sun, `lit` of which reaches it.
+pub fn shade(albedo: [f64; 3], cos_sun: f64, lit: f64) -> [f64; 3] {
+    const SKY: [f64; 3] = [0.34, 0.37, 0.44];
+    let diffuse = cos_sun.max(0.0) * lit;
+    [0, 1, 2].map(|ch| albedo[ch] * (SKY[ch] + 0.78 * diffuse))
 }
 
 /// The (sin, cos) of the shadow-tap rotation of a pixel (a hash, so banding becomes fine

@@ -1,0 +1,158 @@
+"""The offline generator through its command line: files read back with laspy and GDAL."""
+
+import hashlib
+import json
+import os
+import struct
+import subprocess
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+TRAIN = Path(os.environ.get("TREEON_TRAIN_BIN", ROOT / "target" / "debug" / "treeon-train"))
+SMALL = ["--suns", "2", "--points", "1500", "--dsm-points", "1200"]
+
+
+def run(*args, ok=True):
+    p = subprocess.run([str(TRAIN), *map(str, args)], capture_output=True, text=True, timeout=600)
+    if ok:
+        assert p.returncode == 0, p.stderr
+    return p
+
+
+def png_size(path):
+    head = Path(path).read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", path
+    return struct.unpack(">II", head[16:24])
+
+
+def gdalinfo(path):
+    return json.loads(subprocess.run(["gdalinfo", "-json", str(path)], capture_output=True, text=True, check=True).stdout)
+
+
+def digest(folder):
+    h = hashlib.sha256()
+    for f in sorted(p for p in Path(folder).rglob("*") if p.is_file()):
+        h.update(f.relative_to(folder).as_posix().encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "ds"
+    p = run("synth", "--trees", 4, "--seed", 7, *SMALL, "--out", out)
+    assert "4 samples made" in p.stdout
+    return out
+
+
+def test_sample_files_are_standard_and_consistent(dataset):
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    assert manifest["trees"] == 4 and manifest["spec"]["suns"] == 2
+    assert len(json.loads((dataset / "species.json").read_text())) == 17
+    for i in range(4):
+        d = dataset / "samples" / f"{i:05d}"
+        rec = json.loads((d / "tree.json").read_text())
+        gt = laspy.read(d / "gt.las")
+        assert len(gt.points) == rec["gt_points"] and 1400 <= len(gt.points) <= 1500
+        assert gt.header.point_format.id == 7 and np.asarray(gt.green).max() > 0
+        z = np.asarray(gt.z)
+        assert abs(z.max() - rec["height_m"]) < 1e-2 and z.min() > -0.5
+        assert set(np.unique(gt.user_data)) <= {0, 1} and (np.asarray(gt.user_data) == 1).any()
+        dsm_pts = laspy.read(d / "dsm_points.las")
+        assert len(dsm_pts.points) == 1200
+        assert np.asarray(dsm_pts.z).max() <= rec["dsm_png_max_m"] + 1e-3
+        info = gdalinfo(d / "dsm.tif")
+        assert info["size"] == [rec["dsm_px"], rec["dsm_px"]]
+        assert info["bands"][0]["type"] == "Float32"
+        assert info["geoTransform"][1] == rec["dsm_res_m"]
+        assert png_size(d / "dsm.png") == (rec["dsm_px"], rec["dsm_px"])
+        assert len(rec["suns"]) == 2
+        for sun in rec["suns"]:
+            assert png_size(d / sun["ortho"]) == (rec["ortho_px"], rec["ortho_px"])
+            assert png_size(d / sun["shadow"]) == (rec["ortho_px"], rec["ortho_px"])
+            assert abs(np.linalg.norm(sun["vector"]) - 1) < 1e-9
+            assert 40 <= sun["elevation_deg"] <= 70 and 0.5 <= sun["angular_diameter_deg"] <= 10
+        for s in rec["silhouettes"]:
+            assert png_size(d / s) == (90, 90)
+        assert rec["species"] in {s["name"] for s in json.loads((dataset / "species.json").read_text())}
+
+
+def test_rerun_skips_and_same_seed_same_bytes(dataset, tmp_path):
+    p = run("synth", "--trees", 4, "--seed", 7, *SMALL, "--out", dataset)
+    assert "0 samples made, 4 already there" in p.stdout
+    other = tmp_path / "again"
+    run("synth", "--trees", 4, "--seed", 7, *SMALL, "--out", other)
+    assert digest(dataset / "samples") == digest(other / "samples")
+    third = tmp_path / "seed8"
+    run("synth", "--trees", 1, "--seed", 8, *SMALL, "--out", third)
+    assert (third / "samples/00000/gt.las").read_bytes() != (dataset / "samples/00000/gt.las").read_bytes()
+
+
+def test_interrupted_sample_is_redone(dataset, tmp_path):
+    copy = tmp_path / "copy"
+    subprocess.run(["cp", "-r", str(dataset), str(copy)], check=True)
+    (copy / "samples/00002/tree.json").unlink()  # as if killed before the rename
+    p = run("synth", "--trees", 4, "--seed", 7, *SMALL, "--out", copy)
+    assert "1 samples made, 3 already there" in p.stdout
+    assert digest(copy / "samples") == digest(dataset / "samples")
+
+
+@pytest.mark.parametrize(
+    "override,needle",
+    [
+        ({"--trees": "0"}, "trees = 0"),
+        ({"--suns": "0"}, "suns must be"),
+        ({"--ortho-res-m": "0"}, "ortho_res_m must be"),
+        ({"--footprint": "fixed", "--footprint-side-m": "1"}, "fixed footprint must be"),
+        ({"--points": "5"}, "points and dsm_points must be"),
+    ],
+)
+def test_bad_arguments_are_clear_errors(tmp_path, override, needle):
+    opts = {"--trees": "2", "--suns": "2", "--points": "1500", "--dsm-points": "1200", **override}
+    out = tmp_path / "bad"
+    p = run("synth", *[v for kv in opts.items() for v in kv], "--out", out, ok=False)
+    assert p.returncode != 0 and needle in p.stderr, p.stderr
+    assert not (out / "samples").exists()
+
+
+def test_unwritable_or_foreign_folder(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    p = run("synth", "--trees", 1, *SMALL, "--out", blocker / "sub", ok=False)
+    assert p.returncode != 0 and str(blocker) in p.stderr
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    p = run("synth", "--trees", 1, *SMALL, "--out", foreign, ok=False)
+    assert p.returncode != 0 and "not a treeon dataset" in p.stderr
+    assert sorted(x.name for x in foreign.iterdir()) == ["notes.txt"]
+
+
+def test_region_with_ground_truth_clouds(tmp_path):
+    out = tmp_path / "region"
+    run("region", "--size-m", 150, "--trees", 10, "--seed", 5, "--out", out)
+    trees = json.loads((out / "trees.json").read_text())
+    assert len(trees) >= 8
+    info = gdalinfo(out / "ortho.tif")
+    assert info["size"] == [500, 500] and len(info["bands"]) == 3
+    assert "31287" in json.dumps(info["coordinateSystem"])
+    west, north = info["geoTransform"][0], info["geoTransform"][3]
+    for t in trees:
+        cloud = laspy.read(out / t["cloud"])
+        assert len(cloud.points) == 6000
+        x, y, z = np.asarray(cloud.x), np.asarray(cloud.y), np.asarray(cloud.z)
+        assert west <= x.min() and x.max() <= west + 150 and north - 150 <= y.min() and y.max() <= north
+        assert abs(z.max() - t["apex"][2]) < 1e-2
+        assert abs(np.hypot(x - t["x"], y - t["y"]).max() - t["crown_radius_m"]) < 1.0
+    dsm = gdalinfo(out / "dsm.tif")
+    assert dsm["size"] == [150, 150] and dsm["bands"][0]["type"] == "Float32"
+
+
+def test_contact_sheet(tmp_path):
+    out = tmp_path / "sheet.png"
+    run("contact-sheet", "--suns", 1, "--points", 1500, "--dsm-points", 500, "--out", out)
+    assert png_size(out) == (480, 160 * 17)
