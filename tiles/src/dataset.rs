@@ -66,6 +66,10 @@ pub struct DatasetConfig {
     pub max_crown_radius_m: f64,
     #[serde(default)]
     pub segmentation: SegmentationParams,
+    /// DSM-only datasets: width of the morphological opening that estimates the ground,
+    /// metres (wider than the widest crown; default 2.5 × max_crown_radius_m).
+    #[serde(default)]
+    pub ground_window_m: Option<f64>,
     /// Most height cells one tile may read (memory and time guard); `min_zoom` is raised at
     /// open until a tile's window fits.
     #[serde(default = "default_max_window_cells")]
@@ -87,6 +91,7 @@ impl DatasetConfig {
             max_crown_radius_m: default_max_crown_radius(),
             segmentation: SegmentationParams::default(),
             max_window_cells: default_max_window_cells(),
+            ground_window_m: None,
         }
     }
 }
@@ -99,6 +104,9 @@ pub enum Heights {
         dsm: RasterSource,
         dtm: RasterSource,
     },
+    /// A surface model alone: the ground is estimated from it (a morphological opening
+    /// wider than any crown, see `pipeline::estimate_ground`).
+    Surface { dsm: RasterSource },
     /// A canopy height model: z is height above ground.
     Canopy { chm: RasterSource },
 }
@@ -107,7 +115,7 @@ impl Heights {
     /// The raster whose grid the CHM is computed on.
     pub fn primary(&self) -> &RasterSource {
         match self {
-            Heights::SurfaceAndTerrain { dsm, .. } => dsm,
+            Heights::SurfaceAndTerrain { dsm, .. } | Heights::Surface { dsm } => dsm,
             Heights::Canopy { chm } => chm,
         }
     }
@@ -174,19 +182,13 @@ impl Dataset {
             (None, None, Some(chm)) => Heights::Canopy {
                 chm: RasterSource::open("CHM", chm, RasterKind::Heights)?,
             },
-            (Some(_), None, None) => {
-                return Err(problem("a DSM needs a DTM (or give a CHM instead); estimating the ground from a DSM alone is not supported yet".into()));
-            }
+            (Some(dsm), None, None) => Heights::Surface {
+                dsm: RasterSource::open("DSM", dsm, RasterKind::Heights)?,
+            },
             (None, Some(_), None) => return Err(problem("a DTM needs a DSM".into())),
             (None, None, None) => return Err(problem("no heights: give dsm + dtm, or chm".into())),
             _ => return Err(problem("give either dsm + dtm or chm, not both".into())),
         };
-        let mut rasters = vec![&orthophoto];
-        match &heights {
-            Heights::SurfaceAndTerrain { dsm, dtm } => rasters.extend([dsm, dtm]),
-            Heights::Canopy { chm } => rasters.push(chm),
-        }
-
         let srs = |r: &RasterSource| {
             gdal::spatial_ref::SpatialRef::from_wkt(&r.wkt).map_err(|e| TilesError::Raster {
                 role: r.role,
@@ -194,35 +196,46 @@ impl Dataset {
                 problem: format!("unreadable CRS: {e}"),
             })
         };
+        // Rasters in another CRS than the height raster are read through PROJ.
         let base = srs(heights.primary())?;
+        let wkt = heights.primary().wkt.clone();
+        let mut orthophoto = orthophoto;
+        let mut heights = heights;
+        orthophoto.foreign_crs = srs(&orthophoto)? != base;
+        if let Heights::SurfaceAndTerrain { dtm, .. } = &mut heights {
+            dtm.foreign_crs = srs(dtm)? != base;
+        }
+        let mut rasters = vec![&orthophoto];
+        match &heights {
+            Heights::SurfaceAndTerrain { dsm, dtm } => rasters.extend([dsm, dtm]),
+            Heights::Surface { dsm } => rasters.push(dsm),
+            Heights::Canopy { chm } => rasters.push(chm),
+        }
         for r in &rasters {
-            if srs(r)? != base {
-                return Err(TilesError::Raster {
-                    role: r.role,
-                    path: r.path.clone(),
-                    problem: format!(
-                        "CRS differs from the {} ({}); reproject with gdalwarp so all rasters share one CRS",
-                        heights.primary().role,
-                        heights.primary().path.display()
-                    ),
-                });
+            if r.kind == RasterKind::Heights {
+                r.check_has_data()?;
             }
         }
         let mut bounds = heights.primary().bounds();
         for r in &rasters {
-            bounds = bounds
-                .intersection(&r.bounds())
-                .ok_or_else(|| TilesError::Raster {
+            let extent = if r.foreign_crs {
+                crs::transform_bounds(&r.wkt, &wkt, r.bounds()).map_err(|e| TilesError::Raster {
                     role: r.role,
                     path: r.path.clone(),
                     problem: format!(
-                        "extent {:?} does not overlap the other rasters' common extent {:?}",
-                        r.bounds(),
-                        bounds
+                        "extent cannot be transformed to the {} CRS: {e}",
+                        heights.primary().role
                     ),
-                })?;
+                })?
+            } else {
+                r.bounds()
+            };
+            bounds = bounds.intersection(&extent).ok_or_else(|| TilesError::Raster {
+                role: r.role,
+                path: r.path.clone(),
+                problem: format!("extent {extent:?} does not overlap the other rasters' common extent {bounds:?}"),
+            })?;
         }
-        let wkt = heights.primary().wkt.clone();
         let epsg = base.auth_code().ok().and_then(|c| u32::try_from(c).ok());
         let crs_name = base.name().unwrap_or_default();
         let bounds_mercator = crs::transform_bounds(&wkt, WEB_MERCATOR, bounds)?;
@@ -276,6 +289,13 @@ impl Dataset {
         &self.config.name
     }
 
+    /// Width of the ground-estimating opening for DSM-only datasets, metres.
+    pub fn ground_window_m(&self) -> f64 {
+        self.config
+            .ground_window_m
+            .unwrap_or(2.5 * self.config.max_crown_radius_m)
+    }
+
     /// Height cells a read of `b` would cover (before clipping to the raster).
     pub fn window_cells(&self, b: &Bounds) -> u64 {
         let (px, py) = self.heights.primary().pixel_size();
@@ -289,13 +309,24 @@ impl Dataset {
         match &self.heights {
             Heights::SurfaceAndTerrain { dsm, dtm } => {
                 dsm.read_heights(probe)?;
-                dtm.read_heights(probe)?;
+                if dtm.foreign_crs {
+                    dtm.check_has_data()?;
+                } else {
+                    dtm.read_heights(probe)?;
+                }
+            }
+            Heights::Surface { dsm } => {
+                dsm.read_heights(probe)?;
             }
             Heights::Canopy { chm } => {
                 chm.read_heights(probe)?;
             }
         }
-        self.orthophoto.read_rgb(probe, 2)?;
+        if self.orthophoto.foreign_crs {
+            self.orthophoto.handle()?;
+        } else {
+            self.orthophoto.read_rgb(probe, 2)?;
+        }
         Ok(())
     }
 }
@@ -317,7 +348,8 @@ fn fingerprint(config: &DatasetConfig, rasters: &[&RasterSource]) -> String {
     let settings = serde_json::json!({
         "trees": config.trees,
         "max_crown_radius_m": config.max_crown_radius_m,
-        "segmentation": config.segmentation,
+    "segmentation": config.segmentation,
+        "ground_window_m": config.ground_window_m,
     });
     // (min_zoom and max_window_cells only decide which tiles are served, not their content.)
     h.update(settings.to_string().as_bytes());
@@ -418,12 +450,10 @@ mod tests {
         let (o, s, t) = files(tmp.path());
         let mut c = DatasetConfig::new("demo", &o, &s, &t);
         c.dtm = None;
-        assert!(
-            Dataset::open(c.clone())
-                .unwrap_err()
-                .to_string()
-                .contains("needs a DTM")
-        );
+        assert!(matches!(
+            Dataset::open(c.clone()).unwrap().heights,
+            Heights::Surface { .. }
+        ));
         c.chm = Some(s.clone());
         c.dsm = None;
         Dataset::open(c).unwrap();
@@ -464,9 +494,28 @@ mod tests {
         );
         let utm = tmp.path().join("utm.tif");
         write_tif(&utm, 20, 20, 1, &[1.0f32; 400], GEO, Some(32633), None);
+        // A DTM in another CRS far away does not overlap once transformed.
         let e = Dataset::open(DatasetConfig::new("d", &o, &s, &utm))
             .unwrap_err()
             .to_string();
-        assert!(e.contains("utm.tif") && e.contains("CRS differs"), "{e}");
+        assert!(
+            e.contains("utm.tif") && e.contains("does not overlap"),
+            "{e}"
+        );
+        let empty = tmp.path().join("empty.tif");
+        write_tif(
+            &empty,
+            20,
+            20,
+            1,
+            &[-9999.0f32; 400],
+            GEO,
+            Some(31287),
+            Some(-9999.0),
+        );
+        let e = Dataset::open(DatasetConfig::new("d", &o, &s, &empty))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("empty.tif") && e.contains("only nodata"), "{e}");
     }
 }

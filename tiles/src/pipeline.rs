@@ -64,6 +64,92 @@ fn non_negative(v: f32) -> f32 {
     if v.is_nan() { v } else { v.max(0.0) }
 }
 
+/// The ground under every cell of `surface`, from a DTM on any grid and in any CRS:
+/// bilinear at the DSM cell centres (transformed by PROJ when the DTM's CRS differs).
+fn ground_under(
+    ds: &Dataset,
+    surface: &Grid,
+    dtm: &crate::raster::RasterSource,
+) -> Result<Option<Vec<f32>>, TilesError> {
+    let mut centres = Vec::with_capacity(surface.width * surface.height);
+    for row in 0..surface.height {
+        for col in 0..surface.width {
+            centres.push(surface.cell_centre(col, row));
+        }
+    }
+    let mut area = surface.bounds();
+    if dtm.foreign_crs {
+        crs::transform_points(&ds.wkt, &dtm.wkt, &mut centres)?;
+        area = crs::transform_bounds(&ds.wkt, &dtm.wkt, area)?;
+    }
+    let Some(terrain) = dtm.read_heights(area.expand(2.0 * dtm.pixel_size().0))? else {
+        return Ok(None);
+    };
+    Ok(Some(
+        centres.iter().map(|&(x, y)| terrain.sample(x, y)).collect(),
+    ))
+}
+
+/// Estimates the ground under a surface model by a grey-scale opening (erosion, then
+/// dilation) with a square window wider than any crown: trees vanish, terrain (which the
+/// opening preserves where it is smoother than the window) stays. Nodata cells are ignored
+/// and stay nodata.
+pub fn estimate_ground(surface: &Grid, window_cells: usize) -> Vec<f32> {
+    let r = window_cells / 2;
+    let eroded = morph(&surface.data, surface.width, surface.height, r, f32::min);
+    let opened = morph(&eroded, surface.width, surface.height, r, f32::max);
+    opened
+        .iter()
+        .zip(&surface.data)
+        .map(|(g, s)| if s.is_nan() { f32::NAN } else { *g })
+        .collect()
+}
+
+/// A separable running min or max over a (2r + 1)² square, NaN ignored. Written here with
+/// monotonic queues (O(1) per cell whatever the window): the image crates' morphology works
+/// on 8-bit images only.
+fn morph(data: &[f32], w: usize, h: usize, r: usize, pick: fn(f32, f32) -> f32) -> Vec<f32> {
+    let better = |a: f32, b: f32| pick(a, b) == a && a != b;
+    let pass = |src: &[f32], len: usize, lines: usize, at: &dyn Fn(usize, usize) -> usize| {
+        let mut out = vec![f32::NAN; src.len()];
+        let mut queue: std::collections::VecDeque<usize> = std::collections::VecDeque::new();
+        for line in 0..lines {
+            queue.clear();
+            let mut next = 0;
+            for i in 0..len {
+                // Admit everything up to i + r.
+                while next < len && next <= i + r {
+                    let v = src[at(line, next)];
+                    if !v.is_nan() {
+                        while let Some(&back) = queue.back() {
+                            if better(v, src[at(line, back)]) || v == src[at(line, back)] {
+                                queue.pop_back();
+                            } else {
+                                break;
+                            }
+                        }
+                        queue.push_back(next);
+                    }
+                    next += 1;
+                }
+                while let Some(&front) = queue.front() {
+                    if front + r < i {
+                        queue.pop_front();
+                    } else {
+                        break;
+                    }
+                }
+                if let Some(&front) = queue.front() {
+                    out[at(line, i)] = src[at(line, front)];
+                }
+            }
+        }
+        out
+    };
+    let rows = pass(data, w, h, &|line, i| line * w + i);
+    pass(&rows, h, w, &|line, i| i * w + line)
+}
+
 /// Reads the CHM (and the ground) over `b`.
 fn read_chm(ds: &Dataset, b: Bounds) -> Result<Option<(Grid, Option<Grid>)>, TilesError> {
     match &ds.heights {
@@ -77,23 +163,39 @@ fn read_chm(ds: &Dataset, b: Bounds) -> Result<Option<(Grid, Option<Grid>)>, Til
             let Some(mut surface) = dsm.read_heights(b)? else {
                 return Ok(None);
             };
-            // The DTM is sampled at the DSM's cell centres, whatever its own grid.
-            let Some(terrain) =
-                dtm.read_heights(surface.bounds().expand(2.0 * dtm.pixel_size().0))?
-            else {
+            let Some(ground) = ground_under(ds, &surface, dtm)? else {
                 return Ok(None);
             };
-            let mut ground = surface.clone();
-            for row in 0..surface.height {
-                for col in 0..surface.width {
-                    let (x, y) = surface.cell_centre(col, row);
-                    let g = terrain.sample(x, y);
-                    let i = row * surface.width + col;
-                    ground.data[i] = g;
-                    surface.data[i] = non_negative(surface.data[i] - g);
-                }
+            for (s, g) in surface.data.iter_mut().zip(&ground) {
+                *s = non_negative(*s - g);
             }
+            let ground = Grid {
+                data: ground,
+                ..surface.clone()
+            };
             Ok(Some((surface, Some(ground))))
+        }
+        Heights::Surface { dsm } => {
+            // Read far enough round the window that the opening sees the ground beside
+            // every crown inside it, then keep the window.
+            let span = ds.ground_window_m();
+            let Some(wide) = dsm.read_heights(b.expand(span))? else {
+                return Ok(None);
+            };
+            let window = (span / wide.res_x).ceil() as usize | 1;
+            let ground = estimate_ground(&wide, window);
+            let mut chm = wide.clone();
+            for (s, g) in chm.data.iter_mut().zip(&ground) {
+                *s = non_negative(*s - g);
+            }
+            let ground = Grid {
+                data: ground,
+                ..wide
+            };
+            let (Some(chm), Some(ground)) = (chm.crop(b), ground.crop(b)) else {
+                return Ok(None);
+            };
+            Ok(Some((chm, Some(ground))))
         }
     }
 }
@@ -139,7 +241,27 @@ fn tree_input(
         apex.0 + e as f64,
         apex.1 + e as f64,
     );
-    let ortho = ds.orthophoto.read_rgb_with(ortho, crop, spec.image_px)?;
+    let ortho = if ds.orthophoto.foreign_crs {
+        // Pixel centres of the crop in the dataset CRS, through PROJ into the orthophoto's.
+        let n = spec.image_px as usize;
+        let step = crop.width() / n as f64;
+        let mut pts = Vec::with_capacity(n * n);
+        for r in 0..n {
+            for c in 0..n {
+                pts.push((
+                    crop.min_x + (c as f64 + 0.5) * step,
+                    crop.max_y - (r as f64 + 0.5) * step,
+                ));
+            }
+        }
+        crs::transform_points(&ds.wkt, &ds.orthophoto.wkt, &mut pts)?;
+        let colours = ds.orthophoto.sample_rgb_with(ortho, &pts)?;
+        image::RgbImage::from_fn(spec.image_px, spec.image_px, |c, r| {
+            image::Rgb(colours[r as usize * n + c as usize])
+        })
+    } else {
+        ds.orthophoto.read_rgb_with(ortho, crop, spec.image_px)?
+    };
     Ok(TreeInput {
         id,
         height_m: seg.height_m,
@@ -296,4 +418,101 @@ pub fn compute_tile(
     out.clouds = model.reconstruct(&inputs)?;
     out.timings.infer = t3.elapsed();
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn brute(data: &[f32], w: usize, h: usize, r: usize, min: bool) -> Vec<f32> {
+        let mut out = vec![f32::NAN; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let mut best: Option<f32> = None;
+                for yy in y.saturating_sub(r)..=(y + r).min(h - 1) {
+                    for xx in x.saturating_sub(r)..=(x + r).min(w - 1) {
+                        let v = data[yy * w + xx];
+                        if !v.is_nan() {
+                            best = Some(match best {
+                                None => v,
+                                Some(b) if min => b.min(v),
+                                Some(b) => b.max(v),
+                            });
+                        }
+                    }
+                }
+                out[y * w + x] = best.unwrap_or(f32::NAN);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn running_min_max_match_brute_force() {
+        let (w, h) = (23, 17);
+        let data: Vec<f32> = (0..w * h)
+            .map(|i| {
+                if i % 11 == 3 {
+                    f32::NAN
+                } else {
+                    ((i * 7919) % 101) as f32
+                }
+            })
+            .collect();
+        for r in [0, 1, 3, 8] {
+            let a = morph(&data, w, h, r, f32::min);
+            let b = brute(&data, w, h, r, true);
+            assert!(
+                a.iter()
+                    .zip(&b)
+                    .all(|(x, y)| x == y || (x.is_nan() && y.is_nan())),
+                "min r={r}"
+            );
+            let a = morph(&data, w, h, r, f32::max);
+            let b = brute(&data, w, h, r, false);
+            assert!(
+                a.iter()
+                    .zip(&b)
+                    .all(|(x, y)| x == y || (x.is_nan() && y.is_nan())),
+                "max r={r}"
+            );
+        }
+    }
+
+    #[test]
+    fn opening_removes_trees_and_keeps_a_slope() {
+        let (w, h) = (80, 60);
+        let mut data = Vec::new();
+        for r in 0..h {
+            for c in 0..w {
+                let ground = 300.0 + 0.1 * c as f32 - 0.05 * r as f32;
+                let d = (((c as f32 - 30.0).powi(2) + (r as f32 - 25.0).powi(2)) as f32).sqrt();
+                data.push(ground + if d < 6.0 { 15.0 - d } else { 0.0 });
+            }
+        }
+        let g = Grid {
+            west: 0.0,
+            north: 0.0,
+            res_x: 1.0,
+            res_y: 1.0,
+            width: w,
+            height: h,
+            data,
+            col0: 0,
+            row0: 0,
+        };
+        let ground = estimate_ground(&g, 21);
+        // Away from the edges (where windows are cut short; the pipeline reads a margin and
+        // keeps only the inside) the opening is the plane, and under the tree within a few
+        // tenths of a metre on this 10 % slope (windows whose lowest corner lands in the crown
+        // are lifted): the price of a DSM without a DTM.
+        for (i, v) in ground.iter().enumerate() {
+            let (c, r) = ((i % w) as f32, (i / w) as f32);
+            if c < 10.0 || r < 10.0 || c >= (w - 10) as f32 || r >= (h - 10) as f32 {
+                continue;
+            }
+            let truth = 300.0 + 0.1 * c - 0.05 * r;
+            assert!((v - truth).abs() < 0.6, "cell {c},{r}: {v} vs {truth}");
+        }
+    }
 }

@@ -34,6 +34,8 @@ pub struct RasterSource {
     pub wkt: String,
     pub nodata: Option<f64>,
     pub kind: RasterKind,
+    /// `true` when its CRS is not the dataset's: reads go through PROJ. Set by the dataset.
+    pub foreign_crs: bool,
 }
 
 /// A north-up window of heights. Nodata cells are NaN.
@@ -63,6 +65,31 @@ impl Grid {
             self.west + (col as f64 + 0.5) * self.res_x,
             self.north - (row as f64 + 0.5) * self.res_y,
         )
+    }
+
+    /// The cells of this grid inside `b` (whole cells), as a grid of its own.
+    pub fn crop(&self, b: Bounds) -> Option<Grid> {
+        let c0 = ((b.min_x - self.west) / self.res_x).floor().max(0.0) as usize;
+        let c1 = (((b.max_x - self.west) / self.res_x).ceil().max(0.0) as usize).min(self.width);
+        let r0 = ((self.north - b.max_y) / self.res_y).floor().max(0.0) as usize;
+        let r1 = (((self.north - b.min_y) / self.res_y).ceil().max(0.0) as usize).min(self.height);
+        if c1 <= c0 || r1 <= r0 {
+            return None;
+        }
+        let mut data = Vec::with_capacity((c1 - c0) * (r1 - r0));
+        for r in r0..r1 {
+            data.extend_from_slice(&self.data[r * self.width + c0..r * self.width + c1]);
+        }
+        Some(Grid {
+            west: self.west + c0 as f64 * self.res_x,
+            north: self.north - r0 as f64 * self.res_y,
+            width: c1 - c0,
+            height: r1 - r0,
+            data,
+            col0: self.col0 + c0,
+            row0: self.row0 + r0,
+            ..*self
+        })
     }
 
     pub fn bounds(&self) -> Bounds {
@@ -190,7 +217,94 @@ impl RasterSource {
             wkt,
             nodata,
             kind,
+            foreign_crs: false,
         })
+    }
+
+    /// Checks that the raster holds some valid data: a decimated read first (cheap), then,
+    /// only if that saw nodata alone, every row in strips.
+    pub fn check_has_data(&self) -> Result<(), TilesError> {
+        let ds = self.handle()?;
+        let band = ds.rasterband(1).map_err(|e| self.err(e))?;
+        let valid = |v: &f32| {
+            v.is_finite()
+                && self
+                    .nodata
+                    .is_none_or(|nd| *v != nd.clamp(f32::MIN as f64, f32::MAX as f64) as f32)
+        };
+        let (w, h) = (self.width.min(256), self.height.min(256));
+        let quick = band
+            .read_as::<f32>((0, 0), (self.width, self.height), (w, h), None)
+            .map_err(|e| self.err(format!("read failed: {e}")))?;
+        if quick.data().iter().any(valid) {
+            return Ok(());
+        }
+        let strip = (1 << 20) / self.width.max(1) + 1;
+        let mut row = 0;
+        while row < self.height {
+            let n = strip.min(self.height - row);
+            let buf = band
+                .read_as::<f32>((0, row as isize), (self.width, n), (self.width, n), None)
+                .map_err(|e| self.err(format!("read failed: {e}")))?;
+            if buf.data().iter().any(valid) {
+                return Ok(());
+            }
+            row += n;
+        }
+        Err(self.err("holds only nodata (no valid cell)"))
+    }
+
+    /// The colours at `points` (in this raster's CRS), bilinear from one window read at
+    /// native resolution: how crops are cut from an orthophoto in another CRS than the
+    /// dataset's (the points are the crop's pixel centres transformed by PROJ). Points
+    /// outside the raster are black.
+    pub fn sample_rgb_with(
+        &self,
+        ds: &GdalDataset,
+        points: &[(f64, f64)],
+    ) -> Result<Vec<[u8; 3]>, TilesError> {
+        let mut out = vec![[0u8; 3]; points.len()];
+        let (mut lo_x, mut lo_y, mut hi_x, mut hi_y) = (
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        );
+        for (x, y) in points {
+            (lo_x, lo_y, hi_x, hi_y) = (lo_x.min(*x), lo_y.min(*y), hi_x.max(*x), hi_y.max(*y));
+        }
+        let (px, py) = self.pixel_size();
+        let b = Bounds::new(lo_x, lo_y, hi_x, hi_y).expand(2.0 * px.max(py));
+        let Some((c0, r0, w, h)) = self.window(b) else {
+            return Ok(out);
+        };
+        let mut bands = Vec::with_capacity(3);
+        for band_no in 1..=3 {
+            let band = ds.rasterband(band_no).map_err(|e| self.err(e))?;
+            let buf = band
+                .read_as::<u8>((c0 as isize, r0 as isize), (w, h), (w, h), None)
+                .map_err(|e| self.err(format!("read failed: {e}")))?;
+            bands.push(buf.into_shape_and_vec().1);
+        }
+        for (o, (x, y)) in out.iter_mut().zip(points) {
+            // Fractional position in the window, between pixel centres.
+            let fc = (x - self.geo[0]) / px - c0 as f64 - 0.5;
+            let fr = (self.geo[3] - y) / py - r0 as f64 - 0.5;
+            if fc < -0.5 || fr < -0.5 || fc > w as f64 - 0.5 || fr > h as f64 - 0.5 {
+                continue;
+            }
+            let (fc, fr) = (fc.clamp(0.0, (w - 1) as f64), fr.clamp(0.0, (h - 1) as f64));
+            let (i0, j0) = (fc as usize, fr as usize);
+            let (i1, j1) = ((i0 + 1).min(w - 1), (j0 + 1).min(h - 1));
+            let (tx, ty) = (fc - i0 as f64, fr - j0 as f64);
+            for (ch, band) in bands.iter().enumerate() {
+                let v = |i: usize, j: usize| band[j * w + i] as f64;
+                let top = v(i0, j0) * (1.0 - tx) + v(i1, j0) * tx;
+                let bottom = v(i0, j1) * (1.0 - tx) + v(i1, j1) * tx;
+                o[ch] = (top * (1.0 - ty) + bottom * ty + 0.5) as u8;
+            }
+        }
+        Ok(out)
     }
 
     /// The raster's extent in its CRS.
