@@ -139,6 +139,7 @@ mod tests {
                 crown_radius_m: 4.0,
                 isolated: true,
                 confidence: 0.9,
+                crown: geo::Polygon::new(geo::LineString::new(vec![]), vec![]),
             }],
             clouds: vec![TreeCloud {
                 id: 4242,

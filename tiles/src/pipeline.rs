@@ -29,6 +29,8 @@ pub struct TileTree {
     pub crown_radius_m: f64,
     pub isolated: bool,
     pub confidence: f32,
+    /// The crown's outline in the dataset CRS.
+    pub crown: geo::Polygon<f64>,
 }
 
 /// Wall-clock time per stage.
@@ -325,6 +327,7 @@ fn detect(
             crown_radius_m: seg.radius_max_m,
             isolated: seg.isolated,
             confidence: seg.confidence,
+            crown: seg.outline(&chm),
         };
         found.push(Found { seg, tree });
     }

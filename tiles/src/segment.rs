@@ -69,6 +69,102 @@ pub struct Segment {
     pub confidence: f32,
 }
 
+impl Segment {
+    /// The crown's outline as a polygon in the grid's CRS: the boundary of its cells traced
+    /// edge by edge (mask on the left, so the outer ring runs counter-clockwise), then
+    /// simplified by a quarter cell. Holes (gaps inside a crown) become interior rings.
+    pub fn outline(&self, grid: &Grid) -> geo::Polygon<f64> {
+        use geo::{Area, Simplify};
+        use std::collections::{HashMap, HashSet};
+        let w = grid.width as i64;
+        let cells: HashSet<(i64, i64)> = self
+            .cells
+            .iter()
+            .map(|&i| ((i as i64) % w, (i as i64) / w))
+            .collect();
+        let inside = |c: i64, r: i64| cells.contains(&(c, r));
+        // Directed edges between cell corners (col, row), the crown on the left (rows grow
+        // southwards, so "left" in map coordinates is the cell's side in the walk).
+        let mut next: HashMap<(i64, i64), Vec<(i64, i64)>> = HashMap::new();
+        let ordered: Vec<(i64, i64)> = self
+            .cells
+            .iter()
+            .map(|&i| ((i as i64) % w, (i as i64) / w))
+            .collect();
+        for &(c, r) in &ordered {
+            if !inside(c, r - 1) {
+                next.entry((c + 1, r)).or_default().push((c, r)); // north edge, westwards
+            }
+            if !inside(c, r + 1) {
+                next.entry((c, r + 1)).or_default().push((c + 1, r + 1)); // south edge, eastwards
+            }
+            if !inside(c - 1, r) {
+                next.entry((c, r)).or_default().push((c, r + 1)); // west edge, southwards
+            }
+            if !inside(c + 1, r) {
+                next.entry((c + 1, r + 1)).or_default().push((c + 1, r)); // east edge, northwards
+            }
+        }
+        let to_xy = |(c, r): (i64, i64)| geo::Coord {
+            x: grid.west + c as f64 * grid.res_x,
+            y: grid.north - r as f64 * grid.res_y,
+        };
+        let mut rings: Vec<geo::LineString<f64>> = Vec::new();
+        let mut starts: Vec<(i64, i64)> = next.keys().copied().collect();
+        starts.sort_unstable();
+        for start in starts {
+            while next.get(&start).is_some_and(|v| !v.is_empty()) {
+                let mut ring = vec![to_xy(start)];
+                let mut at = start;
+                let mut prev: Option<(i64, i64)> = None;
+                loop {
+                    let Some(list) = next.get_mut(&at) else { break };
+                    if list.is_empty() {
+                        break;
+                    }
+                    // Where two edges leave a corner (crown cells touching diagonally), take
+                    // the one turning most one way: a rule of geometry alone, so the outline
+                    // does not depend on the window the crown was found in.
+                    let pick = match prev {
+                        Some(p) if list.len() > 1 => {
+                            let din = (at.0 - p.0, at.1 - p.1);
+                            (0..list.len())
+                                .max_by_key(|&k| {
+                                    let d = (list[k].0 - at.0, list[k].1 - at.1);
+                                    (din.0 * d.1 - din.1 * d.0, d)
+                                })
+                                .unwrap_or(0)
+                        }
+                        _ => {
+                            let k = (0..list.len()).min_by_key(|&k| list[k]).unwrap_or(0);
+                            k
+                        }
+                    };
+                    let to = list.swap_remove(pick);
+                    ring.push(to_xy(to));
+                    prev = Some(at);
+                    at = to;
+                    if at == start {
+                        break;
+                    }
+                }
+                if ring.len() >= 4 {
+                    rings.push(geo::LineString::new(ring));
+                }
+            }
+        }
+        // The ring with the largest area is the outline, the others holes.
+        rings.sort_by(|a, b| {
+            let area =
+                |l: &geo::LineString<f64>| geo::Polygon::new(l.clone(), vec![]).unsigned_area();
+            area(b).total_cmp(&area(a))
+        });
+        let mut rings = rings.into_iter();
+        let exterior = rings.next().unwrap_or_else(|| geo::LineString::new(vec![]));
+        geo::Polygon::new(exterior, rings.collect()).simplify(0.25 * grid.res_x)
+    }
+}
+
 fn gaussian_smooth(data: &[f32], w: usize, h: usize, sigma_cells: f32) -> Vec<f32> {
     let clean: Vec<f32> = data
         .iter()
@@ -371,6 +467,24 @@ mod tests {
             }
         });
         assert!(segment(&g, &SegmentationParams::default(), 12.0).is_empty());
+    }
+
+    #[test]
+    fn outline_has_the_crown_area() {
+        use geo::{Area, Contains};
+        let g = grid(40, 40, |x, y| dome(x, y, 20.0, 20.0, 7.0, 12.0));
+        let s = segment(&g, &SegmentationParams::default(), 12.0);
+        assert_eq!(s.len(), 1);
+        let poly = s[0].outline(&g);
+        assert!(
+            (poly.unsigned_area() - s[0].area_m2).abs() < 0.06 * s[0].area_m2,
+            "{} vs {}",
+            poly.unsigned_area(),
+            s[0].area_m2
+        );
+        let (ax, ay) = g.cell_centre(s[0].apex.0, s[0].apex.1);
+        assert!(poly.contains(&geo::Point::new(ax, ay)));
+        assert!(!poly.contains(&geo::Point::new(1.0, 1.0)));
     }
 
     #[test]
