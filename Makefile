@@ -13,7 +13,7 @@ DATA_DIR ?= treeon-data
 TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
 export TREEON_REAL_DATA
 
-.PHONY: demo test deps deps-test build-release lint bench-synth
+.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation
 
 ## Builds the release binary and serves the embedded demo region (prints the URL).
 demo: deps build-release
@@ -54,3 +54,8 @@ bench-synth: deps
 	cargo build --release --locked -p treeon-trainer
 	rm -rf target/bench-synth
 	./target/release/treeon-train synth --trees $(TREES) --seed 1 --out target/bench-synth
+
+## Tree detection accuracy and speed (docs/segmentation.md, docs/benchmarks.md).
+bench-segmentation: deps
+	cargo build --release --locked -p treeon-server
+	TREEON_LOG=warn ./target/release/treeon segmentation-eval --regions 3 --work target/segmentation-eval

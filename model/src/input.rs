@@ -43,6 +43,41 @@ impl HeightPatch {
         top * (1.0 - ty) + bottom * ty
     }
 
+    /// `n` points uniformly distributed in the volume between the ground (z = 0) and the
+    /// surface over the crown cells: a cell is drawn with probability proportional to its
+    /// height, then x, y uniform in the cell and z uniform in [0, height]. The DSM input of
+    /// the network; the synthetic generator samples its training DSM clouds with this same
+    /// function. Coordinates are in the patch's frame; empty when the crown has no height.
+    pub fn volume_points(&self, n: usize, rng: &mut impl rand::Rng) -> Vec<[f32; 3]> {
+        let cells: Vec<(usize, f32)> = (0..self.width * self.height)
+            .filter(|&i| self.crown[i] && self.heights[i] > 0.0)
+            .map(|i| (i, self.heights[i]))
+            .collect();
+        let mut cumulative = Vec::with_capacity(cells.len());
+        let mut total = 0.0f64;
+        for c in &cells {
+            total += c.1 as f64;
+            cumulative.push(total);
+        }
+        if cells.is_empty() {
+            return Vec::new();
+        }
+        let g = 0.5 * self.cell_m;
+        (0..n)
+            .map(|_| {
+                let u = rng.random_range(0.0..total);
+                let k = cumulative.partition_point(|&c| c < u).min(cells.len() - 1);
+                let (i, h) = cells[k];
+                let [x, y] = self.cell_centre(i % self.width, i / self.width);
+                [
+                    x + rng.random_range(-g..g),
+                    y + rng.random_range(-g..g),
+                    rng.random_range(0.0..h),
+                ]
+            })
+            .collect()
+    }
+
     /// Checks the invariants the reconstructors rely on.
     pub fn validate(&self) -> Result<(), String> {
         let n = self.width * self.height;
@@ -143,6 +178,24 @@ mod tests {
         assert!((p.sample(0.0, 0.0) - 3.0).abs() < 1e-6);
         // clamped outside
         assert_eq!(p.sample(-10.0, 10.0), 0.0);
+    }
+
+    #[test]
+    fn volume_points_fill_the_crown_columns() {
+        use rand::SeedableRng;
+        let mut p = patch();
+        p.crown = vec![false, true, true, true];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let pts = p.volume_points(3000, &mut rng);
+        assert_eq!(pts.len(), 3000);
+        // Cell (0, 0) is not crown; the 6 m cell holds about half the volume (6 of 12).
+        let in_cell = |pt: &[f32; 3], c: f32, r: f32| {
+            pt[0] >= -1.0 + c && pt[0] < c && pt[1] <= 1.0 - r && pt[1] > -r
+        };
+        assert!(pts.iter().all(|pt| !in_cell(pt, 0.0, 0.0)));
+        let tall = pts.iter().filter(|pt| in_cell(pt, 1.0, 1.0)).count();
+        assert!((1350..1650).contains(&tall), "{tall}");
+        assert!(pts.iter().all(|pt| pt[2] >= 0.0 && pt[2] <= 6.0));
     }
 
     #[test]

@@ -10,6 +10,7 @@
 pub mod app;
 pub mod demo;
 pub mod error;
+pub mod evaluate;
 pub mod metrics;
 pub mod options;
 

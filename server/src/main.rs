@@ -25,6 +25,18 @@ struct Cli {
 enum Command {
     /// Serves tiles over HTTP (the demo region when no dataset is configured).
     Serve(ServeOptions),
+    /// Measures tree detection on synthetic regions and real data, and its speed.
+    SegmentationEval {
+        /// Folder for the generated regions (reused between runs).
+        #[arg(long, default_value = "target/segmentation-eval")]
+        work: std::path::PathBuf,
+        /// Number of synthetic regions (seeds 1..=N).
+        #[arg(long, default_value_t = 3)]
+        regions: u64,
+        /// The real datasets [default: $TREEON_REAL_DATA].
+        #[arg(long)]
+        real_data: Option<std::path::PathBuf>,
+    },
 }
 
 fn init_logging(format: LogFormat) {
@@ -122,6 +134,19 @@ async fn serve(config: Config) -> anyhow::Result<()> {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::SegmentationEval {
+            work,
+            regions,
+            real_data,
+        } => {
+            init_logging(LogFormat::Text);
+            let real = treeon_server::evaluate::real_data_dir(real_data);
+            print!(
+                "{}",
+                treeon_server::evaluate::run(&work, regions, real.as_deref())?
+            );
+            Ok(())
+        }
         Command::Serve(opts) => {
             let config = opts.resolve()?;
             init_logging(config.log_format);

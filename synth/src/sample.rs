@@ -397,39 +397,27 @@ pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> 
         Luma([((dsm[r as usize * dsm_n + c as usize] as f64 / dsm_max) * 255.0).round() as u8])
     });
 
-    // The DSM volume of the target (between ground and surface), sampled uniformly.
+    // The DSM volume of the target (between ground and surface), sampled uniformly by the
+    // same function the tile pipeline's inputs go through.
     let dgrid = Grid {
         cx,
         cy,
         n: dsm_n,
         res: spec.dsm_res_m,
     };
-    let cells: Vec<(usize, f64)> = (0..dsm_n * dsm_n)
-        .filter(|&i| dsm_owner[i] == 1 && dsm[i] > 0.0)
-        .map(|i| (i, dsm[i] as f64))
+    let patch = treeon_model::HeightPatch {
+        cell_m: spec.dsm_res_m as f32,
+        width: dsm_n,
+        height: dsm_n,
+        origin: [dgrid.west() as f32, dgrid.north() as f32],
+        heights: dsm.clone(),
+        crown: dsm_owner.iter().map(|&o| o == 1).collect(),
+    };
+    let dsm_cloud: Vec<DVec3> = patch
+        .volume_points(spec.dsm_points, &mut rng)
+        .into_iter()
+        .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
         .collect();
-    let volume: f64 = cells.iter().map(|c| c.1).sum();
-    let mut cumulative = Vec::with_capacity(cells.len());
-    let mut run = 0.0;
-    for c in &cells {
-        run += c.1;
-        cumulative.push(run);
-    }
-    let mut dsm_cloud = Vec::with_capacity(spec.dsm_points);
-    if volume > 0.0 {
-        for _ in 0..spec.dsm_points {
-            let u = rng.random_range(0.0..volume);
-            let k = cumulative.partition_point(|&c| c < u).min(cells.len() - 1);
-            let (i, h) = cells[k];
-            let (x, y) = dgrid.centre(i % dsm_n, i / dsm_n);
-            let g = spec.dsm_res_m * 0.5;
-            dsm_cloud.push(DVec3::new(
-                x + rng.random_range(-g..g),
-                y + rng.random_range(-g..g),
-                rng.random_range(0.0..h),
-            ));
-        }
-    }
 
     let gt_unit = UnitCube::of(&gt);
     let unit_pts: Vec<DVec3> = gt.iter().map(|p| gt_unit.apply(p.p)).collect();

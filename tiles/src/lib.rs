@@ -13,6 +13,7 @@
 pub mod crs;
 pub mod dataset;
 mod error;
+pub mod eval;
 pub mod las;
 pub mod pipeline;
 pub mod raster;

@@ -489,7 +489,7 @@ mod tests {
         for r in 0..h {
             for c in 0..w {
                 let ground = 300.0 + 0.1 * c as f32 - 0.05 * r as f32;
-                let d = (((c as f32 - 30.0).powi(2) + (r as f32 - 25.0).powi(2)) as f32).sqrt();
+                let d = ((c as f32 - 30.0).powi(2) + (r as f32 - 25.0).powi(2)).sqrt();
                 data.push(ground + if d < 6.0 { 15.0 - d } else { 0.0 });
             }
         }

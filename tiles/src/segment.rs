@@ -117,8 +117,7 @@ impl Segment {
                 let mut ring = vec![to_xy(start)];
                 let mut at = start;
                 let mut prev: Option<(i64, i64)> = None;
-                loop {
-                    let Some(list) = next.get_mut(&at) else { break };
+                while let Some(list) = next.get_mut(&at) {
                     if list.is_empty() {
                         break;
                     }
@@ -135,10 +134,7 @@ impl Segment {
                                 })
                                 .unwrap_or(0)
                         }
-                        _ => {
-                            let k = (0..list.len()).min_by_key(|&k| list[k]).unwrap_or(0);
-                            k
-                        }
+                        _ => (0..list.len()).min_by_key(|&k| list[k]).unwrap_or(0),
                     };
                     let to = list.swap_remove(pick);
                     ring.push(to_xy(to));

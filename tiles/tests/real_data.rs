@@ -1,0 +1,73 @@
+//! Segmentation on real airborne data (`TREEON_REAL_DATA`, set by `make test` and CI to
+//! `../shared/data/real`): regression guards at the levels `treeon segmentation-eval`
+//! measured (docs/segmentation.md).
+
+use std::path::PathBuf;
+
+use treeon_tiles::eval::{chm_from_points, match_nearest, read_las};
+use treeon_tiles::raster::{RasterKind, RasterSource};
+use treeon_tiles::segment::{SegmentationParams, segment};
+
+fn real() -> Option<PathBuf> {
+    let Some(dir) = std::env::var_os("TREEON_REAL_DATA") else {
+        eprintln!("TREEON_REAL_DATA not set: real-data checks skipped");
+        return None;
+    };
+    let dir = PathBuf::from(dir);
+    assert!(
+        dir.is_dir(),
+        "TREEON_REAL_DATA={} is not a folder",
+        dir.display()
+    );
+    Some(dir)
+}
+
+#[test]
+fn mixed_conifer_lidar_tree_tops() {
+    let Some(dir) = real() else { return };
+    let (pts, ids) = read_las(&dir.join("mixedconifer/MixedConifer.laz"), Some("treeID")).unwrap();
+    let ids = ids.unwrap();
+    assert_eq!(pts.len(), 37_657);
+    let mut tops = std::collections::BTreeMap::<u64, [f64; 3]>::new();
+    for (p, id) in pts.iter().zip(&ids) {
+        if id.is_finite() && *id > 0.0 && *id < 1e9 {
+            let e = tops.entry(*id as u64).or_insert(*p);
+            if p[2] > e[2] {
+                *e = *p;
+            }
+        }
+    }
+    assert_eq!(tops.len(), 205);
+    let truth: Vec<(f64, f64)> = tops
+        .values()
+        .filter(|p| p[2] >= 2.0)
+        .map(|p| (p[0], p[1]))
+        .collect();
+    let chm = chm_from_points(&pts, 0.5);
+    let det: Vec<(f64, f64)> = segment(&chm, &SegmentationParams::default(), 12.0)
+        .iter()
+        .map(|s| chm.cell_centre(s.apex.0, s.apex.1))
+        .collect();
+    let m = match_nearest(&det, &truth, 1.5).len() as f64;
+    let (p, r) = (m / det.len() as f64, m / truth.len() as f64);
+    let f1 = 2.0 * p * r / (p + r);
+    assert!(
+        p >= 0.85 && f1 >= 0.74,
+        "precision {p:.3}, recall {r:.3}, F1 {f1:.3}"
+    );
+}
+
+#[test]
+fn pycrown_and_kootenay_chm_densities() {
+    let Some(dir) = real() else { return };
+    for (file, lo, hi) in [
+        ("pycrown/CHM.tif", 60.0, 130.0),
+        ("kootenay/kootenayCHM.tif", 140.0, 260.0),
+    ] {
+        let r = RasterSource::open("CHM", &dir.join(file), RasterKind::Heights).unwrap();
+        let g = r.read_heights(r.bounds()).unwrap().unwrap();
+        let ha = g.data.iter().filter(|v| v.is_finite()).count() as f64 * g.res_x * g.res_y / 1e4;
+        let n = segment(&g, &SegmentationParams::default(), 12.0).len() as f64 / ha;
+        assert!((lo..=hi).contains(&n), "{file}: {n:.0} detections/ha");
+    }
+}
