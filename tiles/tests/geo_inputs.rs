@@ -44,6 +44,24 @@ fn trees(c: DatasetConfig) -> (Dataset, Vec<TileTree>) {
     (ds, t)
 }
 
+/// The same tree found from two inputs: height and ground within `tol` metres.
+fn assert_same_tree(a: &TileTree, b: &TileTree, tol: f64) {
+    assert!(
+        (a.height_m - b.height_m).abs() < tol,
+        "tree {}: height {} vs {}",
+        a.id,
+        a.height_m,
+        b.height_m
+    );
+    assert!(
+        (a.ground_z - b.ground_z).abs() < tol,
+        "tree {}: ground {} vs {}",
+        a.id,
+        a.ground_z,
+        b.ground_z
+    );
+}
+
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
@@ -145,18 +163,7 @@ fn orthophoto_and_dtm_in_other_crs_and_resolution() {
             .iter()
             .find(|w| w.id == t.id)
             .unwrap_or_else(|| panic!("tree {} lost", t.id));
-        assert!(
-            (w.height_m - t.height_m).abs() < 0.5,
-            "height {} vs {}",
-            w.height_m,
-            t.height_m
-        );
-        assert!(
-            (w.ground_z - t.ground_z).abs() < 0.5,
-            "ground {} vs {}",
-            w.ground_z,
-            t.ground_z
-        );
+        assert_same_tree(w, t, 0.5);
     }
     // Crops of a reprojected orthophoto look like the original's.
     let model = GeometricStandIn::default();
@@ -215,18 +222,7 @@ fn dsm_alone_estimates_the_ground() {
         };
         if a.id == b.id {
             matched += 1;
-            assert!(
-                (a.height_m - b.height_m).abs() < 1.0,
-                "height {} vs {}",
-                a.height_m,
-                b.height_m
-            );
-            assert!(
-                (a.ground_z - b.ground_z).abs() < 1.0,
-                "ground {} vs {}",
-                a.ground_z,
-                b.ground_z
-            );
+            assert_same_tree(&a, &b, 1.0);
         }
     }
     assert!(matched >= 5, "{matched} isolated trees matched");
