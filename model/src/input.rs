@@ -134,6 +134,22 @@ impl TreeInput {
         self.ortho.get_pixel(px, py).0
     }
 
+    /// The network's DSM input: `n` points in the crown's DSM volume
+    /// ([`HeightPatch::volume_points`]) normalised into the unit cube by their own bounding
+    /// box, with that cube (to map outputs back to metres). Seeded by the tree id, so a tree
+    /// gets the same input whichever tile asks.
+    pub fn dsm_points(&self, n: usize) -> (Vec<[f32; 3]>, crate::UnitCube) {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.id ^ 0x6473_6d70);
+        let pts = self.chm.volume_points(n, &mut rng);
+        let cube = crate::UnitCube::of(pts.iter().map(|p| p.map(|v| v as f64)));
+        let unit = pts
+            .iter()
+            .map(|p| cube.apply(p.map(|v| v as f64)).map(|v| v as f32))
+            .collect();
+        (unit, cube)
+    }
+
     /// Checks the invariants the reconstructors rely on.
     pub fn validate(&self) -> Result<(), crate::ModelError> {
         let bad = |reason: String| crate::ModelError::InvalidInput {

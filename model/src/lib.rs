@@ -17,11 +17,13 @@ mod error;
 mod input;
 mod output;
 mod standin;
+mod unit;
 
 pub use error::ModelError;
 pub use input::{HeightPatch, TreeInput};
 pub use output::TreeCloud;
 pub use standin::GeometricStandIn;
+pub use unit::UnitCube;
 
 use serde::Serialize;
 

@@ -182,6 +182,27 @@ mod tests {
     }
 
     #[test]
+    fn dsm_points_fill_the_unit_cube_deterministically() {
+        let t = cone_tree(5);
+        let (a, cube) = t.dsm_points(800);
+        let (b, _) = t.dsm_points(800);
+        assert_eq!(a, b);
+        assert_eq!(a.len(), 800);
+        assert!(
+            a.iter()
+                .all(|p| p.iter().all(|v| (-1e-6..=1.0 + 1e-6).contains(v)))
+        );
+        // The longest extent (the heights, up to the 9.x m of the tallest cell) spans the
+        // cube; the 6 m-wide crown sits inside it horizontally.
+        let (lo, hi) = a
+            .iter()
+            .fold((1.0f32, 0.0f32), |(l, h), p| (l.min(p[2]), h.max(p[2])));
+        assert!(lo < 0.01 && hi > 0.99, "{lo} {hi}");
+        assert!(cube.scale > 8.0 && cube.scale < 10.0, "{}", cube.scale);
+        assert!(a.iter().all(|p| p[0] > 0.1 && p[0] < 0.9));
+    }
+
+    #[test]
     fn invalid_input_is_an_error() {
         let mut t = cone_tree(3);
         t.chm.heights.pop();

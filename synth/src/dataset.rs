@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::sample::{SampleSpec, build_sample};
 use crate::species::SPECIES;
-use crate::views::{UnitCube, side_view};
+use crate::views::{side_view, unit_cube_of};
 use crate::{GENERATOR_VERSION, SynthError};
 
 /// The dataset manifest (`manifest.json`).
@@ -161,7 +161,7 @@ pub fn contact_sheet(spec: &SampleSpec, out: &Path) -> Result<(), SynthError> {
             });
             let dsm =
                 image::imageops::resize(&dsm_rgb, cell, cell, image::imageops::FilterType::Nearest);
-            let side = side_view(&s.gt, &UnitCube::of(&s.gt), cell, 1);
+            let side = side_view(&s.gt, &unit_cube_of(&s.gt), cell, 1);
             (ortho, dsm, side)
         })
         .collect();

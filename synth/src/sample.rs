@@ -15,7 +15,7 @@ use crate::growth::{TreeModel, grow};
 use crate::sampling::{ColouredPoint, poisson_cloud};
 use crate::scene::{Grid, ShadowMap, Sun, Terrain, TerrainKind, shade, spin, splats, top_down};
 use crate::species::SPECIES;
-use crate::views::{UnitCube, View, silhouette};
+use crate::views::{UnitCube, View, silhouette, unit_cube_of};
 
 /// How large the orthophoto and DSM window around a tree is.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -419,27 +419,17 @@ pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> 
         .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
         .collect();
 
-    let gt_unit = UnitCube::of(&gt);
-    let unit_pts: Vec<DVec3> = gt.iter().map(|p| gt_unit.apply(p.p)).collect();
+    let gt_unit = unit_cube_of(&gt);
+    let unit_pts: Vec<DVec3> = gt
+        .iter()
+        .map(|p| DVec3::from_array(gt_unit.apply(p.p.to_array())))
+        .collect();
     let sigma_px = 1.5;
     let silhouettes: Vec<GrayImage> = View::TRAINING
         .iter()
         .map(|v| silhouette(&unit_pts, *v, spec.silhouette_px, sigma_px))
         .collect();
-    let dsm_unit = {
-        let (mut l, mut h) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
-        for p in &dsm_cloud {
-            l = l.min(*p);
-            h = h.max(*p);
-        }
-        if dsm_cloud.is_empty() {
-            (l, h) = (DVec3::ZERO, DVec3::ONE);
-        }
-        UnitCube {
-            centre: ((l + h) * 0.5).to_array(),
-            scale: (h - l).max_element().max(1e-6),
-        }
-    };
+    let dsm_unit = UnitCube::of(dsm_cloud.iter().map(|p| p.to_array()));
 
     let record = SampleRecord {
         index,

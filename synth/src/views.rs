@@ -7,31 +7,11 @@ use image::{GrayImage, Luma, Rgb, RgbImage};
 
 use crate::sampling::ColouredPoint;
 
-/// The unit-cube normalisation of the reference implementation: centre at the bounding
-/// box centre, one isotropic scale = the longest extent; `p' = (p − c) / s + 0.5`.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct UnitCube {
-    pub centre: [f64; 3],
-    pub scale: f64,
-}
+pub use treeon_model::UnitCube;
 
-impl UnitCube {
-    pub fn of(points: &[ColouredPoint]) -> Self {
-        let mut lo = DVec3::splat(f64::INFINITY);
-        let mut hi = DVec3::splat(f64::NEG_INFINITY);
-        for p in points {
-            lo = lo.min(p.p);
-            hi = hi.max(p.p);
-        }
-        Self {
-            centre: ((lo + hi) * 0.5).to_array(),
-            scale: (hi - lo).max_element().max(1e-6),
-        }
-    }
-
-    pub fn apply(&self, p: DVec3) -> DVec3 {
-        (p - DVec3::from_array(self.centre)) / self.scale + 0.5
-    }
+/// The unit cube of a ground-truth cloud.
+pub fn unit_cube_of(points: &[ColouredPoint]) -> UnitCube {
+    UnitCube::of(points.iter().map(|p| p.p.to_array()))
 }
 
 /// A view direction: rotation about the vertical axis (side views) or the top view.
@@ -118,7 +98,7 @@ pub fn side_view(points: &[ColouredPoint], unit: &UnitCube, size: u32, radius_px
     let mut depth = vec![f64::NEG_INFINITY; (size * size) as usize];
     let view = View::Side { degrees: 0.0 };
     for p in points {
-        let (u, v, d) = view.project(unit.apply(p.p));
+        let (u, v, d) = view.project(DVec3::from_array(unit.apply(p.p.to_array())));
         let (cx, cy) = (
             (u * 0.9 + 0.05) * size as f64,
             ((1.0 - v) * 0.9 + 0.05) * size as f64,

@@ -97,6 +97,25 @@ fn vrt_mosaic_and_cog_give_the_same_trees() {
     let (_, mosaic) = trees(config(&r.orthophoto, &vrt, Some(&r.dtm)));
     assert_eq!(mosaic, base);
 
+    // GDAL virtual paths: the DSM inside a zip archive, read through /vsizip/.
+    let zip = tmp.path().join("dsm.zip");
+    let ok = Command::new("python3")
+        .args([
+            "-c",
+            "import sys, zipfile; zipfile.ZipFile(sys.argv[1], 'w').write(sys.argv[2], 'dsm.tif')",
+            s(&zip),
+            s(&r.dsm),
+        ])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok);
+    let virtual_dsm = Path::new("/vsizip/")
+        .join(zip.strip_prefix("/").unwrap())
+        .join("dsm.tif");
+    let (_, zipped) = trees(config(&r.orthophoto, &virtual_dsm, Some(&r.dtm)));
+    assert_eq!(zipped, base);
+
     // Cloud-Optimised GeoTIFFs for every raster.
     let cog = |p: &Path, name: &str| {
         let out = tmp.path().join(name);
