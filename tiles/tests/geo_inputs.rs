@@ -2,7 +2,7 @@
 //! and a DTM in other CRSs and resolutions, a DSM without DTM — each made from a synthetic
 //! region with GDAL's own tools and compared with the plain GeoTIFF result.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use treeon_model::GeometricStandIn;
@@ -110,9 +110,7 @@ fn vrt_mosaic_and_cog_give_the_same_trees() {
         .unwrap()
         .success();
     assert!(ok);
-    let virtual_dsm = Path::new("/vsizip/")
-        .join(zip.strip_prefix("/").unwrap())
-        .join("dsm.tif");
+    let virtual_dsm = PathBuf::from(format!("/vsizip/{}/dsm.tif", zip.display()));
     let (_, zipped) = trees(config(&r.orthophoto, &virtual_dsm, Some(&r.dtm)));
     assert_eq!(zipped, base);
 
