@@ -15,6 +15,7 @@
 
 mod error;
 mod input;
+pub mod network;
 mod output;
 mod standin;
 mod unit;

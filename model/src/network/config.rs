@@ -1,0 +1,107 @@
+//! The network's hyper-parameters, saved as JSON beside the weights.
+
+use serde::{Deserialize, Serialize};
+
+/// Shapes of the TreeON network. [`ModelConfig::paper`] is the paper's configuration,
+/// [`ModelConfig::reference`] the authors' code, [`ModelConfig::small`] one that trains on
+/// this project's 2-core CPU budget.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Side of the orthophoto crop fed to the image encoder, pixels.
+    pub image_px: usize,
+    /// ResNet-18 stem width (64 in ResNet-18; stages use 1, 2, 4, 8 × this).
+    pub resnet_width: usize,
+    /// Width of each encoder's latent (1024 in the paper; the fused latent is twice this).
+    pub latent: usize,
+    /// PointNet widths before the latent (64, 128 in the paper).
+    pub pointnet: Vec<usize>,
+    /// DSM points per tree.
+    pub dsm_points: usize,
+    /// Fourier bands of the query encoding (paper 25 → 153-d, reference code 8 → 51-d).
+    pub fourier_bands: usize,
+    /// Widths of the decoder's fully connected layers (six in the paper).
+    pub decoder: Vec<usize>,
+    /// Widths of the refinement module's hidden layers.
+    pub refine: Vec<usize>,
+    pub dropout: f64,
+    pub leaky_slope: f64,
+}
+
+impl ModelConfig {
+    /// The paper's network (§3.2): 224 px, ResNet-18, 1024-d latents, 25 bands.
+    pub fn paper() -> Self {
+        Self {
+            image_px: 224,
+            resnet_width: 64,
+            latent: 1024,
+            pointnet: vec![64, 128],
+            dsm_points: 6000,
+            fourier_bands: 25,
+            decoder: vec![512, 512, 256, 256, 128, 64],
+            refine: vec![64, 32],
+            dropout: 0.3,
+            leaky_slope: 0.01,
+        }
+    }
+
+    /// The authors' code: as the paper but 8 Fourier bands and 2500 DSM points.
+    pub fn reference() -> Self {
+        Self {
+            fourier_bands: 8,
+            dsm_points: 2500,
+            ..Self::paper()
+        }
+    }
+
+    /// A network small enough to train on a 2-core CPU: 64 px crops, a quarter-width
+    /// ResNet-18, 128-d latents, 8 bands.
+    pub fn small() -> Self {
+        Self {
+            image_px: 64,
+            resnet_width: 16,
+            latent: 128,
+            pointnet: vec![32, 64],
+            dsm_points: 1024,
+            fourier_bands: 8,
+            decoder: vec![128, 128, 96, 96, 64, 32],
+            refine: vec![32, 16],
+            dropout: 0.1,
+            leaky_slope: 0.01,
+        }
+    }
+
+    /// Width of the Fourier encoding of a query point: 3 + 6 × bands.
+    pub fn query_dims(&self) -> usize {
+        3 + 6 * self.fourier_bands
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.image_px < 32 || self.image_px > 1024 {
+            return Err(format!("image_px {} must be 32–1024", self.image_px));
+        }
+        if self.resnet_width == 0 || self.latent == 0 || self.dsm_points == 0 {
+            return Err("resnet_width, latent and dsm_points must be positive".into());
+        }
+        if self.decoder.is_empty()
+            || self.refine.is_empty()
+            || self.decoder.contains(&0)
+            || self.refine.contains(&0)
+        {
+            return Err("decoder and refine need at least one positive width".into());
+        }
+        if self.pointnet.contains(&0) {
+            return Err("pointnet widths must be positive".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(format!("dropout {} must be in [0, 1)", self.dropout));
+        }
+        Ok(())
+    }
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self::small()
+    }
+}

@@ -1,0 +1,405 @@
+//! The modules of the network.
+
+use burn::nn::conv::{Conv1d, Conv1dConfig, Conv2d, Conv2dConfig};
+use burn::nn::pool::{AdaptiveAvgPool2d, AdaptiveAvgPool2dConfig, MaxPool2d, MaxPool2dConfig};
+use burn::nn::{
+    BatchNorm, BatchNormConfig, Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear,
+    LinearConfig, PaddingConfig2d,
+};
+use burn::prelude::*;
+use burn::tensor::activation::{leaky_relu, relu, sigmoid};
+
+use super::ModelConfig;
+
+/// Rows scaled to unit ℓ2 norm.
+fn l2_normalize(x: Tensor<2>) -> Tensor<2> {
+    let norm = x
+        .clone()
+        .powf_scalar(2.0)
+        .sum_dim(1)
+        .sqrt()
+        .clamp_min(1e-12);
+    x / norm
+}
+
+/// `[x', sin(2^k π x'), cos(2^k π x')]` for k < bands, with x' = 2(x − 0.5): queries in the
+/// unit cube `[B, N, 3]` → `[B, N, 3 + 6 · bands]`.
+pub fn fourier_encode(q: Tensor<3>, bands: usize) -> Tensor<3> {
+    let x = (q - 0.5) * 2.0;
+    let mut parts = vec![x.clone()];
+    for k in 0..bands {
+        let f = (1u64 << k) as f64 * std::f64::consts::PI;
+        parts.push((x.clone() * f).sin());
+        parts.push((x.clone() * f).cos());
+    }
+    Tensor::cat(parts, 2)
+}
+
+/// ResNet basic block: two 3 × 3 convolutions with BatchNorm, a shortcut (1 × 1 when the
+/// shape changes).
+#[derive(Module, Debug)]
+pub struct BasicBlock {
+    conv1: Conv2d,
+    bn1: BatchNorm,
+    conv2: Conv2d,
+    bn2: BatchNorm,
+    down: Option<(Conv2d, BatchNorm)>,
+}
+
+impl BasicBlock {
+    fn new(cin: usize, cout: usize, stride: usize, device: &Device) -> Self {
+        let conv = |i, o, s| {
+            Conv2dConfig::new([i, o], [3, 3])
+                .with_stride([s, s])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .with_bias(false)
+                .init(device)
+        };
+        let down = (stride != 1 || cin != cout).then(|| {
+            (
+                Conv2dConfig::new([cin, cout], [1, 1])
+                    .with_stride([stride, stride])
+                    .with_bias(false)
+                    .init(device),
+                BatchNormConfig::new(cout).init(device),
+            )
+        });
+        Self {
+            conv1: conv(cin, cout, stride),
+            bn1: BatchNormConfig::new(cout).init(device),
+            conv2: conv(cout, cout, 1),
+            bn2: BatchNormConfig::new(cout).init(device),
+            down,
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let y = relu(self.bn1.forward(self.conv1.forward(x.clone())));
+        let y = self.bn2.forward(self.conv2.forward(y));
+        let s = match &self.down {
+            Some((c, b)) => b.forward(c.forward(x)),
+            None => x,
+        };
+        relu(y + s)
+    }
+}
+
+/// ResNet-18 trunk (conv1 … layer4, global average pool) and a projection head
+/// (Linear → BatchNorm → LeakyReLU → Linear), ℓ2-normalised.
+#[derive(Module, Debug)]
+pub struct ImageEncoder {
+    stem: Conv2d,
+    stem_bn: BatchNorm,
+    pool: MaxPool2d,
+    blocks: Vec<BasicBlock>,
+    gap: AdaptiveAvgPool2d,
+    head1: Linear,
+    head_bn: BatchNorm,
+    head2: Linear,
+    slope: f64,
+}
+
+impl ImageEncoder {
+    fn new(c: &ModelConfig, device: &Device) -> Self {
+        let w = c.resnet_width;
+        let mut blocks = Vec::new();
+        let mut cin = w;
+        for (stage, mult) in [1, 2, 4, 8].into_iter().enumerate() {
+            let cout = w * mult;
+            blocks.push(BasicBlock::new(
+                cin,
+                cout,
+                if stage == 0 { 1 } else { 2 },
+                device,
+            ));
+            blocks.push(BasicBlock::new(cout, cout, 1, device));
+            cin = cout;
+        }
+        Self {
+            stem: Conv2dConfig::new([3, w], [7, 7])
+                .with_stride([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(3, 3, 3, 3))
+                .with_bias(false)
+                .init(device),
+            stem_bn: BatchNormConfig::new(w).init(device),
+            pool: MaxPool2dConfig::new([3, 3])
+                .with_strides([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(),
+            blocks,
+            gap: AdaptiveAvgPool2dConfig::new([1, 1]).init(),
+            head1: LinearConfig::new(8 * w, c.latent).init(device),
+            head_bn: BatchNormConfig::new(c.latent).init(device),
+            head2: LinearConfig::new(c.latent, c.latent).init(device),
+            slope: c.leaky_slope,
+        }
+    }
+
+    /// `[B, 3, H, W]` in [0, 1] → `[B, latent]`.
+    fn forward(&self, img: Tensor<4>) -> Tensor<2> {
+        let mut x = self
+            .pool
+            .forward(relu(self.stem_bn.forward(self.stem.forward(img))));
+        for b in &self.blocks {
+            x = b.forward(x);
+        }
+        let x: Tensor<2> = self.gap.forward(x).flatten(1, 3);
+        let x = leaky_relu(self.head_bn.forward(self.head1.forward(x)), self.slope);
+        l2_normalize(self.head2.forward(x))
+    }
+}
+
+/// PointNet: shared 1-D convolutions 3 → … → latent with BatchNorm (LeakyReLU between,
+/// not after the last), max over points, ℓ2-normalised.
+#[derive(Module, Debug)]
+pub struct DsmEncoder {
+    convs: Vec<Conv1d>,
+    norms: Vec<BatchNorm>,
+    slope: f64,
+}
+
+impl DsmEncoder {
+    fn new(c: &ModelConfig, device: &Device) -> Self {
+        let mut widths = vec![3];
+        widths.extend(&c.pointnet);
+        widths.push(c.latent);
+        let convs = widths
+            .windows(2)
+            .map(|w| Conv1dConfig::new(w[0], w[1], 1).init(device))
+            .collect();
+        let norms = widths[1..]
+            .iter()
+            .map(|&w| BatchNormConfig::new(w).init(device))
+            .collect();
+        Self {
+            convs,
+            norms,
+            slope: c.leaky_slope,
+        }
+    }
+
+    /// `[B, P, 3]` in the unit cube → `[B, latent]`.
+    fn forward(&self, pts: Tensor<3>) -> Tensor<2> {
+        let mut x = pts.swap_dims(1, 2);
+        let last = self.convs.len() - 1;
+        for (i, (c, n)) in self.convs.iter().zip(&self.norms).enumerate() {
+            x = n.forward(c.forward(x));
+            if i < last {
+                x = leaky_relu(x, self.slope);
+            }
+        }
+        let x: Tensor<2> = x.max_dim(2).squeeze_dim(2);
+        l2_normalize(x)
+    }
+}
+
+/// One decoder layer: per-point features and the per-tree latent projected and summed,
+/// LayerNorm, LeakyReLU, dropout, plus the input when the widths match.
+#[derive(Module, Debug)]
+pub struct DecoderLayer {
+    features: Linear,
+    latent: Linear,
+    norm: LayerNorm,
+    drop: Dropout,
+    residual: bool,
+}
+
+/// The coarse logits, the refined logits and the colours of the query points.
+#[derive(Debug, Clone)]
+pub struct NetworkOutput {
+    /// `[B, N]` coarse occupancy logits.
+    pub coarse: Tensor<2>,
+    /// `[B, N]` refined occupancy logits (coarse + the refinement's delta).
+    pub logits: Tensor<2>,
+    /// `[B, N, 3]` colours in [0, 1].
+    pub colours: Tensor<3>,
+}
+
+/// The whole network.
+#[derive(Module, Debug)]
+pub struct Network {
+    image: ImageEncoder,
+    dsm: DsmEncoder,
+    layers: Vec<DecoderLayer>,
+    occupancy: Linear,
+    colour: Linear,
+    refine: Vec<(Linear, LayerNorm)>,
+    refine_out: Linear,
+    bands: usize,
+    slope: f64,
+}
+
+impl Network {
+    /// A freshly initialised network of shape `c`.
+    pub fn new(c: &ModelConfig, device: &Device) -> Self {
+        let z = 2 * c.latent;
+        let mut layers = Vec::new();
+        let mut cin = c.query_dims();
+        for &w in &c.decoder {
+            layers.push(DecoderLayer {
+                features: LinearConfig::new(cin, w).init(device),
+                latent: LinearConfig::new(z, w).with_bias(false).init(device),
+                norm: LayerNormConfig::new(w).init(device),
+                drop: DropoutConfig::new(c.dropout).init(),
+                residual: cin == w,
+            });
+            cin = w;
+        }
+        let mut refine = Vec::new();
+        let mut rin = cin;
+        for &w in &c.refine {
+            refine.push((
+                LinearConfig::new(rin, w).init(device),
+                LayerNormConfig::new(w).init(device),
+            ));
+            rin = w;
+        }
+        Self {
+            image: ImageEncoder::new(c, device),
+            dsm: DsmEncoder::new(c, device),
+            layers,
+            occupancy: LinearConfig::new(cin, 1).init(device),
+            colour: LinearConfig::new(cin + c.query_dims(), 3).init(device),
+            refine,
+            refine_out: LinearConfig::new(rin, 1).init(device),
+            bands: c.fourier_bands,
+            slope: c.leaky_slope,
+        }
+    }
+
+    /// The fused latent of each tree: `[B, 2 · latent]`.
+    pub fn encode(&self, image: Tensor<4>, dsm: Tensor<3>) -> Tensor<2> {
+        Tensor::cat(vec![self.dsm.forward(dsm), self.image.forward(image)], 1)
+    }
+
+    /// Decodes query points `[B, N, 3]` (unit cube) for fused latents `[B, 2 · latent]`.
+    pub fn decode(&self, latent: Tensor<2>, queries: Tensor<3>) -> NetworkOutput {
+        let pe = fourier_encode(queries, self.bands);
+        let mut x = pe.clone();
+        for l in &self.layers {
+            // The latent's share: one [B, w] projection per tree, broadcast over its points.
+            let z: Tensor<3> = l.latent.forward(latent.clone()).unsqueeze_dim(1);
+            let h = l.features.forward(x.clone()) + z;
+            let h = l.drop.forward(leaky_relu(l.norm.forward(h), self.slope));
+            x = if l.residual { h + x } else { h };
+        }
+        let coarse: Tensor<2> = self.occupancy.forward(x.clone()).squeeze_dim(2);
+        let colours = sigmoid(self.colour.forward(Tensor::cat(vec![x.clone(), pe], 2)));
+        let mut r = x;
+        for (lin, norm) in &self.refine {
+            r = leaky_relu(norm.forward(lin.forward(r)), self.slope);
+        }
+        let delta: Tensor<2> = self.refine_out.forward(r).squeeze_dim(2);
+        NetworkOutput {
+            logits: coarse.clone() + delta,
+            coarse,
+            colours,
+        }
+    }
+
+    /// Encode and decode in one go.
+    pub fn forward(&self, image: Tensor<4>, dsm: Tensor<3>, queries: Tensor<3>) -> NetworkOutput {
+        let latent = self.encode(image, dsm);
+        self.decode(latent, queries)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> ModelConfig {
+        ModelConfig {
+            image_px: 32,
+            resnet_width: 4,
+            latent: 16,
+            pointnet: vec![8],
+            dsm_points: 50,
+            fourier_bands: 2,
+            decoder: vec![16, 16, 8],
+            refine: vec![8],
+            dropout: 0.0,
+            leaky_slope: 0.01,
+        }
+    }
+
+    #[test]
+    fn shapes_and_ranges() {
+        let device = Device::flex();
+        let c = tiny();
+        let net = Network::new(&c, &device);
+        let img = Tensor::<4>::random(
+            [2, 3, 32, 32],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            &device,
+        );
+        let dsm = Tensor::<3>::random(
+            [2, 50, 3],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            &device,
+        );
+        let q = Tensor::<3>::random(
+            [2, 70, 3],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            &device,
+        );
+        let latent = net.encode(img.clone(), dsm.clone());
+        assert_eq!(latent.dims(), [2, 32]);
+        // Each half of the latent has unit norm.
+        let norms = latent
+            .clone()
+            .narrow(1, 0, 16)
+            .powf_scalar(2.0)
+            .sum_dim(1)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert!(norms.iter().all(|n| (n - 1.0).abs() < 1e-4), "{norms:?}");
+        let out = net.decode(latent, q.clone());
+        assert_eq!(out.logits.dims(), [2, 70]);
+        assert_eq!(out.colours.dims(), [2, 70, 3]);
+        let rgb = out.colours.into_data().try_to_vec::<f32>().unwrap();
+        assert!(rgb.iter().all(|v| (0.0..=1.0).contains(v)));
+        assert_eq!(fourier_encode(q, 2).dims(), [2, 70, 3 + 12]);
+    }
+
+    #[test]
+    fn trees_are_independent_in_a_batch() {
+        // Tree 0's outputs do not depend on tree 1's inputs (eval mode: BatchNorm uses its
+        // running statistics on a device without autodiff).
+        let device = Device::flex();
+        let net = Network::new(&tiny(), &device);
+        let u = |shape: [usize; 3]| {
+            Tensor::<3>::random(
+                shape,
+                burn::tensor::Distribution::Uniform(0.0, 1.0),
+                &device,
+            )
+        };
+        let img = Tensor::<4>::random(
+            [2, 3, 32, 32],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            &device,
+        );
+        let (dsm, q) = (u([2, 50, 3]), u([2, 20, 3]));
+        let a = net
+            .forward(img.clone(), dsm.clone(), q.clone())
+            .logits
+            .narrow(0, 0, 1)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let img2 = Tensor::cat(
+            vec![img.clone().narrow(0, 0, 1), img.narrow(0, 1, 1) * 0.5],
+            0,
+        );
+        let b = net
+            .forward(img2, dsm, q)
+            .logits
+            .narrow(0, 0, 1)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5));
+    }
+}
