@@ -13,6 +13,7 @@
 //!   height model, a trunk below) that serves until the trained TreeON network lands. It says
 //!   so in its [`ModelInfo`].
 
+mod engine;
 mod error;
 mod input;
 pub mod network;
@@ -20,6 +21,7 @@ mod output;
 mod standin;
 mod unit;
 
+pub use engine::{BackendChoice, InferenceParams, NetworkReconstructor, choose_device};
 pub use error::ModelError;
 pub use input::{HeightPatch, TreeInput};
 pub use output::TreeCloud;

@@ -1,0 +1,567 @@
+//! Inference with the TreeON network (paper §3.4): per tile, all trees in batches; query
+//! points in the unit cube (stratified and jittered, then a second pass around the likely
+//! surface); top-K by occupancy probability with K scaled by the DSM's convex-hull volume;
+//! back to metres through the DSM's unit cube; densification by voxel resampling; colours
+//! from the nearest selected point; normals by local PCA.
+
+use std::collections::HashMap;
+
+use burn::prelude::*;
+use glam::{DMat3, DVec3, Vec3};
+use kiddo::{KdTree, SquaredEuclidean};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::network::{LoadedWeights, ModelConfig, Network};
+use crate::{InputSpec, ModelError, ModelInfo, Reconstructor, TreeCloud, TreeInput, UnitCube};
+
+/// How inference samples and keeps points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InferenceParams {
+    /// Trees per forward pass.
+    pub batch: usize,
+    /// First-pass queries per tree (a jittered grid of about this many cells).
+    pub coarse_queries: usize,
+    /// Second-pass queries per tree, around the most likely first-pass points.
+    pub fine_queries: usize,
+    /// K = clamp(k_per_volume × hull volume in unit-cube units, k_min, k_max).
+    pub k_per_volume: f64,
+    pub k_min: usize,
+    pub k_max: usize,
+    /// Points per cubic metre of crown hull after densification (0: no densification).
+    pub density_per_m3: f64,
+    /// Neighbours for the PCA normals.
+    pub normal_neighbours: usize,
+}
+
+impl Default for InferenceParams {
+    fn default() -> Self {
+        Self {
+            batch: 8,
+            coarse_queries: 32_768,
+            fine_queries: 16_384,
+            k_per_volume: 40_000.0,
+            k_min: 4_000,
+            k_max: 12_000,
+            density_per_m3: 60.0,
+            normal_neighbours: 12,
+        }
+    }
+}
+
+/// Which compute backend serves the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendChoice {
+    /// wgpu when the adapter is a real GPU, else the CPU.
+    #[default]
+    Auto,
+    Wgpu,
+    Cpu,
+}
+
+/// The chosen device and how it was chosen (for `/readyz` and `/metrics`).
+pub fn choose_device(choice: BackendChoice) -> Result<(Device, String), ModelError> {
+    match choice {
+        BackendChoice::Cpu => Ok((Device::flex(), "cpu (burn flex)".into())),
+        BackendChoice::Wgpu | BackendChoice::Auto => wgpu_device(choice),
+    }
+}
+
+#[cfg(feature = "wgpu")]
+fn wgpu_device(choice: BackendChoice) -> Result<(Device, String), ModelError> {
+    use burn::tensor::wgpu::wgpu::DeviceType;
+    match Device::wgpu_options()
+        .device_kind(DeviceKind::DefaultDevice)
+        .init_with_setup()
+    {
+        Ok((device, setup)) => {
+            let info = setup.adapter.get_info();
+            let software = info.device_type == DeviceType::Cpu;
+            let label = format!(
+                "wgpu ({}, {:?}, {:?})",
+                info.name, info.device_type, info.backend
+            );
+            if software && choice == BackendChoice::Auto {
+                // A software adapter (Mesa lavapipe) runs 10–60× slower than flex here.
+                return Ok((
+                    Device::flex(),
+                    format!("cpu (burn flex; {label} is a software adapter)"),
+                ));
+            }
+            Ok((device, label))
+        }
+        Err(e) if choice == BackendChoice::Auto => Ok((
+            Device::flex(),
+            format!("cpu (burn flex; no wgpu adapter: {e})"),
+        )),
+        Err(e) => Err(ModelError::Backend(format!("wgpu: {e}"))),
+    }
+}
+
+#[cfg(not(feature = "wgpu"))]
+fn wgpu_device(choice: BackendChoice) -> Result<(Device, String), ModelError> {
+    match choice {
+        BackendChoice::Wgpu => Err(ModelError::Backend(
+            "this build has no wgpu backend (feature `wgpu`)".into(),
+        )),
+        _ => Ok((Device::flex(), "cpu (burn flex; built without wgpu)".into())),
+    }
+}
+
+/// The trained network as the reconstruction stage.
+pub struct NetworkReconstructor {
+    network: Network,
+    config: ModelConfig,
+    device: Device,
+    info: ModelInfo,
+    pub params: InferenceParams,
+}
+
+impl std::fmt::Debug for NetworkReconstructor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("NetworkReconstructor")
+            .field("info", &self.info)
+            .finish()
+    }
+}
+
+impl NetworkReconstructor {
+    /// Wraps loaded weights; `backend` names the device for reports.
+    pub fn new(weights: LoadedWeights, device: Device, backend: String) -> Self {
+        Self {
+            info: ModelInfo {
+                name: "treeon-network".into(),
+                version: weights.version,
+                is_network: true,
+                backend,
+            },
+            network: weights.network,
+            config: weights.config,
+            device,
+            params: InferenceParams::default(),
+        }
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    fn image_tensor(&self, trees: &[TreeInput]) -> Tensor<4> {
+        let px = self.config.image_px;
+        let mut data = Vec::with_capacity(trees.len() * 3 * px * px);
+        for t in trees {
+            let img = image::imageops::resize(
+                &t.ortho,
+                px as u32,
+                px as u32,
+                image::imageops::FilterType::Triangle,
+            );
+            for ch in 0..3 {
+                data.extend(img.pixels().map(|p| p.0[ch] as f32 / 255.0));
+            }
+        }
+        Tensor::from_data(
+            TensorData::new(data, [trees.len(), 3, px, px]),
+            &self.device,
+        )
+    }
+
+    fn forward(
+        &self,
+        image: Tensor<4>,
+        dsm: Tensor<3>,
+        queries: &[Vec<[f32; 3]>],
+    ) -> (Vec<Vec<f32>>, Vec<Vec<[f32; 3]>>) {
+        let (b, n) = (queries.len(), queries[0].len());
+        let flat: Vec<f32> = queries
+            .iter()
+            .flat_map(|q| q.iter().flatten().copied())
+            .collect();
+        let q = Tensor::<3>::from_data(TensorData::new(flat, [b, n, 3]), &self.device);
+        let latent = self.network.encode(image, dsm);
+        let out = self.network.decode(latent, q);
+        let logits = out
+            .logits
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap_or_default();
+        let rgb = out
+            .colours
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap_or_default();
+        let probs = (0..b)
+            .map(|i| {
+                logits[i * n..(i + 1) * n]
+                    .iter()
+                    .map(|l| 1.0 / (1.0 + (-l).exp()))
+                    .collect()
+            })
+            .collect();
+        let cols = (0..b)
+            .map(|i| {
+                rgb[i * n * 3..(i + 1) * n * 3]
+                    .chunks_exact(3)
+                    .map(|c| [c[0], c[1], c[2]])
+                    .collect()
+            })
+            .collect();
+        (probs, cols)
+    }
+
+    fn chunk(&self, trees: &[TreeInput]) -> Result<Vec<TreeCloud>, ModelError> {
+        let p = &self.params;
+        let dsm: Vec<(Vec<[f32; 3]>, UnitCube)> = trees
+            .iter()
+            .map(|t| t.dsm_points(self.config.dsm_points))
+            .collect();
+        if let Some((i, _)) = dsm.iter().enumerate().find(|(_, d)| d.0.is_empty()) {
+            return Err(ModelError::InvalidInput {
+                tree: trees[i].id,
+                reason: "the crown has no height above ground".into(),
+            });
+        }
+        let flat: Vec<f32> = dsm
+            .iter()
+            .flat_map(|d| d.0.iter().flatten().copied())
+            .collect();
+        let dsm_t = Tensor::<3>::from_data(
+            TensorData::new(flat, [trees.len(), self.config.dsm_points, 3]),
+            &self.device,
+        );
+        let image = self.image_tensor(trees);
+        // Pass 1: a jittered grid over the cube.
+        let side = (p.coarse_queries as f64).cbrt().ceil() as usize;
+        let mut rngs: Vec<ChaCha8Rng> = trees
+            .iter()
+            .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x7175_6572_79))
+            .collect();
+        let coarse: Vec<Vec<[f32; 3]>> = rngs
+            .iter_mut()
+            .map(|rng| jittered_grid(side, rng))
+            .collect();
+        let (prob1, col1) = self.forward(image.clone(), dsm_t.clone(), &coarse);
+        // Pass 2: around the most likely first-pass points, within half a grid cell.
+        let fine: Vec<Vec<[f32; 3]>> = coarse
+            .iter()
+            .zip(&prob1)
+            .zip(rngs.iter_mut())
+            .map(|((q, pr), rng)| around_best(q, pr, p.fine_queries, 0.5 / side as f32, rng))
+            .collect();
+        let (prob2, col2) = self.forward(image, dsm_t, &fine);
+        let mut out = Vec::with_capacity(trees.len());
+        for (i, t) in trees.iter().enumerate() {
+            let mut pool: Vec<(f32, [f32; 3], [f32; 3])> =
+                Vec::with_capacity(coarse[i].len() + fine[i].len());
+            pool.extend(
+                coarse[i]
+                    .iter()
+                    .zip(&prob1[i])
+                    .zip(&col1[i])
+                    .map(|((q, pr), c)| (*pr, *q, *c)),
+            );
+            pool.extend(
+                fine[i]
+                    .iter()
+                    .zip(&prob2[i])
+                    .zip(&col2[i])
+                    .map(|((q, pr), c)| (*pr, *q, *c)),
+            );
+            let hull = hull_volume(&dsm[i].0);
+            let k = ((p.k_per_volume * hull) as usize)
+                .clamp(p.k_min, p.k_max)
+                .min(pool.len());
+            pool.select_nth_unstable_by(k.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
+            pool.truncate(k);
+            pool.sort_by(|a, b| {
+                b.0.total_cmp(&a.0)
+                    .then(a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
+            });
+            let cube = dsm[i].1;
+            let metres: Vec<([f32; 3], [f32; 3])> = pool
+                .iter()
+                .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
+                .collect();
+            let hull_m3 = hull * cube.scale.powi(3);
+            out.push(finish(t.id, &metres, hull_m3, p, &mut rngs[i]));
+        }
+        Ok(out)
+    }
+}
+
+/// `side³` points, one uniformly placed in each cell of a grid over the unit cube.
+fn jittered_grid(side: usize, rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
+    let s = side as f32;
+    let mut out = Vec::with_capacity(side * side * side);
+    for z in 0..side {
+        for y in 0..side {
+            for x in 0..side {
+                out.push([
+                    (x as f32 + rng.random::<f32>()) / s,
+                    (y as f32 + rng.random::<f32>()) / s,
+                    (z as f32 + rng.random::<f32>()) / s,
+                ]);
+            }
+        }
+    }
+    out
+}
+
+/// `n` points near the most probable of `q` (uniform within ±`r`, clamped to the cube).
+fn around_best(
+    q: &[[f32; 3]],
+    prob: &[f32],
+    n: usize,
+    r: f32,
+    rng: &mut ChaCha8Rng,
+) -> Vec<[f32; 3]> {
+    let mut order: Vec<usize> = (0..q.len()).collect();
+    let keep = (n / 4).clamp(1, q.len());
+    order.select_nth_unstable_by(keep - 1, |a, b| prob[*b].total_cmp(&prob[*a]));
+    order.truncate(keep);
+    order.sort_unstable();
+    (0..n)
+        .map(|k| {
+            let c = q[order[k % keep]];
+            c.map(|v| (v + rng.random_range(-r..r)).clamp(0.0, 1.0))
+        })
+        .collect()
+}
+
+/// Volume of the convex hull of the points (unit-cube units); 0 when degenerate.
+fn hull_volume(pts: &[[f32; 3]]) -> f64 {
+    let v: Vec<Vec<f64>> = pts
+        .iter()
+        .map(|p| p.iter().map(|c| *c as f64).collect())
+        .collect();
+    chull::ConvexHull::try_new(&v, 1e-9, None)
+        .map(|h| h.volume())
+        .unwrap_or(0.0)
+        .abs()
+}
+
+/// Densifies the selected points to `density_per_m3` over the hull (voxel resampling),
+/// inherits colours from the nearest selected point and estimates normals by PCA.
+fn finish(
+    id: u64,
+    pts: &[([f32; 3], [f32; 3])],
+    hull_m3: f64,
+    p: &InferenceParams,
+    rng: &mut ChaCha8Rng,
+) -> TreeCloud {
+    let mut tree: KdTree<f32, 3> = KdTree::with_capacity(pts.len().max(1));
+    for (i, (q, _)) in pts.iter().enumerate() {
+        tree.add(q, i as u64);
+    }
+    let mut positions: Vec<[f32; 3]> = pts.iter().map(|p| p.0).collect();
+    let target = (p.density_per_m3 * hull_m3) as usize;
+    if p.density_per_m3 > 0.0 && target > positions.len() && !positions.is_empty() {
+        // Voxels of the size that gives one point per voxel at the selected density; each
+        // occupied voxel gets extra points uniformly inside it.
+        let voxel = (hull_m3.max(1e-6) / pts.len() as f64).cbrt() as f32;
+        let mut occupied: HashMap<[i32; 3], usize> = HashMap::new();
+        for q in &positions {
+            *occupied
+                .entry(q.map(|v| (v / voxel).floor() as i32))
+                .or_default() += 1;
+        }
+        let mut keys: Vec<[i32; 3]> = occupied.keys().copied().collect();
+        keys.sort_unstable();
+        let extra = target - positions.len();
+        for k in 0..extra {
+            let cell = keys[k % keys.len()];
+            positions.push([0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel));
+        }
+    }
+    let mut cloud = TreeCloud {
+        id,
+        ..Default::default()
+    };
+    for q in &positions {
+        let nn = tree.nearest_n::<SquaredEuclidean>(q, p.normal_neighbours.max(3));
+        let colour = pts[nn[0].item as usize]
+            .1
+            .map(|c| (c * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
+        let normal = pca_normal(
+            nn.iter().map(|n| pts[n.item as usize].0),
+            Vec3::from_array(*q),
+        );
+        cloud.push_point(Vec3::from_array(*q), colour, normal);
+    }
+    cloud
+}
+
+/// The normal of a neighbourhood: the eigenvector of the smallest eigenvalue of its
+/// covariance, turned to point away from the crown's axis (outwards) and upwards.
+fn pca_normal(neighbours: impl Iterator<Item = [f32; 3]>, at: Vec3) -> Vec3 {
+    let pts: Vec<DVec3> = neighbours
+        .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .collect();
+    let mean = pts.iter().copied().sum::<DVec3>() / pts.len().max(1) as f64;
+    let mut cov = DMat3::ZERO;
+    for p in &pts {
+        let d = *p - mean;
+        cov += DMat3::from_cols(d * d.x, d * d.y, d * d.z);
+    }
+    let n = smallest_eigenvector(cov);
+    let outward = DVec3::new(at.x as f64, at.y as f64, 0.5).normalize_or(DVec3::Z);
+    let n = if n.dot(outward) < 0.0 { -n } else { n };
+    n.as_vec3()
+}
+
+/// The eigenvector of a symmetric 3 × 3 matrix's smallest eigenvalue, by power iteration on
+/// (tr(A)·I − A) — written here because glam has no eigen-solver and a full linear-algebra
+/// crate is a heavy dependency for one 3 × 3 problem.
+fn smallest_eigenvector(a: DMat3) -> DVec3 {
+    let shift = a.x_axis.x + a.y_axis.y + a.z_axis.z + 1e-12;
+    let b = DMat3::from_diagonal(DVec3::splat(shift)) - a;
+    let mut v = DVec3::new(0.577, 0.577, 0.578);
+    for _ in 0..32 {
+        let w = b * v;
+        let len = w.length();
+        if len < 1e-18 {
+            return DVec3::Z;
+        }
+        v = w / len;
+    }
+    v
+}
+
+impl Reconstructor for NetworkReconstructor {
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn input_spec(&self) -> InputSpec {
+        InputSpec::default()
+    }
+
+    fn reconstruct(&self, batch: &[TreeInput]) -> Result<Vec<TreeCloud>, ModelError> {
+        let mut out = Vec::with_capacity(batch.len());
+        for t in batch {
+            t.validate()?;
+        }
+        for chunk in batch.chunks(self.params.batch.max(1)) {
+            out.extend(self.chunk(chunk)?);
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::HeightPatch;
+    use crate::network::Network;
+
+    fn tiny() -> ModelConfig {
+        ModelConfig {
+            image_px: 32,
+            resnet_width: 4,
+            latent: 16,
+            pointnet: vec![8],
+            dsm_points: 200,
+            fourier_bands: 2,
+            decoder: vec![16, 8],
+            refine: vec![8],
+            dropout: 0.0,
+            leaky_slope: 0.01,
+        }
+    }
+
+    fn tree(id: u64) -> TreeInput {
+        let (w, h) = (9, 9);
+        let mut heights = vec![0.0; w * h];
+        let mut crown = vec![false; w * h];
+        for r in 0..h {
+            for c in 0..w {
+                let (x, y) = (c as f32 - 4.0, r as f32 - 4.0);
+                let d = (x * x + y * y).sqrt();
+                if d <= 3.5 {
+                    heights[r * w + c] = 9.0 - 1.5 * d;
+                    crown[r * w + c] = true;
+                }
+            }
+        }
+        TreeInput {
+            id,
+            height_m: 9.0,
+            crown_radius_m: 3.5,
+            ortho: image::RgbImage::from_pixel(40, 40, image::Rgb([50, 110, 40])),
+            ortho_half_extent_m: 10.0,
+            chm: HeightPatch {
+                cell_m: 1.0,
+                width: w,
+                height: h,
+                origin: [-4.5, 4.5],
+                heights,
+                crown,
+            },
+        }
+    }
+
+    fn engine() -> NetworkReconstructor {
+        let device = Device::flex();
+        let c = tiny();
+        let network = Network::new(&c, &device);
+        let weights = LoadedWeights {
+            network,
+            config: c,
+            version: "test".into(),
+        };
+        let mut e = NetworkReconstructor::new(weights, device, "cpu".into());
+        e.params = InferenceParams {
+            coarse_queries: 4096,
+            fine_queries: 2048,
+            k_min: 500,
+            k_max: 1500,
+            density_per_m3: 10.0,
+            ..InferenceParams::default()
+        };
+        e
+    }
+
+    #[test]
+    fn clouds_stay_in_the_dsm_cube_with_unit_normals() {
+        let e = engine();
+        let out = e.reconstruct(&[tree(1), tree(2), tree(3)]).unwrap();
+        assert_eq!(out.len(), 3);
+        for c in &out {
+            assert!(c.len() >= 500, "{}", c.len());
+            assert_eq!(c.colours.len(), c.len());
+            for (p, n) in c.positions.iter().zip(&c.normals) {
+                // The DSM cube: x, y within the crown (3.5 m) plus a voxel, z within 0–9 m.
+                assert!(
+                    p[0].abs() <= 5.5 && p[1].abs() <= 5.5 && p[2] >= -1.0 && p[2] <= 10.5,
+                    "{p:?}"
+                );
+                assert!((Vec3::from_array(*n).length() - 1.0).abs() < 1e-3);
+            }
+        }
+        assert_eq!(out[0].id, 1);
+    }
+
+    #[test]
+    fn deterministic_and_independent_of_batching() {
+        let mut e = engine();
+        let a = e.reconstruct(&[tree(7)]).unwrap();
+        e.params.batch = 2;
+        let b = e.reconstruct(&[tree(8), tree(7)]).unwrap();
+        assert_eq!(a[0].positions, b[1].positions);
+    }
+
+    #[test]
+    fn eigenvector_of_a_plane() {
+        // Points on z = 0: the normal is ±z.
+        let pts = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [1.0, 1.0, 0.0],
+            [0.5, 0.2, 0.0],
+        ];
+        let n = pca_normal(pts.into_iter(), Vec3::new(0.0, 0.0, 1.0));
+        assert!(n.z > 0.999, "{n:?}");
+    }
+}
