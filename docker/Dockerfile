@@ -19,7 +19,7 @@ RUN cargo build --release --locked -p treeon-server -p treeon-trainer \
 FROM debian:bookworm-slim
 RUN apt-get update \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
-      libgdal32 libproj25 ca-certificates curl \
+      libgdal32 libproj25 libvulkan1 ca-certificates curl \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --home /var/lib/treeon treeon \
  && mkdir -p /var/lib/treeon && chown treeon /var/lib/treeon

@@ -235,7 +235,7 @@ impl NetworkReconstructor {
         let side = (p.coarse_queries as f64).cbrt().ceil() as usize;
         let mut rngs: Vec<ChaCha8Rng> = trees
             .iter()
-            .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x7175_6572_79))
+            .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
             .collect();
         let coarse: Vec<Vec<[f32; 3]>> = rngs
             .iter_mut()

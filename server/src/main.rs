@@ -5,7 +5,8 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use tokio::signal;
-use treeon_model::{GeometricStandIn, Reconstructor};
+use treeon_model::network::load_weights;
+use treeon_model::{GeometricStandIn, NetworkReconstructor, Reconstructor, choose_device};
 use treeon_server::metrics::Metrics;
 use treeon_server::{AppState, Config, LogFormat, ServeOptions, demo, router};
 use treeon_tiles::Dataset;
@@ -91,8 +92,21 @@ async fn serve(config: Config) -> anyhow::Result<()> {
         anyhow::bail!("two datasets are named {:?}", w[0]);
     }
 
-    let model: Arc<dyn Reconstructor> = Arc::new(GeometricStandIn::default());
-    tracing::warn!(model = %model.info().header_value(), "the trained network is not available yet: serving the geometric stand-in");
+    let model: Arc<dyn Reconstructor> = match &config.model {
+        Some(dir) => {
+            let (device, label) =
+                choose_device(config.backend.into()).context("choosing the compute backend")?;
+            let weights = load_weights(dir, &device)
+                .with_context(|| format!("loading the network from {}", dir.display()))?;
+            tracing::info!(dir = %dir.display(), version = %weights.version, backend = %label, "network loaded");
+            Arc::new(NetworkReconstructor::new(weights, device, label))
+        }
+        None => {
+            let m = Arc::new(GeometricStandIn::default());
+            tracing::warn!(model = %m.info().header_value(), "no --model given: serving the geometric stand-in");
+            m
+        }
+    };
     let state = Arc::new(AppState {
         metrics: Metrics::new(model.info()),
         datasets,

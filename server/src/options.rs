@@ -42,10 +42,39 @@ pub struct ServeOptions {
     #[arg(long, env = "TREEON_LOG_FORMAT", value_enum)]
     pub log_format: Option<LogFormat>,
 
+    /// Folder with the trained network (`config.json` + `model.safetensors`); without it
+    /// the geometric stand-in serves.
+    #[arg(long, env = "TREEON_MODEL", value_name = "DIR")]
+    pub model: Option<PathBuf>,
+
+    /// Compute backend for the network [default: auto = wgpu on a real GPU, else CPU].
+    #[arg(long, env = "TREEON_BACKEND", value_enum)]
+    pub backend: Option<Backend>,
+
     /// Datasets to serve (config file only). None: the embedded demo region.
     #[arg(skip)]
     #[serde(default)]
     pub datasets: Vec<DatasetConfig>,
+}
+
+/// `--backend` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    #[default]
+    Auto,
+    Wgpu,
+    Cpu,
+}
+
+impl From<Backend> for treeon_model::BackendChoice {
+    fn from(b: Backend) -> Self {
+        match b {
+            Backend::Auto => Self::Auto,
+            Backend::Wgpu => Self::Wgpu,
+            Backend::Cpu => Self::Cpu,
+        }
+    }
 }
 
 /// The options after merging flags, environment, file and defaults.
@@ -55,6 +84,8 @@ pub struct Config {
     pub data_dir: PathBuf,
     pub log_format: LogFormat,
     pub datasets: Vec<DatasetConfig>,
+    pub model: Option<PathBuf>,
+    pub backend: Backend,
 }
 
 impl ServeOptions {
@@ -76,7 +107,7 @@ impl ServeOptions {
                 fix(p);
             }
         }
-        if let Some(dir) = &mut opts.data_dir {
+        for dir in [&mut opts.data_dir, &mut opts.model].into_iter().flatten() {
             fix(dir);
         }
         Ok(opts)
@@ -100,6 +131,8 @@ impl ServeOptions {
                 .unwrap_or_else(|| PathBuf::from("treeon-data")),
             log_format: self.log_format.or(file.log_format).unwrap_or_default(),
             datasets: file.datasets,
+            model: self.model.or(file.model),
+            backend: self.backend.or(file.backend).unwrap_or_default(),
         })
     }
 }

@@ -31,6 +31,16 @@ struct Cli {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
+enum Preset {
+    /// The paper's network.
+    Paper,
+    /// The authors' code (8 Fourier bands, 2500 DSM points).
+    Reference,
+    /// Small enough to train on a 2-core CPU.
+    Small,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
 enum FootprintKind {
     /// FACTOR × the crown diameter (at least 10 m), as the reference implementation.
     Scaled,
@@ -100,6 +110,16 @@ enum Command {
         #[command(flatten)]
         sample: SampleArgs,
         /// Output folder (new, or a dataset made with the same settings to resume/extend).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Writes a freshly initialised network (the training run's starting point; also what the
+    /// serving tests load).
+    InitModel {
+        #[arg(long, value_enum, default_value_t = Preset::Small)]
+        preset: Preset,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
         #[arg(long)]
         out: PathBuf,
     },
@@ -189,6 +209,20 @@ fn main() -> anyhow::Result<()> {
                 bytes as f64 / trees as f64 / 1024.0,
                 out.display()
             );
+        }
+        Command::InitModel { preset, seed, out } => {
+            use treeon_model::network::{ModelConfig, Network, save_weights};
+            let config = match preset {
+                Preset::Paper => ModelConfig::paper(),
+                Preset::Reference => ModelConfig::reference(),
+                Preset::Small => ModelConfig::small(),
+            };
+            let device = burn::prelude::Device::flex();
+            device.seed(seed);
+            let network = Network::new(&config, &device);
+            let version = save_weights(&network, &config, &out)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!("initialised network {version} in {}", out.display());
         }
         Command::ContactSheet { sample, out } => {
             contact_sheet(&sample.spec(), &out)

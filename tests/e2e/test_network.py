@@ -1,0 +1,65 @@
+"""Serving the network: weights from `treeon-train init-model`, loaded by `treeon serve --model`."""
+
+import io
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import laspy
+import numpy as np
+
+from conftest import ROOT, start_server
+from test_tiles import isolated_tile
+
+TRAIN = Path(os.environ.get("TREEON_TRAIN_BIN", ROOT / "target" / "debug" / "treeon-train"))
+
+
+def init_model(out, seed=3):
+    p = subprocess.run([str(TRAIN), "init-model", "--preset", "small", "--seed", str(seed), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    return p.stdout.split()[2]  # "initialised network <version> in <dir>"
+
+
+def test_network_serves_tiles(demo_data, demo_region, tmp_path):
+    model = tmp_path / "model"
+    version = init_model(model)
+    assert len(version) == 16
+    assert json.loads((model / "config.json").read_text())["image_px"] == 64
+    # Another initialisation is another model version (burn's initialisers are not
+    # reproducible across runs even with Device::seed; see docs/model.md).
+    assert init_model(tmp_path / "again") != version
+    data = tmp_path / "data"
+    shutil.copytree(demo_data, data)
+    s = start_server(data, args=["--model", str(model), "--backend", "cpu"])
+    try:
+        status, body = s.get_json("/readyz")
+        assert status == 200
+        assert body["model"]["is_network"] is True and body["model"]["version"] == version
+        assert "cpu" in body["model"]["backend"]
+        _, ds = s.get_json("/datasets")
+        assert ds["datasets"][0]["model_version"] == f"treeon-network/{version}"
+        _, trees = demo_region
+        (z, x, y), _ = isolated_tile(trees)
+        status, headers, raw = s.get(f"/trees/{z}/{x}/{y}.las")
+        assert status == 200, raw[:300]
+        assert headers["x-treeon-model"].startswith(f"treeon-network/{version}")
+        assert "stand-in" not in headers["x-treeon-model"]
+        las = laspy.read(io.BytesIO(raw))
+        n_trees = int(headers["x-treeon-trees"])
+        assert n_trees >= 1 and len(las.points) >= 4000 * n_trees
+        assert len(np.unique(np.asarray(las.tree_id))) == n_trees
+        _, _, metrics = s.get("/metrics")
+        assert 'is_network="true"' in metrics.decode()
+    finally:
+        assert s.stop() == 0
+
+
+def test_bad_model_folder_stops_startup(demo_data, tmp_path):
+    bad = tmp_path / "bad-model"
+    bad.mkdir()
+    (bad / "config.json").write_text("{}")
+    code, out, err = start_server(tmp_path / "d", args=["--model", str(bad)], expect_start=False)
+    assert code != 0 and "config.json" in err, err
