@@ -457,16 +457,9 @@ mod tests {
 
     fn tiny() -> ModelConfig {
         ModelConfig {
-            image_px: 32,
-            resnet_width: 4,
-            latent: 16,
-            pointnet: vec![8],
             dsm_points: 200,
-            fourier_bands: 2,
             decoder: vec![16, 8],
-            refine: vec![8],
-            dropout: 0.0,
-            leaky_slope: 0.01,
+            ..ModelConfig::tiny()
         }
     }
 

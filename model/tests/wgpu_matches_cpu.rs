@@ -9,16 +9,9 @@ use treeon_model::{BackendChoice, choose_device};
 #[test]
 fn wgpu_and_cpu_agree() {
     let config = ModelConfig {
-        image_px: 32,
-        resnet_width: 4,
-        latent: 16,
-        pointnet: vec![8],
-        dsm_points: 64,
         fourier_bands: 4,
         decoder: vec![32, 32, 16],
-        refine: vec![8],
-        dropout: 0.0,
-        leaky_slope: 0.01,
+        ..ModelConfig::tiny()
     };
     let cpu = Device::flex();
     cpu.seed(5);

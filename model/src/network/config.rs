@@ -71,6 +71,22 @@ impl ModelConfig {
         }
     }
 
+    /// The smallest sensible network: for tests and smoke checks, not for trees.
+    pub fn tiny() -> Self {
+        Self {
+            image_px: 32,
+            resnet_width: 4,
+            latent: 16,
+            pointnet: vec![8],
+            dsm_points: 64,
+            fourier_bands: 2,
+            decoder: vec![16, 16, 8],
+            refine: vec![8],
+            dropout: 0.0,
+            leaky_slope: 0.01,
+        }
+    }
+
     /// Width of the Fourier encoding of a query point: 3 + 6 × bands.
     pub fn query_dims(&self) -> usize {
         3 + 6 * self.fourier_bands

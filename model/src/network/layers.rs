@@ -309,18 +309,7 @@ mod tests {
     use super::*;
 
     fn tiny() -> ModelConfig {
-        ModelConfig {
-            image_px: 32,
-            resnet_width: 4,
-            latent: 16,
-            pointnet: vec![8],
-            dsm_points: 50,
-            fourier_bands: 2,
-            decoder: vec![16, 16, 8],
-            refine: vec![8],
-            dropout: 0.0,
-            leaky_slope: 0.01,
-        }
+        ModelConfig::tiny()
     }
 
     #[test]
