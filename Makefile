@@ -13,7 +13,7 @@ DATA_DIR ?= treeon-data
 TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
 export TREEON_REAL_DATA
 
-.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation
+.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-inference
 
 ## Builds the release binary and serves the embedded demo region (prints the URL).
 demo: deps build-release
@@ -59,3 +59,9 @@ bench-synth: deps
 bench-segmentation: deps
 	cargo build --release --locked -p treeon-server
 	TREEON_LOG=warn ./target/release/treeon segmentation-eval --regions 3 --work target/segmentation-eval
+
+## The network's CPU inference time per tree (docs/benchmarks.md).
+bench-inference: deps
+	cargo build --release --locked -p treeon-trainer
+	./target/release/treeon-train bench-inference --preset small --trees 16 --runs 3
+	./target/release/treeon-train bench-inference --preset paper --trees 4 --runs 1

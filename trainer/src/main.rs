@@ -123,6 +123,20 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Times the network's inference (a fresh network of PRESET on the CPU backend) on
+    /// batches of dome-shaped crowns: milliseconds per tree, stage by stage.
+    BenchInference {
+        #[arg(long, value_enum, default_value_t = Preset::Small)]
+        preset: Preset,
+        /// Trees per run (one tile's worth).
+        #[arg(long, default_value_t = 16)]
+        trees: usize,
+        /// Crown radius of the test trees, metres.
+        #[arg(long, default_value_t = 5.0)]
+        radius_m: f32,
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+    },
     /// Renders one tree per species (orthophoto, DSM, side view) into one PNG.
     ContactSheet {
         #[command(flatten)]
@@ -156,6 +170,90 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
+    use treeon_model::network::ModelConfig;
+    match preset {
+        Preset::Paper => ModelConfig::paper(),
+        Preset::Reference => ModelConfig::reference(),
+        Preset::Small => ModelConfig::small(),
+    }
+}
+
+/// A dome-shaped crown of radius `r` m and height 2.5 r on a 1 m grid, green orthophoto.
+fn dome_tree(id: u64, r: f32) -> treeon_model::TreeInput {
+    let n = (2.0 * r).ceil() as usize + 3;
+    let half = n as f32 * 0.5;
+    let (mut heights, mut crown) = (vec![0.0; n * n], vec![false; n * n]);
+    let h = 2.5 * r;
+    for row in 0..n {
+        for col in 0..n {
+            let (x, y) = (col as f32 + 0.5 - half, half - row as f32 - 0.5);
+            let d = (x * x + y * y).sqrt() / r;
+            if d < 1.0 {
+                heights[row * n + col] = h * (0.35 + 0.65 * (1.0 - d * d).sqrt());
+                crown[row * n + col] = true;
+            }
+        }
+    }
+    treeon_model::TreeInput {
+        id,
+        height_m: h,
+        crown_radius_m: r,
+        ortho: image::RgbImage::from_pixel(224, 224, image::Rgb([60, 110, 45])),
+        ortho_half_extent_m: treeon_model::InputSpec::default().half_extent_m(r),
+        chm: treeon_model::HeightPatch {
+            cell_m: 1.0,
+            width: n,
+            height: n,
+            origin: [-half, half],
+            heights,
+            crown,
+        },
+    }
+}
+
+fn bench_inference(preset: Preset, trees: usize, radius_m: f32, runs: usize) -> anyhow::Result<()> {
+    use treeon_model::network::{LoadedWeights, Network};
+    use treeon_model::{NetworkReconstructor, Reconstructor};
+    let config = preset_config(preset);
+    let device = burn::prelude::Device::flex();
+    let weights = LoadedWeights {
+        network: Network::new(&config, &device),
+        config: config.clone(),
+        version: "bench".into(),
+    };
+    let engine = NetworkReconstructor::new(weights, device, "cpu (burn flex)".into());
+    let batch: Vec<_> = (0..trees as u64)
+        .map(|i| dome_tree(i + 1, radius_m))
+        .collect();
+    engine.reconstruct(&batch[..1.min(batch.len())])?; // warm-up
+    let mut best = f64::INFINITY;
+    let mut points = 0;
+    for _ in 0..runs.max(1) {
+        let t = Instant::now();
+        let out = engine.reconstruct(&batch)?;
+        best = best.min(t.elapsed().as_secs_f64());
+        points = out.iter().map(|c| c.len()).sum::<usize>();
+    }
+    println!(
+        "{} trees, crown radius {radius_m} m, {:?} preset, {} queries/tree: best of {runs}: {:.1} ms per tree, {} points per tree",
+        trees,
+        preset_name(preset),
+        engine.params.coarse_queries + engine.params.fine_queries,
+        best * 1000.0 / trees as f64,
+        points / trees.max(1)
+    );
+    Ok(())
+}
+
+fn preset_name(p: Preset) -> &'static str {
+    match p {
+        Preset::Paper => "paper",
+        Preset::Reference => "reference",
+        Preset::Small => "small",
+    }
 }
 
 fn dir_size(dir: &std::path::Path) -> u64 {
@@ -211,12 +309,8 @@ fn main() -> anyhow::Result<()> {
             );
         }
         Command::InitModel { preset, seed, out } => {
-            use treeon_model::network::{ModelConfig, Network, save_weights};
-            let config = match preset {
-                Preset::Paper => ModelConfig::paper(),
-                Preset::Reference => ModelConfig::reference(),
-                Preset::Small => ModelConfig::small(),
-            };
+            use treeon_model::network::{Network, save_weights};
+            let config = preset_config(preset);
             let device = burn::prelude::Device::flex();
             device.seed(seed);
             let network = Network::new(&config, &device);
@@ -224,6 +318,12 @@ fn main() -> anyhow::Result<()> {
                 .with_context(|| format!("writing {}", out.display()))?;
             println!("initialised network {version} in {}", out.display());
         }
+        Command::BenchInference {
+            preset,
+            trees,
+            radius_m,
+            runs,
+        } => bench_inference(preset, trees, radius_m, runs)?,
         Command::ContactSheet { sample, out } => {
             contact_sheet(&sample.spec(), &out)
                 .with_context(|| format!("writing {}", out.display()))?;
