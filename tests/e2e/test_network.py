@@ -28,9 +28,14 @@ def test_network_serves_tiles(demo_data, demo_region, tmp_path):
     version = init_model(model)
     assert len(version) == 16
     assert json.loads((model / "config.json").read_text())["image_px"] == 64
-    # Another initialisation is another model version (burn's initialisers are not
-    # reproducible across runs even with Device::seed; see docs/model.md).
-    assert init_model(tmp_path / "again") != version
+    # The version is the content hash of the files written.
+    import hashlib
+    h = hashlib.sha256()
+    cfg = (model / "config.json").read_bytes()
+    h.update(len(cfg).to_bytes(8, "little"))
+    h.update(cfg)
+    h.update((model / "model.safetensors").read_bytes())
+    assert h.hexdigest()[:16] == version
     data = tmp_path / "data"
     shutil.copytree(demo_data, data)
     s = start_server(data, args=["--model", str(model), "--backend", "cpu"])
