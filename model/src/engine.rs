@@ -5,12 +5,14 @@
 //! from the nearest selected point; normals by local PCA.
 
 use std::collections::HashMap;
+use std::time::Instant;
 
 use burn::prelude::*;
 use glam::{DMat3, DVec3, Vec3};
 use kiddo::{KdTree, SquaredEuclidean};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 
 use crate::network::{LoadedWeights, ModelConfig, Network};
 use crate::{InputSpec, ModelError, ModelInfo, Reconstructor, TreeCloud, TreeInput, UnitCube};
@@ -46,6 +48,28 @@ impl Default for InferenceParams {
             density_per_m3: 60.0,
             normal_neighbours: 12,
         }
+    }
+}
+
+/// Where one reconstruction's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct InferenceTimings {
+    /// Input tensors, the encoders and both decoder passes, reading the outputs back.
+    pub network_s: f64,
+    /// Hull, top-K, back to metres, densification, colours and normals.
+    pub post_s: f64,
+    pub trees: usize,
+}
+
+impl InferenceParams {
+    /// Queries per tree over both passes (the first pass is a full grid of side
+    /// ⌈∛coarse_queries⌉).
+    pub fn query_count(&self) -> usize {
+        self.coarse_side().pow(3) + self.fine_queries
+    }
+
+    fn coarse_side(&self) -> usize {
+        (self.coarse_queries as f64).cbrt().ceil() as usize
     }
 }
 
@@ -147,6 +171,22 @@ impl NetworkReconstructor {
         &self.config
     }
 
+    /// [`Reconstructor::reconstruct`], also saying where the time went.
+    pub fn reconstruct_timed(
+        &self,
+        batch: &[TreeInput],
+    ) -> Result<(Vec<TreeCloud>, InferenceTimings), ModelError> {
+        let mut out = Vec::with_capacity(batch.len());
+        for t in batch {
+            t.validate()?;
+        }
+        let mut timings = InferenceTimings::default();
+        for chunk in batch.chunks(self.params.batch.max(1)) {
+            out.extend(self.chunk(chunk, &mut timings)?);
+        }
+        Ok((out, timings))
+    }
+
     fn image_tensor(&self, trees: &[TreeInput]) -> Tensor<4> {
         let px = self.config.image_px;
         let mut data = Vec::with_capacity(trees.len() * 3 * px * px);
@@ -167,10 +207,10 @@ impl NetworkReconstructor {
         )
     }
 
-    fn forward(
+    /// Probabilities and colours of `queries` for trees whose fused latents are `latent`.
+    fn decode(
         &self,
-        image: Tensor<4>,
-        dsm: Tensor<3>,
+        latent: Tensor<2>,
         queries: &[Vec<[f32; 3]>],
     ) -> (Vec<Vec<f32>>, Vec<Vec<[f32; 3]>>) {
         let (b, n) = (queries.len(), queries[0].len());
@@ -179,7 +219,6 @@ impl NetworkReconstructor {
             .flat_map(|q| q.iter().flatten().copied())
             .collect();
         let q = Tensor::<3>::from_data(TensorData::new(flat, [b, n, 3]), &self.device);
-        let latent = self.network.encode(image, dsm);
         let out = self.network.decode(latent, q);
         let logits = out
             .logits
@@ -210,8 +249,13 @@ impl NetworkReconstructor {
         (probs, cols)
     }
 
-    fn chunk(&self, trees: &[TreeInput]) -> Result<Vec<TreeCloud>, ModelError> {
+    fn chunk(
+        &self,
+        trees: &[TreeInput],
+        timings: &mut InferenceTimings,
+    ) -> Result<Vec<TreeCloud>, ModelError> {
         let p = &self.params;
+        let start = Instant::now();
         let dsm: Vec<(Vec<[f32; 3]>, UnitCube)> = trees
             .iter()
             .map(|t| t.dsm_points(self.config.dsm_points))
@@ -232,7 +276,7 @@ impl NetworkReconstructor {
         );
         let image = self.image_tensor(trees);
         // Pass 1: a jittered grid over the cube.
-        let side = (p.coarse_queries as f64).cbrt().ceil() as usize;
+        let side = p.coarse_side();
         let mut rngs: Vec<ChaCha8Rng> = trees
             .iter()
             .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
@@ -241,7 +285,9 @@ impl NetworkReconstructor {
             .iter_mut()
             .map(|rng| jittered_grid(side, rng))
             .collect();
-        let (prob1, col1) = self.forward(image.clone(), dsm_t.clone(), &coarse);
+        // The encoders run once per tree; both decoder passes share the latent.
+        let latent = self.network.encode(image, dsm_t);
+        let (prob1, col1) = self.decode(latent.clone(), &coarse);
         // Pass 2: around the most likely first-pass points, within half a grid cell.
         let fine: Vec<Vec<[f32; 3]>> = coarse
             .iter()
@@ -249,9 +295,13 @@ impl NetworkReconstructor {
             .zip(rngs.iter_mut())
             .map(|((q, pr), rng)| around_best(q, pr, p.fine_queries, 0.5 / side as f32, rng))
             .collect();
-        let (prob2, col2) = self.forward(image, dsm_t, &fine);
-        let mut out = Vec::with_capacity(trees.len());
-        for (i, t) in trees.iter().enumerate() {
+        let (prob2, col2) = self.decode(latent, &fine);
+        let network_done = Instant::now();
+        timings.network_s += (network_done - start).as_secs_f64();
+        // Post-processing, one tree per task.
+        let jobs: Vec<(usize, ChaCha8Rng)> = rngs.into_iter().enumerate().collect();
+        let out = jobs.into_par_iter().map(|(i, mut rng)| {
+            let t = &trees[i];
             let mut pool: Vec<(f32, [f32; 3], [f32; 3])> =
                 Vec::with_capacity(coarse[i].len() + fine[i].len());
             pool.extend(
@@ -284,8 +334,11 @@ impl NetworkReconstructor {
                 .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
                 .collect();
             let hull_m3 = hull * cube.scale.powi(3);
-            out.push(finish(t.id, &metres, hull_m3, p, &mut rngs[i]));
-        }
+            finish(t.id, &metres, hull_m3, p, &mut rng)
+        });
+        let out: Vec<TreeCloud> = out.collect();
+        timings.post_s += network_done.elapsed().as_secs_f64();
+        timings.trees += trees.len();
         Ok(out)
     }
 }
@@ -374,20 +427,34 @@ fn finish(
             positions.push([0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel));
         }
     }
+    // Normals by PCA over each selected point's neighbourhood; every point, selected or
+    // added by densification, takes the colour and normal of its nearest selected point
+    // (for a selected point: its own), which is the PCA of nearly the same neighbourhood at
+    // a fraction of the cost of one PCA per output point.
+    let normals: Vec<Vec3> = pts
+        .iter()
+        .map(|(q, _)| {
+            let nn = tree.nearest_n::<SquaredEuclidean>(q, p.normal_neighbours.max(3));
+            pca_normal(
+                nn.iter().map(|n| pts[n.item as usize].0),
+                Vec3::from_array(*q),
+            )
+        })
+        .collect();
     let mut cloud = TreeCloud {
         id,
         ..Default::default()
     };
-    for q in &positions {
-        let nn = tree.nearest_n::<SquaredEuclidean>(q, p.normal_neighbours.max(3));
-        let colour = pts[nn[0].item as usize]
+    for (i, q) in positions.iter().enumerate() {
+        let src = if i < pts.len() {
+            i
+        } else {
+            tree.nearest_one::<SquaredEuclidean>(q).item as usize
+        };
+        let colour = pts[src]
             .1
             .map(|c| (c * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
-        let normal = pca_normal(
-            nn.iter().map(|n| pts[n.item as usize].0),
-            Vec3::from_array(*q),
-        );
-        cloud.push_point(Vec3::from_array(*q), colour, normal);
+        cloud.push_point(Vec3::from_array(*q), colour, normals[src]);
     }
     cloud
 }
@@ -438,21 +505,13 @@ impl Reconstructor for NetworkReconstructor {
     }
 
     fn reconstruct(&self, batch: &[TreeInput]) -> Result<Vec<TreeCloud>, ModelError> {
-        let mut out = Vec::with_capacity(batch.len());
-        for t in batch {
-            t.validate()?;
-        }
-        for chunk in batch.chunks(self.params.batch.max(1)) {
-            out.extend(self.chunk(chunk)?);
-        }
-        Ok(out)
+        Ok(self.reconstruct_timed(batch)?.0)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::HeightPatch;
     use crate::network::Network;
 
     fn tiny() -> ModelConfig {
@@ -464,34 +523,13 @@ mod tests {
     }
 
     fn tree(id: u64) -> TreeInput {
-        let (w, h) = (9, 9);
-        let mut heights = vec![0.0; w * h];
-        let mut crown = vec![false; w * h];
-        for r in 0..h {
-            for c in 0..w {
-                let (x, y) = (c as f32 - 4.0, r as f32 - 4.0);
-                let d = (x * x + y * y).sqrt();
-                if d <= 3.5 {
-                    heights[r * w + c] = 9.0 - 1.5 * d;
-                    crown[r * w + c] = true;
-                }
-            }
-        }
-        TreeInput {
+        crate::fixtures::crown(
             id,
-            height_m: 9.0,
-            crown_radius_m: 3.5,
-            ortho: image::RgbImage::from_pixel(40, 40, image::Rgb([50, 110, 40])),
-            ortho_half_extent_m: 10.0,
-            chm: HeightPatch {
-                cell_m: 1.0,
-                width: w,
-                height: h,
-                origin: [-4.5, 4.5],
-                heights,
-                crown,
-            },
-        }
+            3.5,
+            9.0,
+            crate::fixtures::CrownShape::Cone,
+            [50, 110, 40],
+        )
     }
 
     fn engine() -> NetworkReconstructor {

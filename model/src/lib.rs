@@ -15,13 +15,16 @@
 
 mod engine;
 mod error;
+pub mod fixtures;
 mod input;
 pub mod network;
 mod output;
 mod standin;
 mod unit;
 
-pub use engine::{BackendChoice, InferenceParams, NetworkReconstructor, choose_device};
+pub use engine::{
+    BackendChoice, InferenceParams, InferenceTimings, NetworkReconstructor, choose_device,
+};
 pub use error::ModelError;
 pub use input::{HeightPatch, TreeInput};
 pub use output::TreeCloud;

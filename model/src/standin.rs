@@ -112,41 +112,16 @@ impl Reconstructor for GeometricStandIn {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::HeightPatch;
-    use image::RgbImage;
 
     /// A cone-shaped crown of radius 3 m, 10 m tall, on a 1 m grid.
     fn cone_tree(id: u64) -> TreeInput {
-        let (w, h) = (9, 9);
-        let origin = [-4.5, 4.5];
-        let mut heights = vec![0.0; w * h];
-        let mut crown = vec![false; w * h];
-        for r in 0..h {
-            for c in 0..w {
-                let x = origin[0] + c as f32 + 0.5;
-                let y = origin[1] - r as f32 - 0.5;
-                let d = (x * x + y * y).sqrt();
-                if d <= 3.0 {
-                    heights[r * w + c] = 10.0 - 2.0 * d;
-                    crown[r * w + c] = true;
-                }
-            }
-        }
-        TreeInput {
+        crate::fixtures::crown(
             id,
-            height_m: 10.0,
-            crown_radius_m: 3.0,
-            ortho: RgbImage::from_pixel(32, 32, image::Rgb([40, 120, 30])),
-            ortho_half_extent_m: 8.0,
-            chm: HeightPatch {
-                cell_m: 1.0,
-                width: w,
-                height: h,
-                origin,
-                heights,
-                crown,
-            },
-        }
+            3.0,
+            10.0,
+            crate::fixtures::CrownShape::Cone,
+            [40, 120, 30],
+        )
     }
 
     #[test]

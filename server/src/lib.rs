@@ -8,6 +8,7 @@
 //! region. Nothing depends on it.
 
 pub mod app;
+pub mod bench;
 pub mod demo;
 pub mod error;
 pub mod evaluate;

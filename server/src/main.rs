@@ -38,6 +38,16 @@ enum Command {
         #[arg(long)]
         real_data: Option<std::path::PathBuf>,
     },
+    /// Benchmarks (speed and memory targets are checked by these, not by tests).
+    #[command(subcommand)]
+    Bench(Bench),
+}
+
+#[derive(Subcommand)]
+enum Bench {
+    /// The network's latency per tree (with post-processing), trees/s, FLOPs, the fraction
+    /// of the measured matmul rate and peak memory, per configuration, backend and batch.
+    Model(treeon_server::bench::BenchModelArgs),
 }
 
 fn init_logging(format: LogFormat) {
@@ -148,6 +158,11 @@ async fn serve(config: Config) -> anyhow::Result<()> {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Bench(Bench::Model(args)) => {
+            init_logging(LogFormat::Text);
+            print!("{}", treeon_server::bench::run(&args)?);
+            Ok(())
+        }
         Command::SegmentationEval {
             work,
             regions,

@@ -68,3 +68,42 @@ def test_bad_model_folder_stops_startup(demo_data, tmp_path):
     (bad / "config.json").write_text("{}")
     code, out, err = start_server(tmp_path / "d", args=["--model", str(bad)], expect_start=False)
     assert code != 0 and "config.json" in err, err
+
+
+def test_onnx_export_runs_in_onnxruntime(tmp_path):
+    """The exported file passes onnx's full checker (with shape inference) and runs in
+    onnxruntime with dynamic batch and query counts, giving finite logits and colours in [0, 1]."""
+    import onnx
+    import onnxruntime as ort
+
+    model = tmp_path / "model"
+    init_model(model)
+    out = tmp_path / "treeon.onnx"
+    p = subprocess.run([str(TRAIN), "export-onnx", "--weights", str(model), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    m = onnx.load(str(out))
+    onnx.checker.check_model(m, full_check=True)
+    assert [i.name for i in m.graph.input] == ["image", "dsm", "queries"]
+    assert [o.name for o in m.graph.output] == ["coarse", "logits", "colours"]
+    cfg = json.loads((model / "config.json").read_text())
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(1)
+    for batch, queries in [(1, 50), (3, 777)]:
+        feeds = {
+            "image": rng.random((batch, 3, cfg["image_px"], cfg["image_px"]), dtype=np.float32),
+            "dsm": rng.random((batch, cfg["dsm_points"], 3), dtype=np.float32),
+            "queries": rng.random((batch, queries, 3), dtype=np.float32),
+        }
+        coarse, logits, colours = sess.run(None, feeds)
+        assert coarse.shape == logits.shape == (batch, queries)
+        assert colours.shape == (batch, queries, 3)
+        assert np.isfinite(logits).all() and (colours >= 0).all() and (colours <= 1).all()
+        assert not np.allclose(coarse, logits)  # the refinement adds a delta
+
+
+def test_export_onnx_refuses_missing_weights(tmp_path):
+    p = subprocess.run([str(TRAIN), "export-onnx", "--weights", str(tmp_path / "nope"), "--out",
+                        str(tmp_path / "x.onnx")], capture_output=True, text=True, timeout=60)
+    assert p.returncode != 0
+    assert "nope" in p.stderr

@@ -113,6 +113,14 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
+    /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
+    ExportOnnx {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Writes a freshly initialised network (the training run's starting point; also what the
     /// serving tests load).
     InitModel {
@@ -181,39 +189,6 @@ fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
     }
 }
 
-/// A dome-shaped crown of radius `r` m and height 2.5 r on a 1 m grid, green orthophoto.
-fn dome_tree(id: u64, r: f32) -> treeon_model::TreeInput {
-    let n = (2.0 * r).ceil() as usize + 3;
-    let half = n as f32 * 0.5;
-    let (mut heights, mut crown) = (vec![0.0; n * n], vec![false; n * n]);
-    let h = 2.5 * r;
-    for row in 0..n {
-        for col in 0..n {
-            let (x, y) = (col as f32 + 0.5 - half, half - row as f32 - 0.5);
-            let d = (x * x + y * y).sqrt() / r;
-            if d < 1.0 {
-                heights[row * n + col] = h * (0.35 + 0.65 * (1.0 - d * d).sqrt());
-                crown[row * n + col] = true;
-            }
-        }
-    }
-    treeon_model::TreeInput {
-        id,
-        height_m: h,
-        crown_radius_m: r,
-        ortho: image::RgbImage::from_pixel(224, 224, image::Rgb([60, 110, 45])),
-        ortho_half_extent_m: treeon_model::InputSpec::default().half_extent_m(r),
-        chm: treeon_model::HeightPatch {
-            cell_m: 1.0,
-            width: n,
-            height: n,
-            origin: [-half, half],
-            heights,
-            crown,
-        },
-    }
-}
-
 fn bench_inference(preset: Preset, trees: usize, radius_m: f32, runs: usize) -> anyhow::Result<()> {
     use treeon_model::network::{LoadedWeights, Network};
     use treeon_model::{NetworkReconstructor, Reconstructor};
@@ -226,7 +201,7 @@ fn bench_inference(preset: Preset, trees: usize, radius_m: f32, runs: usize) -> 
     };
     let engine = NetworkReconstructor::new(weights, device, "cpu (burn flex)".into());
     let batch: Vec<_> = (0..trees as u64)
-        .map(|i| dome_tree(i + 1, radius_m))
+        .map(|i| treeon_model::fixtures::dome_tree(i + 1, radius_m))
         .collect();
     engine.reconstruct(&batch[..1.min(batch.len())])?; // warm-up
     let mut best = f64::INFINITY;
@@ -317,6 +292,19 @@ fn main() -> anyhow::Result<()> {
             let version = save_weights(&network, &config, &out)
                 .with_context(|| format!("writing {}", out.display()))?;
             println!("initialised network {version} in {}", out.display());
+        }
+        Command::ExportOnnx { weights, out } => {
+            let device = burn::prelude::Device::flex();
+            let loaded = treeon_model::network::load_weights(&weights, &device)
+                .with_context(|| format!("loading {}", weights.display()))?;
+            let bytes = treeon_model::network::export_onnx(&loaded.network, &loaded.config)?;
+            std::fs::write(&out, &bytes).with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "wrote {} ({} bytes, network {})",
+                out.display(),
+                bytes.len(),
+                loaded.version
+            );
         }
         Command::BenchInference {
             preset,

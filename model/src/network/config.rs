@@ -87,6 +87,20 @@ impl ModelConfig {
         }
     }
 
+    /// The named configurations, for command lines.
+    pub const PRESETS: [&'static str; 4] = ["paper", "reference", "small", "tiny"];
+
+    /// The configuration called `name` (one of [`ModelConfig::PRESETS`]).
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(Self::paper()),
+            "reference" => Some(Self::reference()),
+            "small" => Some(Self::small()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
     /// Width of the Fourier encoding of a query point: 3 + 6 × bands.
     pub fn query_dims(&self) -> usize {
         3 + 6 * self.fourier_bands

@@ -11,6 +11,12 @@ use burn::tensor::activation::{leaky_relu, relu, sigmoid};
 
 use super::ModelConfig;
 
+/// LayerNorm's ε, stated here because burn keeps it private and the ONNX export needs it.
+pub(super) const LAYER_NORM_EPSILON: f64 = 1e-5;
+
+/// The ℓ2 normalisation's floor on the norm.
+pub(super) const L2_FLOOR: f64 = 1e-12;
+
 /// Rows scaled to unit ℓ2 norm.
 fn l2_normalize(x: Tensor<2>) -> Tensor<2> {
     let norm = x
@@ -18,7 +24,7 @@ fn l2_normalize(x: Tensor<2>) -> Tensor<2> {
         .powf_scalar(2.0)
         .sum_dim(1)
         .sqrt()
-        .clamp_min(1e-12);
+        .clamp_min(L2_FLOOR);
     x / norm
 }
 
@@ -39,11 +45,11 @@ pub fn fourier_encode(q: Tensor<3>, bands: usize) -> Tensor<3> {
 /// shape changes).
 #[derive(Module, Debug)]
 pub struct BasicBlock {
-    conv1: Conv2d,
-    bn1: BatchNorm,
-    conv2: Conv2d,
-    bn2: BatchNorm,
-    down: Option<(Conv2d, BatchNorm)>,
+    pub(super) conv1: Conv2d,
+    pub(super) bn1: BatchNorm,
+    pub(super) conv2: Conv2d,
+    pub(super) bn2: BatchNorm,
+    pub(super) down: Option<(Conv2d, BatchNorm)>,
 }
 
 impl BasicBlock {
@@ -88,15 +94,15 @@ impl BasicBlock {
 /// (Linear → BatchNorm → LeakyReLU → Linear), ℓ2-normalised.
 #[derive(Module, Debug)]
 pub struct ImageEncoder {
-    stem: Conv2d,
-    stem_bn: BatchNorm,
-    pool: MaxPool2d,
-    blocks: Vec<BasicBlock>,
-    gap: AdaptiveAvgPool2d,
-    head1: Linear,
-    head_bn: BatchNorm,
-    head2: Linear,
-    slope: f64,
+    pub(super) stem: Conv2d,
+    pub(super) stem_bn: BatchNorm,
+    pub(super) pool: MaxPool2d,
+    pub(super) blocks: Vec<BasicBlock>,
+    pub(super) gap: AdaptiveAvgPool2d,
+    pub(super) head1: Linear,
+    pub(super) head_bn: BatchNorm,
+    pub(super) head2: Linear,
+    pub(super) slope: f64,
 }
 
 impl ImageEncoder {
@@ -153,9 +159,9 @@ impl ImageEncoder {
 /// not after the last), max over points, ℓ2-normalised.
 #[derive(Module, Debug)]
 pub struct DsmEncoder {
-    convs: Vec<Conv1d>,
-    norms: Vec<BatchNorm>,
-    slope: f64,
+    pub(super) convs: Vec<Conv1d>,
+    pub(super) norms: Vec<BatchNorm>,
+    pub(super) slope: f64,
 }
 
 impl DsmEncoder {
@@ -197,11 +203,11 @@ impl DsmEncoder {
 /// LayerNorm, LeakyReLU, dropout, plus the input when the widths match.
 #[derive(Module, Debug)]
 pub struct DecoderLayer {
-    features: Linear,
-    latent: Linear,
-    norm: LayerNorm,
-    drop: Dropout,
-    residual: bool,
+    pub(super) features: Linear,
+    pub(super) latent: Linear,
+    pub(super) norm: LayerNorm,
+    pub(super) drop: Dropout,
+    pub(super) residual: bool,
 }
 
 /// The coarse logits, the refined logits and the colours of the query points.
@@ -218,15 +224,15 @@ pub struct NetworkOutput {
 /// The whole network.
 #[derive(Module, Debug)]
 pub struct Network {
-    image: ImageEncoder,
-    dsm: DsmEncoder,
-    layers: Vec<DecoderLayer>,
-    occupancy: Linear,
-    colour: Linear,
-    refine: Vec<(Linear, LayerNorm)>,
-    refine_out: Linear,
-    bands: usize,
-    slope: f64,
+    pub(super) image: ImageEncoder,
+    pub(super) dsm: DsmEncoder,
+    pub(super) layers: Vec<DecoderLayer>,
+    pub(super) occupancy: Linear,
+    pub(super) colour: Linear,
+    pub(super) refine: Vec<(Linear, LayerNorm)>,
+    pub(super) refine_out: Linear,
+    pub(super) bands: usize,
+    pub(super) slope: f64,
 }
 
 impl Network {
@@ -239,7 +245,9 @@ impl Network {
             layers.push(DecoderLayer {
                 features: LinearConfig::new(cin, w).init(device),
                 latent: LinearConfig::new(z, w).with_bias(false).init(device),
-                norm: LayerNormConfig::new(w).init(device),
+                norm: LayerNormConfig::new(w)
+                    .with_epsilon(LAYER_NORM_EPSILON)
+                    .init(device),
                 drop: DropoutConfig::new(c.dropout).init(),
                 residual: cin == w,
             });
@@ -250,7 +258,9 @@ impl Network {
         for &w in &c.refine {
             refine.push((
                 LinearConfig::new(rin, w).init(device),
-                LayerNormConfig::new(w).init(device),
+                LayerNormConfig::new(w)
+                    .with_epsilon(LAYER_NORM_EPSILON)
+                    .init(device),
             ));
             rin = w;
         }

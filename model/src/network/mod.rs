@@ -9,9 +9,13 @@
 //! the tree's query points, so it is computed once per tree, not once per point.
 
 mod config;
+mod flops;
 mod layers;
+pub mod onnx;
 mod weights;
 
 pub use config::ModelConfig;
+pub use flops::{FlopCount, matmul_gflops};
 pub use layers::{Network, NetworkOutput, fourier_encode};
+pub use onnx::{OnnxError, export_onnx};
 pub use weights::{LoadedWeights, WeightsError, load_weights, save_weights};

@@ -1,0 +1,542 @@
+//! The network as an ONNX graph (opset 17), written from the weights by hand.
+//!
+//! Why by hand: burn-onnx 0.22's exporter has no LeakyRelu, LayerNorm, sin/cos or max over
+//! points, which this network needs. The graph mirrors `layers.rs` op for op, so running it
+//! in onnxruntime is an independent check of our burn kernels (the test
+//! `model/tests/onnx_reference.rs`), and the file lets users run the network elsewhere.
+//!
+//! Inputs: `image` `[batch, 3, image_px, image_px]` in [0, 1], `dsm` `[batch, points, 3]`
+//! and `queries` `[batch, queries, 3]` in the unit cube. Outputs: `coarse` and `logits`
+//! `[batch, queries]`, `colours` `[batch, queries, 3]` — the fields of `NetworkOutput`.
+//! Dropout is the identity at inference and has no node.
+
+use burn::nn::conv::{Conv1d, Conv2d};
+use burn::nn::{BatchNorm, LayerNorm, Linear, PaddingConfig1d, PaddingConfig2d};
+use burn::prelude::*;
+use prost::Message;
+use thiserror::Error;
+
+use super::ModelConfig;
+use super::layers::{
+    BasicBlock, DecoderLayer, DsmEncoder, ImageEncoder, L2_FLOOR, LAYER_NORM_EPSILON, Network,
+};
+
+/// The generated ONNX protobuf types (`model/proto/onnx.proto`, see `build.rs`).
+#[allow(clippy::all, missing_docs)]
+pub mod proto {
+    include!(concat!(env!("OUT_DIR"), "/onnx.rs"));
+}
+
+use proto::{
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
+    TensorShapeProto, TypeProto, ValueInfoProto, attribute_proto::AttributeType,
+    tensor_proto::DataType, tensor_shape_proto::Dimension, tensor_shape_proto::dimension,
+    type_proto,
+};
+
+/// The ONNX operator set the graph uses (LayerNormalization needs 17).
+pub const OPSET: i64 = 17;
+/// ONNX IR version 8 (the one that goes with opset 17).
+const IR_VERSION: i64 = 8;
+
+/// Why a network could not be exported.
+#[derive(Debug, Error)]
+pub enum OnnxError {
+    #[error("ONNX export: {0} has no ONNX equivalent in this exporter")]
+    Unsupported(String),
+    #[error("ONNX export: reading tensor {name}: {problem}")]
+    Tensor { name: String, problem: String },
+}
+
+/// The network `net` of shape `config` as a serialised ONNX `ModelProto`.
+pub fn export_onnx(net: &Network, config: &ModelConfig) -> Result<Vec<u8>, OnnxError> {
+    Ok(onnx_model(net, config)?.encode_to_vec())
+}
+
+/// The network as an ONNX `ModelProto` (for callers that inspect it before writing).
+pub fn onnx_model(net: &Network, config: &ModelConfig) -> Result<ModelProto, OnnxError> {
+    let mut g = Builder::default();
+    let latent_dsm = g.dsm_encoder(&net.dsm, "dsm")?;
+    let latent_img = g.image_encoder(&net.image, "image")?;
+    let latent = g.node("Concat", &[&latent_dsm, &latent_img], vec![int("axis", 1)]);
+    let (coarse, logits, colours) = g.decoder(net, &latent, "queries")?;
+    g.rename(&coarse, "coarse");
+    g.rename(&logits, "logits");
+    g.rename(&colours, "colours");
+
+    let px = config.image_px as i64;
+    let graph = GraphProto {
+        name: Some("treeon".into()),
+        node: g.nodes,
+        initializer: g.initializers,
+        input: vec![
+            value_info(
+                "image",
+                &[Dim::P("batch"), Dim::V(3), Dim::V(px), Dim::V(px)],
+            ),
+            value_info("dsm", &[Dim::P("batch"), Dim::P("points"), Dim::V(3)]),
+            value_info("queries", &[Dim::P("batch"), Dim::P("queries"), Dim::V(3)]),
+        ],
+        output: vec![
+            value_info("coarse", &[Dim::P("batch"), Dim::P("queries")]),
+            value_info("logits", &[Dim::P("batch"), Dim::P("queries")]),
+            value_info("colours", &[Dim::P("batch"), Dim::P("queries"), Dim::V(3)]),
+        ],
+        doc_string: Some(format!(
+            "TreeON occupancy and colour network; config {}",
+            serde_json::to_string(config).unwrap_or_default()
+        )),
+        ..Default::default()
+    };
+    Ok(ModelProto {
+        ir_version: Some(IR_VERSION),
+        opset_import: vec![OperatorSetIdProto {
+            domain: Some(String::new()),
+            version: Some(OPSET),
+        }],
+        producer_name: Some("treeon".into()),
+        producer_version: Some(env!("CARGO_PKG_VERSION").into()),
+        graph: Some(graph),
+        ..Default::default()
+    })
+}
+
+enum Dim {
+    V(i64),
+    P(&'static str),
+}
+
+fn value_info(name: &str, dims: &[Dim]) -> ValueInfoProto {
+    let dim = dims
+        .iter()
+        .map(|d| Dimension {
+            value: Some(match d {
+                Dim::V(v) => dimension::Value::DimValue(*v),
+                Dim::P(p) => dimension::Value::DimParam((*p).into()),
+            }),
+            ..Default::default()
+        })
+        .collect();
+    ValueInfoProto {
+        name: Some(name.into()),
+        r#type: Some(TypeProto {
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                elem_type: Some(DataType::Float as i32),
+                shape: Some(TensorShapeProto { dim }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn int(name: &str, v: i64) -> AttributeProto {
+    AttributeProto {
+        name: Some(name.into()),
+        r#type: Some(AttributeType::Int as i32),
+        i: Some(v),
+        ..Default::default()
+    }
+}
+
+fn ints(name: &str, v: &[i64]) -> AttributeProto {
+    AttributeProto {
+        name: Some(name.into()),
+        r#type: Some(AttributeType::Ints as i32),
+        ints: v.to_vec(),
+        ..Default::default()
+    }
+}
+
+fn float(name: &str, v: f64) -> AttributeProto {
+    AttributeProto {
+        name: Some(name.into()),
+        r#type: Some(AttributeType::Float as i32),
+        f: Some(v as f32),
+        ..Default::default()
+    }
+}
+
+/// Accumulates nodes and initialisers with unique value names.
+#[derive(Default)]
+struct Builder {
+    nodes: Vec<NodeProto>,
+    initializers: Vec<TensorProto>,
+    next: usize,
+}
+
+impl Builder {
+    fn fresh(&mut self, hint: &str) -> String {
+        self.next += 1;
+        format!("{hint}_{}", self.next)
+    }
+
+    /// One node with one output; returns the output's name.
+    fn node(&mut self, op: &str, inputs: &[&str], attribute: Vec<AttributeProto>) -> String {
+        let out = self.fresh(&op.to_lowercase());
+        self.nodes.push(NodeProto {
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: vec![out.clone()],
+            name: Some(out.clone()),
+            op_type: Some(op.into()),
+            attribute,
+            ..Default::default()
+        });
+        out
+    }
+
+    /// Renames the value `from` (the output of the last node that wrote it) to `to`.
+    fn rename(&mut self, from: &str, to: &str) {
+        for n in &mut self.nodes {
+            for o in &mut n.output {
+                if o == from {
+                    *o = to.into();
+                }
+            }
+            for i in &mut n.input {
+                if i == from {
+                    *i = to.into();
+                }
+            }
+        }
+    }
+
+    fn f32_tensor(&mut self, hint: &str, dims: &[usize], values: Vec<f32>) -> String {
+        let name = self.fresh(hint);
+        let raw = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        self.initializers.push(TensorProto {
+            dims: dims.iter().map(|&d| d as i64).collect(),
+            data_type: Some(DataType::Float as i32),
+            name: Some(name.clone()),
+            raw_data: Some(raw),
+            ..Default::default()
+        });
+        name
+    }
+
+    fn i64_tensor(&mut self, hint: &str, values: &[i64]) -> String {
+        let name = self.fresh(hint);
+        self.initializers.push(TensorProto {
+            dims: vec![values.len() as i64],
+            data_type: Some(DataType::Int64 as i32),
+            name: Some(name.clone()),
+            int64_data: values.to_vec(),
+            ..Default::default()
+        });
+        name
+    }
+
+    fn scalar(&mut self, v: f32) -> String {
+        self.f32_tensor("const", &[], vec![v])
+    }
+
+    fn weight<const D: usize>(&mut self, hint: &str, t: Tensor<D>) -> Result<String, OnnxError> {
+        let dims = t.dims().to_vec();
+        let values = t
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| OnnxError::Tensor {
+                name: hint.into(),
+                problem: format!("{e:?}"),
+            })?;
+        Ok(self.f32_tensor(hint, &dims, values))
+    }
+
+    /// `x · W + b` for `x` of any rank ≥ 2 (burn's Linear keeps W as `[in, out]`).
+    fn linear(&mut self, l: &Linear, x: &str) -> Result<String, OnnxError> {
+        let w = self.weight("linear_w", l.weight.val())?;
+        let y = self.node("MatMul", &[x, &w], vec![]);
+        match &l.bias {
+            Some(b) => {
+                let b = self.weight("linear_b", b.val())?;
+                Ok(self.node("Add", &[&y, &b], vec![]))
+            }
+            None => Ok(y),
+        }
+    }
+
+    /// BatchNormalization with the running statistics; `[B, C]` inputs go through an
+    /// `[B, C, 1]` view, the rank every runtime accepts.
+    fn batch_norm(&mut self, bn: &BatchNorm, x: &str, rank2: bool) -> Result<String, OnnxError> {
+        let scale = self.weight("bn_scale", bn.gamma.val())?;
+        let bias = self.weight("bn_bias", bn.beta.val())?;
+        let mean = self.weight("bn_mean", bn.running_mean.value())?;
+        let var = self.weight("bn_var", bn.running_var.value())?;
+        let attrs = vec![float("epsilon", bn.epsilon)];
+        if rank2 {
+            let axes = self.i64_tensor("axes", &[2]);
+            let x3 = self.node("Unsqueeze", &[x, &axes], vec![]);
+            let y = self.node(
+                "BatchNormalization",
+                &[&x3, &scale, &bias, &mean, &var],
+                attrs,
+            );
+            Ok(self.node("Squeeze", &[&y, &axes], vec![]))
+        } else {
+            Ok(self.node(
+                "BatchNormalization",
+                &[x, &scale, &bias, &mean, &var],
+                attrs,
+            ))
+        }
+    }
+
+    fn layer_norm(&mut self, ln: &LayerNorm, x: &str) -> Result<String, OnnxError> {
+        let scale = self.weight("ln_scale", ln.gamma.val())?;
+        let mut inputs = vec![x.to_string(), scale];
+        if let Some(b) = &ln.beta {
+            inputs.push(self.weight("ln_bias", b.val())?);
+        }
+        let refs: Vec<&str> = inputs.iter().map(String::as_str).collect();
+        Ok(self.node(
+            "LayerNormalization",
+            &refs,
+            vec![int("axis", -1), float("epsilon", LAYER_NORM_EPSILON)],
+        ))
+    }
+
+    fn leaky(&mut self, x: &str, slope: f64) -> String {
+        self.node("LeakyRelu", &[x], vec![float("alpha", slope)])
+    }
+
+    fn conv2d(&mut self, c: &Conv2d, x: &str) -> Result<String, OnnxError> {
+        let pads = match &c.padding {
+            PaddingConfig2d::Valid => [0, 0, 0, 0],
+            // ONNX pads are (x1_begin, x2_begin, x1_end, x2_end) = burn's (t, l, b, r).
+            PaddingConfig2d::Explicit(t, l, b, r) => [*t, *l, *b, *r].map(|v| v as i64),
+            PaddingConfig2d::Same => return Err(OnnxError::Unsupported("'same' padding".into())),
+        };
+        let w = self.weight("conv_w", c.weight.val())?;
+        let mut inputs = vec![x.to_string(), w];
+        if let Some(b) = &c.bias {
+            inputs.push(self.weight("conv_b", b.val())?);
+        }
+        let refs: Vec<&str> = inputs.iter().map(String::as_str).collect();
+        Ok(self.node(
+            "Conv",
+            &refs,
+            vec![
+                ints("kernel_shape", &c.kernel_size.map(|v| v as i64)),
+                ints("strides", &c.stride.map(|v| v as i64)),
+                ints("dilations", &c.dilation.map(|v| v as i64)),
+                ints("pads", &pads),
+                int("group", c.groups as i64),
+            ],
+        ))
+    }
+
+    fn conv1d(&mut self, c: &Conv1d, x: &str) -> Result<String, OnnxError> {
+        let pads = match &c.padding {
+            PaddingConfig1d::Valid => [0, 0],
+            PaddingConfig1d::Explicit(l, r) => [*l as i64, *r as i64],
+            PaddingConfig1d::Same => return Err(OnnxError::Unsupported("'same' padding".into())),
+        };
+        let w = self.weight("conv_w", c.weight.val())?;
+        let mut inputs = vec![x.to_string(), w];
+        if let Some(b) = &c.bias {
+            inputs.push(self.weight("conv_b", b.val())?);
+        }
+        let refs: Vec<&str> = inputs.iter().map(String::as_str).collect();
+        Ok(self.node(
+            "Conv",
+            &refs,
+            vec![
+                ints("kernel_shape", &[c.kernel_size as i64]),
+                ints("strides", &[c.stride as i64]),
+                ints("dilations", &[c.dilation as i64]),
+                ints("pads", &pads),
+                int("group", c.groups as i64),
+            ],
+        ))
+    }
+
+    /// `x / max(‖x‖₂, floor)` over axis 1, as `layers::l2_normalize`.
+    fn l2_normalize(&mut self, x: &str) -> String {
+        let sq = self.node("Mul", &[x, x], vec![]);
+        let axes = self.i64_tensor("axes", &[1]);
+        let sum = self.node("ReduceSum", &[&sq, &axes], vec![int("keepdims", 1)]);
+        let norm = self.node("Sqrt", &[&sum], vec![]);
+        let floor = self.scalar(L2_FLOOR as f32);
+        let norm = self.node("Max", &[&norm, &floor], vec![]);
+        self.node("Div", &[x, &norm], vec![])
+    }
+
+    fn block(&mut self, b: &BasicBlock, x: &str) -> Result<String, OnnxError> {
+        let y = self.conv2d(&b.conv1, x)?;
+        let y = self.batch_norm(&b.bn1, &y, false)?;
+        let y = self.node("Relu", &[&y], vec![]);
+        let y = self.conv2d(&b.conv2, &y)?;
+        let y = self.batch_norm(&b.bn2, &y, false)?;
+        let s = match &b.down {
+            Some((c, n)) => {
+                let s = self.conv2d(c, x)?;
+                self.batch_norm(n, &s, false)?
+            }
+            None => x.to_string(),
+        };
+        let sum = self.node("Add", &[&y, &s], vec![]);
+        Ok(self.node("Relu", &[&sum], vec![]))
+    }
+
+    fn image_encoder(&mut self, e: &ImageEncoder, input: &str) -> Result<String, OnnxError> {
+        let x = self.conv2d(&e.stem, input)?;
+        let x = self.batch_norm(&e.stem_bn, &x, false)?;
+        let x = self.node("Relu", &[&x], vec![]);
+        let pads = match &e.pool.padding {
+            PaddingConfig2d::Valid => [0, 0, 0, 0],
+            PaddingConfig2d::Explicit(t, l, b, r) => [*t, *l, *b, *r].map(|v| v as i64),
+            PaddingConfig2d::Same => return Err(OnnxError::Unsupported("'same' pooling".into())),
+        };
+        let mut x = self.node(
+            "MaxPool",
+            &[&x],
+            vec![
+                ints("kernel_shape", &e.pool.kernel_size.map(|v| v as i64)),
+                ints("strides", &e.pool.stride.map(|v| v as i64)),
+                ints("pads", &pads),
+            ],
+        );
+        for b in &e.blocks {
+            x = self.block(b, &x)?;
+        }
+        // AdaptiveAvgPool2d to 1 × 1, flattened.
+        let x = self.node("GlobalAveragePool", &[&x], vec![]);
+        let x = self.node("Flatten", &[&x], vec![int("axis", 1)]);
+        let x = self.linear(&e.head1, &x)?;
+        let x = self.batch_norm(&e.head_bn, &x, true)?;
+        let x = self.leaky(&x, e.slope);
+        let x = self.linear(&e.head2, &x)?;
+        Ok(self.l2_normalize(&x))
+    }
+
+    fn dsm_encoder(&mut self, e: &DsmEncoder, input: &str) -> Result<String, OnnxError> {
+        let mut x = self.node("Transpose", &[input], vec![ints("perm", &[0, 2, 1])]);
+        let last = e.convs.len() - 1;
+        for (i, (c, n)) in e.convs.iter().zip(&e.norms).enumerate() {
+            x = self.conv1d(c, &x)?;
+            x = self.batch_norm(n, &x, false)?;
+            if i < last {
+                x = self.leaky(&x, e.slope);
+            }
+        }
+        // Max over points (opset 17: axes is an attribute of ReduceMax).
+        let x = self.node(
+            "ReduceMax",
+            &[&x],
+            vec![ints("axes", &[2]), int("keepdims", 0)],
+        );
+        Ok(self.l2_normalize(&x))
+    }
+
+    /// `[x', sin(2^k π x'), cos(2^k π x')]`, x' = 2(q − 0.5), as `layers::fourier_encode`.
+    fn fourier(&mut self, q: &str, bands: usize) -> String {
+        let half = self.scalar(0.5);
+        let two = self.scalar(2.0);
+        let centred = self.node("Sub", &[q, &half], vec![]);
+        let x = self.node("Mul", &[&centred, &two], vec![]);
+        let mut parts = vec![x.clone()];
+        for k in 0..bands {
+            // The same f32 factor burn multiplies by.
+            let f = self.scalar(((1u64 << k) as f64 * std::f64::consts::PI) as f32);
+            let xf = self.node("Mul", &[&x, &f], vec![]);
+            parts.push(self.node("Sin", &[&xf], vec![]));
+            parts.push(self.node("Cos", &[&xf], vec![]));
+        }
+        let refs: Vec<&str> = parts.iter().map(String::as_str).collect();
+        self.node("Concat", &refs, vec![int("axis", 2)])
+    }
+
+    fn decoder_layer(
+        &mut self,
+        l: &DecoderLayer,
+        x: &str,
+        latent: &str,
+        slope: f64,
+    ) -> Result<String, OnnxError> {
+        let z = self.linear(&l.latent, latent)?;
+        let axes = self.i64_tensor("axes", &[1]);
+        let z = self.node("Unsqueeze", &[&z, &axes], vec![]);
+        let h = self.linear(&l.features, x)?;
+        let h = self.node("Add", &[&h, &z], vec![]);
+        let h = self.layer_norm(&l.norm, &h)?;
+        let h = self.leaky(&h, slope);
+        Ok(if l.residual {
+            self.node("Add", &[&h, x], vec![])
+        } else {
+            h
+        })
+    }
+
+    /// Returns (coarse, logits, colours).
+    fn decoder(
+        &mut self,
+        net: &Network,
+        latent: &str,
+        queries: &str,
+    ) -> Result<(String, String, String), OnnxError> {
+        let pe = self.fourier(queries, net.bands);
+        let mut x = pe.clone();
+        for l in &net.layers {
+            x = self.decoder_layer(l, &x, latent, net.slope)?;
+        }
+        let axes = self.i64_tensor("axes", &[2]);
+        let occ = self.linear(&net.occupancy, &x)?;
+        let coarse = self.node("Squeeze", &[&occ, &axes], vec![]);
+        let xc = self.node("Concat", &[&x, &pe], vec![int("axis", 2)]);
+        let rgb = self.linear(&net.colour, &xc)?;
+        let colours = self.node("Sigmoid", &[&rgb], vec![]);
+        let mut r = x;
+        for (lin, norm) in &net.refine {
+            let h = self.linear(lin, &r)?;
+            let h = self.layer_norm(norm, &h)?;
+            r = self.leaky(&h, net.slope);
+        }
+        let delta = self.linear(&net.refine_out, &r)?;
+        let delta = self.node("Squeeze", &[&delta, &axes], vec![]);
+        let logits = self.node("Add", &[&coarse, &delta], vec![]);
+        Ok((coarse, logits, colours))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn graph_is_well_formed() {
+        let c = ModelConfig::tiny();
+        let net = Network::new(&c, &Device::flex());
+        let m = onnx_model(&net, &c).unwrap();
+        let g = m.graph.as_ref().unwrap();
+        // Every node input is a graph input, an initialiser or an earlier node's output.
+        let mut known: std::collections::HashSet<String> = g
+            .input
+            .iter()
+            .map(|v| v.name.clone().unwrap())
+            .chain(g.initializer.iter().map(|t| t.name.clone().unwrap()))
+            .collect();
+        for n in &g.node {
+            for i in &n.input {
+                assert!(known.contains(i), "{:?} reads {i} before it exists", n.name);
+            }
+            known.extend(n.output.iter().cloned());
+        }
+        for o in ["coarse", "logits", "colours"] {
+            assert!(known.contains(o), "output {o} is never written");
+        }
+        // Every parameter of the network (burn counts BatchNorm's running statistics too)
+        // is in the file exactly once.
+        let floats: usize = g
+            .initializer
+            .iter()
+            .filter(|t| t.data_type == Some(DataType::Float as i32) && !t.dims.is_empty())
+            .map(|t| t.dims.iter().product::<i64>() as usize)
+            .sum();
+        assert_eq!(floats, net.num_params());
+        // It decodes back.
+        let bytes = export_onnx(&net, &c).unwrap();
+        let back = ModelProto::decode(bytes.as_slice()).unwrap();
+        assert_eq!(back.graph.unwrap().node.len(), g.node.len());
+    }
+}
