@@ -38,6 +38,8 @@ enum Preset {
     Reference,
     /// Small enough to train on a 2-core CPU.
     Small,
+    /// The smallest network: smoke tests only.
+    Tiny,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -113,6 +115,9 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Trains the network on a synthetic dataset (checkpoints every epoch; --resume
+    /// continues). The best weights by validation loss go to OUT/best.
+    Fit(FitArgs),
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
     ExportOnnx {
@@ -186,6 +191,7 @@ fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
         Preset::Paper => ModelConfig::paper(),
         Preset::Reference => ModelConfig::reference(),
         Preset::Small => ModelConfig::small(),
+        Preset::Tiny => ModelConfig::tiny(),
     }
 }
 
@@ -223,11 +229,130 @@ fn bench_inference(preset: Preset, trees: usize, radius_m: f32, runs: usize) -> 
     Ok(())
 }
 
+/// `treeon-train fit` options (defaults: the paper's, at the `small` network's size).
+#[derive(clap::Args)]
+struct FitArgs {
+    /// The dataset (from `treeon-train synth`).
+    #[arg(long)]
+    data: PathBuf,
+    /// The run's folder: log.csv, checkpoint/, best/.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_enum, default_value_t = Preset::Small)]
+    preset: Preset,
+    #[arg(long, default_value_t = 700)]
+    epochs: usize,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-2)]
+    lr: f64,
+    /// Query points per tree and step.
+    #[arg(long, default_value_t = 4096)]
+    queries: usize,
+    /// Occupancy threshold τ (DSM unit-cube units).
+    #[arg(long, default_value_t = 0.026)]
+    tau: f64,
+    /// Test trees at the end of the dataset (never trained on).
+    #[arg(long, default_value_t = 500)]
+    test_trees: usize,
+    /// Use only the first N training trees.
+    #[arg(long)]
+    train_limit: Option<usize>,
+    /// Validation trees per epoch.
+    #[arg(long, default_value_t = 128)]
+    val_limit: usize,
+    #[arg(long, value_enum, default_value_t = treeon_trainer::fit::Inputs::Both)]
+    inputs: treeon_trainer::fit::Inputs,
+    /// Loss terms to leave out (occupancy, colour, shadow, silhouette), for ablations.
+    #[arg(long, value_delimiter = ',')]
+    without: Vec<String>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Continue the run in OUT from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// cpu (burn flex) or wgpu.
+    #[arg(long, default_value = "cpu")]
+    backend: String,
+}
+
+fn run_fit(a: FitArgs) -> anyhow::Result<()> {
+    use treeon_trainer::fit::{FitOptions, PART_NAMES, Terms, fit};
+    let mut terms = Terms::ALL;
+    for w in &a.without {
+        match w.as_str() {
+            "occupancy" => terms.occupancy = false,
+            "colour" => terms.colour = false,
+            "shadow" => terms.shadow = false,
+            "silhouette" => terms.silhouette = false,
+            other => anyhow::bail!("--without {other}: one of {}", PART_NAMES.join(", ")),
+        }
+    }
+    let o = FitOptions {
+        config: preset_config(a.preset),
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr,
+        queries: a.queries,
+        tau: a.tau,
+        test_trees: a.test_trees,
+        train_limit: a.train_limit,
+        val_limit: Some(a.val_limit),
+        inputs: a.inputs,
+        terms,
+        seed: a.seed,
+        ..FitOptions::default()
+    };
+    let device = match a.backend.as_str() {
+        "cpu" => burn::prelude::Device::flex(),
+        "wgpu" => treeon_model::choose_device(treeon_model::BackendChoice::Wgpu)?.0,
+        other => anyhow::bail!("--backend {other}: cpu or wgpu"),
+    }
+    .autodiff();
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps {msg}")
+            .expect("static template"),
+    );
+    let state = fit(
+        &a.data,
+        &a.out,
+        &o,
+        a.resume,
+        &device,
+        &mut |done, total, l| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+            bar.set_message(format!(
+                "loss {:.4} (occ {:.4} col {:.4} sh {:.4} sil {:.4})",
+                l[0], l[1], l[2], l[3], l[4]
+            ));
+        },
+        &mut |r| {
+            bar.println(format!(
+                "epoch {} lr {:.2e}: train {:.4} val {:.4} (occ {:.4} col {:.4} sh {:.4} sil {:.4}); {:.2} samples/s",
+                r.state.epoch, r.state.lr, r.train[0], r.val[0], r.val[1], r.val[2], r.val[3], r.val[4], r.samples_per_s
+            ));
+        },
+    )
+    .with_context(|| format!("training into {}", a.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "finished {} epochs in {:.0} s; best validation loss {:.4}; weights in {}",
+        state.epoch,
+        state.seconds,
+        state.best_val,
+        a.out.join("best").display()
+    );
+    Ok(())
+}
+
 fn preset_name(p: Preset) -> &'static str {
     match p {
         Preset::Paper => "paper",
         Preset::Reference => "reference",
         Preset::Small => "small",
+        Preset::Tiny => "tiny",
     }
 }
 
@@ -287,12 +412,12 @@ fn main() -> anyhow::Result<()> {
             use treeon_model::network::{Network, save_weights};
             let config = preset_config(preset);
             let device = burn::prelude::Device::flex();
-            device.seed(seed);
-            let network = Network::new(&config, &device);
+            let network = Network::new_seeded(&config, &device, seed);
             let version = save_weights(&network, &config, &out)
                 .with_context(|| format!("writing {}", out.display()))?;
             println!("initialised network {version} in {}", out.display());
         }
+        Command::Fit(args) => run_fit(args)?,
         Command::ExportOnnx { weights, out } => {
             let device = burn::prelude::Device::flex();
             let loaded = treeon_model::network::load_weights(&weights, &device)

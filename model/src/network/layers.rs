@@ -363,6 +363,39 @@ mod tests {
     }
 
     #[test]
+    fn every_part_gets_gradients() {
+        let device = Device::flex().autodiff();
+        let c = tiny();
+        let net = Network::new(&c, &device);
+        let u = |shape: [usize; 3]| {
+            Tensor::<3>::random(
+                shape,
+                burn::tensor::Distribution::Uniform(0.0, 1.0),
+                &device,
+            )
+        };
+        let img = Tensor::<4>::random(
+            [2, 3, 32, 32],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            &device,
+        );
+        let out = net.forward(img, u([2, 50, 3]), u([2, 20, 3]));
+        let loss = out.logits.powf_scalar(2.0).mean() + out.colours.mean();
+        let grads = loss.backward();
+        let has = |p: &burn::module::Param<Tensor<4>>| p.grad(&grads).is_some();
+        assert!(has(&net.image.stem.weight), "stem");
+        assert!(has(&net.image.blocks[0].conv1.weight), "first block");
+        assert!(has(&net.image.blocks[7].conv2.weight), "last block");
+        assert!(net.image.head2.weight.grad(&grads).is_some(), "image head");
+        assert!(net.dsm.convs[0].weight.grad(&grads).is_some(), "pointnet");
+        assert!(
+            net.layers[0].latent.weight.grad(&grads).is_some(),
+            "latent projection"
+        );
+        assert!(net.refine_out.weight.grad(&grads).is_some(), "refinement");
+    }
+
+    #[test]
     fn trees_are_independent_in_a_batch() {
         // Tree 0's outputs do not depend on tree 1's inputs (eval mode: BatchNorm uses its
         // running statistics on a device without autodiff).

@@ -10,6 +10,7 @@
 
 mod config;
 mod flops;
+mod init;
 mod layers;
 pub mod onnx;
 mod weights;

@@ -1,0 +1,258 @@
+//! The synthetic dataset as the trainer sees it: per tree the network's inputs (the
+//! orthophoto under each sun, resized to the network's crop; the DSM points in their unit
+//! cube) and the supervision (the ground-truth cloud with colours, in metres and in the DSM's
+//! unit cube, the sun vectors). Loaded once into memory; a split into train, validation and
+//! test that never changes with the run.
+
+use std::path::{Path, PathBuf};
+
+use image::imageops::FilterType;
+use kiddo::{KdTree, SquaredEuclidean};
+use rayon::prelude::*;
+use serde::Deserialize;
+use thiserror::Error;
+use treeon_model::UnitCube;
+
+/// Why a dataset could not be read.
+#[derive(Debug, Error)]
+pub enum DataError {
+    #[error("{path}: {problem}")]
+    File { path: PathBuf, problem: String },
+    #[error("{0}: not a treeon-train synth dataset (no manifest.json)")]
+    NotADataset(PathBuf),
+    #[error("dataset split: {0}")]
+    Split(String),
+}
+
+fn file_err(path: &Path, problem: impl ToString) -> DataError {
+    DataError::File {
+        path: path.to_owned(),
+        problem: problem.to_string(),
+    }
+}
+
+/// The parts of `tree.json` the trainer reads.
+#[derive(Debug, Clone, Deserialize)]
+pub struct TreeRecord {
+    pub index: usize,
+    pub species: String,
+    pub height_m: f64,
+    pub crown_diameter_m: f64,
+    pub apex: [f64; 3],
+    pub gt_unit_cube: UnitCube,
+    pub dsm_unit_cube: UnitCube,
+    pub suns: Vec<SunEntry>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct SunEntry {
+    /// Unit vector towards the sun (x east, y north, z up).
+    pub vector: [f64; 3],
+    pub ortho: String,
+}
+
+/// One tree in memory.
+pub struct Tree {
+    pub record: TreeRecord,
+    /// Per sun: the orthophoto as `[3, px, px]` floats in [0, 1].
+    pub images: Vec<Vec<f32>>,
+    /// DSM points in the DSM's unit cube (as many as the config's `dsm_points`).
+    pub dsm: Vec<[f32; 3]>,
+    /// Ground truth in metres (the sample's frame: the trunk's foot at the origin).
+    pub gt_m: Vec<[f32; 3]>,
+    /// Ground truth in the DSM's unit cube (the frame the network predicts in).
+    pub gt_dsm: Vec<[f32; 3]>,
+    /// Ground-truth colours in [0, 1].
+    pub gt_rgb: Vec<[f32; 3]>,
+    /// Nearest-neighbour index over `gt_dsm`.
+    pub kd: KdTree<f32, 3>,
+}
+
+impl Tree {
+    /// (squared distance, index) of the ground-truth point nearest to `q` (DSM cube).
+    pub fn nearest(&self, q: &[f32; 3]) -> (f32, usize) {
+        let n = self.kd.nearest_one::<SquaredEuclidean>(q);
+        (n.distance, n.item as usize)
+    }
+}
+
+/// Which part of the dataset a tree belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Part {
+    Train,
+    Validation,
+    Test,
+}
+
+/// The split: the last `test` samples are the held-out test set (never trained on); of the
+/// rest, a fixed 15 % chosen by a hash of the index is validation.
+pub fn part_of(index: usize, total: usize, test: usize) -> Part {
+    if index >= total.saturating_sub(test) {
+        return Part::Test;
+    }
+    // SplitMix64 of the index: the same split for every run and every dataset size.
+    let mut z = (index as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    if z % 100 < 15 {
+        Part::Validation
+    } else {
+        Part::Train
+    }
+}
+
+/// The number of samples in a dataset (from its manifest).
+pub fn dataset_size(dir: &Path) -> Result<usize, DataError> {
+    let path = dir.join("manifest.json");
+    let text =
+        std::fs::read_to_string(&path).map_err(|_| DataError::NotADataset(dir.to_owned()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(&path, e))?;
+    v["trees"]
+        .as_u64()
+        .map(|n| n as usize)
+        .ok_or_else(|| file_err(&path, "no \"trees\" count"))
+}
+
+fn read_las(path: &Path) -> Result<Vec<([f32; 3], Option<[f32; 3]>)>, DataError> {
+    use las::Reader;
+    let mut r = Reader::from_path(path).map_err(|e| file_err(path, e))?;
+    let data = r.read_all().map_err(|e| file_err(path, e))?;
+    let mut out = Vec::with_capacity(data.len());
+    for p in data.points() {
+        let p = p.map_err(|e| file_err(path, e))?;
+        out.push((
+            [p.x as f32, p.y as f32, p.z as f32],
+            p.color.map(|c| {
+                [
+                    c.red as f32 / 65535.0,
+                    c.green as f32 / 65535.0,
+                    c.blue as f32 / 65535.0,
+                ]
+            }),
+        ));
+    }
+    Ok(out)
+}
+
+/// The orthophoto resized to `px` as `[3, px, px]` in [0, 1] — the same resize as the
+/// inference engine's.
+pub fn image_tensor_data(img: &image::RgbImage, px: usize) -> Vec<f32> {
+    let img = image::imageops::resize(img, px as u32, px as u32, FilterType::Triangle);
+    let mut data = Vec::with_capacity(3 * px * px);
+    for ch in 0..3 {
+        data.extend(img.pixels().map(|p| p.0[ch] as f32 / 255.0));
+    }
+    data
+}
+
+/// Loads sample `index` of the dataset in `dir` for a network with `image_px` crops and
+/// `dsm_points` DSM points.
+pub fn load_tree(
+    dir: &Path,
+    index: usize,
+    image_px: usize,
+    dsm_points: usize,
+) -> Result<Tree, DataError> {
+    let sdir = dir.join("samples").join(format!("{index:05}"));
+    let path = sdir.join("tree.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| file_err(&path, e))?;
+    let record: TreeRecord = serde_json::from_str(&text).map_err(|e| file_err(&path, e))?;
+    let mut images = Vec::with_capacity(record.suns.len());
+    for s in &record.suns {
+        let p = sdir.join(&s.ortho);
+        let img = image::open(&p).map_err(|e| file_err(&p, e))?.to_rgb8();
+        images.push(image_tensor_data(&img, image_px));
+    }
+    let dsm_path = sdir.join("dsm_points.las");
+    let dsm_m = read_las(&dsm_path)?;
+    if dsm_m.len() < dsm_points {
+        return Err(file_err(
+            &dsm_path,
+            format!("{} DSM points, the network needs {dsm_points}", dsm_m.len()),
+        ));
+    }
+    // The generator's points are uniform samples, so the first n are a uniform subset; they
+    // are normalised by their own cube, as the inference engine normalises its input.
+    let dsm_sub: Vec<[f64; 3]> = dsm_m[..dsm_points]
+        .iter()
+        .map(|(p, _)| p.map(|v| v as f64))
+        .collect();
+    let cube = UnitCube::of(dsm_sub.iter().copied());
+    let dsm = dsm_sub
+        .iter()
+        .map(|p| cube.apply(*p).map(|v| v as f32))
+        .collect();
+    let gt_path = sdir.join("gt.las");
+    let gt = read_las(&gt_path)?;
+    if gt.is_empty() {
+        return Err(file_err(&gt_path, "no ground-truth points"));
+    }
+    let gt_m: Vec<[f32; 3]> = gt.iter().map(|(p, _)| *p).collect();
+    let gt_rgb: Vec<[f32; 3]> = gt.iter().map(|(_, c)| c.unwrap_or([0.5; 3])).collect();
+    let gt_dsm: Vec<[f32; 3]> = gt_m
+        .iter()
+        .map(|p| cube.apply(p.map(|v| v as f64)).map(|v| v as f32))
+        .collect();
+    let mut kd: KdTree<f32, 3> = KdTree::with_capacity(gt_dsm.len());
+    for (i, p) in gt_dsm.iter().enumerate() {
+        kd.add(p, i as u64);
+    }
+    let record = TreeRecord {
+        dsm_unit_cube: cube,
+        ..record
+    };
+    Ok(Tree {
+        record,
+        images,
+        dsm,
+        gt_m,
+        gt_dsm,
+        gt_rgb,
+        kd,
+    })
+}
+
+/// Loads every sample of `part` (in parallel).
+pub fn load_part(
+    dir: &Path,
+    part: Part,
+    test: usize,
+    image_px: usize,
+    dsm_points: usize,
+    limit: Option<usize>,
+) -> Result<Vec<Tree>, DataError> {
+    let total = dataset_size(dir)?;
+    if test >= total {
+        return Err(DataError::Split(format!(
+            "{test} test trees leave none of the {total} for training"
+        )));
+    }
+    let mut indices: Vec<usize> = (0..total)
+        .filter(|&i| part_of(i, total, test) == part)
+        .collect();
+    if let Some(n) = limit {
+        indices.truncate(n);
+    }
+    indices
+        .par_iter()
+        .map(|&i| load_tree(dir, i, image_px, dsm_points))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_is_85_15_and_test_is_the_tail() {
+        let (total, test) = (3000, 500);
+        let parts: Vec<Part> = (0..total).map(|i| part_of(i, total, test)).collect();
+        assert!(parts[2500..].iter().all(|p| *p == Part::Test));
+        assert!(parts[..2500].iter().all(|p| *p != Part::Test));
+        let val = parts.iter().filter(|p| **p == Part::Validation).count();
+        assert!((330..=420).contains(&val), "{val} of 2500 in validation");
+        // Growing the dataset does not move a tree between train and validation.
+        assert!((0..2500).all(|i| part_of(i, 6000, 500) == parts[i]));
+    }
+}

@@ -1,0 +1,621 @@
+//! `treeon-train fit`: the training run. burn autodiff on the CPU backend (flex) or wgpu;
+//! Adam (lr 1e-2, weight decay 1e-3); ReduceLROnPlateau by hand (halve after `patience`
+//! epochs without a better validation loss); batch 16; per epoch one of the ten sun renders
+//! per tree; a checkpoint every epoch (network, optimiser moments, scheduler state) that
+//! `--resume` continues from; a CSV log; the best weights by validation loss in `best/`,
+//! in the format `treeon serve --model` loads.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+use treeon_model::network::{ModelConfig, Network, save_weights};
+
+use crate::data::{DataError, Part, Tree, load_part};
+use crate::losses::{
+    LossWeights, bce_with_logits, masked_colour_l2, shadow_loss, silhouette_loss, top_k,
+};
+
+#[derive(Debug, Error)]
+pub enum FitError {
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error("{path}: {problem}")]
+    File { path: PathBuf, problem: String },
+    #[error("{0}")]
+    Options(String),
+}
+
+fn file_err(path: &Path, problem: impl ToString) -> FitError {
+    FitError::File {
+        path: path.to_owned(),
+        problem: problem.to_string(),
+    }
+}
+
+/// Which inputs the network sees (the ablations' modalities; the other is blanked).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Inputs {
+    Both,
+    Dsm,
+    Ortho,
+}
+
+/// Which loss terms are on (the ablations' supervision regimes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Terms {
+    pub occupancy: bool,
+    pub colour: bool,
+    pub shadow: bool,
+    pub silhouette: bool,
+}
+
+impl Terms {
+    pub const ALL: Terms = Terms {
+        occupancy: true,
+        colour: true,
+        shadow: true,
+        silhouette: true,
+    };
+}
+
+/// Everything a run depends on; saved with the checkpoint, and a resumed run must match.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitOptions {
+    pub config: ModelConfig,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub patience: usize,
+    pub lr_factor: f64,
+    /// Query points per tree per step.
+    pub queries: usize,
+    /// Share of the queries drawn near ground-truth points (the rest: scrambled Sobol).
+    pub near_surface_share: f64,
+    /// Occupancy threshold τ on the distance to the nearest ground-truth point (DSM cube).
+    pub tau: f64,
+    /// Points splatted per tree in the projection losses (top-K predicted; as many
+    /// ground-truth points).
+    pub splat_points: usize,
+    pub image_size: usize,
+    pub silhouette_sigma_px: f64,
+    pub shadow_sigma_px: f64,
+    pub weights: LossWeights,
+    pub terms: Terms,
+    pub inputs: Inputs,
+    /// Test trees at the end of the dataset, never trained on.
+    pub test_trees: usize,
+    pub train_limit: Option<usize>,
+    pub val_limit: Option<usize>,
+    pub seed: u64,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        Self {
+            config: ModelConfig::small(),
+            epochs: 700,
+            batch: 16,
+            lr: 1e-2,
+            weight_decay: 1e-3,
+            patience: 20,
+            lr_factor: 0.5,
+            queries: 4096,
+            near_surface_share: 0.25,
+            tau: 0.026,
+            splat_points: 1024,
+            image_size: 90,
+            silhouette_sigma_px: 1.5,
+            shadow_sigma_px: 2.0,
+            weights: LossWeights::default(),
+            terms: Terms::ALL,
+            inputs: Inputs::Both,
+            test_trees: 500,
+            train_limit: None,
+            val_limit: Some(128),
+            seed: 1,
+        }
+    }
+}
+
+/// The scheduler and progress state saved with each checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    /// Epochs finished.
+    pub epoch: usize,
+    pub lr: f64,
+    pub best_val: f64,
+    pub epochs_without_improvement: usize,
+    pub seconds: f64,
+}
+
+/// One batch on the device.
+pub struct Batch {
+    pub image: Tensor<4>,
+    pub dsm: Tensor<3>,
+    pub queries: Tensor<3>,
+    pub labels: Tensor<2>,
+    pub colours: Tensor<3>,
+    /// Per tree: DSM cube → metres (scale `[B, 1, 1]`, centre `[B, 1, 3]`).
+    pub dsm_scale: Tensor<3>,
+    pub dsm_centre: Tensor<3>,
+    /// Per tree: metres → ground-truth cube.
+    pub gt_scale: Tensor<3>,
+    pub gt_centre: Tensor<3>,
+    /// Ground-truth points for the projections: metres `[B, M, 3]`.
+    pub gt_m: Tensor<3>,
+    pub sun: Tensor<2>,
+    pub shadow_extent_m: Tensor<1>,
+}
+
+fn mix(a: u64, b: u64) -> u64 {
+    let mut z = a
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(b)
+        .wrapping_add(0x632B_E59B_D9B4_E019);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Builds the batch of `trees` for `epoch` (queries, labels and sun choice depend only on
+/// the seed, the epoch and the tree).
+pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) -> Batch {
+    let b = trees.len();
+    let px = o.config.image_px;
+    let p = o.config.dsm_points;
+    let (q, m) = (o.queries, o.splat_points);
+    let mut image = Vec::with_capacity(b * 3 * px * px);
+    let mut dsm = Vec::with_capacity(b * p * 3);
+    let mut queries = Vec::with_capacity(b * q * 3);
+    let mut labels = Vec::with_capacity(b * q);
+    let mut colours = Vec::with_capacity(b * q * 3);
+    let (mut ds, mut dc, mut gs, mut gc) = (vec![], vec![], vec![], vec![]);
+    let mut gt_m = Vec::with_capacity(b * m * 3);
+    let (mut sun, mut extent) = (vec![], vec![]);
+    let tau2 = (o.tau * o.tau) as f32;
+    for t in trees {
+        let r = &t.record;
+        let key = mix(mix(o.seed, epoch), r.index as u64);
+        let mut rng = ChaCha8Rng::seed_from_u64(key);
+        let s = rng.random_range(0..t.images.len());
+        match o.inputs {
+            Inputs::Dsm => image.extend(std::iter::repeat_n(0.0, 3 * px * px)),
+            _ => image.extend_from_slice(&t.images[s]),
+        }
+        match o.inputs {
+            Inputs::Ortho => dsm.extend(std::iter::repeat_n(0.5, 3 * p)),
+            _ => dsm.extend(t.dsm.iter().flatten()),
+        }
+        let near = ((q as f64) * o.near_surface_share) as usize;
+        let sobol_seed = key as u32;
+        for k in 0..q {
+            let pt: [f32; 3] = if k < near {
+                let g = t.gt_dsm[rng.random_range(0..t.gt_dsm.len())];
+                let sd = 2.0 * o.tau as f32;
+                g.map(|v| (v + sd * normal(&mut rng)).clamp(0.0, 1.0))
+            } else {
+                let i = (k - near) as u32;
+                [0, 1, 2].map(|d| sobol_burley::sample(i, d, sobol_seed))
+            };
+            let (d2, i) = t.nearest(&pt);
+            queries.extend(pt);
+            labels.push(if d2 < tau2 { 1.0f32 } else { 0.0 });
+            colours.extend(t.gt_rgb[i]);
+        }
+        let cube = r.dsm_unit_cube;
+        ds.push(cube.scale as f32);
+        dc.extend(cube.centre.map(|v| v as f32));
+        gs.push(r.gt_unit_cube.scale as f32);
+        gc.extend(r.gt_unit_cube.centre.map(|v| v as f32));
+        for _ in 0..m {
+            gt_m.extend(t.gt_m[rng.random_range(0..t.gt_m.len())]);
+        }
+        sun.extend(r.suns[s].vector.map(|v| v as f32));
+        extent.push((2.5 * r.height_m).max(5.0) as f32);
+    }
+    let t3 = |v: Vec<f32>, s: [usize; 3]| Tensor::<3>::from_data(TensorData::new(v, s), device);
+    Batch {
+        image: Tensor::from_data(TensorData::new(image, [b, 3, px, px]), device),
+        dsm: t3(dsm, [b, p, 3]),
+        queries: t3(queries, [b, q, 3]),
+        labels: Tensor::from_data(TensorData::new(labels, [b, q]), device),
+        colours: t3(colours, [b, q, 3]),
+        dsm_scale: t3(ds, [b, 1, 1]),
+        dsm_centre: t3(dc, [b, 1, 3]),
+        gt_scale: t3(gs, [b, 1, 1]),
+        gt_centre: t3(gc, [b, 1, 3]),
+        gt_m: t3(gt_m, [b, m, 3]),
+        sun: Tensor::from_data(TensorData::new(sun, [b, 3]), device),
+        shadow_extent_m: Tensor::from_data(TensorData::new(extent, [b]), device),
+    }
+}
+
+/// A standard normal variate (Box–Muller).
+fn normal(rng: &mut ChaCha8Rng) -> f32 {
+    let u1: f32 = rng.random::<f32>().max(1e-7);
+    let u2: f32 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
+}
+
+/// The loss terms of one batch (each already weighted; `total` is their sum).
+pub struct Losses {
+    pub total: Tensor<1>,
+    pub parts: [Tensor<1>; 4],
+}
+
+pub const PART_NAMES: [&str; 4] = ["occupancy", "colour", "shadow", "silhouette"];
+
+pub fn losses(net: &Network, batch: &Batch, o: &FitOptions) -> Losses {
+    let out = net.forward(
+        batch.image.clone(),
+        batch.dsm.clone(),
+        batch.queries.clone(),
+    );
+    let device = batch.labels.device();
+    let zero = || Tensor::<1>::zeros([1], &device);
+    let occ = if o.terms.occupancy {
+        (bce_with_logits(out.logits.clone(), batch.labels.clone())
+            + bce_with_logits(out.coarse.clone(), batch.labels.clone()))
+            * (0.5 * o.weights.occupancy)
+    } else {
+        zero()
+    };
+    let col = if o.terms.colour {
+        masked_colour_l2(
+            out.colours.clone(),
+            batch.colours.clone(),
+            batch.labels.clone(),
+        ) * o.weights.colour
+    } else {
+        zero()
+    };
+    let (sh, sil) = if o.terms.shadow || o.terms.silhouette {
+        let k = o.splat_points.min(o.queries);
+        let (pts, w) = top_k(&batch.queries, &out.logits, k);
+        let metres = (pts - 0.5) * batch.dsm_scale.clone() + batch.dsm_centre.clone();
+        let sh = if o.terms.shadow {
+            shadow_loss(
+                &metres,
+                &w,
+                &batch.gt_m,
+                &batch.sun,
+                &batch.shadow_extent_m,
+                o.image_size,
+                o.shadow_sigma_px,
+            ) * o.weights.shadow
+        } else {
+            zero()
+        };
+        let sil = if o.terms.silhouette {
+            let to_gt = |m: Tensor<3>| (m - batch.gt_centre.clone()) / batch.gt_scale.clone() + 0.5;
+            silhouette_loss(
+                &to_gt(metres),
+                &w,
+                &to_gt(batch.gt_m.clone()),
+                o.image_size,
+                o.silhouette_sigma_px,
+            ) * o.weights.silhouette
+        } else {
+            zero()
+        };
+        (sh, sil)
+    } else {
+        (zero(), zero())
+    };
+    Losses {
+        total: occ.clone() + col.clone() + sh.clone() + sil.clone(),
+        parts: [occ, col, sh, sil],
+    }
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    t.into_data()
+        .try_to_vec::<f32>()
+        .ok()
+        .and_then(|v| v.first().copied())
+        .unwrap_or(f32::NAN) as f64
+}
+
+/// Mean losses over `trees` (no autodiff), with the epoch-independent batch seeds.
+pub fn validate(net: &Network, trees: &[Tree], o: &FitOptions, device: &Device) -> [f64; 5] {
+    let mut sums = [0.0f64; 5];
+    let mut n = 0.0;
+    let refs: Vec<&Tree> = trees.iter().collect();
+    for chunk in refs.chunks(o.batch.max(1)) {
+        let batch = make_batch(chunk, o, u64::MAX, device);
+        let l = losses(net, &batch, o);
+        let w = chunk.len() as f64;
+        sums[0] += scalar(l.total) * w;
+        for (s, p) in sums[1..].iter_mut().zip(l.parts) {
+            *s += scalar(p) * w;
+        }
+        n += w;
+    }
+    sums.map(|s| s / n.max(1.0))
+}
+
+const CHECKPOINT: &str = "checkpoint";
+
+/// The parameters' ids in visiting order. The optimiser keys its moments by parameter id,
+/// and loading a network from a file gives it new ids, so a checkpoint stores them and
+/// [`restore_ids`] puts them back.
+fn param_ids(net: &Network) -> Vec<u64> {
+    struct Ids(Vec<u64>);
+    impl ModuleVisitor for Ids {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.push(param.id.val());
+        }
+    }
+    let mut v = Ids(Vec::new());
+    net.visit(&mut v);
+    v.0
+}
+
+fn restore_ids(net: Network, ids: &[u64]) -> Result<Network, String> {
+    struct Restore<'a>(&'a [u64], usize);
+    impl ModuleMapper for Restore<'_> {
+        fn map_float<const D: usize>(&mut self, mut param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            if let Some(id) = self.0.get(self.1) {
+                param.id = ParamId::from(*id);
+            }
+            self.1 += 1;
+            param
+        }
+    }
+    let mut m = Restore(ids, 0);
+    let net = net.map(&mut m);
+    if m.1 != ids.len() {
+        return Err(format!(
+            "the checkpoint has {} parameter ids, the network {}",
+            ids.len(),
+            m.1
+        ));
+    }
+    Ok(net)
+}
+
+fn write_json(path: &Path, v: &impl Serialize) -> Result<(), FitError> {
+    let text = serde_json::to_string_pretty(v).map_err(|e| file_err(path, e))?;
+    std::fs::write(path, text + "\n").map_err(|e| file_err(path, e))
+}
+
+/// Saves network, optimiser and state into `out/checkpoint` atomically (a fresh folder
+/// renamed over the old one).
+fn save_checkpoint(
+    out: &Path,
+    net: &Network,
+    optim: &ModuleOptimizer,
+    options: &FitOptions,
+    state: &RunState,
+) -> Result<(), FitError> {
+    let tmp = out.join("checkpoint.tmp");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| file_err(&tmp, e))?;
+    let p = tmp.join("network.safetensors");
+    // Saved from the validation view: a training network's BatchNorm running statistics are
+    // only synchronised there (saving the training network itself stores stale ones).
+    net.valid()
+        .save_into(&mut SafetensorsStore::from_file(&p).overwrite(true))
+        .map_err(|e| file_err(&p, e))?;
+    let p = tmp.join("optimizer.bpk");
+    optim.save(&p).map_err(|e| file_err(&p, e))?;
+    write_json(&tmp.join("param_ids.json"), &param_ids(net))?;
+    write_json(&tmp.join("options.json"), options)?;
+    write_json(&tmp.join("state.json"), state)?;
+    let dst = out.join(CHECKPOINT);
+    let old = out.join("checkpoint.old");
+    let _ = std::fs::remove_dir_all(&old);
+    if dst.exists() {
+        std::fs::rename(&dst, &old).map_err(|e| file_err(&dst, e))?;
+    }
+    std::fs::rename(&tmp, &dst).map_err(|e| file_err(&dst, e))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, FitError> {
+    let text = std::fs::read_to_string(path).map_err(|e| file_err(path, e))?;
+    serde_json::from_str(&text).map_err(|e| file_err(path, e))
+}
+
+fn adam(o: &FitOptions) -> ModuleOptimizer {
+    AdamConfig::new()
+        .with_epsilon(1e-8)
+        .with_weight_decay(Some(WeightDecayConfig::new(o.weight_decay as f32)))
+        .init()
+}
+
+/// A run's network, optimiser and state: fresh, or from `out/checkpoint`.
+pub fn start_or_resume(
+    out: &Path,
+    o: &FitOptions,
+    resume: bool,
+    device: &Device,
+) -> Result<(Network, ModuleOptimizer, RunState), FitError> {
+    let ck = out.join(CHECKPOINT);
+    if resume && ck.exists() {
+        let saved: FitOptions = read_json(&ck.join("options.json"))?;
+        // Only the number of epochs may change (to extend a run).
+        if saved
+            != (FitOptions {
+                epochs: saved.epochs,
+                ..o.clone()
+            })
+        {
+            return Err(FitError::Options(format!(
+                "{}: the checkpoint was made with other options; resume with the same \
+                 options or start a new --out",
+                ck.display()
+            )));
+        }
+        let p = ck.join("network.safetensors");
+        let mut net = Network::new(&o.config, device);
+        net.load_from(&mut SafetensorsStore::from_file(&p))
+            .map_err(|e| file_err(&p, e))?;
+        let ids: Vec<u64> = read_json(&ck.join("param_ids.json"))?;
+        let net = restore_ids(net, &ids).map_err(|e| file_err(&ck, e))?;
+        let p = ck.join("optimizer.bpk");
+        let optim = adam(o).load(&p).map_err(|e| file_err(&p, e))?;
+        let state: RunState = read_json(&ck.join("state.json"))?;
+        return Ok((net, optim, state));
+    }
+    if !resume && ck.exists() {
+        return Err(FitError::Options(format!(
+            "{} holds a run: pass --resume to continue it, or choose another --out",
+            out.display()
+        )));
+    }
+    Ok((
+        Network::new_seeded(&o.config, device, o.seed),
+        adam(o),
+        RunState {
+            epoch: 0,
+            lr: o.lr,
+            best_val: f64::INFINITY,
+            epochs_without_improvement: 0,
+            seconds: 0.0,
+        },
+    ))
+}
+
+/// One optimisation step; returns the losses (total, parts).
+pub fn step(
+    net: Network,
+    optim: &mut ModuleOptimizer,
+    lr: f64,
+    batch: &Batch,
+    o: &FitOptions,
+) -> (Network, [f64; 5]) {
+    let l = losses(&net, batch, o);
+    let mut vals = [0.0; 5];
+    for (v, p) in vals[1..].iter_mut().zip(&l.parts) {
+        *v = scalar(p.clone());
+    }
+    vals[0] = scalar(l.total.clone());
+    let grads = GradientsParams::from_grads(l.total.backward(), &net);
+    (optim.step(lr, net, grads), vals)
+}
+
+/// What [`fit`] reports per epoch.
+pub struct EpochReport {
+    pub state: RunState,
+    pub train: [f64; 5],
+    pub val: [f64; 5],
+    pub samples_per_s: f64,
+}
+
+/// Trains per `o` into `out`; `on_step(done, total, losses)` reports progress within an
+/// epoch and `on_epoch` after each.
+pub fn fit(
+    data: &Path,
+    out: &Path,
+    o: &FitOptions,
+    resume: bool,
+    device: &Device,
+    on_step: &mut dyn FnMut(usize, usize, &[f64; 5]),
+    on_epoch: &mut dyn FnMut(&EpochReport),
+) -> Result<RunState, FitError> {
+    std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
+    let (mut net, mut optim, mut state) = start_or_resume(out, o, resume, device)?;
+    let (px, pts) = (o.config.image_px, o.config.dsm_points);
+    let train = load_part(data, Part::Train, o.test_trees, px, pts, o.train_limit)?;
+    let val = load_part(data, Part::Validation, o.test_trees, px, pts, o.val_limit)?;
+    if train.is_empty() || val.is_empty() {
+        return Err(FitError::Options(format!(
+            "{} training and {} validation trees: the dataset is too small",
+            train.len(),
+            val.len()
+        )));
+    }
+    let csv = out.join("log.csv");
+    if !csv.exists() {
+        std::fs::write(
+            &csv,
+            "epoch,lr,seconds,samples_per_s,train_total,train_occupancy,train_colour,train_shadow,train_silhouette,val_total,val_occupancy,val_colour,val_shadow,val_silhouette\n",
+        )
+        .map_err(|e| file_err(&csv, e))?;
+    }
+    let eval_device = device.clone().without_autodiff();
+    while state.epoch < o.epochs {
+        let epoch = state.epoch as u64;
+        let started = Instant::now();
+        let mut order: Vec<usize> = (0..train.len()).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(o.seed, epoch ^ 0x5EED)));
+        let steps = order.len().div_ceil(o.batch);
+        let mut sums = [0.0f64; 5];
+        for (k, chunk) in order.chunks(o.batch).enumerate() {
+            // BatchNorm needs two or more samples per batch in training mode.
+            if chunk.len() < 2 {
+                continue;
+            }
+            let trees: Vec<&Tree> = chunk.iter().map(|&i| &train[i]).collect();
+            let batch = make_batch(&trees, o, epoch, device);
+            let vals;
+            (net, vals) = step(net, &mut optim, state.lr, &batch, o);
+            for (s, v) in sums.iter_mut().zip(vals) {
+                *s += v * chunk.len() as f64;
+            }
+            on_step(k + 1, steps, &vals);
+        }
+        let secs = started.elapsed().as_secs_f64();
+        let train_means = sums.map(|s| s / train.len() as f64);
+        let eval_net = net.clone().valid().to_device(&eval_device);
+        let val_losses = validate(&eval_net, &val, o, &eval_device);
+        // ReduceLROnPlateau.
+        if val_losses[0] < state.best_val {
+            state.best_val = val_losses[0];
+            state.epochs_without_improvement = 0;
+            let best = out.join("best");
+            save_weights(&eval_net, &o.config, &best).map_err(|e| file_err(&best, e))?;
+        } else {
+            state.epochs_without_improvement += 1;
+            if state.epochs_without_improvement >= o.patience {
+                state.lr *= o.lr_factor;
+                state.epochs_without_improvement = 0;
+            }
+        }
+        state.epoch += 1;
+        state.seconds += started.elapsed().as_secs_f64();
+        let samples_per_s = train.len() as f64 / secs.max(1e-9);
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&csv)
+            .map_err(|e| file_err(&csv, e))?;
+        let row: Vec<String> = train_means
+            .iter()
+            .chain(&val_losses)
+            .map(|v| format!("{v:.6}"))
+            .collect();
+        writeln!(
+            f,
+            "{},{},{:.1},{:.2},{}",
+            state.epoch,
+            state.lr,
+            state.seconds,
+            samples_per_s,
+            row.join(",")
+        )
+        .map_err(|e| file_err(&csv, e))?;
+        save_checkpoint(out, &net, &optim, o, &state)?;
+        on_epoch(&EpochReport {
+            state: state.clone(),
+            train: train_means,
+            val: val_losses,
+            samples_per_s,
+        });
+    }
+    Ok(state)
+}
