@@ -13,7 +13,7 @@ DATA_DIR ?= treeon-data
 TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
 export TREEON_REAL_DATA
 
-.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-inference
+.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model
 
 ## Builds the release binary and serves the embedded demo region (prints the URL).
 demo: deps build-release
@@ -60,8 +60,9 @@ bench-segmentation: deps
 	cargo build --release --locked -p treeon-server
 	TREEON_LOG=warn ./target/release/treeon segmentation-eval --regions 3 --work target/segmentation-eval
 
-## The network's CPU inference time per tree (docs/benchmarks.md).
-bench-inference: deps
-	cargo build --release --locked -p treeon-trainer
-	./target/release/treeon-train bench-inference --preset small --trees 16 --runs 3
-	./target/release/treeon-train bench-inference --preset paper --trees 4 --runs 1
+## The network's latency per tree, trees/s, FLOPs, matmul fraction and peak memory
+## (docs/benchmarks.md): both configurations on the CPU; wgpu here is Mesa lavapipe.
+bench-model: deps
+	cargo build --release --locked -p treeon-server
+	./target/release/treeon bench model --presets small,paper --backends cpu --batches 1,16 --runs 3
+	./target/release/treeon bench model --presets small --backends wgpu --batches 1 --runs 1

@@ -34,6 +34,8 @@ pub struct InferenceParams {
     pub density_per_m3: f64,
     /// Neighbours for the PCA normals.
     pub normal_neighbours: usize,
+    /// Rows (trees × queries) per decoder pass.
+    pub decode_rows: usize,
 }
 
 impl Default for InferenceParams {
@@ -47,6 +49,7 @@ impl Default for InferenceParams {
             k_max: 12_000,
             density_per_m3: 60.0,
             normal_neighbours: 12,
+            decode_rows: 16_384,
         }
     }
 }
@@ -214,38 +217,45 @@ impl NetworkReconstructor {
         queries: &[Vec<[f32; 3]>],
     ) -> (Vec<Vec<f32>>, Vec<Vec<[f32; 3]>>) {
         let (b, n) = (queries.len(), queries[0].len());
-        let flat: Vec<f32> = queries
-            .iter()
-            .flat_map(|q| q.iter().flatten().copied())
-            .collect();
-        let q = Tensor::<3>::from_data(TensorData::new(flat, [b, n, 3]), &self.device);
-        let out = self.network.decode(latent, q);
-        let logits = out
-            .logits
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
-        let rgb = out
-            .colours
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
-        let probs = (0..b)
-            .map(|i| {
-                logits[i * n..(i + 1) * n]
-                    .iter()
-                    .map(|l| 1.0 / (1.0 + (-l).exp()))
-                    .collect()
-            })
-            .collect();
-        let cols = (0..b)
-            .map(|i| {
-                rgb[i * n * 3..(i + 1) * n * 3]
-                    .chunks_exact(3)
-                    .map(|c| [c[0], c[1], c[2]])
-                    .collect()
-            })
-            .collect();
+        // Queries go through the decoder in slices of about `decode_rows` rows (trees ×
+        // queries): activations stay in cache instead of streaming [B, N, width] tensors
+        // through memory, and the peak memory no longer grows with the query count.
+        let per_pass = (self.params.decode_rows / b.max(1)).clamp(1, n.max(1));
+        let mut probs: Vec<Vec<f32>> = vec![Vec::with_capacity(n); b];
+        let mut cols: Vec<Vec<[f32; 3]>> = vec![Vec::with_capacity(n); b];
+        let mut start = 0;
+        while start < n {
+            let m = per_pass.min(n - start);
+            let flat: Vec<f32> = queries
+                .iter()
+                .flat_map(|q| q[start..start + m].iter().flatten().copied())
+                .collect();
+            let q = Tensor::<3>::from_data(TensorData::new(flat, [b, m, 3]), &self.device);
+            let out = self.network.decode(latent.clone(), q);
+            let logits = out
+                .logits
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap_or_default();
+            let rgb = out
+                .colours
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap_or_default();
+            for i in 0..b {
+                probs[i].extend(
+                    logits[i * m..(i + 1) * m]
+                        .iter()
+                        .map(|l| 1.0 / (1.0 + (-l).exp())),
+                );
+                cols[i].extend(
+                    rgb[i * m * 3..(i + 1) * m * 3]
+                        .chunks_exact(3)
+                        .map(|c| [c[0], c[1], c[2]]),
+                );
+            }
+            start += m;
+        }
         (probs, cols)
     }
 

@@ -10,3 +10,4 @@
 pub mod data;
 pub mod fit;
 pub mod losses;
+pub mod metrics;

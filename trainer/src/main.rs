@@ -136,20 +136,6 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Times the network's inference (a fresh network of PRESET on the CPU backend) on
-    /// batches of dome-shaped crowns: milliseconds per tree, stage by stage.
-    BenchInference {
-        #[arg(long, value_enum, default_value_t = Preset::Small)]
-        preset: Preset,
-        /// Trees per run (one tile's worth).
-        #[arg(long, default_value_t = 16)]
-        trees: usize,
-        /// Crown radius of the test trees, metres.
-        #[arg(long, default_value_t = 5.0)]
-        radius_m: f32,
-        #[arg(long, default_value_t = 3)]
-        runs: usize,
-    },
     /// Renders one tree per species (orthophoto, DSM, side view) into one PNG.
     ContactSheet {
         #[command(flatten)]
@@ -195,40 +181,6 @@ fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
     }
 }
 
-fn bench_inference(preset: Preset, trees: usize, radius_m: f32, runs: usize) -> anyhow::Result<()> {
-    use treeon_model::network::{LoadedWeights, Network};
-    use treeon_model::{NetworkReconstructor, Reconstructor};
-    let config = preset_config(preset);
-    let device = burn::prelude::Device::flex();
-    let weights = LoadedWeights {
-        network: Network::new(&config, &device),
-        config: config.clone(),
-        version: "bench".into(),
-    };
-    let engine = NetworkReconstructor::new(weights, device, "cpu (burn flex)".into());
-    let batch: Vec<_> = (0..trees as u64)
-        .map(|i| treeon_model::fixtures::dome_tree(i + 1, radius_m))
-        .collect();
-    engine.reconstruct(&batch[..1.min(batch.len())])?; // warm-up
-    let mut best = f64::INFINITY;
-    let mut points = 0;
-    for _ in 0..runs.max(1) {
-        let t = Instant::now();
-        let out = engine.reconstruct(&batch)?;
-        best = best.min(t.elapsed().as_secs_f64());
-        points = out.iter().map(|c| c.len()).sum::<usize>();
-    }
-    println!(
-        "{} trees, crown radius {radius_m} m, {:?} preset, {} queries/tree: best of {runs}: {:.1} ms per tree, {} points per tree",
-        trees,
-        preset_name(preset),
-        engine.params.coarse_queries + engine.params.fine_queries,
-        best * 1000.0 / trees as f64,
-        points / trees.max(1)
-    );
-    Ok(())
-}
-
 /// `treeon-train fit` options (defaults: the paper's, at the `small` network's size).
 #[derive(clap::Args)]
 struct FitArgs {
@@ -249,6 +201,12 @@ struct FitArgs {
     /// Query points per tree and step.
     #[arg(long, default_value_t = 4096)]
     queries: usize,
+    /// Points splatted per tree in the silhouette and shadow losses.
+    #[arg(long, default_value_t = 1024)]
+    splat_points: usize,
+    /// Side of the silhouette and shadow images, pixels (the authors' code: 90).
+    #[arg(long, default_value_t = 90)]
+    image_size: usize,
     /// Occupancy threshold τ (DSM unit-cube units).
     #[arg(long, default_value_t = 0.026)]
     tau: f64,
@@ -294,6 +252,8 @@ fn run_fit(a: FitArgs) -> anyhow::Result<()> {
         batch: a.batch,
         lr: a.lr,
         queries: a.queries,
+        splat_points: a.splat_points,
+        image_size: a.image_size,
         tau: a.tau,
         test_trees: a.test_trees,
         train_limit: a.train_limit,
@@ -345,15 +305,6 @@ fn run_fit(a: FitArgs) -> anyhow::Result<()> {
         a.out.join("best").display()
     );
     Ok(())
-}
-
-fn preset_name(p: Preset) -> &'static str {
-    match p {
-        Preset::Paper => "paper",
-        Preset::Reference => "reference",
-        Preset::Small => "small",
-        Preset::Tiny => "tiny",
-    }
 }
 
 fn dir_size(dir: &std::path::Path) -> u64 {
@@ -431,12 +382,6 @@ fn main() -> anyhow::Result<()> {
                 loaded.version
             );
         }
-        Command::BenchInference {
-            preset,
-            trees,
-            radius_m,
-            runs,
-        } => bench_inference(preset, trees, radius_m, runs)?,
         Command::ContactSheet { sample, out } => {
             contact_sheet(&sample.spec(), &out)
                 .with_context(|| format!("writing {}", out.display()))?;
