@@ -2,7 +2,7 @@
 # Both install what they need (Debian 12, as root or with sudo) and are safe to rerun.
 
 SHELL := /bin/bash
-APT_RUNTIME := build-essential pkg-config libgdal-dev libproj-dev libclang-dev clang gdal-bin proj-bin mesa-vulkan-drivers ca-certificates
+APT_RUNTIME := build-essential pkg-config libgdal-dev libproj-dev libclang-dev clang gdal-bin proj-bin mesa-vulkan-drivers fonts-dejavu-core ca-certificates
 APT_TEST := python3 python3-venv
 VENV := .venv
 PY := $(VENV)/bin/python

@@ -54,6 +54,34 @@ impl Default for InferenceParams {
     }
 }
 
+/// One tree's network inputs (see [`NetworkReconstructor::prepare`]).
+#[derive(Debug, Clone)]
+pub struct PreparedTree {
+    pub id: u64,
+    /// `[3, image_px, image_px]` in [0, 1].
+    pub image: Vec<f32>,
+    /// DSM points in their unit cube.
+    pub dsm: Vec<[f32; 3]>,
+    /// The DSM points' cube: outputs go back to metres through it.
+    pub cube: UnitCube,
+}
+
+/// The orthophoto crop resized to `px` as `[3, px, px]` in [0, 1] (the network's input; the
+/// trainer feeds its samples through the same function).
+pub fn image_data(img: &image::RgbImage, px: usize) -> Vec<f32> {
+    let img = image::imageops::resize(
+        img,
+        px as u32,
+        px as u32,
+        image::imageops::FilterType::Triangle,
+    );
+    let mut data = Vec::with_capacity(3 * px * px);
+    for ch in 0..3 {
+        data.extend(img.pixels().map(|p| p.0[ch] as f32 / 255.0));
+    }
+    data
+}
+
 /// Where one reconstruction's time went.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct InferenceTimings {
@@ -190,24 +218,22 @@ impl NetworkReconstructor {
         Ok((out, timings))
     }
 
-    fn image_tensor(&self, trees: &[TreeInput]) -> Tensor<4> {
-        let px = self.config.image_px;
-        let mut data = Vec::with_capacity(trees.len() * 3 * px * px);
-        for t in trees {
-            let img = image::imageops::resize(
-                &t.ortho,
-                px as u32,
-                px as u32,
-                image::imageops::FilterType::Triangle,
-            );
-            for ch in 0..3 {
-                data.extend(img.pixels().map(|p| p.0[ch] as f32 / 255.0));
-            }
+    /// The network's inputs for one tree: the crop resized to `image_px` as `[3, px, px]`
+    /// in [0, 1], and `dsm_points` DSM points in their unit cube.
+    pub fn prepare(&self, t: &TreeInput) -> Result<PreparedTree, ModelError> {
+        let (dsm, cube) = t.dsm_points(self.config.dsm_points);
+        if dsm.is_empty() {
+            return Err(ModelError::InvalidInput {
+                tree: t.id,
+                reason: "the crown has no height above ground".into(),
+            });
         }
-        Tensor::from_data(
-            TensorData::new(data, [trees.len(), 3, px, px]),
-            &self.device,
-        )
+        Ok(PreparedTree {
+            id: t.id,
+            image: image_data(&t.ortho, self.config.image_px),
+            dsm,
+            cube,
+        })
     }
 
     /// Probabilities and colours of `queries` for trees whose fused latents are `latent`.
@@ -264,27 +290,51 @@ impl NetworkReconstructor {
         trees: &[TreeInput],
         timings: &mut InferenceTimings,
     ) -> Result<Vec<TreeCloud>, ModelError> {
+        let start = Instant::now();
+        let prepared = trees
+            .iter()
+            .map(|t| self.prepare(t))
+            .collect::<Result<Vec<_>, _>>()?;
+        // Preparing the inputs counts as the network's time.
+        timings.network_s += start.elapsed().as_secs_f64();
+        self.reconstruct_prepared(&prepared, timings)
+    }
+
+    /// Reconstructs prepared trees (the trainer's evaluation feeds its samples here).
+    pub fn reconstruct_prepared(
+        &self,
+        trees: &[PreparedTree],
+        timings: &mut InferenceTimings,
+    ) -> Result<Vec<TreeCloud>, ModelError> {
         let p = &self.params;
         let start = Instant::now();
-        let dsm: Vec<(Vec<[f32; 3]>, UnitCube)> = trees
-            .iter()
-            .map(|t| t.dsm_points(self.config.dsm_points))
-            .collect();
-        if let Some((i, _)) = dsm.iter().enumerate().find(|(_, d)| d.0.is_empty()) {
-            return Err(ModelError::InvalidInput {
-                tree: trees[i].id,
-                reason: "the crown has no height above ground".into(),
-            });
+        let px = self.config.image_px;
+        let n = self.config.dsm_points;
+        for t in trees {
+            if t.dsm.len() != n || t.image.len() != 3 * px * px {
+                return Err(ModelError::InvalidInput {
+                    tree: t.id,
+                    reason: format!(
+                        "{} DSM points and {} image values; the network takes {n} and {}",
+                        t.dsm.len(),
+                        t.image.len(),
+                        3 * px * px
+                    ),
+                });
+            }
         }
-        let flat: Vec<f32> = dsm
+        let flat: Vec<f32> = trees
             .iter()
-            .flat_map(|d| d.0.iter().flatten().copied())
+            .flat_map(|d| d.dsm.iter().flatten().copied())
             .collect();
-        let dsm_t = Tensor::<3>::from_data(
-            TensorData::new(flat, [trees.len(), self.config.dsm_points, 3]),
+        let dsm_t =
+            Tensor::<3>::from_data(TensorData::new(flat, [trees.len(), n, 3]), &self.device);
+        let data: Vec<f32> = trees.iter().flat_map(|t| t.image.iter().copied()).collect();
+        let image = Tensor::<4>::from_data(
+            TensorData::new(data, [trees.len(), 3, px, px]),
             &self.device,
         );
-        let image = self.image_tensor(trees);
+        let dsm: Vec<(&Vec<[f32; 3]>, UnitCube)> = trees.iter().map(|t| (&t.dsm, t.cube)).collect();
         // Pass 1: a jittered grid over the cube.
         let side = p.coarse_side();
         let mut rngs: Vec<ChaCha8Rng> = trees
@@ -328,7 +378,7 @@ impl NetworkReconstructor {
                     .zip(&col2[i])
                     .map(|((q, pr), c)| (*pr, *q, *c)),
             );
-            let hull = hull_volume(&dsm[i].0);
+            let hull = hull_volume(dsm[i].0);
             let k = ((p.k_per_volume * hull) as usize)
                 .clamp(p.k_min, p.k_max)
                 .min(pool.len());

@@ -23,7 +23,8 @@ mod standin;
 mod unit;
 
 pub use engine::{
-    BackendChoice, InferenceParams, InferenceTimings, NetworkReconstructor, choose_device,
+    BackendChoice, InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree,
+    choose_device, image_data,
 };
 pub use error::ModelError;
 pub use input::{HeightPatch, TreeInput};

@@ -156,3 +156,56 @@ def test_contact_sheet(tmp_path):
     out = tmp_path / "sheet.png"
     run("contact-sheet", "--suns", 1, "--points", 1500, "--dsm-points", 500, "--out", out)
     assert png_size(out) == (480, 160 * 17)
+
+
+def tiny_fit_args(data, out, *extra):
+    return ["--data", data, "--out", out, "--preset", "tiny", "--epochs", "1", "--batch", "4",
+            "--queries", "256", "--splat-points", "64", "--image-size", "32", "--test-trees", "3",
+            "--val-limit", "4", *extra]
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fitdata") / "d"
+    run("synth", "--trees", 16, "--suns", 2, "--points", 800, "--dsm-points", 300, "--out", out)
+    return out
+
+
+def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    p = run("fit", *tiny_fit_args(tiny_dataset, out))
+    assert "finished 1 epochs" in p.stdout
+    rows = (out / "log.csv").read_text().splitlines()
+    assert rows[0].startswith("epoch,lr,seconds,samples_per_s,train_total")
+    assert len(rows) == 2
+    vals = dict(zip(rows[0].split(","), rows[1].split(",")))
+    assert float(vals["val_total"]) > 0 and float(vals["samples_per_s"]) > 0
+    # The epoch's total is the sum of its weighted parts.
+    parts = sum(float(vals[f"train_{k}"]) for k in ["occupancy", "colour", "shadow", "silhouette"])
+    assert abs(parts - float(vals["train_total"])) < 1e-4
+    assert (out / "log.png").stat().st_size > 1000
+    # A second start without --resume is refused, naming the way out.
+    again = run("fit", *tiny_fit_args(tiny_dataset, out), ok=False)
+    assert again.returncode != 0 and "--resume" in again.stderr
+    # The best weights evaluate; a baseline on the same test trees too.
+    p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+            "--csv", tmp_path / "trees.csv")
+    assert "| network" in p.stdout
+    trees = (tmp_path / "trees.csv").read_text().splitlines()
+    assert trees[0].startswith("index,species,height_m,points,cd_m2") and len(trees) == 4
+    p = run("eval", "--data", tiny_dataset, "--baseline", "ellipsoid", "--test-trees", 3)
+    assert "| ellipsoid + trunk | 3 |" in p.stdout
+
+
+def test_ablations_train_and_evaluate_twelve_runs(tiny_dataset, tmp_path):
+    out = tmp_path / "abl"
+    run("ablations", *tiny_fit_args(tiny_dataset, out))
+    table = (out / "ablations.md").read_text()
+    rows = [l for l in table.splitlines() if l.startswith("| ") and not l.startswith("| inputs")]
+    assert len(rows) == 12, table
+    for inputs in ["Dsm", "Ortho", "Both"]:
+        for losses in ["bce", "bce+shadow", "bce+silhouette", "all"]:
+            assert f"| {inputs} | {losses} |" in table
+    # The runs leave their checkpoints; a rerun resumes them instead of refusing.
+    assert (out / "both-all" / "checkpoint" / "state.json").exists()
+    run("ablations", *tiny_fit_args(tiny_dataset, out))

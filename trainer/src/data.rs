@@ -6,7 +6,6 @@
 
 use std::path::{Path, PathBuf};
 
-use image::imageops::FilterType;
 use kiddo::{KdTree, SquaredEuclidean};
 use rayon::prelude::*;
 use serde::Deserialize;
@@ -42,6 +41,13 @@ pub struct TreeRecord {
     pub gt_unit_cube: UnitCube,
     pub dsm_unit_cube: UnitCube,
     pub suns: Vec<SunEntry>,
+    /// The orthophoto/DSM window's centre (sample frame) and side.
+    pub window_centre: [f64; 2],
+    pub footprint_m: f64,
+    pub ortho_px: usize,
+    pub dsm_px: usize,
+    /// `dsm.png` value 255 is this height above ground.
+    pub dsm_png_max_m: f64,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -54,6 +60,8 @@ pub struct SunEntry {
 /// One tree in memory.
 pub struct Tree {
     pub record: TreeRecord,
+    /// The sample's folder.
+    pub dir: PathBuf,
     /// Per sun: the orthophoto as `[3, px, px]` floats in [0, 1].
     pub images: Vec<Vec<f32>>,
     /// DSM points in the DSM's unit cube (as many as the config's `dsm_points`).
@@ -114,7 +122,22 @@ pub fn dataset_size(dir: &Path) -> Result<usize, DataError> {
         .ok_or_else(|| file_err(&path, "no \"trees\" count"))
 }
 
-fn read_las(path: &Path) -> Result<Vec<([f32; 3], Option<[f32; 3]>)>, DataError> {
+/// DSM points per sample in a dataset (from its manifest).
+pub fn dataset_dsm_points(dir: &Path) -> Result<usize, DataError> {
+    let path = dir.join("manifest.json");
+    let text =
+        std::fs::read_to_string(&path).map_err(|_| DataError::NotADataset(dir.to_owned()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(&path, e))?;
+    v["spec"]["dsm_points"]
+        .as_u64()
+        .map(|n| n as usize)
+        .ok_or_else(|| file_err(&path, "no \"spec.dsm_points\""))
+}
+
+/// Points with their colours in [0, 1], if the file has colours.
+type LasPoints = Vec<([f32; 3], Option<[f32; 3]>)>;
+
+fn read_las(path: &Path) -> Result<LasPoints, DataError> {
     use las::Reader;
     let mut r = Reader::from_path(path).map_err(|e| file_err(path, e))?;
     let data = r.read_all().map_err(|e| file_err(path, e))?;
@@ -135,16 +158,9 @@ fn read_las(path: &Path) -> Result<Vec<([f32; 3], Option<[f32; 3]>)>, DataError>
     Ok(out)
 }
 
-/// The orthophoto resized to `px` as `[3, px, px]` in [0, 1] — the same resize as the
-/// inference engine's.
-pub fn image_tensor_data(img: &image::RgbImage, px: usize) -> Vec<f32> {
-    let img = image::imageops::resize(img, px as u32, px as u32, FilterType::Triangle);
-    let mut data = Vec::with_capacity(3 * px * px);
-    for ch in 0..3 {
-        data.extend(img.pixels().map(|p| p.0[ch] as f32 / 255.0));
-    }
-    data
-}
+/// The orthophoto resized to `px` as `[3, px, px]` in [0, 1] — the inference engine's own
+/// function, so training and serving see the same input.
+pub use treeon_model::image_data as image_tensor_data;
 
 /// Loads sample `index` of the dataset in `dir` for a network with `image_px` crops and
 /// `dsm_points` DSM points.
@@ -204,6 +220,7 @@ pub fn load_tree(
     };
     Ok(Tree {
         record,
+        dir: sdir,
         images,
         dsm,
         gt_m,

@@ -610,6 +610,10 @@ pub fn fit(
         )
         .map_err(|e| file_err(&csv, e))?;
         save_checkpoint(out, &net, &optim, o, &state)?;
+        // The curves so far; a missing font costs the picture, not the run.
+        if let Err(e) = crate::plot::plot_log(&csv, &out.join("log.png")) {
+            tracing::warn!("training curves not drawn: {e}");
+        }
         on_epoch(&EpochReport {
             state: state.clone(),
             train: train_means,

@@ -8,6 +8,8 @@
 //! `synth` and `region` commands). Never on the server or HTTP.
 
 pub mod data;
+pub mod eval;
 pub mod fit;
 pub mod losses;
 pub mod metrics;
+pub mod plot;

@@ -118,6 +118,43 @@ enum Command {
     /// Trains the network on a synthetic dataset (checkpoints every epoch; --resume
     /// continues). The best weights by validation loss go to OUT/best.
     Fit(FitArgs),
+    /// The ablation study (paper Table 1): DSM only / orthophoto only / both × BCE /
+    /// +shadow / +silhouettes / all, each trained with the fit options into OUT/<run>
+    /// (--resume continues every run) and evaluated on the test trees; writes
+    /// OUT/ablations.md. --inputs and --without are set per run.
+    Ablations {
+        #[command(flatten)]
+        fit: FitArgs,
+        /// Evaluate on only the first N test trees.
+        #[arg(long)]
+        eval_limit: Option<usize>,
+    },
+    /// Evaluates trained weights, or a baseline, on the dataset's held-out test trees: CD,
+    /// NCD, F1 (unit cube and metres), COV and ΔE00; a per-tree CSV and a summary row.
+    Eval {
+        #[arg(long)]
+        data: PathBuf,
+        /// Weights to evaluate (a folder with config.json + model.safetensors).
+        #[arg(long, required_unless_present = "baseline")]
+        weights: Option<PathBuf>,
+        /// A baseline instead: 2.5d (the DSM surface) or ellipsoid (crown + trunk).
+        #[arg(long)]
+        baseline: Option<String>,
+        #[arg(long, default_value_t = 500)]
+        test_trees: usize,
+        /// Evaluate only the first N test trees.
+        #[arg(long)]
+        limit: Option<usize>,
+        /// F1 threshold in the ground truth's unit cube.
+        #[arg(long, default_value_t = 0.02)]
+        eps_unit: f64,
+        /// F1 threshold in metres.
+        #[arg(long, default_value_t = 0.25)]
+        eps_m: f64,
+        /// Per-tree CSV.
+        #[arg(long)]
+        csv: Option<PathBuf>,
+    },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
     ExportOnnx {
@@ -234,6 +271,64 @@ struct FitArgs {
     backend: String,
 }
 
+fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
+    use treeon_trainer::eval::{Method, SUMMARY_HEADER, evaluate, summary_row};
+    use treeon_trainer::fit::Inputs;
+    let root = a.out.clone();
+    std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
+    let regimes: [(&str, &[&str]); 4] = [
+        ("bce", &["shadow", "silhouette"]),
+        ("bce+shadow", &["silhouette"]),
+        ("bce+silhouette", &["shadow"]),
+        ("all", &[]),
+    ];
+    let mut table = format!(
+        "# Ablations\n\n{} epochs, {} queries, seed {}, data {}\n\n| inputs | losses {}\n",
+        a.epochs,
+        a.queries,
+        a.seed,
+        a.data.display(),
+        SUMMARY_HEADER
+            .trim_start_matches("| method")
+            .replacen("|---|", "|---|---|", 1)
+    );
+    for inputs in [Inputs::Dsm, Inputs::Ortho, Inputs::Both] {
+        for (name, without) in regimes {
+            let label = format!("{inputs:?}-{name}").to_lowercase();
+            let run = FitArgs {
+                out: root.join(&label),
+                inputs,
+                without: without.iter().map(|s| s.to_string()).collect(),
+                resume: a.resume || root.join(&label).join("checkpoint").exists(),
+                data: a.data.clone(),
+                backend: a.backend.clone(),
+                ..a
+            };
+            println!("== {label}");
+            run_fit(run)?;
+            let (summary, _) = evaluate(
+                &a.data,
+                &Method::Network(root.join(&label).join("best")),
+                a.test_trees,
+                eval_limit,
+                0.02,
+                0.25,
+            )?;
+            let row = summary_row(&summary);
+            let row = row.replacen(
+                &format!("| {} |", summary.method),
+                &format!("| {inputs:?} | {name} |"),
+                1,
+            );
+            table.push_str(&row);
+            table.push('\n');
+            std::fs::write(root.join("ablations.md"), &table)?;
+        }
+    }
+    print!("{table}");
+    Ok(())
+}
+
 fn run_fit(a: FitArgs) -> anyhow::Result<()> {
     use treeon_trainer::fit::{FitOptions, PART_NAMES, Terms, fit};
     let mut terms = Terms::ALL;
@@ -289,10 +384,11 @@ fn run_fit(a: FitArgs) -> anyhow::Result<()> {
             ));
         },
         &mut |r| {
-            bar.println(format!(
+            // Printed plainly (also when stdout is a log file and the bar is hidden).
+            bar.suspend(|| println!(
                 "epoch {} lr {:.2e}: train {:.4} val {:.4} (occ {:.4} col {:.4} sh {:.4} sil {:.4}); {:.2} samples/s",
                 r.state.epoch, r.state.lr, r.train[0], r.val[0], r.val[1], r.val[2], r.val[3], r.val[4], r.samples_per_s
-            ));
+            ))
         },
     )
     .with_context(|| format!("training into {}", a.out.display()))?;
@@ -369,6 +465,37 @@ fn main() -> anyhow::Result<()> {
             println!("initialised network {version} in {}", out.display());
         }
         Command::Fit(args) => run_fit(args)?,
+        Command::Ablations { fit, eval_limit } => run_ablations(fit, eval_limit)?,
+        Command::Eval {
+            data,
+            weights,
+            baseline,
+            test_trees,
+            limit,
+            eps_unit,
+            eps_m,
+            csv,
+        } => {
+            use treeon_trainer::eval::{Method, SUMMARY_HEADER, evaluate, rows_csv, summary_row};
+            let method = match (weights, baseline.as_deref()) {
+                (Some(w), None) => Method::Network(w),
+                (None, Some("2.5d")) => Method::Surface25d,
+                (None, Some("ellipsoid")) => Method::Ellipsoid,
+                (None, Some(other)) => anyhow::bail!("--baseline {other}: 2.5d or ellipsoid"),
+                _ => anyhow::bail!("give --weights or --baseline, not both"),
+            };
+            let (summary, rows) = evaluate(&data, &method, test_trees, limit, eps_unit, eps_m)
+                .with_context(|| format!("evaluating on {}", data.display()))?;
+            if let Some(p) = csv {
+                std::fs::write(&p, rows_csv(&rows))
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
+            println!("{SUMMARY_HEADER}\n{}", summary_row(&summary));
+            println!(
+                "ε = {eps_unit} (unit cube), {eps_m} m; COV over {} test trees",
+                summary.trees
+            );
+        }
         Command::ExportOnnx { weights, out } => {
             let device = burn::prelude::Device::flex();
             let loaded = treeon_model::network::load_weights(&weights, &device)

@@ -164,3 +164,36 @@ fn fit_logs_checkpoints_and_resumes_exactly() {
         .fold(0.0f32, f32::max);
     assert!(diff < 1e-4, "resumed run differs by {diff}");
 }
+
+#[test]
+fn evaluation_scores_the_network_and_both_baselines() {
+    use treeon_trainer::eval::{Method, evaluate};
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    dataset(&data);
+    let weights = tmp.path().join("w");
+    let c = options(1).config;
+    let net = treeon_model::network::Network::new_seeded(&c, &Device::flex(), 2);
+    treeon_model::network::save_weights(&net, &c, &weights).unwrap();
+    let mut ellipsoid_cd = 0.0;
+    for m in [
+        Method::Network(weights),
+        Method::Surface25d,
+        Method::Ellipsoid,
+    ] {
+        let (s, rows) = evaluate(&data, &m, 3, None, 0.02, 0.25).unwrap();
+        assert_eq!(s.trees, 3);
+        assert_eq!(rows.len(), 3);
+        assert!(s.cd_m2.is_finite() && s.cd_m2 > 0.0, "{s:?}");
+        assert!(
+            (0.0..=1.0).contains(&s.f1_unit) && (0.0..=1.0).contains(&s.cov),
+            "{s:?}"
+        );
+        assert!(rows.iter().all(|r| r.points > 0 && r.delta_e00.is_finite()));
+        if m == Method::Ellipsoid {
+            ellipsoid_cd = s.cd_m2;
+        }
+    }
+    // A crown fitted to the DSM lies near the tree: metres, not tens of metres.
+    assert!(ellipsoid_cd < 25.0, "ellipsoid CD {ellipsoid_cd}");
+}

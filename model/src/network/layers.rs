@@ -17,14 +17,16 @@ pub(super) const LAYER_NORM_EPSILON: f64 = 1e-5;
 /// The ℓ2 normalisation's floor on the norm.
 pub(super) const L2_FLOOR: f64 = 1e-12;
 
-/// Rows scaled to unit ℓ2 norm.
+/// Rows scaled to unit ℓ2 norm: x / max(‖x‖, floor), computed as x / √max(Σx², floor²) —
+/// the same values, but the gradient stays finite for an all-zero row (√ at 0 has an
+/// infinite derivative, and inf × 0 from the clamp is NaN).
 fn l2_normalize(x: Tensor<2>) -> Tensor<2> {
     let norm = x
         .clone()
         .powf_scalar(2.0)
         .sum_dim(1)
-        .sqrt()
-        .clamp_min(L2_FLOOR);
+        .clamp_min(L2_FLOOR * L2_FLOOR)
+        .sqrt();
     x / norm
 }
 
@@ -393,6 +395,26 @@ mod tests {
             "latent projection"
         );
         assert!(net.refine_out.weight.grad(&grads).is_some(), "refinement");
+    }
+
+    #[test]
+    fn a_blank_input_trains_without_nan() {
+        // Ablations blank one input (constant DSM points or a black image): the encoders'
+        // outputs are then all-equal or zero, and the gradients must stay finite.
+        let device = Device::flex().autodiff();
+        let net = Network::new(&tiny(), &device);
+        let img = Tensor::<4>::zeros([2, 3, 32, 32], &device);
+        let dsm = Tensor::<3>::full([2, 50, 3], 0.5, &device);
+        let q = Tensor::<3>::random(
+            [2, 20, 3],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            &device,
+        );
+        let out = net.forward(img, dsm, q);
+        let grads = out.logits.powf_scalar(2.0).mean().backward();
+        let g = net.layers[0].latent.weight.grad(&grads).unwrap();
+        let g = g.into_data().try_to_vec::<f32>().unwrap();
+        assert!(g.iter().all(|v| v.is_finite()), "non-finite gradient");
     }
 
     #[test]

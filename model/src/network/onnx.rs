@@ -351,14 +351,14 @@ impl Builder {
         ))
     }
 
-    /// `x / max(‖x‖₂, floor)` over axis 1, as `layers::l2_normalize`.
+    /// `x / √max(Σx², floor²)` over axis 1, as `layers::l2_normalize`.
     fn l2_normalize(&mut self, x: &str) -> String {
         let sq = self.node("Mul", &[x, x], vec![]);
         let axes = self.i64_tensor("axes", &[1]);
         let sum = self.node("ReduceSum", &[&sq, &axes], vec![int("keepdims", 1)]);
+        let floor = self.scalar((L2_FLOOR * L2_FLOOR) as f32);
+        let sum = self.node("Max", &[&sum, &floor], vec![]);
         let norm = self.node("Sqrt", &[&sum], vec![]);
-        let floor = self.scalar(L2_FLOOR as f32);
-        let norm = self.node("Max", &[&norm, &floor], vec![]);
         self.node("Div", &[x, &norm], vec![])
     }
 

@@ -1,0 +1,353 @@
+//! `treeon-train eval`: the network or a baseline on the held-out test trees, with the
+//! metrics of [`crate::metrics`]; a per-tree CSV and a summary.
+//!
+//! Baselines (same inputs: the DSM of the target crown and the orthophoto under the first
+//! sun):
+//! - `2.5d`: the DSM surface as points — each DSM cell under the crown sampled at its
+//!   surface height, coloured from the orthophoto — what a 2.5D map shows;
+//! - `ellipsoid`: an ellipsoid crown fitted to the DSM (its horizontal extent, its top, a
+//!   crown base at the lower decile of the crown's surface heights) on a trunk, coloured
+//!   with the crown's mean orthophoto colour and bark.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use treeon_model::network::load_weights;
+use treeon_model::{InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree};
+
+use crate::data::{DataError, Part, Tree, load_part};
+use crate::metrics::{compare, coverage, hull_volume};
+
+/// Why an evaluation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Weights(#[from] treeon_model::network::WeightsError),
+    #[error(transparent)]
+    Model(#[from] treeon_model::ModelError),
+}
+
+/// What is evaluated.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Method {
+    Network(std::path::PathBuf),
+    Surface25d,
+    Ellipsoid,
+}
+
+impl Method {
+    pub fn name(&self) -> String {
+        match self {
+            Method::Network(p) => format!("network {}", p.display()),
+            Method::Surface25d => "2.5D surface".into(),
+            Method::Ellipsoid => "ellipsoid + trunk".into(),
+        }
+    }
+}
+
+/// The metrics of one test tree.
+#[derive(Debug, Clone, Serialize)]
+pub struct TreeRow {
+    pub index: usize,
+    pub species: String,
+    pub height_m: f64,
+    pub points: usize,
+    pub cd_m2: f64,
+    pub ncd: f64,
+    pub f1_unit: f64,
+    pub f1_m: f64,
+    pub delta_e00: f64,
+}
+
+/// The summary over the test set.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub method: String,
+    pub trees: usize,
+    pub cd_m2: f64,
+    pub ncd: f64,
+    pub f1_unit: f64,
+    pub f1_m: f64,
+    pub cov: f64,
+    pub delta_e00: f64,
+    pub eps_unit: f64,
+    pub eps_m: f64,
+}
+
+const BARK: [u8; 3] = [92, 72, 54];
+
+fn ortho(t: &Tree) -> Result<image::RgbImage, DataError> {
+    let p = t.dir.join(&t.record.suns[0].ortho);
+    image::open(&p)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| DataError::File {
+            path: p,
+            problem: e.to_string(),
+        })
+}
+
+/// The orthophoto colour at (x, y) metres in the sample frame.
+fn ortho_colour(img: &image::RgbImage, t: &Tree, x: f64, y: f64) -> [u8; 3] {
+    let r = &t.record;
+    let res = r.footprint_m / r.ortho_px as f64;
+    let west = r.window_centre[0] - r.footprint_m / 2.0;
+    let north = r.window_centre[1] + r.footprint_m / 2.0;
+    let c = (((x - west) / res) as i64).clamp(0, img.width() as i64 - 1) as u32;
+    let row = (((north - y) / res) as i64).clamp(0, img.height() as i64 - 1) as u32;
+    img.get_pixel(c, row).0
+}
+
+/// The DSM cells under the target crown: (x, y, surface height) at cell centres — the cells
+/// holding the target's DSM volume points, at the height of `dsm.png`.
+fn crown_cells(t: &Tree) -> Result<Vec<(f64, f64, f64)>, DataError> {
+    let r = &t.record;
+    let p = t.dir.join("dsm.png");
+    let img = image::open(&p)
+        .map_err(|e| DataError::File {
+            path: p.clone(),
+            problem: e.to_string(),
+        })?
+        .to_luma8();
+    let n = r.dsm_px;
+    let res = r.footprint_m / n as f64;
+    let west = r.window_centre[0] - r.footprint_m / 2.0;
+    let north = r.window_centre[1] + r.footprint_m / 2.0;
+    let cube = r.dsm_unit_cube;
+    let mut hit = vec![false; n * n];
+    for q in &t.dsm {
+        let m = cube.invert(q.map(|v| v as f64));
+        let c = ((m[0] - west) / res).floor();
+        let row = ((north - m[1]) / res).floor();
+        if c >= 0.0 && row >= 0.0 && (c as usize) < n && (row as usize) < n {
+            hit[row as usize * n + c as usize] = true;
+        }
+    }
+    let mut out = Vec::new();
+    for row in 0..n {
+        for c in 0..n {
+            if hit[row * n + c] {
+                let h = img.get_pixel(c as u32, row as u32).0[0] as f64 / 255.0 * r.dsm_png_max_m;
+                out.push((
+                    west + (c as f64 + 0.5) * res,
+                    north - (row as f64 + 0.5) * res,
+                    h,
+                ));
+            }
+        }
+    }
+    Ok(out)
+}
+
+type Cloud = (Vec<[f32; 3]>, Vec<[u8; 3]>);
+
+fn surface_baseline(t: &Tree, points: usize) -> Result<Cloud, DataError> {
+    let cells = crown_cells(t)?;
+    let img = ortho(t)?;
+    let res = t.record.footprint_m / t.record.dsm_px as f64;
+    let mut rng = ChaCha8Rng::seed_from_u64(t.record.index as u64);
+    let (mut p, mut c) = (Vec::new(), Vec::new());
+    if cells.is_empty() {
+        return Ok((p, c));
+    }
+    for k in 0..points {
+        let (x, y, h) = cells[k % cells.len()];
+        let (x, y) = (
+            x + (rng.random::<f64>() - 0.5) * res,
+            y + (rng.random::<f64>() - 0.5) * res,
+        );
+        p.push([x as f32, y as f32, h as f32]);
+        c.push(ortho_colour(&img, t, x, y));
+    }
+    Ok((p, c))
+}
+
+fn ellipsoid_baseline(t: &Tree, points: usize) -> Result<Cloud, DataError> {
+    let cells = crown_cells(t)?;
+    let img = ortho(t)?;
+    if cells.is_empty() {
+        return Ok((vec![], vec![]));
+    }
+    let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
+    let mut heights: Vec<f64> = Vec::with_capacity(cells.len());
+    let mut rgb = [0.0f64; 3];
+    let res = t.record.footprint_m / t.record.dsm_px as f64;
+    for (x, y, h) in &cells {
+        lo = [lo[0].min(*x), lo[1].min(*y)];
+        hi = [hi[0].max(*x), hi[1].max(*y)];
+        heights.push(*h);
+        let col = ortho_colour(&img, t, *x, *y);
+        for i in 0..3 {
+            rgb[i] += col[i] as f64;
+        }
+    }
+    heights.sort_by(f64::total_cmp);
+    let top = *heights.last().expect("cells");
+    let base = heights[heights.len() / 10].min(0.9 * top).max(0.05 * top);
+    let crown = rgb.map(|v| (v / cells.len() as f64).round() as u8);
+    let (cx, cy) = ((lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0);
+    let (a, b) = ((hi[0] - lo[0] + res) / 2.0, (hi[1] - lo[1] + res) / 2.0);
+    let c = ((top - base) / 2.0).max(0.25);
+    let cz = base + c;
+    let mut rng = ChaCha8Rng::seed_from_u64(t.record.index as u64 ^ 0xE11);
+    let trunk = points / 10;
+    let (mut p, mut col) = (Vec::with_capacity(points), Vec::with_capacity(points));
+    for _ in 0..points - trunk {
+        // A uniform direction, scaled to the ellipsoid's surface.
+        let z: f64 = rng.random_range(-1.0..1.0);
+        let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+        let r = (1.0 - z * z).sqrt();
+        p.push([
+            (cx + a * r * phi.cos()) as f32,
+            (cy + b * r * phi.sin()) as f32,
+            (cz + c * z) as f32,
+        ]);
+        col.push(crown);
+    }
+    let radius = (0.04 * top).clamp(0.1, 0.6);
+    for _ in 0..trunk {
+        let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+        p.push([
+            (cx + radius * phi.cos()) as f32,
+            (cy + radius * phi.sin()) as f32,
+            rng.random_range(0.0..cz) as f32,
+        ]);
+        col.push(BARK);
+    }
+    Ok((p, col))
+}
+
+/// Evaluates `method` on the test trees of `data` (the last `test_trees` samples), at most
+/// `limit` of them. F1 at `eps_unit` in the ground truth's unit cube and at `eps_m` metres.
+pub fn evaluate(
+    data: &Path,
+    method: &Method,
+    test_trees: usize,
+    limit: Option<usize>,
+    eps_unit: f64,
+    eps_m: f64,
+) -> Result<(Summary, Vec<TreeRow>), EvalError> {
+    // The network's input size; baselines read the DSM at the default network's size.
+    let (engine, px, pts) = match method {
+        Method::Network(w) => {
+            let device = burn::prelude::Device::flex();
+            let loaded = load_weights(w, &device)?;
+            let (px, pts) = (loaded.config.image_px, loaded.config.dsm_points);
+            let mut e = NetworkReconstructor::new(loaded, device, "cpu (burn flex)".into());
+            // Evaluated as served, without densification (the paper evaluates the top-K).
+            e.params = InferenceParams {
+                density_per_m3: 0.0,
+                ..InferenceParams::default()
+            };
+            (Some(e), px, pts)
+        }
+        // Baselines see every DSM point of the sample.
+        _ => (None, 64, crate::data::dataset_dsm_points(data)?),
+    };
+    let trees = load_part(data, Part::Test, test_trees, px, pts, limit)?;
+    let mut rows = Vec::with_capacity(trees.len());
+    let mut preds: Vec<Vec<[f32; 3]>> = Vec::new();
+    let mut gts: Vec<Vec<[f32; 3]>> = Vec::new();
+    for t in &trees {
+        let (p, c): Cloud = match (method, &engine) {
+            (Method::Network(_), Some(e)) => {
+                let prepared = PreparedTree {
+                    id: t.record.index as u64,
+                    image: t.images[0].clone(),
+                    dsm: t.dsm.clone(),
+                    cube: t.record.dsm_unit_cube,
+                };
+                let cloud = e
+                    .reconstruct_prepared(&[prepared], &mut InferenceTimings::default())?
+                    .remove(0);
+                (cloud.positions, cloud.colours)
+            }
+            (Method::Surface25d, _) => surface_baseline(t, t.gt_m.len())?,
+            _ => ellipsoid_baseline(t, t.gt_m.len())?,
+        };
+        let gt_rgb: Vec<[u8; 3]> = t
+            .gt_rgb
+            .iter()
+            .map(|c| c.map(|v| (v * 255.0).round() as u8))
+            .collect();
+        let m = compare(&p, Some(&c), &t.gt_m, Some(&gt_rgb), eps_m);
+        let cube = t.record.gt_unit_cube;
+        let unit = |v: &[[f32; 3]]| -> Vec<[f32; 3]> {
+            v.iter()
+                .map(|q| cube.apply(q.map(|x| x as f64)).map(|x| x as f32))
+                .collect()
+        };
+        let mu = compare(&unit(&p), None, &unit(&t.gt_m), None, eps_unit);
+        let v = hull_volume(&t.gt_m).max(1e-9);
+        rows.push(TreeRow {
+            index: t.record.index,
+            species: t.record.species.clone(),
+            height_m: t.record.height_m,
+            points: p.len(),
+            cd_m2: m.cd,
+            ncd: m.cd / v.powf(2.0 / 3.0),
+            f1_unit: mu.f1,
+            f1_m: m.f1,
+            delta_e00: m.delta_e00,
+        });
+        preds.push(p);
+        gts.push(t.gt_m.clone());
+    }
+    let n = rows.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&TreeRow) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    let summary = Summary {
+        method: method.name(),
+        trees: rows.len(),
+        cd_m2: mean(&|r| r.cd_m2),
+        ncd: mean(&|r| r.ncd),
+        f1_unit: mean(&|r| r.f1_unit),
+        f1_m: mean(&|r| r.f1_m),
+        cov: coverage(&preds, &gts, 512),
+        delta_e00: mean(&|r| r.delta_e00),
+        eps_unit,
+        eps_m,
+    };
+    Ok((summary, rows))
+}
+
+/// The per-tree CSV.
+pub fn rows_csv(rows: &[TreeRow]) -> String {
+    let mut s = String::from("index,species,height_m,points,cd_m2,ncd,f1_unit,f1_m,delta_e00\n");
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "{},{},{:.2},{},{:.5},{:.5},{:.4},{:.4},{:.3}",
+            r.index,
+            r.species,
+            r.height_m,
+            r.points,
+            r.cd_m2,
+            r.ncd,
+            r.f1_unit,
+            r.f1_m,
+            r.delta_e00
+        );
+    }
+    s
+}
+
+/// One Markdown table row of a summary.
+pub fn summary_row(s: &Summary) -> String {
+    format!(
+        "| {} | {} | {:.3} | {:.4} | {:.3} | {:.3} | {:.1} % | {:.2} |",
+        s.method,
+        s.trees,
+        s.cd_m2,
+        s.ncd,
+        s.f1_unit,
+        s.f1_m,
+        100.0 * s.cov,
+        s.delta_e00
+    )
+}
+
+pub const SUMMARY_HEADER: &str = "| method | trees | CD (m²) | NCD | F1 @ ε unit | F1 @ ε m | COV | ΔE00 |\n|---|---|---|---|---|---|---|---|";
