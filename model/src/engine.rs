@@ -634,6 +634,26 @@ mod tests {
     }
 
     #[test]
+    fn top_k_follows_the_hull_volume() {
+        // Without densification a tree keeps exactly K = clamp(k_per_volume × hull, k_min,
+        // k_max) points, K growing with the DSM hull's volume (unit-cube units).
+        let mut e = engine();
+        e.params.density_per_m3 = 0.0;
+        e.params.k_per_volume = 5_000.0;
+        e.params.k_min = 100;
+        e.params.k_max = 5_000;
+        let t = tree(4);
+        let prepared = e.prepare(&t).unwrap();
+        let hull = hull_volume(&prepared.dsm);
+        assert!(hull > 0.01, "{hull}");
+        let want = ((5_000.0 * hull) as usize).clamp(100, 5_000);
+        let out = e.reconstruct(&[t]).unwrap();
+        assert_eq!(out[0].len(), want);
+        e.params.k_max = 150;
+        assert_eq!(e.reconstruct(&[tree(4)]).unwrap()[0].len(), 150);
+    }
+
+    #[test]
     fn deterministic_and_independent_of_batching() {
         let mut e = engine();
         let a = e.reconstruct(&[tree(7)]).unwrap();

@@ -147,14 +147,18 @@ fn check(c: &ModelConfig, with_wgpu: bool) {
     save_weights(&net, c, tmp.path()).unwrap();
     let cpu = Device::flex();
     let on_cpu = load_weights(tmp.path(), &cpu).unwrap().network;
+    let agree = |what: &str, (l, c): (&[f32], &[f32]), (rl, rc): (&[f32], &[f32])| {
+        let (dl, dc) = (max_abs_diff(l, rl), max_abs_diff(c, rc));
+        eprintln!("{what}: max |Δ logit| {dl:.2e}, max |Δ colour| {dc:.2e}");
+        assert!(dl <= 1e-3, "{what}: max |Δ logit| = {dl}");
+        assert!(dc <= 1e-3, "{what}: max |Δ colour| = {dc}");
+    };
     let (l, col) = ours(&on_cpu, &x, &cpu);
-    let (dl, dc) = (
-        max_abs_diff(&l, &ref_logits),
-        max_abs_diff(&col, &ref_colours),
+    agree(
+        "cpu vs onnxruntime",
+        (&l, &col),
+        (&ref_logits, &ref_colours),
     );
-    eprintln!("cpu vs onnxruntime: max |Δ logit| {dl:.2e}, max |Δ colour| {dc:.2e}");
-    assert!(dl <= 1e-3, "cpu: max |Δ logit| = {dl}");
-    assert!(dc <= 1e-3, "cpu: max |Δ colour| = {dc}");
 
     #[cfg(feature = "wgpu")]
     if with_wgpu {
@@ -162,15 +166,12 @@ fn check(c: &ModelConfig, with_wgpu: bool) {
             .expect("a wgpu adapter (lavapipe: apt mesa-vulkan-drivers)");
         let on_gpu = load_weights(tmp.path(), &gpu).unwrap().network;
         let (lg, cg) = ours(&on_gpu, &x, &gpu);
-        let (dl, dc) = (
-            max_abs_diff(&lg, &ref_logits),
-            max_abs_diff(&cg, &ref_colours),
+        agree(
+            &format!("wgpu ({label}) vs onnxruntime"),
+            (&lg, &cg),
+            (&ref_logits, &ref_colours),
         );
-        eprintln!("wgpu ({label}) vs onnxruntime: max |Δ logit| {dl:.2e}, max |Δ colour| {dc:.2e}");
-        assert!(dl <= 1e-3, "wgpu: max |Δ logit| = {dl}");
-        assert!(dc <= 1e-3, "wgpu: max |Δ colour| = {dc}");
-        let (dl, dc) = (max_abs_diff(&lg, &l), max_abs_diff(&cg, &col));
-        assert!(dl <= 1e-3 && dc <= 1e-3, "wgpu vs cpu: {dl}, {dc}");
+        agree("wgpu vs cpu", (&lg, &cg), (&l, &col));
     }
     #[cfg(not(feature = "wgpu"))]
     let _ = with_wgpu;

@@ -302,51 +302,72 @@ impl Builder {
 
     fn conv2d(&mut self, c: &Conv2d, x: &str) -> Result<String, OnnxError> {
         let pads = match &c.padding {
-            PaddingConfig2d::Valid => [0, 0, 0, 0],
+            PaddingConfig2d::Valid => vec![0, 0, 0, 0],
             // ONNX pads are (x1_begin, x2_begin, x1_end, x2_end) = burn's (t, l, b, r).
-            PaddingConfig2d::Explicit(t, l, b, r) => [*t, *l, *b, *r].map(|v| v as i64),
+            PaddingConfig2d::Explicit(t, l, b, r) => vec![*t, *l, *b, *r],
             PaddingConfig2d::Same => return Err(OnnxError::Unsupported("'same' padding".into())),
         };
-        let w = self.weight("conv_w", c.weight.val())?;
-        let mut inputs = vec![x.to_string(), w];
-        if let Some(b) = &c.bias {
-            inputs.push(self.weight("conv_b", b.val())?);
-        }
-        let refs: Vec<&str> = inputs.iter().map(String::as_str).collect();
-        Ok(self.node(
-            "Conv",
-            &refs,
-            vec![
-                ints("kernel_shape", &c.kernel_size.map(|v| v as i64)),
-                ints("strides", &c.stride.map(|v| v as i64)),
-                ints("dilations", &c.dilation.map(|v| v as i64)),
-                ints("pads", &pads),
-                int("group", c.groups as i64),
-            ],
-        ))
+        let b = c.bias.as_ref().map(|b| b.val());
+        self.conv(
+            x,
+            c.weight.val(),
+            b,
+            &c.kernel_size,
+            &c.stride,
+            &c.dilation,
+            &pads,
+            c.groups,
+        )
     }
 
     fn conv1d(&mut self, c: &Conv1d, x: &str) -> Result<String, OnnxError> {
         let pads = match &c.padding {
-            PaddingConfig1d::Valid => [0, 0],
-            PaddingConfig1d::Explicit(l, r) => [*l as i64, *r as i64],
+            PaddingConfig1d::Valid => vec![0, 0],
+            PaddingConfig1d::Explicit(l, r) => vec![*l, *r],
             PaddingConfig1d::Same => return Err(OnnxError::Unsupported("'same' padding".into())),
         };
-        let w = self.weight("conv_w", c.weight.val())?;
+        let b = c.bias.as_ref().map(|b| b.val());
+        self.conv(
+            x,
+            c.weight.val(),
+            b,
+            &[c.kernel_size],
+            &[c.stride],
+            &[c.dilation],
+            &pads,
+            c.groups,
+        )
+    }
+
+    /// One Conv node of any rank.
+    #[allow(clippy::too_many_arguments)]
+    fn conv<const D: usize>(
+        &mut self,
+        x: &str,
+        weight: Tensor<D>,
+        bias: Option<Tensor<1>>,
+        kernel: &[usize],
+        strides: &[usize],
+        dilations: &[usize],
+        pads: &[usize],
+        groups: usize,
+    ) -> Result<String, OnnxError> {
+        let as_i64 = |v: &[usize]| v.iter().map(|&x| x as i64).collect::<Vec<i64>>();
+        let w = self.weight("conv_w", weight)?;
         let mut inputs = vec![x.to_string(), w];
-        if let Some(b) = &c.bias {
-            inputs.push(self.weight("conv_b", b.val())?);
+        if let Some(b) = bias {
+            inputs.push(self.weight("conv_b", b)?);
         }
         let refs: Vec<&str> = inputs.iter().map(String::as_str).collect();
         Ok(self.node(
             "Conv",
             &refs,
             vec![
-                ints("kernel_shape", &[c.kernel_size as i64]),
-                ints("strides", &[c.stride as i64]),
-                ints("dilations", &[c.dilation as i64]),
-                ints("pads", &pads),
-                int("group", c.groups as i64),
+                ints("kernel_shape", &as_i64(kernel)),
+                ints("strides", &as_i64(strides)),
+                ints("dilations", &as_i64(dilations)),
+                ints("pads", &as_i64(pads)),
+                int("group", groups as i64),
             ],
         ))
     }
