@@ -129,6 +129,13 @@ enum Command {
         #[arg(long)]
         eval_limit: Option<usize>,
     },
+    /// Draws the training curves of a fit log (log.csv) as a PNG (fit does it every epoch).
+    Plot {
+        #[arg(long)]
+        log: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Evaluates trained weights, or a baseline, on the dataset's held-out test trees: CD,
     /// NCD, F1 (unit cube and metres), COV and ΔE00; a per-tree CSV and a summary row.
     Eval {
@@ -465,6 +472,10 @@ fn main() -> anyhow::Result<()> {
             println!("initialised network {version} in {}", out.display());
         }
         Command::Fit(args) => run_fit(args)?,
+        Command::Plot { log, out } => {
+            treeon_trainer::plot::plot_log(&log, &out).map_err(anyhow::Error::msg)?;
+            println!("wrote {}", out.display());
+        }
         Command::Ablations { fit, eval_limit } => run_ablations(fit, eval_limit)?,
         Command::Eval {
             data,

@@ -102,6 +102,7 @@ pub fn plot_log(csv: &Path, png: &Path) -> Result<(), String> {
         }
         chart
             .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
