@@ -2,6 +2,7 @@
 
 import io
 import json
+import re
 import os
 import shutil
 import subprocess
@@ -107,3 +108,22 @@ def test_export_onnx_refuses_missing_weights(tmp_path):
                         str(tmp_path / "x.onnx")], capture_output=True, text=True, timeout=60)
     assert p.returncode != 0
     assert "nope" in p.stderr
+
+
+def test_bench_model_reports_every_row():
+    """`treeon bench model` (the benchmark behind docs/benchmarks.md) on the tiny network:
+    one row per backend × network × batch, with counted FLOPs, a matmul fraction and memory."""
+    from conftest import BIN
+    p = subprocess.run([str(BIN), "bench", "model", "--presets", "tiny", "--batches", "1,2",
+                        "--runs", "1", "--radius-m", "2"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert re.search(r"1024² f32 matmul [\d.]+ GFLOP/s", p.stdout)
+    rows = [l.split("|")[1:-1] for l in p.stdout.splitlines() if l.startswith("| tiny ")]
+    assert [int(r[2]) for r in rows] == [1, 2]
+    for r in rows:
+        ms, net_ms, post_ms = float(r[3]), float(r[4]), float(r[5])
+        assert ms > 0 and abs(ms - net_ms - post_ms) < 0.05 * ms + 0.2
+        assert float(r[7]) > 0 and r[9].strip().endswith("%")
+        assert int(r[10]) > 0 and float(r[11]) > 0  # points per tree, peak RSS MiB
+    bad = subprocess.run([str(BIN), "bench", "model", "--presets", "huge"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "unknown preset" in bad.stderr
