@@ -193,6 +193,12 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
     assert "| network" in p.stdout
     trees = (tmp_path / "trees.csv").read_text().splitlines()
     assert trees[0].startswith("index,species,height_m,points,cd_m2") and len(trees) == 4
+    # Fewer queries per tree: a valid evaluation with its own counts; a malformed pair is refused.
+    p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+            "--queries", "512,256")
+    assert "| network" in p.stdout
+    bad = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--queries", "512", ok=False)
+    assert bad.returncode != 0 and "COARSE,FINE" in bad.stderr
     p = run("eval", "--data", tiny_dataset, "--baseline", "ellipsoid", "--test-trees", 3)
     assert "| ellipsoid + trunk | 3 |" in p.stdout
 

@@ -230,6 +230,7 @@ pub fn evaluate(
     limit: Option<usize>,
     eps_unit: f64,
     eps_m: f64,
+    queries: Option<(usize, usize)>,
 ) -> Result<(Summary, Vec<TreeRow>), EvalError> {
     // The network's input size; baselines read the DSM at the default network's size.
     let (engine, px, pts) = match method {
@@ -239,9 +240,13 @@ pub fn evaluate(
             let (px, pts) = (loaded.config.image_px, loaded.config.dsm_points);
             let mut e = NetworkReconstructor::new(loaded, device, "cpu (burn flex)".into());
             // Evaluated as served, without densification (the paper evaluates the top-K).
+            let d = InferenceParams::default();
+            let (coarse, fine) = queries.unwrap_or((d.coarse_queries, d.fine_queries));
             e.params = InferenceParams {
                 density_per_m3: 0.0,
-                ..InferenceParams::default()
+                coarse_queries: coarse,
+                fine_queries: fine,
+                ..d
             };
             (Some(e), px, pts)
         }

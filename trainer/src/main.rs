@@ -161,6 +161,9 @@ enum Command {
         /// Per-tree CSV.
         #[arg(long)]
         csv: Option<PathBuf>,
+        /// The network's first- and second-pass queries per tree [default: the engine's].
+        #[arg(long, value_delimiter = ',')]
+        queries: Option<Vec<usize>>,
     },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
@@ -320,6 +323,7 @@ fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
                 eval_limit,
                 0.02,
                 0.25,
+                None,
             )?;
             let row = summary_row(&summary);
             let row = row.replacen(
@@ -486,6 +490,7 @@ fn main() -> anyhow::Result<()> {
             eps_unit,
             eps_m,
             csv,
+            queries,
         } => {
             use treeon_trainer::eval::{Method, SUMMARY_HEADER, evaluate, rows_csv, summary_row};
             let method = match (weights, baseline.as_deref()) {
@@ -495,8 +500,14 @@ fn main() -> anyhow::Result<()> {
                 (None, Some(other)) => anyhow::bail!("--baseline {other}: 2.5d or ellipsoid"),
                 _ => anyhow::bail!("give --weights or --baseline, not both"),
             };
-            let (summary, rows) = evaluate(&data, &method, test_trees, limit, eps_unit, eps_m)
-                .with_context(|| format!("evaluating on {}", data.display()))?;
+            let queries = match queries.as_deref() {
+                None => None,
+                Some([coarse, fine]) => Some((*coarse, *fine)),
+                Some(_) => anyhow::bail!("--queries takes COARSE,FINE"),
+            };
+            let (summary, rows) =
+                evaluate(&data, &method, test_trees, limit, eps_unit, eps_m, queries)
+                    .with_context(|| format!("evaluating on {}", data.display()))?;
             if let Some(p) = csv {
                 std::fs::write(&p, rows_csv(&rows))
                     .with_context(|| format!("writing {}", p.display()))?;

@@ -181,7 +181,7 @@ fn evaluation_scores_the_network_and_both_baselines() {
         Method::Surface25d,
         Method::Ellipsoid,
     ] {
-        let (s, rows) = evaluate(&data, &m, 3, None, 0.02, 0.25).unwrap();
+        let (s, rows) = evaluate(&data, &m, 3, None, 0.02, 0.25, None).unwrap();
         assert_eq!(s.trees, 3);
         assert_eq!(rows.len(), 3);
         assert!(s.cd_m2.is_finite() && s.cd_m2 > 0.0, "{s:?}");
