@@ -442,8 +442,8 @@ fn around_best(
         .collect()
 }
 
-/// Volume of the convex hull of the points (unit-cube units); 0 when degenerate.
-fn hull_volume(pts: &[[f32; 3]]) -> f64 {
+/// Volume of the convex hull of the points (in their units cubed); 0 when degenerate.
+pub fn hull_volume(pts: &[[f32; 3]]) -> f64 {
     let v: Vec<Vec<f64>> = pts
         .iter()
         .map(|p| p.iter().map(|c| *c as f64).collect())

@@ -24,7 +24,7 @@ mod unit;
 
 pub use engine::{
     BackendChoice, InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree,
-    choose_device, image_data,
+    choose_device, hull_volume, image_data,
 };
 pub use error::ModelError;
 pub use input::{HeightPatch, TreeInput};

@@ -152,16 +152,9 @@ pub fn coverage(preds: &[Vec<[f32; 3]>], gts: &[Vec<[f32; 3]>], points: usize) -
     hit.iter().filter(|h| **h).count() as f64 / gs.len() as f64
 }
 
-/// Volume of the convex hull (m³ for metres); 0 when degenerate.
-pub fn hull_volume(points: &[[f32; 3]]) -> f64 {
-    let v: Vec<Vec<f64>> = points
-        .iter()
-        .map(|p| p.iter().map(|c| *c as f64).collect())
-        .collect();
-    chull::ConvexHull::try_new(&v, 1e-9, None)
-        .map(|h| h.volume().abs())
-        .unwrap_or(0.0)
-}
+/// Volume of the convex hull (m³ for metres); 0 when degenerate — the engine's own, which
+/// scales top-K by it.
+pub use treeon_model::hull_volume;
 
 #[cfg(test)]
 mod tests {
