@@ -84,6 +84,13 @@ impl Tree {
     }
 }
 
+/// SplitMix64's output mix: a well-mixed 64-bit hash (the split; seeds per tree and epoch).
+pub fn mix64(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 /// Which part of the dataset a tree belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Part {
@@ -98,40 +105,34 @@ pub fn part_of(index: usize, total: usize, test: usize) -> Part {
     if index >= total.saturating_sub(test) {
         return Part::Test;
     }
-    // SplitMix64 of the index: the same split for every run and every dataset size.
-    let mut z = (index as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^= z >> 31;
-    if z % 100 < 15 {
+    // A hash of the index: the same split for every run and every dataset size.
+    if mix64((index as u64).wrapping_add(0x9E37_79B9_7F4A_7C15)) % 100 < 15 {
         Part::Validation
     } else {
         Part::Train
     }
 }
 
-/// The number of samples in a dataset (from its manifest).
-pub fn dataset_size(dir: &Path) -> Result<usize, DataError> {
+/// A number from the dataset's manifest, at `pointer` (JSON pointer, e.g. `/trees`).
+fn manifest_count(dir: &Path, pointer: &str) -> Result<usize, DataError> {
     let path = dir.join("manifest.json");
     let text =
         std::fs::read_to_string(&path).map_err(|_| DataError::NotADataset(dir.to_owned()))?;
     let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(&path, e))?;
-    v["trees"]
-        .as_u64()
+    v.pointer(pointer)
+        .and_then(|n| n.as_u64())
         .map(|n| n as usize)
-        .ok_or_else(|| file_err(&path, "no \"trees\" count"))
+        .ok_or_else(|| file_err(&path, format!("no count at {pointer}")))
 }
 
-/// DSM points per sample in a dataset (from its manifest).
+/// The number of samples in a dataset.
+pub fn dataset_size(dir: &Path) -> Result<usize, DataError> {
+    manifest_count(dir, "/trees")
+}
+
+/// DSM points per sample in a dataset.
 pub fn dataset_dsm_points(dir: &Path) -> Result<usize, DataError> {
-    let path = dir.join("manifest.json");
-    let text =
-        std::fs::read_to_string(&path).map_err(|_| DataError::NotADataset(dir.to_owned()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| file_err(&path, e))?;
-    v["spec"]["dsm_points"]
-        .as_u64()
-        .map(|n| n as usize)
-        .ok_or_else(|| file_err(&path, "no \"spec.dsm_points\""))
+    manifest_count(dir, "/spec/dsm_points")
 }
 
 /// Points with their colours in [0, 1], if the file has colours.
