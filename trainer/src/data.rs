@@ -164,19 +164,20 @@ fn read_las(path: &Path) -> Result<LasPoints, DataError> {
 pub use treeon_model::image_data as image_tensor_data;
 
 /// Loads sample `index` of the dataset in `dir` for a network with `image_px` crops and
-/// `dsm_points` DSM points.
+/// `dsm_points` DSM points, with the orthophotos of the first `suns` suns (all: `None`).
 pub fn load_tree(
     dir: &Path,
     index: usize,
     image_px: usize,
     dsm_points: usize,
+    suns: Option<usize>,
 ) -> Result<Tree, DataError> {
     let sdir = dir.join("samples").join(format!("{index:05}"));
     let path = sdir.join("tree.json");
     let text = std::fs::read_to_string(&path).map_err(|e| file_err(&path, e))?;
     let record: TreeRecord = serde_json::from_str(&text).map_err(|e| file_err(&path, e))?;
     let mut images = Vec::with_capacity(record.suns.len());
-    for s in &record.suns {
+    for s in record.suns.iter().take(suns.unwrap_or(usize::MAX)) {
         let p = sdir.join(&s.ortho);
         let img = image::open(&p).map_err(|e| file_err(&p, e))?.to_rgb8();
         images.push(image_tensor_data(&img, image_px));
@@ -231,7 +232,7 @@ pub fn load_tree(
     })
 }
 
-/// Loads every sample of `part` (in parallel).
+/// Loads every sample of `part` (in parallel); `suns` as in [`load_tree`].
 pub fn load_part(
     dir: &Path,
     part: Part,
@@ -239,6 +240,7 @@ pub fn load_part(
     image_px: usize,
     dsm_points: usize,
     limit: Option<usize>,
+    suns: Option<usize>,
 ) -> Result<Vec<Tree>, DataError> {
     let total = dataset_size(dir)?;
     if test >= total {
@@ -254,7 +256,7 @@ pub fn load_part(
     }
     indices
         .par_iter()
-        .map(|&i| load_tree(dir, i, image_px, dsm_points))
+        .map(|&i| load_tree(dir, i, image_px, dsm_points, suns))
         .collect()
 }
 

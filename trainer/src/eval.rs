@@ -253,7 +253,8 @@ pub fn evaluate(
         // Baselines see every DSM point of the sample.
         _ => (None, 64, crate::data::dataset_dsm_points(data)?),
     };
-    let trees = load_part(data, Part::Test, test_trees, px, pts, limit)?;
+    // Only the first sun's orthophoto is evaluated on.
+    let trees = load_part(data, Part::Test, test_trees, px, pts, limit, Some(1))?;
     let mut rows = Vec::with_capacity(trees.len());
     let mut preds: Vec<Vec<[f32; 3]>> = Vec::new();
     let mut gts: Vec<Vec<[f32; 3]>> = Vec::new();

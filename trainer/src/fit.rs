@@ -529,8 +529,24 @@ pub fn fit(
     std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
     let (mut net, mut optim, mut state) = start_or_resume(out, o, resume, device)?;
     let (px, pts) = (o.config.image_px, o.config.dsm_points);
-    let train = load_part(data, Part::Train, o.test_trees, px, pts, o.train_limit)?;
-    let val = load_part(data, Part::Validation, o.test_trees, px, pts, o.val_limit)?;
+    let train = load_part(
+        data,
+        Part::Train,
+        o.test_trees,
+        px,
+        pts,
+        o.train_limit,
+        None,
+    )?;
+    let val = load_part(
+        data,
+        Part::Validation,
+        o.test_trees,
+        px,
+        pts,
+        o.val_limit,
+        None,
+    )?;
     if train.is_empty() || val.is_empty() {
         return Err(FitError::Options(format!(
             "{} training and {} validation trees: the dataset is too small",
