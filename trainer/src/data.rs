@@ -50,6 +50,14 @@ pub struct TreeRecord {
     pub dsm_png_max_m: f64,
 }
 
+impl TreeRecord {
+    /// The window's north-west corner (sample frame, metres).
+    pub fn window_north_west(&self) -> (f64, f64) {
+        let half = self.footprint_m / 2.0;
+        (self.window_centre[0] - half, self.window_centre[1] + half)
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 pub struct SunEntry {
     /// Unit vector towards the sun (x east, y north, z up).

@@ -95,8 +95,7 @@ fn ortho(t: &Tree) -> Result<image::RgbImage, DataError> {
 fn ortho_colour(img: &image::RgbImage, t: &Tree, x: f64, y: f64) -> [u8; 3] {
     let r = &t.record;
     let res = r.footprint_m / r.ortho_px as f64;
-    let west = r.window_centre[0] - r.footprint_m / 2.0;
-    let north = r.window_centre[1] + r.footprint_m / 2.0;
+    let (west, north) = r.window_north_west();
     let c = (((x - west) / res) as i64).clamp(0, img.width() as i64 - 1) as u32;
     let row = (((north - y) / res) as i64).clamp(0, img.height() as i64 - 1) as u32;
     img.get_pixel(c, row).0
@@ -115,8 +114,7 @@ fn crown_cells(t: &Tree) -> Result<Vec<(f64, f64, f64)>, DataError> {
         .to_luma8();
     let n = r.dsm_px;
     let res = r.footprint_m / n as f64;
-    let west = r.window_centre[0] - r.footprint_m / 2.0;
-    let north = r.window_centre[1] + r.footprint_m / 2.0;
+    let (west, north) = r.window_north_west();
     let cube = r.dsm_unit_cube;
     let mut hit = vec![false; n * n];
     for q in &t.dsm {
