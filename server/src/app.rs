@@ -1,21 +1,24 @@
 //! The HTTP application: state, routes and handlers.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use axum::body::Body;
-use axum::extract::rejection::PathRejection;
-use axum::extract::{MatchedPath, Path, Request, State};
+use axum::extract::rejection::{PathRejection, QueryRejection};
+use axum::extract::{MatchedPath, Path, Query, Request, State};
 use axum::http::{HeaderName, HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
+use axum::routing::{MethodRouter, get};
 use axum::{Json, Router};
 use serde_json::json;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
 use treeon_model::Reconstructor;
+use treeon_tiles::crs::PointCrs;
+use treeon_tiles::geojson::FeatureGeometry;
 use treeon_tiles::{Dataset, TileId};
 
 use crate::error::ApiError;
@@ -30,6 +33,10 @@ pub struct AppState {
     pub data_dir: PathBuf,
     /// Bounds the tiles computed at once (CPU- and memory-heavy); further requests wait.
     pub compute_slots: tokio::sync::Semaphore,
+    /// Each dataset's `tileset.json`, built on first request (it reads the height rasters
+    /// over the whole dataset) and kept for the life of the process: it depends only on the
+    /// rasters, the settings and the model, which a running server does not change.
+    pub tilesets: Mutex<HashMap<String, Arc<Vec<u8>>>>,
 }
 
 pub type SharedState = Arc<AppState>;
@@ -43,29 +50,92 @@ static X_REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
 pub enum TileFormat {
     Las,
     Laz,
+    /// 3D Tiles 1.1 content (glTF binary).
+    Glb,
+    /// The GeoJSON tree inventory.
+    Json,
 }
 
+/// The extensions, as error messages list them.
+const FORMATS: &str = "las, laz, glb, json";
+
 impl TileFormat {
+    pub const ALL: [TileFormat; 4] = [Self::Las, Self::Laz, Self::Glb, Self::Json];
+
     fn parse(ext: &str) -> Option<Self> {
-        match ext {
-            "las" => Some(Self::Las),
-            "laz" => Some(Self::Laz),
-            _ => None,
-        }
+        Self::ALL.into_iter().find(|f| f.name() == ext)
     }
 
-    fn name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             Self::Las => "las",
             Self::Laz => "laz",
+            Self::Glb => "glb",
+            Self::Json => "json",
         }
     }
 
-    fn content_type(self) -> &'static str {
+    pub fn content_type(self) -> &'static str {
         match self {
             Self::Las => "application/vnd.las",
             Self::Laz => "application/vnd.laszip",
+            Self::Glb => "model/gltf-binary",
+            Self::Json => "application/geo+json",
         }
+    }
+}
+
+/// The query parameters of a tile request, each valid for some formats only.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TileOptions {
+    /// `crs` (las, laz): `dataset` (default), `4978` or `3857`.
+    pub crs: PointCrs,
+    /// `geometry` (json): `apex` (default) or `crown`.
+    pub geometry: FeatureGeometry,
+}
+
+impl TileOptions {
+    /// Parses the query pairs for `format`: unknown names, repeated names, values out of
+    /// range and parameters that the format does not take are `invalid_query` errors.
+    pub fn parse(format: TileFormat, pairs: &[(String, String)]) -> Result<Self, ApiError> {
+        let bad = |m: String| ApiError::bad_request("invalid_query", m);
+        let mut opts = TileOptions::default();
+        let mut seen = Vec::new();
+        for (k, v) in pairs {
+            if seen.contains(&k.as_str()) {
+                return Err(bad(format!("query parameter {k:?} given twice")));
+            }
+            seen.push(k);
+            let takes = |formats: &[TileFormat]| {
+                if formats.contains(&format) {
+                    Ok(())
+                } else {
+                    Err(bad(format!(
+                        "query parameter {k:?} does not apply to .{}",
+                        format.name()
+                    )))
+                }
+            };
+            match k.as_str() {
+                "crs" => {
+                    takes(&[TileFormat::Las, TileFormat::Laz])?;
+                    opts.crs = PointCrs::parse(v).ok_or_else(|| {
+                        bad(format!("crs must be dataset, 4978 or 3857, got {v:?}"))
+                    })?;
+                }
+                "geometry" => {
+                    takes(&[TileFormat::Json])?;
+                    opts.geometry = FeatureGeometry::parse(v)
+                        .ok_or_else(|| bad(format!("geometry must be apex or crown, got {v:?}")))?;
+                }
+                _ => {
+                    return Err(bad(format!(
+                        "unknown query parameter {k:?}; known: crs (las, laz), geometry (json)"
+                    )));
+                }
+            }
+        }
+        Ok(opts)
     }
 }
 
@@ -74,7 +144,7 @@ pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), 
     let (y, ext) = file.rsplit_once('.').ok_or_else(|| {
         ApiError::bad_request(
             "missing_format",
-            format!("{file:?} has no format extension; use .las or .laz"),
+            format!("{file:?} has no format extension; use one of {FORMATS}"),
         )
     })?;
     // Canonical decimal only: no sign, no leading zeros (one tile, one URL).
@@ -96,7 +166,7 @@ pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), 
     let format = TileFormat::parse(ext).ok_or_else(|| {
         ApiError::bad_request(
             "unknown_format",
-            format!("unknown format {ext:?}; supported: las, laz"),
+            format!("unknown format {ext:?}; supported: {FORMATS}"),
         )
     })?;
     let tile =
@@ -115,13 +185,9 @@ pub fn router(state: SharedState) -> Router {
             .to_owned();
         tracing::info_span!("request", method = %req.method(), uri = %req.uri(), request_id = %id)
     };
-    Router::new()
-        .route("/trees/{z}/{x}/{file}", get(default_tile))
-        .route("/datasets/{name}/trees/{z}/{x}/{file}", get(dataset_tile))
-        .route("/datasets", get(datasets))
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
+    routes()
+        .into_iter()
+        .fold(Router::new(), |r, (path, handler)| r.route(path, handler))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(middleware::from_fn_with_state(state.clone(), track))
@@ -132,6 +198,21 @@ pub fn router(state: SharedState) -> Router {
             MakeRequestUuid,
         ))
         .with_state(state)
+}
+
+/// Every route with its handler (the OpenAPI document is checked against this list).
+pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
+    vec![
+        ("/trees/{z}/{x}/{file}", get(default_tile)),
+        ("/datasets/{name}/trees/{z}/{x}/{file}", get(dataset_tile)),
+        ("/tileset.json", get(default_tileset)),
+        ("/datasets/{name}/tileset.json", get(dataset_tileset)),
+        ("/datasets", get(datasets)),
+        ("/healthz", get(healthz)),
+        ("/readyz", get(readyz)),
+        ("/metrics", get(metrics)),
+        ("/openapi.json", get(openapi)),
+    ]
 }
 
 /// Counts and times every request by its route template (bounded label values).
@@ -177,25 +258,24 @@ async fn not_found(req: Request) -> ApiError {
     )
 }
 
-async fn default_tile(
-    State(state): State<SharedState>,
-    path: Result<Path<(String, String, String)>, PathRejection>,
-) -> Result<Response, ApiError> {
-    let Path((z, x, file)) = path.map_err(path_error)?;
-    let ds = state
+/// Query strings that are not `name=value` pairs.
+fn query_error(e: QueryRejection) -> ApiError {
+    ApiError::bad_request("invalid_query", e.body_text())
+}
+
+type QueryPairs = Result<Query<Vec<(String, String)>>, QueryRejection>;
+
+/// The dataset of the short routes: the first configured.
+fn default_dataset(state: &AppState) -> Result<Arc<Dataset>, ApiError> {
+    state
         .datasets
         .first()
         .cloned()
-        .ok_or_else(|| ApiError::not_found("no_dataset", "no dataset is configured"))?;
-    tile(state, ds, &z, &x, &file).await
+        .ok_or_else(|| ApiError::not_found("no_dataset", "no dataset is configured"))
 }
 
-async fn dataset_tile(
-    State(state): State<SharedState>,
-    path: Result<Path<(String, String, String, String)>, PathRejection>,
-) -> Result<Response, ApiError> {
-    let Path((name, z, x, file)) = path.map_err(path_error)?;
-    let ds = state
+fn named_dataset(state: &AppState, name: &str) -> Result<Arc<Dataset>, ApiError> {
+    state
         .datasets
         .iter()
         .find(|d| d.name() == name)
@@ -205,8 +285,27 @@ async fn dataset_tile(
                 "unknown_dataset",
                 format!("no dataset named {name:?}; see /datasets"),
             )
-        })?;
-    tile(state, ds, &z, &x, &file).await
+        })
+}
+
+async fn default_tile(
+    State(state): State<SharedState>,
+    path: Result<Path<(String, String, String)>, PathRejection>,
+    query: QueryPairs,
+) -> Result<Response, ApiError> {
+    let Path((z, x, file)) = path.map_err(path_error)?;
+    let ds = default_dataset(&state)?;
+    tile(state, ds, &z, &x, &file, query).await
+}
+
+async fn dataset_tile(
+    State(state): State<SharedState>,
+    path: Result<Path<(String, String, String, String)>, PathRejection>,
+    query: QueryPairs,
+) -> Result<Response, ApiError> {
+    let Path((name, z, x, file)) = path.map_err(path_error)?;
+    let ds = named_dataset(&state, &name)?;
+    tile(state, ds, &z, &x, &file, query).await
 }
 
 async fn tile(
@@ -215,8 +314,11 @@ async fn tile(
     z: &str,
     x: &str,
     file: &str,
+    query: QueryPairs,
 ) -> Result<Response, ApiError> {
     let (tile, format) = parse_tile(z, x, file)?;
+    let Query(pairs) = query.map_err(query_error)?;
+    let opts = TileOptions::parse(format, &pairs)?;
     let (min, max) = (ds.config.min_zoom, ds.config.max_zoom);
     if tile.z < min || tile.z > max {
         return Err(ApiError::not_found(
@@ -238,9 +340,20 @@ async fn tile(
     let st = state.clone();
     let dataset = ds.clone();
     let result = tokio::task::spawn_blocking(move || {
-        let out = treeon_tiles::compute_tile(&dataset, tile, st.model.as_ref())?;
+        // The inventory needs the trees only, not their clouds.
+        let out = match format {
+            TileFormat::Json => treeon_tiles::tile_trees(&dataset, tile)?,
+            _ => treeon_tiles::compute_tile(&dataset, tile, st.model.as_ref())?,
+        };
         let t = Instant::now();
-        let bytes = treeon_tiles::las::encode(&out, &dataset.wkt, format == TileFormat::Laz)?;
+        let wkt = &dataset.wkt;
+        let bytes = match format {
+            TileFormat::Las | TileFormat::Laz => {
+                treeon_tiles::las::encode(&out, wkt, opts.crs, format == TileFormat::Laz)?
+            }
+            TileFormat::Glb => treeon_tiles::glb::encode(&out, wkt)?,
+            TileFormat::Json => treeon_tiles::geojson::encode(&out, wkt, opts.geometry)?,
+        };
         Ok::<_, treeon_tiles::TilesError>((out, bytes, t.elapsed()))
     })
     .await
@@ -259,21 +372,27 @@ async fn tile(
     })?;
     let m = &state.metrics;
     let t = out.timings;
-    for (stage, d) in [
+    let stages = [
         ("read", t.read),
         ("segment", t.segment),
         ("prepare", t.prepare),
         ("infer", t.infer),
         ("encode", encode),
-    ] {
+    ];
+    for (stage, d) in stages {
+        if format == TileFormat::Json && matches!(stage, "prepare" | "infer") {
+            continue; // not run for the inventory
+        }
         m.stages
             .with_label_values(&[stage])
             .observe(d.as_secs_f64());
     }
     m.tiles.with_label_values(&[ds.name(), format.name()]).inc();
-    m.trees
-        .with_label_values(&[ds.name()])
-        .inc_by(out.trees.len() as u64);
+    if format != TileFormat::Json {
+        m.trees
+            .with_label_values(&[ds.name()])
+            .inc_by(out.trees.len() as u64);
+    }
     m.points
         .with_label_values(&[ds.name()])
         .inc_by(out.point_count() as u64);
@@ -292,6 +411,62 @@ async fn tile(
         bytes,
     )
         .into_response())
+}
+
+async fn default_tileset(State(state): State<SharedState>) -> Result<Response, ApiError> {
+    let ds = default_dataset(&state)?;
+    tileset(state, ds).await
+}
+
+async fn dataset_tileset(
+    State(state): State<SharedState>,
+    path: Result<Path<String>, PathRejection>,
+) -> Result<Response, ApiError> {
+    let Path(name) = path.map_err(path_error)?;
+    let ds = named_dataset(&state, &name)?;
+    tileset(state, ds).await
+}
+
+/// The dataset's 3D Tiles `tileset.json` (built once per dataset, see [`AppState::tilesets`]).
+async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiError> {
+    let known = state
+        .tilesets
+        .lock()
+        .map_err(|_| ApiError::internal("internal", "tileset memo poisoned"))?
+        .get(ds.name())
+        .cloned();
+    let bytes = match known {
+        Some(b) => b,
+        None => {
+            let info = state.model.info();
+            let version = format!("{}/{}/{}", ds.data_version, info.name, info.version);
+            let dataset = ds.clone();
+            let built = tokio::task::spawn_blocking(move || {
+                treeon_tiles::tileset::tileset(&dataset, &version)
+            })
+            .await
+            .map_err(|_| ApiError::internal("internal", "the tileset task failed unexpectedly"))?
+            .map_err(|e| {
+                state.metrics.errors.with_label_values(&["tileset"]).inc();
+                tracing::error!(error = %e, dataset = ds.name(), "tileset failed");
+                ApiError::internal("tileset_failed", format!("tileset of {}: {e}", ds.name()))
+            })?;
+            let b = Arc::new(built.to_string().into_bytes());
+            if let Ok(mut memo) = state.tilesets.lock() {
+                memo.insert(ds.name().to_owned(), b.clone());
+            }
+            b
+        }
+    };
+    Ok((
+        [(header::CONTENT_TYPE, "application/json")],
+        bytes.as_ref().clone(),
+    )
+        .into_response())
+}
+
+async fn openapi() -> Json<serde_json::Value> {
+    Json(crate::openapi::document())
 }
 
 async fn datasets(State(state): State<SharedState>) -> Json<serde_json::Value> {
@@ -317,6 +492,9 @@ async fn datasets(State(state): State<SharedState>) -> Json<serde_json::Value> {
                 "model_is_network": info.is_network,
                 "data_version": d.data_version,
                 "tiles": format!("/datasets/{}/trees/{{z}}/{{x}}/{{y}}.las", d.name()),
+                "formats": TileFormat::ALL.map(TileFormat::name),
+                "tileset": format!("/datasets/{}/tileset.json", d.name()),
+                "tileset_zoom": d.tileset_zoom(),
             })
         })
         .collect();
@@ -402,10 +580,10 @@ mod tests {
             parse_tile("18", "143137", "90501.las").unwrap().1,
             TileFormat::Las
         );
-        assert_eq!(
-            parse_tile("18", "143137", "90501.laz").unwrap().1,
-            TileFormat::Laz
-        );
+        for f in TileFormat::ALL {
+            let file = format!("90501.{}", f.name());
+            assert_eq!(parse_tile("18", "143137", &file).unwrap().1, f);
+        }
         for (z, x, f, code) in [
             ("a", "1", "1.las", "invalid_tile"),
             ("1", "-1", "1.las", "invalid_tile"),
@@ -414,6 +592,7 @@ mod tests {
             ("31", "0", "0.las", "invalid_tile"),
             ("99999999999999999999", "0", "0.las", "invalid_tile"),
             ("1", "1", "1.png", "unknown_format"),
+            ("1", "1", "1.gltf", "unknown_format"),
             ("1", "1", "1", "missing_format"),
             ("+1", "1", "1.las", "invalid_tile"),
             ("01", "1", "1.las", "invalid_tile"),
@@ -421,6 +600,45 @@ mod tests {
         ] {
             let e = parse_tile(z, x, f).unwrap_err();
             assert_eq!(e.code, code, "{z}/{x}/{f}");
+            assert_eq!(e.status, StatusCode::BAD_REQUEST);
+        }
+    }
+
+    #[test]
+    fn tile_query_parameters() {
+        let q = |pairs: &[(&str, &str)]| -> Vec<(String, String)> {
+            pairs
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect()
+        };
+        let ok = |f, pairs: &[(&str, &str)]| TileOptions::parse(f, &q(pairs)).unwrap();
+        assert_eq!(ok(TileFormat::Las, &[]), TileOptions::default());
+        assert_eq!(ok(TileFormat::Laz, &[("crs", "4978")]).crs, PointCrs::Ecef);
+        assert_eq!(
+            ok(TileFormat::Las, &[("crs", "EPSG:3857")]).crs,
+            PointCrs::WebMercator
+        );
+        assert_eq!(
+            ok(TileFormat::Las, &[("crs", "dataset")]).crs,
+            PointCrs::Dataset
+        );
+        assert_eq!(
+            ok(TileFormat::Json, &[("geometry", "crown")]).geometry,
+            FeatureGeometry::Crown
+        );
+        for (f, pairs) in [
+            (TileFormat::Las, vec![("crs", "4326")]),
+            (TileFormat::Las, vec![("crs", "")]),
+            (TileFormat::Glb, vec![("crs", "4978")]),
+            (TileFormat::Json, vec![("crs", "3857")]),
+            (TileFormat::Las, vec![("geometry", "crown")]),
+            (TileFormat::Json, vec![("geometry", "polygon")]),
+            (TileFormat::Json, vec![("zoom", "1")]),
+            (TileFormat::Las, vec![("crs", "4978"), ("crs", "3857")]),
+        ] {
+            let e = TileOptions::parse(f, &q(&pairs)).unwrap_err();
+            assert_eq!(e.code, "invalid_query", "{f:?} {pairs:?}");
             assert_eq!(e.status, StatusCode::BAD_REQUEST);
         }
     }

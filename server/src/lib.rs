@@ -13,6 +13,7 @@ pub mod demo;
 pub mod error;
 pub mod evaluate;
 pub mod metrics;
+pub mod openapi;
 pub mod options;
 
 pub use app::{AppState, SharedState, router};

@@ -127,6 +127,7 @@ async fn serve(config: Config) -> anyhow::Result<()> {
                 .map(|n| n.get())
                 .unwrap_or(2),
         ),
+        tilesets: Default::default(),
     });
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await

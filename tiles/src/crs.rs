@@ -16,6 +16,13 @@ use crate::{Bounds, TilesError};
 pub const WEB_MERCATOR: &str = "EPSG:3857";
 /// WGS84 longitude/latitude.
 pub const WGS84: &str = "EPSG:4326";
+/// WGS84 earth-centred, earth-fixed cartesian metres (the CRS of 3D Tiles).
+pub const ECEF: &str = "EPSG:4978";
+
+/// WGS84 semi-major axis, metres.
+const WGS84_A: f64 = 6_378_137.0;
+/// WGS84 flattening.
+const WGS84_F: f64 = 1.0 / 298.257_223_563;
 
 thread_local! {
     static CACHE: RefCell<HashMap<(String, String), Rc<Proj>>> = RefCell::new(HashMap::new());
@@ -80,6 +87,102 @@ pub fn transform_bounds(from: &str, to: &str, b: Bounds) -> Result<Bounds, Tiles
     })
 }
 
+/// WGS84 geodetic (longitude and latitude in degrees, height above the ellipsoid in metres)
+/// to ECEF (EPSG:4978) metres.
+///
+/// Written out rather than asked of PROJ: `proj::Proj::convert` carries only two
+/// coordinates, and the 3D `proj_trans` of proj-sys would need `unsafe`, which this
+/// workspace forbids. The closed form is exact (no iteration): with the prime-vertical
+/// radius of curvature N = a / √(1 − e² sin² φ),
+/// X = (N + h) cos φ cos λ, Y = (N + h) cos φ sin λ, Z = (N (1 − e²) + h) sin φ.
+pub fn geodetic_to_ecef(lon_deg: f64, lat_deg: f64, h: f64) -> [f64; 3] {
+    let e2 = WGS84_F * (2.0 - WGS84_F);
+    let (sin_lat, cos_lat) = lat_deg.to_radians().sin_cos();
+    let (sin_lon, cos_lon) = lon_deg.to_radians().sin_cos();
+    let n = WGS84_A / (1.0 - e2 * sin_lat * sin_lat).sqrt();
+    [
+        (n + h) * cos_lat * cos_lon,
+        (n + h) * cos_lat * sin_lon,
+        (n * (1.0 - e2) + h) * sin_lat,
+    ]
+}
+
+/// Points (x, y in `from`, z a height in metres) to ECEF: x, y through PROJ to WGS84
+/// longitude/latitude, then [`geodetic_to_ecef`] with z taken as the height above the
+/// ellipsoid. No vertical datum shift is applied: a raster's orthometric heights land off
+/// the ellipsoid by the local geoid undulation (about 45–50 m in Austria).
+pub fn to_ecef(from: &str, points: &[[f64; 3]]) -> Result<Vec<[f64; 3]>, TilesError> {
+    let mut ll: Vec<(f64, f64)> = points.iter().map(|p| (p[0], p[1])).collect();
+    transform_points(from, WGS84, &mut ll)?;
+    Ok(ll
+        .iter()
+        .zip(points)
+        .map(|(&(lon, lat), p)| geodetic_to_ecef(lon, lat, p[2]))
+        .collect())
+}
+
+/// The CRS that point coordinates are written in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum PointCrs {
+    /// The dataset's own CRS (x, y as in its rasters, z the raster heights).
+    #[default]
+    Dataset,
+    /// EPSG:4978, WGS84 earth-centred earth-fixed (see [`to_ecef`] for the heights).
+    Ecef,
+    /// EPSG:3857, web mercator x, y; z the raster heights.
+    WebMercator,
+}
+
+impl PointCrs {
+    /// `dataset`, `4978` or `3857` (also with an `EPSG:` prefix).
+    pub fn parse(s: &str) -> Option<Self> {
+        match s.strip_prefix("EPSG:").unwrap_or(s) {
+            "dataset" => Some(Self::Dataset),
+            "4978" => Some(Self::Ecef),
+            "3857" => Some(Self::WebMercator),
+            _ => None,
+        }
+    }
+
+    /// The points (dataset CRS) in this CRS.
+    pub fn transform(
+        self,
+        dataset_wkt: &str,
+        points: Vec<[f64; 3]>,
+    ) -> Result<Vec<[f64; 3]>, TilesError> {
+        match self {
+            Self::Dataset => Ok(points),
+            Self::Ecef => to_ecef(dataset_wkt, &points),
+            Self::WebMercator => {
+                let mut xy: Vec<(f64, f64)> = points.iter().map(|p| (p[0], p[1])).collect();
+                transform_points(dataset_wkt, WEB_MERCATOR, &mut xy)?;
+                Ok(xy
+                    .iter()
+                    .zip(&points)
+                    .map(|(&(x, y), p)| [x, y, p[2]])
+                    .collect())
+            }
+        }
+    }
+
+    /// The WKT of this CRS.
+    pub fn wkt(self, dataset_wkt: &str) -> Result<String, TilesError> {
+        match self {
+            Self::Dataset => Ok(dataset_wkt.to_owned()),
+            Self::Ecef => epsg_wkt(4978),
+            Self::WebMercator => epsg_wkt(3857),
+        }
+    }
+}
+
+/// The WKT of an EPSG CRS, as GDAL writes it (for LAS WKT records).
+pub fn epsg_wkt(code: u32) -> Result<String, TilesError> {
+    let name = format!("EPSG:{code}");
+    gdal::spatial_ref::SpatialRef::from_epsg(code)
+        .and_then(|s| s.to_wkt())
+        .map_err(|e| crs_err(&name, "WKT", e))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -118,6 +221,54 @@ mod tests {
         for (x, y) in corners {
             assert!(m.expand(1e-6).contains(x, y));
         }
+    }
+
+    #[test]
+    fn ecef_matches_proj() {
+        // pyproj 3.7, Transformer.from_crs(4979, 4978, always_xy=True).transform(lon, lat, h).
+        for (ll, want) in [
+            (
+                [16.57, 48.57, 200.0],
+                [4_052_935.610_558, 1_205_922.234_575, 4_759_201.884_980],
+            ),
+            ([0.0, 0.0, 0.0], [6_378_137.0, 0.0, 0.0]),
+            (
+                [-122.4194, 37.7749, 15.0],
+                [-2_706_181.202_951, -4_261_069.497_794, 3_885_734.678_436],
+            ),
+            (
+                [151.2093, -33.8688, 58.0],
+                [-4_646_093.477_288, 2_553_229.535_817, -3_534_404.710_910],
+            ),
+            ([0.0, 90.0, 0.0], [0.0, 0.0, 6_356_752.314_245]),
+        ] {
+            let got = geodetic_to_ecef(ll[0], ll[1], ll[2]);
+            for i in 0..3 {
+                assert!(
+                    (got[i] - want[i]).abs() < 1e-5,
+                    "{ll:?}: {got:?} vs {want:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn dataset_points_to_ecef() {
+        // The demo region's CRS: through PROJ to lon/lat, then the closed form.
+        let mut ll = vec![(638_750.0, 523_950.0)];
+        transform_points("EPSG:31287", WGS84, &mut ll).unwrap();
+        let want = geodetic_to_ecef(ll[0].0, ll[0].1, 250.0);
+        let got = to_ecef("EPSG:31287", &[[638_750.0, 523_950.0, 250.0]]).unwrap();
+        assert_eq!(got[0], want);
+        let r = (want[0].powi(2) + want[1].powi(2) + want[2].powi(2)).sqrt();
+        assert!((6_360_000.0..6_370_000.0).contains(&r), "{r}");
+    }
+
+    #[test]
+    fn epsg_wkts() {
+        assert!(epsg_wkt(4978).unwrap().contains("WGS 84"));
+        assert!(epsg_wkt(3857).unwrap().contains("Pseudo-Mercator"));
+        assert!(epsg_wkt(999_999).is_err());
     }
 
     #[test]

@@ -57,6 +57,10 @@ pub struct DatasetConfig {
     /// Deepest zoom served.
     #[serde(default = "default_max_zoom")]
     pub max_zoom: u8,
+    /// Zoom of the tiles that `tileset.json` points at (clamped to `min_zoom..max_zoom`;
+    /// default 18).
+    #[serde(default)]
+    pub tileset_zoom: Option<u8>,
     /// `isolated` (default) or `all`.
     #[serde(default)]
     pub trees: TreeSelection,
@@ -87,6 +91,7 @@ impl DatasetConfig {
             chm: None,
             min_zoom: default_min_zoom(),
             max_zoom: default_max_zoom(),
+            tileset_zoom: None,
             trees: TreeSelection::default(),
             max_crown_radius_m: default_max_crown_radius(),
             segmentation: SegmentationParams::default(),
@@ -287,6 +292,15 @@ impl Dataset {
 
     pub fn name(&self) -> &str {
         &self.config.name
+    }
+
+    /// The zoom of the content tiles of `tileset.json`: `tileset_zoom` (default 18) within
+    /// the served zoom range.
+    pub fn tileset_zoom(&self) -> u8 {
+        self.config
+            .tileset_zoom
+            .unwrap_or(18)
+            .clamp(self.config.min_zoom, self.config.max_zoom)
     }
 
     /// Width of the ground-estimating opening for DSM-only datasets, metres.

@@ -44,4 +44,7 @@ pub enum TilesError {
     /// The LAS/LAZ encoder failed.
     #[error("LAS encoding: {0}")]
     Las(String),
+    /// Another encoder failed.
+    #[error("encoding {0}")]
+    Encode(String),
 }

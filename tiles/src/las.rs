@@ -1,5 +1,5 @@
-//! LAS 1.4 / LAZ encoding of a tile: point format 7 (RGB), the dataset CRS as an OGC WKT
-//! VLR, classification 5 (high vegetation), and the tree id as an extra-bytes dimension
+//! LAS 1.4 / LAZ encoding of a tile: point format 7 (RGB), the CRS as an OGC WKT VLR (the
+//! dataset CRS, or EPSG:4978 / EPSG:3857 on request), classification 5 (high vegetation), and the tree id as an extra-bytes dimension
 //! `tree_id` (u64) that laspy, PDAL and LAStools read by name.
 
 use std::io::Cursor;
@@ -7,6 +7,7 @@ use std::io::Cursor;
 use las::point::{Classification, Format};
 use las::{Builder, Color, Point, Transform, Vector, Version, Vlr, Writer};
 
+use crate::crs::PointCrs;
 use crate::{TileOutput, TilesError};
 
 /// Bytes of the extra-bytes dimension per point.
@@ -31,10 +32,17 @@ fn tree_id_descriptor() -> Vlr {
     }
 }
 
-/// Encodes the trees of a tile as LAS 1.4 (or LAZ when `compress`), coordinates in the
-/// dataset CRS at millimetre resolution.
-pub fn encode(out: &TileOutput, wkt: &str, compress: bool) -> Result<Vec<u8>, TilesError> {
+/// Encodes the trees of a tile as LAS 1.4 (or LAZ when `compress`), coordinates in `crs`
+/// (the dataset's, whose WKT is `dataset_wkt`, or another) at millimetre resolution.
+pub fn encode(
+    out: &TileOutput,
+    dataset_wkt: &str,
+    crs: PointCrs,
+    compress: bool,
+) -> Result<Vec<u8>, TilesError> {
     let err = |e: las::Error| TilesError::Las(e.to_string());
+    let points = crs.transform(dataset_wkt, out.dataset_points())?;
+    let wkt = crs.wkt(dataset_wkt)?;
     let mut format = Format::new(7).map_err(err)?;
     format.extra_bytes = EXTRA_BYTES;
     format.is_compressed = compress;
@@ -44,7 +52,7 @@ pub fn encode(out: &TileOutput, wkt: &str, compress: bool) -> Result<Vec<u8>, Ti
     builder.system_identifier = "treeon tile".into();
     // Offset at the centre of the points, scale 1 mm unless the points span more than the
     // ±2^31 mm that i32 coordinates reach (very shallow zooms).
-    let (lo, hi) = point_extent(out);
+    let (lo, hi) = point_extent(&points);
     let centre = |a: f64, b: f64| {
         if a.is_finite() {
             ((a + b) * 0.5).round()
@@ -68,13 +76,14 @@ pub fn encode(out: &TileOutput, wkt: &str, compress: bool) -> Result<Vec<u8>, Ti
     header.set_wkt_crs(wkt.as_bytes().to_vec()).map_err(err)?;
 
     let mut writer = Writer::new(Cursor::new(Vec::new()), header).map_err(err)?;
+    let mut world = points.iter();
     for (tree, cloud) in out.trees.iter().zip(&out.clouds) {
         let extra = tree.id.to_le_bytes().to_vec();
-        for (p, c) in cloud.positions.iter().zip(&cloud.colours) {
+        for (c, p) in cloud.colours.iter().zip(world.by_ref()) {
             let point = Point {
-                x: tree.x + p[0] as f64,
-                y: tree.y + p[1] as f64,
-                z: tree.ground_z + p[2] as f64,
+                x: p[0],
+                y: p[1],
+                z: p[2],
                 return_number: 1,
                 number_of_returns: 1,
                 classification: Classification::HighVegetation,
@@ -100,20 +109,13 @@ pub fn encode(out: &TileOutput, wkt: &str, compress: bool) -> Result<Vec<u8>, Ti
     Ok(bytes)
 }
 
-/// Smallest and largest x, y, z of the points of a tile, in the dataset CRS.
-fn point_extent(out: &TileOutput) -> ([f64; 3], [f64; 3]) {
+/// Smallest and largest x, y, z of points (±infinity when there are none).
+pub(crate) fn point_extent(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
     let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for (tree, cloud) in out.trees.iter().zip(&out.clouds) {
-        for p in &cloud.positions {
-            let v = [
-                tree.x + p[0] as f64,
-                tree.y + p[1] as f64,
-                tree.ground_z + p[2] as f64,
-            ];
-            for i in 0..3 {
-                lo[i] = lo[i].min(v[i]);
-                hi[i] = hi[i].max(v[i]);
-            }
+    for v in points {
+        for i in 0..3 {
+            lo[i] = lo[i].min(v[i]);
+            hi[i] = hi[i].max(v[i]);
         }
     }
     (lo, hi)
@@ -165,7 +167,13 @@ mod tests {
     #[test]
     fn round_trip_las_and_laz() {
         for compress in [false, true] {
-            let bytes = encode(&output(), "PROJCS[\"MGI / Austria Lambert\"]", compress).unwrap();
+            let bytes = encode(
+                &output(),
+                "PROJCS[\"MGI / Austria Lambert\"]",
+                PointCrs::Dataset,
+                compress,
+            )
+            .unwrap();
             let (header, pts) = read(bytes);
             assert_eq!(header.version(), Version::new(1, 4));
             assert_eq!(header.point_format().to_u8().unwrap(), 7);
@@ -195,15 +203,40 @@ mod tests {
         far.x += 30_000.0;
         o.trees.push(far);
         o.clouds.push(o.clouds[0].clone());
-        let (_, pts) = read(encode(&o, "PROJCS[\"x\"]", false).unwrap());
+        let (_, pts) = read(encode(&o, "PROJCS[\"x\"]", PointCrs::Dataset, false).unwrap());
         assert_eq!(pts.len(), 4);
         assert!((pts[2].x - 668_551.0).abs() < 0.01, "{}", pts[2].x);
     }
 
     #[test]
+    fn ecef_and_web_mercator_on_request() {
+        let o = output();
+        for (crs, epsg) in [(PointCrs::Ecef, 4978), (PointCrs::WebMercator, 3857)] {
+            let (header, pts) = read(encode(&o, "EPSG:31287", crs, true).unwrap());
+            let wkt = String::from_utf8(header.get_wkt_crs_bytes().unwrap().to_vec()).unwrap();
+            let srs = gdal::spatial_ref::SpatialRef::from_wkt(wkt.trim_end_matches('\0')).unwrap();
+            assert_eq!(srs.auth_code().unwrap(), epsg);
+            let want = crs.transform("EPSG:31287", o.dataset_points()).unwrap();
+            assert_eq!(pts.len(), want.len());
+            for (p, w) in pts.iter().zip(&want) {
+                // Millimetre scale, whatever the magnitude of the coordinates.
+                assert!(
+                    (p.x - w[0]).abs() < 1e-3
+                        && (p.y - w[1]).abs() < 1e-3
+                        && (p.z - w[2]).abs() < 1e-3,
+                    "{crs:?}: {p:?} vs {w:?}"
+                );
+            }
+        }
+        let (_, pts) = read(encode(&o, "EPSG:31287", PointCrs::Ecef, false).unwrap());
+        let r = (pts[0].x.powi(2) + pts[0].y.powi(2) + pts[0].z.powi(2)).sqrt();
+        assert!((6_360_000.0..6_370_000.0).contains(&r), "{r}");
+    }
+
+    #[test]
     fn empty_tile_is_a_valid_file() {
         let empty = TileOutput::default();
-        let bytes = encode(&empty, "PROJCS[\"x\"]", false).unwrap();
+        let bytes = encode(&empty, "PROJCS[\"x\"]", PointCrs::Dataset, false).unwrap();
         assert!(bytes[179..227].iter().all(|b| *b == 0), "bounds not zeroed");
         let (header, pts) = read(bytes);
         assert_eq!(header.number_of_points(), 0);

@@ -5,22 +5,27 @@
 //! [`crs`]), windowed raster reads through GDAL ([`raster`]), the validated dataset
 //! ([`dataset`]), the canopy height model and individual-tree segmentation ([`segment`]),
 //! the per-tile pipeline that cuts each tree's inputs out of the rasters and places the
-//! reconstructed clouds back in the map ([`pipeline`]), and the encoders ([`las`]).
+//! reconstructed clouds back in the map ([`pipeline`]), and the encoders: LAS/LAZ ([`las`]),
+//! 3D Tiles 1.1 glb content ([`glb`]) with its [`tileset`], and the GeoJSON tree inventory
+//! ([`geojson`]).
 //!
 //! Depends on: `treeon-model` for the per-tree input/output types and the
-//! [`treeon_model::Reconstructor`] trait; GDAL, PROJ, las. Knows nothing of HTTP.
+//! [`treeon_model::Reconstructor`] trait; GDAL, PROJ, las, geojson. Knows nothing of HTTP.
 
 pub mod crs;
 pub mod dataset;
 mod error;
 pub mod eval;
+pub mod geojson;
+pub mod glb;
 pub mod las;
 pub mod pipeline;
 pub mod raster;
 pub mod segment;
 pub mod tile;
+pub mod tileset;
 
 pub use dataset::{Dataset, DatasetConfig, TreeSelection};
 pub use error::TilesError;
-pub use pipeline::{StageTimings, TileOutput, TileTree, compute_tile, detect_trees};
+pub use pipeline::{StageTimings, TileOutput, TileTree, compute_tile, detect_trees, tile_trees};
 pub use tile::{Bounds, TileId};

@@ -58,6 +58,22 @@ impl TileOutput {
     pub fn point_count(&self) -> usize {
         self.clouds.iter().map(|c| c.len()).sum()
     }
+
+    /// Every point in the dataset CRS (x, y and z = ground + the cloud's height), tree by
+    /// tree in the order of `trees` and `clouds`.
+    pub fn dataset_points(&self) -> Vec<[f64; 3]> {
+        let mut pts = Vec::with_capacity(self.point_count());
+        for (tree, cloud) in self.trees.iter().zip(&self.clouds) {
+            pts.extend(cloud.positions.iter().map(|p| {
+                [
+                    tree.x + p[0] as f64,
+                    tree.y + p[1] as f64,
+                    tree.ground_z + p[2] as f64,
+                ]
+            }));
+        }
+        pts
+    }
 }
 
 /// Heights below ground are clamped to it; nodata (NaN) stays nodata (`f32::max` would turn
@@ -350,28 +366,25 @@ pub fn detect_trees(ds: &Dataset, area: Bounds) -> Result<Vec<TileTree>, TilesEr
         .unwrap_or_default())
 }
 
-/// Computes the trees of one tile. A tile outside the dataset gives an empty output.
-pub fn compute_tile(
+/// The trees of one tile with their segmentation, before reconstruction: fills `out`'s
+/// bounds, trees and read/segment timings. `None` when the tile holds no data.
+fn owned_trees(
     ds: &Dataset,
     tile: TileId,
-    model: &dyn Reconstructor,
-) -> Result<TileOutput, TilesError> {
-    let mut out = TileOutput {
-        tile: Some(tile),
-        ..Default::default()
-    };
+    out: &mut TileOutput,
+) -> Result<Option<(Grid, Vec<Found>)>, TilesError> {
     // Plain spherical math first: a tile far away may lie outside the dataset CRS's domain,
     // where PROJ cannot transform it at all.
     if !tile
         .lonlat_bounds()
         .intersects(&ds.bounds_lonlat.expand(0.01))
     {
-        return Ok(out);
+        return Ok(None);
     }
     let bounds = crs::transform_bounds(WEB_MERCATOR, &ds.wkt, tile.mercator_bounds())?;
     out.bounds = Some(bounds);
     if !bounds.intersects(&ds.bounds) {
-        return Ok(out);
+        return Ok(None);
     }
     // Reach past the tile far enough that a crown whose apex is inside is read whole, and
     // its neighbours too, so the segmentation near the edge matches the neighbour tile's.
@@ -385,7 +398,7 @@ pub fn compute_tile(
         });
     }
     let Some((chm, found)) = detect(ds, window, &mut out.timings)? else {
-        return Ok(out);
+        return Ok(None);
     };
 
     // The tile owns the trees whose apex lies in it (in web mercator).
@@ -399,11 +412,38 @@ pub fn compute_tile(
         .map(|(f, _)| f)
         .collect();
     out.timings.segment += t1.elapsed();
+    out.trees = owned.iter().map(|f| f.tree.clone()).collect();
+    Ok(Some((chm, owned)))
+}
 
+/// The trees of one tile (segmentation only, no clouds): what an inventory needs, without
+/// the cost of the reconstruction. The same trees, in the same order, as [`compute_tile`].
+pub fn tile_trees(ds: &Dataset, tile: TileId) -> Result<TileOutput, TilesError> {
+    let mut out = TileOutput {
+        tile: Some(tile),
+        ..Default::default()
+    };
+    owned_trees(ds, tile, &mut out)?;
+    Ok(out)
+}
+
+/// Computes the trees of one tile. A tile outside the dataset gives an empty output.
+pub fn compute_tile(
+    ds: &Dataset,
+    tile: TileId,
+    model: &dyn Reconstructor,
+) -> Result<TileOutput, TilesError> {
+    let mut out = TileOutput {
+        tile: Some(tile),
+        ..Default::default()
+    };
+    let Some((chm, owned)) = owned_trees(ds, tile, &mut out)? else {
+        return Ok(out);
+    };
     let t2 = Instant::now();
     let ortho = ds.orthophoto.handle()?;
     let mut inputs = Vec::with_capacity(owned.len());
-    for f in owned {
+    for f in &owned {
         inputs.push(tree_input(
             ds,
             &ortho,
@@ -413,7 +453,6 @@ pub fn compute_tile(
             (f.tree.x, f.tree.y),
             model,
         )?);
-        out.trees.push(f.tree);
     }
     out.timings.prepare = t2.elapsed();
 

@@ -1,0 +1,238 @@
+//! The OpenAPI 3 document served at `/openapi.json`, maintained by hand beside the router;
+//! the tests check it against [`crate::app::routes`] (every route documented, nothing
+//! documented that is not routed, every path parameter declared) and send a request to
+//! every documented path.
+
+use serde_json::{Value, json};
+
+use crate::app::TileFormat;
+
+fn path_param(name: &str, description: &str, schema: Value) -> Value {
+    json!({"name": name, "in": "path", "required": true, "description": description, "schema": schema})
+}
+
+fn error(description: &str) -> Value {
+    json!({"description": description,
+           "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}})
+}
+
+fn tile_operation(named: bool) -> Value {
+    let mut params = Vec::new();
+    if named {
+        params.push(path_param(
+            "name",
+            "Dataset name (see /datasets)",
+            json!({"type": "string"}),
+        ));
+    }
+    let int = json!({"type": "integer", "minimum": 0});
+    params.extend([
+        path_param("z", "Zoom (within the dataset's min_zoom..max_zoom)", json!({"type": "integer", "minimum": 0, "maximum": 30})),
+        path_param("x", "Column, 0 at the antimeridian, growing eastwards", int.clone()),
+        path_param("y", "Row, 0 at the north edge, growing southwards", int),
+        path_param("format", "Output format", json!({"type": "string", "enum": TileFormat::ALL.map(TileFormat::name)})),
+        json!({"name": "crs", "in": "query", "required": false,
+               "description": "las, laz only: CRS of the coordinates (dataset: the dataset's own; 4978: WGS84 ECEF; 3857: web mercator)",
+               "schema": {"type": "string", "enum": ["dataset", "4978", "3857"], "default": "dataset"}}),
+        json!({"name": "geometry", "in": "query", "required": false,
+               "description": "json only: each feature's geometry, the apex Point or the crown Polygon",
+               "schema": {"type": "string", "enum": ["apex", "crown"], "default": "apex"}}),
+    ]);
+    let content: serde_json::Map<String, Value> = TileFormat::ALL
+        .iter()
+        .map(|f| {
+            let schema = match f {
+                TileFormat::Json => json!({"$ref": "#/components/schemas/FeatureCollection"}),
+                _ => json!({"type": "string", "format": "binary"}),
+            };
+            (f.content_type().to_owned(), json!({"schema": schema}))
+        })
+        .collect();
+    json!({
+        "summary": if named { "The trees of one XYZ tile of a named dataset" } else { "The trees of one XYZ tile of the first dataset" },
+        "description": "The trees whose apex lies in the web-mercator tile: LAS 1.4 / LAZ point clouds, 3D Tiles 1.1 glb content (ECEF, EXT_mesh_features, EXT_structural_metadata) or a GeoJSON inventory (RFC 7946, WGS84). A tile without trees is a valid empty file.",
+        "parameters": params,
+        "responses": {
+            "200": {"description": "The tile", "content": content,
+                    "headers": {"X-Treeon-Trees": {"description": "Number of trees", "schema": {"type": "integer"}},
+                                "X-Treeon-Model": {"description": "The model that made the points", "schema": {"type": "string"}}}},
+            "400": error("invalid_tile, invalid_path, invalid_query, unknown_format, missing_format or tile_too_large"),
+            "404": error("zoom_out_of_range, unknown_dataset or no_dataset"),
+            "500": error("tile_failed"),
+        }
+    })
+}
+
+fn tileset_operation(named: bool) -> Value {
+    let params: Vec<Value> = if named {
+        vec![path_param(
+            "name",
+            "Dataset name",
+            json!({"type": "string"}),
+        )]
+    } else {
+        vec![]
+    };
+    json!({
+        "summary": "The dataset's 3D Tiles 1.1 tileset",
+        "description": "An explicit quadtree of XYZ tiles down to the dataset's tileset_zoom; content URIs (trees/{z}/{x}/{y}.glb) are relative to this document.",
+        "parameters": params,
+        "responses": {
+            "200": {"description": "tileset.json", "content": {"application/json": {"schema": {"type": "object"}}}},
+            "404": error("unknown_dataset or no_dataset"),
+            "500": error("tileset_failed"),
+        }
+    })
+}
+
+fn simple(summary: &str, content_type: &str) -> Value {
+    json!({"summary": summary, "responses": {"200": {"description": summary,
+        "content": {content_type: {"schema": {"type": if content_type == "application/json" { "object" } else { "string" }}}}}}})
+}
+
+/// The document.
+pub fn document() -> Value {
+    json!({
+        "openapi": "3.0.3",
+        "info": {
+            "title": "treeon",
+            "version": env!("CARGO_PKG_VERSION"),
+            "description": "3D tree point clouds from orthophotos and surface models, served as web-map tiles. All errors are JSON {\"error\": CODE, \"message\": ...}.",
+        },
+        "paths": {
+            "/trees/{z}/{x}/{y}.{format}": {"get": tile_operation(false)},
+            "/datasets/{name}/trees/{z}/{x}/{y}.{format}": {"get": tile_operation(true)},
+            "/tileset.json": {"get": tileset_operation(false)},
+            "/datasets/{name}/tileset.json": {"get": tileset_operation(true)},
+            "/datasets": {"get": simple("The datasets served, with CRS, bounds, zoom range and model", "application/json")},
+            "/healthz": {"get": simple("Liveness: 200 while the process serves", "application/json")},
+            "/readyz": {"get": {"summary": "Readiness: rasters readable, model loaded, data dir writable",
+                "responses": {"200": {"description": "ready", "content": {"application/json": {"schema": {"type": "object"}}}},
+                              "503": error("not_ready")}}},
+            "/metrics": {"get": simple("Prometheus metrics", "text/plain")},
+            "/openapi.json": {"get": simple("This document", "application/json")},
+        },
+        "components": {"schemas": {
+            "Error": {"type": "object", "required": ["error", "message"],
+                      "properties": {"error": {"type": "string", "description": "Stable code"},
+                                     "message": {"type": "string"}}},
+            "FeatureCollection": {"type": "object", "description": "RFC 7946 FeatureCollection; one feature per tree with properties id, height_m, crown_diameter_m, isolated, confidence",
+                "required": ["type", "features"],
+                "properties": {"type": {"type": "string", "enum": ["FeatureCollection"]},
+                               "features": {"type": "array", "items": {"type": "object"}}}},
+        }},
+    })
+}
+
+/// An OpenAPI path as the router spells it: the tile routes take `{y}.{format}` as one
+/// segment, `{file}`.
+pub fn router_path(openapi_path: &str) -> String {
+    openapi_path.replace("{y}.{format}", "{file}")
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeSet;
+    use std::sync::Arc;
+
+    use axum::body::Body;
+    use axum::http::Request;
+    use tower::ServiceExt;
+    use treeon_model::{GeometricStandIn, Reconstructor};
+
+    use super::*;
+    use crate::app::{AppState, routes};
+    use crate::metrics::Metrics;
+
+    fn paths() -> Vec<String> {
+        document()["paths"]
+            .as_object()
+            .unwrap()
+            .keys()
+            .cloned()
+            .collect()
+    }
+
+    #[test]
+    fn every_route_documented_and_only_those() {
+        let documented: BTreeSet<String> = paths().iter().map(|p| router_path(p)).collect();
+        let routed: BTreeSet<String> = routes().iter().map(|(p, _)| p.to_string()).collect();
+        assert_eq!(documented, routed);
+    }
+
+    #[test]
+    fn every_path_parameter_declared() {
+        let doc = document();
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            let op = &item["get"];
+            assert!(op["responses"]["200"].is_object(), "{path}");
+            let declared: BTreeSet<&str> = op["parameters"]
+                .as_array()
+                .map(|ps| {
+                    ps.iter()
+                        .filter(|p| p["in"] == "path")
+                        .map(|p| p["name"].as_str().unwrap())
+                        .collect()
+                })
+                .unwrap_or_default();
+            let in_path: BTreeSet<&str> = path.split(['{', '}']).skip(1).step_by(2).collect();
+            assert_eq!(declared, in_path, "{path}");
+        }
+        let tile = &doc["paths"]["/trees/{z}/{x}/{y}.{format}"]["get"];
+        let types: BTreeSet<&str> = tile["responses"]["200"]["content"]
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(|k| k.as_str())
+            .collect();
+        assert_eq!(
+            types,
+            BTreeSet::from([
+                "application/vnd.las",
+                "application/vnd.laszip",
+                "model/gltf-binary",
+                "application/geo+json"
+            ])
+        );
+    }
+
+    /// Each documented path, with sample values, reaches a handler (no dataset is
+    /// configured, so the dataset routes answer `no_dataset` / `unknown_dataset`, never the
+    /// router's `not_found`).
+    #[tokio::test]
+    async fn every_documented_path_is_routed() {
+        let model: Arc<dyn Reconstructor> = Arc::new(GeometricStandIn::default());
+        let tmp = tempfile::tempdir().unwrap();
+        let state = Arc::new(AppState {
+            datasets: vec![],
+            metrics: Metrics::new(model.info()),
+            model,
+            data_dir: tmp.path().to_owned(),
+            compute_slots: tokio::sync::Semaphore::new(1),
+            tilesets: Default::default(),
+        });
+        let app = crate::app::router(state);
+        for p in paths() {
+            let uri = p
+                .replace("{name}", "demo")
+                .replace("{z}", "18")
+                .replace("{x}", "143137")
+                .replace("{y}", "90501")
+                .replace("{format}", "glb");
+            let resp = app
+                .clone()
+                .oneshot(Request::get(&uri).body(Body::empty()).unwrap())
+                .await
+                .unwrap();
+            let status = resp.status();
+            let body = axum::body::to_bytes(resp.into_body(), 1 << 20)
+                .await
+                .unwrap();
+            if status.is_success() {
+                continue;
+            }
+            let err: Value = serde_json::from_slice(&body).unwrap();
+            assert_ne!(err["error"], "not_found", "{uri} is not routed");
+        }
+    }
+}

@@ -1,0 +1,286 @@
+//! The 3D Tiles 1.1 `tileset.json` of a dataset: an explicit quadtree of XYZ tiles.
+//!
+//! - Leaves are the dataset's tiles at the content zoom ([`Dataset::tileset_zoom`]) that
+//!   hold height data; each has content `trees/{z}/{x}/{y}.glb` (relative to the tileset,
+//!   so `/tileset.json` and `/datasets/{name}/tileset.json` both resolve to their own tile
+//!   routes). A tree belongs to the one tile that holds its apex, so with `refine: "ADD"`
+//!   every tree is drawn once.
+//! - Inner nodes are the XYZ ancestors of the leaves, up to the deepest tile that holds
+//!   them all (the root), with children only where some leaf lies below; they have no
+//!   content.
+//! - Bounding volumes are `region`s (radians, metres). A leaf's is its tile's footprint
+//!   widened by the reach of a reconstructed tree past its apex's tile (2 × the dataset's
+//!   `max_crown_radius_m`, the same margin the tile pipeline reads), with the heights of the
+//!   height rasters inside that footprint (DSM maximum, minimum of DSM and DTM; 0 to the CHM
+//!   maximum for CHM datasets), widened by one `max_crown_radius_m` up and down. Heights
+//!   are the rasters' values taken as heights above the WGS84 ellipsoid, as in the glb
+//!   content (no geoid model is applied; see [`crate::crs::to_ecef`]). An inner node's
+//!   region is the union of its children's, so it contains them.
+//! - `geometricError`: 0 at the leaves, which hold every point. A node without content
+//!   stands for its subtree thinned to a 16 × 16 grid of points per tile (the coarsest level
+//!   a point-cloud level-of-detail pyramid would carry), so its error is that grid's point
+//!   spacing: the tile's ground width / 16, which halves from level to level: strictly
+//!   decreasing toward the leaves.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use serde_json::{Value, json};
+
+use crate::crs::{self, WEB_MERCATOR, WGS84};
+use crate::dataset::Heights;
+use crate::raster::Grid;
+use crate::{Bounds, Dataset, TileId, TilesError};
+
+/// Points per tile edge that an inner node's geometric error assumes.
+const INNER_GRID: f64 = 16.0;
+
+/// A `region` bounding volume: west, south, east, north (radians), min and max height (m).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Region {
+    pub west: f64,
+    pub south: f64,
+    pub east: f64,
+    pub north: f64,
+    pub min_h: f64,
+    pub max_h: f64,
+}
+
+impl Region {
+    fn union(&self, o: &Region) -> Region {
+        Region {
+            west: self.west.min(o.west),
+            south: self.south.min(o.south),
+            east: self.east.max(o.east),
+            north: self.north.max(o.north),
+            min_h: self.min_h.min(o.min_h),
+            max_h: self.max_h.max(o.max_h),
+        }
+    }
+
+    pub fn contains(&self, o: &Region) -> bool {
+        self.west <= o.west
+            && self.south <= o.south
+            && self.east >= o.east
+            && self.north >= o.north
+            && self.min_h <= o.min_h
+            && self.max_h >= o.max_h
+    }
+
+    fn to_json(self) -> Value {
+        json!({"region": [self.west, self.south, self.east, self.north, self.min_h, self.max_h]})
+    }
+}
+
+/// The geometric error of a node without content at zoom `z`, latitude `lat_deg`.
+pub fn inner_error(z: u8, lat_deg: f64) -> f64 {
+    TileId::size_m(z) * lat_deg.to_radians().cos() / INNER_GRID
+}
+
+/// Smallest and largest finite value of some grids (`None` when all are nodata).
+fn min_max<'a>(grids: impl IntoIterator<Item = &'a Grid>) -> Option<(f64, f64)> {
+    let mut mm: Option<(f64, f64)> = None;
+    for v in grids.into_iter().flat_map(|g| &g.data) {
+        if v.is_finite() {
+            let v = *v as f64;
+            mm = Some(mm.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
+        }
+    }
+    mm
+}
+
+/// The height range of the rasters over `b` (dataset CRS); `None` where they hold no data.
+fn heights_in(ds: &Dataset, b: Bounds) -> Result<Option<(f64, f64)>, TilesError> {
+    match &ds.heights {
+        Heights::SurfaceAndTerrain { dsm, dtm } => {
+            let Some(surface) = dsm.read_heights(b)? else {
+                return Ok(None);
+            };
+            let Some((lo, hi)) = min_max([&surface]) else {
+                return Ok(None);
+            };
+            let area = if dtm.foreign_crs {
+                crs::transform_bounds(&ds.wkt, &dtm.wkt, b)?
+            } else {
+                b
+            };
+            let ground = dtm.read_heights(area)?;
+            let ground_lo = ground.as_ref().and_then(|g| min_max([g])).map(|m| m.0);
+            Ok(Some((ground_lo.map_or(lo, |g| g.min(lo)), hi)))
+        }
+        Heights::Surface { dsm } => Ok(dsm.read_heights(b)?.and_then(|g| min_max([&g]))),
+        Heights::Canopy { chm } => Ok(chm
+            .read_heights(b)?
+            .and_then(|g| min_max([&g]))
+            .map(|(_, hi)| (0.0, hi.max(0.0)))),
+    }
+}
+
+/// The leaf tiles of the dataset at zoom `z`, with their regions.
+fn leaves(ds: &Dataset, z: u8) -> Result<BTreeMap<TileId, Region>, TilesError> {
+    let m = ds.bounds_mercator;
+    let (Some(nw), Some(se)) = (
+        TileId::containing(z, m.min_x, m.max_y),
+        // The east and south edges belong to the neighbours: step inside by a millimetre.
+        TileId::containing(z, m.max_x - 1e-3, m.min_y + 1e-3),
+    ) else {
+        return Ok(BTreeMap::new());
+    };
+    let reach = 2.0 * ds.config.max_crown_radius_m;
+    let vertical = ds.config.max_crown_radius_m;
+    let mut out = BTreeMap::new();
+    for x in nw.x..=se.x {
+        for y in nw.y..=se.y {
+            let tile = TileId { z, x, y };
+            let b = crs::transform_bounds(WEB_MERCATOR, &ds.wkt, tile.mercator_bounds())?;
+            if !b.intersects(&ds.bounds) {
+                continue;
+            }
+            let footprint = b.expand(reach);
+            let Some((lo, hi)) = heights_in(ds, footprint)? else {
+                continue;
+            };
+            let ll = crs::transform_bounds(&ds.wkt, WGS84, footprint)?;
+            out.insert(
+                tile,
+                Region {
+                    west: ll.min_x.to_radians(),
+                    south: ll.min_y.to_radians(),
+                    east: ll.max_x.to_radians(),
+                    north: ll.max_y.to_radians(),
+                    min_h: lo - vertical,
+                    max_h: hi + vertical,
+                },
+            );
+        }
+    }
+    Ok(out)
+}
+
+fn parent(t: TileId) -> TileId {
+    TileId {
+        z: t.z - 1,
+        x: t.x / 2,
+        y: t.y / 2,
+    }
+}
+
+/// Builds the tileset of a dataset. `version` becomes `asset.tilesetVersion` (e.g. the data
+/// and model versions, so clients can tell when the content changed).
+pub fn tileset(ds: &Dataset, version: &str) -> Result<Value, TilesError> {
+    let cz = ds.tileset_zoom();
+    let leaves = leaves(ds, cz)?;
+    let lat = ds.bounds_lonlat.centre()[1];
+    // Every node by zoom, bottom up, with its region: leaves first, then their parents.
+    let mut regions: BTreeMap<TileId, Region> = leaves.clone();
+    let mut level: BTreeSet<TileId> = leaves.keys().copied().collect();
+    while level.len() > 1 {
+        let up: BTreeSet<TileId> = level.iter().map(|&t| parent(t)).collect();
+        for &t in &level {
+            let r = regions[&t];
+            let p = parent(t);
+            let merged = regions.get(&p).map_or(r, |pr| pr.union(&r));
+            regions.insert(p, merged);
+        }
+        level = up;
+    }
+    let Some(&root) = level.iter().next() else {
+        return Err(TilesError::Config {
+            dataset: ds.name().to_owned(),
+            problem: "no tile of the dataset holds height data".into(),
+        });
+    };
+    let mut children: BTreeMap<TileId, Vec<TileId>> = BTreeMap::new();
+    for &t in regions.keys() {
+        if t.z > root.z {
+            children.entry(parent(t)).or_default().push(t);
+        }
+    }
+    fn node(
+        t: TileId,
+        cz: u8,
+        lat: f64,
+        regions: &BTreeMap<TileId, Region>,
+        children: &BTreeMap<TileId, Vec<TileId>>,
+    ) -> Value {
+        let mut n = json!({
+            "boundingVolume": regions[&t].to_json(),
+            "refine": "ADD",
+        });
+        if t.z == cz {
+            n["geometricError"] = json!(0.0);
+            n["content"] = json!({"uri": format!("trees/{}/{}/{}.glb", t.z, t.x, t.y)});
+        } else {
+            n["geometricError"] = json!(inner_error(t.z, lat));
+            n["children"] = children[&t]
+                .iter()
+                .map(|&c| node(c, cz, lat, regions, children))
+                .collect();
+        }
+        n
+    }
+    Ok(json!({
+        "asset": {"version": "1.1", "tilesetVersion": version,
+                  "generator": format!("treeon {}", env!("CARGO_PKG_VERSION"))},
+        "geometricError": inner_error(root.z.saturating_sub(1), lat),
+        "root": node(root, cz, lat, &regions, &children),
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn inner_errors_halve_per_level() {
+        for z in 1..24 {
+            let (a, b) = (inner_error(z - 1, 48.5), inner_error(z, 48.5));
+            assert!((a / b - 2.0).abs() < 1e-12 && b > 0.0);
+        }
+        // A z17 tile over Lower Austria is about 202 m wide: 12.6 m between points.
+        assert!((inner_error(17, 48.57) - 12.64).abs() < 0.01);
+    }
+
+    #[test]
+    fn regions_union_contains_both() {
+        let a = Region {
+            west: 0.1,
+            south: 0.2,
+            east: 0.3,
+            north: 0.4,
+            min_h: 100.0,
+            max_h: 120.0,
+        };
+        let b = Region {
+            west: 0.25,
+            south: 0.1,
+            east: 0.5,
+            north: 0.35,
+            min_h: 90.0,
+            max_h: 110.0,
+        };
+        let u = a.union(&b);
+        assert!(u.contains(&a) && u.contains(&b));
+        assert!(!a.contains(&b) && !b.contains(&a));
+    }
+
+    #[test]
+    fn min_max_skips_nodata() {
+        let g = Grid {
+            west: 0.0,
+            north: 0.0,
+            res_x: 1.0,
+            res_y: 1.0,
+            width: 3,
+            height: 1,
+            data: vec![f32::NAN, 5.0, -2.0],
+            col0: 0,
+            row0: 0,
+        };
+        assert_eq!(min_max([&g]), Some((-2.0, 5.0)));
+        let empty = Grid {
+            data: vec![f32::NAN; 3],
+            ..g
+        };
+        assert_eq!(min_max([&empty]), None);
+    }
+}
