@@ -4,6 +4,8 @@
 SHELL := /bin/bash
 APT_RUNTIME := build-essential pkg-config libgdal-dev libproj-dev libclang-dev clang gdal-bin proj-bin mesa-vulkan-drivers fonts-dejavu-core ca-certificates
 APT_TEST := python3 python3-venv
+# Only when no npm is on PATH (a Node.js from elsewhere brings its own npm).
+APT_NODE := nodejs npm
 VENV := .venv
 PY := $(VENV)/bin/python
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
@@ -13,7 +15,7 @@ DATA_DIR ?= treeon-data
 TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
 export TREEON_REAL_DATA
 
-.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model
+.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats
 
 ## Builds the release binary and serves the embedded demo region (prints the URL).
 demo: deps build-release
@@ -37,11 +39,14 @@ deps:
 	fi
 	@command -v cargo >/dev/null || { echo "cargo not found: install Rust (rustup) first"; exit 1; }
 
-## The Python readers the end-to-end tests check outputs with, in a virtualenv.
+## The Python readers the end-to-end tests check outputs with, in a virtualenv, and the
+## npm checkers (the Khronos glTF validator) in tests/node_modules, from tests/package-lock.json.
 deps-test:
 	@python3 -m venv --help >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $(APT_TEST); }
 	@[ -x $(PY) ] || python3 -m venv $(VENV)
 	@$(PY) -m pip install -q --disable-pip-version-check -r tests/requirements.txt
+	@command -v npm >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_NODE); }
+	@[ tests/node_modules/.package-lock.json -nt tests/package-lock.json ] || npm ci --prefix tests --no-audit --no-fund --loglevel=error
 
 ## Formatting and lints (run before committing).
 lint:
@@ -66,3 +71,9 @@ bench-model: deps
 	cargo build --release --locked -p treeon-server
 	./target/release/treeon bench model --presets small,paper --backends cpu --batches 1,16 --runs 3
 	./target/release/treeon bench model --presets small --backends wgpu --batches 1 --runs 1
+
+## Bytes per tree and per point, and encoding time, of every tile format (LAS, LAZ, glb,
+## GeoJSON) over the demo region's tileset content tiles (docs/benchmarks.md).
+bench-formats: deps
+	cargo build --release --locked -p treeon-server
+	TREEON_LOG=warn ./target/release/treeon bench formats --data-dir $(DATA_DIR)

@@ -9,6 +9,7 @@
 
 pub mod app;
 pub mod bench;
+pub mod bench_formats;
 pub mod demo;
 pub mod error;
 pub mod evaluate;

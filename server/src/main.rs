@@ -48,6 +48,9 @@ enum Bench {
     /// The network's latency per tree (with post-processing), trees/s, FLOPs, the fraction
     /// of the measured matmul rate and peak memory, per configuration, backend and batch.
     Model(treeon_server::bench::BenchModelArgs),
+    /// Bytes per tree and per point, and encoding time, of every tile format over the demo
+    /// region's tileset content tiles.
+    Formats(treeon_server::bench_formats::BenchFormatsArgs),
 }
 
 fn init_logging(format: LogFormat) {
@@ -162,6 +165,11 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(Bench::Model(args)) => {
             init_logging(LogFormat::Text);
             print!("{}", treeon_server::bench::run(&args)?);
+            Ok(())
+        }
+        Command::Bench(Bench::Formats(args)) => {
+            init_logging(LogFormat::Text);
+            print!("{}", treeon_server::bench_formats::run(&args)?);
             Ok(())
         }
         Command::SegmentationEval {

@@ -39,21 +39,24 @@ impl FeatureGeometry {
     }
 }
 
-fn round(v: f64, step: f64) -> f64 {
-    (v / step).round() * step
+/// `v` rounded to `decimals` places, as the double nearest that decimal (dividing by the
+/// exact power of ten is correctly rounded, so the JSON prints the short form).
+fn round(v: f64, decimals: i32) -> f64 {
+    let s = 10f64.powi(decimals);
+    (v * s).round() / s
 }
 
 fn deg(v: f64) -> f64 {
-    round(v, 1e-7)
+    round(v, 7)
 }
 
 fn properties(t: &TileTree) -> JsonObject {
     let v = json!({
         "id": t.id,
-        "height_m": round(t.height_m, 0.01),
-        "crown_diameter_m": round(t.crown_diameter_m, 0.01),
+        "height_m": round(t.height_m, 2),
+        "crown_diameter_m": round(t.crown_diameter_m, 2),
         "isolated": t.isolated,
-        "confidence": round(t.confidence as f64, 0.001),
+        "confidence": round(t.confidence as f64, 3),
     });
     match v {
         serde_json::Value::Object(m) => m,
@@ -119,11 +122,7 @@ pub fn encode(
     let mut features = Vec::with_capacity(out.trees.len());
     for (t, &(lon, lat)) in out.trees.iter().zip(&apexes) {
         let point = || {
-            GeometryValue::new_point(vec![
-                deg(lon),
-                deg(lat),
-                round(t.ground_z + t.height_m, 0.01),
-            ])
+            GeometryValue::new_point(vec![deg(lon), deg(lat), round(t.ground_z + t.height_m, 2)])
         };
         let value = match geometry {
             FeatureGeometry::Apex => point(),
@@ -213,6 +212,10 @@ mod tests {
         assert_eq!(f[0]["geometry"]["type"], "Point");
         // lon, lat order, rounded to 1e-7 degrees; the height is the apex's.
         assert!((c[0].as_f64().unwrap() - ll[0].0).abs() <= 0.5e-7 + 1e-12);
+        // Short decimals: at most 7 places when printed.
+        for v in [c[0].to_string(), c[1].to_string()] {
+            assert!(v.split('.').nth(1).is_none_or(|d| d.len() <= 7), "{v}");
+        }
         assert!((c[1].as_f64().unwrap() - ll[0].1).abs() <= 0.5e-7 + 1e-12);
         assert!((16.0..17.0).contains(&c[0].as_f64().unwrap()));
         assert!((c[2].as_f64().unwrap() - 213.85).abs() < 1e-9);

@@ -156,6 +156,37 @@ fn leaves(ds: &Dataset, z: u8) -> Result<BTreeMap<TileId, Region>, TilesError> {
     Ok(out)
 }
 
+/// The content URI of a leaf, relative to the tileset.
+pub fn content_uri(t: TileId) -> String {
+    format!("trees/{}/{}/{}.glb", t.z, t.x, t.y)
+}
+
+/// The tile of a content URI written by [`content_uri`].
+pub fn parse_content_uri(uri: &str) -> Option<TileId> {
+    let rest = uri.strip_prefix("trees/")?.strip_suffix(".glb")?;
+    let mut n = rest.split('/').map(|v| v.parse::<u64>().ok());
+    let (z, x, y) = (n.next()??, n.next()??, n.next()??);
+    if n.next().is_some() {
+        return None;
+    }
+    TileId::new(z, x, y).ok()
+}
+
+/// The content tiles (leaves) of a tileset, depth first.
+pub fn content_tiles(tileset: &Value) -> Vec<TileId> {
+    fn walk(node: &Value, out: &mut Vec<TileId>) {
+        if let Some(t) = node["content"]["uri"].as_str().and_then(parse_content_uri) {
+            out.push(t);
+        }
+        for c in node["children"].as_array().into_iter().flatten() {
+            walk(c, out);
+        }
+    }
+    let mut out = Vec::new();
+    walk(&tileset["root"], &mut out);
+    out
+}
+
 fn parent(t: TileId) -> TileId {
     TileId {
         z: t.z - 1,
@@ -208,7 +239,7 @@ pub fn tileset(ds: &Dataset, version: &str) -> Result<Value, TilesError> {
         });
         if t.z == cz {
             n["geometricError"] = json!(0.0);
-            n["content"] = json!({"uri": format!("trees/{}/{}/{}.glb", t.z, t.x, t.y)});
+            n["content"] = json!({"uri": content_uri(t)});
         } else {
             n["geometricError"] = json!(inner_error(t.z, lat));
             n["children"] = children[&t]
@@ -238,6 +269,22 @@ mod tests {
         }
         // A z17 tile over Lower Austria is about 202 m wide: 12.6 m between points.
         assert!((inner_error(17, 48.57) - 12.64).abs() < 0.01);
+    }
+
+    #[test]
+    fn content_uris_round_trip() {
+        let t = TileId::new(18, 143_137, 90_501).unwrap();
+        assert_eq!(content_uri(t), "trees/18/143137/90501.glb");
+        assert_eq!(parse_content_uri(&content_uri(t)), Some(t));
+        for bad in [
+            "trees/18/143137.glb",
+            "trees/18/1/2/3.glb",
+            "trees/18/1/x.glb",
+            "tiles/18/1/2.glb",
+            "trees/2/9/0.glb",
+        ] {
+            assert_eq!(parse_content_uri(bad), None, "{bad}");
+        }
     }
 
     #[test]

@@ -72,20 +72,7 @@ fn walk(node: &Value, z: u8, x: u32, y: u32, leaves: &mut Vec<(TileId, [f64; 6])
 fn first_leaf(node: &Value) -> TileId {
     match node.get("children") {
         Some(c) => first_leaf(&c[0]),
-        None => {
-            let uri = node["content"]["uri"].as_str().unwrap();
-            let p: Vec<u32> = uri
-                .trim_start_matches("trees/")
-                .trim_end_matches(".glb")
-                .split('/')
-                .map(|v| v.parse().unwrap())
-                .collect();
-            TileId {
-                z: p[0] as u8,
-                x: p[1],
-                y: p[2],
-            }
-        }
+        None => tileset::parse_content_uri(node["content"]["uri"].as_str().unwrap()).unwrap(),
     }
 }
 
@@ -112,6 +99,8 @@ fn tileset_quadtree_and_content() {
     let rz = top.z - depth;
     walk(root, rz, top.x >> depth, top.y >> depth, &mut leaves);
     assert!(leaves.iter().all(|(t, _)| t.z == 19));
+    let listed: Vec<TileId> = tileset::content_tiles(&ts);
+    assert_eq!(listed, leaves.iter().map(|l| l.0).collect::<Vec<_>>());
     let distinct: HashSet<TileId> = leaves.iter().map(|l| l.0).collect();
     assert_eq!(distinct.len(), leaves.len());
     // The root is the deepest common ancestor: its children are not all one tile.

@@ -1,0 +1,423 @@
+"""End to end: the 3D Tiles (glb + tileset.json), GeoJSON and reprojected LAS formats over
+real HTTP, checked with independent readers: the Khronos glTF validator (npm), a glb parser
+written here (struct + json + numpy), pyproj, laspy, GDAL's ogrinfo and shapely."""
+
+import io
+import json
+import math
+import re
+import struct
+import subprocess
+import urllib.parse
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pyproj
+import pytest
+import shapely.geometry
+
+from test_tiles import DEMO_EPSG, isolated_tile, tile_bounds_merc, tile_of
+
+VALIDATOR = Path(__file__).with_name("validate_gltf.js")
+
+ecef_to_ll = pyproj.Transformer.from_crs(4978, 4979, always_xy=True)
+ds_to_ll = pyproj.Transformer.from_crs(DEMO_EPSG, 4326, always_xy=True)
+ll_to_ecef = pyproj.Transformer.from_crs(4979, 4978, always_xy=True)
+ds_to_merc = pyproj.Transformer.from_crs(DEMO_EPSG, 3857, always_xy=True)
+merc_to_ll = pyproj.Transformer.from_crs(3857, 4326, always_xy=True)
+
+
+def validate(paths):
+    """Runs gltf-validator on the files: one report dict per file."""
+    assert (VALIDATOR.parents[1] / "node_modules" / "gltf-validator").is_dir(), "run `make deps-test` (npm ci in tests/)"
+    out = subprocess.run(["node", str(VALIDATOR), *map(str, paths)], check=True, capture_output=True, text=True, timeout=600)
+    reports = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
+    assert len(reports) == len(paths)
+    return reports
+
+
+def parse_glb(body):
+    """(gltf JSON, BIN chunk) of a glb, checking the container layout."""
+    magic, version, length = struct.unpack_from("<4sII", body, 0)
+    assert magic == b"glTF" and version == 2 and length == len(body)
+    jlen, jtype = struct.unpack_from("<I4s", body, 12)
+    assert jtype == b"JSON" and jlen % 4 == 0
+    doc = json.loads(body[20 : 20 + jlen])
+    off = 20 + jlen
+    if off == len(body):
+        return doc, b""
+    blen, btype = struct.unpack_from("<I4s", body, off)
+    assert btype == b"BIN\0" and blen % 4 == 0 and off + 8 + blen == len(body)
+    return doc, body[off + 8 :]
+
+
+DTYPES = {5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5126: np.float32}
+WIDTH = {"SCALAR": 1, "VEC3": 3}
+
+
+def accessor(doc, binary, i):
+    a = doc["accessors"][i]
+    v = doc["bufferViews"][a["bufferView"]]
+    dtype = np.dtype(DTYPES[a["componentType"]])
+    n = WIDTH[a["type"]]
+    stride = v.get("byteStride", n * dtype.itemsize)
+    start = v.get("byteOffset", 0) + a.get("byteOffset", 0)
+    assert start % 4 == 0 and stride % 4 == 0
+    arr = np.ndarray((a["count"], n), dtype=dtype, buffer=binary, offset=start, strides=(stride, dtype.itemsize))
+    return a, arr.copy()
+
+
+def view_bytes(doc, binary, i):
+    v = doc["bufferViews"][i]
+    o = v.get("byteOffset", 0)
+    return binary[o : o + v["byteLength"]]
+
+
+def glb_points(doc, binary):
+    """ECEF positions (dequantized as a glTF client does, y-up undone) and linear colours."""
+    prim = doc["meshes"][0]["primitives"][0]
+    a, q = accessor(doc, binary, prim["attributes"]["POSITION"])
+    assert a["componentType"] == 5122 and a["normalized"]
+    node = doc["nodes"][0]
+    t, s = np.array(node["translation"]), np.array(node["scale"])
+    g = t + s * np.maximum(q / 32767.0, -1.0)
+    ecef = np.stack([g[:, 0], -g[:, 2], g[:, 1]], axis=1)
+    _, c = accessor(doc, binary, prim["attributes"]["COLOR_0"])
+    return ecef, c / 65535.0
+
+
+def metadata(doc, binary):
+    """Feature ids per point and the property table's columns."""
+    prim = doc["meshes"][0]["primitives"][0]
+    [fid] = prim["extensions"]["EXT_mesh_features"]["featureIds"]
+    _, ids = accessor(doc, binary, prim["attributes"]["_FEATURE_ID_%d" % fid["attribute"]])
+    table = doc["extensions"]["EXT_structural_metadata"]["propertyTables"][fid["propertyTable"]]
+    props = table["properties"]
+    count = table["count"]
+    cols = {
+        "id": np.frombuffer(view_bytes(doc, binary, props["id"]["values"]), dtype="<u8"),
+        "height_m": np.frombuffer(view_bytes(doc, binary, props["height_m"]["values"]), dtype="<f4"),
+        "crown_diameter_m": np.frombuffer(view_bytes(doc, binary, props["crown_diameter_m"]["values"]), dtype="<f4"),
+        "confidence": np.frombuffer(view_bytes(doc, binary, props["confidence"]["values"]), dtype="<f4"),
+    }
+    bits = np.frombuffer(view_bytes(doc, binary, props["isolated"]["values"]), dtype=np.uint8)
+    cols["isolated"] = np.array([(bits[i // 8] >> (i % 8)) & 1 for i in range(count)], dtype=bool)
+    return fid, ids[:, 0], count, cols
+
+
+def srgb_to_linear(c):
+    c = c / 255.0
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def to_ecef_like_treeon(x, y, z):
+    """Dataset CRS → lon/lat (2D), raw raster height as ellipsoidal height → ECEF."""
+    lon, lat = ds_to_ll.transform(x, y)
+    return np.stack(ll_to_ecef.transform(lon, lat, z), axis=1)
+
+
+@pytest.fixture(scope="module")
+def demo_tile(demo_region):
+    _, trees = demo_region
+    return isolated_tile(trees)[0]
+
+
+def test_glb_tile(server, demo_tile, artifacts, tmp_path):
+    z, x, y = demo_tile
+    status, headers, body = server.get(f"/trees/{z}/{x}/{y}.glb")
+    assert status == 200, body[:300]
+    assert headers["content-type"] == "model/gltf-binary"
+    (artifacts / f"demo-tile-{z}-{x}-{y}.glb").write_bytes(body)
+    f = tmp_path / "tile.glb"
+    f.write_bytes(body)
+    [report] = validate([f])
+    assert report["numErrors"] == 0, report["messages"]
+    assert report["numWarnings"] == 0, report["messages"]
+
+    doc, binary = parse_glb(body)
+    assert doc["asset"]["version"] == "2.0"
+    assert "KHR_mesh_quantization" in doc["extensionsRequired"]
+    assert {"EXT_mesh_features", "EXT_structural_metadata"} <= set(doc["extensionsUsed"])
+    assert doc["meshes"][0]["primitives"][0]["mode"] == 0  # POINTS
+    ecef, linear = glb_points(doc, binary)
+
+    # Feature ids and the property table agree with each other and with the tree count.
+    fid, ids, count, cols = metadata(doc, binary)
+    trees = int(headers["x-treeon-trees"])
+    assert trees >= 1
+    assert fid["featureCount"] == count == trees
+    assert sorted(np.unique(ids).astype(int).tolist()) == list(range(count))
+    assert len(ids) == len(ecef)
+    assert all(len(c) >= count for c in cols.values())
+    assert np.all(cols["height_m"][:count] > 2) and np.all(cols["crown_diameter_m"][:count] > 0)
+    assert np.all((cols["confidence"][:count] >= 0) & (cols["confidence"][:count] <= 1))
+    assert cols["isolated"].all()  # the demo serves isolated trees only
+
+    # The same points as the LAS of the tile, tree by tree, in the same order.
+    las = laspy.read(io.BytesIO(server.get(f"/trees/{z}/{x}/{y}.las")[2]))
+    assert len(las.points) == len(ecef)
+    las_ids = np.asarray(las.tree_id)
+    assert np.array_equal(cols["id"][:count][ids.astype(int)], las_ids)
+    want = to_ecef_like_treeon(np.asarray(las.x), np.asarray(las.y), np.asarray(las.z))
+    err = np.abs(ecef - want).max()
+    assert err < 0.01, err  # 2 mm quantization + 1 mm LAS scale
+    r = np.linalg.norm(ecef, axis=1)
+    assert r.min() > 6.36e6 and r.max() < 6.37e6
+    # Colours: the LAS sRGB, linearised.
+    srgb = np.stack([las.red, las.green, las.blue], axis=1) / 257.0
+    assert np.abs(linear - srgb_to_linear(srgb)).max() < 1e-4
+    # Properties carry the ids of the GeoJSON inventory too.
+    status, _, gj = server.get(f"/trees/{z}/{x}/{y}.json")
+    inventory = {f["properties"]["id"]: f["properties"] for f in json.loads(gj)["features"]}
+    for i in range(count):
+        p = inventory[int(cols["id"][i])]
+        assert abs(p["height_m"] - cols["height_m"][i]) < 0.01
+        assert p["isolated"] == bool(cols["isolated"][i])
+
+
+def test_empty_glb_is_valid(server, tmp_path):
+    mx, my = pyproj.Transformer.from_crs(4326, 3857, always_xy=True).transform(16.3731, 48.2083)
+    z, x, y = tile_of(mx, my, 18)
+    status, headers, body = server.get(f"/trees/{z}/{x}/{y}.glb")
+    assert status == 200 and headers["x-treeon-trees"] == "0"
+    assert headers["content-type"] == "model/gltf-binary"
+    f = tmp_path / "empty.glb"
+    f.write_bytes(body)
+    [report] = validate([f])
+    assert report["numErrors"] == 0, report["messages"]
+    doc, binary = parse_glb(body)
+    assert "meshes" not in doc and binary == b""
+
+
+def walk(node, parent=None, leaves=None):
+    """Checks the 3D Tiles rules on the subtree; returns the leaves."""
+    leaves = [] if leaves is None else leaves
+    r = node["boundingVolume"]["region"]
+    assert len(r) == 6 and r[0] < r[2] and r[1] < r[3] and r[4] < r[5]
+    assert -math.pi <= r[0] and r[2] <= math.pi and -math.pi / 2 <= r[1] and r[3] <= math.pi / 2
+    assert node.get("refine", "ADD") == "ADD"
+    if parent is not None:
+        pr = parent["boundingVolume"]["region"]
+        assert pr[0] <= r[0] and pr[1] <= r[1] and pr[2] >= r[2] and pr[3] >= r[3], (pr, r)
+        assert pr[4] <= r[4] and pr[5] >= r[5]
+        assert node["geometricError"] < parent["geometricError"]
+    kids = node.get("children", [])
+    if not kids:
+        assert node["geometricError"] == 0
+        assert "content" in node
+        leaves.append(node)
+    for c in kids:
+        walk(c, node, leaves)
+    return leaves
+
+
+def test_tileset(server, demo_region, tmp_path):
+    status, headers, body = server.get("/tileset.json")
+    assert status == 200 and headers["content-type"] == "application/json"
+    ts = json.loads(body)
+    assert ts["asset"]["version"] == "1.1"
+    assert ts["geometricError"] > ts["root"]["geometricError"]
+    assert ts["root"]["refine"] == "ADD"
+    assert "transform" not in ts["root"]
+    leaves = walk(ts["root"])
+    assert len(leaves) >= 4
+    status, _, named = server.get("/datasets/demo/tileset.json")
+    assert status == 200 and json.loads(named) == ts
+
+    # Every content URI resolves (relative to the tileset, both routes) to a valid glb whose
+    # points lie inside the leaf's region; each tree appears in one leaf only.
+    seen = set()
+    files = []
+    for i, leaf in enumerate(leaves):
+        uri = leaf["content"]["uri"]
+        assert re.fullmatch(r"trees/\d+/\d+/\d+\.glb", uri), uri
+        path = urllib.parse.urljoin("/tileset.json", uri)
+        status, headers, glb = server.get(path)
+        assert status == 200 and headers["content-type"] == "model/gltf-binary", path
+        if i == 0:
+            assert server.get(urllib.parse.urljoin("/datasets/demo/tileset.json", uri))[2] == glb
+        f = tmp_path / ("%d.glb" % i)
+        f.write_bytes(glb)
+        files.append(f)
+        doc, binary = parse_glb(glb)
+        if "meshes" not in doc:
+            continue
+        ecef, _ = glb_points(doc, binary)
+        lon, lat, h = ecef_to_ll.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
+        w, s, e, n, lo, hi = leaf["boundingVolume"]["region"]
+        lon, lat = np.radians(lon), np.radians(lat)
+        assert lon.min() >= w and lon.max() <= e and lat.min() >= s and lat.max() <= n, uri
+        assert h.min() >= lo - 0.01 and h.max() <= hi + 0.01, (uri, h.min(), h.max(), lo, hi)
+        _, _, count, cols = metadata(doc, binary)
+        ids = set(cols["id"][:count].tolist())
+        assert not ids & seen, "a tree in two leaves"
+        seen |= ids
+    assert seen, "no tree in the whole tileset"
+    for rep in validate(files):
+        assert rep["numErrors"] == 0, rep
+    # Every isolated ground-truth tree well inside the region is somewhere in the tileset.
+    _, trees = demo_region
+    total = sum(1 for t in trees if t["layout"] == "isolated")
+    assert len(seen) >= 0.8 * total, (len(seen), total)
+
+
+def ogrinfo(path):
+    out = subprocess.run(["ogrinfo", "-ro", "-al", "-so", str(path)], check=True, capture_output=True, text=True, timeout=60)
+    return out.stdout
+
+
+def test_geojson_inventory(server, demo_tile, tmp_path):
+    z, x, y = demo_tile
+    status, headers, body = server.get(f"/trees/{z}/{x}/{y}.json")
+    assert status == 200, body[:300]
+    assert headers["content-type"] == "application/geo+json"
+    trees = int(headers["x-treeon-trees"])
+    f = tmp_path / "tile.geojson"
+    f.write_bytes(body)
+    info = ogrinfo(f)
+    assert "Geometry: 3D Point" in info, info
+    assert int(re.search(r"Feature Count: (\d+)", info).group(1)) == trees >= 1
+    assert "WGS 84" in info
+    for field in ["id", "height_m", "crown_diameter_m", "isolated", "confidence"]:
+        assert re.search(r"^%s: " % field, info, re.M), info
+
+    fc = json.loads(body)
+    assert fc["type"] == "FeatureCollection" and len(fc["features"]) == trees
+    w, s, e, n = tile_bounds_merc(z, x, y)
+    (lw, ls), (le, ln) = merc_to_ll.transform(w, s), merc_to_ll.transform(e, n)
+    las = laspy.read(io.BytesIO(server.get(f"/trees/{z}/{x}/{y}.las")[2]))
+    las_ids = set(np.unique(np.asarray(las.tree_id)).tolist())
+    for feat in fc["features"]:
+        lon, lat, h = feat["geometry"]["coordinates"]
+        assert lw <= lon < le and ls < lat <= ln, (lon, lat)
+        assert round(lon, 7) == lon and round(lat, 7) == lat
+        p = feat["properties"]
+        assert feat["id"] == p["id"] and p["id"] in las_ids
+        assert p["height_m"] > 2 and p["crown_diameter_m"] > 0 and 0 <= p["confidence"] <= 1
+        assert p["isolated"] is True
+        # The apex height: the highest point of the tree's LAS cloud is close to it.
+        top = np.asarray(las.z)[np.asarray(las.tree_id) == p["id"]].max()
+        assert abs(top - h) < 1.5, (top, h)
+    assert {f["id"] for f in fc["features"]} == las_ids
+
+    # Crown polygons: valid, counter-clockwise exteriors, holding their apex.
+    status, _, crown_body = server.get(f"/trees/{z}/{x}/{y}.json?geometry=crown")
+    assert status == 200
+    g = tmp_path / "crowns.geojson"
+    g.write_bytes(crown_body)
+    assert "Geometry: Polygon" in ogrinfo(g)
+    crowns = json.loads(crown_body)["features"]
+    assert [c["id"] for c in crowns] == [p["id"] for p in fc["features"]]
+    for c, apex in zip(crowns, fc["features"]):
+        poly = shapely.geometry.shape(c["geometry"])
+        assert poly.is_valid, c["id"]
+        assert poly.exterior.is_ccw, "RFC 7946: exterior rings are counter-clockwise"
+        assert all(not i.is_ccw for i in poly.interiors)
+        pt = shapely.geometry.Point(apex["geometry"]["coordinates"][:2])
+        assert poly.buffer(2e-5).contains(pt)
+        # The crown's area matches its diameter (a circle of that diameter, within a factor 2).
+        geod = pyproj.Geod(ellps="WGS84")
+        area = abs(geod.geometry_area_perimeter(poly)[0])
+        d = c["properties"]["crown_diameter_m"]
+        assert 0.5 * math.pi * d * d / 4 < area < 2 * math.pi * d * d / 4, (area, d)
+
+
+@pytest.mark.parametrize("fmt", ["las", "laz"])
+def test_las_in_ecef_and_web_mercator(server, demo_tile, fmt):
+    z, x, y = demo_tile
+    base = laspy.read(io.BytesIO(server.get(f"/trees/{z}/{x}/{y}.{fmt}")[2]))
+    bx, by, bz = np.asarray(base.x), np.asarray(base.y), np.asarray(base.z)
+
+    status, headers, body = server.get(f"/trees/{z}/{x}/{y}.{fmt}?crs=4978")
+    assert status == 200, body[:300]
+    las = laspy.read(io.BytesIO(body))
+    assert las.header.parse_crs().to_epsg() == 4978
+    xyz = np.stack([las.x, las.y, las.z], axis=1)
+    r = np.linalg.norm(xyz, axis=1)
+    assert len(r) == len(bx) > 1000
+    assert r.min() > 6.36e6 and r.max() < 6.37e6, (r.min(), r.max())
+    assert np.abs(xyz - to_ecef_like_treeon(bx, by, bz)).max() < 0.005
+    assert np.array_equal(np.asarray(las.tree_id), np.asarray(base.tree_id))
+
+    status, headers, body = server.get(f"/trees/{z}/{x}/{y}.{fmt}?crs=3857")
+    assert status == 200
+    las = laspy.read(io.BytesIO(body))
+    assert las.header.parse_crs().to_epsg() == 3857
+    mx, my = ds_to_merc.transform(bx, by)
+    assert np.abs(np.asarray(las.x) - mx).max() < 0.005 and np.abs(np.asarray(las.y) - my).max() < 0.005
+    assert np.abs(np.asarray(las.z) - bz).max() < 0.002
+    w, s, e, n = tile_bounds_merc(z, x, y)
+    assert w - 30 < np.asarray(las.x).min() and np.asarray(las.x).max() < e + 30
+
+    status, _, body = server.get(f"/trees/{z}/{x}/{y}.{fmt}?crs=dataset")
+    assert status == 200 and laspy.read(io.BytesIO(body)).header.parse_crs().to_epsg() == DEMO_EPSG
+
+
+@pytest.mark.parametrize(
+    "query",
+    [
+        "/trees/18/143137/90501.las?crs=4326",
+        "/trees/18/143137/90501.las?crs=4978&crs=3857",
+        "/trees/18/143137/90501.glb?crs=4978",
+        "/trees/18/143137/90501.json?crs=3857",
+        "/trees/18/143137/90501.las?geometry=crown",
+        "/trees/18/143137/90501.json?geometry=circle",
+        "/trees/18/143137/90501.json?zoom=3",
+        "/datasets/demo/trees/18/143137/90501.laz?crs=",
+    ],
+)
+def test_bad_query_parameters(server, query):
+    status, headers, body = server.get(query)
+    assert status == 400, body
+    assert headers["content-type"].startswith("application/json")
+    err = json.loads(body)
+    assert err["error"] == "invalid_query" and err["message"]
+
+
+def test_datasets_lists_formats_and_tileset(server):
+    _, body = server.get_json("/datasets")
+    [ds] = body["datasets"]
+    assert ds["formats"] == ["las", "laz", "glb", "json"]
+    assert ds["tileset"] == "/datasets/demo/tileset.json"
+    assert ds["min_zoom"] <= ds["tileset_zoom"] <= ds["max_zoom"]
+
+
+def test_openapi_describes_every_route(server):
+    status, headers, body = server.get("/openapi.json")
+    assert status == 200 and headers["content-type"].startswith("application/json")
+    doc = json.loads(body)
+    assert doc["openapi"].startswith("3.")
+    paths = doc["paths"]
+    for p in ["/trees/{z}/{x}/{y}.{format}", "/datasets/{name}/trees/{z}/{x}/{y}.{format}", "/tileset.json",
+              "/datasets/{name}/tileset.json", "/datasets", "/healthz", "/readyz", "/metrics", "/openapi.json"]:
+        assert p in paths, p
+    fmt = [q for q in paths["/trees/{z}/{x}/{y}.{format}"]["get"]["parameters"] if q["name"] == "format"][0]
+    assert fmt["schema"]["enum"] == ["las", "laz", "glb", "json"]
+    # Every documented path answers from its handler, not the router's fallback.
+    for p in paths:
+        uri = p.replace("{name}", "demo").replace("{z}", "5").replace("{x}", "17").replace("{y}", "11").replace("{format}", "json")
+        status, headers, body = server.get(uri)
+        if status != 200:
+            assert json.loads(body)["error"] != "not_found", uri
+
+
+def test_bench_formats_reports_every_format(demo_data, tmp_path):
+    import os
+    import shutil
+
+    from conftest import BIN
+
+    d = tmp_path / "data"
+    shutil.copytree(demo_data, d)
+    out = subprocess.run([str(BIN), "bench", "formats", "--data-dir", str(d)], check=True, capture_output=True, text=True,
+                         timeout=600, env={**os.environ, "TREEON_LOG": "warn"}).stdout
+    m = re.search(r"(\d+) content tiles, (\d+) trees, (\d+) points", out)
+    assert m and int(m.group(1)) >= 4 and int(m.group(2)) >= 1, out
+    rows = {r.split("|")[1].strip(): r.split("|")[2:6] for r in out.splitlines() if r.startswith("| ") and "---" not in r}
+    for fmt in ["las", "laz", "las?crs=4978", "laz?crs=4978", "glb", "json", "json?geometry=crown"]:
+        assert fmt in rows, out
+        assert float(rows[fmt][1]) > 0, (fmt, rows[fmt])
+    per_tree = {k: float(v[1]) for k, v in rows.items() if k != "format"}
+    # The compressed and quantized formats are smaller than plain LAS.
+    assert per_tree["laz"] < per_tree["las"] and per_tree["glb"] < per_tree["las"]
