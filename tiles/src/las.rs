@@ -241,5 +241,10 @@ mod tests {
         let (header, pts) = read(bytes);
         assert_eq!(header.number_of_points(), 0);
         assert!(pts.is_empty());
+        for crs in [PointCrs::Ecef, PointCrs::WebMercator] {
+            let bytes = encode(&empty, "EPSG:31287", crs, true).unwrap();
+            assert!(bytes[179..227].iter().all(|b| *b == 0), "{crs:?}");
+            assert_eq!(read(bytes).0.number_of_points(), 0);
+        }
     }
 }
