@@ -216,46 +216,19 @@ def test_tileset(server, demo_region, tmp_path):
     status, headers, body = server.get("/tileset.json")
     assert status == 200 and headers["content-type"] == "application/json"
     ts = json.loads(body)
-    assert ts["asset"]["version"] == "1.1"
     assert ts["geometricError"] > ts["root"]["geometricError"]
     assert ts["root"]["refine"] == "ADD"
     assert "transform" not in ts["root"]
-    leaves = walk(ts["root"])
-    assert len(leaves) >= 4
     status, _, named = server.get("/datasets/demo/tileset.json")
     assert status == 200 and json.loads(named) == ts
-
     # Every content URI resolves (relative to the tileset, both routes) to a valid glb whose
     # points lie inside the leaf's region; each tree appears in one leaf only.
-    seen = set()
-    files = []
-    for i, leaf in enumerate(leaves):
-        uri = leaf["content"]["uri"]
-        assert re.fullmatch(r"trees/\d+/\d+/\d+\.glb", uri), uri
-        path = urllib.parse.urljoin("/tileset.json", uri)
-        status, headers, glb = server.get(path)
-        assert status == 200 and headers["content-type"] == "model/gltf-binary", path
-        if i == 0:
-            assert server.get(urllib.parse.urljoin("/datasets/demo/tileset.json", uri))[2] == glb
-        f = tmp_path / ("%d.glb" % i)
-        f.write_bytes(glb)
-        files.append(f)
-        doc, binary = parse_glb(glb)
-        if "meshes" not in doc:
-            continue
-        ecef, _ = glb_points(doc, binary)
-        lon, lat, h = ecef_to_ll.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
-        w, s, e, n, lo, hi = leaf["boundingVolume"]["region"]
-        lon, lat = np.radians(lon), np.radians(lat)
-        assert lon.min() >= w and lon.max() <= e and lat.min() >= s and lat.max() <= n, uri
-        assert h.min() >= lo - 0.01 and h.max() <= hi + 0.01, (uri, h.min(), h.max(), lo, hi)
-        _, _, count, cols = metadata(doc, binary)
-        ids = set(cols["id"][:count].tolist())
-        assert not ids & seen, "a tree in two leaves"
-        seen |= ids
-    assert seen, "no tree in the whole tileset"
-    for rep in validate(files):
-        assert rep["numErrors"] == 0, rep
+    leaves, seen = check_tileset(server, "/", tmp_path)
+    assert len(leaves) >= 4
+    for leaf in leaves:
+        assert re.fullmatch(r"trees/\d+/\d+/\d+\.glb", leaf["content"]["uri"])
+    uri = leaves[0]["content"]["uri"]
+    assert server.get("/datasets/demo/" + uri)[2] == server.get("/" + uri)[2]
     # Every isolated ground-truth tree well inside the region is somewhere in the tileset.
     _, trees = demo_region
     total = sum(1 for t in trees if t["layout"] == "isolated")
@@ -421,3 +394,92 @@ def test_bench_formats_reports_every_format(demo_data, tmp_path):
     per_tree = {k: float(v[1]) for k, v in rows.items() if k != "format"}
     # The compressed and quantized formats are smaller than plain LAS.
     assert per_tree["laz"] < per_tree["las"] and per_tree["glb"] < per_tree["las"]
+
+
+def check_tileset(server, prefix, tmp_path):
+    """Fetches {prefix}tileset.json, checks its rules, validates and decodes every content
+    tile (points inside the leaf's region, each tree in one leaf); returns (leaves, trees)."""
+    status, headers, body = server.get(prefix + "tileset.json")
+    assert status == 200 and headers["content-type"] == "application/json"
+    ts = json.loads(body)
+    assert ts["asset"]["version"] == "1.1"
+    leaves = walk(ts["root"])
+    seen, files = set(), []
+    for i, leaf in enumerate(leaves):
+        path = urllib.parse.urljoin(prefix + "tileset.json", leaf["content"]["uri"])
+        status, headers, glb = server.get(path)
+        assert status == 200 and headers["content-type"] == "model/gltf-binary", path
+        f = tmp_path / ("leaf-%d.glb" % i)
+        f.write_bytes(glb)
+        files.append(f)
+        doc, binary = parse_glb(glb)
+        if "meshes" not in doc:
+            assert headers["x-treeon-trees"] == "0"
+            continue
+        ecef, _ = glb_points(doc, binary)
+        lon, lat, h = ecef_to_ll.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
+        w, s, e, n, lo, hi = leaf["boundingVolume"]["region"]
+        lon, lat = np.radians(lon), np.radians(lat)
+        assert lon.min() >= w and lon.max() <= e and lat.min() >= s and lat.max() <= n, path
+        assert h.min() >= lo - 0.01 and h.max() <= hi + 0.01, (path, h.min(), h.max(), lo, hi)
+        fid, ids, count, cols = metadata(doc, binary)
+        assert fid["featureCount"] == count == int(headers["x-treeon-trees"])
+        assert sorted(np.unique(ids).astype(int).tolist()) == list(range(count))
+        tree_ids = set(cols["id"][:count].tolist())
+        assert not tree_ids & seen, "a tree in two leaves"
+        seen |= tree_ids
+    for rep in validate(files):
+        assert rep["numErrors"] == 0, rep
+    return leaves, seen
+
+
+def test_real_chm_dataset_in_every_format(tmp_path):
+    """Kootenay (British Columbia, EPSG:32611, CHM only): the tileset, glb, GeoJSON and ECEF
+    LAS of a real survey in another CRS and hemisphere of longitudes."""
+    from conftest import start_server
+    from test_config import real_data
+
+    root = real_data() / "kootenay"
+    cfg = tmp_path / "k.toml"
+    cfg.write_text(
+        f"""
+[[datasets]]
+name = "kootenay"
+orthophoto = "{root / 'kootenayOrtho.tif'}"
+chm = "{root / 'kootenayCHM.tif'}"
+trees = "all"
+max_crown_radius_m = 6
+tileset_zoom = 19
+"""
+    )
+    s = start_server(tmp_path / "d", args=["--config", str(cfg)])
+    try:
+        leaves, trees = check_tileset(s, "/datasets/kootenay/", tmp_path)
+        assert all(re.fullmatch(r"trees/19/\d+/\d+\.glb", l["content"]["uri"]) for l in leaves)
+        assert len(trees) >= 20, len(trees)
+        # Longitudes west of Greenwich: about -117°.
+        r = leaves[0]["boundingVolume"]["region"]
+        assert -118 < math.degrees(r[0]) < -116 and 48 < math.degrees(r[1]) < 51, r
+        # CHM heights: the regions start near 0 (ground) minus the vertical margin.
+        assert all(-6.01 <= l["boundingVolume"]["region"][4] <= 0 for l in leaves)
+        # The inventory of the leaves holds the same trees as their glb content.
+        inventory = set()
+        for l in leaves:
+            status, headers, body = s.get("/datasets/kootenay/" + l["content"]["uri"].replace(".glb", ".json"))
+            assert status == 200 and headers["content-type"] == "application/geo+json"
+            for f in json.loads(body)["features"]:
+                lon, lat = f["geometry"]["coordinates"][:2]
+                assert -118 < lon < -116 and 48 < lat < 51
+                inventory.add(f["id"])
+        assert inventory == trees
+        # ECEF LAS of one leaf: near the earth's radius, in EPSG:4978.
+        uri = next(l["content"]["uri"] for l in leaves)
+        status, _, body = s.get("/datasets/kootenay/" + uri.replace(".glb", ".laz") + "?crs=4978")
+        assert status == 200
+        las = laspy.read(io.BytesIO(body))
+        if len(las.points):
+            assert las.header.parse_crs().to_epsg() == 4978
+            r = np.linalg.norm(np.stack([las.x, las.y, las.z], axis=1), axis=1)
+            assert 6.35e6 < r.min() and r.max() < 6.37e6
+    finally:
+        assert s.stop() == 0
