@@ -105,15 +105,8 @@ def real_data():
     return root
 
 
-def test_real_drone_survey_in_chm_mode(tmp_path):
-    """Kootenay (British Columbia, EPSG:32611): a real orthophoto with a photogrammetric
-    Float64 CHM — CHM-only input, a UTM CRS, nodata in one corner."""
-    import io
-
-    import laspy
-    import numpy as np
-    import pyproj
-
+def kootenay_config(tmp_path, extra=""):
+    """A config file serving the real Kootenay survey (CHM mode) as dataset `kootenay`."""
     root = real_data() / "kootenay"
     cfg = tmp_path / "k.toml"
     cfg.write_text(
@@ -124,8 +117,22 @@ orthophoto = "{root / 'kootenayOrtho.tif'}"
 chm = "{root / 'kootenayCHM.tif'}"
 trees = "all"
 max_crown_radius_m = 6
+{extra}
 """
     )
+    return cfg
+
+
+def test_real_drone_survey_in_chm_mode(tmp_path):
+    """Kootenay (British Columbia, EPSG:32611): a real orthophoto with a photogrammetric
+    Float64 CHM — CHM-only input, a UTM CRS, nodata in one corner."""
+    import io
+
+    import laspy
+    import numpy as np
+    import pyproj
+
+    cfg = kootenay_config(tmp_path)
     s = start_server(tmp_path / "d", args=["--config", str(cfg)])
     try:
         status, body = s.get_json("/datasets")

@@ -437,21 +437,9 @@ def test_real_chm_dataset_in_every_format(tmp_path):
     """Kootenay (British Columbia, EPSG:32611, CHM only): the tileset, glb, GeoJSON and ECEF
     LAS of a real survey in another CRS and hemisphere of longitudes."""
     from conftest import start_server
-    from test_config import real_data
+    from test_config import kootenay_config
 
-    root = real_data() / "kootenay"
-    cfg = tmp_path / "k.toml"
-    cfg.write_text(
-        f"""
-[[datasets]]
-name = "kootenay"
-orthophoto = "{root / 'kootenayOrtho.tif'}"
-chm = "{root / 'kootenayCHM.tif'}"
-trees = "all"
-max_crown_radius_m = 6
-tileset_zoom = 19
-"""
-    )
+    cfg = kootenay_config(tmp_path, "tileset_zoom = 19")
     s = start_server(tmp_path / "d", args=["--config", str(cfg)])
     try:
         leaves, trees = check_tileset(s, "/datasets/kootenay/", tmp_path)
