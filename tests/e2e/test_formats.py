@@ -471,3 +471,17 @@ def test_real_chm_dataset_in_every_format(tmp_path):
             assert 6.35e6 < r.min() and r.max() < 6.37e6
     finally:
         assert s.stop() == 0
+
+
+def test_metrics_count_glb_and_json_tiles(server, demo_tile):
+    z, x, y = demo_tile
+    for fmt in ["glb", "json"]:
+        assert server.get(f"/trees/{z}/{x}/{y}.{fmt}")[0] == 200
+    text = server.get("/metrics")[2].decode()
+    values = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            key, _, v = line.rpartition(" ")
+            values[key] = float(v)
+    for fmt in ["glb", "json"]:
+        assert values['treeon_tiles_computed_total{dataset="demo",format="%s"}' % fmt] >= 1
