@@ -1,0 +1,262 @@
+//! # treeon-cache — the versioned tile cache
+//!
+//! Pipeline stage: between the HTTP front door and the tile pipeline. A tile response is
+//! stored under a [`CacheKey`] naming everything that changes its bytes — dataset, the
+//! rasters' fingerprint (data version), the reconstructor's version, the tile, the format
+//! and the query variant — so a new raster or a new model never serves stale bytes, and
+//! old entries are simply never asked for again (purge removes them).
+//!
+//! Two back ends, one API ([`Cache`]):
+//! - one instance: a SQLite index plus files in a folder, each written to a temporary file
+//!   in its final folder, fsynced and renamed before its row is committed in one
+//!   transaction, so a crash never leaves a truncated entry;
+//! - several instances: a PostgreSQL index plus an S3-compatible object store
+//!   (`object_store`; its puts are atomic), shared by all of them.
+//!
+//! Either way a row without its bytes, or bytes of the wrong length, read as a miss and the
+//! row is removed; bytes without a row are a miss and are overwritten by the next store.
+//! [`Flights`] adds single-flight: concurrent requests for one cold tile compute it once.
+//!
+//! Depends on nothing of treeon: tile ranges for purges come in as numbers.
+
+mod blobs;
+mod flight;
+mod index;
+
+use std::path::PathBuf;
+
+use bytes::Bytes;
+use sha2::{Digest, Sha256};
+
+pub use flight::{CacheOp, Fetched, FlightError, Flights, Source};
+
+use blobs::Blobs;
+use index::{Index, Row};
+
+/// Errors of the cache's storage (index or bytes).
+#[derive(Debug, thiserror::Error)]
+pub enum CacheError {
+    #[error("cache index {url}: {source}")]
+    Connect { url: String, source: sqlx::Error },
+    #[error("cache index migrations: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("cache index: {0}")]
+    Index(#[from] sqlx::Error),
+    #[error("cache file {}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("cache object store: {0}")]
+    Object(#[from] object_store::Error),
+    #[error("cache configuration: {0}")]
+    Config(String),
+    #[error("cache task failed: {0}")]
+    Task(#[from] tokio::task::JoinError),
+}
+
+/// Everything that changes a tile response's bytes.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct CacheKey {
+    pub dataset: String,
+    /// The rasters' fingerprint and the settings that change the output.
+    pub data_version: String,
+    /// `name/version` of the reconstructor; empty for outputs that reconstruct nothing (so a
+    /// new model keeps them).
+    pub model_version: String,
+    pub z: u8,
+    pub x: u32,
+    pub y: u32,
+    /// The extension: las, laz, glb, json.
+    pub format: String,
+    /// The query options in a canonical form, empty for the defaults (e.g. `crs=4978`).
+    pub variant: String,
+}
+
+impl CacheKey {
+    /// The key's identity: sha256 (hex) over its length-prefixed fields, so no two keys
+    /// share an id however their fields are split.
+    pub fn id(&self) -> String {
+        let mut h = Sha256::new();
+        let (z, x, y) = (self.z.to_string(), self.x.to_string(), self.y.to_string());
+        for part in [
+            "treeon-cache/1",
+            &self.dataset,
+            &self.data_version,
+            &self.model_version,
+            &z,
+            &x,
+            &y,
+            &self.format,
+            &self.variant,
+        ] {
+            h.update((part.len() as u64).to_le_bytes());
+            h.update(part.as_bytes());
+        }
+        format!("{:x}", h.finalize())
+    }
+}
+
+/// One cached response: its bytes, their sha256 (hex) and the number of trees in it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Entry {
+    pub bytes: Bytes,
+    pub sha256: String,
+    pub trees: u64,
+}
+
+impl Entry {
+    pub fn new(bytes: impl Into<Bytes>, trees: u64) -> Self {
+        let bytes = bytes.into();
+        let sha256 = format!("{:x}", Sha256::digest(&bytes));
+        Self {
+            bytes,
+            sha256,
+            trees,
+        }
+    }
+
+    /// A strong HTTP entity tag: the first 128 bits of the content hash, quoted.
+    pub fn etag(&self) -> String {
+        format!("\"{}\"", &self.sha256[..32])
+    }
+}
+
+/// The tiles `x_min..=x_max` × `y_min..=y_max` at zoom `z`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TileRange {
+    pub z: u8,
+    pub x_min: u32,
+    pub x_max: u32,
+    pub y_min: u32,
+    pub y_max: u32,
+}
+
+/// What to purge: every entry (both `None`), a dataset's (all versions), the entries in
+/// some tile ranges, or a dataset's entries in them.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Purge {
+    pub dataset: Option<String>,
+    pub tiles: Option<Vec<TileRange>>,
+}
+
+/// The tile cache: an index and a byte store.
+pub struct Cache {
+    index: Index,
+    blobs: Blobs,
+    description: String,
+}
+
+impl Cache {
+    /// Opens (creating where needed) the index at `index` — `sqlite:PATH` or
+    /// `postgres://…` — and the byte store `store` — a folder, or an object store URL
+    /// (`s3://bucket/prefix` with the usual `AWS_*` variables, `file:///path`,
+    /// `memory://`) — and applies the index's migrations.
+    pub async fn open(index: &str, store: &str) -> Result<Cache, CacheError> {
+        let blobs = Blobs::open(store)?;
+        let index = Index::open(index).await?;
+        let description = format!("{} index, {}", index.kind(), blobs.describe());
+        Ok(Cache {
+            index,
+            blobs,
+            description,
+        })
+    }
+
+    /// E.g. `sqlite index, folder /var/lib/treeon/cache/tiles`.
+    pub fn describe(&self) -> &str {
+        &self.description
+    }
+
+    /// The entry for `key`, if complete. A row whose bytes are missing or of the wrong
+    /// length is removed (with its bytes) and reads as a miss.
+    pub async fn get(&self, key: &CacheKey) -> Result<Option<Entry>, CacheError> {
+        self.get_id(&key.id()).await
+    }
+
+    async fn get_id(&self, id: &str) -> Result<Option<Entry>, CacheError> {
+        let Some(row) = self.index.lookup(id).await? else {
+            return Ok(None);
+        };
+        let found = self.blobs.get(id, &row.format).await?;
+        match found {
+            Some(bytes) if bytes.len() as u64 == row.size => Ok(Some(Entry {
+                bytes,
+                sha256: row.sha256,
+                trees: row.trees,
+            })),
+            other => {
+                tracing::warn!(
+                    id,
+                    found = other.map(|b| b.len()),
+                    expected = row.size,
+                    "cache row without its complete bytes: removing it"
+                );
+                self.blobs.delete(id, &row.format).await?;
+                self.index.remove(id).await?;
+                Ok(None)
+            }
+        }
+    }
+
+    /// Whether `key` is cached completely (for seeding: skip what is there). Repairs as
+    /// [`Cache::get`] does, without reading the bytes.
+    pub async fn contains(&self, key: &CacheKey) -> Result<bool, CacheError> {
+        let id = key.id();
+        let Some(row) = self.index.lookup(&id).await? else {
+            return Ok(false);
+        };
+        if self.blobs.size(&id, &row.format).await? == Some(row.size) {
+            return Ok(true);
+        }
+        self.blobs.delete(&id, &row.format).await?;
+        self.index.remove(&id).await?;
+        Ok(false)
+    }
+
+    /// Stores `entry` under `key`: the bytes first (complete, atomically), then the row in
+    /// one transaction. Storing a key again replaces it.
+    pub async fn put(&self, key: &CacheKey, entry: &Entry) -> Result<(), CacheError> {
+        self.put_id(key, &key.id(), entry).await
+    }
+
+    async fn put_id(&self, key: &CacheKey, id: &str, entry: &Entry) -> Result<(), CacheError> {
+        self.blobs.put(id, &key.format, entry.bytes.clone()).await?;
+        let row = Row {
+            size: entry.bytes.len() as u64,
+            sha256: entry.sha256.clone(),
+            trees: entry.trees,
+            format: key.format.clone(),
+        };
+        self.index.insert(key, id, &row).await
+    }
+
+    /// Removes what `purge` selects: the rows in one transaction, then their bytes. Returns
+    /// the number of entries removed.
+    pub async fn purge(&self, purge: &Purge) -> Result<u64, CacheError> {
+        let removed = self.index.purge(purge).await?;
+        for (id, format) in &removed {
+            self.blobs.delete(id, format).await?;
+        }
+        Ok(removed.len() as u64)
+    }
+
+    /// Removes the temporary files a crashed writer left in a cache folder (a no-op for
+    /// object stores, whose puts leave none). Only for the one instance that owns the
+    /// folder, at its start. Returns how many it removed.
+    pub async fn sweep(&self) -> Result<usize, CacheError> {
+        self.blobs.sweep().await
+    }
+
+    /// Number of entries in the index.
+    pub async fn len(&self) -> Result<u64, CacheError> {
+        self.index.count().await
+    }
+
+    pub async fn is_empty(&self) -> Result<bool, CacheError> {
+        Ok(self.len().await? == 0)
+    }
+}
+
+#[cfg(test)]
+mod tests;
