@@ -36,6 +36,9 @@ pub struct InferenceParams {
     pub normal_neighbours: usize,
     /// Rows (trees × queries) per decoder pass.
     pub decode_rows: usize,
+    /// Keep only query points under the DSM's upper envelope (see [`DsmEnvelope`]), at most
+    /// this far above it in unit-cube units; None keeps every query (the paper's top-K).
+    pub dsm_envelope_margin: Option<f32>,
 }
 
 impl Default for InferenceParams {
@@ -50,6 +53,7 @@ impl Default for InferenceParams {
             density_per_m3: 60.0,
             normal_neighbours: 12,
             decode_rows: 16_384,
+            dsm_envelope_margin: None,
         }
     }
 }
@@ -378,6 +382,10 @@ impl NetworkReconstructor {
                     .zip(&col2[i])
                     .map(|((q, pr), c)| (*pr, *q, *c)),
             );
+            if let Some(margin) = p.dsm_envelope_margin {
+                let envelope = DsmEnvelope::of(dsm[i].0);
+                pool.retain(|(_, q, _)| envelope.admits(q, margin));
+            }
             let hull = hull_volume(dsm[i].0);
             let k = ((p.k_per_volume * hull) as usize)
                 .clamp(p.k_min, p.k_max)
@@ -400,6 +408,50 @@ impl NetworkReconstructor {
         timings.post_s += network_done.elapsed().as_secs_f64();
         timings.trees += trees.len();
         Ok(out)
+    }
+}
+
+/// The DSM's upper envelope in the unit cube: a tree lies under its surface model and
+/// inside its footprint. From the DSM volume points on a grid of
+/// [`DsmEnvelope::CELLS`]² columns: a column's top is the highest DSM point in it and its 8
+/// neighbours (the dilation makes up for the volume points' sparse tops and for crown edges
+/// that fall between columns); a column with no DSM point within one column is outside.
+#[derive(Debug, Clone)]
+pub struct DsmEnvelope {
+    top: Vec<f32>,
+}
+
+impl DsmEnvelope {
+    /// Columns per side: about one 1 m DSM cell of a 24 m tree.
+    pub const CELLS: usize = 24;
+
+    fn cell(v: f32) -> usize {
+        ((v * Self::CELLS as f32).floor().max(0.0) as usize).min(Self::CELLS - 1)
+    }
+
+    pub fn of(dsm: &[[f32; 3]]) -> Self {
+        let n = Self::CELLS;
+        let mut highest = vec![f32::NEG_INFINITY; n * n];
+        for q in dsm {
+            let c = Self::cell(q[1]) * n + Self::cell(q[0]);
+            highest[c] = highest[c].max(q[2]);
+        }
+        let mut top = vec![f32::NEG_INFINITY; n * n];
+        for row in 0..n {
+            for col in 0..n {
+                for r in row.saturating_sub(1)..(row + 2).min(n) {
+                    for c in col.saturating_sub(1)..(col + 2).min(n) {
+                        top[row * n + col] = top[row * n + col].max(highest[r * n + c]);
+                    }
+                }
+            }
+        }
+        Self { top }
+    }
+
+    /// Whether `q` is inside the footprint and at most `margin` above the envelope.
+    pub fn admits(&self, q: &[f32; 3], margin: f32) -> bool {
+        q[2] <= self.top[Self::cell(q[1]) * Self::CELLS + Self::cell(q[0])] + margin
     }
 }
 
@@ -660,6 +712,31 @@ mod tests {
         e.params.batch = 2;
         let b = e.reconstruct(&[tree(8), tree(7)]).unwrap();
         assert_eq!(a[0].positions, b[1].positions);
+    }
+
+    #[test]
+    fn the_dsm_envelope_keeps_the_crown_and_drops_what_floats_or_strays() {
+        // A column of DSM points up to 0.5 at x, y ∈ [0.4, 0.6).
+        let mut dsm: Vec<[f32; 3]> = vec![];
+        for x in 0..20 {
+            for y in 0..20 {
+                for z in [0.0, 0.25, 0.5] {
+                    dsm.push([0.4 + 0.01 * x as f32, 0.4 + 0.01 * y as f32, z]);
+                }
+            }
+        }
+        let e = DsmEnvelope::of(&dsm);
+        assert!(e.admits(&[0.5, 0.5, 0.3], 0.0));
+        assert!(e.admits(&[0.5, 0.5, 0.51], 0.02));
+        assert!(!e.admits(&[0.5, 0.5, 0.6], 0.02), "above the surface");
+        assert!(!e.admits(&[0.1, 0.9, 0.1], 0.02), "outside the footprint");
+        // The footprint covers columns 9..=14: column 15 is still in (dilation), 16 not.
+        let centre = |c: f32| (c + 0.5) / DsmEnvelope::CELLS as f32;
+        assert!(e.admits(&[centre(14.0), 0.5, 0.2], 0.0));
+        assert!(e.admits(&[centre(15.0), 0.5, 0.2], 0.0));
+        assert!(!e.admits(&[centre(16.0), 0.5, 0.2], 0.0));
+        // Every DSM point is under the envelope it makes.
+        assert!(dsm.iter().all(|q| e.admits(q, 0.0)));
     }
 
     #[test]

@@ -23,8 +23,8 @@ mod standin;
 mod unit;
 
 pub use engine::{
-    BackendChoice, InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree,
-    choose_device, hull_volume, image_data,
+    BackendChoice, DsmEnvelope, InferenceParams, InferenceTimings, NetworkReconstructor,
+    PreparedTree, choose_device, hull_volume, image_data,
 };
 pub use error::ModelError;
 pub use input::{HeightPatch, TreeInput};

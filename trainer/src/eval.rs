@@ -219,16 +219,48 @@ fn ellipsoid_baseline(t: &Tree, points: usize) -> Result<Cloud, DataError> {
     Ok((p, col))
 }
 
-/// Evaluates `method` on the test trees of `data` (the last `test_trees` samples), at most
-/// `limit` of them. F1 at `eps_unit` in the ground truth's unit cube and at `eps_m` metres.
+/// How [`evaluate`] measures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalOptions {
+    /// The test trees: the last `test_trees` samples of the dataset.
+    pub test_trees: usize,
+    /// Evaluate only the first `limit` of them.
+    pub limit: Option<usize>,
+    /// F1 threshold in the ground truth's unit cube.
+    pub eps_unit: f64,
+    /// F1 threshold in metres.
+    pub eps_m: f64,
+    /// The network's first- and second-pass queries per tree (None: the engine's).
+    pub queries: Option<(usize, usize)>,
+    /// Points per cloud in COV's |P| × |Q| Chamfer matrix (0: every point). Fewer points
+    /// are cheaper but add sampling noise to every Chamfer distance: at 512 points the
+    /// distance between two halves of one ground truth (median 0.73 m² on the test set) is
+    /// close to the distance between a tree and its most similar other tree (0.93 m²), and
+    /// COV measures mostly that noise.
+    pub cov_points: usize,
+    /// The engine's DSM envelope filter (margin in unit-cube units; None: off).
+    pub dsm_envelope_margin: Option<f32>,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        Self {
+            test_trees: 500,
+            limit: None,
+            eps_unit: 0.02,
+            eps_m: 0.25,
+            queries: None,
+            cov_points: 2048,
+            dsm_envelope_margin: None,
+        }
+    }
+}
+
+/// Evaluates `method` on the test trees of `data` per `o`.
 pub fn evaluate(
     data: &Path,
     method: &Method,
-    test_trees: usize,
-    limit: Option<usize>,
-    eps_unit: f64,
-    eps_m: f64,
-    queries: Option<(usize, usize)>,
+    o: &EvalOptions,
 ) -> Result<(Summary, Vec<TreeRow>), EvalError> {
     // The network's input size; baselines read the DSM at the default network's size.
     let (engine, px, pts) = match method {
@@ -239,11 +271,12 @@ pub fn evaluate(
             let mut e = NetworkReconstructor::new(loaded, device, "cpu (burn flex)".into());
             // Evaluated as served, without densification (the paper evaluates the top-K).
             let d = InferenceParams::default();
-            let (coarse, fine) = queries.unwrap_or((d.coarse_queries, d.fine_queries));
+            let (coarse, fine) = o.queries.unwrap_or((d.coarse_queries, d.fine_queries));
             e.params = InferenceParams {
                 density_per_m3: 0.0,
                 coarse_queries: coarse,
                 fine_queries: fine,
+                dsm_envelope_margin: o.dsm_envelope_margin,
                 ..d
             };
             (Some(e), px, pts)
@@ -252,7 +285,7 @@ pub fn evaluate(
         _ => (None, 64, crate::data::dataset_dsm_points(data)?),
     };
     // Only the first sun's orthophoto is evaluated on.
-    let trees = load_part(data, Part::Test, test_trees, px, pts, limit, Some(1))?;
+    let trees = load_part(data, Part::Test, o.test_trees, px, pts, o.limit, Some(1))?;
     let mut rows = Vec::with_capacity(trees.len());
     let mut preds: Vec<Vec<[f32; 3]>> = Vec::new();
     let mut gts: Vec<Vec<[f32; 3]>> = Vec::new();
@@ -278,14 +311,14 @@ pub fn evaluate(
             .iter()
             .map(|c| c.map(|v| (v * 255.0).round() as u8))
             .collect();
-        let m = compare(&p, Some(&c), &t.gt_m, Some(&gt_rgb), eps_m);
+        let m = compare(&p, Some(&c), &t.gt_m, Some(&gt_rgb), o.eps_m);
         let cube = t.record.gt_unit_cube;
         let unit = |v: &[[f32; 3]]| -> Vec<[f32; 3]> {
             v.iter()
                 .map(|q| cube.apply(q.map(|x| x as f64)).map(|x| x as f32))
                 .collect()
         };
-        let mu = compare(&unit(&p), None, &unit(&t.gt_m), None, eps_unit);
+        let mu = compare(&unit(&p), None, &unit(&t.gt_m), None, o.eps_unit);
         let v = hull_volume(&t.gt_m).max(1e-9);
         rows.push(TreeRow {
             index: t.record.index,
@@ -310,10 +343,10 @@ pub fn evaluate(
         ncd: mean(&|r| r.ncd),
         f1_unit: mean(&|r| r.f1_unit),
         f1_m: mean(&|r| r.f1_m),
-        cov: coverage(&preds, &gts, 512),
+        cov: coverage(&preds, &gts, o.cov_points),
         delta_e00: mean(&|r| r.delta_e00),
-        eps_unit,
-        eps_m,
+        eps_unit: o.eps_unit,
+        eps_m: o.eps_m,
     };
     Ok((summary, rows))
 }

@@ -34,6 +34,8 @@ pub enum FitError {
     File { path: PathBuf, problem: String },
     #[error("{0}")]
     Options(String),
+    #[error(transparent)]
+    Weights(#[from] treeon_model::network::WeightsError),
 }
 
 fn file_err(path: &Path, problem: impl ToString) -> FitError {
@@ -100,6 +102,11 @@ pub struct FitOptions {
     pub train_limit: Option<usize>,
     pub val_limit: Option<usize>,
     pub seed: u64,
+    /// Start from these weights (a folder with config.json + model.safetensors, e.g. an
+    /// earlier run's `best/`) instead of a seeded initialisation, with a fresh optimiser:
+    /// fine-tuning, or a new schedule for a run that has plateaued.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
 }
 
 impl Default for FitOptions {
@@ -126,6 +133,7 @@ impl Default for FitOptions {
             train_limit: None,
             val_limit: Some(128),
             seed: 1,
+            init: None,
         }
     }
 }
@@ -476,8 +484,21 @@ pub fn start_or_resume(
             out.display()
         )));
     }
+    let net = match &o.init {
+        None => Network::new_seeded(&o.config, device, o.seed),
+        Some(dir) => {
+            let loaded = treeon_model::network::load_weights(dir, device)?;
+            if loaded.config != o.config {
+                return Err(FitError::Options(format!(
+                    "--init {}: its config.json is not the --preset's configuration",
+                    dir.display()
+                )));
+            }
+            loaded.network
+        }
+    };
     Ok((
-        Network::new_seeded(&o.config, device, o.seed),
+        net,
         adam(o),
         RunState {
             epoch: 0,

@@ -164,6 +164,13 @@ enum Command {
         /// The network's first- and second-pass queries per tree [default: the engine's].
         #[arg(long, value_delimiter = ',')]
         queries: Option<Vec<usize>>,
+        /// Points per cloud in COV's Chamfer matrix (0: all). Fewer are faster but noisier.
+        #[arg(long, default_value_t = 2048)]
+        cov_points: usize,
+        /// Keep only queries under the DSM's upper envelope, at most this far above it
+        /// (unit-cube units) [default: off, the paper's plain top-K].
+        #[arg(long)]
+        dsm_envelope: Option<f32>,
     },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
@@ -245,6 +252,15 @@ struct FitArgs {
     batch: usize,
     #[arg(long, default_value_t = 1e-2)]
     lr: f64,
+    /// Epochs without a validation improvement before the learning rate is halved.
+    #[arg(long, default_value_t = 20)]
+    patience: usize,
+    /// Adam's weight decay.
+    #[arg(long, default_value_t = 1e-3)]
+    weight_decay: f64,
+    /// Start from these weights (e.g. an earlier run's best/) with a fresh optimiser.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Query points per tree and step.
     #[arg(long, default_value_t = 4096)]
     queries: usize,
@@ -282,7 +298,7 @@ struct FitArgs {
 }
 
 fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
-    use treeon_trainer::eval::{Method, SUMMARY_HEADER, evaluate, summary_row};
+    use treeon_trainer::eval::{EvalOptions, Method, SUMMARY_HEADER, evaluate, summary_row};
     use treeon_trainer::fit::Inputs;
     let root = a.out.clone();
     std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
@@ -312,6 +328,7 @@ fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
                 resume: a.resume || root.join(&label).join("checkpoint").exists(),
                 data: a.data.clone(),
                 backend: a.backend.clone(),
+                init: a.init.clone(),
                 ..a
             };
             println!("== {label}");
@@ -319,11 +336,11 @@ fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
             let (summary, _) = evaluate(
                 &a.data,
                 &Method::Network(root.join(&label).join("best")),
-                a.test_trees,
-                eval_limit,
-                0.02,
-                0.25,
-                None,
+                &EvalOptions {
+                    test_trees: a.test_trees,
+                    limit: eval_limit,
+                    ..EvalOptions::default()
+                },
             )?;
             let row = summary_row(&summary);
             let row = row.replacen(
@@ -357,6 +374,9 @@ fn run_fit(a: FitArgs) -> anyhow::Result<()> {
         epochs: a.epochs,
         batch: a.batch,
         lr: a.lr,
+        patience: a.patience,
+        weight_decay: a.weight_decay,
+        init: a.init.clone(),
         queries: a.queries,
         splat_points: a.splat_points,
         image_size: a.image_size,
@@ -491,8 +511,12 @@ fn main() -> anyhow::Result<()> {
             eps_m,
             csv,
             queries,
+            cov_points,
+            dsm_envelope,
         } => {
-            use treeon_trainer::eval::{Method, SUMMARY_HEADER, evaluate, rows_csv, summary_row};
+            use treeon_trainer::eval::{
+                EvalOptions, Method, SUMMARY_HEADER, evaluate, rows_csv, summary_row,
+            };
             let method = match (weights, baseline.as_deref()) {
                 (Some(w), None) => Method::Network(w),
                 (None, Some("2.5d")) => Method::Surface25d,
@@ -505,17 +529,30 @@ fn main() -> anyhow::Result<()> {
                 Some([coarse, fine]) => Some((*coarse, *fine)),
                 Some(_) => anyhow::bail!("--queries takes COARSE,FINE"),
             };
-            let (summary, rows) =
-                evaluate(&data, &method, test_trees, limit, eps_unit, eps_m, queries)
-                    .with_context(|| format!("evaluating on {}", data.display()))?;
+            let o = EvalOptions {
+                test_trees,
+                limit,
+                eps_unit,
+                eps_m,
+                queries,
+                cov_points,
+                dsm_envelope_margin: dsm_envelope,
+            };
+            let (summary, rows) = evaluate(&data, &method, &o)
+                .with_context(|| format!("evaluating on {}", data.display()))?;
             if let Some(p) = csv {
                 std::fs::write(&p, rows_csv(&rows))
                     .with_context(|| format!("writing {}", p.display()))?;
             }
             println!("{SUMMARY_HEADER}\n{}", summary_row(&summary));
             println!(
-                "ε = {eps_unit} (unit cube), {eps_m} m; COV over {} test trees",
-                summary.trees
+                "ε = {eps_unit} (unit cube), {eps_m} m; COV over {} test trees at {}",
+                summary.trees,
+                if cov_points == 0 {
+                    "every point".to_string()
+                } else {
+                    format!("≤ {cov_points} points per cloud")
+                }
             );
         }
         Command::ExportOnnx { weights, out } => {

@@ -111,42 +111,83 @@ pub fn chamfer(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
 
 /// COV over a test set: predictions `preds[i]` and ground truths `gts[j]` (the same
 /// frame for all, e.g. each tree's own metres centred on its trunk), each subsampled to at
-/// most `points` points (evenly by index) to keep the |P| × |Q| Chamfer matrix affordable.
+/// most `points` points (evenly by index; 0 keeps all) to bound the cost of the |P| × |Q|
+/// Chamfer matrix.
+///
+/// Each prediction's nearest ground truth is found exactly but without computing every
+/// Chamfer distance in full: candidates are visited in the order of a cheap estimate (the
+/// Chamfer distance of 64-point subsamples), and a candidate's sum of squared distances is
+/// abandoned as soon as it exceeds the best so far (both of its terms only grow). Ties
+/// go to the lowest index, as in a plain scan.
 pub fn coverage(preds: &[Vec<[f32; 3]>], gts: &[Vec<[f32; 3]>], points: usize) -> f64 {
-    let sub = |c: &Vec<[f32; 3]>| -> Vec<[f32; 3]> {
-        if c.len() <= points {
+    let sub = |c: &Vec<[f32; 3]>, points: usize| -> Vec<[f32; 3]> {
+        if points == 0 || c.len() <= points {
             return c.clone();
         }
         let step = c.len() as f64 / points as f64;
         (0..points).map(|i| c[(i as f64 * step) as usize]).collect()
     };
-    let ps: Vec<Vec<[f32; 3]>> = preds.iter().map(sub).collect();
-    let gs: Vec<Vec<[f32; 3]>> = gts.iter().map(sub).collect();
-    if gs.is_empty() {
+    if gts.is_empty() {
         return 0.0;
     }
+    let gs: Vec<Vec<[f32; 3]>> = gts.iter().map(|c| sub(c, points)).collect();
     let trees: Vec<KdTree<f32, 3>> = gs.iter().map(|g| tree_of(g)).collect();
-    let ptrees: Vec<KdTree<f32, 3>> = ps.iter().map(|p| tree_of(p)).collect();
-    let nearest: Vec<usize> = ps
+    const ESTIMATE_POINTS: usize = 64;
+    let gs_small: Vec<Vec<[f32; 3]>> = gts.iter().map(|c| sub(c, ESTIMATE_POINTS)).collect();
+    let trees_small: Vec<KdTree<f32, 3>> = gs_small.iter().map(|g| tree_of(g)).collect();
+    let mean_sq = |from: &[[f32; 3]], to: &KdTree<f32, 3>| -> f64 {
+        from.iter()
+            .map(|q| to.nearest_one::<SquaredEuclidean>(q).distance as f64)
+            .sum::<f64>()
+            / from.len() as f64
+    };
+    let nearest: Vec<Option<usize>> = preds
         .par_iter()
-        .zip(&ptrees)
-        .map(|(p, pt)| {
-            let mut best = (f64::INFINITY, 0usize);
-            for (j, (g, gt)) in gs.iter().zip(&trees).enumerate() {
-                if p.is_empty() || g.is_empty() {
-                    continue;
+        .map(|pred| {
+            let p = sub(pred, points);
+            if p.is_empty() {
+                return None;
+            }
+            let pt = tree_of(&p);
+            let p_small = sub(pred, ESTIMATE_POINTS);
+            let pt_small = tree_of(&p_small);
+            let mut order: Vec<(f64, usize)> = (0..gs.len())
+                .filter(|&j| !gs[j].is_empty())
+                .map(|j| {
+                    let e = mean_sq(&p_small, &trees_small[j]) + mean_sq(&gs_small[j], &pt_small);
+                    (e, j)
+                })
+                .collect();
+            order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let mut best = (f64::INFINITY, usize::MAX);
+            'candidates: for &(_, j) in &order {
+                let g = &gs[j];
+                // CD = Σa/|p| + Σb/|g|: stop once the partial value passes the best.
+                let mut a = 0.0;
+                for q in &p {
+                    a += trees[j].nearest_one::<SquaredEuclidean>(q).distance as f64;
+                    if a / p.len() as f64 > best.0 {
+                        continue 'candidates;
+                    }
                 }
-                let a = nearest_sq(p, gt).iter().map(|d| d.0 as f64).sum::<f64>() / p.len() as f64;
-                let b = nearest_sq(g, pt).iter().map(|d| d.0 as f64).sum::<f64>() / g.len() as f64;
-                if a + b < best.0 {
-                    best = (a + b, j);
+                let a = a / p.len() as f64;
+                let mut b = 0.0;
+                for q in g {
+                    b += pt.nearest_one::<SquaredEuclidean>(q).distance as f64;
+                    if a + b / g.len() as f64 > best.0 {
+                        continue 'candidates;
+                    }
+                }
+                let cd = a + b / g.len() as f64;
+                if cd < best.0 || (cd == best.0 && j < best.1) {
+                    best = (cd, j);
                 }
             }
-            best.1
+            (best.1 != usize::MAX).then_some(best.1)
         })
         .collect();
     let mut hit = vec![false; gs.len()];
-    for j in nearest {
+    for j in nearest.into_iter().flatten() {
         hit[j] = true;
     }
     hit.iter().filter(|h| **h).count() as f64 / gs.len() as f64
@@ -200,6 +241,77 @@ mod tests {
         assert_eq!(coverage(&gts, &gts, 64), 1.0);
         let collapsed = vec![shape(1.0), shape(1.1), shape(0.9)];
         assert!((coverage(&collapsed, &gts, 64) - 1.0 / 3.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn pruned_coverage_equals_the_full_matrix() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        // Blobs of different sizes, centres and point counts; predictions are noisy copies
+        // of a random ground truth, some clouds empty.
+        let mut blob = |n: usize, r: f32, c: f32| -> Vec<[f32; 3]> {
+            (0..n)
+                .map(|_| {
+                    [
+                        c + r * rng.random_range(-1.0f32..1.0),
+                        r * rng.random_range(-1.0f32..1.0),
+                        r * rng.random_range(0.0f32..2.0),
+                    ]
+                })
+                .collect()
+        };
+        let gts: Vec<Vec<[f32; 3]>> = (0..30)
+            .map(|k| {
+                blob(
+                    80 + 7 * k,
+                    1.0 + 0.1 * (k % 9) as f32,
+                    0.05 * (k % 5) as f32,
+                )
+            })
+            .collect();
+        let mut preds: Vec<Vec<[f32; 3]>> = (0..30)
+            .map(|k| blob(60 + 11 * k, 1.0 + 0.1 * ((k * 7) % 9) as f32, 0.0))
+            .collect();
+        preds[3].clear();
+        let brute = |points: usize| -> f64 {
+            let sub = |c: &Vec<[f32; 3]>| -> Vec<[f32; 3]> {
+                if points == 0 || c.len() <= points {
+                    return c.clone();
+                }
+                let step = c.len() as f64 / points as f64;
+                (0..points).map(|i| c[(i as f64 * step) as usize]).collect()
+            };
+            let mut hit = vec![false; gts.len()];
+            for p in preds.iter().map(sub).filter(|p| !p.is_empty()) {
+                let cds: Vec<f64> = gts.iter().map(|g| chamfer(&p, &sub(g))).collect();
+                let j = (0..cds.len())
+                    .min_by(|a, b| cds[*a].total_cmp(&cds[*b]).then(a.cmp(b)))
+                    .unwrap();
+                hit[j] = true;
+            }
+            hit.iter().filter(|h| **h).count() as f64 / gts.len() as f64
+        };
+        for points in [0, 50, 100] {
+            let (fast, slow) = (coverage(&preds, &gts, points), brute(points));
+            assert!((fast - slow).abs() < 1e-12, "{points}: {fast} vs {slow}");
+            assert!(slow > 0.0 && slow < 1.0, "{slow}");
+        }
+    }
+
+    #[test]
+    fn coverage_subsampling_can_hide_differences() {
+        // B is A with every odd point moved: the even-index subsample cannot tell them
+        // apart, every point can.
+        let a: Vec<[f32; 3]> = (0..50).map(|i| [i as f32, 0.0, 0.0]).collect();
+        let b: Vec<[f32; 3]> = a
+            .iter()
+            .enumerate()
+            .map(|(i, p)| [p[0], (i % 2) as f32, 0.0])
+            .collect();
+        let clouds = vec![a, b];
+        assert_eq!(coverage(&clouds, &clouds, 25), 0.5);
+        assert_eq!(coverage(&clouds, &clouds, 0), 1.0);
+        assert_eq!(coverage(&clouds, &clouds, 50), 1.0);
     }
 
     #[test]

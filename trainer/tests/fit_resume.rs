@@ -167,7 +167,7 @@ fn fit_logs_checkpoints_and_resumes_exactly() {
 
 #[test]
 fn evaluation_scores_the_network_and_both_baselines() {
-    use treeon_trainer::eval::{Method, evaluate};
+    use treeon_trainer::eval::{EvalOptions, Method, evaluate};
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     dataset(&data);
@@ -181,7 +181,15 @@ fn evaluation_scores_the_network_and_both_baselines() {
         Method::Surface25d,
         Method::Ellipsoid,
     ] {
-        let (s, rows) = evaluate(&data, &m, 3, None, 0.02, 0.25, None).unwrap();
+        let (s, rows) = evaluate(
+            &data,
+            &m,
+            &EvalOptions {
+                test_trees: 3,
+                ..EvalOptions::default()
+            },
+        )
+        .unwrap();
         assert_eq!(s.trees, 3);
         assert_eq!(rows.len(), 3);
         assert!(s.cd_m2.is_finite() && s.cd_m2 > 0.0, "{s:?}");
@@ -196,4 +204,41 @@ fn evaluation_scores_the_network_and_both_baselines() {
     }
     // A crown fitted to the DSM lies near the tree: metres, not tens of metres.
     assert!(ellipsoid_cd < 25.0, "ellipsoid CD {ellipsoid_cd}");
+}
+
+#[test]
+fn init_starts_from_the_given_weights_and_refuses_another_config() {
+    use treeon_trainer::fit::start_or_resume;
+    let tmp = tempfile::tempdir().unwrap();
+    let c = options(1).config;
+    let weights = tmp.path().join("w");
+    let net = treeon_model::network::Network::new_seeded(&c, &Device::flex(), 5);
+    treeon_model::network::save_weights(&net, &c, &weights).unwrap();
+    let o = FitOptions {
+        init: Some(weights.clone()),
+        ..options(1)
+    };
+    let device = Device::flex().autodiff();
+    let (started, _, state) = start_or_resume(&tmp.path().join("run"), &o, false, &device).unwrap();
+    assert_eq!(state.epoch, 0);
+    let copy = tmp.path().join("copy");
+    treeon_model::network::save_weights(&started.valid(), &c, &copy).unwrap();
+    assert_eq!(outputs(&copy), outputs(&weights));
+    // A seeded start is a different network.
+    let (seeded, _, _) =
+        start_or_resume(&tmp.path().join("run2"), &options(1), false, &device).unwrap();
+    let other = tmp.path().join("other");
+    treeon_model::network::save_weights(&seeded.valid(), &c, &other).unwrap();
+    assert_ne!(outputs(&other), outputs(&weights));
+    let wrong = FitOptions {
+        config: ModelConfig {
+            dropout: 0.0,
+            ..ModelConfig::small()
+        },
+        ..o
+    };
+    let Err(err) = start_or_resume(&tmp.path().join("run3"), &wrong, false, &device) else {
+        panic!("a small --init for a tiny run was accepted");
+    };
+    assert!(err.to_string().contains("--init"), "{err}");
 }
