@@ -145,10 +145,41 @@ impl TileId {
         })
     }
 
+    /// The tiles at zoom `z` that overlap the web-mercator box with positive area (a box
+    /// of zero width or height: the tiles that own its points), as
+    /// `[x_min, x_max, y_min, y_max]`, clamped to the world. `None` for a non-finite box or
+    /// `z` past [`MAX_ZOOM`].
+    pub fn covering(z: u8, b: &Bounds) -> Option<[u32; 4]> {
+        let finite = [b.min_x, b.min_y, b.max_x, b.max_y]
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite || z > MAX_ZOOM || b.min_x > b.max_x || b.min_y > b.max_y {
+            return None;
+        }
+        let s = Self::size_m(z);
+        let last = ((1u64 << z) - 1) as f64;
+        let index = |v: f64| v.clamp(0.0, last) as u32;
+        let x0 = ((b.min_x + HALF_WORLD_M) / s).floor();
+        let x1 = (((b.max_x + HALF_WORLD_M) / s).ceil() - 1.0).max(x0);
+        let y0 = ((HALF_WORLD_M - b.max_y) / s).floor();
+        let y1 = (((HALF_WORLD_M - b.min_y) / s).ceil() - 1.0).max(y0);
+        Some([index(x0), index(x1), index(y0), index(y1)])
+    }
+
     /// `true` when this tile owns the web-mercator point.
     pub fn owns(&self, mx: f64, my: f64) -> bool {
         Self::containing(self.z, mx, my) == Some(*self)
     }
+}
+
+/// WGS84 degrees to spherical web-mercator metres; latitudes past the mercator square
+/// (±85.0511°) land on its edge.
+pub fn lonlat_to_mercator(lon: f64, lat: f64) -> (f64, f64) {
+    let max_lat = mercator_to_lonlat(0.0, HALF_WORLD_M).1;
+    let lat = lat.clamp(-max_lat, max_lat).to_radians();
+    let mx = lon / 180.0 * HALF_WORLD_M;
+    let my = 6_378_137.0 * (std::f64::consts::FRAC_PI_4 + lat / 2.0).tan().ln();
+    (mx, my)
 }
 
 /// Spherical web-mercator metres to WGS84 degrees.
@@ -161,6 +192,54 @@ pub fn mercator_to_lonlat(mx: f64, my: f64) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn covering_selects_the_overlapped_tiles() {
+        let t = TileId::new(18, 143137, 90501).unwrap();
+        let b = t.mercator_bounds();
+        // A tile's own box: that tile alone (its east and south edges are its neighbours').
+        assert_eq!(
+            TileId::covering(18, &b),
+            Some([143137, 143137, 90501, 90501])
+        );
+        // A little more: the neighbours it reaches into.
+        let wider = Bounds::new(b.min_x - 1.0, b.min_y, b.max_x + 1.0, b.max_y + 1.0);
+        assert_eq!(
+            TileId::covering(18, &wider),
+            Some([143136, 143138, 90500, 90501])
+        );
+        // One zoom up: the parent.
+        assert_eq!(TileId::covering(17, &b), Some([71568, 71568, 45250, 45250]));
+        // A point: its owner.
+        let c = b.centre();
+        let p = Bounds::new(c[0], c[1], c[0], c[1]);
+        assert_eq!(
+            TileId::covering(18, &p),
+            Some([143137, 143137, 90501, 90501])
+        );
+        // The world at z2, clamped.
+        let world = Bounds::new(-1e9, -1e9, 1e9, 1e9);
+        assert_eq!(TileId::covering(2, &world), Some([0, 3, 0, 3]));
+        assert_eq!(TileId::covering(31, &b), None);
+        assert_eq!(
+            TileId::covering(18, &Bounds::new(f64::NAN, 0.0, 1.0, 1.0)),
+            None
+        );
+    }
+
+    #[test]
+    fn lonlat_to_mercator_inverts_mercator_to_lonlat() {
+        for (lon, lat) in [(16.57, 48.57), (-120.0, -33.3), (0.0, 0.0), (179.9, 85.0)] {
+            let (mx, my) = lonlat_to_mercator(lon, lat);
+            let (lon2, lat2) = mercator_to_lonlat(mx, my);
+            assert!(
+                (lon - lon2).abs() < 1e-9 && (lat - lat2).abs() < 1e-9,
+                "{lon} {lat}"
+            );
+        }
+        let (_, top) = lonlat_to_mercator(0.0, 90.0);
+        assert!((top - HALF_WORLD_M).abs() < 1e-3);
+    }
 
     #[test]
     fn zoom_zero_is_the_world() {

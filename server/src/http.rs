@@ -1,0 +1,207 @@
+//! Response behaviours shared by the routes: CORS, compression, entity tags with
+//! `If-None-Match` → 304, `Cache-Control`, request-size limits and the request timeout.
+
+use std::time::Duration;
+
+use axum::extract::{Request, State};
+use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, header};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use tower_http::compression::predicate::{DefaultPredicate, NotForContentType, Predicate};
+use tower_http::compression::{CompressionLayer, CompressionLevel};
+use tower_http::cors::{AllowOrigin, Any, CorsLayer};
+
+use crate::app::SharedState;
+use crate::error::ApiError;
+use crate::load::timeout_error;
+use crate::options::HttpConfig;
+
+/// The longest request target (path and query) accepted; tile URLs are under 100 bytes.
+pub const MAX_URI_BYTES: usize = 2048;
+/// The longest query string accepted (the tile options are a few bytes).
+pub const MAX_QUERY_BYTES: usize = 256;
+
+/// Headers a browser script may read on a cross-origin response.
+const EXPOSED: [&str; 5] = [
+    "etag",
+    "x-treeon-model",
+    "x-treeon-trees",
+    "x-treeon-cache",
+    "x-request-id",
+];
+
+/// CORS as configured: any origin by default (as Martin does), a list, or none.
+pub fn cors(config: &HttpConfig) -> Option<CorsLayer> {
+    let origins = config.cors_origins.as_ref()?;
+    let allow = if origins.is_empty() {
+        AllowOrigin::from(Any)
+    } else {
+        // Checked to be valid header values when the options were resolved.
+        AllowOrigin::list(origins.iter().filter_map(|o| HeaderValue::from_str(o).ok()))
+    };
+    Some(
+        CorsLayer::new()
+            .allow_origin(allow)
+            .allow_methods([Method::GET, Method::HEAD, Method::POST])
+            .allow_headers(Any)
+            .expose_headers(EXPOSED.map(header::HeaderName::from_static))
+            .max_age(Duration::from_secs(86_400)),
+    )
+}
+
+/// gzip or brotli, as the client accepts, for everything that shrinks: LAS (about 3×),
+/// glb, GeoJSON and the JSON documents. Not for LAZ, which is compressed already (gzip
+/// saves ~1 % of it at a CPU cost per request), nor tiny bodies.
+pub fn compression() -> CompressionLayer<impl Predicate> {
+    CompressionLayer::new()
+        .quality(CompressionLevel::Default)
+        .compress_when(
+            DefaultPredicate::new().and(NotForContentType::const_new("application/vnd.laszip")),
+        )
+}
+
+/// `Cache-Control` for tile and tileset responses. Not `immutable`: a URL's content
+/// changes when the operator replaces a raster or the model (the cache key changes, the
+/// URL does not), so after `max-age` a client revalidates with `If-None-Match` and
+/// usually gets a 304.
+pub fn cache_control(max_age: u64) -> HeaderValue {
+    HeaderValue::from_str(&format!("public, max-age={max_age}"))
+        .unwrap_or(HeaderValue::from_static("no-cache"))
+}
+
+/// The entity tags of an `If-None-Match` header, without `W/` and without the encoding
+/// suffix that [`tag_encoded`] appends (If-None-Match compares weakly, RFC 9110 §13.1.2).
+fn if_none_match(headers: &HeaderMap) -> Vec<String> {
+    headers
+        .get_all(header::IF_NONE_MATCH)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .map(|t| t.trim().trim_start_matches("W/").to_owned())
+        .collect()
+}
+
+/// A tag's opening quote and opaque part, without the closing quote or an encoding
+/// suffix: `"abc-gzip"` → `"abc`, `"abc"` → `"abc`.
+fn identity(tag: &str) -> &str {
+    let t = tag.strip_suffix('"').unwrap_or(tag);
+    t.strip_suffix("-gzip")
+        .or_else(|| t.strip_suffix("-br"))
+        .unwrap_or(t)
+}
+
+/// Answers 304 Not Modified when the request's `If-None-Match` names this response's
+/// `ETag` (any content encoding of it), keeping the validator and caching headers.
+pub async fn conditional(req: Request, next: Next) -> Response {
+    let wanted = if_none_match(req.headers());
+    let resp = next.run(req).await;
+    if wanted.is_empty() || resp.status() != StatusCode::OK {
+        return resp;
+    }
+    let Some(etag) = resp
+        .headers()
+        .get(header::ETAG)
+        .and_then(|v| v.to_str().ok())
+    else {
+        return resp;
+    };
+    let ours = identity(etag);
+    let matched = wanted.iter().find(|t| *t == "*" || identity(t) == ours);
+    let Some(matched) = matched else {
+        return resp;
+    };
+    let mut not_modified = StatusCode::NOT_MODIFIED.into_response();
+    let h = not_modified.headers_mut();
+    // Echo the tag the client holds (it names the encoding it received).
+    let echoed = if matched == "*" {
+        HeaderValue::from_str(etag).ok()
+    } else {
+        HeaderValue::from_str(matched).ok()
+    };
+    if let Some(v) = echoed {
+        h.insert(header::ETAG, v);
+    }
+    for name in [header::CACHE_CONTROL, header::VARY] {
+        if let Some(v) = resp.headers().get(&name) {
+            h.insert(name, v.clone());
+        }
+    }
+    not_modified
+}
+
+/// A strong ETag names one representation: a compressed body gets its own tag, the
+/// identity tag with `-gzip` or `-br` appended (as Apache does).
+pub async fn tag_encoded(req: Request, next: Next) -> Response {
+    let mut resp = next.run(req).await;
+    let enc = resp
+        .headers()
+        .get(header::CONTENT_ENCODING)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_owned);
+    if let (Some(enc), Some(tag)) = (enc, resp.headers().get(header::ETAG).cloned())
+        && let Ok(tag) = tag.to_str()
+        && let Some(base) = tag.strip_suffix('"')
+        && let Ok(v) = HeaderValue::from_str(&format!("{base}-{enc}\""))
+    {
+        resp.headers_mut().insert(header::ETAG, v);
+    }
+    resp
+}
+
+/// Refuses request targets past [`MAX_URI_BYTES`] or queries past [`MAX_QUERY_BYTES`]
+/// (414, `uri_too_long`), before any parsing.
+pub async fn limit_uri(req: Request, next: Next) -> Response {
+    let uri = req.uri();
+    let total = uri.path_and_query().map_or(0, |p| p.as_str().len());
+    let query = uri.query().map_or(0, str::len);
+    if total > MAX_URI_BYTES || query > MAX_QUERY_BYTES {
+        return ApiError::new(
+            StatusCode::URI_TOO_LONG,
+            "uri_too_long",
+            format!(
+                "request target of {total} bytes (query {query}); at most {MAX_URI_BYTES} (query {MAX_QUERY_BYTES})"
+            ),
+        )
+        .into_response();
+    }
+    next.run(req).await
+}
+
+/// Answers 504 `timeout` when the handler runs past the configured limit. Dropping the
+/// handler does not stop a tile computation: it runs in its own task and is cached.
+pub async fn timeout(State(state): State<SharedState>, req: Request, next: Next) -> Response {
+    let limit = state.load.config().timeout;
+    match tokio::time::timeout(limit, next.run(req)).await {
+        Ok(resp) => resp,
+        Err(_) => {
+            state.metrics.rejected.with_label_values(&["timeout"]).inc();
+            timeout_error(limit).into_response()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn if_none_match_lists_and_encodings() {
+        let mut h = HeaderMap::new();
+        h.insert(
+            header::IF_NONE_MATCH,
+            HeaderValue::from_static(r#"W/"a", "b-gzip" ,"c-br""#),
+        );
+        let tags = if_none_match(&h);
+        assert_eq!(tags, [r#""a""#, r#""b-gzip""#, r#""c-br""#]);
+        let stripped: Vec<_> = tags.iter().map(|t| identity(t)).collect();
+        assert_eq!(stripped, [r#""a"#, r#""b"#, r#""c"#]);
+        assert_eq!(identity(r#""x-zstd""#), r#""x-zstd"#);
+    }
+
+    #[test]
+    fn cache_control_is_public_with_max_age_never_immutable() {
+        let v = cache_control(600);
+        assert_eq!(v, "public, max-age=600");
+        assert!(!v.to_str().unwrap().contains("immutable"));
+    }
+}

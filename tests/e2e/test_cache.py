@@ -1,0 +1,406 @@
+"""End to end: the tile cache (hits, persistence, purge, PostgreSQL + object store) and the
+HTTP behaviours around it (ETag/304, Cache-Control, CORS, compression), and load control
+(503 + Retry-After past the queue, 504 past the timeout)."""
+
+import gzip
+import json
+import shutil
+import subprocess
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import pyproj
+import pytest
+
+from conftest import BIN, start_server
+from test_tiles import isolated_tile, tile_of, to_merc
+
+TOKEN = "e2e-admin-token-0123456789"
+TO_LONLAT = pyproj.Transformer.from_crs(3857, 4326, always_xy=True)
+
+
+def metrics(server):
+    status, _, body = server.get("/metrics")
+    assert status == 200
+    values = {}
+    for line in body.decode().splitlines():
+        if line and not line.startswith("#"):
+            key, _, v = line.rpartition(" ")
+            values[key] = float(v)
+    return values
+
+
+def cache_count(values, fmt, result):
+    return values.get('treeon_cache_requests_total{format="%s",result="%s"}' % (fmt, result), 0)
+
+
+def computed(values, fmt):
+    return values.get('treeon_tiles_computed_total{dataset="demo",format="%s"}' % fmt, 0)
+
+
+def tree_tiles(trees, z=18, n=8):
+    """Up to n distinct tiles at zoom z that hold an isolated ground-truth tree."""
+    tiles = []
+    for t in sorted(trees, key=lambda t: -t["height_m"]):
+        tile = tile_of(*to_merc.transform(t["x"], t["y"]), z)
+        if t["layout"] == "isolated" and tile not in tiles:
+            tiles.append(tile)
+    return tiles[:n]
+
+
+def lonlat_box(z, x, y, inset=1e-7):
+    """The tile's WGS84 box, pulled in a little so that it overlaps no neighbour."""
+    half = 20037508.342789244
+    size = 2 * half / 2**z
+    w, n = -half + x * size, half - y * size
+    lon0, lat0 = TO_LONLAT.transform(w, n - size)
+    lon1, lat1 = TO_LONLAT.transform(w + size, n)
+    return [lon0 + inset, lat0 + inset, lon1 - inset, lat1 - inset]
+
+
+def request(server, path, method="GET", headers=None, data=None):
+    req = urllib.request.Request(server.url + path, method=method, headers=headers or {}, data=data)
+    try:
+        with urllib.request.urlopen(req, timeout=120) as r:
+            return r.status, dict(r.headers), r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, dict(e.headers), e.read()
+
+
+def purge(server, body, token=TOKEN):
+    headers = {"content-type": "application/json"}
+    if token is not None:
+        headers["authorization"] = "Bearer " + token
+    status, headers, raw = request(server, "/admin/purge", "POST", headers, json.dumps(body).encode())
+    return status, headers, json.loads(raw)
+
+
+@pytest.fixture
+def fresh(demo_data, tmp_path):
+    """A data dir of its own (the demo region, an empty cache) and a server factory."""
+    d = tmp_path / "data"
+    shutil.copytree(demo_data, d)
+    shutil.rmtree(d / "cache", ignore_errors=True)
+    servers = []
+
+    def start(*args, **kw):
+        s = start_server(d, args=list(args), **kw)
+        servers.append(s)
+        return s
+
+    yield d, start
+    for s in servers:
+        assert s.stop() == 0, s.log()
+
+
+def test_second_request_is_a_byte_identical_cache_hit(fresh, demo_region):
+    _, start = fresh
+    s = start()
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    for fmt in ["las", "glb", "json"]:
+        path = f"/trees/{z}/{x}/{y}.{fmt}"
+        st1, h1, b1 = s.get(path)
+        st2, h2, b2 = s.get(path)
+        assert (st1, st2) == (200, 200)
+        assert (h1["x-treeon-cache"], h2["x-treeon-cache"]) == ("miss", "hit")
+        assert b1 == b2 and len(b1) > 0
+        assert h1["etag"] == h2["etag"] and h1["x-treeon-trees"] == h2["x-treeon-trees"]
+        v = metrics(s)
+        assert cache_count(v, fmt, "miss") == 1 and cache_count(v, fmt, "hit") == 1
+        assert computed(v, fmt) == 1, "the hit computed nothing"
+    # A query variant is its own entry.
+    _, h, b = s.get(f"/trees/{z}/{x}/{y}.las?crs=4978")
+    assert h["x-treeon-cache"] == "miss" and b != s.get(f"/trees/{z}/{x}/{y}.las")[2]
+    v = metrics(s)
+    assert v['treeon_cache_bytes_total{direction="read"}'] > 0
+    assert v['treeon_cache_bytes_total{direction="written"}'] > 0
+    # The files are where the docs say.
+    assert (s.data_dir / "cache" / "index.sqlite").exists()
+    assert len(list((s.data_dir / "cache" / "tiles").glob("*/*.las"))) == 2
+
+
+def test_concurrent_cold_requests_compute_once(fresh, demo_region):
+    _, start = fresh
+    s = start()
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    bodies, barrier = [], threading.Barrier(8)
+
+    def get():
+        barrier.wait()
+        bodies.append(s.get(f"/trees/{z}/{x}/{y}.glb"))
+
+    threads = [threading.Thread(target=get) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert [b[0] for b in bodies] == [200] * 8
+    assert len({b[2] for b in bodies}) == 1
+    v = metrics(s)
+    assert computed(v, "glb") == 1
+    assert cache_count(v, "glb", "miss") == 1
+    assert cache_count(v, "glb", "joined") + cache_count(v, "glb", "hit") == 7
+
+
+def test_etag_304_and_cache_control(server, demo_region):
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    for path in [f"/trees/{z}/{x}/{y}.laz", "/tileset.json"]:
+        status, h, body = server.get(path)
+        assert status == 200
+        etag = h["etag"]
+        assert etag.startswith('"') and etag.endswith('"') and len(etag) == 34, etag  # strong
+        assert h["cache-control"] == "public, max-age=3600"
+        status, h2, body2 = server.get(path, headers={"If-None-Match": etag})
+        assert status == 304 and body2 == b""
+        assert h2["etag"] == etag and h2["cache-control"] == "public, max-age=3600"
+        # Weak comparison, lists, and `*`.
+        for inm in ["W/" + etag, '"nope", ' + etag, "*"]:
+            assert server.get(path, headers={"If-None-Match": inm})[0] == 304, inm
+        status, _, body3 = server.get(path, headers={"If-None-Match": '"0000"'})
+        assert status == 200 and body3 == body
+    # Errors are never cached.
+    status, h, _ = server.get("/trees/abc/1/1.las")
+    assert status == 400 and h["cache-control"] == "no-store"
+
+
+def test_cors_default_any_origin(server):
+    _, h, _ = server.get("/datasets", headers={"Origin": "https://map.example"})
+    assert h["access-control-allow-origin"] == "*"
+    assert "etag" in h["access-control-expose-headers"].lower()
+    status, h, _ = request(
+        server,
+        "/trees/18/143137/90501.glb",
+        "OPTIONS",
+        {"Origin": "https://map.example", "Access-Control-Request-Method": "GET"},
+    )
+    assert status == 200
+    assert h["access-control-allow-origin"] == "*"
+    assert "GET" in h["access-control-allow-methods"]
+
+
+def test_cors_configured_origins_and_off(fresh):
+    _, start = fresh
+    s = start("--cors-origins", "https://a.example,https://b.example")
+    _, h, _ = s.get("/datasets", headers={"Origin": "https://b.example"})
+    assert h["access-control-allow-origin"] == "https://b.example"
+    _, h, _ = s.get("/datasets", headers={"Origin": "https://evil.example"})
+    assert "access-control-allow-origin" not in {k.lower() for k in h}
+    s.stop()
+    s = start("--cors-origins", "none")
+    _, h, _ = s.get("/datasets", headers={"Origin": "https://a.example"})
+    assert "access-control-allow-origin" not in {k.lower() for k in h}
+
+
+def test_compression_where_it_helps(server, demo_region):
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    for fmt in ["las", "glb", "json"]:
+        path = f"/trees/{z}/{x}/{y}.{fmt}"
+        _, h, plain = server.get(path)
+        assert "content-encoding" not in {k.lower() for k in h}, "identity unless asked"
+        status, hz, packed = server.get(path, headers={"Accept-Encoding": "gzip"})
+        assert status == 200 and hz["content-encoding"] == "gzip", fmt
+        assert gzip.decompress(packed) == plain
+        assert len(packed) < len(plain), fmt
+        assert hz["etag"] == h["etag"][:-1] + '-gzip"', "its own strong tag"
+        assert "accept-encoding" in hz["vary"].lower()
+        # Revalidating the compressed copy: 304 with the tag the client holds.
+        status, h304, _ = server.get(path, headers={"Accept-Encoding": "gzip", "If-None-Match": hz["etag"]})
+        assert status == 304 and h304["etag"] == hz["etag"]
+        _, hb, _ = server.get(path, headers={"Accept-Encoding": "br"})
+        assert hb["content-encoding"] == "br"
+    # LAZ is compressed already: sent as is.
+    _, h, _ = server.get(f"/trees/{z}/{x}/{y}.laz", headers={"Accept-Encoding": "gzip, br"})
+    assert "content-encoding" not in {k.lower() for k in h}
+
+
+def test_overload_answers_503_with_retry_after(fresh, demo_region):
+    _, start = fresh
+    s = start("--max-concurrent-tiles", "1", "--max-queued-tiles", "0")
+    _, trees = demo_region
+    tiles = tree_tiles(trees, n=6)
+    assert len(tiles) >= 4
+    results, barrier = [], threading.Barrier(len(tiles))
+
+    def get(tile):
+        barrier.wait()
+        results.append(s.get("/trees/%d/%d/%d.glb" % tile))
+
+    threads = [threading.Thread(target=get, args=(t,)) for t in tiles]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    statuses = sorted(r[0] for r in results)
+    assert 200 in statuses and 503 in statuses, statuses
+    for status, h, body in results:
+        if status == 503:
+            err = json.loads(body)
+            assert err["error"] == "overloaded" and err["message"]
+            assert int(h["retry-after"]) >= 1
+            assert h["cache-control"] == "no-store"
+    v = metrics(s)
+    assert v['treeon_rejected_total{reason="queue_full"}'] == statuses.count(503)
+    assert v["treeon_tiles_in_flight"] == 0 and v["treeon_tiles_queued"] == 0
+    # Once idle, a refused tile computes.
+    assert s.get("/trees/%d/%d/%d.glb" % tiles[-1])[0] == 200
+
+
+def test_timeout_answers_504_and_the_tile_still_lands(fresh, demo_region):
+    _, start = fresh
+    s = start("--request-timeout", "0.05")
+    _, trees = demo_region
+    # A z15 tile holds the whole demo region: far more than 50 ms to compute.
+    tree = trees[0]
+    z, x, y = tile_of(*to_merc.transform(tree["x"], tree["y"]), 15)
+    path = f"/trees/{z}/{x}/{y}.glb"
+    t0 = time.time()
+    status, h, body = s.get(path)
+    assert status == 504, (status, body[:200])
+    assert json.loads(body)["error"] == "timeout"
+    assert time.time() - t0 < 10
+    # The computation went on in its own task and was cached.
+    for _ in range(600):
+        time.sleep(0.5)
+        status, h, _ = s.get(path)
+        if status == 200:
+            break
+    assert status == 200 and h["x-treeon-cache"] in ("hit", "joined")
+    assert metrics(s)['treeon_rejected_total{reason="timeout"}'] >= 1
+
+
+def test_request_size_limits(server):
+    status, _, body = server.get("/trees/18/143137/90501.las?crs=" + "x" * 300)
+    assert status == 414 and json.loads(body)["error"] == "uri_too_long"
+    status, _, body = server.get("/" + "a" * 3000)
+    assert status == 414
+
+
+def test_admin_without_token_is_disabled(server):
+    status, _, body = purge(server, {"all": True})
+    assert status == 403 and body["error"] == "admin_disabled"
+
+
+def test_purge_removes_exactly_what_it_should(fresh, demo_region):
+    d, start = fresh
+    s = start("--admin-token", TOKEN)
+    _, trees = demo_region
+    a, b = tree_tiles(trees, n=2)
+    child = (19, a[1] * 2, a[2] * 2)
+    paths = {
+        "a": "/trees/%d/%d/%d.las" % a,
+        "a_glb": "/trees/%d/%d/%d.glb" % a,
+        "b": "/trees/%d/%d/%d.las" % b,
+        "child": "/trees/%d/%d/%d.las" % child,
+    }
+    for p in paths.values():
+        assert s.get(p)[1]["x-treeon-cache"] == "miss"
+
+    def cached():
+        return {k: s.get(p)[1]["x-treeon-cache"] == "hit" for k, p in paths.items()}
+
+    # Refusals first: nothing is removed.
+    assert purge(s, {"all": True}, token=None)[0] == 401
+    status, h, body = purge(s, {"all": True}, token="wrong-token-wrong-token")
+    assert status == 401 and body["error"] == "unauthorized" and h["www-authenticate"].startswith("Bearer")
+    assert purge(s, {"everything": True})[2]["error"] == "invalid_purge"
+    assert purge(s, {})[0] == 400
+    status, _, raw = request(
+        s,
+        "/admin/purge",
+        "POST",
+        {"authorization": "Bearer " + TOKEN, "content-type": "application/json"},
+        b'{"dataset": "' + b"x" * 20000 + b'"}',
+    )
+    assert status == 413 and json.loads(raw)["error"] == "body_too_large"
+    assert all(cached().values())
+    # Tile a's box at zoom 18 only: a's two formats, not its z19 child, not b.
+    status, _, body = purge(s, {"dataset": "demo", "bbox": lonlat_box(*a), "min_zoom": 18, "max_zoom": 18})
+    assert status == 200 and body == {"purged": 2}
+    assert cached() == {"a": False, "a_glb": False, "b": True, "child": True}
+    # Another dataset's name removes nothing of demo's.
+    assert purge(s, {"dataset": "other"})[2] == {"purged": 0}
+    # The CLI, through the server and directly on the cache.
+    out = subprocess.run(
+        [str(BIN), "purge", "--server", s.url, "--admin-token", TOKEN, "--bbox", ",".join(map(str, lonlat_box(*b))), "--zoom", "18"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "purged 1 " in out.stdout, out.stdout
+    assert cached() == {"a": True, "a_glb": True, "b": False, "child": True}  # cached() refilled a and b
+    out = subprocess.run([str(BIN), "purge", "--data-dir", str(d), "--dataset", "demo"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "purged 4 " in out.stdout, out.stdout
+    assert not any(cached().values())
+    status, _, body = purge(s, {"all": True})
+    assert body == {"purged": 4}
+    v = metrics(s)
+    assert v['treeon_cache_purged_total{origin="http"}'] == 2 + 1 + 4
+
+
+def test_cache_persists_across_restart(fresh, demo_region):
+    _, start = fresh
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    s = start()
+    _, h, first = s.get(f"/trees/{z}/{x}/{y}.laz")
+    assert h["x-treeon-cache"] == "miss"
+    assert s.stop() == 0
+    s = start()
+    _, h, again = s.get(f"/trees/{z}/{x}/{y}.laz")
+    assert h["x-treeon-cache"] == "hit" and again == first
+    assert computed(metrics(s), "laz") == 0
+
+
+def test_cache_off_still_serves(fresh, demo_region):
+    _, start = fresh
+    s = start("--cache-index", "off")
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    _, h1, b1 = s.get(f"/trees/{z}/{x}/{y}.las")
+    _, h2, b2 = s.get(f"/trees/{z}/{x}/{y}.las")
+    assert (h1["x-treeon-cache"], h2["x-treeon-cache"]) == ("miss", "miss")
+    assert b1 == b2 and h1["etag"] == h2["etag"]
+    assert purge(s, {"all": True})[0] == 403
+
+
+def test_postgres_and_object_store_shared_by_two_instances(postgres, fresh, demo_region, tmp_path):
+    """Two servers on one PostgreSQL index and one object store (object_store's local-file
+    backend through a file:// URL): one computes, the other hits; a purge through either
+    is seen by both; the schema is migrated once."""
+    d, _ = fresh
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    objects = tmp_path / "objects"
+    args = ["--cache-index", postgres, "--cache-store", objects.as_uri(), "--admin-token", TOKEN]
+    # Both serve the same raster files (the data version fingerprints their paths), as
+    # instances behind one load balancer do; d2 only names the second one's log.
+    s1 = start_server(d, args=args)
+    s2 = start_server(tmp_path / "data2", args=args + ["--data-dir", str(d)])
+    try:
+        path = f"/trees/{z}/{x}/{y}.glb"
+        _, h1, b1 = s1.get(path)
+        _, h2, b2 = s2.get(path)
+        assert (h1["x-treeon-cache"], h2["x-treeon-cache"]) == ("miss", "hit")
+        assert b1 == b2 and h1["etag"] == h2["etag"]
+        assert computed(metrics(s2), "glb") == 0
+        assert len(list(objects.rglob("*.glb"))) == 1
+        assert not (d / "cache" / "index.sqlite").exists(), "no SQLite when PostgreSQL is the index"
+        rows = subprocess.run(
+            ["psql", postgres, "-tAc", "SELECT dataset, z, x, y, format FROM tiles"],
+            capture_output=True, text=True, timeout=30, check=True,
+        ).stdout.split()
+        assert rows == [f"demo|{z}|{x}|{y}|glb"]
+        status, _, body = purge(s2, {"dataset": "demo"})
+        assert status == 200 and body == {"purged": 1}
+        assert not list(objects.rglob("*.glb")), "the purged object is gone"
+        assert s1.get(path)[1]["x-treeon-cache"] == "miss"
+        assert s2.get(path)[1]["x-treeon-cache"] == "hit"
+    finally:
+        assert s1.stop() == 0, s1.log()
+        assert s2.stop() == 0, s2.log()
