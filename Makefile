@@ -4,6 +4,8 @@
 SHELL := /bin/bash
 APT_RUNTIME := build-essential pkg-config libgdal-dev libproj-dev libclang-dev clang gdal-bin proj-bin mesa-vulkan-drivers fonts-dejavu-core ca-certificates
 APT_TEST := python3 python3-venv
+# The shared-cache end-to-end test starts a throwaway PostgreSQL on loopback.
+APT_PG := postgresql
 # Only when no npm is on PATH (a Node.js from elsewhere brings its own npm).
 APT_NODE := nodejs npm
 VENV := .venv
@@ -43,6 +45,7 @@ deps:
 ## npm checkers (the Khronos glTF validator) in tests/node_modules, from tests/package-lock.json.
 deps-test:
 	@python3 -m venv --help >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $(APT_TEST); }
+	@dpkg -s $(APT_PG) >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_PG); }
 	@[ -x $(PY) ] || python3 -m venv $(VENV)
 	@$(PY) -m pip install -q --disable-pip-version-check -r tests/requirements.txt
 	@command -v npm >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_NODE); }

@@ -29,6 +29,7 @@ use bytes::Bytes;
 use sha2::{Digest, Sha256};
 
 pub use flight::{CacheOp, Fetched, FlightError, Flights, Source};
+pub use index::redact;
 
 use blobs::Blobs;
 use index::{Index, Row};

@@ -6,23 +6,29 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use axum::body::Body;
+use axum::extract::DefaultBodyLimit;
 use axum::extract::rejection::{PathRejection, QueryRejection};
 use axum::extract::{MatchedPath, Path, Query, Request, State};
 use axum::http::{HeaderName, HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{MethodRouter, get};
+use axum::routing::{MethodRouter, get, post};
 use axum::{Json, Router};
 use serde_json::json;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
+use treeon_cache::{Cache, CacheKey, CacheOp, Entry, FlightError, Flights, Source};
 use treeon_model::Reconstructor;
 use treeon_tiles::crs::PointCrs;
 use treeon_tiles::geojson::FeatureGeometry;
 use treeon_tiles::{Dataset, TileId};
 
+use crate::admin;
 use crate::error::ApiError;
+use crate::http;
+use crate::load::Load;
 use crate::metrics::Metrics;
+use crate::options::{HttpConfig, LoadConfig};
 
 /// Shared by every request.
 pub struct AppState {
@@ -31,18 +37,49 @@ pub struct AppState {
     pub model: Arc<dyn Reconstructor>,
     pub metrics: Metrics,
     pub data_dir: PathBuf,
-    /// Bounds the tiles computed at once (CPU- and memory-heavy); further requests wait.
-    pub compute_slots: tokio::sync::Semaphore,
     /// Each dataset's `tileset.json`, built on first request (it reads the height rasters
     /// over the whole dataset) and kept for the life of the process: it depends only on the
     /// rasters, the settings and the model, which a running server does not change.
-    pub tilesets: Mutex<HashMap<String, Arc<Vec<u8>>>>,
+    pub tilesets: Mutex<HashMap<String, Entry>>,
+    /// Tile computations: single-flight, through the cache when there is one.
+    pub flights: Arc<Flights<ApiError>>,
+    /// Bounds the tiles computed at once (CPU- and memory-heavy) and those waiting.
+    pub load: Load,
+    pub http: HttpConfig,
+    /// Bearer token of the admin endpoints; none: they are off.
+    pub admin_token: Option<String>,
+}
+
+impl AppState {
+    pub fn new(
+        datasets: Vec<Arc<Dataset>>,
+        model: Arc<dyn Reconstructor>,
+        data_dir: PathBuf,
+        cache: Option<Arc<Cache>>,
+        http: HttpConfig,
+        load: LoadConfig,
+        admin_token: Option<String>,
+    ) -> Self {
+        let metrics = Metrics::new(model.info());
+        Self {
+            load: Load::new(load, &metrics),
+            metrics,
+            datasets,
+            model,
+            data_dir,
+            tilesets: Default::default(),
+            flights: Arc::new(Flights::new(cache)),
+            http,
+            admin_token,
+        }
+    }
 }
 
 pub type SharedState = Arc<AppState>;
 
 static X_TREEON_MODEL: HeaderName = HeaderName::from_static("x-treeon-model");
 static X_TREEON_TREES: HeaderName = HeaderName::from_static("x-treeon-trees");
+static X_TREEON_CACHE: HeaderName = HeaderName::from_static("x-treeon-cache");
 static X_REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
 
 /// Output formats of `/trees/{z}/{x}/{y}.{format}`.
@@ -137,6 +174,21 @@ impl TileOptions {
         }
         Ok(opts)
     }
+
+    /// The options in canonical form for the cache key: empty for the defaults.
+    pub fn variant(&self) -> String {
+        let mut parts = Vec::new();
+        match self.crs {
+            PointCrs::Dataset => {}
+            PointCrs::Ecef => parts.push("crs=4978"),
+            PointCrs::WebMercator => parts.push("crs=3857"),
+        }
+        match self.geometry {
+            FeatureGeometry::Apex => {}
+            FeatureGeometry::Crown => parts.push("geometry=crown"),
+        }
+        parts.join("&")
+    }
 }
 
 /// Parses `z`, `x` and `y.ext` into a tile and a format, with errors a client can act on.
@@ -185,13 +237,23 @@ pub fn router(state: SharedState) -> Router {
             .to_owned();
         tracing::info_span!("request", method = %req.method(), uri = %req.uri(), request_id = %id)
     };
-    routes()
+    // Inner to outer: 304s, compression, tags of compressed bodies, the timeout, URI
+    // limits, metrics (which so count 304s, 414s and 504s), CORS, request ids, tracing.
+    let mut app = routes()
         .into_iter()
         .fold(Router::new(), |r, (path, handler)| r.route(path, handler))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        .layer(middleware::from_fn_with_state(state.clone(), track))
-        .layer(PropagateRequestIdLayer::new(X_REQUEST_ID.clone()))
+        .layer(middleware::from_fn(http::conditional))
+        .layer(http::compression())
+        .layer(middleware::from_fn(http::tag_encoded))
+        .layer(middleware::from_fn_with_state(state.clone(), http::timeout))
+        .layer(middleware::from_fn(http::limit_uri))
+        .layer(middleware::from_fn_with_state(state.clone(), track));
+    if let Some(cors) = http::cors(&state.http) {
+        app = app.layer(cors);
+    }
+    app.layer(PropagateRequestIdLayer::new(X_REQUEST_ID.clone()))
         .layer(TraceLayer::new_for_http().make_span_with(request_id))
         .layer(SetRequestIdLayer::new(
             X_REQUEST_ID.clone(),
@@ -212,6 +274,10 @@ pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
         ("/readyz", get(readyz)),
         ("/metrics", get(metrics)),
         ("/openapi.json", get(openapi)),
+        (
+            "/admin/purge",
+            post(admin::purge).layer(DefaultBodyLimit::max(admin::MAX_BODY_BYTES)),
+        ),
     ]
 }
 
@@ -239,9 +305,14 @@ async fn method_not_allowed(req: Request) -> ApiError {
         StatusCode::METHOD_NOT_ALLOWED,
         "method_not_allowed",
         format!(
-            "{} is not allowed on {}; use GET",
+            "{} is not allowed on {}; use {}",
             req.method(),
-            req.uri().path()
+            req.uri().path(),
+            if req.uri().path().starts_with("/admin/") {
+                "POST"
+            } else {
+                "GET"
+            }
         ),
     )
 }
@@ -330,16 +401,97 @@ async fn tile(
             ),
         ));
     }
-    let _slot = state.compute_slots.acquire().await.map_err(|_| {
-        ApiError::new(
-            StatusCode::SERVICE_UNAVAILABLE,
-            "shutting_down",
-            "the server is shutting down",
-        )
-    })?;
+    let info = state.model.info();
+    let key = CacheKey {
+        dataset: ds.name().to_owned(),
+        data_version: ds.data_version.clone(),
+        // The inventory reconstructs nothing: a new model keeps it.
+        model_version: if format == TileFormat::Json {
+            String::new()
+        } else {
+            format!("{}/{}", info.name, info.version)
+        },
+        z: tile.z,
+        x: tile.x,
+        y: tile.y,
+        format: format.name().to_owned(),
+        variant: opts.variant(),
+    };
+    let st = state.clone();
+    let dataset = ds.clone();
+    let fetched = state
+        .flights
+        .fetch(key, move || compute_entry(st, dataset, tile, format, opts))
+        .await
+        .map_err(|e| match e {
+            FlightError::Compute(e) => e,
+            FlightError::Aborted => {
+                state.metrics.errors.with_label_values(&["panic"]).inc();
+                tracing::error!(%tile, "tile task panicked");
+                ApiError::internal("internal", "the tile computation failed unexpectedly")
+            }
+        })?;
+    let m = &state.metrics;
+    let size = fetched.entry.bytes.len() as u64;
+    m.cache_requests
+        .with_label_values(&[format.name(), fetched.source.name()])
+        .inc();
+    for op in &fetched.errors {
+        m.cache_errors.with_label_values(&[op.name()]).inc();
+    }
+    let cached = state.flights.cache().is_some();
+    match fetched.source {
+        Source::Hit => m.cache_bytes.with_label_values(&["read"]).inc_by(size),
+        Source::Miss if cached && !fetched.errors.contains(&CacheOp::Write) => {
+            m.cache_bytes.with_label_values(&["written"]).inc_by(size)
+        }
+        _ => {}
+    }
+    let model =
+        HeaderValue::from_str(&info.header_value()).unwrap_or(HeaderValue::from_static("unknown"));
+    let entry = fetched.entry;
+    let mut resp = cacheable(&state, format.content_type(), &entry);
+    let h = resp.headers_mut();
+    h.insert(X_TREEON_MODEL.clone(), model);
+    h.insert(X_TREEON_TREES.clone(), HeaderValue::from(entry.trees));
+    h.insert(
+        X_TREEON_CACHE.clone(),
+        HeaderValue::from_static(fetched.source.name()),
+    );
+    Ok(resp)
+}
+
+/// A 200 with the entry's bytes, its `ETag` and the configured `Cache-Control`.
+fn cacheable(state: &AppState, content_type: &'static str, entry: &Entry) -> Response {
+    let etag = HeaderValue::from_str(&entry.etag()).expect("hex in quotes");
+    (
+        [
+            (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
+            (header::ETAG, etag),
+            (
+                header::CACHE_CONTROL,
+                http::cache_control(state.http.max_age),
+            ),
+        ],
+        Body::from(entry.bytes.clone()),
+    )
+        .into_response()
+}
+
+/// Computes one tile (a cold cache entry): admitted by load control, run on a blocking
+/// thread that holds the compute slot until it ends, timed per stage.
+async fn compute_entry(
+    state: SharedState,
+    ds: Arc<Dataset>,
+    tile: TileId,
+    format: TileFormat,
+    opts: TileOptions,
+) -> Result<Entry, ApiError> {
+    let slot = state.load.admit()?.start().await?;
     let st = state.clone();
     let dataset = ds.clone();
     let result = tokio::task::spawn_blocking(move || {
+        let _slot = slot;
         // The inventory needs the trees only, not their clouds.
         let out = match format {
             TileFormat::Json => treeon_tiles::tile_trees(&dataset, tile)?,
@@ -397,20 +549,7 @@ async fn tile(
         .with_label_values(&[ds.name()])
         .inc_by(out.point_count() as u64);
     tracing::info!(%tile, dataset = ds.name(), trees = out.trees.len(), points = out.point_count(), bytes = bytes.len(), "tile computed");
-    let model = HeaderValue::from_str(&state.model.info().header_value())
-        .unwrap_or(HeaderValue::from_static("unknown"));
-    Ok((
-        [
-            (
-                header::CONTENT_TYPE,
-                HeaderValue::from_static(format.content_type()),
-            ),
-            (X_TREEON_MODEL.clone(), model),
-            (X_TREEON_TREES.clone(), HeaderValue::from(out.trees.len())),
-        ],
-        bytes,
-    )
-        .into_response())
+    Ok(Entry::new(bytes, out.trees.len() as u64))
 }
 
 async fn default_tileset(State(state): State<SharedState>) -> Result<Response, ApiError> {
@@ -435,8 +574,8 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
         .map_err(|_| ApiError::internal("internal", "tileset memo poisoned"))?
         .get(ds.name())
         .cloned();
-    let bytes = match known {
-        Some(b) => b,
+    let entry = match known {
+        Some(e) => e,
         None => {
             let info = state.model.info();
             let version = format!("{}/{}/{}", ds.data_version, info.name, info.version);
@@ -451,18 +590,14 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
                 tracing::error!(error = %e, dataset = ds.name(), "tileset failed");
                 ApiError::internal("tileset_failed", format!("tileset of {}: {e}", ds.name()))
             })?;
-            let b = Arc::new(built.to_string().into_bytes());
+            let e = Entry::new(built.to_string().into_bytes(), 0);
             if let Ok(mut memo) = state.tilesets.lock() {
-                memo.insert(ds.name().to_owned(), b.clone());
+                memo.insert(ds.name().to_owned(), e.clone());
             }
-            b
+            e
         }
     };
-    Ok((
-        [(header::CONTENT_TYPE, "application/json")],
-        bytes.as_ref().clone(),
-    )
-        .into_response())
+    Ok(cacheable(&state, "application/json", &entry))
 }
 
 async fn openapi() -> Json<serde_json::Value> {

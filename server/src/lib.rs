@@ -4,18 +4,21 @@
 //! through `treeon-tiles` (rasters → trees → clouds → bytes) with a `treeon-model`
 //! reconstructor, and reports health, readiness and metrics.
 //!
-//! Depends on: `treeon-tiles`, `treeon-model`, and `treeon-synth` for the embedded demo
+//! Depends on: `treeon-tiles`, `treeon-model`, `treeon-cache` (the tile cache), and `treeon-synth` for the embedded demo
 //! region. Nothing depends on it.
 
+pub mod admin;
 pub mod app;
 pub mod bench;
 pub mod bench_formats;
 pub mod demo;
 pub mod error;
 pub mod evaluate;
+pub mod http;
+pub mod load;
 pub mod metrics;
 pub mod openapi;
 pub mod options;
 
 pub use app::{AppState, SharedState, router};
-pub use options::{Config, LogFormat, ServeOptions};
+pub use options::{CacheLocation, Config, HttpConfig, LoadConfig, LogFormat, ServeOptions};

@@ -5,10 +5,11 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use tokio::signal;
+use treeon_cache::{Cache, redact};
 use treeon_model::network::load_weights;
 use treeon_model::{GeometricStandIn, NetworkReconstructor, Reconstructor, choose_device};
-use treeon_server::metrics::Metrics;
-use treeon_server::{AppState, Config, LogFormat, ServeOptions, demo, router};
+use treeon_server::admin::PurgeRequest;
+use treeon_server::{AppState, CacheLocation, Config, LogFormat, ServeOptions, demo, router};
 use treeon_tiles::Dataset;
 
 #[derive(Parser)]
@@ -38,9 +39,40 @@ enum Command {
         #[arg(long)]
         real_data: Option<std::path::PathBuf>,
     },
+    /// Removes tile cache entries: all, a dataset's, or those overlapping a bbox in a zoom
+    /// range; on the configured cache, or through a running server (--server).
+    Purge(PurgeArgs),
     /// Benchmarks (speed and memory targets are checked by these, not by tests).
     #[command(subcommand)]
     Bench(Bench),
+}
+
+#[derive(clap::Args)]
+struct PurgeArgs {
+    /// Every entry.
+    #[arg(long, conflicts_with_all = ["dataset", "bbox", "zoom"])]
+    all: bool,
+    /// Only this dataset's entries (every data and model version).
+    #[arg(long)]
+    dataset: Option<String>,
+    /// Only tiles overlapping this WGS84 box.
+    #[arg(
+        long,
+        value_name = "W,S,E,N",
+        value_delimiter = ',',
+        allow_hyphen_values = true
+    )]
+    bbox: Option<Vec<f64>>,
+    /// Zoom range of --bbox, `MIN..MAX` or `Z` [default: 0..30].
+    #[arg(long, value_name = "MIN..MAX", requires = "bbox")]
+    zoom: Option<String>,
+    /// A running server's URL: purge through its POST /admin/purge with the admin token,
+    /// instead of opening the cache here.
+    #[arg(long, value_name = "URL")]
+    server: Option<String>,
+    /// The same options as `treeon serve` (the cache location, the admin token, …).
+    #[command(flatten)]
+    serve: ServeOptions,
 }
 
 #[derive(Subcommand)]
@@ -120,18 +152,34 @@ async fn serve(config: Config) -> anyhow::Result<()> {
             m
         }
     };
-    let state = Arc::new(AppState {
-        metrics: Metrics::new(model.info()),
+    let cache = match &config.cache {
+        None => {
+            tracing::warn!("cache_index = off: every tile is computed on request");
+            None
+        }
+        Some(loc) => {
+            let cache = open_cache(loc).await?;
+            let swept = cache.sweep().await.context("sweeping the cache folder")?;
+            tracing::info!(
+                cache = cache.describe(),
+                swept_temp_files = swept,
+                "tile cache ready"
+            );
+            Some(Arc::new(cache))
+        }
+    };
+    if config.admin_token.is_none() {
+        tracing::info!("no admin_token: admin endpoints answer 403");
+    }
+    let state = Arc::new(AppState::new(
         datasets,
         model,
-        data_dir: config.data_dir.clone(),
-        compute_slots: tokio::sync::Semaphore::new(
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(2),
-        ),
-        tilesets: Default::default(),
-    });
+        config.data_dir.clone(),
+        cache,
+        config.http.clone(),
+        config.load,
+        config.admin_token.clone(),
+    ));
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .with_context(|| format!("binding {}", config.listen))?;
@@ -156,6 +204,69 @@ async fn serve(config: Config) -> anyhow::Result<()> {
         .await
         .context("serving")?;
     tracing::info!("stopped");
+    Ok(())
+}
+
+async fn open_cache(loc: &CacheLocation) -> anyhow::Result<Cache> {
+    Cache::open(&loc.index, &loc.store).await.with_context(|| {
+        format!(
+            "opening the tile cache (index {}, store {})",
+            redact(&loc.index),
+            loc.store
+        )
+    })
+}
+
+/// `treeon purge`: directly on the configured cache, or through a running server's
+/// `POST /admin/purge` with the admin token.
+async fn purge(args: PurgeArgs) -> anyhow::Result<()> {
+    let mut request = PurgeRequest {
+        all: args.all,
+        dataset: args.dataset.clone(),
+        bbox: None,
+        min_zoom: None,
+        max_zoom: None,
+    };
+    if let Some(b) = &args.bbox {
+        anyhow::ensure!(b.len() == 4, "--bbox takes W,S,E,N");
+        request.bbox = Some([b[0], b[1], b[2], b[3]]);
+    }
+    if let Some(z) = &args.zoom {
+        let (lo, hi) = z.split_once("..").unwrap_or((z, z));
+        request.min_zoom = Some(lo.trim().parse().context("--zoom: MIN..MAX or Z")?);
+        request.max_zoom = Some(hi.trim().parse().context("--zoom: MIN..MAX or Z")?);
+    }
+    let purge = request.to_purge().map_err(anyhow::Error::msg)?;
+    let config = args.serve.resolve()?;
+    let n = match &args.server {
+        Some(url) => {
+            let token = config.admin_token.context(
+                "--server needs the admin token (--admin-token, TREEON_ADMIN_TOKEN or admin_token)",
+            )?;
+            let url = format!("{}/admin/purge", url.trim_end_matches('/'));
+            let resp = reqwest::Client::new()
+                .post(&url)
+                .bearer_auth(token)
+                .json(&serde_json::to_value(&request)?)
+                .send()
+                .await
+                .with_context(|| format!("POST {url}"))?;
+            let status = resp.status();
+            let body: serde_json::Value = resp
+                .json()
+                .await
+                .with_context(|| format!("POST {url}: reading the answer"))?;
+            anyhow::ensure!(status.is_success(), "POST {url}: {status}: {body}");
+            body["purged"].as_u64().context("answer without purged")?
+        }
+        None => {
+            let loc = config
+                .cache
+                .context("cache_index = off: there is no cache to purge")?;
+            open_cache(&loc).await?.purge(&purge).await?
+        }
+    };
+    println!("purged {n} cache entries");
     Ok(())
 }
 
@@ -184,6 +295,13 @@ fn main() -> anyhow::Result<()> {
                 treeon_server::evaluate::run(&work, regions, real.as_deref())?
             );
             Ok(())
+        }
+        Command::Purge(args) => {
+            init_logging(LogFormat::Text);
+            tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()?
+                .block_on(purge(args))
         }
         Command::Serve(opts) => {
             let config = opts.resolve()?;

@@ -3,7 +3,8 @@
 
 use prometheus::core::Collector;
 use prometheus::{
-    Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGaugeVec, Opts, Registry, TextEncoder,
+    Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
+    TextEncoder,
 };
 use treeon_model::ModelInfo;
 
@@ -17,6 +18,18 @@ pub struct Metrics {
     pub points: IntCounterVec,
     pub stages: HistogramVec,
     pub errors: IntCounterVec,
+    /// Tile responses by where they came from: `hit`, `miss` (computed), `joined`
+    /// (waited for a concurrent computation of the same tile).
+    pub cache_requests: IntCounterVec,
+    /// Bytes read from (`read`) and written to (`written`) the cache.
+    pub cache_bytes: IntCounterVec,
+    pub cache_errors: IntCounterVec,
+    pub cache_purged: IntCounterVec,
+    /// Tile computations running now / admitted and waiting for a slot.
+    pub tiles_in_flight: IntGauge,
+    pub tiles_queued: IntGauge,
+    /// Requests refused by load control, by reason: `queue_full`, `timeout`.
+    pub rejected: IntCounterVec,
 }
 
 /// Registers a collector built from static names; a failure is a programming error.
@@ -80,6 +93,38 @@ impl Metrics {
             &["stage"],
         );
         let errors = counter("errors_total", "Errors by kind", &["kind"]);
+        let cache_requests = counter(
+            "cache_requests_total",
+            "Tile responses by format and cache result (hit, miss, joined)",
+            &["format", "result"],
+        );
+        let cache_bytes = counter(
+            "cache_bytes_total",
+            "Bytes read from and written to the tile cache",
+            &["direction"],
+        );
+        let cache_errors = counter(
+            "cache_errors_total",
+            "Failed cache operations (the tile is still served) by operation",
+            &["op"],
+        );
+        let cache_purged = counter(
+            "cache_purged_total",
+            "Cache entries removed by purges, by origin (http, cli)",
+            &["origin"],
+        );
+        let plain_gauge =
+            |name: &str, help: &str| register(r, IntGauge::with_opts(Opts::new(name, help)));
+        let tiles_in_flight = plain_gauge("tiles_in_flight", "Tile computations running now");
+        let tiles_queued = plain_gauge(
+            "tiles_queued",
+            "Tile computations admitted and waiting for a compute slot",
+        );
+        let rejected = counter(
+            "rejected_total",
+            "Requests refused by load control, by reason (queue_full, timeout)",
+            &["reason"],
+        );
         gauge(
             "model_info",
             "The reconstruction model in service (always 1)",
@@ -104,6 +149,13 @@ impl Metrics {
             points,
             stages,
             errors,
+            cache_requests,
+            cache_bytes,
+            cache_errors,
+            cache_purged,
+            tiles_in_flight,
+            tiles_queued,
+            rejected,
         }
     }
 

@@ -85,6 +85,24 @@ fn tileset_operation(named: bool) -> Value {
     })
 }
 
+fn purge_operation() -> Value {
+    json!({
+        "summary": "Removes tile cache entries: all, a dataset's, or those overlapping a bbox in a zoom range",
+        "security": [{"bearer": []}],
+        "requestBody": {"required": true, "content": {"application/json": {"schema": {"$ref": "#/components/schemas/PurgeRequest"}}}},
+        "responses": {
+            "200": {"description": "{\"purged\": N}", "content": {"application/json": {"schema": {"type": "object",
+                    "properties": {"purged": {"type": "integer"}}}}}},
+            "400": error("invalid_purge"),
+            "401": error("unauthorized: no or a wrong bearer token"),
+            "403": error("admin_disabled: no admin token is configured"),
+            "409": error("no_cache: the cache is off"),
+            "413": error("body_too_large"),
+            "500": error("purge_failed"),
+        }
+    })
+}
+
 fn simple(summary: &str, content_type: &str) -> Value {
     json!({"summary": summary, "responses": {"200": {"description": summary,
         "content": {content_type: {"schema": {"type": if content_type == "application/json" { "object" } else { "string" }}}}}}})
@@ -111,11 +129,18 @@ pub fn document() -> Value {
                               "503": error("not_ready")}}},
             "/metrics": {"get": simple("Prometheus metrics", "text/plain")},
             "/openapi.json": {"get": simple("This document", "application/json")},
+            "/admin/purge": {"post": purge_operation()},
         },
-        "components": {"schemas": {
+        "components": {"securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}}, "schemas": {
             "Error": {"type": "object", "required": ["error", "message"],
                       "properties": {"error": {"type": "string", "description": "Stable code"},
                                      "message": {"type": "string"}}},
+            "PurgeRequest": {"type": "object", "additionalProperties": false,
+                "description": "{\"all\": true}, or a dataset and/or a bbox (WGS84 west, south, east, north) with an optional zoom range (default 0..30)",
+                "properties": {"all": {"type": "boolean"}, "dataset": {"type": "string"},
+                               "bbox": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
+                               "min_zoom": {"type": "integer", "minimum": 0, "maximum": 30},
+                               "max_zoom": {"type": "integer", "minimum": 0, "maximum": 30}}},
             "FeatureCollection": {"type": "object", "description": "RFC 7946 FeatureCollection; one feature per tree with properties id, height_m, crown_diameter_m, isolated, confidence",
                 "required": ["type", "features"],
                 "properties": {"type": {"type": "string", "enum": ["FeatureCollection"]},
@@ -142,7 +167,6 @@ mod tests {
 
     use super::*;
     use crate::app::{AppState, routes};
-    use crate::metrics::Metrics;
 
     fn paths() -> Vec<String> {
         document()["paths"]
@@ -164,7 +188,7 @@ mod tests {
     fn every_path_parameter_declared() {
         let doc = document();
         for (path, item) in doc["paths"].as_object().unwrap() {
-            let op = &item["get"];
+            let (_, op) = item.as_object().unwrap().iter().next().unwrap();
             assert!(op["responses"]["200"].is_object(), "{path}");
             let declared: BTreeSet<&str> = op["parameters"]
                 .as_array()
@@ -203,16 +227,28 @@ mod tests {
     async fn every_documented_path_is_routed() {
         let model: Arc<dyn Reconstructor> = Arc::new(GeometricStandIn::default());
         let tmp = tempfile::tempdir().unwrap();
-        let state = Arc::new(AppState {
-            datasets: vec![],
-            metrics: Metrics::new(model.info()),
+        let state = Arc::new(AppState::new(
+            vec![],
             model,
-            data_dir: tmp.path().to_owned(),
-            compute_slots: tokio::sync::Semaphore::new(1),
-            tilesets: Default::default(),
-        });
+            tmp.path().to_owned(),
+            None,
+            crate::HttpConfig {
+                max_age: 60,
+                cors_origins: Some(vec![]),
+            },
+            crate::LoadConfig::default(),
+            None,
+        ));
         let app = crate::app::router(state);
+        let doc = document();
         for p in paths() {
+            let method = doc["paths"][&p]
+                .as_object()
+                .unwrap()
+                .keys()
+                .next()
+                .unwrap()
+                .to_uppercase();
             let uri = p
                 .replace("{name}", "demo")
                 .replace("{z}", "18")
@@ -221,7 +257,13 @@ mod tests {
                 .replace("{format}", "glb");
             let resp = app
                 .clone()
-                .oneshot(Request::get(&uri).body(Body::empty()).unwrap())
+                .oneshot(
+                    Request::builder()
+                        .method(method.as_str())
+                        .uri(&uri)
+                        .body(Body::empty())
+                        .unwrap(),
+                )
                 .await
                 .unwrap();
             let status = resp.status();
@@ -233,6 +275,7 @@ mod tests {
             }
             let err: Value = serde_json::from_slice(&body).unwrap();
             assert_ne!(err["error"], "not_found", "{uri} is not routed");
+            assert_ne!(err["error"], "method_not_allowed", "{method} {uri}");
         }
     }
 }

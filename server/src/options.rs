@@ -51,6 +51,52 @@ pub struct ServeOptions {
     #[arg(long, env = "TREEON_BACKEND", value_enum)]
     pub backend: Option<Backend>,
 
+    /// Cache index: `sqlite:PATH`, `postgres://USER:PASS@HOST/DB` (shared by several
+    /// instances, with an object store as --cache-store) or `off` [default:
+    /// sqlite:DATA_DIR/cache/index.sqlite].
+    #[arg(long, env = "TREEON_CACHE_INDEX", value_name = "URL")]
+    pub cache_index: Option<String>,
+
+    /// Where cached tiles are stored: a folder, or an object store URL (`s3://bucket/prefix`
+    /// with AWS_* variables, `file:///path`) [default: DATA_DIR/cache/tiles].
+    #[arg(long, env = "TREEON_CACHE_STORE", value_name = "DIR|URL")]
+    pub cache_store: Option<String>,
+
+    /// `Cache-Control: max-age` of tile and tileset responses, seconds [default: 3600].
+    #[arg(long, env = "TREEON_CACHE_MAX_AGE", value_name = "SECONDS")]
+    pub cache_max_age: Option<u64>,
+
+    /// Bearer token for the admin endpoints (`POST /admin/purge`); none: they answer 403.
+    #[arg(
+        long,
+        env = "TREEON_ADMIN_TOKEN",
+        value_name = "TOKEN",
+        hide_env_values = true
+    )]
+    pub admin_token: Option<String>,
+
+    /// Origins allowed by CORS, comma-separated; `*` any, `none` no CORS headers [default: *].
+    #[arg(
+        long,
+        env = "TREEON_CORS_ORIGINS",
+        value_name = "LIST",
+        value_delimiter = ','
+    )]
+    pub cors_origins: Option<Vec<String>>,
+
+    /// Tiles computed at once [default: one per CPU core].
+    #[arg(long, env = "TREEON_MAX_CONCURRENT_TILES", value_name = "N")]
+    pub max_concurrent_tiles: Option<usize>,
+
+    /// Tile computations that may wait for a slot; past that, 503 with Retry-After [default: 64].
+    #[arg(long, env = "TREEON_MAX_QUEUED_TILES", value_name = "N")]
+    pub max_queued_tiles: Option<usize>,
+
+    /// Seconds (fractions allowed) a request may take before it is answered 504 (a tile
+    /// computation goes on and lands in the cache) [default: 60].
+    #[arg(long, env = "TREEON_REQUEST_TIMEOUT", value_name = "SECONDS")]
+    pub request_timeout: Option<f64>,
+
     /// Datasets to serve (config file only). None: the embedded demo region.
     #[arg(skip)]
     #[serde(default)]
@@ -77,6 +123,13 @@ impl From<Backend> for treeon_model::BackendChoice {
     }
 }
 
+/// Where the tile cache lives (`None` in [`Config::cache`]: no cache).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CacheLocation {
+    pub index: String,
+    pub store: String,
+}
+
 /// The options after merging flags, environment, file and defaults.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Config {
@@ -86,6 +139,65 @@ pub struct Config {
     pub datasets: Vec<DatasetConfig>,
     pub model: Option<PathBuf>,
     pub backend: Backend,
+    pub cache: Option<CacheLocation>,
+    pub http: HttpConfig,
+    pub load: LoadConfig,
+    pub admin_token: Option<String>,
+}
+
+/// Response headers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HttpConfig {
+    pub max_age: u64,
+    /// `None`: no CORS; `Some(empty)`: any origin; else these origins.
+    pub cors_origins: Option<Vec<String>>,
+}
+
+/// Load control.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoadConfig {
+    pub max_concurrent: usize,
+    pub max_queued: usize,
+    pub timeout: std::time::Duration,
+}
+
+impl Default for LoadConfig {
+    fn default() -> Self {
+        Self {
+            max_concurrent: std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(2),
+            max_queued: 64,
+            timeout: std::time::Duration::from_secs(60),
+        }
+    }
+}
+
+/// `*` alone (or nothing): any origin; `none` alone: no CORS; else a list of origins.
+fn cors_origins(list: Option<Vec<String>>) -> anyhow::Result<Option<Vec<String>>> {
+    let list: Vec<String> = list
+        .unwrap_or_default()
+        .into_iter()
+        .map(|s| s.trim().to_owned())
+        .filter(|s| !s.is_empty())
+        .collect();
+    match list.iter().map(String::as_str).collect::<Vec<_>>()[..] {
+        [] | ["*"] => Ok(Some(vec![])),
+        ["none"] => Ok(None),
+        _ => {
+            for o in &list {
+                anyhow::ensure!(
+                    o.starts_with("http://") || o.starts_with("https://"),
+                    "cors_origins: {o:?} is not an origin (scheme://host[:port]), * or none"
+                );
+                anyhow::ensure!(
+                    axum::http::HeaderValue::from_str(o).is_ok(),
+                    "cors_origins: {o:?} is not a valid header value"
+                );
+            }
+            Ok(Some(list))
+        }
+    }
 }
 
 impl ServeOptions {
@@ -110,6 +222,13 @@ impl ServeOptions {
         for dir in [&mut opts.data_dir, &mut opts.model].into_iter().flatten() {
             fix(dir);
         }
+        if let Some(store) = &mut opts.cache_store
+            && !store.contains("://")
+        {
+            let mut p = PathBuf::from(&*store);
+            fix(&mut p);
+            *store = p.to_string_lossy().into_owned();
+        }
         Ok(opts)
     }
 
@@ -120,19 +239,72 @@ impl ServeOptions {
             Some(p) => Self::from_file(p)?,
             None => ServeOptions::default(),
         };
+        let data_dir = self
+            .data_dir
+            .or(file.data_dir)
+            .unwrap_or_else(|| PathBuf::from("treeon-data"));
+        let index = self.cache_index.or(file.cache_index);
+        let cache = match index.as_deref() {
+            Some("off") => None,
+            _ => Some(CacheLocation {
+                index: index.unwrap_or_else(|| {
+                    format!("sqlite:{}", data_dir.join("cache/index.sqlite").display())
+                }),
+                store: self
+                    .cache_store
+                    .or(file.cache_store)
+                    .unwrap_or_else(|| data_dir.join("cache/tiles").to_string_lossy().into_owned()),
+            }),
+        };
+        let defaults = LoadConfig::default();
+        let timeout = self.request_timeout.or(file.request_timeout);
+        if let Some(t) = timeout {
+            anyhow::ensure!(
+                t.is_finite() && (0.001..=86_400.0).contains(&t),
+                "request_timeout must be between 0.001 and 86400 seconds, got {t}"
+            );
+        }
+        let load = LoadConfig {
+            max_concurrent: self
+                .max_concurrent_tiles
+                .or(file.max_concurrent_tiles)
+                .unwrap_or(defaults.max_concurrent),
+            max_queued: self
+                .max_queued_tiles
+                .or(file.max_queued_tiles)
+                .unwrap_or(defaults.max_queued),
+            timeout: timeout
+                .map(std::time::Duration::from_secs_f64)
+                .unwrap_or(defaults.timeout),
+        };
+        anyhow::ensure!(
+            load.max_concurrent >= 1,
+            "max_concurrent_tiles must be at least 1"
+        );
+        let admin_token = self.admin_token.or(file.admin_token);
+        if let Some(t) = &admin_token {
+            anyhow::ensure!(
+                t.len() >= 16 && t.bytes().all(|b| b.is_ascii_graphic()),
+                "admin_token must be at least 16 printable ASCII characters, without spaces"
+            );
+        }
         Ok(Config {
             listen: self
                 .listen
                 .or(file.listen)
                 .unwrap_or_else(|| ([127, 0, 0, 1], 8080).into()),
-            data_dir: self
-                .data_dir
-                .or(file.data_dir)
-                .unwrap_or_else(|| PathBuf::from("treeon-data")),
+            data_dir,
             log_format: self.log_format.or(file.log_format).unwrap_or_default(),
             datasets: file.datasets,
             model: self.model.or(file.model),
             backend: self.backend.or(file.backend).unwrap_or_default(),
+            cache,
+            http: HttpConfig {
+                max_age: self.cache_max_age.or(file.cache_max_age).unwrap_or(3600),
+                cors_origins: cors_origins(self.cors_origins.or(file.cors_origins))?,
+            },
+            load,
+            admin_token,
         })
     }
 }
@@ -173,6 +345,67 @@ max_zoom = 20
         assert_eq!(c.listen, "127.0.0.1:8080".parse().unwrap());
         assert_eq!(c.data_dir, PathBuf::from("treeon-data"));
         assert!(c.datasets.is_empty());
+        let cache = c.cache.unwrap();
+        assert_eq!(cache.index, "sqlite:treeon-data/cache/index.sqlite");
+        assert_eq!(cache.store, "treeon-data/cache/tiles");
+        assert_eq!(c.http.max_age, 3600);
+        assert_eq!(c.http.cors_origins, Some(vec![]), "any origin");
+        assert_eq!(c.load.max_queued, 64);
+        assert!(c.load.max_concurrent >= 1);
+        assert_eq!(c.admin_token, None);
+    }
+
+    #[test]
+    fn cache_http_and_load_options() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("t.toml");
+        std::fs::write(
+            &p,
+            r#"
+cache_index = "off"
+cache_store = "tiles"
+cache_max_age = 60
+cors_origins = ["https://a.example", "http://b.example:8080"]
+max_concurrent_tiles = 1
+max_queued_tiles = 0
+request_timeout = 2.5
+admin_token = "0123456789abcdef0123"
+"#,
+        )
+        .unwrap();
+        let cli = Cli::try_parse_from(["t", "--config", p.to_str().unwrap()]).unwrap();
+        let c = cli.opts.resolve().unwrap();
+        assert_eq!(c.cache, None);
+        assert_eq!(c.http.max_age, 60);
+        assert_eq!(c.http.cors_origins.as_ref().unwrap().len(), 2);
+        assert_eq!((c.load.max_concurrent, c.load.max_queued), (1, 0));
+        assert_eq!(c.load.timeout, std::time::Duration::from_millis(2500));
+        assert_eq!(c.admin_token.as_deref(), Some("0123456789abcdef0123"));
+        let cli = Cli::try_parse_from([
+            "t",
+            "--config",
+            p.to_str().unwrap(),
+            "--cache-index",
+            "postgres://u@h/db",
+            "--cors-origins",
+            "none",
+        ])
+        .unwrap();
+        let c = cli.opts.resolve().unwrap();
+        let cache = c.cache.unwrap();
+        assert_eq!(cache.index, "postgres://u@h/db");
+        assert_eq!(cache.store, tmp.path().join("tiles").to_string_lossy());
+        assert_eq!(c.http.cors_origins, None);
+        for bad in [
+            "--cors-origins=a.example",
+            "--admin-token=short",
+            "--max-concurrent-tiles=0",
+            "--request-timeout=0",
+            "--request-timeout=nan",
+        ] {
+            let cli = Cli::try_parse_from(["t", bad]).unwrap();
+            assert!(cli.opts.resolve().is_err(), "{bad}");
+        }
     }
 
     #[test]
