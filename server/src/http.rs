@@ -49,9 +49,10 @@ pub fn cors(config: &HttpConfig) -> Option<CorsLayer> {
     )
 }
 
-/// gzip or brotli, as the client accepts, for everything that shrinks: LAS (about 3×),
-/// glb, GeoJSON and the JSON documents. Not for LAZ, which is compressed already (gzip
-/// saves ~1 % of it at a CPU cost per request), nor tiny bodies.
+/// gzip or brotli, as the client accepts, for everything that shrinks — measured on demo
+/// z18 tiles: LAS 4.4–4.7× (gzip), glb 2.3–2.4×, GeoJSON 2.9–3.3× — and the JSON
+/// documents. Not for LAZ, which is compressed already (gzip saves 1.2–1.6 % of it, for a
+/// full pass over the bytes per request), nor bodies under 32 bytes.
 pub fn compression() -> CompressionLayer<impl Predicate> {
     CompressionLayer::new()
         .quality(CompressionLevel::Default)

@@ -222,6 +222,15 @@ impl ServeOptions {
         for dir in [&mut opts.data_dir, &mut opts.model].into_iter().flatten() {
             fix(dir);
         }
+        if let Some(index) = &mut opts.cache_index
+            && let Some(path) = index.strip_prefix("sqlite:")
+            && !path.starts_with('/')
+            && !path.starts_with(':')
+        {
+            let mut p = PathBuf::from(path.trim_start_matches("//"));
+            fix(&mut p);
+            *index = format!("sqlite:{}", p.display());
+        }
         if let Some(store) = &mut opts.cache_store
             && !store.contains("://")
         {
@@ -396,6 +405,15 @@ admin_token = "0123456789abcdef0123"
         assert_eq!(cache.index, "postgres://u@h/db");
         assert_eq!(cache.store, tmp.path().join("tiles").to_string_lossy());
         assert_eq!(c.http.cors_origins, None);
+        let p2 = tmp.path().join("s.toml");
+        std::fs::write(&p2, "cache_index = \"sqlite:state/index.sqlite\"\n").unwrap();
+        let cli = Cli::try_parse_from(["t", "--config", p2.to_str().unwrap()]).unwrap();
+        let index = cli.opts.resolve().unwrap().cache.unwrap().index;
+        assert_eq!(
+            index,
+            format!("sqlite:{}", tmp.path().join("state/index.sqlite").display()),
+            "relative to the file"
+        );
         for bad in [
             "--cors-origins=a.example",
             "--admin-token=short",
