@@ -11,6 +11,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import time
 import urllib.error
 import urllib.request
@@ -168,6 +169,43 @@ def postgres(tmp_path_factory):
         subprocess.run(run_as + [_pg_bin("pg_ctl"), "-D", str(data), "-m", "fast", "-w", "stop"],
                        capture_output=True, timeout=120)
         shutil.rmtree(base, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def s3(tmp_path_factory):
+    """An S3-compatible server on a free loopback port (moto's standalone server, from
+    PyPI: MinIO is on neither apt nor PyPI) with an empty bucket `treeon-cache`; yields
+    the environment that points object_store's S3 client at it."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    log = open(tmp_path_factory.mktemp("s3") / "moto.log", "w")
+    exe = Path(sys.executable).with_name("moto_server")
+    proc = subprocess.Popen([str(exe), "-H", "127.0.0.1", "-p", str(port)], stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 60
+        while True:
+            try:
+                req = urllib.request.Request(url + "/treeon-cache", method="PUT")
+                urllib.request.urlopen(req, timeout=5).read()
+                break
+            except (urllib.error.URLError, ConnectionError):
+                assert time.time() < deadline and proc.poll() is None, "moto_server did not start"
+                time.sleep(0.3)
+        yield {
+            "AWS_ACCESS_KEY_ID": "treeon-test",
+            "AWS_SECRET_ACCESS_KEY": "treeon-test-secret",
+            "AWS_REGION": "us-east-1",
+            "AWS_ENDPOINT": url,
+            "AWS_ALLOW_HTTP": "true",
+        }
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        log.close()
 
 
 @pytest.fixture(scope="session")

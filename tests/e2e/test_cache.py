@@ -4,12 +4,14 @@ HTTP behaviours around it (ETag/304, Cache-Control, CORS, compression), and load
 
 import gzip
 import json
+import re
 import shutil
 import subprocess
 import threading
 import time
 import urllib.error
 import urllib.request
+from pathlib import Path
 
 import pyproj
 import pytest
@@ -369,19 +371,37 @@ def test_cache_off_still_serves(fresh, demo_region):
     assert purge(s, {"all": True})[0] == 403
 
 
-def test_postgres_and_object_store_shared_by_two_instances(postgres, fresh, demo_region, tmp_path):
-    """Two servers on one PostgreSQL index and one object store (object_store's local-file
-    backend through a file:// URL): one computes, the other hits; a purge through either
-    is seen by both; the schema is migrated once."""
+def objects_in(where):
+    """The .glb objects in a store: files under a folder, or keys in the S3 bucket."""
+    if isinstance(where, Path):
+        return [p.name for p in where.rglob("*.glb")]
+    req = urllib.request.Request(where["AWS_ENDPOINT"] + "/treeon-cache?list-type=2&prefix=tiles/")
+    listing = urllib.request.urlopen(req, timeout=30).read().decode()
+    return [k for k in re.findall(r"<Key>([^<]+)</Key>", listing) if k.endswith(".glb")]
+
+
+@pytest.mark.parametrize("store", ["file", "s3"])
+def test_postgres_and_object_store_shared_by_two_instances(store, postgres, fresh, demo_region, tmp_path, request):
+    """Two servers on one PostgreSQL index and one object store — object_store's
+    local-file backend (file://) or its S3 client against an S3-compatible server on
+    loopback (s3://) — one computes, the other hits; a purge through either is seen by both;
+    the schema is migrated once, by whichever starts first."""
     d, _ = fresh
     _, trees = demo_region
     (z, x, y), _ = isolated_tile(trees)
-    objects = tmp_path / "objects"
-    args = ["--cache-index", postgres, "--cache-store", objects.as_uri(), "--admin-token", TOKEN]
+    if store == "file":
+        env, where = {}, tmp_path / "objects"
+        url = where.as_uri()
+    else:
+        env = where = request.getfixturevalue("s3")
+        url = "s3://treeon-cache/tiles"
+    psql = ["psql", postgres, "-v", "ON_ERROR_STOP=1", "-tAc"]
+    subprocess.run(psql + ["DROP TABLE IF EXISTS tiles, _sqlx_migrations"], check=True, capture_output=True, timeout=30)
+    args = ["--cache-index", postgres, "--cache-store", url, "--admin-token", TOKEN]
     # Both serve the same raster files (the data version fingerprints their paths), as
-    # instances behind one load balancer do; d2 only names the second one's log.
-    s1 = start_server(d, args=args)
-    s2 = start_server(tmp_path / "data2", args=args + ["--data-dir", str(d)])
+    # instances behind one load balancer do; data2 only names the second one's log.
+    s1 = start_server(d, args=args, env=env)
+    s2 = start_server(tmp_path / "data2", args=args + ["--data-dir", str(d)], env=env)
     try:
         path = f"/trees/{z}/{x}/{y}.glb"
         _, h1, b1 = s1.get(path)
@@ -389,16 +409,17 @@ def test_postgres_and_object_store_shared_by_two_instances(postgres, fresh, demo
         assert (h1["x-treeon-cache"], h2["x-treeon-cache"]) == ("miss", "hit")
         assert b1 == b2 and h1["etag"] == h2["etag"]
         assert computed(metrics(s2), "glb") == 0
-        assert len(list(objects.rglob("*.glb"))) == 1
+        assert len(objects_in(where)) == 1
         assert not (d / "cache" / "index.sqlite").exists(), "no SQLite when PostgreSQL is the index"
-        rows = subprocess.run(
-            ["psql", postgres, "-tAc", "SELECT dataset, z, x, y, format FROM tiles"],
-            capture_output=True, text=True, timeout=30, check=True,
-        ).stdout.split()
+        rows = subprocess.run(psql + ["SELECT dataset, z, x, y, format FROM tiles"],
+                              capture_output=True, text=True, timeout=30, check=True).stdout.split()
         assert rows == [f"demo|{z}|{x}|{y}|glb"]
+        migrations = subprocess.run(psql + ["SELECT count(*) FROM _sqlx_migrations"],
+                                    capture_output=True, text=True, timeout=30, check=True).stdout.strip()
+        assert migrations == "1"
         status, _, body = purge(s2, {"dataset": "demo"})
         assert status == 200 and body == {"purged": 1}
-        assert not list(objects.rglob("*.glb")), "the purged object is gone"
+        assert objects_in(where) == [], "the purged object is gone"
         assert s1.get(path)[1]["x-treeon-cache"] == "miss"
         assert s2.get(path)[1]["x-treeon-cache"] == "hit"
     finally:
