@@ -55,10 +55,19 @@ fn tile_operation(named: bool) -> Value {
         "responses": {
             "200": {"description": "The tile", "content": content,
                     "headers": {"X-Treeon-Trees": {"description": "Number of trees", "schema": {"type": "integer"}},
-                                "X-Treeon-Model": {"description": "The model that made the points", "schema": {"type": "string"}}}},
+                                "X-Treeon-Model": {"description": "The model that made the points", "schema": {"type": "string"}},
+                                "X-Treeon-Cache": {"description": "hit, miss (computed) or joined (computed once for concurrent requests)", "schema": {"type": "string", "enum": ["hit", "miss", "joined"]}},
+                                "ETag": {"description": "Strong tag from the content hash; -gzip / -br appended for compressed bodies", "schema": {"type": "string"}},
+                                "Cache-Control": {"description": "public, max-age=N (cache_max_age)", "schema": {"type": "string"}}}},
+            "304": {"description": "Not Modified: If-None-Match names the current ETag"},
             "400": error("invalid_tile, invalid_path, invalid_query, unknown_format, missing_format or tile_too_large"),
             "404": error("zoom_out_of_range, unknown_dataset or no_dataset"),
+            "414": error("uri_too_long"),
             "500": error("tile_failed"),
+            "503": {"description": "overloaded: every compute slot busy and the queue full",
+                    "headers": {"Retry-After": {"description": "Seconds", "schema": {"type": "integer"}}},
+                    "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}},
+            "504": error("timeout: the request ran past request_timeout (the tile is still cached when done)"),
         }
     })
 }
@@ -78,7 +87,9 @@ fn tileset_operation(named: bool) -> Value {
         "description": "An explicit quadtree of XYZ tiles down to the dataset's tileset_zoom; content URIs (trees/{z}/{x}/{y}.glb) are relative to this document.",
         "parameters": params,
         "responses": {
-            "200": {"description": "tileset.json", "content": {"application/json": {"schema": {"type": "object"}}}},
+            "200": {"description": "tileset.json", "content": {"application/json": {"schema": {"type": "object"}}},
+                    "headers": {"ETag": {"description": "Strong tag from the content hash", "schema": {"type": "string"}}}},
+            "304": {"description": "Not Modified: If-None-Match names the current ETag"},
             "404": error("unknown_dataset or no_dataset"),
             "500": error("tileset_failed"),
         }
