@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use axum::body::Body;
 use axum::extract::DefaultBodyLimit;
@@ -18,10 +18,10 @@ use serde_json::json;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
 use treeon_cache::{Cache, CacheKey, CacheOp, Entry, FlightError, Flights, Source};
-use treeon_model::Reconstructor;
+use treeon_model::{ModelInfo, Reconstructor};
 use treeon_tiles::crs::PointCrs;
 use treeon_tiles::geojson::FeatureGeometry;
-use treeon_tiles::{Dataset, TileId};
+use treeon_tiles::{Dataset, TileId, TileOutput, TilesError};
 
 use crate::admin;
 use crate::error::ApiError;
@@ -402,21 +402,7 @@ async fn tile(
         ));
     }
     let info = state.model.info();
-    let key = CacheKey {
-        dataset: ds.name().to_owned(),
-        data_version: ds.data_version.clone(),
-        // The inventory reconstructs nothing: a new model keeps it.
-        model_version: if format == TileFormat::Json {
-            String::new()
-        } else {
-            format!("{}/{}", info.name, info.version)
-        },
-        z: tile.z,
-        x: tile.x,
-        y: tile.y,
-        format: format.name().to_owned(),
-        variant: opts.variant(),
-    };
+    let key = cache_key(&ds, info, tile, format, &opts);
     let st = state.clone();
     let dataset = ds.clone();
     let fetched = state
@@ -461,6 +447,57 @@ async fn tile(
     Ok(resp)
 }
 
+/// The cache key of a tile response (also what `treeon seed` will fill and skip by).
+pub fn cache_key(
+    ds: &Dataset,
+    model: &ModelInfo,
+    tile: TileId,
+    format: TileFormat,
+    opts: &TileOptions,
+) -> CacheKey {
+    CacheKey {
+        dataset: ds.name().to_owned(),
+        data_version: ds.data_version.clone(),
+        // The inventory reconstructs nothing: a new model keeps it.
+        model_version: if format == TileFormat::Json {
+            String::new()
+        } else {
+            format!("{}/{}", model.name, model.version)
+        },
+        z: tile.z,
+        x: tile.x,
+        y: tile.y,
+        format: format.name().to_owned(),
+        variant: opts.variant(),
+    }
+}
+
+/// Computes and encodes one tile (blocking): the pipeline's output, the bytes and the
+/// encoding time.
+pub fn encode_tile(
+    dataset: &Dataset,
+    model: &dyn Reconstructor,
+    tile: TileId,
+    format: TileFormat,
+    opts: TileOptions,
+) -> Result<(TileOutput, Vec<u8>, Duration), TilesError> {
+    // The inventory needs the trees only, not their clouds.
+    let out = match format {
+        TileFormat::Json => treeon_tiles::tile_trees(dataset, tile)?,
+        _ => treeon_tiles::compute_tile(dataset, tile, model)?,
+    };
+    let t = Instant::now();
+    let wkt = &dataset.wkt;
+    let bytes = match format {
+        TileFormat::Las | TileFormat::Laz => {
+            treeon_tiles::las::encode(&out, wkt, opts.crs, format == TileFormat::Laz)?
+        }
+        TileFormat::Glb => treeon_tiles::glb::encode(&out, wkt)?,
+        TileFormat::Json => treeon_tiles::geojson::encode(&out, wkt, opts.geometry)?,
+    };
+    Ok((out, bytes, t.elapsed()))
+}
+
 /// A 200 with the entry's bytes, its `ETag` and the configured `Cache-Control`.
 fn cacheable(state: &AppState, content_type: &'static str, entry: &Entry) -> Response {
     let etag = HeaderValue::from_str(&entry.etag()).expect("hex in quotes");
@@ -492,21 +529,7 @@ async fn compute_entry(
     let dataset = ds.clone();
     let result = tokio::task::spawn_blocking(move || {
         let _slot = slot;
-        // The inventory needs the trees only, not their clouds.
-        let out = match format {
-            TileFormat::Json => treeon_tiles::tile_trees(&dataset, tile)?,
-            _ => treeon_tiles::compute_tile(&dataset, tile, st.model.as_ref())?,
-        };
-        let t = Instant::now();
-        let wkt = &dataset.wkt;
-        let bytes = match format {
-            TileFormat::Las | TileFormat::Laz => {
-                treeon_tiles::las::encode(&out, wkt, opts.crs, format == TileFormat::Laz)?
-            }
-            TileFormat::Glb => treeon_tiles::glb::encode(&out, wkt)?,
-            TileFormat::Json => treeon_tiles::geojson::encode(&out, wkt, opts.geometry)?,
-        };
-        Ok::<_, treeon_tiles::TilesError>((out, bytes, t.elapsed()))
+        encode_tile(&dataset, st.model.as_ref(), tile, format, opts)
     })
     .await
     .map_err(|e| {
@@ -515,7 +538,7 @@ async fn compute_entry(
         ApiError::internal("internal", "the tile computation failed unexpectedly")
     })?;
     let (out, bytes, encode) = result.map_err(|e| {
-        if let treeon_tiles::TilesError::TileTooLarge { .. } = e {
+        if let TilesError::TileTooLarge { .. } = e {
             return ApiError::bad_request("tile_too_large", e.to_string());
         }
         state.metrics.errors.with_label_values(&["tile"]).inc();
@@ -761,6 +784,25 @@ mod tests {
         assert_eq!(
             ok(TileFormat::Json, &[("geometry", "crown")]).geometry,
             FeatureGeometry::Crown
+        );
+        // Cache-key variants: empty for the defaults, spelled one way whatever the request.
+        assert_eq!(ok(TileFormat::Las, &[("crs", "dataset")]).variant(), "");
+        assert_eq!(
+            ok(TileFormat::Las, &[("crs", "EPSG:4978")]).variant(),
+            "crs=4978"
+        );
+        assert_eq!(
+            ok(TileFormat::Las, &[("crs", "4978")]).variant(),
+            "crs=4978"
+        );
+        assert_eq!(
+            ok(TileFormat::Laz, &[("crs", "3857")]).variant(),
+            "crs=3857"
+        );
+        assert_eq!(ok(TileFormat::Json, &[("geometry", "apex")]).variant(), "");
+        assert_eq!(
+            ok(TileFormat::Json, &[("geometry", "crown")]).variant(),
+            "geometry=crown"
         );
         for (f, pairs) in [
             (TileFormat::Las, vec![("crs", "4326")]),
