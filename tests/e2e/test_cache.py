@@ -417,6 +417,15 @@ def test_postgres_and_object_store_shared_by_two_instances(store, postgres, fres
         migrations = subprocess.run(psql + ["SELECT count(*) FROM _sqlx_migrations"],
                                     capture_output=True, text=True, timeout=30, check=True).stdout.strip()
         assert migrations == "1"
+        # A bbox purge (tile ranges in SQL) through one instance, seen by the other.
+        other = next(t for t in tree_tiles(trees) if t != (z, x, y))
+        other_path = "/trees/%d/%d/%d.glb" % other
+        assert s2.get(other_path)[1]["x-treeon-cache"] == "miss"
+        assert s1.get(other_path)[1]["x-treeon-cache"] == "hit"
+        status, _, body = purge(s1, {"bbox": lonlat_box(*other), "min_zoom": 18, "max_zoom": 18})
+        assert status == 200 and body == {"purged": 1}
+        assert len(objects_in(where)) == 1
+        assert s2.get(path)[1]["x-treeon-cache"] == "hit"
         status, _, body = purge(s2, {"dataset": "demo"})
         assert status == 200 and body == {"purged": 1}
         assert objects_in(where) == [], "the purged object is gone"
