@@ -420,3 +420,40 @@ async fn bad_locations_are_config_errors() {
         );
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_computation_outlives_its_waiters_and_lands_in_the_cache() {
+    let f = Fixture::new();
+    let cache = Arc::new(f.open().await);
+    let flights: Arc<Flights<String>> = Arc::new(Flights::new(Some(cache.clone())));
+    let k = key("a", 18, 7, 7, "glb");
+    let calls = Arc::new(AtomicUsize::new(0));
+    let c = calls.clone();
+    // The only waiter gives up (a client timeout) long before the computation ends.
+    let gave_up = tokio::time::timeout(
+        Duration::from_millis(20),
+        flights.fetch(k.clone(), move || async move {
+            c.fetch_add(1, Ordering::SeqCst);
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            Ok(Entry::new(b"slow tile".to_vec(), 1))
+        }),
+    )
+    .await;
+    assert!(gave_up.is_err());
+    // A request meanwhile joins the running computation instead of starting another.
+    let c = calls.clone();
+    let joined = flights
+        .fetch(k.clone(), move || async move {
+            c.fetch_add(1, Ordering::SeqCst);
+            Ok(Entry::new(b"second".to_vec(), 1))
+        })
+        .await
+        .unwrap();
+    assert_eq!(joined.source, Source::Joined);
+    assert_eq!(&joined.entry.bytes[..], b"slow tile");
+    assert_eq!(calls.load(Ordering::SeqCst), 1);
+    assert_eq!(
+        &cache.get(&k).await.unwrap().unwrap().bytes[..],
+        b"slow tile"
+    );
+}
