@@ -77,6 +77,7 @@ pub struct Summary {
     pub delta_e00: f64,
     pub eps_unit: f64,
     pub eps_m: f64,
+    pub diagnosis: Option<crate::metrics::CoverageDiagnosis>,
 }
 
 const BARK: [u8; 3] = [92, 72, 54];
@@ -240,6 +241,8 @@ pub struct EvalOptions {
     pub cov_points: usize,
     /// The engine's DSM envelope filter (margin in unit-cube units; None: off).
     pub dsm_envelope_margin: Option<f32>,
+    /// Also compute [`crate::metrics::CoverageDiagnosis`] (about twice the COV time).
+    pub diagnose: bool,
 }
 
 impl Default for EvalOptions {
@@ -252,6 +255,7 @@ impl Default for EvalOptions {
             queries: None,
             cov_points: 2048,
             dsm_envelope_margin: None,
+            diagnose: false,
         }
     }
 }
@@ -347,6 +351,9 @@ pub fn evaluate(
         delta_e00: mean(&|r| r.delta_e00),
         eps_unit: o.eps_unit,
         eps_m: o.eps_m,
+        diagnosis: o
+            .diagnose
+            .then(|| crate::metrics::diagnose_coverage(&preds, &gts, o.cov_points)),
     };
     Ok((summary, rows))
 }

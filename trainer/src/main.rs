@@ -171,6 +171,11 @@ enum Command {
         /// (unit-cube units) [default: off, the paper's plain top-K].
         #[arg(long)]
         dsm_envelope: Option<f32>,
+        /// Also print what limits COV: how often a prediction's nearest ground truth is its
+        /// own tree, and the medians of its own CD, of a tree's nearest other tree, and of
+        /// the sampling noise at --cov-points.
+        #[arg(long)]
+        diagnose: bool,
     },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
@@ -513,6 +518,7 @@ fn main() -> anyhow::Result<()> {
             queries,
             cov_points,
             dsm_envelope,
+            diagnose,
         } => {
             use treeon_trainer::eval::{
                 EvalOptions, Method, SUMMARY_HEADER, evaluate, rows_csv, summary_row,
@@ -537,6 +543,7 @@ fn main() -> anyhow::Result<()> {
                 queries,
                 cov_points,
                 dsm_envelope_margin: dsm_envelope,
+                diagnose,
             };
             let (summary, rows) = evaluate(&data, &method, &o)
                 .with_context(|| format!("evaluating on {}", data.display()))?;
@@ -554,6 +561,17 @@ fn main() -> anyhow::Result<()> {
                     format!("≤ {cov_points} points per cloud")
                 }
             );
+            if let Some(d) = summary.diagnosis {
+                println!(
+                    "COV diagnosis: {:.1} % of predictions nearest to their own tree; medians: \
+                     own CD {:.3} m², nearest other tree {:.3} m², sampling noise (two \
+                     disjoint subsamples of one tree) {:.3} m²",
+                    100.0 * d.self_match,
+                    d.own_cd,
+                    d.nearest_other_cd,
+                    d.split_half_cd
+                );
+            }
         }
         Command::ExportOnnx { weights, out } => {
             let device = burn::prelude::Device::flex();

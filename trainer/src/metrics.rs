@@ -120,16 +120,38 @@ pub fn chamfer(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
 /// abandoned as soon as it exceeds the best so far (both of its terms only grow). Ties
 /// go to the lowest index, as in a plain scan.
 pub fn coverage(preds: &[Vec<[f32; 3]>], gts: &[Vec<[f32; 3]>], points: usize) -> f64 {
-    let sub = |c: &Vec<[f32; 3]>, points: usize| -> Vec<[f32; 3]> {
-        if points == 0 || c.len() <= points {
-            return c.clone();
-        }
-        let step = c.len() as f64 / points as f64;
-        (0..points).map(|i| c[(i as f64 * step) as usize]).collect()
-    };
     if gts.is_empty() {
         return 0.0;
     }
+    let mut hit = vec![false; gts.len()];
+    for (j, _) in nearest_ground_truths(preds, gts, points, false)
+        .into_iter()
+        .flatten()
+    {
+        hit[j] = true;
+    }
+    hit.iter().filter(|h| **h).count() as f64 / gts.len() as f64
+}
+
+/// `c` evenly subsampled by index to at most `points` points (0: all).
+fn subsample(c: &[[f32; 3]], points: usize) -> Vec<[f32; 3]> {
+    if points == 0 || c.len() <= points {
+        return c.to_vec();
+    }
+    let step = c.len() as f64 / points as f64;
+    (0..points).map(|i| c[(i as f64 * step) as usize]).collect()
+}
+
+/// For each prediction, its Chamfer-nearest ground truth and that distance (None for an
+/// empty prediction), at `points` points per cloud; with `exclude_self`, ground truth `i`
+/// is not a candidate for prediction `i` (for a ground truth's nearest *other* tree).
+pub fn nearest_ground_truths(
+    preds: &[Vec<[f32; 3]>],
+    gts: &[Vec<[f32; 3]>],
+    points: usize,
+    exclude_self: bool,
+) -> Vec<Option<(usize, f64)>> {
+    let sub = |c: &Vec<[f32; 3]>, points: usize| subsample(c, points);
     let gs: Vec<Vec<[f32; 3]>> = gts.iter().map(|c| sub(c, points)).collect();
     let trees: Vec<KdTree<f32, 3>> = gs.iter().map(|g| tree_of(g)).collect();
     const ESTIMATE_POINTS: usize = 64;
@@ -141,9 +163,10 @@ pub fn coverage(preds: &[Vec<[f32; 3]>], gts: &[Vec<[f32; 3]>], points: usize) -
             .sum::<f64>()
             / from.len() as f64
     };
-    let nearest: Vec<Option<usize>> = preds
+    preds
         .par_iter()
-        .map(|pred| {
+        .enumerate()
+        .map(|(i, pred)| {
             let p = sub(pred, points);
             if p.is_empty() {
                 return None;
@@ -152,7 +175,7 @@ pub fn coverage(preds: &[Vec<[f32; 3]>], gts: &[Vec<[f32; 3]>], points: usize) -
             let p_small = sub(pred, ESTIMATE_POINTS);
             let pt_small = tree_of(&p_small);
             let mut order: Vec<(f64, usize)> = (0..gs.len())
-                .filter(|&j| !gs[j].is_empty())
+                .filter(|&j| !(gs[j].is_empty() || (exclude_self && j == i)))
                 .map(|j| {
                     let e = mean_sq(&p_small, &trees_small[j]) + mean_sq(&gs_small[j], &pt_small);
                     (e, j)
@@ -183,14 +206,75 @@ pub fn coverage(preds: &[Vec<[f32; 3]>], gts: &[Vec<[f32; 3]>], points: usize) -
                     best = (cd, j);
                 }
             }
-            (best.1 != usize::MAX).then_some(best.1)
+            (best.1 != usize::MAX).then_some((best.1, best.0))
+        })
+        .collect()
+}
+
+/// What limits COV on a test set whose `preds[i]` reconstructs `gts[i]` (all at `points`
+/// points per cloud): medians over the trees.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct CoverageDiagnosis {
+    /// Share of predictions whose Chamfer-nearest ground truth is their own tree.
+    pub self_match: f64,
+    /// Median Chamfer distance of a prediction to its own tree.
+    pub own_cd: f64,
+    /// Median Chamfer distance of a ground truth to its nearest other ground truth.
+    pub nearest_other_cd: f64,
+    /// Median Chamfer distance between two disjoint `points`-point subsamples of one
+    /// ground truth: the sampling noise in every entry of the matrix.
+    pub split_half_cd: f64,
+}
+
+/// See [`CoverageDiagnosis`].
+pub fn diagnose_coverage(
+    preds: &[Vec<[f32; 3]>],
+    gts: &[Vec<[f32; 3]>],
+    points: usize,
+) -> CoverageDiagnosis {
+    let median = |mut v: Vec<f64>| -> f64 {
+        if v.is_empty() {
+            return f64::NAN;
+        }
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let nearest = nearest_ground_truths(preds, gts, points, false);
+    let self_match = nearest
+        .iter()
+        .enumerate()
+        .filter(|(i, n)| matches!(n, Some((j, _)) if j == i))
+        .count() as f64
+        / preds.len().max(1) as f64;
+    let own = preds
+        .iter()
+        .zip(gts)
+        .filter(|(p, g)| !p.is_empty() && !g.is_empty())
+        .map(|(p, g)| chamfer(&subsample(p, points), &subsample(g, points)))
+        .collect();
+    let others = nearest_ground_truths(gts, gts, points, true)
+        .into_iter()
+        .flatten()
+        .map(|(_, cd)| cd)
+        .collect();
+    let halves = gts
+        .iter()
+        .filter(|g| g.len() >= 2)
+        .map(|g| {
+            let both = subsample(g, 2 * points);
+            let (even, odd): (Vec<_>, Vec<_>) =
+                both.iter().enumerate().partition(|(k, _)| k % 2 == 0);
+            let strip =
+                |v: Vec<(usize, &[f32; 3])>| v.into_iter().map(|(_, q)| *q).collect::<Vec<_>>();
+            chamfer(&strip(even), &strip(odd))
         })
         .collect();
-    let mut hit = vec![false; gs.len()];
-    for j in nearest.into_iter().flatten() {
-        hit[j] = true;
+    CoverageDiagnosis {
+        self_match,
+        own_cd: median(own),
+        nearest_other_cd: median(others),
+        split_half_cd: median(halves),
     }
-    hit.iter().filter(|h| **h).count() as f64 / gs.len() as f64
 }
 
 /// Volume of the convex hull (m³ for metres); 0 when degenerate — the engine's own, which
@@ -296,6 +380,25 @@ mod tests {
             assert!((fast - slow).abs() < 1e-12, "{points}: {fast} vs {slow}");
             assert!(slow > 0.0 && slow < 1.0, "{slow}");
         }
+    }
+
+    #[test]
+    fn diagnosis_of_perfect_and_collapsed_predictions() {
+        let shape = |s: f32| -> Vec<[f32; 3]> {
+            (0..40).map(|i| [s * (i as f32 / 40.0), s, 0.0]).collect()
+        };
+        let gts = vec![shape(1.0), shape(3.0), shape(9.0)];
+        let d = diagnose_coverage(&gts, &gts, 0);
+        assert_eq!(d.self_match, 1.0);
+        assert_eq!(d.own_cd, 0.0);
+        // Nearest others: 1 → 3, 3 → 1, 9 → 3; the median is CD(1, 3).
+        assert!(chamfer(&gts[0], &gts[1]) < chamfer(&gts[1], &gts[2]));
+        assert!((d.nearest_other_cd - chamfer(&gts[0], &gts[1])).abs() < 1e-9);
+        assert!(d.split_half_cd > 0.0);
+        let collapsed = vec![shape(1.0), shape(1.0), shape(1.0)];
+        let c = diagnose_coverage(&collapsed, &gts, 0);
+        assert!((c.self_match - 1.0 / 3.0).abs() < 1e-9);
+        assert!(c.own_cd > 0.0);
     }
 
     #[test]
