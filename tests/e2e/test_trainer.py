@@ -1,5 +1,6 @@
 """The offline generator through its command line: files read back with laspy and GDAL."""
 
+import re
 import hashlib
 import json
 import os
@@ -201,6 +202,16 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
     assert bad.returncode != 0 and "COARSE,FINE" in bad.stderr
     p = run("eval", "--data", tiny_dataset, "--baseline", "ellipsoid", "--test-trees", 3)
     assert "| ellipsoid + trunk | 3 |" in p.stdout
+    assert "at ≤ 2048 points per cloud" in p.stdout
+    # Every point in COV, the DSM envelope filter and the COV diagnosis.
+    p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+            "--cov-points", 0, "--dsm-envelope", 0.02, "--diagnose")
+    assert "at every point" in p.stdout
+    m = re.search(r"COV diagnosis: ([0-9.]+) % .*own CD ([0-9.]+) m², nearest other tree "
+                  r"([0-9.]+) m², sampling noise .* ([0-9.]+) m²", p.stdout)
+    assert m, p.stdout
+    share, own, other, noise = map(float, m.groups())
+    assert 0 <= share <= 100 and own > 0 and other > 0 and noise > 0
 
 
 def test_ablations_train_and_evaluate_twelve_runs(tiny_dataset, tmp_path):
