@@ -85,6 +85,9 @@ enum Bench {
     Formats(treeon_server::bench_formats::BenchFormatsArgs),
 }
 
+/// How long a stopping server waits for computations no request waits for.
+const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(5);
+
 fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("TREEON_LOG")
         .unwrap_or_else(|_| "info,tower_http=info".into());
@@ -309,7 +312,12 @@ fn main() -> anyhow::Result<()> {
             let rt = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()
                 .build()?;
-            rt.block_on(serve(config))
+            let result = rt.block_on(serve(config));
+            // Every request has been answered. A tile computation whose clients have gone
+            // (timed out) may still run on a blocking thread: give it a moment to land in
+            // the cache, then exit without it (the cache never holds a partial entry).
+            rt.shutdown_timeout(SHUTDOWN_GRACE);
+            result
         }
     }
 }

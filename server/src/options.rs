@@ -93,7 +93,7 @@ pub struct ServeOptions {
     pub max_queued_tiles: Option<usize>,
 
     /// Seconds (fractions allowed) a request may take before it is answered 504 (a tile
-    /// computation goes on and lands in the cache) [default: 60].
+    /// computation goes on and lands in the cache) [default: 300].
     #[arg(long, env = "TREEON_REQUEST_TIMEOUT", value_name = "SECONDS")]
     pub request_timeout: Option<f64>,
 
@@ -168,7 +168,9 @@ impl Default for LoadConfig {
                 .map(|n| n.get())
                 .unwrap_or(2),
             max_queued: 64,
-            timeout: std::time::Duration::from_secs(60),
+            // The network on a CPU can take minutes for a dense tile; a 504 loses no work
+            // (the computation goes on and is cached), but a client should rarely see one.
+            timeout: std::time::Duration::from_secs(300),
         }
     }
 }
