@@ -19,7 +19,7 @@ use treeon_model::network::load_weights;
 use treeon_model::{InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree};
 
 use crate::data::{DataError, Part, Tree, load_part};
-use crate::metrics::{compare, coverage, hull_volume};
+use crate::metrics::{compare, coverage_of, diagnose_coverage, hull_volume, nearest_ground_truths};
 
 /// Why an evaluation failed.
 #[derive(Debug, thiserror::Error)]
@@ -289,7 +289,9 @@ pub fn evaluate(
         _ => (None, 64, crate::data::dataset_dsm_points(data)?),
     };
     // Only the first sun's orthophoto is evaluated on.
-    let trees = load_part(data, Part::Test, o.test_trees, px, pts, o.limit, Some(1))?;
+    // The baselines read the full-size orthophoto themselves ([`ortho`]).
+    let suns = usize::from(engine.is_some());
+    let trees = load_part(data, Part::Test, o.test_trees, px, pts, o.limit, Some(suns))?;
     let mut rows = Vec::with_capacity(trees.len());
     let mut preds: Vec<Vec<[f32; 3]>> = Vec::new();
     let mut gts: Vec<Vec<[f32; 3]>> = Vec::new();
@@ -340,6 +342,7 @@ pub fn evaluate(
     }
     let n = rows.len().max(1) as f64;
     let mean = |f: &dyn Fn(&TreeRow) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    let nearest = nearest_ground_truths(&preds, &gts, o.cov_points, false);
     let summary = Summary {
         method: method.name(),
         trees: rows.len(),
@@ -347,13 +350,13 @@ pub fn evaluate(
         ncd: mean(&|r| r.ncd),
         f1_unit: mean(&|r| r.f1_unit),
         f1_m: mean(&|r| r.f1_m),
-        cov: coverage(&preds, &gts, o.cov_points),
+        cov: coverage_of(&nearest, gts.len()),
         delta_e00: mean(&|r| r.delta_e00),
         eps_unit: o.eps_unit,
         eps_m: o.eps_m,
         diagnosis: o
             .diagnose
-            .then(|| crate::metrics::diagnose_coverage(&preds, &gts, o.cov_points)),
+            .then(|| diagnose_coverage(&preds, &gts, o.cov_points, &nearest)),
     };
     Ok((summary, rows))
 }

@@ -120,17 +120,19 @@ pub fn chamfer(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
 /// abandoned as soon as it exceeds the best so far (both of its terms only grow). Ties
 /// go to the lowest index, as in a plain scan.
 pub fn coverage(preds: &[Vec<[f32; 3]>], gts: &[Vec<[f32; 3]>], points: usize) -> f64 {
-    if gts.is_empty() {
+    coverage_of(&nearest_ground_truths(preds, gts, points, false), gts.len())
+}
+
+/// COV from each prediction's nearest ground truth ([`nearest_ground_truths`]) among `gts`.
+pub fn coverage_of(nearest: &[Option<(usize, f64)>], gts: usize) -> f64 {
+    if gts == 0 {
         return 0.0;
     }
-    let mut hit = vec![false; gts.len()];
-    for (j, _) in nearest_ground_truths(preds, gts, points, false)
-        .into_iter()
-        .flatten()
-    {
-        hit[j] = true;
+    let mut hit = vec![false; gts];
+    for (j, _) in nearest.iter().flatten() {
+        hit[*j] = true;
     }
-    hit.iter().filter(|h| **h).count() as f64 / gts.len() as f64
+    hit.iter().filter(|h| **h).count() as f64 / gts as f64
 }
 
 /// `c` evenly subsampled by index to at most `points` points (0: all).
@@ -226,11 +228,13 @@ pub struct CoverageDiagnosis {
     pub split_half_cd: f64,
 }
 
-/// See [`CoverageDiagnosis`].
+/// See [`CoverageDiagnosis`]; `nearest` is [`nearest_ground_truths`] of the same clouds
+/// (COV's own search, not repeated here).
 pub fn diagnose_coverage(
     preds: &[Vec<[f32; 3]>],
     gts: &[Vec<[f32; 3]>],
     points: usize,
+    nearest: &[Option<(usize, f64)>],
 ) -> CoverageDiagnosis {
     let median = |mut v: Vec<f64>| -> f64 {
         if v.is_empty() {
@@ -239,7 +243,6 @@ pub fn diagnose_coverage(
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let nearest = nearest_ground_truths(preds, gts, points, false);
     let self_match = nearest
         .iter()
         .enumerate()
@@ -388,7 +391,7 @@ mod tests {
             (0..40).map(|i| [s * (i as f32 / 40.0), s, 0.0]).collect()
         };
         let gts = vec![shape(1.0), shape(3.0), shape(9.0)];
-        let d = diagnose_coverage(&gts, &gts, 0);
+        let d = diagnose_coverage(&gts, &gts, 0, &nearest_ground_truths(&gts, &gts, 0, false));
         assert_eq!(d.self_match, 1.0);
         assert_eq!(d.own_cd, 0.0);
         // Nearest others: 1 → 3, 3 → 1, 9 → 3; the median is CD(1, 3).
@@ -396,7 +399,12 @@ mod tests {
         assert!((d.nearest_other_cd - chamfer(&gts[0], &gts[1])).abs() < 1e-9);
         assert!(d.split_half_cd > 0.0);
         let collapsed = vec![shape(1.0), shape(1.0), shape(1.0)];
-        let c = diagnose_coverage(&collapsed, &gts, 0);
+        let c = diagnose_coverage(
+            &collapsed,
+            &gts,
+            0,
+            &nearest_ground_truths(&collapsed, &gts, 0, false),
+        );
         assert!((c.self_match - 1.0 / 3.0).abs() < 1e-9);
         assert!(c.own_cd > 0.0);
     }
