@@ -367,12 +367,13 @@ pub fn detect_trees(ds: &Dataset, area: Bounds) -> Result<Vec<TileTree>, TilesEr
 }
 
 /// The trees of one tile with their segmentation, before reconstruction: fills `out`'s
-/// bounds, trees and read/segment timings. `None` when the tile holds no data.
+/// bounds, trees and read/segment timings, and returns the height grid with each tree's
+/// segment (in the order of `out.trees`). `None` when the tile holds no data.
 fn owned_trees(
     ds: &Dataset,
     tile: TileId,
     out: &mut TileOutput,
-) -> Result<Option<(Grid, Vec<Found>)>, TilesError> {
+) -> Result<Option<(Grid, Vec<Segment>)>, TilesError> {
     // Plain spherical math first: a tile far away may lie outside the dataset CRS's domain,
     // where PROJ cannot transform it at all.
     if !tile
@@ -405,15 +406,15 @@ fn owned_trees(
     let t1 = Instant::now();
     let mut mercator: Vec<(f64, f64)> = found.iter().map(|f| (f.tree.x, f.tree.y)).collect();
     crs::transform_points(&ds.wkt, WEB_MERCATOR, &mut mercator)?;
-    let owned: Vec<Found> = found
+    let (segs, trees): (Vec<Segment>, Vec<TileTree>) = found
         .into_iter()
         .zip(&mercator)
         .filter(|(_, m)| tile.owns(m.0, m.1))
-        .map(|(f, _)| f)
-        .collect();
+        .map(|(f, _)| (f.seg, f.tree))
+        .unzip();
     out.timings.segment += t1.elapsed();
-    out.trees = owned.iter().map(|f| f.tree.clone()).collect();
-    Ok(Some((chm, owned)))
+    out.trees = trees;
+    Ok(Some((chm, segs)))
 }
 
 /// The trees of one tile (segmentation only, no clouds): what an inventory needs, without
@@ -437,20 +438,20 @@ pub fn compute_tile(
         tile: Some(tile),
         ..Default::default()
     };
-    let Some((chm, owned)) = owned_trees(ds, tile, &mut out)? else {
+    let Some((chm, segs)) = owned_trees(ds, tile, &mut out)? else {
         return Ok(out);
     };
     let t2 = Instant::now();
     let ortho = ds.orthophoto.handle()?;
-    let mut inputs = Vec::with_capacity(owned.len());
-    for f in &owned {
+    let mut inputs = Vec::with_capacity(segs.len());
+    for (seg, tree) in segs.iter().zip(&out.trees) {
         inputs.push(tree_input(
             ds,
             &ortho,
             &chm,
-            &f.seg,
-            f.tree.id,
-            (f.tree.x, f.tree.y),
+            seg,
+            tree.id,
+            (tree.x, tree.y),
             model,
         )?);
     }

@@ -117,19 +117,14 @@ fn heights_in(ds: &Dataset, b: Bounds) -> Result<Option<(f64, f64)>, TilesError>
 
 /// The leaf tiles of the dataset at zoom `z`, with their regions.
 fn leaves(ds: &Dataset, z: u8) -> Result<BTreeMap<TileId, Region>, TilesError> {
-    let m = ds.bounds_mercator;
-    let (Some(nw), Some(se)) = (
-        TileId::containing(z, m.min_x, m.max_y),
-        // The east and south edges belong to the neighbours: step inside by a millimetre.
-        TileId::containing(z, m.max_x - 1e-3, m.min_y + 1e-3),
-    ) else {
+    let Some([x0, x1, y0, y1]) = TileId::covering(z, &ds.bounds_mercator) else {
         return Ok(BTreeMap::new());
     };
     let reach = 2.0 * ds.config.max_crown_radius_m;
     let vertical = ds.config.max_crown_radius_m;
     let mut out = BTreeMap::new();
-    for x in nw.x..=se.x {
-        for y in nw.y..=se.y {
+    for x in x0..=x1 {
+        for y in y0..=y1 {
             let tile = TileId { z, x, y };
             let b = crs::transform_bounds(WEB_MERCATOR, &ds.wkt, tile.mercator_bounds())?;
             if !b.intersects(&ds.bounds) {
