@@ -177,10 +177,6 @@ pub async fn purge(
                 .cache_purged
                 .with_label_values(&["http"])
                 .inc_by(n);
-            // tileset.json is built from the rasters, not cached on disk; rebuild it too.
-            if let Ok(mut memo) = state.tilesets.lock() {
-                memo.clear();
-            }
             tracing::info!(purged = n, ?request, "cache purged");
             Json(json!({ "purged": n })).into_response()
         }

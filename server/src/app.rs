@@ -2,7 +2,7 @@
 
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::body::Body;
@@ -40,7 +40,8 @@ pub struct AppState {
     /// Each dataset's `tileset.json`, built on first request (it reads the height rasters
     /// over the whole dataset) and kept for the life of the process: it depends only on the
     /// rasters, the settings and the model, which a running server does not change.
-    pub tilesets: Mutex<HashMap<String, Entry>>,
+    /// One cell per dataset name: concurrent first requests build it once.
+    pub tilesets: HashMap<String, tokio::sync::OnceCell<Entry>>,
     /// Tile computations: single-flight, through the cache when there is one.
     pub flights: Arc<Flights<ApiError>>,
     /// Bounds the tiles computed at once (CPU- and memory-heavy) and those waiting.
@@ -61,13 +62,17 @@ impl AppState {
         admin_token: Option<String>,
     ) -> Self {
         let metrics = Metrics::new(model.info());
+        let tilesets = datasets
+            .iter()
+            .map(|d| (d.name().to_owned(), Default::default()))
+            .collect();
         Self {
             load: Load::new(load, &metrics),
             metrics,
             datasets,
             model,
             data_dir,
-            tilesets: Default::default(),
+            tilesets,
             flights: Arc::new(Flights::new(cache)),
             http,
             admin_token,
@@ -591,15 +596,12 @@ async fn dataset_tileset(
 
 /// The dataset's 3D Tiles `tileset.json` (built once per dataset, see [`AppState::tilesets`]).
 async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiError> {
-    let known = state
+    let cell = state
         .tilesets
-        .lock()
-        .map_err(|_| ApiError::internal("internal", "tileset memo poisoned"))?
         .get(ds.name())
-        .cloned();
-    let entry = match known {
-        Some(e) => e,
-        None => {
+        .ok_or_else(|| ApiError::internal("internal", "no tileset slot for the dataset"))?;
+    let entry = cell
+        .get_or_try_init(|| async {
             let info = state.model.info();
             let version = format!("{}/{}/{}", ds.data_version, info.name, info.version);
             let dataset = ds.clone();
@@ -613,14 +615,10 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
                 tracing::error!(error = %e, dataset = ds.name(), "tileset failed");
                 ApiError::internal("tileset_failed", format!("tileset of {}: {e}", ds.name()))
             })?;
-            let e = Entry::new(built.to_string().into_bytes(), 0);
-            if let Ok(mut memo) = state.tilesets.lock() {
-                memo.insert(ds.name().to_owned(), e.clone());
-            }
-            e
-        }
-    };
-    Ok(cacheable(&state, "application/json", &entry))
+            Ok::<_, ApiError>(Entry::new(built.to_string().into_bytes(), 0))
+        })
+        .await?;
+    Ok(cacheable(&state, "application/json", entry))
 }
 
 async fn openapi() -> Json<serde_json::Value> {
