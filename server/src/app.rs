@@ -534,7 +534,11 @@ async fn compute_entry(
     let dataset = ds.clone();
     let result = tokio::task::spawn_blocking(move || {
         let _slot = slot;
-        encode_tile(&dataset, st.model.as_ref(), tile, format, opts)
+        // The content hash too, while the slot is held and off the async workers.
+        encode_tile(&dataset, st.model.as_ref(), tile, format, opts).map(|(out, bytes, encode)| {
+            let entry = Entry::new(bytes, out.trees.len() as u64);
+            (out, entry, encode)
+        })
     })
     .await
     .map_err(|e| {
@@ -542,7 +546,7 @@ async fn compute_entry(
         tracing::error!(error = %e, %tile, "tile task failed");
         ApiError::internal("internal", "the tile computation failed unexpectedly")
     })?;
-    let (out, bytes, encode) = result.map_err(|e| {
+    let (out, entry, encode) = result.map_err(|e| {
         if let TilesError::TileTooLarge { .. } = e {
             return ApiError::bad_request("tile_too_large", e.to_string());
         }
@@ -576,8 +580,8 @@ async fn compute_entry(
     m.points
         .with_label_values(&[ds.name()])
         .inc_by(out.point_count() as u64);
-    tracing::info!(%tile, dataset = ds.name(), trees = out.trees.len(), points = out.point_count(), bytes = bytes.len(), "tile computed");
-    Ok(Entry::new(bytes, out.trees.len() as u64))
+    tracing::info!(%tile, dataset = ds.name(), trees = out.trees.len(), points = out.point_count(), bytes = entry.bytes.len(), "tile computed");
+    Ok(entry)
 }
 
 async fn default_tileset(State(state): State<SharedState>) -> Result<Response, ApiError> {
@@ -607,6 +611,7 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
             let dataset = ds.clone();
             let built = tokio::task::spawn_blocking(move || {
                 treeon_tiles::tileset::tileset(&dataset, &version)
+                    .map(|t| Entry::new(t.to_string().into_bytes(), 0))
             })
             .await
             .map_err(|_| ApiError::internal("internal", "the tileset task failed unexpectedly"))?
@@ -615,7 +620,7 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
                 tracing::error!(error = %e, dataset = ds.name(), "tileset failed");
                 ApiError::internal("tileset_failed", format!("tileset of {}: {e}", ds.name()))
             })?;
-            Ok::<_, ApiError>(Entry::new(built.to_string().into_bytes(), 0))
+            Ok::<_, ApiError>(built)
         })
         .await?;
     Ok(cacheable(&state, "application/json", entry))
