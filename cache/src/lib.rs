@@ -22,6 +22,7 @@
 mod blobs;
 mod flight;
 mod index;
+pub mod queue;
 
 use std::path::PathBuf;
 
@@ -30,9 +31,18 @@ use sha2::{Digest, Sha256};
 
 pub use flight::{CacheOp, Fetched, FlightError, Flights, Source};
 pub use index::redact;
+pub use queue::{JobProgress, QueuedTile, SeedQueue};
 
 use blobs::Blobs;
 use index::{Index, Row};
+
+/// Writes a file so that a crash never leaves it truncated under its name: a temporary
+/// file beside it, fsynced, renamed over it, and the folder fsynced (what the file store
+/// does for each entry; `treeon export` writes its folder this way too).
+pub fn write_atomic(target: &std::path::Path, bytes: &[u8]) -> Result<(), CacheError> {
+    let temp = blobs::write_temp(target, bytes)?;
+    blobs::publish(&temp, target)
+}
 
 /// Errors of the cache's storage (index or bytes).
 #[derive(Debug, thiserror::Error)]

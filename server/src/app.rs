@@ -104,8 +104,14 @@ const FORMATS: &str = "las, laz, glb, json";
 impl TileFormat {
     pub const ALL: [TileFormat; 4] = [Self::Las, Self::Laz, Self::Glb, Self::Json];
 
-    fn parse(ext: &str) -> Option<Self> {
+    /// The format of an extension (`las`, `laz`, `glb`, `json`).
+    pub fn parse(ext: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|f| f.name() == ext)
+    }
+
+    /// Whether the format holds the reconstructed clouds (the inventory holds trees only).
+    pub fn needs_clouds(self) -> bool {
+        self != Self::Json
     }
 
     pub fn name(self) -> &'static str {
@@ -464,10 +470,10 @@ pub fn cache_key(
         dataset: ds.name().to_owned(),
         data_version: ds.data_version.clone(),
         // The inventory reconstructs nothing: a new model keeps it.
-        model_version: if format == TileFormat::Json {
-            String::new()
-        } else {
+        model_version: if format.needs_clouds() {
             format!("{}/{}", model.name, model.version)
+        } else {
+            String::new()
         },
         z: tile.z,
         x: tile.x,
@@ -486,21 +492,43 @@ pub fn encode_tile(
     format: TileFormat,
     opts: TileOptions,
 ) -> Result<(TileOutput, Vec<u8>, Duration), TilesError> {
-    // The inventory needs the trees only, not their clouds.
-    let out = match format {
-        TileFormat::Json => treeon_tiles::tile_trees(dataset, tile)?,
-        _ => treeon_tiles::compute_tile(dataset, tile, model)?,
-    };
+    let out = compute_output(dataset, model, tile, format.needs_clouds())?;
     let t = Instant::now();
-    let wkt = &dataset.wkt;
-    let bytes = match format {
-        TileFormat::Las | TileFormat::Laz => {
-            treeon_tiles::las::encode(&out, wkt, opts.crs, format == TileFormat::Laz)?
-        }
-        TileFormat::Glb => treeon_tiles::glb::encode(&out, wkt)?,
-        TileFormat::Json => treeon_tiles::geojson::encode(&out, wkt, opts.geometry)?,
-    };
+    let bytes = encode_output(dataset, &out, format, opts)?;
     Ok((out, bytes, t.elapsed()))
+}
+
+/// Runs the pipeline over one tile (blocking): the trees with their clouds, or the trees
+/// only when no cloud is needed (the inventory), which skips the reconstruction. Both
+/// give the same trees in the same order.
+pub fn compute_output(
+    dataset: &Dataset,
+    model: &dyn Reconstructor,
+    tile: TileId,
+    clouds: bool,
+) -> Result<TileOutput, TilesError> {
+    if clouds {
+        treeon_tiles::compute_tile(dataset, tile, model)
+    } else {
+        treeon_tiles::tile_trees(dataset, tile)
+    }
+}
+
+/// Encodes a computed tile in one format: the bytes a tile route answers with.
+pub fn encode_output(
+    dataset: &Dataset,
+    out: &TileOutput,
+    format: TileFormat,
+    opts: TileOptions,
+) -> Result<Vec<u8>, TilesError> {
+    let wkt = &dataset.wkt;
+    match format {
+        TileFormat::Las | TileFormat::Laz => {
+            treeon_tiles::las::encode(out, wkt, opts.crs, format == TileFormat::Laz)
+        }
+        TileFormat::Glb => treeon_tiles::glb::encode(out, wkt),
+        TileFormat::Json => treeon_tiles::geojson::encode(out, wkt, opts.geometry),
+    }
 }
 
 /// A 200 with the entry's bytes, its `ETag` and the configured `Cache-Control`.
@@ -598,6 +626,11 @@ async fn dataset_tileset(
     tileset(state, ds).await
 }
 
+/// `asset.tilesetVersion` of a dataset's tileset: the data and model versions.
+pub fn tileset_version(ds: &Dataset, model: &ModelInfo) -> String {
+    format!("{}/{}/{}", ds.data_version, model.name, model.version)
+}
+
 /// The dataset's 3D Tiles `tileset.json` (built once per dataset, see [`AppState::tilesets`]).
 async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiError> {
     let cell = state
@@ -606,8 +639,7 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
         .ok_or_else(|| ApiError::internal("internal", "no tileset slot for the dataset"))?;
     let entry = cell
         .get_or_try_init(|| async {
-            let info = state.model.info();
-            let version = format!("{}/{}/{}", ds.data_version, info.name, info.version);
+            let version = tileset_version(&ds, state.model.info());
             let dataset = ds.clone();
             let built = tokio::task::spawn_blocking(move || {
                 treeon_tiles::tileset::tileset(&dataset, &version)

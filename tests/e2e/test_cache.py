@@ -16,7 +16,7 @@ from pathlib import Path
 import pyproj
 import pytest
 
-from conftest import BIN, start_server
+from conftest import BIN, ROOT, start_server
 from test_tiles import isolated_tile, tile_of, to_merc
 
 TOKEN = "e2e-admin-token-0123456789"
@@ -396,7 +396,7 @@ def test_postgres_and_object_store_shared_by_two_instances(store, postgres, fres
         env = where = request.getfixturevalue("s3")
         url = "s3://treeon-cache/tiles"
     psql = ["psql", postgres, "-v", "ON_ERROR_STOP=1", "-tAc"]
-    subprocess.run(psql + ["DROP TABLE IF EXISTS tiles, _sqlx_migrations"], check=True, capture_output=True, timeout=30)
+    subprocess.run(psql + ["DROP TABLE IF EXISTS tiles, seed_tiles, _sqlx_migrations"], check=True, capture_output=True, timeout=30)
     args = ["--cache-index", postgres, "--cache-store", url, "--admin-token", TOKEN]
     # Both serve the same raster files (the data version fingerprints their paths), as
     # instances behind one load balancer do; data2 only names the second one's log.
@@ -416,7 +416,7 @@ def test_postgres_and_object_store_shared_by_two_instances(store, postgres, fres
         assert rows == [f"demo|{z}|{x}|{y}|glb"]
         migrations = subprocess.run(psql + ["SELECT count(*) FROM _sqlx_migrations"],
                                     capture_output=True, text=True, timeout=30, check=True).stdout.strip()
-        assert migrations == "1"
+        assert migrations == str(len(list((ROOT / "migrations" / "postgres").glob("*.sql"))))
         # A bbox purge (tile ranges in SQL) through one instance, seen by the other.
         other = next(t for t in tree_tiles(trees) if t != (z, x, y))
         other_path = "/trees/%d/%d/%d.glb" % other

@@ -31,6 +31,9 @@ pub enum TilesError {
     /// A dataset configuration that cannot work.
     #[error("dataset {dataset}: {problem}")]
     Config { dataset: String, problem: String },
+    /// An area to seed or export that cannot be used (`origin`: `--bbox` or the file).
+    #[error("area {origin}: {problem}")]
+    Area { origin: String, problem: String },
     /// PROJ could not build or run a transformation.
     #[error("CRS transformation {from} -> {to}: {problem}")]
     Crs {

@@ -12,6 +12,7 @@
 //! Depends on: `treeon-model` for the per-tree input/output types and the
 //! [`treeon_model::Reconstructor`] trait; GDAL, PROJ, las, geojson. Knows nothing of HTTP.
 
+pub mod area;
 pub mod crs;
 pub mod dataset;
 mod error;
@@ -25,6 +26,7 @@ pub mod segment;
 pub mod tile;
 pub mod tileset;
 
+pub use area::Area;
 pub use dataset::{Dataset, DatasetConfig, TreeSelection};
 pub use error::TilesError;
 pub use pipeline::{StageTimings, TileOutput, TileTree, compute_tile, detect_trees, tile_trees};

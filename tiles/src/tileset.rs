@@ -193,8 +193,19 @@ fn parent(t: TileId) -> TileId {
 /// Builds the tileset of a dataset. `version` becomes `asset.tilesetVersion` (e.g. the data
 /// and model versions, so clients can tell when the content changed).
 pub fn tileset(ds: &Dataset, version: &str) -> Result<Value, TilesError> {
+    tileset_where(ds, version, |_| true)
+}
+
+/// The tileset of the leaves that `keep` keeps (an export of part of a dataset): the same
+/// nodes, regions and errors as [`tileset`] over those leaves alone.
+pub fn tileset_where(
+    ds: &Dataset,
+    version: &str,
+    keep: impl Fn(TileId) -> bool,
+) -> Result<Value, TilesError> {
     let cz = ds.tileset_zoom();
-    let leaves = leaves(ds, cz)?;
+    let mut leaves = leaves(ds, cz)?;
+    leaves.retain(|&t, _| keep(t));
     let lat = ds.bounds_lonlat.centre()[1];
     // Every node by zoom, bottom up, with its region: leaves first, then their parents.
     let mut regions: BTreeMap<TileId, Region> = leaves.clone();
@@ -212,7 +223,7 @@ pub fn tileset(ds: &Dataset, version: &str) -> Result<Value, TilesError> {
     let Some(&root) = level.iter().next() else {
         return Err(TilesError::Config {
             dataset: ds.name().to_owned(),
-            problem: "no tile of the dataset holds height data".into(),
+            problem: "no tile of the dataset (in the area) holds height data".into(),
         });
     };
     let mut children: BTreeMap<TileId, Vec<TileId>> = BTreeMap::new();
