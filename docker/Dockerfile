@@ -1,6 +1,7 @@
 # Multi-stage build of the treeon server. Build from the repository root:
 #   docker build -f docker/Dockerfile -t treeon .
-# Run (demo region, state in a volume):
+# Run (demo region, state in a volume; the default command is `serve`, any other
+# subcommand runs instead, e.g. `docker run … treeon seed --zoom 17..19`):
 #   docker run -p 8080:8080 -v treeon-data:/var/lib/treeon treeon
 # Own data: mount rasters and a config file, e.g.
 #   docker run -p 8080:8080 -v /data:/data:ro -v $PWD/treeon.toml:/etc/treeon.toml:ro \
@@ -24,6 +25,8 @@ RUN apt-get update \
  && useradd --system --home /var/lib/treeon treeon \
  && mkdir -p /var/lib/treeon && chown treeon /var/lib/treeon
 COPY --from=build /usr/local/bin/treeon /usr/local/bin/treeon-train /usr/local/bin/
+# The trained weights that ship in the repository (serve them with TREEON_MODEL).
+COPY --from=build /src/model/weights /opt/treeon/weights
 USER treeon
 ENV TREEON_LISTEN=0.0.0.0:8080 \
     TREEON_DATA_DIR=/var/lib/treeon \
@@ -31,4 +34,5 @@ ENV TREEON_LISTEN=0.0.0.0:8080 \
 EXPOSE 8080
 VOLUME /var/lib/treeon
 HEALTHCHECK --interval=30s --timeout=5s CMD curl -fsS http://127.0.0.1:8080/healthz || exit 1
-ENTRYPOINT ["treeon", "serve"]
+ENTRYPOINT ["treeon"]
+CMD ["serve"]

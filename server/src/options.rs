@@ -292,7 +292,11 @@ impl ServeOptions {
             load.max_concurrent >= 1,
             "max_concurrent_tiles must be at least 1"
         );
-        let admin_token = self.admin_token.or(file.admin_token);
+        // An empty value is no token (compose's `${TREEON_ADMIN_TOKEN:-}` when unset).
+        let admin_token = self
+            .admin_token
+            .or(file.admin_token)
+            .filter(|t| !t.is_empty());
         if let Some(t) = &admin_token {
             anyhow::ensure!(
                 t.len() >= 16 && t.bytes().all(|b| b.is_ascii_graphic()),
@@ -364,6 +368,11 @@ max_zoom = 20
         assert_eq!(c.load.max_queued, 64);
         assert!(c.load.max_concurrent >= 1);
         assert_eq!(c.admin_token, None);
+        let empty = ServeOptions {
+            admin_token: Some(String::new()),
+            ..Default::default()
+        };
+        assert_eq!(empty.resolve().unwrap().admin_token, None, "empty = none");
     }
 
     #[test]
