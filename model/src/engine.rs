@@ -39,6 +39,11 @@ pub struct InferenceParams {
     /// Keep only query points under the DSM's upper envelope (see [`DsmEnvelope`]), at most
     /// this far above it in unit-cube units; None keeps every query (the paper's top-K).
     pub dsm_envelope_margin: Option<f32>,
+    /// Observed crown surface added to each cloud: this many points per output point,
+    /// sampled over the DSM's crown cells at their measured heights (coloured like the
+    /// densified points, from the nearest selected point). The DSM measures the crown's top;
+    /// the network supplies what it cannot see. 0: the network's points only (the paper).
+    pub surface_fraction: f32,
 }
 
 impl Default for InferenceParams {
@@ -54,6 +59,7 @@ impl Default for InferenceParams {
             normal_neighbours: 12,
             decode_rows: 16_384,
             dsm_envelope_margin: None,
+            surface_fraction: 0.0,
         }
     }
 }
@@ -68,6 +74,11 @@ pub struct PreparedTree {
     pub dsm: Vec<[f32; 3]>,
     /// The DSM points' cube: outputs go back to metres through it.
     pub cube: UnitCube,
+    /// The crown's DSM surface: one point per crown cell (its centre at its height), in
+    /// the same unit cube (see [`InferenceParams::surface_fraction`]); may be empty.
+    pub surface: Vec<[f32; 3]>,
+    /// Those cells' edge in unit-cube units.
+    pub surface_cell: f32,
 }
 
 /// The orthophoto crop resized to `px` as `[3, px, px]` in [0, 1] (the network's input; the
@@ -232,11 +243,22 @@ impl NetworkReconstructor {
                 reason: "the crown has no height above ground".into(),
             });
         }
+        let chm = &t.chm;
+        let surface = (0..chm.width * chm.height)
+            .filter(|&i| chm.crown[i] && chm.heights[i] > 0.0)
+            .map(|i| {
+                let [x, y] = chm.cell_centre(i % chm.width, i / chm.width);
+                cube.apply([x as f64, y as f64, chm.heights[i] as f64])
+                    .map(|v| v as f32)
+            })
+            .collect();
         Ok(PreparedTree {
             id: t.id,
             image: image_data(&t.ortho, self.config.image_px),
             dsm,
             cube,
+            surface,
+            surface_cell: (chm.cell_m as f64 / cube.scale) as f32,
         })
     }
 
@@ -402,7 +424,15 @@ impl NetworkReconstructor {
                 .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
                 .collect();
             let hull_m3 = hull * cube.scale.powi(3);
-            finish(t.id, &metres, hull_m3, p, &mut rng)
+            let surface = Surface {
+                tops: t
+                    .surface
+                    .iter()
+                    .map(|q| cube.invert(q.map(|v| v as f64)).map(|v| v as f32))
+                    .collect(),
+                cell_m: (t.surface_cell as f64 * cube.scale) as f32,
+            };
+            finish(t.id, &metres, hull_m3, &surface, p, &mut rng)
         });
         let out: Vec<TreeCloud> = out.collect();
         timings.post_s += network_done.elapsed().as_secs_f64();
@@ -506,12 +536,20 @@ pub fn hull_volume(pts: &[[f32; 3]]) -> f64 {
         .abs()
 }
 
+/// A crown's DSM cells in metres: each cell's centre at its measured height.
+struct Surface {
+    tops: Vec<[f32; 3]>,
+    cell_m: f32,
+}
+
 /// Densifies the selected points to `density_per_m3` over the hull (voxel resampling),
-/// inherits colours from the nearest selected point and estimates normals by PCA.
+/// adds the observed surface ([`InferenceParams::surface_fraction`]), inherits colours
+/// from the nearest selected point and estimates normals by PCA.
 fn finish(
     id: u64,
     pts: &[([f32; 3], [f32; 3])],
     hull_m3: f64,
+    surface: &Surface,
     p: &InferenceParams,
     rng: &mut ChaCha8Rng,
 ) -> TreeCloud {
@@ -537,6 +575,20 @@ fn finish(
         for k in 0..extra {
             let cell = keys[k % keys.len()];
             positions.push([0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel));
+        }
+    }
+    // The observed surface: cells in turn, each point uniform over its cell at the cell's
+    // height (the 2.5D surface, as a DSM describes it).
+    if p.surface_fraction > 0.0 && !surface.tops.is_empty() && !positions.is_empty() {
+        let n = (p.surface_fraction * positions.len() as f32).round() as usize;
+        let g = surface.cell_m;
+        for k in 0..n {
+            let c = surface.tops[k % surface.tops.len()];
+            positions.push([
+                c[0] + (rng.random::<f32>() - 0.5) * g,
+                c[1] + (rng.random::<f32>() - 0.5) * g,
+                c[2],
+            ]);
         }
     }
     // Normals by PCA over each selected point's neighbourhood; every point, selected or
@@ -683,6 +735,32 @@ mod tests {
             }
         }
         assert_eq!(out[0].id, 1);
+    }
+
+    #[test]
+    fn the_surface_fraction_adds_points_on_the_measured_crown_top() {
+        let mut e = engine();
+        let plain = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        e.params.surface_fraction = 0.5;
+        let fused = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        let n = plain.len();
+        assert_eq!(fused.len(), n + (0.5 * n as f32).round() as usize);
+        // The network's part is unchanged; every added point lies on a crown cell of the
+        // CHM, at that cell's height, within the cell.
+        assert_eq!(&fused.positions[..n], &plain.positions[..]);
+        let t = tree(1);
+        let chm = &t.chm;
+        for q in &fused.positions[n..] {
+            let col = ((q[0] - chm.origin[0]) / chm.cell_m).floor() as usize;
+            let row = ((chm.origin[1] - q[1]) / chm.cell_m).floor() as usize;
+            let i = row * chm.width + col;
+            assert!(chm.crown[i], "{q:?} outside the crown");
+            assert!(
+                (q[2] - chm.heights[i]).abs() < 1e-3,
+                "{q:?} vs {}",
+                chm.heights[i]
+            );
+        }
     }
 
     #[test]

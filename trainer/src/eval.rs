@@ -243,6 +243,8 @@ pub struct EvalOptions {
     pub dsm_envelope_margin: Option<f32>,
     /// Also compute [`crate::metrics::CoverageDiagnosis`] (about twice the COV time).
     pub diagnose: bool,
+    /// The engine's [`InferenceParams::surface_fraction`] (0: the network's points only).
+    pub fuse_surface: f64,
 }
 
 impl Default for EvalOptions {
@@ -256,6 +258,7 @@ impl Default for EvalOptions {
             cov_points: 2048,
             dsm_envelope_margin: None,
             diagnose: false,
+            fuse_surface: 0.0,
         }
     }
 }
@@ -281,6 +284,7 @@ pub fn evaluate(
                 coarse_queries: coarse,
                 fine_queries: fine,
                 dsm_envelope_margin: o.dsm_envelope_margin,
+                surface_fraction: o.fuse_surface as f32,
                 ..d
             };
             (Some(e), px, pts)
@@ -298,11 +302,24 @@ pub fn evaluate(
     for t in &trees {
         let (p, c): Cloud = match (method, &engine) {
             (Method::Network(_), Some(e)) => {
+                let cube = t.record.dsm_unit_cube;
+                // The crown's DSM cells, as the server's engine gets them from its CHM.
+                let surface = if o.fuse_surface > 0.0 {
+                    crown_cells(t)?
+                        .into_iter()
+                        .map(|(x, y, h)| cube.apply([x, y, h]).map(|v| v as f32))
+                        .collect()
+                } else {
+                    Vec::new()
+                };
                 let prepared = PreparedTree {
                     id: t.record.index as u64,
                     image: t.images[0].clone(),
                     dsm: t.dsm.clone(),
-                    cube: t.record.dsm_unit_cube,
+                    cube,
+                    surface,
+                    surface_cell: (t.record.footprint_m / t.record.dsm_px as f64 / cube.scale)
+                        as f32,
                 };
                 let cloud = e
                     .reconstruct_prepared(&[prepared], &mut InferenceTimings::default())?

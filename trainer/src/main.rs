@@ -176,6 +176,10 @@ enum Command {
         /// the sampling noise at --cov-points.
         #[arg(long)]
         diagnose: bool,
+        /// Adds the DSM's crown surface to the network's cloud: this many surface points per
+        /// network point (0: off, the network alone).
+        #[arg(long, default_value_t = 0.0)]
+        fuse_surface: f64,
     },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
@@ -519,6 +523,7 @@ fn main() -> anyhow::Result<()> {
             cov_points,
             dsm_envelope,
             diagnose,
+            fuse_surface,
         } => {
             use treeon_trainer::eval::{
                 EvalOptions, Method, SUMMARY_HEADER, evaluate, rows_csv, summary_row,
@@ -544,6 +549,7 @@ fn main() -> anyhow::Result<()> {
                 cov_points,
                 dsm_envelope_margin: dsm_envelope,
                 diagnose,
+                fuse_surface,
             };
             let (summary, rows) = evaluate(&data, &method, &o)
                 .with_context(|| format!("evaluating on {}", data.display()))?;
