@@ -74,11 +74,9 @@ pub struct PreparedTree {
     pub dsm: Vec<[f32; 3]>,
     /// The DSM points' cube: outputs go back to metres through it.
     pub cube: UnitCube,
-    /// The crown's DSM surface: one point per crown cell (its centre at its height), in
-    /// the same unit cube (see [`InferenceParams::surface_fraction`]); may be empty.
-    pub surface: Vec<[f32; 3]>,
-    /// Those cells' edge in unit-cube units.
-    pub surface_cell: f32,
+    /// The crown's canopy heights in metres, in the frame the cube maps back to (see
+    /// [`InferenceParams::surface_fraction`]); None: no surface is added.
+    pub surface: Option<crate::HeightPatch>,
 }
 
 /// The orthophoto crop resized to `px` as `[3, px, px]` in [0, 1] (the network's input; the
@@ -243,22 +241,12 @@ impl NetworkReconstructor {
                 reason: "the crown has no height above ground".into(),
             });
         }
-        let chm = &t.chm;
-        let surface = (0..chm.width * chm.height)
-            .filter(|&i| chm.crown[i] && chm.heights[i] > 0.0)
-            .map(|i| {
-                let [x, y] = chm.cell_centre(i % chm.width, i / chm.width);
-                cube.apply([x as f64, y as f64, chm.heights[i] as f64])
-                    .map(|v| v as f32)
-            })
-            .collect();
         Ok(PreparedTree {
             id: t.id,
             image: image_data(&t.ortho, self.config.image_px),
             dsm,
             cube,
-            surface,
-            surface_cell: (chm.cell_m as f64 / cube.scale) as f32,
+            surface: (self.params.surface_fraction > 0.0).then(|| t.chm.clone()),
         })
     }
 
@@ -424,15 +412,7 @@ impl NetworkReconstructor {
                 .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
                 .collect();
             let hull_m3 = hull * cube.scale.powi(3);
-            let surface = Surface {
-                tops: t
-                    .surface
-                    .iter()
-                    .map(|q| cube.invert(q.map(|v| v as f64)).map(|v| v as f32))
-                    .collect(),
-                cell_m: (t.surface_cell as f64 * cube.scale) as f32,
-            };
-            finish(t.id, &metres, hull_m3, &surface, p, &mut rng)
+            finish(t.id, &metres, hull_m3, t.surface.as_ref(), p, &mut rng)
         });
         let out: Vec<TreeCloud> = out.collect();
         timings.post_s += network_done.elapsed().as_secs_f64();
@@ -536,12 +516,6 @@ pub fn hull_volume(pts: &[[f32; 3]]) -> f64 {
         .abs()
 }
 
-/// A crown's DSM cells in metres: each cell's centre at its measured height.
-struct Surface {
-    tops: Vec<[f32; 3]>,
-    cell_m: f32,
-}
-
 /// Densifies the selected points to `density_per_m3` over the hull (voxel resampling),
 /// adds the observed surface ([`InferenceParams::surface_fraction`]), inherits colours
 /// from the nearest selected point and estimates normals by PCA.
@@ -549,7 +523,7 @@ fn finish(
     id: u64,
     pts: &[([f32; 3], [f32; 3])],
     hull_m3: f64,
-    surface: &Surface,
+    surface: Option<&crate::HeightPatch>,
     p: &InferenceParams,
     rng: &mut ChaCha8Rng,
 ) -> TreeCloud {
@@ -577,19 +551,10 @@ fn finish(
             positions.push([0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel));
         }
     }
-    // The observed surface: cells in turn, each point uniform over its cell at the cell's
-    // height (the 2.5D surface, as a DSM describes it).
-    if p.surface_fraction > 0.0 && !surface.tops.is_empty() && !positions.is_empty() {
+    // The observed surface (the 2.5D surface over the crown cells, bilinear).
+    if let Some(patch) = surface.filter(|_| p.surface_fraction > 0.0 && !positions.is_empty()) {
         let n = (p.surface_fraction * positions.len() as f32).round() as usize;
-        let g = surface.cell_m;
-        for k in 0..n {
-            let c = surface.tops[k % surface.tops.len()];
-            positions.push([
-                c[0] + (rng.random::<f32>() - 0.5) * g,
-                c[1] + (rng.random::<f32>() - 0.5) * g,
-                c[2],
-            ]);
-        }
+        positions.extend(patch.surface_points(n, rng));
     }
     // Normals by PCA over each selected point's neighbourhood; every point, selected or
     // added by densification, takes the colour and normal of its nearest selected point
@@ -745,8 +710,8 @@ mod tests {
         let fused = e.reconstruct(&[tree(1)]).unwrap().remove(0);
         let n = plain.len();
         assert_eq!(fused.len(), n + (0.5 * n as f32).round() as usize);
-        // The network's part is unchanged; every added point lies on a crown cell of the
-        // CHM, at that cell's height, within the cell.
+        // The network's part is unchanged; every added point lies over a crown cell of the
+        // CHM, on its bilinear surface.
         assert_eq!(&fused.positions[..n], &plain.positions[..]);
         let t = tree(1);
         let chm = &t.chm;
@@ -755,11 +720,8 @@ mod tests {
             let row = ((chm.origin[1] - q[1]) / chm.cell_m).floor() as usize;
             let i = row * chm.width + col;
             assert!(chm.crown[i], "{q:?} outside the crown");
-            assert!(
-                (q[2] - chm.heights[i]).abs() < 1e-3,
-                "{q:?} vs {}",
-                chm.heights[i]
-            );
+            let h = chm.sample(q[0], q[1]);
+            assert!((q[2] - h).abs() < 1e-4 && h > 0.0, "{q:?} vs {h}");
         }
     }
 

@@ -43,6 +43,27 @@ impl HeightPatch {
         top * (1.0 - ty) + bottom * ty
     }
 
+    /// `n` points on the surface over the crown cells: the cells in turn, each point uniform
+    /// in its cell, at the bilinear height there ([`HeightPatch::sample`]) — the 2.5D surface
+    /// a DSM describes. Empty when the crown has no cell.
+    pub fn surface_points(&self, n: usize, rng: &mut impl rand::Rng) -> Vec<[f32; 3]> {
+        let cells: Vec<usize> = (0..self.width * self.height)
+            .filter(|&i| self.crown[i])
+            .collect();
+        if cells.is_empty() {
+            return Vec::new();
+        }
+        let g = 0.5 * self.cell_m;
+        (0..n)
+            .map(|k| {
+                let i = cells[k % cells.len()];
+                let [cx, cy] = self.cell_centre(i % self.width, i / self.width);
+                let (x, y) = (cx + rng.random_range(-g..g), cy + rng.random_range(-g..g));
+                [x, y, self.sample(x, y)]
+            })
+            .collect()
+    }
+
     /// `n` points uniformly distributed in the volume between the ground (z = 0) and the
     /// surface over the crown cells: a cell is drawn with probability proportional to its
     /// height, then x, y uniform in the cell and z uniform in [0, height]. The DSM input of

@@ -146,7 +146,7 @@ pub fn dataset_dsm_points(dir: &Path) -> Result<usize, DataError> {
 /// Points with their colours in [0, 1], if the file has colours.
 type LasPoints = Vec<([f32; 3], Option<[f32; 3]>)>;
 
-fn read_las(path: &Path) -> Result<LasPoints, DataError> {
+pub(crate) fn read_las(path: &Path) -> Result<LasPoints, DataError> {
     use las::Reader;
     let mut r = Reader::from_path(path).map_err(|e| file_err(path, e))?;
     let data = r.read_all().map_err(|e| file_err(path, e))?;

@@ -16,7 +16,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use treeon_model::network::load_weights;
-use treeon_model::{InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree};
+use treeon_model::{
+    HeightPatch, InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree,
+};
 
 use crate::data::{DataError, Part, Tree, load_part};
 use crate::metrics::{compare, coverage_of, diagnose_coverage, hull_volume, nearest_ground_truths};
@@ -102,9 +104,11 @@ fn ortho_colour(img: &image::RgbImage, t: &Tree, x: f64, y: f64) -> [u8; 3] {
     img.get_pixel(c, row).0
 }
 
-/// The DSM cells under the target crown: (x, y, surface height) at cell centres — the cells
-/// holding the target's DSM volume points, at the height of `dsm.png`.
-fn crown_cells(t: &Tree) -> Result<Vec<(f64, f64, f64)>, DataError> {
+/// The DSM under the target crown as a height patch in the sample's metres: `dsm.png`'s
+/// heights on its grid, the crown = the cells holding the target's DSM volume points (all
+/// of `dsm_points.las`, whatever number the network reads) — what the server's engine gets
+/// from its CHM and segmentation.
+fn crown_patch(t: &Tree) -> Result<HeightPatch, DataError> {
     let r = &t.record;
     let p = t.dir.join("dsm.png");
     let img = image::open(&p)
@@ -116,52 +120,53 @@ fn crown_cells(t: &Tree) -> Result<Vec<(f64, f64, f64)>, DataError> {
     let n = r.dsm_px;
     let res = r.footprint_m / n as f64;
     let (west, north) = r.window_north_west();
-    let cube = r.dsm_unit_cube;
-    let mut hit = vec![false; n * n];
-    for q in &t.dsm {
-        let m = cube.invert(q.map(|v| v as f64));
-        let c = ((m[0] - west) / res).floor();
-        let row = ((north - m[1]) / res).floor();
+    let mut crown = vec![false; n * n];
+    for (q, _) in crate::data::read_las(&t.dir.join("dsm_points.las"))? {
+        let c = ((q[0] as f64 - west) / res).floor();
+        let row = ((north - q[1] as f64) / res).floor();
         if c >= 0.0 && row >= 0.0 && (c as usize) < n && (row as usize) < n {
-            hit[row as usize * n + c as usize] = true;
+            crown[row as usize * n + c as usize] = true;
         }
     }
-    let mut out = Vec::new();
-    for row in 0..n {
-        for c in 0..n {
-            if hit[row * n + c] {
-                let h = img.get_pixel(c as u32, row as u32).0[0] as f64 / 255.0 * r.dsm_png_max_m;
-                out.push((
-                    west + (c as f64 + 0.5) * res,
-                    north - (row as f64 + 0.5) * res,
-                    h,
-                ));
-            }
-        }
-    }
-    Ok(out)
+    let heights = img
+        .pixels()
+        .map(|v| (v.0[0] as f64 / 255.0 * r.dsm_png_max_m) as f32)
+        .collect();
+    Ok(HeightPatch {
+        cell_m: res as f32,
+        width: n,
+        height: n,
+        origin: [west as f32, north as f32],
+        heights,
+        crown,
+    })
+}
+
+/// The crown cells of a patch: (x, y, surface height) at cell centres.
+fn crown_cells(t: &Tree) -> Result<Vec<(f64, f64, f64)>, DataError> {
+    let patch = crown_patch(t)?;
+    Ok((0..patch.width * patch.height)
+        .filter(|&i| patch.crown[i])
+        .map(|i| {
+            let [x, y] = patch.cell_centre(i % patch.width, i / patch.width);
+            (x as f64, y as f64, patch.heights[i] as f64)
+        })
+        .collect())
 }
 
 type Cloud = (Vec<[f32; 3]>, Vec<[u8; 3]>);
 
+/// The DSM surface over the crown cells, as a 2.5D map draws it (bilinear between cell
+/// centres), coloured from the orthophoto.
 fn surface_baseline(t: &Tree, points: usize) -> Result<Cloud, DataError> {
-    let cells = crown_cells(t)?;
+    let patch = crown_patch(t)?;
     let img = ortho(t)?;
-    let res = t.record.footprint_m / t.record.dsm_px as f64;
     let mut rng = ChaCha8Rng::seed_from_u64(t.record.index as u64);
-    let (mut p, mut c) = (Vec::new(), Vec::new());
-    if cells.is_empty() {
-        return Ok((p, c));
-    }
-    for k in 0..points {
-        let (x, y, h) = cells[k % cells.len()];
-        let (x, y) = (
-            x + (rng.random::<f64>() - 0.5) * res,
-            y + (rng.random::<f64>() - 0.5) * res,
-        );
-        p.push([x as f32, y as f32, h as f32]);
-        c.push(ortho_colour(&img, t, x, y));
-    }
+    let p = patch.surface_points(points, &mut rng);
+    let c = p
+        .iter()
+        .map(|q| ortho_colour(&img, t, q[0] as f64, q[1] as f64))
+        .collect();
     Ok((p, c))
 }
 
@@ -243,8 +248,9 @@ pub struct EvalOptions {
     pub dsm_envelope_margin: Option<f32>,
     /// Also compute [`crate::metrics::CoverageDiagnosis`] (about twice the COV time).
     pub diagnose: bool,
-    /// The engine's [`InferenceParams::surface_fraction`] (0: the network's points only).
-    pub fuse_surface: f64,
+    /// The engine's [`InferenceParams::surface_fraction`] (None: the engine's default, as
+    /// served; 0: the network's points only, the paper's method).
+    pub fuse_surface: Option<f32>,
 }
 
 impl Default for EvalOptions {
@@ -258,7 +264,7 @@ impl Default for EvalOptions {
             cov_points: 2048,
             dsm_envelope_margin: None,
             diagnose: false,
-            fuse_surface: 0.0,
+            fuse_surface: None,
         }
     }
 }
@@ -278,13 +284,14 @@ pub fn evaluate(
             let mut e = NetworkReconstructor::new(loaded, device, "cpu (burn flex)".into());
             // Evaluated as served, without densification (the paper evaluates the top-K).
             let d = InferenceParams::default();
+            let fraction = o.fuse_surface.unwrap_or(d.surface_fraction);
             let (coarse, fine) = o.queries.unwrap_or((d.coarse_queries, d.fine_queries));
             e.params = InferenceParams {
                 density_per_m3: 0.0,
                 coarse_queries: coarse,
                 fine_queries: fine,
                 dsm_envelope_margin: o.dsm_envelope_margin,
-                surface_fraction: o.fuse_surface as f32,
+                surface_fraction: fraction,
                 ..d
             };
             (Some(e), px, pts)
@@ -302,24 +309,18 @@ pub fn evaluate(
     for t in &trees {
         let (p, c): Cloud = match (method, &engine) {
             (Method::Network(_), Some(e)) => {
-                let cube = t.record.dsm_unit_cube;
-                // The crown's DSM cells, as the server's engine gets them from its CHM.
-                let surface = if o.fuse_surface > 0.0 {
-                    crown_cells(t)?
-                        .into_iter()
-                        .map(|(x, y, h)| cube.apply([x, y, h]).map(|v| v as f32))
-                        .collect()
+                // The crown's DSM, as the server's engine gets it from its CHM.
+                let surface = if e.params.surface_fraction > 0.0 {
+                    Some(crown_patch(t)?)
                 } else {
-                    Vec::new()
+                    None
                 };
                 let prepared = PreparedTree {
                     id: t.record.index as u64,
                     image: t.images[0].clone(),
                     dsm: t.dsm.clone(),
-                    cube,
+                    cube: t.record.dsm_unit_cube,
                     surface,
-                    surface_cell: (t.record.footprint_m / t.record.dsm_px as f64 / cube.scale)
-                        as f32,
                 };
                 let cloud = e
                     .reconstruct_prepared(&[prepared], &mut InferenceTimings::default())?

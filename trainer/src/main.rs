@@ -176,10 +176,11 @@ enum Command {
         /// the sampling noise at --cov-points.
         #[arg(long)]
         diagnose: bool,
-        /// Adds the DSM's crown surface to the network's cloud: this many surface points per
-        /// network point (0: off, the network alone).
-        #[arg(long, default_value_t = 0.0)]
-        fuse_surface: f64,
+        /// The DSM's observed crown surface added to the network's cloud, this many points
+        /// per network point [default: the engine's, as served]; 0: the network's points
+        /// only (the paper's method).
+        #[arg(long)]
+        fuse_surface: Option<f32>,
     },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
