@@ -38,6 +38,9 @@ pub enum TilesError {
         to: String,
         problem: String,
     },
+    /// A dataset lacks what was asked of it (e.g. the DTM heightmap of a DSM-only dataset).
+    #[error("dataset {dataset} has no {what}")]
+    Unavailable { dataset: String, what: String },
     /// The reconstruction stage failed.
     #[error(transparent)]
     Model(#[from] treeon_model::ModelError),

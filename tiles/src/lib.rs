@@ -7,7 +7,8 @@
 //! the per-tile pipeline that cuts each tree's inputs out of the rasters and places the
 //! reconstructed clouds back in the map ([`pipeline`]), and the encoders: LAS/LAZ ([`las`]),
 //! 3D Tiles 1.1 glb content ([`glb`]) with its [`tileset`], and the GeoJSON tree inventory
-//! ([`geojson`]).
+//! ([`geojson`]); and the rasters themselves as web-mercator tiles for map clients
+//! (orthophoto images, DSM/DTM heightmaps: [`warp`]).
 //!
 //! Depends on: `treeon-model` for the per-tree input/output types and the
 //! [`treeon_model::Reconstructor`] trait; GDAL, PROJ, las, geojson. Knows nothing of HTTP.
@@ -24,6 +25,7 @@ pub mod raster;
 pub mod segment;
 pub mod tile;
 pub mod tileset;
+pub mod warp;
 
 pub use dataset::{Dataset, DatasetConfig, TreeSelection};
 pub use error::TilesError;
