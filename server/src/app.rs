@@ -49,6 +49,8 @@ pub struct AppState {
     pub http: HttpConfig,
     /// Bearer token of the admin endpoints; none: they are off.
     pub admin_token: Option<String>,
+    /// The built map viewer served at `/` (see [`crate::viewer`]); none: `/` answers 404.
+    pub viewer_dir: Option<PathBuf>,
 }
 
 impl AppState {
@@ -76,7 +78,14 @@ impl AppState {
             flights: Arc::new(Flights::new(cache)),
             http,
             admin_token,
+            viewer_dir: None,
         }
+    }
+
+    /// Serves the map viewer from `dir` (a built `viewer/dist`).
+    pub fn with_viewer(mut self, dir: Option<PathBuf>) -> Self {
+        self.viewer_dir = dir;
+        self
     }
 }
 
@@ -159,6 +168,9 @@ impl TileOptions {
                 }
             };
             match k.as_str() {
+                // CesiumJS appends the tileset's `asset.tilesetVersion` to every content
+                // request as `v`: a cache buster for the client, no option for the tile.
+                "v" => takes(&[TileFormat::Glb])?,
                 "crs" => {
                     takes(&[TileFormat::Las, TileFormat::Laz])?;
                     opts.crs = PointCrs::parse(v).ok_or_else(|| {
@@ -172,7 +184,7 @@ impl TileOptions {
                 }
                 _ => {
                     return Err(bad(format!(
-                        "unknown query parameter {k:?}; known: crs (las, laz), geometry (json)"
+                        "unknown query parameter {k:?}; known: crs (las, laz), geometry (json), v (glb)"
                     )));
                 }
             }
@@ -196,6 +208,22 @@ impl TileOptions {
     }
 }
 
+/// One tile coordinate: canonical decimal only, no sign, no leading zeros (one tile, one
+/// URL); else `invalid_tile`.
+pub(crate) fn tile_number(name: &str, v: &str) -> Result<u64, ApiError> {
+    let canonical =
+        !v.is_empty() && v.bytes().all(|b| b.is_ascii_digit()) && (v == "0" || !v.starts_with('0'));
+    canonical
+        .then_some(())
+        .and_then(|_| v.parse::<u64>().ok())
+        .ok_or_else(|| {
+            ApiError::bad_request(
+                "invalid_tile",
+                format!("{name} must be a non-negative integer, got {v:?}"),
+            )
+        })
+}
+
 /// Parses `z`, `x` and `y.ext` into a tile and a format, with errors a client can act on.
 pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), ApiError> {
     let (y, ext) = file.rsplit_once('.').ok_or_else(|| {
@@ -204,22 +232,11 @@ pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), 
             format!("{file:?} has no format extension; use one of {FORMATS}"),
         )
     })?;
-    // Canonical decimal only: no sign, no leading zeros (one tile, one URL).
-    let num = |name: &str, v: &str| {
-        let canonical = !v.is_empty()
-            && v.bytes().all(|b| b.is_ascii_digit())
-            && (v == "0" || !v.starts_with('0'));
-        canonical
-            .then_some(())
-            .and_then(|_| v.parse::<u64>().ok())
-            .ok_or_else(|| {
-                ApiError::bad_request(
-                    "invalid_tile",
-                    format!("{name} must be a non-negative integer, got {v:?}"),
-                )
-            })
-    };
-    let (z, x, y) = (num("z", z)?, num("x", x)?, num("y", y)?);
+    let (z, x, y) = (
+        tile_number("z", z)?,
+        tile_number("x", x)?,
+        tile_number("y", y)?,
+    );
     let format = TileFormat::parse(ext).ok_or_else(|| {
         ApiError::bad_request(
             "unknown_format",
@@ -284,6 +301,9 @@ pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
             post(admin::purge).layer(DefaultBodyLimit::max(admin::MAX_BODY_BYTES)),
         ),
     ]
+    .into_iter()
+    .chain(crate::viewer::routes())
+    .collect()
 }
 
 /// Counts and times every request by its route template (bounded label values).
@@ -323,7 +343,7 @@ async fn method_not_allowed(req: Request) -> ApiError {
 }
 
 /// Path segments that are not valid UTF-8 (or otherwise unparseable) are client errors too.
-fn path_error(e: PathRejection) -> ApiError {
+pub(crate) fn path_error(e: PathRejection) -> ApiError {
     ApiError::bad_request("invalid_path", e.body_text())
 }
 
@@ -335,14 +355,14 @@ async fn not_found(req: Request) -> ApiError {
 }
 
 /// Query strings that are not `name=value` pairs.
-fn query_error(e: QueryRejection) -> ApiError {
+pub(crate) fn query_error(e: QueryRejection) -> ApiError {
     ApiError::bad_request("invalid_query", e.body_text())
 }
 
-type QueryPairs = Result<Query<Vec<(String, String)>>, QueryRejection>;
+pub(crate) type QueryPairs = Result<Query<Vec<(String, String)>>, QueryRejection>;
 
 /// The dataset of the short routes: the first configured.
-fn default_dataset(state: &AppState) -> Result<Arc<Dataset>, ApiError> {
+pub(crate) fn default_dataset(state: &AppState) -> Result<Arc<Dataset>, ApiError> {
     state
         .datasets
         .first()
@@ -350,7 +370,7 @@ fn default_dataset(state: &AppState) -> Result<Arc<Dataset>, ApiError> {
         .ok_or_else(|| ApiError::not_found("no_dataset", "no dataset is configured"))
 }
 
-fn named_dataset(state: &AppState, name: &str) -> Result<Arc<Dataset>, ApiError> {
+pub(crate) fn named_dataset(state: &AppState, name: &str) -> Result<Arc<Dataset>, ApiError> {
     state
         .datasets
         .iter()
@@ -504,7 +524,7 @@ pub fn encode_tile(
 }
 
 /// A 200 with the entry's bytes, its `ETag` and the configured `Cache-Control`.
-fn cacheable(state: &AppState, content_type: &'static str, entry: &Entry) -> Response {
+pub(crate) fn cacheable(state: &AppState, content_type: &'static str, entry: &Entry) -> Response {
     let etag = HeaderValue::from_str(&entry.etag()).expect("hex in quotes");
     (
         [
@@ -656,6 +676,8 @@ async fn datasets(State(state): State<SharedState>) -> Json<serde_json::Value> {
                 "formats": TileFormat::ALL.map(TileFormat::name),
                 "tileset": format!("/datasets/{}/tileset.json", d.name()),
                 "tileset_zoom": d.tileset_zoom(),
+                "ortho": format!("/datasets/{}/ortho/{{z}}/{{x}}/{{y}}.png", d.name()),
+                "heights": format!("/datasets/{}/heights/{{z}}/{{x}}/{{y}}.f32", d.name()),
             })
         })
         .collect();
@@ -803,6 +825,8 @@ mod tests {
             "crs=3857"
         );
         assert_eq!(ok(TileFormat::Json, &[("geometry", "apex")]).variant(), "");
+        // CesiumJS's `v=<tilesetVersion>` on glb content: accepted, not a variant.
+        assert_eq!(ok(TileFormat::Glb, &[("v", "abc/standin/1")]).variant(), "");
         assert_eq!(
             ok(TileFormat::Json, &[("geometry", "crown")]).variant(),
             "geometry=crown"
@@ -816,6 +840,8 @@ mod tests {
             (TileFormat::Json, vec![("geometry", "polygon")]),
             (TileFormat::Json, vec![("zoom", "1")]),
             (TileFormat::Las, vec![("crs", "4978"), ("crs", "3857")]),
+            (TileFormat::Las, vec![("v", "1")]),
+            (TileFormat::Glb, vec![("v", "1"), ("v", "2")]),
         ] {
             let e = TileOptions::parse(f, &q(&pairs)).unwrap_err();
             assert_eq!(e.code, "invalid_query", "{f:?} {pairs:?}");

@@ -19,6 +19,7 @@ pub mod load;
 pub mod metrics;
 pub mod openapi;
 pub mod options;
+pub mod viewer;
 
 pub use app::{AppState, SharedState, router};
 pub use options::{CacheLocation, Config, HttpConfig, LoadConfig, LogFormat, ServeOptions};

@@ -174,15 +174,18 @@ async fn serve(config: Config) -> anyhow::Result<()> {
     if config.admin_token.is_none() {
         tracing::info!("no admin_token: admin endpoints answer 403");
     }
-    let state = Arc::new(AppState::new(
-        datasets,
-        model,
-        config.data_dir.clone(),
-        cache,
-        config.http.clone(),
-        config.load,
-        config.admin_token.clone(),
-    ));
+    let state = Arc::new(
+        AppState::new(
+            datasets,
+            model,
+            config.data_dir.clone(),
+            cache,
+            config.http.clone(),
+            config.load,
+            config.admin_token.clone(),
+        )
+        .with_viewer(config.viewer_dir.clone()),
+    );
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .with_context(|| format!("binding {}", config.listen))?;
@@ -193,6 +196,13 @@ async fn serve(config: Config) -> anyhow::Result<()> {
         .context("installing the SIGINT handler")?;
     // The URL goes to stdout (tests and scripts read it); logs go to stderr.
     println!("treeon listening on http://{addr}/");
+    match &state.viewer_dir {
+        Some(dir) => {
+            tracing::info!(dir = %dir.display(), "map viewer");
+            println!("  map viewer: http://{addr}/");
+        }
+        None => tracing::warn!("no built map viewer found (make viewer): / answers 404"),
+    }
     if let Some(ds) = state.datasets.first() {
         let c = ds.bounds_mercator.centre();
         if let Some(t) = treeon_tiles::TileId::containing(18, c[0], c[1]) {

@@ -5,6 +5,8 @@
 
 use serde_json::{Value, json};
 
+use treeon_tiles::warp::ImageFormat;
+
 use crate::app::TileFormat;
 
 fn path_param(name: &str, description: &str, schema: Value) -> Value {
@@ -34,6 +36,9 @@ fn tile_operation(named: bool) -> Value {
         json!({"name": "crs", "in": "query", "required": false,
                "description": "las, laz only: CRS of the coordinates (dataset: the dataset's own; 4978: WGS84 ECEF; 3857: web mercator)",
                "schema": {"type": "string", "enum": ["dataset", "4978", "3857"], "default": "dataset"}}),
+        json!({"name": "v", "in": "query", "required": false,
+               "description": "glb only, ignored: the cache buster CesiumJS appends to content requests (the tileset's asset.tilesetVersion)",
+               "schema": {"type": "string"}}),
         json!({"name": "geometry", "in": "query", "required": false,
                "description": "json only: each feature's geometry, the apex Point or the crown Polygon",
                "schema": {"type": "string", "enum": ["apex", "crown"], "default": "apex"}}),
@@ -96,6 +101,116 @@ fn tileset_operation(named: bool) -> Value {
     })
 }
 
+fn raster_operation(named: bool, heights: bool) -> Value {
+    let mut params = Vec::new();
+    if named {
+        params.push(path_param(
+            "name",
+            "Dataset name (see /datasets)",
+            json!({"type": "string"}),
+        ));
+    }
+    let int = json!({"type": "integer", "minimum": 0});
+    let formats: Vec<&str> = if heights {
+        vec!["f32"]
+    } else {
+        ImageFormat::ALL.map(ImageFormat::extension).to_vec()
+    };
+    params.extend([
+        path_param(
+            "z",
+            "Zoom (within the dataset's min_zoom..max_zoom)",
+            json!({"type": "integer", "minimum": 0, "maximum": 30}),
+        ),
+        path_param(
+            "x",
+            "Column, 0 at the antimeridian, growing eastwards",
+            int.clone(),
+        ),
+        path_param("y", "Row, 0 at the north edge, growing southwards", int),
+        path_param(
+            "format",
+            "Encoding",
+            json!({"type": "string", "enum": formats}),
+        ),
+    ]);
+    if heights {
+        params.push(json!({"name": "surface", "in": "query", "required": false,
+            "description": "dsm: the surface model (the 2.5D view; the CHM for CHM-only datasets); dtm: the ground (0 for CHM-only datasets; 404 no_dtm for DSM-only ones)",
+            "schema": {"type": "string", "enum": ["dsm", "dtm"], "default": "dsm"}}));
+    }
+    let content = if heights {
+        json!({"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}})
+    } else {
+        ImageFormat::ALL
+            .iter()
+            .map(|f| {
+                (
+                    f.content_type().to_owned(),
+                    json!({"schema": {"type": "string", "format": "binary"}}),
+                )
+            })
+            .collect::<serde_json::Map<String, Value>>()
+            .into()
+    };
+    let (summary, description) = if heights {
+        (
+            "A heightmap of the DSM or DTM over one XYZ tile",
+            "65 × 65 little-endian float32 heights (metres, the rasters' values) at points spaced evenly from the tile's west to east and north to south edge, both included, row-major from the north-west corner; NaN where the raster has no data. Warped to web mercator through GDAL (bilinear).",
+        )
+    } else {
+        (
+            "The orthophoto over one XYZ tile",
+            "256 × 256 pixels reprojected to web mercator through GDAL (bilinear, from the overview level nearest the tile's resolution). png: RGBA, transparent outside the data; jpg: RGB, black outside the data.",
+        )
+    };
+    json!({
+        "summary": if named { format!("{summary} of a named dataset") } else { format!("{summary} of the first dataset") },
+        "description": description,
+        "parameters": params,
+        "responses": {
+            "200": {"description": "The tile", "content": content,
+                    "headers": {"ETag": {"description": "Strong tag from the content hash; -gzip / -br appended for compressed bodies", "schema": {"type": "string"}},
+                                "Cache-Control": {"description": "public, max-age=N (cache_max_age)", "schema": {"type": "string"}},
+                                "X-Treeon-Cache": {"description": "hit, miss or joined", "schema": {"type": "string", "enum": ["hit", "miss", "joined"]}}}},
+            "304": {"description": "Not Modified: If-None-Match names the current ETag"},
+            "400": error("invalid_tile, invalid_path, invalid_query, unknown_format, missing_format or tile_too_large (the tile would read more than 4096² source pixels: add overviews)"),
+            "404": error(if heights { "outside_data (the tile misses the raster), no_dtm, zoom_out_of_range, unknown_dataset or no_dataset" } else { "outside_data (the tile misses the orthophoto), zoom_out_of_range, unknown_dataset or no_dataset" }),
+            "414": error("uri_too_long"),
+            "500": error(if heights { "heights_failed" } else { "ortho_failed" }),
+            "503": {"description": "overloaded: every compute slot busy and the queue full",
+                    "headers": {"Retry-After": {"description": "Seconds", "schema": {"type": "integer"}}},
+                    "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}},
+            "504": error("timeout"),
+        }
+    })
+}
+
+fn viewer_operations() -> (Value, Value) {
+    let page = json!({
+        "summary": "The map viewer (CesiumJS): the orthophoto, the 3D trees of tileset.json, a 2.5D DSM toggle; ?dataset=NAME picks the dataset",
+        "responses": {
+            "200": {"description": "The page", "content": {"text/html": {"schema": {"type": "string"}}},
+                    "headers": {"ETag": {"description": "From the file's path, size and modification time", "schema": {"type": "string"}},
+                                "Cache-Control": {"description": "no-cache (revalidated on every load)", "schema": {"type": "string"}}}},
+            "304": {"description": "Not Modified"},
+            "404": error("viewer_not_installed: no built viewer (make viewer, or viewer_dir)"),
+        }
+    });
+    let asset = json!({
+        "summary": "A file of the built viewer (Cesium's Build/Cesium under cesium/, the page's script and styles); precompressed br/gzip served as the client accepts",
+        "parameters": [path_param("path", "File path inside the built viewer", json!({"type": "string"}))],
+        "responses": {
+            "200": {"description": "The file", "content": {"*/*": {"schema": {"type": "string", "format": "binary"}}},
+                    "headers": {"Cache-Control": {"description": "public, max-age=N (cache_max_age)", "schema": {"type": "string"}}}},
+            "206": {"description": "Partial Content (Range)"},
+            "304": {"description": "Not Modified"},
+            "404": error("not_found (no such file) or viewer_not_installed"),
+        }
+    });
+    (page, asset)
+}
+
 fn purge_operation() -> Value {
     json!({
         "summary": "Removes tile cache entries: all, a dataset's, or those overlapping a bbox in a zoom range",
@@ -121,6 +236,7 @@ fn simple(summary: &str, content_type: &str) -> Value {
 
 /// The document.
 pub fn document() -> Value {
+    let (page, asset) = viewer_operations();
     json!({
         "openapi": "3.0.3",
         "info": {
@@ -141,6 +257,12 @@ pub fn document() -> Value {
             "/metrics": {"get": simple("Prometheus metrics", "text/plain")},
             "/openapi.json": {"get": simple("This document", "application/json")},
             "/admin/purge": {"post": purge_operation()},
+            "/": {"get": page},
+            "/viewer/{path}": {"get": asset},
+            "/ortho/{z}/{x}/{y}.{format}": {"get": raster_operation(false, false)},
+            "/datasets/{name}/ortho/{z}/{x}/{y}.{format}": {"get": raster_operation(true, false)},
+            "/heights/{z}/{x}/{y}.{format}": {"get": raster_operation(false, true)},
+            "/datasets/{name}/heights/{z}/{x}/{y}.{format}": {"get": raster_operation(true, true)},
         },
         "components": {"securitySchemes": {"bearer": {"type": "http", "scheme": "bearer"}}, "schemas": {
             "Error": {"type": "object", "required": ["error", "message"],
@@ -161,9 +283,11 @@ pub fn document() -> Value {
 }
 
 /// An OpenAPI path as the router spells it: the tile routes take `{y}.{format}` as one
-/// segment, `{file}`.
+/// segment, `{file}`; the viewer's files are a wildcard, `{*path}`.
 pub fn router_path(openapi_path: &str) -> String {
-    openapi_path.replace("{y}.{format}", "{file}")
+    openapi_path
+        .replace("{y}.{format}", "{file}")
+        .replace("/viewer/{path}", "/viewer/{*path}")
 }
 
 #[cfg(test)]
@@ -265,7 +389,8 @@ mod tests {
                 .replace("{z}", "18")
                 .replace("{x}", "143137")
                 .replace("{y}", "90501")
-                .replace("{format}", "glb");
+                .replace("{format}", "glb")
+                .replace("{path}", "index.html");
             let resp = app
                 .clone()
                 .oneshot(

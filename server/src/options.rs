@@ -97,6 +97,12 @@ pub struct ServeOptions {
     #[arg(long, env = "TREEON_REQUEST_TIMEOUT", value_name = "SECONDS")]
     pub request_timeout: Option<f64>,
 
+    /// The built map viewer served at `/` (`viewer/dist` after `make viewer`) [default: the
+    /// first built one of ./viewer/dist, beside the binary in a checkout, and
+    /// /usr/share/treeon/viewer].
+    #[arg(long, env = "TREEON_VIEWER_DIR", value_name = "DIR")]
+    pub viewer_dir: Option<PathBuf>,
+
     /// Datasets to serve (config file only). None: the embedded demo region.
     #[arg(skip)]
     #[serde(default)]
@@ -143,6 +149,8 @@ pub struct Config {
     pub http: HttpConfig,
     pub load: LoadConfig,
     pub admin_token: Option<String>,
+    /// The built viewer; none found: `/` answers 404 `viewer_not_installed`.
+    pub viewer_dir: Option<PathBuf>,
 }
 
 /// Response headers.
@@ -221,7 +229,10 @@ impl ServeOptions {
                 fix(p);
             }
         }
-        for dir in [&mut opts.data_dir, &mut opts.model].into_iter().flatten() {
+        for dir in [&mut opts.data_dir, &mut opts.model, &mut opts.viewer_dir]
+            .into_iter()
+            .flatten()
+        {
             fix(dir);
         }
         if let Some(index) = &mut opts.cache_index
@@ -299,6 +310,17 @@ impl ServeOptions {
                 "admin_token must be at least 16 printable ASCII characters, without spaces"
             );
         }
+        let viewer_dir = match self.viewer_dir.or(file.viewer_dir) {
+            Some(d) => {
+                anyhow::ensure!(
+                    crate::viewer::is_viewer_dir(&d),
+                    "viewer_dir {}: no built viewer there (index.html and cesium/Cesium.js); build it with `make viewer`",
+                    d.display()
+                );
+                Some(d)
+            }
+            None => crate::viewer::default_viewer_dir(),
+        };
         Ok(Config {
             listen: self
                 .listen
@@ -316,6 +338,7 @@ impl ServeOptions {
             },
             load,
             admin_token,
+            viewer_dir,
         })
     }
 }

@@ -11,10 +11,11 @@
 //!   read would exceed [`MAX_READ_PIXELS`] source pixels is refused
 //!   ([`TilesError::TileTooLarge`]): without overviews, shallow zooms would read a large
 //!   orthophoto whole for each tile.
-//! - Outside the data: a tile that does not overlap the source raster is `None` (the
-//!   server answers 404); in a partly covered tile, PNG pixels outside are transparent
-//!   (alpha 0, from a mask band GDAL derives from the source's nodata, alpha or mask), JPEG
-//!   pixels black, heights NaN.
+//! - Outside the data: a tile that overlaps neither the source raster nor the dataset's
+//!   WGS84 bounds (as `/datasets` reports them) is `None` (the server answers 404), so a
+//!   client that keeps to the advertised bounds never meets a 404; elsewhere PNG pixels
+//!   without data are transparent (alpha 0, from a mask band GDAL derives from the source's
+//!   nodata, alpha or mask), JPEG pixels black, heights NaN.
 //! - Heightmaps are `HEIGHTMAP_SIZE` × `HEIGHTMAP_SIZE` samples at points spaced evenly from
 //!   the tile's west to east and north to south edge, both edges included (so adjacent
 //!   tiles share their edge samples, as terrain meshes need), row-major from the north-west
@@ -260,7 +261,7 @@ fn mem_raster<T: gdal::raster::GdalType>(
 }
 
 /// The orthophoto tile `tile`, `IMAGE_TILE_PX` square, encoded as `format`; `None` when the
-/// tile does not overlap the orthophoto.
+/// tile overlaps neither the orthophoto nor the dataset's WGS84 bounds.
 pub fn ortho_tile(
     ds: &Dataset,
     tile: TileId,
@@ -268,8 +269,17 @@ pub fn ortho_tile(
 ) -> Result<Option<Vec<u8>>, TilesError> {
     let source = &ds.orthophoto;
     let layout = Layout::Pixels(IMAGE_TILE_PX);
+    let n = IMAGE_TILE_PX;
+    let in_bounds = tile.lonlat_bounds().intersects(&ds.bounds_lonlat);
+    let empty = || -> Result<Option<Vec<u8>>, TilesError> {
+        if !in_bounds {
+            return Ok(None);
+        }
+        let planes = vec![vec![0u8; n * n]; 4];
+        encode_image(&planes, format).map(Some)
+    };
     let Some(src) = open_for_tile(source, tile, layout, MAX_READ_PIXELS)? else {
-        return Ok(None);
+        return empty();
     };
     // RGB + an alpha band derived from the source's mask (nodata, alpha or mask band);
     // a 4-band source already has its alpha.
@@ -281,7 +291,7 @@ pub fn ortho_tile(
     } else {
         build_vrt(Some(Path::new("")), &[&src], None).map_err(|e| gdal_err(source, "VRT", e))?
     };
-    let mut dst = mem_raster::<u8>(source, tile, layout, 4)?;
+    let dst = mem_raster::<u8>(source, tile, layout, 4)?;
     for (i, ci) in [
         ColorInterpretation::RedBand,
         ColorInterpretation::GreenBand,
@@ -298,7 +308,6 @@ pub fn ortho_tile(
             .map_err(|e| gdal_err(source, "tile band", e))?;
     }
     gdal::raster::reproject(&rgba, &dst).map_err(|e| gdal_err(source, "warp", e))?;
-    let n = IMAGE_TILE_PX;
     let mut planes = Vec::with_capacity(4);
     for b in 1..=4 {
         let band = dst
@@ -311,16 +320,21 @@ pub fn ortho_tile(
     }
     if planes[3].iter().all(|&a| a == 0) {
         // Overlapping the raster's box but not its data (a rotated or ragged footprint).
-        return Ok(None);
+        return empty();
     }
-    let bytes = match format {
-        ImageFormat::Png => encode(&planes, n, "PNG", &[("ZLEVEL", "6")])?,
+    encode_image(&planes, format).map(Some)
+}
+
+/// Encodes RGBA planes of an image tile.
+fn encode_image(planes: &[Vec<u8>], format: ImageFormat) -> Result<Vec<u8>, TilesError> {
+    let n = IMAGE_TILE_PX;
+    match format {
+        ImageFormat::Png => encode(planes, n, "PNG", &[("ZLEVEL", "6")]),
         ImageFormat::Jpeg => {
             let q = JPEG_QUALITY.to_string();
-            encode(&planes[..3], n, "JPEG", &[("QUALITY", q.as_str())])?
+            encode(&planes[..3], n, "JPEG", &[("QUALITY", q.as_str())])
         }
-    };
-    Ok(Some(bytes))
+    }
 }
 
 /// Writes 8-bit planes through a GDAL driver into memory and returns the file's bytes.
@@ -333,7 +347,7 @@ fn encode(
     static SEQ: AtomicU64 = AtomicU64::new(0);
     let err = |e: gdal::errors::GdalError| TilesError::Encode(format!("{driver} tile: {e}"));
     let mem = DriverManager::get_driver_by_name("MEM").map_err(err)?;
-    let mut ds = mem
+    let ds = mem
         .create_with_band_type::<u8, _>("", n, n, planes.len())
         .map_err(err)?;
     for (i, p) in planes.iter().enumerate() {
@@ -358,8 +372,8 @@ fn encode(
 }
 
 /// The heightmap of `surface` over `tile`: `HEIGHTMAP_SIZE`² heights (row-major from the
-/// north-west corner, NaN where there is no data), or `None` when the tile misses the
-/// raster. A dataset without the surface (a DSM alone: its ground is estimated per tile)
+/// north-west corner, NaN where there is no data), or `None` when the tile overlaps neither
+/// the raster nor the dataset's WGS84 bounds. A dataset without the surface (a DSM alone: its ground is estimated per tile)
 /// answers [`TilesError::Unavailable`] for the DTM.
 pub fn height_tile(
     ds: &Dataset,
@@ -382,10 +396,12 @@ pub fn height_tile(
         }
     };
     let layout = Layout::EdgePoints(HEIGHTMAP_SIZE);
-    let Some(src) = open_for_tile(source, tile, layout, MAX_READ_PIXELS)? else {
-        return Ok(None);
-    };
     let n = HEIGHTMAP_SIZE;
+    let in_bounds = tile.lonlat_bounds().intersects(&ds.bounds_lonlat);
+    let empty = || in_bounds.then(|| vec![f32::NAN; n * n]);
+    let Some(src) = open_for_tile(source, tile, layout, MAX_READ_PIXELS)? else {
+        return Ok(empty());
+    };
     let dst = mem_raster::<f32>(source, tile, layout, 1)?;
     {
         let mut band = dst
@@ -417,7 +433,7 @@ pub fn height_tile(
         }
     }
     if heights.iter().all(|h| h.is_nan()) {
-        return Ok(None);
+        return Ok(empty());
     }
     Ok(Some(heights))
 }
