@@ -8,6 +8,8 @@ APT_TEST := python3 python3-venv
 APT_PG := postgresql
 # Only when no npm is on PATH (a Node.js from elsewhere brings its own npm).
 APT_NODE := nodejs npm
+# The map viewer's end-to-end test drives a headless Chromium (WebGL through SwiftShader).
+APT_BROWSER := chromium
 VENV := .venv
 PY := $(VENV)/bin/python
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
@@ -17,14 +19,16 @@ DATA_DIR ?= treeon-data
 TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
 export TREEON_REAL_DATA
 
-.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats
+.PHONY: demo test deps deps-test deps-node viewer build-release lint bench-synth bench-segmentation bench-model bench-formats
 
-## Builds the release binary and serves the embedded demo region (prints the URL).
-demo: deps build-release
-	./target/release/treeon serve --listen $(LISTEN) --data-dir $(DATA_DIR)
+## Builds the release binary and the map viewer, and serves the embedded demo region:
+## open the URL it prints (the map viewer at /).
+demo: deps viewer build-release
+	@echo "treeon demo: the map viewer opens at http://$(LISTEN)/ once the server is up"
+	./target/release/treeon serve --listen $(LISTEN) --data-dir $(DATA_DIR) --viewer-dir viewer/dist
 
 ## Runs every test: Rust unit and integration tests, then the end-to-end suite.
-test: deps deps-test
+test: deps deps-test viewer
 	cargo build --workspace --all-targets --locked
 	cargo test --workspace --locked
 	TREEON_BIN=$(CURDIR)/target/debug/treeon TREEON_TRAIN_BIN=$(CURDIR)/target/debug/treeon-train $(PY) -m pytest -q tests/e2e
@@ -48,8 +52,21 @@ deps-test:
 	@dpkg -s $(APT_PG) >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_PG); }
 	@[ -x $(PY) ] || python3 -m venv $(VENV)
 	@$(PY) -m pip install -q --disable-pip-version-check -r tests/requirements.txt
-	@command -v npm >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_NODE); }
+	@dpkg -s $(APT_BROWSER) >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_BROWSER); }
+	@$(MAKE) --no-print-directory deps-node
 	@[ tests/node_modules/.package-lock.json -nt tests/package-lock.json ] || npm ci --prefix tests --no-audit --no-fund --loglevel=error
+
+## Node.js and npm (Debian's when none is on PATH).
+deps-node:
+	@command -v npm >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_NODE); }
+
+## The map viewer served at / (docs/viewer.md): CesiumJS from npm (viewer/package-lock.json,
+## one `npm ci`) and the page, built into viewer/dist; rebuilt only when its inputs change.
+viewer: viewer/dist/build.json
+viewer/dist/build.json: viewer/package-lock.json viewer/build.mjs $(wildcard viewer/src/*)
+	@$(MAKE) --no-print-directory deps-node
+	@[ viewer/node_modules/.package-lock.json -nt viewer/package-lock.json ] || npm ci --prefix viewer --no-audit --no-fund --loglevel=error
+	node viewer/build.mjs
 
 ## Formatting and lints (run before committing).
 lint:

@@ -1,10 +1,22 @@
 # Multi-stage build of the treeon server. Build from the repository root:
 #   docker build -f docker/Dockerfile -t treeon .
-# Run (demo region, state in a volume):
+# Run (demo region, state in a volume; the map viewer at http://localhost:8080/):
 #   docker run -p 8080:8080 -v treeon-data:/var/lib/treeon treeon
 # Own data: mount rasters and a config file, e.g.
 #   docker run -p 8080:8080 -v /data:/data:ro -v $PWD/treeon.toml:/etc/treeon.toml:ro \
 #     -e TREEON_CONFIG=/etc/treeon.toml treeon
+
+# The map viewer (CesiumJS from npm, no CDN): built once, copied into the runtime image.
+FROM debian:bookworm-slim AS viewer
+RUN apt-get update \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends nodejs npm ca-certificates \
+ && rm -rf /var/lib/apt/lists/*
+WORKDIR /src/viewer
+COPY viewer/package.json viewer/package-lock.json ./
+RUN npm ci --no-audit --no-fund --loglevel=error
+COPY viewer/build.mjs ./
+COPY viewer/src ./src
+RUN node build.mjs /usr/share/treeon/viewer
 
 FROM rust:1.95-bookworm AS build
 RUN apt-get update \
@@ -24,9 +36,11 @@ RUN apt-get update \
  && useradd --system --home /var/lib/treeon treeon \
  && mkdir -p /var/lib/treeon && chown treeon /var/lib/treeon
 COPY --from=build /usr/local/bin/treeon /usr/local/bin/treeon-train /usr/local/bin/
+COPY --from=viewer /usr/share/treeon/viewer /usr/share/treeon/viewer
 USER treeon
 ENV TREEON_LISTEN=0.0.0.0:8080 \
     TREEON_DATA_DIR=/var/lib/treeon \
+    TREEON_VIEWER_DIR=/usr/share/treeon/viewer \
     TREEON_LOG_FORMAT=json
 EXPOSE 8080
 VOLUME /var/lib/treeon

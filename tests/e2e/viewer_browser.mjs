@@ -3,9 +3,9 @@
 //
 //   node viewer_browser.mjs URL OUT_DIR APEXES_JSON
 //
-// Loads URL (the page at /), waits for window.treeonReady, then takes three screenshots of
-// the same view: trees.png (the 3D trees on the DTM), bare.png (the same without the trees)
-// and surface.png (the 2.5D DSM toggle). It projects the tree apexes (APEXES_JSON: a list of
+// Loads URL (the page at /), waits for window.treeonReady, then takes screenshots of the
+// same view: trees.png (the 3D trees on the DTM), picked.png (after a click on a tree),
+// bare.png (the same without the trees) and surface.png (the 2.5D DSM toggle). It projects the tree apexes (APEXES_JSON: a list of
 // {id, lon, lat, h}) to window pixels, clicks on trees until one pick shows its properties
 // in the panel, and prints one JSON object: console errors, page errors, failed requests,
 // requests to anything but URL's origin (refused: the page must work offline), timings,
@@ -95,6 +95,9 @@ try {
       });
       if (shown) {
         result.pick = { clicked: { id: a.id, x: a.x, y: a.y + dy }, panel: shown };
+        // The picked tree highlighted, its properties in the panel.
+        await page.evaluate(() => new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r))));
+        await page.screenshot({ path: join(outDir, "picked.png") });
         break;
       }
     }
