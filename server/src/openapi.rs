@@ -205,7 +205,7 @@ fn viewer_operations() -> (Value, Value) {
                     "headers": {"Cache-Control": {"description": "public, max-age=N (cache_max_age)", "schema": {"type": "string"}}}},
             "206": {"description": "Partial Content (Range)"},
             "304": {"description": "Not Modified"},
-            "404": error("not_found (no such file) or viewer_not_installed"),
+            "404": error("file_not_found (no such file; paths cannot leave the folder) or viewer_not_installed"),
         }
     });
     (page, asset)

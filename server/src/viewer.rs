@@ -395,7 +395,7 @@ async fn serve_file(state: &SharedState, path: &str, mut req: Request) -> Respon
     };
     match resp.status() {
         StatusCode::NOT_FOUND => {
-            return ApiError::not_found("not_found", format!("no viewer file {path}"))
+            return ApiError::not_found("file_not_found", format!("no viewer file {path}"))
                 .into_response();
         }
         s if s != StatusCode::OK && s != StatusCode::PARTIAL_CONTENT => return resp,

@@ -192,7 +192,7 @@ def test_ortho_tile_at_the_edge_is_transparent_outside(viewer_server, demo):
         ("/heights/18/143137/90501.f32?surface=chm", 400, "invalid_query"),
         ("/heights/18/143137/90501.png", 400, "unknown_format"),
         ("/heights/18/0/0.f32", 404, "outside_data"),
-        ("/viewer/nope.js", 404, "not_found"),
+        ("/viewer/nope.js", 404, "file_not_found"),
     ],
 )
 def test_raster_and_viewer_errors(viewer_server, path, status, code):
@@ -276,7 +276,7 @@ def test_page_and_assets_are_served_offline_ready(viewer_server):
         conn.request("GET", path)
         r = conn.getresponse()
         assert r.status == 404, path
-        assert json.loads(r.read())["error"] == "not_found"
+        assert json.loads(r.read())["error"] == "file_not_found"
         conn.close()
 
 
