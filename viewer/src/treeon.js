@@ -142,6 +142,18 @@ async function main() {
   const rect = Cesium.Rectangle.fromDegrees(west, south, east, north);
   const centre = Cesium.Rectangle.center(rect);
   $("dataset").textContent = `${ds.name} · ${ds.crs.name ?? "EPSG:" + ds.crs.epsg}`;
+  if (datasets.length > 1) {
+    // Several datasets: a picker that reloads the page on the chosen one.
+    const pick = document.createElement("select");
+    pick.setAttribute("aria-label", "Dataset");
+    for (const d of datasets) pick.add(new Option(d.name, d.name, false, d.name === ds.name));
+    pick.addEventListener("change", () => {
+      const q = new URLSearchParams(window.location.search);
+      q.set("dataset", pick.value);
+      window.location.search = q.toString();
+    });
+    $("dataset").prepend(pick, " ");
+  }
   $("model").textContent = ds.model_is_network
     ? `points by ${ds.model_version}`
     : `points by ${ds.model_version} (the geometric stand-in, not the trained network)`;
