@@ -678,6 +678,7 @@ async fn datasets(State(state): State<SharedState>) -> Json<serde_json::Value> {
                 "tileset_zoom": d.tileset_zoom(),
                 "ortho": format!("/datasets/{}/ortho/{{z}}/{{x}}/{{y}}.png", d.name()),
                 "heights": format!("/datasets/{}/heights/{{z}}/{{x}}/{{y}}.f32", d.name()),
+                "height_surfaces": treeon_tiles::warp::surfaces(d).iter().map(|s| s.name()).collect::<Vec<_>>(),
             })
         })
         .collect();

@@ -244,6 +244,43 @@ def test_heightmap_at_the_edge_is_nan_outside(viewer_server, demo):
     assert np.isnan(h[:, -1]).all() and np.isfinite(h[:, 0]).any()
 
 
+def test_two_datasets_one_without_dtm(demo_region, tmp_path):
+    """The short routes serve the first dataset, the named ones each; a DSM-only dataset
+    lists no dtm surface and answers no_dtm for it (the viewer then puts its trees on the
+    DSM)."""
+    region, _ = demo_region
+    (tmp_path / "two.toml").write_text(
+        f"""
+[[datasets]]
+name = "alpha"
+orthophoto = "{region / 'ortho.tif'}"
+dsm = "{region / 'dsm.tif'}"
+dtm = "{region / 'dtm.tif'}"
+
+[[datasets]]
+name = "beta"
+orthophoto = "{region / 'ortho.tif'}"
+dsm = "{region / 'dsm.tif'}"
+"""
+    )
+    s = start_server(tmp_path / "data", args=["--config", str(tmp_path / "two.toml"), "--viewer-dir", str(VIEWER_DIST)])
+    try:
+        _, body = s.get_json("/datasets")
+        by_name = {d["name"]: d for d in body["datasets"]}
+        assert by_name["alpha"]["height_surfaces"] == ["dsm", "dtm"]
+        assert by_name["beta"]["height_surfaces"] == ["dsm"]
+        assert by_name["beta"]["ortho"] == "/datasets/beta/ortho/{z}/{x}/{y}.png"
+        z, x, y = centre_tile(by_name["alpha"], 18)
+        short = s.get(f"/ortho/{z}/{x}/{y}.jpg")[2]
+        assert s.get(f"/datasets/alpha/ortho/{z}/{x}/{y}.jpg")[2] == short
+        assert s.get(f"/datasets/beta/ortho/{z}/{x}/{y}.jpg")[2] == short, "the same orthophoto"
+        assert error(s, f"/datasets/beta/heights/{z}/{x}/{y}.f32?surface=dtm") == (404, "no_dtm")
+        assert s.get(f"/datasets/beta/heights/{z}/{x}/{y}.f32")[0] == 200
+        assert s.get(f"/heights/{z}/{x}/{y}.f32?surface=dtm")[0] == 200
+    finally:
+        assert s.stop() == 0, s.log()
+
+
 # --- the page and its files -------------------------------------------------------------
 
 

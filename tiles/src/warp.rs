@@ -390,8 +390,7 @@ pub fn height_tile(
         (Heights::Surface { .. }, Surface::Dtm) => {
             return Err(TilesError::Unavailable {
                 dataset: ds.name().to_owned(),
-                what: "a DTM (the dataset has a DSM alone; its ground is estimated per tile)"
-                    .into(),
+                what: "DTM (it has a DSM alone; its ground is estimated per tile)".into(),
             });
         }
     };
@@ -436,6 +435,14 @@ pub fn height_tile(
         return Ok(empty());
     }
     Ok(Some(heights))
+}
+
+/// The surfaces [`height_tile`] serves for a dataset: both, but no DTM for a DSM alone.
+pub fn surfaces(ds: &Dataset) -> &'static [Surface] {
+    match ds.heights {
+        Heights::Surface { .. } => &[Surface::Dsm],
+        _ => &[Surface::Dsm, Surface::Dtm],
+    }
 }
 
 /// Little-endian bytes of a heightmap (the `.f32` tile format).

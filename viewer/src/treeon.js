@@ -113,21 +113,16 @@ async function zoomIn(load, maxZoom, x, y, level, n) {
   return out;
 }
 
-/// The ground height the flat surroundings sit at: the median DTM height (DSM when there is
-/// no DTM) of the tile holding the dataset's centre at its shallowest zoom.
+/// The surface under the trees (the DTM; the DSM for a dataset that has no DTM) and the
+/// height the flat surroundings sit at: its median over the tile holding the dataset's
+/// centre at the shallowest zoom.
 async function baseHeight(ds, centre) {
+  const ground = (ds.height_surfaces ?? ["dsm", "dtm"]).includes("dtm") ? "dtm" : "dsm";
   const z = ds.min_zoom;
   const xy = tiling.positionToTileXY(centre, z);
-  for (const surface of ["dtm", "dsm"]) {
-    try {
-      const buf = await fetchOk(`datasets/${encodeURIComponent(ds.name)}/heights/${z}/${xy.x}/${xy.y}.f32?surface=${surface}`);
-      const h = Array.from(new Float32Array(buf)).filter(Number.isFinite).sort((a, b) => a - b);
-      if (h.length) return { base: h[Math.floor(h.length / 2)], ground: surface };
-    } catch (e) {
-      if (!String(e.message).includes("no_dtm")) throw e;
-    }
-  }
-  return { base: 0, ground: "dsm" };
+  const buf = await fetchOk(`datasets/${encodeURIComponent(ds.name)}/heights/${z}/${xy.x}/${xy.y}.f32?surface=${ground}`);
+  const h = Array.from(new Float32Array(buf)).filter(Number.isFinite).sort((a, b) => a - b);
+  return { base: h.length ? h[Math.floor(h.length / 2)] : 0, ground };
 }
 
 const PROPS = ["id", "height_m", "crown_diameter_m", "isolated", "confidence"];
@@ -141,7 +136,8 @@ async function main() {
   const [west, south, east, north] = ds.bounds;
   const rect = Cesium.Rectangle.fromDegrees(west, south, east, north);
   const centre = Cesium.Rectangle.center(rect);
-  $("dataset").textContent = `${ds.name} · ${ds.crs.name ?? "EPSG:" + ds.crs.epsg}`;
+  const crsName = ds.crs.name ?? `EPSG:${ds.crs.epsg}`;
+  $("dataset").textContent = datasets.length > 1 ? crsName : `${ds.name} · ${crsName}`;
   if (datasets.length > 1) {
     // Several datasets: a picker that reloads the page on the chosen one.
     const pick = document.createElement("select");
