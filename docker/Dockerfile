@@ -1,6 +1,6 @@
 # Multi-stage build of the treeon server. Build from the repository root:
 #   docker build -f docker/Dockerfile -t treeon .
-# Run (demo region, state in a volume; the map viewer at http://localhost:8080/):
+# Run (demo region, state in a volume):
 #   docker run -p 8080:8080 -v treeon-data:/var/lib/treeon treeon
 # Own data: mount rasters and a config file, e.g.
 #   docker run -p 8080:8080 -v /data:/data:ro -v $PWD/treeon.toml:/etc/treeon.toml:ro \
@@ -35,8 +35,9 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --home /var/lib/treeon treeon \
  && mkdir -p /var/lib/treeon && chown treeon /var/lib/treeon
-COPY --from=build /usr/local/bin/treeon /usr/local/bin/treeon-train /usr/local/bin/
+# The map viewer at http://localhost:8080/ (TREEON_VIEWER_DIR).
 COPY --from=viewer /usr/share/treeon/viewer /usr/share/treeon/viewer
+COPY --from=build /usr/local/bin/treeon /usr/local/bin/treeon-train /usr/local/bin/
 USER treeon
 ENV TREEON_LISTEN=0.0.0.0:8080 \
     TREEON_DATA_DIR=/var/lib/treeon \

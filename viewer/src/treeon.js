@@ -55,19 +55,20 @@ async function fetchOk(url, as) {
 function heightsTerrain(ds, base, rect, surface) {
   const n = HEIGHTMAP;
   const flat = new Float32Array(n * n).fill(base);
+  // The max_zoom heightmaps, which deeper tiles are interpolated from (the last 256).
   const cache = new Map();
   const url = (z, x, y) => `datasets/${encodeURIComponent(ds.name)}/heights/${z}/${x}/${y}.f32?surface=${surface}`;
+  const fetchHeights = (z, x, y) =>
+    fetchOk(url(z, x, y)).then((buf) => {
+      const h = new Float32Array(buf);
+      if (h.length !== n * n) throw new Error(`${url(z, x, y)}: ${h.length} heights, not ${n * n}`);
+      return h.map((v) => (Number.isFinite(v) ? v : base));
+    });
   const load = (z, x, y) => {
     const key = `${z}/${x}/${y}`;
     if (!cache.has(key)) {
-      cache.set(
-        key,
-        fetchOk(url(z, x, y)).then((buf) => {
-          const h = new Float32Array(buf);
-          if (h.length !== n * n) throw new Error(`${url(z, x, y)}: ${h.length} heights, not ${n * n}`);
-          return h.map((v) => (Number.isFinite(v) ? v : base));
-        }),
-      );
+      cache.set(key, fetchHeights(z, x, y));
+      if (cache.size > 256) cache.delete(cache.keys().next().value);
     }
     return cache.get(key);
   };
@@ -76,13 +77,18 @@ function heightsTerrain(ds, base, rect, surface) {
     height: n,
     tilingScheme: tiling,
     callback: (x, y, level) => {
-      if (level < ds.min_zoom) return flat;
-      if (!Cesium.Rectangle.intersection(tiling.tileXYToRectangle(x, y, level), rect)) return flat;
+      // A copy each time: Cesium keeps (and may hand to a worker) each tile's buffer.
+      if (level < ds.min_zoom) return flat.slice();
+      if (!Cesium.Rectangle.intersection(tiling.tileXYToRectangle(x, y, level), rect)) return flat.slice();
       const promise =
-        level <= ds.max_zoom ? load(level, x, y) : zoomIn(load, ds.max_zoom, x, y, level, n);
+        level < ds.max_zoom
+          ? fetchHeights(level, x, y)
+          : level === ds.max_zoom
+            ? load(level, x, y).then((h) => h.slice())
+            : zoomIn(load, ds.max_zoom, x, y, level, n);
       return promise.catch((e) => {
         report(`${surface} heights ${level}/${x}/${y}`, e);
-        return flat;
+        return flat.slice();
       });
     },
   });
