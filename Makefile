@@ -19,7 +19,7 @@ DATA_DIR ?= treeon-data
 TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
 export TREEON_REAL_DATA
 
-.PHONY: demo test deps deps-test deps-node viewer build-release lint bench-synth bench-segmentation bench-model bench-formats
+.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats
 
 ## Builds the release binary and the map viewer, and serves the embedded demo region:
 ## open the URL it prints (the map viewer at /).
@@ -55,6 +55,8 @@ deps-test:
 	@dpkg -s $(APT_BROWSER) >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $(APT_BROWSER); }
 	@$(MAKE) --no-print-directory deps-node
 	@[ tests/node_modules/.package-lock.json -nt tests/package-lock.json ] || npm ci --prefix tests --no-audit --no-fund --loglevel=error
+
+.PHONY: deps-node viewer
 
 ## Node.js and npm (Debian's when none is on PATH).
 deps-node:

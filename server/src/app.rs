@@ -44,13 +44,13 @@ pub struct AppState {
     pub tilesets: HashMap<String, tokio::sync::OnceCell<Entry>>,
     /// Tile computations: single-flight, through the cache when there is one.
     pub flights: Arc<Flights<ApiError>>,
+    /// The built map viewer served at `/` (see [`crate::viewer`]); none: `/` answers 404.
+    pub viewer_dir: Option<PathBuf>,
     /// Bounds the tiles computed at once (CPU- and memory-heavy) and those waiting.
     pub load: Load,
     pub http: HttpConfig,
     /// Bearer token of the admin endpoints; none: they are off.
     pub admin_token: Option<String>,
-    /// The built map viewer served at `/` (see [`crate::viewer`]); none: `/` answers 404.
-    pub viewer_dir: Option<PathBuf>,
 }
 
 impl AppState {
@@ -71,6 +71,7 @@ impl AppState {
         Self {
             load: Load::new(load, &metrics),
             metrics,
+            viewer_dir: None,
             datasets,
             model,
             data_dir,
@@ -78,7 +79,6 @@ impl AppState {
             flights: Arc::new(Flights::new(cache)),
             http,
             admin_token,
-            viewer_dir: None,
         }
     }
 
@@ -524,7 +524,7 @@ pub fn encode_tile(
 }
 
 /// A 200 with the entry's bytes, its `ETag` and the configured `Cache-Control`.
-pub(crate) fn cacheable(state: &AppState, content_type: &'static str, entry: &Entry) -> Response {
+fn cacheable(state: &AppState, content_type: &'static str, entry: &Entry) -> Response {
     let etag = HeaderValue::from_str(&entry.etag()).expect("hex in quotes");
     (
         [

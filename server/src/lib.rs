@@ -18,8 +18,8 @@ pub mod http;
 pub mod load;
 pub mod metrics;
 pub mod openapi;
-pub mod viewer;
 pub mod options;
+pub mod viewer;
 
 pub use app::{AppState, SharedState, router};
 pub use options::{CacheLocation, Config, HttpConfig, LoadConfig, LogFormat, ServeOptions};

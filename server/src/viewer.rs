@@ -22,7 +22,7 @@ use std::sync::Arc;
 use axum::body::Body;
 use axum::extract::rejection::PathRejection;
 use axum::extract::{Path, Query, Request, State};
-use axum::http::{HeaderValue, StatusCode, header};
+use axum::http::{HeaderName, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, get};
 use sha2::{Digest, Sha256};
@@ -33,8 +33,7 @@ use treeon_tiles::warp::{self, ImageFormat, Surface};
 use treeon_tiles::{Dataset, TileId, TilesError};
 
 use crate::app::{
-    QueryPairs, SharedState, cacheable, default_dataset, named_dataset, path_error, query_error,
-    tile_number,
+    QueryPairs, SharedState, default_dataset, named_dataset, path_error, query_error, tile_number,
 };
 use crate::error::ApiError;
 use crate::http;
@@ -289,12 +288,27 @@ async fn raster_tile(
     m.cache_requests
         .with_label_values(&[raster.format(), fetched.source.name()])
         .inc();
-    let mut resp = cacheable(&state, raster.content_type(), &fetched.entry);
-    resp.headers_mut().insert(
-        "x-treeon-cache",
-        HeaderValue::from_static(fetched.source.name()),
-    );
-    Ok(resp)
+    let entry = &fetched.entry;
+    let etag = HeaderValue::from_str(&entry.etag()).expect("hex in quotes");
+    Ok((
+        [
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static(raster.content_type()),
+            ),
+            (header::ETAG, etag),
+            (
+                header::CACHE_CONTROL,
+                http::cache_control(state.http.max_age),
+            ),
+            (
+                HeaderName::from_static("x-treeon-cache"),
+                HeaderValue::from_static(fetched.source.name()),
+            ),
+        ],
+        Body::from(entry.bytes.clone()),
+    )
+        .into_response())
 }
 
 /// A cold raster tile: a compute slot, then GDAL on a blocking thread.
