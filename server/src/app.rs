@@ -679,6 +679,8 @@ async fn datasets(State(state): State<SharedState>) -> Json<serde_json::Value> {
                 "ortho": format!("/datasets/{}/ortho/{{z}}/{{x}}/{{y}}.png", d.name()),
                 "heights": format!("/datasets/{}/heights/{{z}}/{{x}}/{{y}}.f32", d.name()),
                 "height_surfaces": treeon_tiles::warp::surfaces(d).iter().map(|s| s.name()).collect::<Vec<_>>(),
+                "ortho_native_zoom": treeon_tiles::warp::ortho_native_zoom(d),
+                "heights_native_zoom": treeon_tiles::warp::heights_native_zoom(d),
             })
         })
         .collect();

@@ -105,6 +105,8 @@ def test_ortho_tile_inside_the_data(viewer_server, demo, inventory):
     assert headers["cache-control"].startswith("public, max-age=")
     img = png(body)
     assert img.size == (256, 256) and img.mode == "RGBA"
+    # 0.3 m orthophoto pixels and 1 m DSM cells at 48.6° N: z19 tiles are as fine.
+    assert (demo["ortho_native_zoom"], demo["heights_native_zoom"]) == (19, 19)
     a = np.asarray(img).astype(int)
     assert (a[..., 3] == 255).all(), "a tile inside the data is opaque"
     assert a[..., :3].std() > 10, "the tile has content"
@@ -345,6 +347,12 @@ def test_viewer_renders_the_trees_in_chromium(viewer_server, inventory, artifact
     assert r["failed_requests"] == []
     assert r["console_errors"] == [] and r["page_errors"] == [] and r["errors_in_page"] == []
     assert r["timings"]["trees_ready_s"] < 300
+    # No raster tile deeper than the rasters' resolution was asked for (the viewer
+    # magnifies those), and the trees came from the tileset's content zoom.
+    _, body = viewer_server.get_json("/datasets")
+    ds = body["datasets"][0]
+    assert r["max_zoom"]["ortho"] <= ds["ortho_native_zoom"] and r["max_zoom"]["heights"] <= ds["heights_native_zoom"]
+    assert r["max_zoom"]["trees"] == ds["tileset_zoom"]
 
     trees = np.asarray(Image.open(out / "trees.png").convert("RGB")).astype(int)
     bare = np.asarray(Image.open(out / "bare.png").convert("RGB")).astype(int)

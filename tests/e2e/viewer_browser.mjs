@@ -22,7 +22,7 @@ const HEIGHT = 640;
 const t0 = Date.now();
 const since = () => (Date.now() - t0) / 1000;
 
-const result = { console_errors: [], page_errors: [], failed_requests: [], offline_violations: [], timings: {} };
+const result = { console_errors: [], page_errors: [], failed_requests: [], offline_violations: [], timings: {}, max_zoom: {} };
 const browser = await puppeteer.launch({
   executablePath: process.env.CHROMIUM ?? "/usr/bin/chromium",
   headless: true,
@@ -44,6 +44,9 @@ try {
   page.on("request", (req) => {
     const u = req.url();
     if (u.startsWith("data:") || u.startsWith("blob:") || u.startsWith(origin + "/")) {
+      // The deepest raster tiles asked for, per route.
+      const m = u.match(/\/(ortho|heights|trees)\/(\d+)\//);
+      if (m) result.max_zoom[m[1]] = Math.max(result.max_zoom[m[1]] ?? 0, Number(m[2]));
       req.continue();
     } else {
       result.offline_violations.push(u);

@@ -437,6 +437,45 @@ pub fn height_tile(
     Ok(Some(heights))
 }
 
+/// The shallowest zoom whose tiles, `steps` samples across, are at least as fine as the
+/// source cells of `cell_m` metres at latitude `lat_deg` (clamped to `min..=max`): deeper
+/// tiles add no detail, a client may as well magnify these.
+pub fn native_zoom(cell_m: f64, steps: usize, lat_deg: f64, min: u8, max: u8) -> u8 {
+    let ground = 2.0 * crate::tile::HALF_WORLD_M * lat_deg.to_radians().cos();
+    let z = (ground / (steps as f64 * cell_m)).log2().ceil();
+    if z.is_finite() {
+        (z.max(0.0) as u8).clamp(min, max)
+    } else {
+        max
+    }
+}
+
+/// [`native_zoom`] of the orthophoto's image tiles.
+pub fn ortho_native_zoom(ds: &Dataset) -> u8 {
+    let (px, py) = ds.orthophoto.pixel_size();
+    let c = &ds.config;
+    native_zoom(
+        px.min(py),
+        IMAGE_TILE_PX,
+        ds.bounds_lonlat.centre()[1],
+        c.min_zoom,
+        c.max_zoom,
+    )
+}
+
+/// [`native_zoom`] of the heightmaps (the DSM's or CHM's cells).
+pub fn heights_native_zoom(ds: &Dataset) -> u8 {
+    let (px, py) = ds.heights.primary().pixel_size();
+    let c = &ds.config;
+    native_zoom(
+        px.min(py),
+        HEIGHTMAP_SIZE - 1,
+        ds.bounds_lonlat.centre()[1],
+        c.min_zoom,
+        c.max_zoom,
+    )
+}
+
 /// The surfaces [`height_tile`] serves for a dataset: both, but no DTM for a DSM alone.
 pub fn surfaces(ds: &Dataset) -> &'static [Surface] {
     match ds.heights {
@@ -668,6 +707,20 @@ mod tests {
             assert_eq!(Surface::parse(s.name()), Some(s));
         }
         assert_eq!(Surface::parse("chm"), None);
+    }
+
+    #[test]
+    fn native_zooms() {
+        // 0.3 m orthophoto pixels at 48.6° N: z19 tiles have 0.2 m pixels, z18 0.41 m.
+        assert_eq!(native_zoom(0.3, 256, 48.57, 15, 21), 19);
+        // 1 m DSM cells, 64 steps per heightmap: z19 steps are 0.79 m, z18 1.58 m.
+        assert_eq!(native_zoom(1.0, 64, 48.57, 15, 21), 19);
+        // Clamped to the dataset's zooms.
+        assert_eq!(native_zoom(0.01, 256, 48.57, 15, 21), 21);
+        assert_eq!(native_zoom(100.0, 256, 48.57, 15, 21), 15);
+        // Exactly at a level's resolution: that level.
+        let z18 = 2.0 * crate::tile::HALF_WORLD_M / (1 << 18) as f64 / 256.0;
+        assert_eq!(native_zoom(z18, 256, 0.0, 0, 30), 18);
     }
 
     #[test]

@@ -51,11 +51,13 @@ async function fetchOk(url, as) {
 
 /// A terrain provider over the server's heightmaps of `surface` (dsm or dtm). Outside the
 /// dataset, and above it at zooms it does not serve, the ground is flat at `base` metres;
-/// past max_zoom the max_zoom heightmap is interpolated.
+/// past the rasters' native zoom (deeper tiles hold no more detail) its heightmaps are
+/// interpolated here instead of asked for.
 function heightsTerrain(ds, base, rect, surface) {
   const n = HEIGHTMAP;
+  const top = Math.min(ds.heights_native_zoom ?? ds.max_zoom, ds.max_zoom);
   const flat = new Float32Array(n * n).fill(base);
-  // The max_zoom heightmaps, which deeper tiles are interpolated from (the last 256).
+  // The heightmaps at the native zoom, which deeper tiles are interpolated from (the last 256).
   const cache = new Map();
   const url = (z, x, y) => `datasets/${encodeURIComponent(ds.name)}/heights/${z}/${x}/${y}.f32?surface=${surface}`;
   const fetchHeights = (z, x, y) =>
@@ -81,11 +83,11 @@ function heightsTerrain(ds, base, rect, surface) {
       if (level < ds.min_zoom) return flat.slice();
       if (!Cesium.Rectangle.intersection(tiling.tileXYToRectangle(x, y, level), rect)) return flat.slice();
       const promise =
-        level < ds.max_zoom
+        level < top
           ? fetchHeights(level, x, y)
-          : level === ds.max_zoom
+          : level === top
             ? load(level, x, y).then((h) => h.slice())
-            : zoomIn(load, ds.max_zoom, x, y, level, n);
+            : zoomIn(load, top, x, y, level, n);
       return promise.catch((e) => {
         report(`${surface} heights ${level}/${x}/${y}`, e);
         return flat.slice();
@@ -196,7 +198,8 @@ async function main() {
       tilingScheme: tiling,
       rectangle: rect,
       minimumLevel: ds.min_zoom,
-      maximumLevel: ds.max_zoom,
+      // Deeper tiles than the orthophoto's resolution add nothing: Cesium magnifies these.
+      maximumLevel: Math.min(ds.ortho_native_zoom ?? ds.max_zoom, ds.max_zoom),
       tileWidth: 256,
       tileHeight: 256,
       credit: `orthophoto: ${ds.name}, served by treeon`,
