@@ -65,7 +65,10 @@ pub fn default_viewer_dir() -> Option<PathBuf> {
         candidates.push(bin.join("../share/treeon/viewer"));
     }
     candidates.push(PathBuf::from("/usr/share/treeon/viewer"));
-    candidates.into_iter().find(|d| is_viewer_dir(d))
+    candidates
+        .into_iter()
+        .find(|d| is_viewer_dir(d))
+        .map(|d| d.canonicalize().unwrap_or(d))
 }
 
 /// A built viewer: `index.html` and Cesium beside it.
