@@ -44,6 +44,8 @@ pub struct AppState {
     pub tilesets: HashMap<String, tokio::sync::OnceCell<Entry>>,
     /// Tile computations: single-flight, through the cache when there is one.
     pub flights: Arc<Flights<ApiError>>,
+    /// The built map viewer served at `/` (see [`crate::viewer`]); none: `/` answers 404.
+    pub viewer_dir: Option<PathBuf>,
     /// Bounds the tiles computed at once (CPU- and memory-heavy) and those waiting.
     pub load: Load,
     pub http: HttpConfig,
@@ -69,6 +71,7 @@ impl AppState {
         Self {
             load: Load::new(load, &metrics),
             metrics,
+            viewer_dir: None,
             datasets,
             model,
             data_dir,
@@ -77,6 +80,12 @@ impl AppState {
             http,
             admin_token,
         }
+    }
+
+    /// Serves the map viewer from `dir` (a built `viewer/dist`).
+    pub fn with_viewer(mut self, dir: Option<PathBuf>) -> Self {
+        self.viewer_dir = dir;
+        self
     }
 }
 
@@ -165,6 +174,9 @@ impl TileOptions {
                 }
             };
             match k.as_str() {
+                // CesiumJS appends the tileset's `asset.tilesetVersion` to every content
+                // request as `v`: a cache buster for the client, no option for the tile.
+                "v" => takes(&[TileFormat::Glb])?,
                 "crs" => {
                     takes(&[TileFormat::Las, TileFormat::Laz])?;
                     opts.crs = PointCrs::parse(v).ok_or_else(|| {
@@ -178,7 +190,7 @@ impl TileOptions {
                 }
                 _ => {
                     return Err(bad(format!(
-                        "unknown query parameter {k:?}; known: crs (las, laz), geometry (json)"
+                        "unknown query parameter {k:?}; known: crs (las, laz), geometry (json), v (glb)"
                     )));
                 }
             }
@@ -202,6 +214,22 @@ impl TileOptions {
     }
 }
 
+/// One tile coordinate: canonical decimal only, no sign, no leading zeros (one tile, one
+/// URL); else `invalid_tile`.
+pub(crate) fn tile_number(name: &str, v: &str) -> Result<u64, ApiError> {
+    let canonical =
+        !v.is_empty() && v.bytes().all(|b| b.is_ascii_digit()) && (v == "0" || !v.starts_with('0'));
+    canonical
+        .then_some(())
+        .and_then(|_| v.parse::<u64>().ok())
+        .ok_or_else(|| {
+            ApiError::bad_request(
+                "invalid_tile",
+                format!("{name} must be a non-negative integer, got {v:?}"),
+            )
+        })
+}
+
 /// Parses `z`, `x` and `y.ext` into a tile and a format, with errors a client can act on.
 pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), ApiError> {
     let (y, ext) = file.rsplit_once('.').ok_or_else(|| {
@@ -210,22 +238,11 @@ pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), 
             format!("{file:?} has no format extension; use one of {FORMATS}"),
         )
     })?;
-    // Canonical decimal only: no sign, no leading zeros (one tile, one URL).
-    let num = |name: &str, v: &str| {
-        let canonical = !v.is_empty()
-            && v.bytes().all(|b| b.is_ascii_digit())
-            && (v == "0" || !v.starts_with('0'));
-        canonical
-            .then_some(())
-            .and_then(|_| v.parse::<u64>().ok())
-            .ok_or_else(|| {
-                ApiError::bad_request(
-                    "invalid_tile",
-                    format!("{name} must be a non-negative integer, got {v:?}"),
-                )
-            })
-    };
-    let (z, x, y) = (num("z", z)?, num("x", x)?, num("y", y)?);
+    let (z, x, y) = (
+        tile_number("z", z)?,
+        tile_number("x", x)?,
+        tile_number("y", y)?,
+    );
     let format = TileFormat::parse(ext).ok_or_else(|| {
         ApiError::bad_request(
             "unknown_format",
@@ -290,6 +307,9 @@ pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
             post(admin::purge).layer(DefaultBodyLimit::max(admin::MAX_BODY_BYTES)),
         ),
     ]
+    .into_iter()
+    .chain(crate::viewer::routes())
+    .collect()
 }
 
 /// Counts and times every request by its route template (bounded label values).
@@ -329,7 +349,7 @@ async fn method_not_allowed(req: Request) -> ApiError {
 }
 
 /// Path segments that are not valid UTF-8 (or otherwise unparseable) are client errors too.
-fn path_error(e: PathRejection) -> ApiError {
+pub(crate) fn path_error(e: PathRejection) -> ApiError {
     ApiError::bad_request("invalid_path", e.body_text())
 }
 
@@ -341,14 +361,14 @@ async fn not_found(req: Request) -> ApiError {
 }
 
 /// Query strings that are not `name=value` pairs.
-fn query_error(e: QueryRejection) -> ApiError {
+pub(crate) fn query_error(e: QueryRejection) -> ApiError {
     ApiError::bad_request("invalid_query", e.body_text())
 }
 
-type QueryPairs = Result<Query<Vec<(String, String)>>, QueryRejection>;
+pub(crate) type QueryPairs = Result<Query<Vec<(String, String)>>, QueryRejection>;
 
 /// The dataset of the short routes: the first configured.
-fn default_dataset(state: &AppState) -> Result<Arc<Dataset>, ApiError> {
+pub(crate) fn default_dataset(state: &AppState) -> Result<Arc<Dataset>, ApiError> {
     state
         .datasets
         .first()
@@ -356,7 +376,7 @@ fn default_dataset(state: &AppState) -> Result<Arc<Dataset>, ApiError> {
         .ok_or_else(|| ApiError::not_found("no_dataset", "no dataset is configured"))
 }
 
-fn named_dataset(state: &AppState, name: &str) -> Result<Arc<Dataset>, ApiError> {
+pub(crate) fn named_dataset(state: &AppState, name: &str) -> Result<Arc<Dataset>, ApiError> {
     state
         .datasets
         .iter()
@@ -688,6 +708,11 @@ async fn datasets(State(state): State<SharedState>) -> Json<serde_json::Value> {
                 "formats": TileFormat::ALL.map(TileFormat::name),
                 "tileset": format!("/datasets/{}/tileset.json", d.name()),
                 "tileset_zoom": d.tileset_zoom(),
+                "ortho": format!("/datasets/{}/ortho/{{z}}/{{x}}/{{y}}.png", d.name()),
+                "heights": format!("/datasets/{}/heights/{{z}}/{{x}}/{{y}}.f32", d.name()),
+                "height_surfaces": treeon_tiles::warp::surfaces(d).iter().map(|s| s.name()).collect::<Vec<_>>(),
+                "ortho_native_zoom": treeon_tiles::warp::ortho_native_zoom(d),
+                "heights_native_zoom": treeon_tiles::warp::heights_native_zoom(d),
             })
         })
         .collect();
@@ -835,6 +860,8 @@ mod tests {
             "crs=3857"
         );
         assert_eq!(ok(TileFormat::Json, &[("geometry", "apex")]).variant(), "");
+        // CesiumJS's `v=<tilesetVersion>` on glb content: accepted, not a variant.
+        assert_eq!(ok(TileFormat::Glb, &[("v", "abc/standin/1")]).variant(), "");
         assert_eq!(
             ok(TileFormat::Json, &[("geometry", "crown")]).variant(),
             "geometry=crown"
@@ -848,6 +875,8 @@ mod tests {
             (TileFormat::Json, vec![("geometry", "polygon")]),
             (TileFormat::Json, vec![("zoom", "1")]),
             (TileFormat::Las, vec![("crs", "4978"), ("crs", "3857")]),
+            (TileFormat::Las, vec![("v", "1")]),
+            (TileFormat::Glb, vec![("v", "1"), ("v", "2")]),
         ] {
             let e = TileOptions::parse(f, &q(&pairs)).unwrap_err();
             assert_eq!(e.code, "invalid_query", "{f:?} {pairs:?}");

@@ -20,6 +20,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod options;
 pub mod seed;
+pub mod viewer;
 
 pub use app::{AppState, SharedState, router};
 pub use options::{CacheLocation, Config, HttpConfig, LoadConfig, LogFormat, ServeOptions};
