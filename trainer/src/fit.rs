@@ -23,8 +23,10 @@ use treeon_model::network::{ModelConfig, Network, save_weights};
 
 use crate::data::{DataError, Part, Tree, load_part};
 use crate::losses::{
-    LossWeights, bce_with_logits, masked_colour_l2, shadow_loss, silhouette_loss, top_k,
+    LossWeights, Perceptual, PerceptualChoice, bce_with_logits, masked_colour_l2, shadow_loss_with,
+    silhouette_loss_with, top_k,
 };
+use crate::lpips::LpipsError;
 
 #[derive(Debug, Error)]
 pub enum FitError {
@@ -36,6 +38,8 @@ pub enum FitError {
     Options(String),
     #[error(transparent)]
     Weights(#[from] treeon_model::network::WeightsError),
+    #[error(transparent)]
+    Lpips(#[from] LpipsError),
 }
 
 fn file_err(path: &Path, problem: impl ToString) -> FitError {
@@ -107,6 +111,11 @@ pub struct FitOptions {
     /// fine-tuning, or a new schedule for a run that has plateaued.
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// The image distance of the shadow and silhouette losses: the LPIPS substitute, or real
+    /// LPIPS from a weights file (recorded with its SHA-256). Checkpoints from before this
+    /// option read as the substitute.
+    #[serde(default)]
+    pub perceptual: PerceptualChoice,
 }
 
 impl Default for FitOptions {
@@ -134,6 +143,7 @@ impl Default for FitOptions {
             val_limit: Some(128),
             seed: 1,
             init: None,
+            perceptual: PerceptualChoice::Substitute,
         }
     }
 }
@@ -264,7 +274,9 @@ pub struct Losses {
 
 pub const PART_NAMES: [&str; 4] = ["occupancy", "colour", "shadow", "silhouette"];
 
-pub fn losses(net: &Network, batch: &Batch, o: &FitOptions) -> Losses {
+/// The losses of `batch`; `perceptual` is `o.perceptual` loaded
+/// ([`PerceptualChoice::load`]).
+pub fn losses(net: &Network, batch: &Batch, o: &FitOptions, perceptual: &Perceptual) -> Losses {
     let out = net.forward(
         batch.image.clone(),
         batch.dsm.clone(),
@@ -293,7 +305,7 @@ pub fn losses(net: &Network, batch: &Batch, o: &FitOptions) -> Losses {
         let (pts, w) = top_k(&batch.queries, &out.logits, k);
         let metres = (pts - 0.5) * batch.dsm_scale.clone() + batch.dsm_centre.clone();
         let sh = if o.terms.shadow {
-            shadow_loss(
+            shadow_loss_with(
                 &metres,
                 &w,
                 &batch.gt_m,
@@ -301,18 +313,20 @@ pub fn losses(net: &Network, batch: &Batch, o: &FitOptions) -> Losses {
                 &batch.shadow_extent_m,
                 o.image_size,
                 o.shadow_sigma_px,
+                perceptual,
             ) * o.weights.shadow
         } else {
             zero()
         };
         let sil = if o.terms.silhouette {
             let to_gt = |m: Tensor<3>| (m - batch.gt_centre.clone()) / batch.gt_scale.clone() + 0.5;
-            silhouette_loss(
+            silhouette_loss_with(
                 &to_gt(metres),
                 &w,
                 &to_gt(batch.gt_m.clone()),
                 o.image_size,
                 o.silhouette_sigma_px,
+                perceptual,
             ) * o.weights.silhouette
         } else {
             zero()
@@ -336,13 +350,19 @@ fn scalar(t: Tensor<1>) -> f64 {
 }
 
 /// Mean losses over `trees` (no autodiff), with the epoch-independent batch seeds.
-pub fn validate(net: &Network, trees: &[Tree], o: &FitOptions, device: &Device) -> [f64; 5] {
+pub fn validate(
+    net: &Network,
+    trees: &[Tree],
+    o: &FitOptions,
+    perceptual: &Perceptual,
+    device: &Device,
+) -> [f64; 5] {
     let mut sums = [0.0f64; 5];
     let mut n = 0.0;
     let refs: Vec<&Tree> = trees.iter().collect();
     for chunk in refs.chunks(o.batch.max(1)) {
         let batch = make_batch(chunk, o, u64::MAX, device);
-        let l = losses(net, &batch, o);
+        let l = losses(net, &batch, o, perceptual);
         let w = chunk.len() as f64;
         sums[0] += scalar(l.total) * w;
         for (s, p) in sums[1..].iter_mut().zip(l.parts) {
@@ -517,8 +537,9 @@ pub fn step(
     lr: f64,
     batch: &Batch,
     o: &FitOptions,
+    perceptual: &Perceptual,
 ) -> (Network, [f64; 5]) {
-    let l = losses(&net, batch, o);
+    let l = losses(&net, batch, o, perceptual);
     let mut vals = [0.0; 5];
     for (v, p) in vals[1..].iter_mut().zip(&l.parts) {
         *v = scalar(p.clone());
@@ -548,7 +569,13 @@ pub fn fit(
     on_epoch: &mut dyn FnMut(&EpochReport),
 ) -> Result<RunState, FitError> {
     std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
+    if matches!(o.perceptual, PerceptualChoice::Lpips(_)) {
+        crate::lpips::check_size(o.image_size, o.image_size)?;
+    }
     let (mut net, mut optim, mut state) = start_or_resume(out, o, resume, device)?;
+    // Constants on the device's non-autodiff side: used by the training and the validation
+    // passes alike, never optimised, never in a checkpoint.
+    let perceptual = o.perceptual.load(&device.clone().without_autodiff())?;
     let (px, pts) = (o.config.image_px, o.config.dsm_points);
     let train = load_part(
         data,
@@ -599,7 +626,7 @@ pub fn fit(
             let trees: Vec<&Tree> = chunk.iter().map(|&i| &train[i]).collect();
             let batch = make_batch(&trees, o, epoch, device);
             let vals;
-            (net, vals) = step(net, &mut optim, state.lr, &batch, o);
+            (net, vals) = step(net, &mut optim, state.lr, &batch, o, &perceptual);
             for (s, v) in sums.iter_mut().zip(vals) {
                 *s += v * chunk.len() as f64;
             }
@@ -608,7 +635,7 @@ pub fn fit(
         let secs = started.elapsed().as_secs_f64();
         let train_means = sums.map(|s| s / train.len() as f64);
         let eval_net = net.clone().valid().to_device(&eval_device);
-        let val_losses = validate(&eval_net, &val, o, &eval_device);
+        let val_losses = validate(&eval_net, &val, o, &perceptual, &eval_device);
         // ReduceLROnPlateau.
         if val_losses[0] < state.best_val {
             state.best_val = val_losses[0];

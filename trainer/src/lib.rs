@@ -11,5 +11,6 @@ pub mod data;
 pub mod eval;
 pub mod fit;
 pub mod losses;
+pub mod lpips;
 pub mod metrics;
 pub mod plot;

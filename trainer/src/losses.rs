@@ -13,6 +13,50 @@ use burn::nn::PaddingConfig2d;
 use burn::nn::pool::AvgPool2dConfig;
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
+use serde::{Deserialize, Serialize};
+
+use crate::lpips::{Lpips, LpipsError, LpipsFile};
+
+/// Which image distance the silhouette and shadow losses use, as a run records it.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PerceptualChoice {
+    /// [`image_distance`], the documented stand-in.
+    #[default]
+    Substitute,
+    /// LPIPS from the user's weights file.
+    Lpips(LpipsFile),
+}
+
+impl PerceptualChoice {
+    /// The distance itself, weights loaded onto `device` (as constants).
+    pub fn load(&self, device: &Device) -> Result<Perceptual, LpipsError> {
+        Ok(match self {
+            PerceptualChoice::Substitute => Perceptual::Substitute,
+            PerceptualChoice::Lpips(f) => Perceptual::Lpips(std::sync::Arc::new(f.load(device)?)),
+        })
+    }
+}
+
+/// The image distance of the projection losses.
+#[derive(Debug, Clone, Default)]
+pub enum Perceptual {
+    /// [`image_distance`].
+    #[default]
+    Substitute,
+    /// [`Lpips::distance`].
+    Lpips(std::sync::Arc<Lpips>),
+}
+
+impl Perceptual {
+    /// The distance between `[B, H, W]` images in [0, 1] (0 for identical images).
+    pub fn distance(&self, pred: Tensor<3>, target: Tensor<3>) -> Tensor<1> {
+        match self {
+            Perceptual::Substitute => image_distance(pred, target),
+            Perceptual::Lpips(l) => l.distance(pred, target),
+        }
+    }
+}
 
 /// The paper's loss weights λ = (occupancy, colour, shadow, silhouette).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -154,13 +198,26 @@ pub fn top_k(queries: &Tensor<3>, logits: &Tensor<2>, k: usize) -> (Tensor<3>, T
 }
 
 /// Silhouette loss over the five views: predicted points `p` (`[B, K, 3]`) with weights `w`
-/// and ground-truth points `g` (`[B, M, 3]`, weight 1), both in the ground-truth unit cube.
+/// and ground-truth points `g` (`[B, M, 3]`, weight 1), both in the ground-truth unit cube;
+/// images compared by [`image_distance`].
 pub fn silhouette_loss(
     p: &Tensor<3>,
     w: &Tensor<2>,
     g: &Tensor<3>,
     size: usize,
     sigma_px: f64,
+) -> Tensor<1> {
+    silhouette_loss_with(p, w, g, size, sigma_px, &Perceptual::Substitute)
+}
+
+/// [`silhouette_loss`] with the images compared by `perceptual`.
+pub fn silhouette_loss_with(
+    p: &Tensor<3>,
+    w: &Tensor<2>,
+    g: &Tensor<3>,
+    size: usize,
+    sigma_px: f64,
+    perceptual: &Perceptual,
 ) -> Tensor<1> {
     let gw = Tensor::<2>::ones([g.dims()[0], g.dims()[1]], &g.device());
     let pv = view_coordinates(p);
@@ -169,7 +226,7 @@ pub fn silhouette_loss(
     for ((pu, pvv), (gu, gvv)) in pv.into_iter().zip(gv) {
         let a = splat(pu, pvv, w.clone(), size, sigma_px);
         let b = splat(gu, gvv, gw.clone(), size, sigma_px).detach();
-        let d = image_distance(a, b);
+        let d = perceptual.distance(a, b);
         total = Some(match total {
             Some(t) => t + d,
             None => d,
@@ -212,7 +269,7 @@ pub fn shadow_coordinates(
 }
 
 /// Shadow loss: the predicted points' shadow against the ground truth's under the same sun
-/// (`p`, `g` in metres).
+/// (`p`, `g` in metres); images compared by [`image_distance`].
 #[allow(clippy::too_many_arguments)]
 pub fn shadow_loss(
     p: &Tensor<3>,
@@ -223,12 +280,36 @@ pub fn shadow_loss(
     size: usize,
     sigma_px: f64,
 ) -> Tensor<1> {
+    shadow_loss_with(
+        p,
+        w,
+        g,
+        sun,
+        extent_m,
+        size,
+        sigma_px,
+        &Perceptual::Substitute,
+    )
+}
+
+/// [`shadow_loss`] with the images compared by `perceptual`.
+#[allow(clippy::too_many_arguments)]
+pub fn shadow_loss_with(
+    p: &Tensor<3>,
+    w: &Tensor<2>,
+    g: &Tensor<3>,
+    sun: &Tensor<2>,
+    extent_m: &Tensor<1>,
+    size: usize,
+    sigma_px: f64,
+    perceptual: &Perceptual,
+) -> Tensor<1> {
     let gw = Tensor::<2>::ones([g.dims()[0], g.dims()[1]], &g.device());
     let (pu, pv) = shadow_coordinates(p, w, sun, extent_m);
     let (gu, gv) = shadow_coordinates(g, &gw, sun, extent_m);
     let a = splat(pu, pv, w.clone(), size, sigma_px);
     let b = splat(gu, gv, gw, size, sigma_px).detach();
-    image_distance(a, b)
+    perceptual.distance(a, b)
 }
 
 #[cfg(test)]

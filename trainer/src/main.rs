@@ -181,6 +181,16 @@ enum Command {
         #[arg(long, default_value_t = 0.0)]
         fuse_surface: f64,
     },
+    /// Prints the LPIPS distance (AlexNet, v0.1) between two images of one size, from a
+    /// weights file written by trainer/scripts/lpips_weights.py. RGB images go in as they
+    /// are, grey ones replicated to three channels.
+    Lpips {
+        /// The LPIPS weights (safetensors).
+        #[arg(long, value_name = "FILE")]
+        weights: PathBuf,
+        a: PathBuf,
+        b: PathBuf,
+    },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
     ExportOnnx {
@@ -304,6 +314,11 @@ struct FitArgs {
     /// cpu (burn flex) or wgpu.
     #[arg(long, default_value = "cpu")]
     backend: String,
+    /// Real LPIPS (AlexNet, v0.1) weights for the silhouette and shadow losses, a
+    /// safetensors file from trainer/scripts/lpips_weights.py [default: the documented
+    /// substitute, SSIM + L1 + edges]. Needs --image-size ≥ 31.
+    #[arg(long, value_name = "FILE")]
+    lpips: Option<PathBuf>,
 }
 
 fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
@@ -338,6 +353,7 @@ fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
                 data: a.data.clone(),
                 backend: a.backend.clone(),
                 init: a.init.clone(),
+                lpips: a.lpips.clone(),
                 ..a
             };
             println!("== {label}");
@@ -368,6 +384,7 @@ fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
 
 fn run_fit(a: FitArgs) -> anyhow::Result<()> {
     use treeon_trainer::fit::{FitOptions, PART_NAMES, Terms, fit};
+    use treeon_trainer::losses::PerceptualChoice;
     let mut terms = Terms::ALL;
     for w in &a.without {
         match w.as_str() {
@@ -396,6 +413,10 @@ fn run_fit(a: FitArgs) -> anyhow::Result<()> {
         inputs: a.inputs,
         terms,
         seed: a.seed,
+        perceptual: match &a.lpips {
+            None => PerceptualChoice::Substitute,
+            Some(p) => PerceptualChoice::Lpips(treeon_trainer::lpips::LpipsFile::new(p)?),
+        },
         ..FitOptions::default()
     };
     let device = match a.backend.as_str() {
@@ -578,6 +599,26 @@ fn main() -> anyhow::Result<()> {
                     d.split_half_cd
                 );
             }
+        }
+        Command::Lpips { weights, a, b } => {
+            use treeon_trainer::lpips::{Lpips, LpipsError, check_size, image_tensor};
+            let device = burn::prelude::Device::flex();
+            let open = |p: &PathBuf| {
+                image_tensor(p, &device).with_context(|| format!("reading {}", p.display()))
+            };
+            let (ta, tb) = (open(&a)?, open(&b)?);
+            let (da, db) = (ta.dims(), tb.dims());
+            if da != db {
+                return Err(LpipsError::SizeMismatch {
+                    a: [da[2], da[3]],
+                    b: [db[2], db[3]],
+                })
+                .with_context(|| format!("{} and {}", a.display(), b.display()));
+            }
+            check_size(da[2], da[3]).with_context(|| a.display().to_string())?;
+            let lpips = Lpips::load(&weights, &device)?;
+            let d: f32 = lpips.forward(ta, tb).into_scalar();
+            println!("{d}");
         }
         Command::ExportOnnx { weights, out } => {
             let device = burn::prelude::Device::flex();
