@@ -7,7 +7,7 @@
 //! LPIPS needs pretrained VGG/AlexNet weights that cannot be downloaded here. The stand-in
 //! [`image_distance`] is ½ (1 − SSIM averaged over three scales) + ¼ L1 + ¼ L1 of the
 //! image gradients (edges): SSIM compares local structure the way LPIPS' early layers do,
-//! the gradient term the contours. It is documented in docs/model.md.
+//! the gradient term the contours. It is documented in docs/evaluation.md.
 
 use burn::nn::PaddingConfig2d;
 use burn::nn::pool::AvgPool2dConfig;
