@@ -397,6 +397,61 @@ mod tests {
     }
 
     #[test]
+    fn lpips_in_the_projection_losses_differs_from_the_substitute_and_has_gradients() {
+        let d = Device::flex().autodiff();
+        let lpips = Perceptual::Lpips(std::sync::Arc::new(crate::lpips::random_for_tests(&d)));
+        let g = Tensor::<3>::from_data(
+            TensorData::new(vec![0.5, 0.5, 0.5, 0.52, 0.5, 0.6], [1, 2, 3]),
+            &d,
+        );
+        let p = Tensor::<3>::from_data(
+            TensorData::new(vec![0.5, 0.5, 0.5, 0.1, 0.1, 0.1], [1, 2, 3]),
+            &d,
+        );
+        let w = t2(vec![0.3, 0.3], [1, 2], &d).require_grad();
+        let sub: f32 = silhouette_loss(&p, &w, &g, 32, 1.5).into_scalar();
+        let loss = silhouette_loss_with(&p, &w, &g, 32, 1.5, &lpips);
+        let grads = loss.backward();
+        let v: f32 = loss.into_scalar();
+        assert!(v.is_finite() && v > 0.0 && v != sub, "{v} {sub}");
+        let gw = w
+            .grad(&grads)
+            .unwrap()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert!(
+            gw.iter().all(|x| x.is_finite()) && gw.iter().any(|x| *x != 0.0),
+            "{gw:?}"
+        );
+        // The shadow loss takes the same choice.
+        let sun = t2(vec![0.6, 0.0, 0.8], [1, 3], &d);
+        let ext = Tensor::<1>::from_data(TensorData::new(vec![2.0f32], [1]), &d);
+        let a: f32 = shadow_loss(&p, &w, &g, &sun, &ext, 32, 2.0).into_scalar();
+        let b: f32 = shadow_loss_with(&p, &w, &g, &sun, &ext, 32, 2.0, &lpips).into_scalar();
+        assert!(b.is_finite() && a != b, "{a} {b}");
+    }
+
+    #[test]
+    fn the_choice_is_recorded_and_older_records_read_as_the_substitute() {
+        let s = serde_json::to_string(&PerceptualChoice::Substitute).unwrap();
+        assert_eq!(s, "\"substitute\"");
+        let l = PerceptualChoice::Lpips(LpipsFile {
+            path: "w.safetensors".into(),
+            sha256: "ab".into(),
+        });
+        let s = serde_json::to_string(&l).unwrap();
+        assert_eq!(s, r#"{"lpips":{"path":"w.safetensors","sha256":"ab"}}"#);
+        assert_eq!(serde_json::from_str::<PerceptualChoice>(&s).unwrap(), l);
+        // A checkpoint's options.json from before the option: the substitute.
+        let mut o = serde_json::to_value(crate::fit::FitOptions::default()).unwrap();
+        o.as_object_mut().unwrap().remove("perceptual");
+        let back: crate::fit::FitOptions = serde_json::from_value(o).unwrap();
+        assert_eq!(back.perceptual, PerceptualChoice::Substitute);
+        assert_eq!(back, crate::fit::FitOptions::default());
+    }
+
+    #[test]
     fn shadows_fall_away_from_the_sun() {
         let d = Device::flex();
         // A 10 m pole under a sun in the east at 45°: the shadow is 10 m long, to the west;

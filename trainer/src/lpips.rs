@@ -386,6 +386,12 @@ pub fn image_tensor(path: &Path, device: &Device) -> Result<Tensor<4>, image::Im
     ))
 }
 
+/// LPIPS with random weights (lin non-negative), for tests elsewhere in the crate.
+#[cfg(test)]
+pub(crate) fn random_for_tests(device: &Device) -> Lpips {
+    tests::model(device)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -450,7 +456,7 @@ mod tests {
         safetensors::serialize(views, None).unwrap()
     }
 
-    fn model(device: &Device) -> Lpips {
+    pub(super) fn model(device: &Device) -> Lpips {
         Lpips::from_bytes(
             &file_bytes(&random_tensors(3)),
             Path::new("random.safetensors"),
