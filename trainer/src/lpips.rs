@@ -324,16 +324,23 @@ impl Lpips {
     }
 
     /// LPIPS of each pair of `[B, 3, H, W]` images in [−1, 1] (the `lpips` package's input
-    /// convention): `[B]`. Both sides run through AlexNet as one batch. Panics on images of
-    /// other shapes or under [`MIN_SIDE`] pixels (check with [`check_size`] first).
+    /// convention): `[B]`. A side that carries no gradient (the losses' detached targets)
+    /// runs through AlexNet outside autodiff, so the backward pass skips it. Panics on
+    /// images of other shapes or under [`MIN_SIDE`] pixels (check with [`check_size`] first).
     pub fn forward(&self, a: Tensor<4>, b: Tensor<4>) -> Tensor<1> {
         let [n, ..] = a.dims();
         assert_eq!(a.dims(), b.dims(), "LPIPS compares images of one shape");
-        let taps = self.taps(Tensor::cat(vec![a, b], 0));
+        let side = |x: Tensor<4>| {
+            if x.is_tracked() {
+                self.taps(x)
+            } else {
+                self.taps(x.without_autodiff())
+            }
+        };
+        let (ta, tb) = (side(a), side(b));
         let mut total: Option<Tensor<4>> = None;
-        for (t, lin) in taps.into_iter().zip(&self.lins) {
-            let t = normalise(t);
-            let d = (t.clone().narrow(0, 0, n) - t.narrow(0, n, n)).powf_scalar(2.0);
+        for ((ta, tb), lin) in ta.into_iter().zip(tb).zip(&self.lins) {
+            let d = (normalise(ta) - normalise(tb)).powf_scalar(2.0);
             let v = (d * lin.clone()).sum_dim(1).mean_dim(2).mean_dim(3); // [B, 1, 1, 1]
             total = Some(match total {
                 Some(s) => s + v,
@@ -534,6 +541,19 @@ mod tests {
         for l in &m.lins {
             assert!(l.grad(&grads).is_none() && !l.is_require_grad());
         }
+        // A tracked second side gets its gradient too, and the value does not depend on
+        // which sides are tracked.
+        let b = images(2, 48, &d).require_grad();
+        let a2 = a.clone().detach();
+        let tracked = m.distance(a2.clone(), b.clone());
+        let grads = tracked.backward();
+        assert!(b.grad(&grads).is_some());
+        let both = scalar(tracked);
+        let untracked = scalar(m.distance(a2, b.detach()));
+        assert!(
+            (both - untracked).abs() <= 1e-6 * both.abs().max(1.0),
+            "{both} {untracked}"
+        );
     }
 
     #[test]
