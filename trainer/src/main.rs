@@ -181,16 +181,6 @@ enum Command {
         #[arg(long, default_value_t = 0.0)]
         fuse_surface: f64,
     },
-    /// Prints the LPIPS distance (AlexNet, v0.1) between two images of one size, from a
-    /// weights file written by trainer/scripts/lpips_weights.py. RGB images go in as they
-    /// are, grey ones replicated to three channels.
-    Lpips {
-        /// The LPIPS weights (safetensors).
-        #[arg(long, value_name = "FILE")]
-        weights: PathBuf,
-        a: PathBuf,
-        b: PathBuf,
-    },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
     ExportOnnx {
@@ -241,6 +231,16 @@ enum Command {
         /// Output folder (created; must be new or empty).
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Prints the LPIPS distance (AlexNet, v0.1) between two images of one size, from a
+    /// weights file written by trainer/scripts/lpips_weights.py. RGB images go in as they
+    /// are, grey ones replicated to three channels.
+    Lpips {
+        /// The LPIPS weights (safetensors).
+        #[arg(long, value_name = "FILE")]
+        weights: PathBuf,
+        a: PathBuf,
+        b: PathBuf,
     },
 }
 
@@ -600,26 +600,6 @@ fn main() -> anyhow::Result<()> {
                 );
             }
         }
-        Command::Lpips { weights, a, b } => {
-            use treeon_trainer::lpips::{Lpips, LpipsError, check_size, image_tensor};
-            let device = burn::prelude::Device::flex();
-            let open = |p: &PathBuf| {
-                image_tensor(p, &device).with_context(|| format!("reading {}", p.display()))
-            };
-            let (ta, tb) = (open(&a)?, open(&b)?);
-            let (da, db) = (ta.dims(), tb.dims());
-            if da != db {
-                return Err(LpipsError::SizeMismatch {
-                    a: [da[2], da[3]],
-                    b: [db[2], db[3]],
-                })
-                .with_context(|| format!("{} and {}", a.display(), b.display()));
-            }
-            check_size(da[2], da[3]).with_context(|| a.display().to_string())?;
-            let lpips = Lpips::load(&weights, &device)?;
-            let d: f32 = lpips.forward(ta, tb).into_scalar();
-            println!("{d}");
-        }
         Command::ExportOnnx { weights, out } => {
             let device = burn::prelude::Device::flex();
             let loaded = treeon_model::network::load_weights(&weights, &device)
@@ -665,6 +645,26 @@ fn main() -> anyhow::Result<()> {
                 region.trees.len(),
                 region.dir.display()
             );
+        }
+        Command::Lpips { weights, a, b } => {
+            use treeon_trainer::lpips::{Lpips, LpipsError, check_size, image_tensor};
+            let device = burn::prelude::Device::flex();
+            let open = |p: &PathBuf| {
+                image_tensor(p, &device).with_context(|| format!("reading {}", p.display()))
+            };
+            let (ta, tb) = (open(&a)?, open(&b)?);
+            let (da, db) = (ta.dims(), tb.dims());
+            if da != db {
+                return Err(LpipsError::SizeMismatch {
+                    a: [da[2], da[3]],
+                    b: [db[2], db[3]],
+                })
+                .with_context(|| format!("{} and {}", a.display(), b.display()));
+            }
+            check_size(da[2], da[3]).with_context(|| a.display().to_string())?;
+            let lpips = Lpips::load(&weights, &device)?;
+            let d: f32 = lpips.forward(ta, tb).into_scalar();
+            println!("{d}");
         }
     }
     Ok(())
