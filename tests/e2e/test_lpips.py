@@ -188,7 +188,7 @@ def test_fit_with_lpips_trains_records_it_and_resume_checks_it(weights, tiny_dat
             assert np.isfinite(v) and v > 0, (k, part, v)
     opts = json.loads((out / "checkpoint" / "options.json").read_text())
     rec = opts["perceptual"]["lpips"]
-    assert rec["path"] == str(weights)
+    assert rec["path"] == str(weights.resolve())
     assert rec["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
     # The frozen LPIPS weights are not part of the network's checkpoint or best weights.
     for f in [out / "checkpoint" / "network.safetensors", out / "best" / "model.safetensors"]:
@@ -197,6 +197,11 @@ def test_fit_with_lpips_trains_records_it_and_resume_checks_it(weights, tiny_dat
     # Resuming with the substitute instead is refused, as any other changed option.
     p = run("fit", *fit_args(tiny_dataset, out), "--resume", ok=False)
     assert p.returncode != 0 and "other options" in p.stderr, p.stderr
+    # The same file named by a relative path from elsewhere is the same option.
+    rel = os.path.relpath(weights, tmp_path)
+    p = subprocess.run([str(TRAIN), "fit", *map(str, fit_args(tiny_dataset, out)), "--lpips", rel, "--resume"],
+                       capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert p.returncode == 0 and "finished 1 epochs" in p.stdout, p.stderr
     # The substitute's run records it, and resuming it with --lpips is refused.
     sub = tmp_path / "sub"
     run("fit", *fit_args(tiny_dataset, sub))

@@ -176,13 +176,18 @@ fn sha256_hex(bytes: &[u8]) -> String {
 }
 
 impl LpipsFile {
-    /// Records `path` (read, hashed and checked to load).
+    /// Records `path` as an absolute path (so a resumed run started elsewhere finds the
+    /// same file), read, hashed and checked to load.
     pub fn new(path: &Path) -> Result<Self, LpipsError> {
-        let bytes = read(path)?;
-        Lpips::from_bytes(&bytes, path, &Device::flex())?;
-        Ok(Self {
+        let path = std::fs::canonicalize(path).map_err(|source| LpipsError::Read {
             path: path.to_owned(),
+            source,
+        })?;
+        let bytes = read(&path)?;
+        Lpips::from_bytes(&bytes, &path, &Device::flex())?;
+        Ok(Self {
             sha256: sha256_hex(&bytes),
+            path,
         })
     }
 
@@ -623,6 +628,7 @@ mod tests {
         std::fs::write(&f, file_bytes(&t)).unwrap();
         let rec = LpipsFile::new(&f).unwrap();
         assert_eq!(rec.sha256.len(), 64);
+        assert!(rec.path.is_absolute());
         rec.load(&d).unwrap();
         std::fs::write(&f, file_bytes(&random_tensors(6))).unwrap();
         let e = rec.load(&d).unwrap_err();
