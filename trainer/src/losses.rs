@@ -7,12 +7,56 @@
 //! LPIPS needs pretrained VGG/AlexNet weights that cannot be downloaded here. The stand-in
 //! [`image_distance`] is ½ (1 − SSIM averaged over three scales) + ¼ L1 + ¼ L1 of the
 //! image gradients (edges): SSIM compares local structure the way LPIPS' early layers do,
-//! the gradient term the contours. It is documented in docs/model.md.
+//! the gradient term the contours. It is documented in docs/evaluation.md.
 
 use burn::nn::PaddingConfig2d;
 use burn::nn::pool::AvgPool2dConfig;
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
+use serde::{Deserialize, Serialize};
+
+use crate::lpips::{Lpips, LpipsError, LpipsFile};
+
+/// Which image distance the silhouette and shadow losses use, as a run records it.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PerceptualChoice {
+    /// [`image_distance`], the documented stand-in.
+    #[default]
+    Substitute,
+    /// LPIPS from the user's weights file.
+    Lpips(LpipsFile),
+}
+
+impl PerceptualChoice {
+    /// The distance itself, weights loaded onto `device` (as constants).
+    pub fn load(&self, device: &Device) -> Result<Perceptual, LpipsError> {
+        Ok(match self {
+            PerceptualChoice::Substitute => Perceptual::Substitute,
+            PerceptualChoice::Lpips(f) => Perceptual::Lpips(std::sync::Arc::new(f.load(device)?)),
+        })
+    }
+}
+
+/// The image distance of the projection losses.
+#[derive(Debug, Clone, Default)]
+pub enum Perceptual {
+    /// [`image_distance`].
+    #[default]
+    Substitute,
+    /// [`Lpips::distance`].
+    Lpips(std::sync::Arc<Lpips>),
+}
+
+impl Perceptual {
+    /// The distance between `[B, H, W]` images in [0, 1] (0 for identical images).
+    pub fn distance(&self, pred: Tensor<3>, target: Tensor<3>) -> Tensor<1> {
+        match self {
+            Perceptual::Substitute => image_distance(pred, target),
+            Perceptual::Lpips(l) => l.distance(pred, target),
+        }
+    }
+}
 
 /// The paper's loss weights λ = (occupancy, colour, shadow, silhouette).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -154,13 +198,26 @@ pub fn top_k(queries: &Tensor<3>, logits: &Tensor<2>, k: usize) -> (Tensor<3>, T
 }
 
 /// Silhouette loss over the five views: predicted points `p` (`[B, K, 3]`) with weights `w`
-/// and ground-truth points `g` (`[B, M, 3]`, weight 1), both in the ground-truth unit cube.
+/// and ground-truth points `g` (`[B, M, 3]`, weight 1), both in the ground-truth unit cube;
+/// images compared by [`image_distance`].
 pub fn silhouette_loss(
     p: &Tensor<3>,
     w: &Tensor<2>,
     g: &Tensor<3>,
     size: usize,
     sigma_px: f64,
+) -> Tensor<1> {
+    silhouette_loss_with(p, w, g, size, sigma_px, &Perceptual::Substitute)
+}
+
+/// [`silhouette_loss`] with the images compared by `perceptual`.
+pub fn silhouette_loss_with(
+    p: &Tensor<3>,
+    w: &Tensor<2>,
+    g: &Tensor<3>,
+    size: usize,
+    sigma_px: f64,
+    perceptual: &Perceptual,
 ) -> Tensor<1> {
     let gw = Tensor::<2>::ones([g.dims()[0], g.dims()[1]], &g.device());
     let pv = view_coordinates(p);
@@ -169,7 +226,7 @@ pub fn silhouette_loss(
     for ((pu, pvv), (gu, gvv)) in pv.into_iter().zip(gv) {
         let a = splat(pu, pvv, w.clone(), size, sigma_px);
         let b = splat(gu, gvv, gw.clone(), size, sigma_px).detach();
-        let d = image_distance(a, b);
+        let d = perceptual.distance(a, b);
         total = Some(match total {
             Some(t) => t + d,
             None => d,
@@ -212,7 +269,7 @@ pub fn shadow_coordinates(
 }
 
 /// Shadow loss: the predicted points' shadow against the ground truth's under the same sun
-/// (`p`, `g` in metres).
+/// (`p`, `g` in metres); images compared by [`image_distance`].
 #[allow(clippy::too_many_arguments)]
 pub fn shadow_loss(
     p: &Tensor<3>,
@@ -223,12 +280,36 @@ pub fn shadow_loss(
     size: usize,
     sigma_px: f64,
 ) -> Tensor<1> {
+    shadow_loss_with(
+        p,
+        w,
+        g,
+        sun,
+        extent_m,
+        size,
+        sigma_px,
+        &Perceptual::Substitute,
+    )
+}
+
+/// [`shadow_loss`] with the images compared by `perceptual`.
+#[allow(clippy::too_many_arguments)]
+pub fn shadow_loss_with(
+    p: &Tensor<3>,
+    w: &Tensor<2>,
+    g: &Tensor<3>,
+    sun: &Tensor<2>,
+    extent_m: &Tensor<1>,
+    size: usize,
+    sigma_px: f64,
+    perceptual: &Perceptual,
+) -> Tensor<1> {
     let gw = Tensor::<2>::ones([g.dims()[0], g.dims()[1]], &g.device());
     let (pu, pv) = shadow_coordinates(p, w, sun, extent_m);
     let (gu, gv) = shadow_coordinates(g, &gw, sun, extent_m);
     let a = splat(pu, pv, w.clone(), size, sigma_px);
     let b = splat(gu, gv, gw, size, sigma_px).detach();
-    image_distance(a, b)
+    perceptual.distance(a, b)
 }
 
 #[cfg(test)]
@@ -313,6 +394,61 @@ mod tests {
             .unwrap();
         assert!(gw[0] < 0.0, "on-target point: {gw:?}");
         assert!(gw[1] > 0.0, "off-target point: {gw:?}");
+    }
+
+    #[test]
+    fn lpips_in_the_projection_losses_differs_from_the_substitute_and_has_gradients() {
+        let d = Device::flex().autodiff();
+        let lpips = Perceptual::Lpips(std::sync::Arc::new(crate::lpips::random_for_tests(&d)));
+        let g = Tensor::<3>::from_data(
+            TensorData::new(vec![0.5, 0.5, 0.5, 0.52, 0.5, 0.6], [1, 2, 3]),
+            &d,
+        );
+        let p = Tensor::<3>::from_data(
+            TensorData::new(vec![0.5, 0.5, 0.5, 0.1, 0.1, 0.1], [1, 2, 3]),
+            &d,
+        );
+        let w = t2(vec![0.3, 0.3], [1, 2], &d).require_grad();
+        let sub: f32 = silhouette_loss(&p, &w, &g, 32, 1.5).into_scalar();
+        let loss = silhouette_loss_with(&p, &w, &g, 32, 1.5, &lpips);
+        let grads = loss.backward();
+        let v: f32 = loss.into_scalar();
+        assert!(v.is_finite() && v > 0.0 && v != sub, "{v} {sub}");
+        let gw = w
+            .grad(&grads)
+            .unwrap()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert!(
+            gw.iter().all(|x| x.is_finite()) && gw.iter().any(|x| *x != 0.0),
+            "{gw:?}"
+        );
+        // The shadow loss takes the same choice.
+        let sun = t2(vec![0.6, 0.0, 0.8], [1, 3], &d);
+        let ext = Tensor::<1>::from_data(TensorData::new(vec![2.0f32], [1]), &d);
+        let a: f32 = shadow_loss(&p, &w, &g, &sun, &ext, 32, 2.0).into_scalar();
+        let b: f32 = shadow_loss_with(&p, &w, &g, &sun, &ext, 32, 2.0, &lpips).into_scalar();
+        assert!(b.is_finite() && a != b, "{a} {b}");
+    }
+
+    #[test]
+    fn the_choice_is_recorded_and_older_records_read_as_the_substitute() {
+        let s = serde_json::to_string(&PerceptualChoice::Substitute).unwrap();
+        assert_eq!(s, "\"substitute\"");
+        let l = PerceptualChoice::Lpips(LpipsFile {
+            path: "w.safetensors".into(),
+            sha256: "ab".into(),
+        });
+        let s = serde_json::to_string(&l).unwrap();
+        assert_eq!(s, r#"{"lpips":{"path":"w.safetensors","sha256":"ab"}}"#);
+        assert_eq!(serde_json::from_str::<PerceptualChoice>(&s).unwrap(), l);
+        // A checkpoint's options.json from before the option: the substitute.
+        let mut o = serde_json::to_value(crate::fit::FitOptions::default()).unwrap();
+        o.as_object_mut().unwrap().remove("perceptual");
+        let back: crate::fit::FitOptions = serde_json::from_value(o).unwrap();
+        assert_eq!(back.perceptual, PerceptualChoice::Substitute);
+        assert_eq!(back, crate::fit::FitOptions::default());
     }
 
     #[test]
