@@ -3,7 +3,8 @@
 
 SHELL := /bin/bash
 APT_RUNTIME := build-essential pkg-config libgdal-dev libproj-dev libclang-dev clang gdal-bin proj-bin mesa-vulkan-drivers fonts-dejavu-core ca-certificates
-APT_TEST := python3 python3-venv
+# brotli: the end-to-end tests decode the server's br bodies with it.
+APT_TEST := python3 python3-venv brotli
 # The shared-cache end-to-end test starts a throwaway PostgreSQL on loopback.
 APT_PG := postgresql
 # Only when no npm is on PATH (a Node.js from elsewhere brings its own npm).
@@ -17,7 +18,7 @@ DATA_DIR ?= treeon-data
 TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
 export TREEON_REAL_DATA
 
-.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats
+.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats bench-serve bench-cold
 
 ## Builds the release binary and serves the embedded demo region (prints the URL).
 demo: deps build-release
@@ -80,3 +81,26 @@ bench-model: deps
 bench-formats: deps
 	cargo build --release --locked -p treeon-server
 	TREEON_LOG=warn ./target/release/treeon bench formats --data-dir $(DATA_DIR)
+
+## Cached-tile throughput and p50/p99 latency beside nginx serving the same bytes as static
+## files, under wrk (docs/benchmarks.md): every content tile of the demo region, every
+## format, identity, gzip and br, and 304 revalidations. Servers pinned to CPU 0, wrk to
+## CPU 1 (BENCH_SERVE_ARGS: e.g. --duration 5 --connections 16).
+APT_BENCH_SERVE := wrk nginx libnginx-mod-http-brotli-static util-linux
+BENCH_SERVE_ARGS ?=
+bench-serve: deps
+	@missing=""; for p in $(APT_BENCH_SERVE); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing:$$missing"; \
+	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+	cargo build --release --locked -p treeon-server
+	python3 tests/bench/serve.py --bin target/release/treeon $(BENCH_SERVE_ARGS)
+
+## Cold tiles: every content tile of the demo region computed without a cache, by the
+## interim network on the CPU (MODEL=stand-in: the geometric stand-in), the time split per
+## stage and the share outside inference (docs/benchmarks.md).
+MODEL ?= model/weights/small
+bench-cold: deps
+	cargo build --release --locked -p treeon-server
+	TREEON_LOG=warn ./target/release/treeon bench cold --data-dir $(DATA_DIR) --model $(MODEL) --backend cpu

@@ -119,7 +119,28 @@ impl Entry {
 
     /// A strong HTTP entity tag: the first 128 bits of the content hash, quoted.
     pub fn etag(&self) -> String {
-        format!("\"{}\"", &self.sha256[..32])
+        etag(&self.sha256)
+    }
+}
+
+/// The entity tag of bytes whose sha256 (hex) is `sha256`: its first 128 bits, quoted.
+pub fn etag(sha256: &str) -> String {
+    format!("\"{}\"", &sha256[..32.min(sha256.len())])
+}
+
+/// What the index knows of an entry, without its bytes: enough to answer a revalidation
+/// (`If-None-Match`) or to check that an entry held in memory is still the stored one.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Meta {
+    pub size: u64,
+    pub sha256: String,
+    pub trees: u64,
+}
+
+impl Meta {
+    /// The entry's entity tag, as [`Entry::etag`] gives it.
+    pub fn etag(&self) -> String {
+        etag(&self.sha256)
     }
 }
 
@@ -198,6 +219,22 @@ impl Cache {
                 Ok(None)
             }
         }
+    }
+
+    /// The index row of `key`, without reading its bytes (one index lookup; the bytes are
+    /// not checked, so a row whose bytes were lost still answers until a [`Cache::get`]
+    /// repairs it).
+    pub async fn meta(&self, key: &CacheKey) -> Result<Option<Meta>, CacheError> {
+        self.meta_id(&key.id()).await
+    }
+
+    /// [`Cache::meta`] by the key's id ([`CacheKey::id`]), for callers that hold it already.
+    pub async fn meta_id(&self, id: &str) -> Result<Option<Meta>, CacheError> {
+        Ok(self.index.lookup(id).await?.map(|row| Meta {
+            size: row.size,
+            sha256: row.sha256,
+            trees: row.trees,
+        }))
     }
 
     /// Whether `key` is cached completely (for seeding: skip what is there). Repairs as

@@ -104,6 +104,31 @@ async fn stores_and_reads_back_across_reopen() {
 }
 
 #[tokio::test]
+async fn meta_answers_from_the_index_without_the_bytes() {
+    let f = Fixture::new();
+    let c = f.open().await;
+    let k = key("a", 18, 1, 2, "glb");
+    assert_eq!(c.meta(&k).await.unwrap(), None);
+    let e = Entry::new(b"tile bytes".to_vec(), 4);
+    c.put(&k, &e).await.unwrap();
+    let want = Meta {
+        size: 10,
+        sha256: e.sha256.clone(),
+        trees: 4,
+    };
+    assert_eq!(c.meta(&k).await.unwrap(), Some(want.clone()));
+    assert_eq!(c.meta_id(&k.id()).await.unwrap(), Some(want.clone()));
+    assert_eq!(want.etag(), e.etag());
+    // The bytes gone: the row still answers a revalidation (nothing reads the file) …
+    std::fs::remove_file(f.file(&k)).unwrap();
+    assert_eq!(c.meta(&k).await.unwrap(), Some(want));
+    // … until a read finds them missing and removes the row.
+    assert_eq!(c.get(&k).await.unwrap(), None);
+    assert_eq!(c.meta(&k).await.unwrap(), None);
+    assert_eq!(etag("0123"), "\"0123\"", "short hashes are not cut");
+}
+
+#[tokio::test]
 async fn crash_before_rename_leaves_a_miss_and_a_temp_file_that_sweep_removes() {
     let f = Fixture::new();
     let c = f.open().await;

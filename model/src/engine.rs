@@ -619,6 +619,14 @@ impl Reconstructor for NetworkReconstructor {
     fn reconstruct(&self, batch: &[TreeInput]) -> Result<Vec<TreeCloud>, ModelError> {
         Ok(self.reconstruct_timed(batch)?.0)
     }
+
+    fn reconstruct_split(
+        &self,
+        batch: &[TreeInput],
+    ) -> Result<(Vec<TreeCloud>, std::time::Duration), ModelError> {
+        let (clouds, t) = self.reconstruct_timed(batch)?;
+        Ok((clouds, std::time::Duration::from_secs_f64(t.post_s.max(0.0))))
+    }
 }
 
 #[cfg(test)]

@@ -101,4 +101,14 @@ pub trait Reconstructor: Send + Sync {
     /// Reconstructs every tree of one batch (one tile). The output has one cloud per input,
     /// in the same order, in the same local frame as the input.
     fn reconstruct(&self, batch: &[TreeInput]) -> Result<Vec<TreeCloud>, ModelError>;
+
+    /// [`Reconstructor::reconstruct`], also saying how much of its time went to the
+    /// post-processing (densification, colours, normals) rather than the model itself.
+    /// Models without a separate post-processing step report zero.
+    fn reconstruct_split(
+        &self,
+        batch: &[TreeInput],
+    ) -> Result<(Vec<TreeCloud>, std::time::Duration), ModelError> {
+        Ok((self.reconstruct(batch)?, std::time::Duration::ZERO))
+    }
 }

@@ -170,7 +170,11 @@ pub async fn purge(
         )
         .into_response();
     };
-    match cache.purge(&purge).await {
+    let purged = cache.purge(&purge).await;
+    // Hot entries of purged rows would be dropped at their next hit (each hit checks the
+    // index); dropping them all now frees their memory at once.
+    state.hot.clear();
+    match purged {
         Ok(n) => {
             state
                 .metrics

@@ -9,7 +9,7 @@ use axum::body::Body;
 use axum::extract::DefaultBodyLimit;
 use axum::extract::rejection::{PathRejection, QueryRejection};
 use axum::extract::{MatchedPath, Path, Query, Request, State};
-use axum::http::{HeaderName, HeaderValue, StatusCode, header};
+use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, get, post};
@@ -25,6 +25,7 @@ use treeon_tiles::{Dataset, TileId, TileOutput, TilesError};
 
 use crate::admin;
 use crate::error::ApiError;
+use crate::hot::{Encoding, Hot, Variants};
 use crate::http;
 use crate::load::Load;
 use crate::metrics::Metrics;
@@ -41,7 +42,10 @@ pub struct AppState {
     /// over the whole dataset) and kept for the life of the process: it depends only on the
     /// rasters, the settings and the model, which a running server does not change.
     /// One cell per dataset name: concurrent first requests build it once.
-    pub tilesets: HashMap<String, tokio::sync::OnceCell<Entry>>,
+    pub tilesets: HashMap<String, tokio::sync::OnceCell<Arc<Variants>>>,
+    /// Cached tile responses in memory with their compressed variants (see [`crate::hot`]);
+    /// used only with a cache (every hit is checked against its index).
+    pub hot: Hot,
     /// Tile computations: single-flight, through the cache when there is one.
     pub flights: Arc<Flights<ApiError>>,
     /// Bounds the tiles computed at once (CPU- and memory-heavy) and those waiting.
@@ -49,6 +53,9 @@ pub struct AppState {
     pub http: HttpConfig,
     /// Bearer token of the admin endpoints; none: they are off.
     pub admin_token: Option<String>,
+    /// Header values sent on every tile response, made once.
+    model_header: HeaderValue,
+    cache_control: HeaderValue,
 }
 
 impl AppState {
@@ -66,6 +73,13 @@ impl AppState {
             .iter()
             .map(|d| (d.name().to_owned(), Default::default()))
             .collect();
+        let model_header = HeaderValue::from_str(&model.info().header_value())
+            .unwrap_or(HeaderValue::from_static("unknown"));
+        let hot = Hot::new(if cache.is_some() {
+            http.hot_cache_bytes
+        } else {
+            0
+        });
         Self {
             load: Load::new(load, &metrics),
             metrics,
@@ -73,9 +87,12 @@ impl AppState {
             model,
             data_dir,
             tilesets,
+            hot,
             flights: Arc::new(Flights::new(cache)),
+            cache_control: http::cache_control(http.max_age),
             http,
             admin_token,
+            model_header,
         }
     }
 }
@@ -115,6 +132,12 @@ impl TileFormat {
             Self::Glb => "glb",
             Self::Json => "json",
         }
+    }
+
+    /// Whether responses are sent compressed when the client accepts it: not LAZ, which
+    /// is compressed already (gzip saves 1.2–1.6 % of it).
+    pub fn compressible(self) -> bool {
+        self != Self::Laz
     }
 
     pub fn content_type(self) -> &'static str {
@@ -288,19 +311,17 @@ pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
 
 /// Counts and times every request by its route template (bounded label values).
 async fn track(State(state): State<SharedState>, req: Request, next: Next) -> Response {
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map(|m| m.as_str().to_owned())
-        .unwrap_or_else(|| "unmatched".into());
+    // MatchedPath holds an Arc<str>: cloning it allocates nothing.
+    let matched = req.extensions().get::<MatchedPath>().cloned();
+    let route = matched.as_ref().map_or("unmatched", MatchedPath::as_str);
     let start = Instant::now();
     let resp = next.run(req).await;
     let m = &state.metrics;
     m.latency
-        .with_label_values(&[&route])
+        .with_label_values(&[route])
         .observe(start.elapsed().as_secs_f64());
     m.requests
-        .with_label_values(&[&route, resp.status().as_str()])
+        .with_label_values(&[route, resp.status().as_str()])
         .inc();
     resp
 }
@@ -366,22 +387,24 @@ fn named_dataset(state: &AppState, name: &str) -> Result<Arc<Dataset>, ApiError>
 
 async fn default_tile(
     State(state): State<SharedState>,
+    headers: HeaderMap,
     path: Result<Path<(String, String, String)>, PathRejection>,
     query: QueryPairs,
 ) -> Result<Response, ApiError> {
     let Path((z, x, file)) = path.map_err(path_error)?;
     let ds = default_dataset(&state)?;
-    tile(state, ds, &z, &x, &file, query).await
+    tile(state, ds, &z, &x, &file, query, &headers).await
 }
 
 async fn dataset_tile(
     State(state): State<SharedState>,
+    headers: HeaderMap,
     path: Result<Path<(String, String, String, String)>, PathRejection>,
     query: QueryPairs,
 ) -> Result<Response, ApiError> {
     let Path((name, z, x, file)) = path.map_err(path_error)?;
     let ds = named_dataset(&state, &name)?;
-    tile(state, ds, &z, &x, &file, query).await
+    tile(state, ds, &z, &x, &file, query, &headers).await
 }
 
 async fn tile(
@@ -391,6 +414,7 @@ async fn tile(
     x: &str,
     file: &str,
     query: QueryPairs,
+    headers: &HeaderMap,
 ) -> Result<Response, ApiError> {
     let (tile, format) = parse_tile(z, x, file)?;
     let Query(pairs) = query.map_err(query_error)?;
@@ -408,6 +432,71 @@ async fn tile(
     }
     let info = state.model.info();
     let key = cache_key(&ds, info, tile, format, &opts);
+    let id = key.id();
+    let m = &state.metrics;
+    let wanted = http::if_none_match(headers);
+    let encoding = format
+        .compressible()
+        .then(|| Encoding::negotiate(headers))
+        .flatten();
+    if let Some(cache) = state.flights.cache() {
+        // The response in memory, if the index still names its bytes.
+        let held = match state.hot.get(&id) {
+            None => {
+                if state.hot.enabled() {
+                    m.hot_requests.with_label_values(&["miss"]).inc();
+                }
+                None
+            }
+            Some(v) => match cache.meta_id(&id).await {
+                Ok(Some(meta)) if meta.sha256 == v.entry.sha256 => Some(v),
+                Ok(_) => {
+                    state.hot.remove(&id);
+                    m.hot_requests.with_label_values(&["stale"]).inc();
+                    None
+                }
+                Err(e) => {
+                    // The index is down: serve what is held (nothing can be purged now).
+                    tracing::warn!(error = %e, "cache index lookup failed: serving from memory");
+                    m.cache_errors.with_label_values(&["read"]).inc();
+                    Some(v)
+                }
+            },
+        };
+        if let Some(v) = held {
+            m.hot_requests.with_label_values(&["hit"]).inc();
+            m.cache_requests
+                .with_label_values(&[format.name(), Source::Hit.name()])
+                .inc();
+            if let Some(tag) = revalidated(&wanted, &v.etag) {
+                m.not_modified.with_label_values(&["memory"]).inc();
+                return Ok(not_modified_tile(&state, format, tag));
+            }
+            let size = v.entry.bytes.len() as u64;
+            m.cache_bytes.with_label_values(&["read"]).inc_by(size);
+            return Ok(tile_response(&state, format, &id, &v, encoding, Source::Hit).await);
+        }
+        // A revalidation is answered from the index row: the bytes are not read.
+        if !wanted.is_empty() {
+            match cache.meta_id(&id).await {
+                Ok(Some(meta)) => {
+                    let etag = HeaderValue::from_str(&meta.etag()).expect("hex in quotes");
+                    if let Some(tag) = revalidated(&wanted, &etag) {
+                        m.not_modified.with_label_values(&["index"]).inc();
+                        m.cache_requests
+                            .with_label_values(&[format.name(), Source::Hit.name()])
+                            .inc();
+                        return Ok(not_modified_tile(&state, format, tag));
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    tracing::warn!(error = %e, "cache index lookup failed");
+                    m.cache_errors.with_label_values(&["read"]).inc();
+                }
+            }
+        }
+    }
     let st = state.clone();
     let dataset = ds.clone();
     let fetched = state
@@ -422,7 +511,6 @@ async fn tile(
                 ApiError::internal("internal", "the tile computation failed unexpectedly")
             }
         })?;
-    let m = &state.metrics;
     let size = fetched.entry.bytes.len() as u64;
     m.cache_requests
         .with_label_values(&[format.name(), fetched.source.name()])
@@ -431,25 +519,109 @@ async fn tile(
         m.cache_errors.with_label_values(&[op.name()]).inc();
     }
     let cached = state.flights.cache().is_some();
+    let stored = cached && !fetched.errors.contains(&CacheOp::Write);
     match fetched.source {
         Source::Hit => m.cache_bytes.with_label_values(&["read"]).inc_by(size),
-        Source::Miss if cached && !fetched.errors.contains(&CacheOp::Write) => {
-            m.cache_bytes.with_label_values(&["written"]).inc_by(size)
-        }
+        Source::Miss if stored => m.cache_bytes.with_label_values(&["written"]).inc_by(size),
         _ => {}
     }
-    let model =
-        HeaderValue::from_str(&info.header_value()).unwrap_or(HeaderValue::from_static("unknown"));
-    let entry = fetched.entry;
-    let mut resp = cacheable(&state, format.content_type(), &entry);
+    let v = Arc::new(Variants::new(fetched.entry));
+    // Kept in memory only what the cache holds (a later hit checks the index for it).
+    if stored {
+        state.hot.insert(id.clone(), v.clone());
+    }
+    Ok(tile_response(&state, format, &id, &v, encoding, fetched.source).await)
+}
+
+/// The tag to echo when `If-None-Match` (`wanted`) names the entity tagged `etag`.
+fn revalidated(wanted: &[String], etag: &HeaderValue) -> Option<HeaderValue> {
+    let etag_str = etag.to_str().ok()?;
+    let tag = http::matching(wanted, etag_str)?;
+    if tag == "*" {
+        Some(etag.clone())
+    } else {
+        HeaderValue::from_str(tag).ok()
+    }
+}
+
+/// `Vary: Accept-Encoding` for the formats sent compressed.
+fn vary(format: TileFormat) -> Option<HeaderValue> {
+    format
+        .compressible()
+        .then(|| HeaderValue::from_static("accept-encoding"))
+}
+
+/// A tile's 304: the tag the client holds, `Cache-Control`, `Vary`, and treeon's model
+/// header (the same validators and caching headers as the 200 it stands for).
+fn not_modified_tile(state: &AppState, format: TileFormat, tag: HeaderValue) -> Response {
+    let mut resp = http::not_modified(Some(tag), Some(state.cache_control.clone()), vary(format));
+    resp.headers_mut()
+        .insert(X_TREEON_MODEL.clone(), state.model_header.clone());
+    resp
+}
+
+/// A tile's 200 from its response in memory: the body in `encoding` when that is
+/// smaller (compressed once, then kept; `tag_encoded` appends the encoding to the tag).
+async fn tile_response(
+    state: &AppState,
+    format: TileFormat,
+    id: &str,
+    v: &Arc<Variants>,
+    encoding: Option<Encoding>,
+    source: Source,
+) -> Response {
+    let mut resp = represent(state, format.content_type(), v, encoding, |added, enc| {
+        state.metrics.compressed.with_label_values(&[enc]).inc();
+        state.hot.account(id, v, added);
+    })
+    .await;
     let h = resp.headers_mut();
-    h.insert(X_TREEON_MODEL.clone(), model);
-    h.insert(X_TREEON_TREES.clone(), HeaderValue::from(entry.trees));
+    if let Some(vary) = vary(format) {
+        h.insert(header::VARY, vary);
+    }
+    h.insert(X_TREEON_MODEL.clone(), state.model_header.clone());
+    h.insert(X_TREEON_TREES.clone(), HeaderValue::from(v.entry.trees));
     h.insert(
         X_TREEON_CACHE.clone(),
-        HeaderValue::from_static(fetched.source.name()),
+        HeaderValue::from_static(source.name()),
     );
-    Ok(resp)
+    resp
+}
+
+/// A 200 with the response's bytes (or its `encoding` variant, made on first use: then
+/// `made` is told its size and the encoding), its `ETag` and the configured `Cache-Control`.
+async fn represent(
+    state: &AppState,
+    content_type: &'static str,
+    v: &Variants,
+    encoding: Option<Encoding>,
+    made: impl FnOnce(usize, &'static str),
+) -> Response {
+    let mut body = None;
+    if let Some(enc) = encoding {
+        let (packed, new) = v.encoded(enc).await;
+        if let Some(p) = packed {
+            if new {
+                made(p.len(), enc.name());
+            }
+            body = Some((p, enc));
+        }
+    }
+    let mut resp = match &body {
+        Some((p, _)) => Body::from(p.clone()).into_response(),
+        None => Body::from(v.entry.bytes.clone()).into_response(),
+    };
+    let h = resp.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    h.insert(header::ETAG, v.etag.clone());
+    h.insert(header::CACHE_CONTROL, state.cache_control.clone());
+    if let Some((_, enc)) = body {
+        h.insert(
+            header::CONTENT_ENCODING,
+            HeaderValue::from_static(enc.name()),
+        );
+    }
+    resp
 }
 
 /// The cache key of a tile response (also what `treeon seed` will fill and skip by).
@@ -503,23 +675,6 @@ pub fn encode_tile(
     Ok((out, bytes, t.elapsed()))
 }
 
-/// A 200 with the entry's bytes, its `ETag` and the configured `Cache-Control`.
-fn cacheable(state: &AppState, content_type: &'static str, entry: &Entry) -> Response {
-    let etag = HeaderValue::from_str(&entry.etag()).expect("hex in quotes");
-    (
-        [
-            (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
-            (header::ETAG, etag),
-            (
-                header::CACHE_CONTROL,
-                http::cache_control(state.http.max_age),
-            ),
-        ],
-        Body::from(entry.bytes.clone()),
-    )
-        .into_response()
-}
-
 /// Computes one tile (a cold cache entry): admitted by load control, run on a blocking
 /// thread that holds the compute slot until it ends, timed per stage.
 async fn compute_entry(
@@ -561,10 +716,11 @@ async fn compute_entry(
         ("segment", t.segment),
         ("prepare", t.prepare),
         ("infer", t.infer),
+        ("densify", t.densify),
         ("encode", encode),
     ];
     for (stage, d) in stages {
-        if format == TileFormat::Json && matches!(stage, "prepare" | "infer") {
+        if format == TileFormat::Json && matches!(stage, "prepare" | "infer" | "densify") {
             continue; // not run for the inventory
         }
         m.stages
@@ -584,22 +740,30 @@ async fn compute_entry(
     Ok(entry)
 }
 
-async fn default_tileset(State(state): State<SharedState>) -> Result<Response, ApiError> {
+async fn default_tileset(
+    State(state): State<SharedState>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
     let ds = default_dataset(&state)?;
-    tileset(state, ds).await
+    tileset(state, ds, &headers).await
 }
 
 async fn dataset_tileset(
     State(state): State<SharedState>,
+    headers: HeaderMap,
     path: Result<Path<String>, PathRejection>,
 ) -> Result<Response, ApiError> {
     let Path(name) = path.map_err(path_error)?;
     let ds = named_dataset(&state, &name)?;
-    tileset(state, ds).await
+    tileset(state, ds, &headers).await
 }
 
 /// The dataset's 3D Tiles `tileset.json` (built once per dataset, see [`AppState::tilesets`]).
-async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiError> {
+async fn tileset(
+    state: SharedState,
+    ds: Arc<Dataset>,
+    headers: &HeaderMap,
+) -> Result<Response, ApiError> {
     let cell = state
         .tilesets
         .get(ds.name())
@@ -611,7 +775,7 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
             let dataset = ds.clone();
             let built = tokio::task::spawn_blocking(move || {
                 treeon_tiles::tileset::tileset(&dataset, &version)
-                    .map(|t| Entry::new(t.to_string().into_bytes(), 0))
+                    .map(|t| Arc::new(Variants::new(Entry::new(t.to_string().into_bytes(), 0))))
             })
             .await
             .map_err(|_| ApiError::internal("internal", "the tileset task failed unexpectedly"))?
@@ -623,7 +787,19 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
             Ok::<_, ApiError>(built)
         })
         .await?;
-    Ok(cacheable(&state, "application/json", entry))
+    let mut resp = represent(
+        &state,
+        "application/json",
+        entry,
+        Encoding::negotiate(headers),
+        |_, enc| {
+            state.metrics.compressed.with_label_values(&[enc]).inc();
+        },
+    )
+    .await;
+    resp.headers_mut()
+        .insert(header::VARY, HeaderValue::from_static("accept-encoding"));
+    Ok(resp)
 }
 
 async fn openapi() -> Json<serde_json::Value> {
@@ -721,6 +897,7 @@ async fn readyz(State(state): State<SharedState>) -> Response {
 }
 
 async fn metrics(State(state): State<SharedState>) -> Response {
+    state.metrics.observe_hot(state.hot.stats());
     (
         [(
             header::CONTENT_TYPE,

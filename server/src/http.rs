@@ -49,15 +49,26 @@ pub fn cors(config: &HttpConfig) -> Option<CorsLayer> {
     )
 }
 
-/// gzip or brotli, as the client accepts, for everything that shrinks — measured on demo
-/// z18 tiles: LAS 4.4–4.7× (gzip), glb 2.3–2.4×, GeoJSON 2.9–3.3× — and the JSON
-/// documents. Not for LAZ, which is compressed already (gzip saves 1.2–1.6 % of it, for a
-/// full pass over the bytes per request), nor bodies under 32 bytes.
+/// gzip or brotli per response, as the client accepts, for the JSON documents and error
+/// bodies. Not for tiles (their compressed variants are made once and kept, see
+/// [`crate::hot`]; a tile response carries `x-treeon-cache`), nor LAZ, which is compressed
+/// already (gzip saves 1.2–1.6 % of it), nor bodies under 32 bytes, nor anything that
+/// already has a `Content-Encoding` (the tileset's kept variants).
 pub fn compression() -> CompressionLayer<impl Predicate> {
+    fn not_a_tile(
+        _: axum::http::StatusCode,
+        _: axum::http::Version,
+        headers: &HeaderMap,
+        _: &axum::http::Extensions,
+    ) -> bool {
+        !headers.contains_key("x-treeon-cache")
+    }
     CompressionLayer::new()
         .quality(CompressionLevel::Default)
         .compress_when(
-            DefaultPredicate::new().and(NotForContentType::const_new("application/vnd.laszip")),
+            DefaultPredicate::new()
+                .and(NotForContentType::const_new("application/vnd.laszip"))
+                .and(not_a_tile as fn(_, _, &HeaderMap, &_) -> bool),
         )
 }
 
@@ -72,7 +83,7 @@ pub fn cache_control(max_age: u64) -> HeaderValue {
 
 /// The entity tags of an `If-None-Match` header, without `W/` and without the encoding
 /// suffix that [`tag_encoded`] appends (If-None-Match compares weakly, RFC 9110 §13.1.2).
-fn if_none_match(headers: &HeaderMap) -> Vec<String> {
+pub(crate) fn if_none_match(headers: &HeaderMap) -> Vec<String> {
     headers
         .get_all(header::IF_NONE_MATCH)
         .iter()
@@ -91,8 +102,40 @@ fn identity(tag: &str) -> &str {
         .unwrap_or(t)
 }
 
+/// The tag of `wanted` (an `If-None-Match` list, see [`if_none_match`]) that names the
+/// entity tagged `etag` in any content encoding, or `*`.
+pub(crate) fn matching<'a>(wanted: &'a [String], etag: &str) -> Option<&'a str> {
+    let ours = identity(etag);
+    wanted
+        .iter()
+        .find(|t| *t == "*" || identity(t) == ours)
+        .map(String::as_str)
+}
+
+/// A 304 echoing `etag` with the caching headers given (`Vary` when the resource has
+/// several encodings).
+pub(crate) fn not_modified(
+    etag: Option<HeaderValue>,
+    cache_control: Option<HeaderValue>,
+    vary: Option<HeaderValue>,
+) -> Response {
+    let mut resp = StatusCode::NOT_MODIFIED.into_response();
+    let h = resp.headers_mut();
+    for (name, v) in [
+        (header::ETAG, etag),
+        (header::CACHE_CONTROL, cache_control),
+        (header::VARY, vary),
+    ] {
+        if let Some(v) = v {
+            h.insert(name, v);
+        }
+    }
+    resp
+}
+
 /// Answers 304 Not Modified when the request's `If-None-Match` names this response's
 /// `ETag` (any content encoding of it), keeping the validator and caching headers.
+/// (Cached tiles are answered before this, by the handler, from the index alone.)
 pub async fn conditional(req: Request, next: Next) -> Response {
     let wanted = if_none_match(req.headers());
     let resp = next.run(req).await;
@@ -106,28 +149,17 @@ pub async fn conditional(req: Request, next: Next) -> Response {
     else {
         return resp;
     };
-    let ours = identity(etag);
-    let matched = wanted.iter().find(|t| *t == "*" || identity(t) == ours);
-    let Some(matched) = matched else {
+    let Some(matched) = matching(&wanted, etag) else {
         return resp;
     };
-    let mut not_modified = StatusCode::NOT_MODIFIED.into_response();
-    let h = not_modified.headers_mut();
     // Echo the tag the client holds (it names the encoding it received).
-    let echoed = if matched == "*" {
-        HeaderValue::from_str(etag).ok()
-    } else {
-        HeaderValue::from_str(matched).ok()
-    };
-    if let Some(v) = echoed {
-        h.insert(header::ETAG, v);
-    }
-    for name in [header::CACHE_CONTROL, header::VARY] {
-        if let Some(v) = resp.headers().get(&name) {
-            h.insert(name, v.clone());
-        }
-    }
-    not_modified
+    let echoed = if matched == "*" { etag } else { matched };
+    let h = resp.headers();
+    not_modified(
+        HeaderValue::from_str(echoed).ok(),
+        h.get(header::CACHE_CONTROL).cloned(),
+        h.get(header::VARY).cloned(),
+    )
 }
 
 /// A strong ETag names one representation: a compressed body gets its own tag, the

@@ -10,10 +10,12 @@
 pub mod admin;
 pub mod app;
 pub mod bench;
+pub mod bench_cold;
 pub mod bench_formats;
 pub mod demo;
 pub mod error;
 pub mod evaluate;
+pub mod hot;
 pub mod http;
 pub mod load;
 pub mod metrics;

@@ -83,6 +83,9 @@ enum Bench {
     /// Bytes per tree and per point, and encoding time, of every tile format over the demo
     /// region's tileset content tiles.
     Formats(treeon_server::bench_formats::BenchFormatsArgs),
+    /// Every content tile of the demo region computed cold (no cache), the time split per
+    /// stage (read, segment, prepare, infer, densify, encode) and the share outside inference.
+    Cold(treeon_server::bench_cold::BenchColdArgs),
 }
 
 /// How long a stopping server waits for computations no request waits for.
@@ -284,6 +287,11 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(Bench::Formats(args)) => {
             init_logging(LogFormat::Text);
             print!("{}", treeon_server::bench_formats::run(&args)?);
+            Ok(())
+        }
+        Command::Bench(Bench::Cold(args)) => {
+            init_logging(LogFormat::Text);
+            print!("{}", treeon_server::bench_cold::run(&args)?);
             Ok(())
         }
         Command::SegmentationEval {

@@ -3,7 +3,7 @@
 
 use prometheus::core::Collector;
 use prometheus::{
-    Encoder, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
+    Encoder, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
     TextEncoder,
 };
 use treeon_model::ModelInfo;
@@ -30,6 +30,19 @@ pub struct Metrics {
     pub tiles_queued: IntGauge,
     /// Requests refused by load control, by reason: `queue_full`, `timeout`.
     pub rejected: IntCounterVec,
+    /// Tile requests by what the in-memory hot cache had: `hit`, `miss`, `stale` (held,
+    /// but the index no longer names those bytes: dropped).
+    pub hot_requests: IntCounterVec,
+    /// Entries and bytes (bodies and compressed variants) in the hot cache, and the
+    /// entries it evicted to stay within its budget (set from the cache when rendered).
+    pub hot_entries: IntGauge,
+    pub hot_bytes: IntGauge,
+    pub hot_evictions: IntCounter,
+    /// Compressed variants made, by encoding (once per response held in memory).
+    pub compressed: IntCounterVec,
+    /// 304 tile answers by what the tag was checked against: `memory` (the hot cache)
+    /// or `index` (the cache index row; the bytes are not read).
+    pub not_modified: IntCounterVec,
 }
 
 /// Registers a collector built from static names; a failure is a programming error.
@@ -125,6 +138,33 @@ impl Metrics {
             "Requests refused by load control, by reason (queue_full, timeout)",
             &["reason"],
         );
+        let hot_requests = counter(
+            "hot_cache_requests_total",
+            "Tile requests by what the in-memory hot cache held (hit, miss, stale)",
+            &["result"],
+        );
+        let hot_entries = plain_gauge("hot_cache_entries", "Responses held in the hot cache");
+        let hot_bytes = plain_gauge(
+            "hot_cache_bytes",
+            "Bytes held in the hot cache (bodies and compressed variants)",
+        );
+        let hot_evictions = register(
+            r,
+            IntCounter::with_opts(Opts::new(
+                "hot_cache_evictions_total",
+                "Responses evicted from the hot cache to stay within its budget",
+            )),
+        );
+        let compressed = counter(
+            "compressed_variants_total",
+            "Compressed response variants made (once per response held), by encoding",
+            &["encoding"],
+        );
+        let not_modified = counter(
+            "not_modified_total",
+            "304 tile answers by what the tag was checked against (memory, index); no bytes read",
+            &["source"],
+        );
         gauge(
             "model_info",
             "The reconstruction model in service (always 1)",
@@ -156,7 +196,22 @@ impl Metrics {
             tiles_in_flight,
             tiles_queued,
             rejected,
+            hot_requests,
+            hot_entries,
+            hot_bytes,
+            hot_evictions,
+            compressed,
+            not_modified,
         }
+    }
+
+    /// Sets the hot cache's gauges and eviction count from its statistics.
+    pub fn observe_hot(&self, stats: crate::hot::HotStats) {
+        self.hot_entries.set(stats.entries as i64);
+        self.hot_bytes.set(stats.bytes as i64);
+        let counted = self.hot_evictions.get();
+        self.hot_evictions
+            .inc_by(stats.evicted.saturating_sub(counted));
     }
 
     /// The Prometheus text exposition.

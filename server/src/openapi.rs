@@ -246,6 +246,7 @@ mod tests {
             crate::HttpConfig {
                 max_age: 60,
                 cors_origins: Some(vec![]),
+                hot_cache_bytes: 0,
             },
             crate::LoadConfig::default(),
             None,

@@ -66,6 +66,11 @@ pub struct ServeOptions {
     #[arg(long, env = "TREEON_CACHE_MAX_AGE", value_name = "SECONDS")]
     pub cache_max_age: Option<u64>,
 
+    /// Memory for cached tile responses and their compressed variants, MiB; 0: none (every
+    /// hit reads the cache's store) [default: 256].
+    #[arg(long, env = "TREEON_HOT_CACHE_MB", value_name = "MIB")]
+    pub hot_cache_mb: Option<u64>,
+
     /// Bearer token for the admin endpoints (`POST /admin/purge`); none: they answer 403.
     #[arg(
         long,
@@ -151,7 +156,12 @@ pub struct HttpConfig {
     pub max_age: u64,
     /// `None`: no CORS; `Some(empty)`: any origin; else these origins.
     pub cors_origins: Option<Vec<String>>,
+    /// The hot cache's budget (cached responses and their compressed variants in memory).
+    pub hot_cache_bytes: usize,
 }
+
+/// The hot cache's default budget, MiB.
+pub const DEFAULT_HOT_CACHE_MB: u64 = 256;
 
 /// Load control.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -313,6 +323,17 @@ impl ServeOptions {
             http: HttpConfig {
                 max_age: self.cache_max_age.or(file.cache_max_age).unwrap_or(3600),
                 cors_origins: cors_origins(self.cors_origins.or(file.cors_origins))?,
+                hot_cache_bytes: {
+                    let mb = self
+                        .hot_cache_mb
+                        .or(file.hot_cache_mb)
+                        .unwrap_or(DEFAULT_HOT_CACHE_MB);
+                    anyhow::ensure!(
+                        mb <= 1 << 20,
+                        "hot_cache_mb must be at most 1048576 (1 TiB), got {mb}"
+                    );
+                    (mb as usize) << 20
+                },
             },
             load,
             admin_token,
@@ -361,6 +382,7 @@ max_zoom = 20
         assert_eq!(cache.store, "treeon-data/cache/tiles");
         assert_eq!(c.http.max_age, 3600);
         assert_eq!(c.http.cors_origins, Some(vec![]), "any origin");
+        assert_eq!(c.http.hot_cache_bytes, 256 << 20);
         assert_eq!(c.load.max_queued, 64);
         assert!(c.load.max_concurrent >= 1);
         assert_eq!(c.admin_token, None);
@@ -379,6 +401,7 @@ cache_max_age = 60
 cors_origins = ["https://a.example", "http://b.example:8080"]
 max_concurrent_tiles = 1
 max_queued_tiles = 0
+hot_cache_mb = 0
 request_timeout = 2.5
 admin_token = "0123456789abcdef0123"
 "#,
@@ -390,6 +413,7 @@ admin_token = "0123456789abcdef0123"
         assert_eq!(c.http.max_age, 60);
         assert_eq!(c.http.cors_origins.as_ref().unwrap().len(), 2);
         assert_eq!((c.load.max_concurrent, c.load.max_queued), (1, 0));
+        assert_eq!(c.http.hot_cache_bytes, 0);
         assert_eq!(c.load.timeout, std::time::Duration::from_millis(2500));
         assert_eq!(c.admin_token.as_deref(), Some("0123456789abcdef0123"));
         let cli = Cli::try_parse_from([

@@ -434,3 +434,113 @@ def test_postgres_and_object_store_shared_by_two_instances(store, postgres, fres
     finally:
         assert s1.stop() == 0, s1.log()
         assert s2.stop() == 0, s2.log()
+
+
+def unbrotli(data):
+    """brotli -d through Debian's `brotli` tool (make deps-test installs it)."""
+    exe = shutil.which("brotli")
+    assert exe, "brotli not found: apt install brotli (make deps-test does)"
+    return subprocess.run([exe, "-d", "-c"], input=data, capture_output=True, check=True, timeout=60).stdout
+
+
+def test_compressed_variants_made_once_and_byte_identical(fresh, demo_region):
+    """gzip and br bodies of a cached tile are compressed once (then served from memory),
+    decompress to the identity bytes, carry their own tags and revalidate to 304."""
+    _, start = fresh
+    s = start()
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    for fmt in ["las", "glb", "json"]:
+        path = f"/trees/{z}/{x}/{y}.{fmt}"
+        _, h, plain = s.get(path)
+        assert h["x-treeon-cache"] == "miss"
+        assert "accept-encoding" in h["vary"].lower(), "identity varies too"
+        for enc, decode in [("gzip", gzip.decompress), ("br", unbrotli)]:
+            bodies = []
+            for _ in range(3):
+                status, he, packed = s.get(path, headers={"Accept-Encoding": enc})
+                assert status == 200 and he["content-encoding"] == enc, (fmt, enc, he)
+                assert he["x-treeon-cache"] == "hit"
+                assert he["etag"] == h["etag"][:-1] + f'-{enc}"'
+                assert "accept-encoding" in he["vary"].lower()
+                assert he["content-type"] == h["content-type"]
+                assert int(he["content-length"]) == len(packed) < len(plain)
+                bodies.append(packed)
+            assert bodies[0] == bodies[1] == bodies[2], "the stored variant, not a new one"
+            assert decode(bodies[0]) == plain, (fmt, enc)
+            st, h304, _ = s.get(path, headers={"Accept-Encoding": enc, "If-None-Match": he["etag"]})
+            assert st == 304 and h304["etag"] == he["etag"]
+        # A client preferring br by quality gets it; refusing both gets identity.
+        _, hq, _ = s.get(path, headers={"Accept-Encoding": "gzip;q=0.5, br;q=0.9"})
+        assert hq["content-encoding"] == "br"
+        _, hn, body = s.get(path, headers={"Accept-Encoding": "gzip;q=0, br;q=0"})
+        assert "content-encoding" not in hn and body == plain
+    v = metrics(s)
+    for enc in ["gzip", "br"]:
+        assert v['treeon_compressed_variants_total{encoding="%s"}' % enc] == 3, "once per tile and format"
+    assert v['treeon_hot_cache_requests_total{result="hit"}'] >= 3 * 2 * 3
+    assert v["treeon_hot_cache_entries"] == 3
+    assert v["treeon_hot_cache_bytes"] > 0
+
+
+def test_revalidation_reads_no_bytes(fresh, demo_region):
+    """A 304 for a cached tile comes from the cache index: with its file deleted (and a new
+    process, so nothing is in memory) the tag still revalidates; a plain GET then finds the
+    row without its bytes, repairs it and computes the tile again."""
+    d, start = fresh
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    path = f"/trees/{z}/{x}/{y}.las"
+    s = start()
+    _, h, plain = s.get(path)
+    _, hz, _ = s.get(path, headers={"Accept-Encoding": "gzip"})
+    assert s.stop() == 0
+    files = list((d / "cache" / "tiles").glob("*/*.las"))
+    assert len(files) == 1
+    files[0].unlink()
+    s = start()
+    for tag, enc in [(h["etag"], None), (hz["etag"], "gzip")]:
+        headers = {"If-None-Match": tag}
+        if enc:
+            headers["Accept-Encoding"] = enc
+        status, h304, body = s.get(path, headers=headers)
+        assert status == 304 and body == b"" and h304["etag"] == tag
+        assert h304["cache-control"] == "public, max-age=3600"
+        assert "accept-encoding" in h304["vary"].lower()
+    v = metrics(s)
+    assert v['treeon_not_modified_total{source="index"}'] == 2
+    assert v.get('treeon_cache_bytes_total{direction="read"}', 0) == 0, "no bytes read"
+    assert computed(v, "las") == 0
+    # Another tag: the bytes are needed, the row is repaired, the tile computed again.
+    status, h2, again = s.get(path, headers={"If-None-Match": '"0000"'})
+    assert status == 200 and h2["x-treeon-cache"] == "miss" and again == plain
+    assert computed(metrics(s), "las") == 1
+
+
+def test_hot_cache_sees_purges_by_others_and_can_be_off(fresh, demo_region):
+    """Held in memory, a tile purged behind the server's back (the CLI on its cache) is not
+    served again; with --hot-cache-mb 0 nothing is held and hits read the store."""
+    d, start = fresh
+    _, trees = demo_region
+    (z, x, y), _ = isolated_tile(trees)
+    path = f"/trees/{z}/{x}/{y}.glb"
+    s = start()
+    _, h, first = s.get(path)
+    assert s.get(path)[1]["x-treeon-cache"] == "hit"
+    out = subprocess.run([str(BIN), "purge", "--data-dir", str(d), "--all"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "purged 1 " in out.stdout, out.stderr
+    _, h2, again = s.get(path)
+    assert h2["x-treeon-cache"] == "miss" and again == first
+    v = metrics(s)
+    assert v['treeon_hot_cache_requests_total{result="stale"}'] == 1
+    assert s.stop() == 0
+    s = start("--hot-cache-mb", "0")
+    for _ in range(2):
+        _, h3, b3 = s.get(path)
+        assert h3["x-treeon-cache"] == "hit" and b3 == first
+        _, hz, packed = s.get(path, headers={"Accept-Encoding": "gzip"})
+        assert hz["content-encoding"] == "gzip" and gzip.decompress(packed) == first
+    v = metrics(s)
+    assert v.get("treeon_hot_cache_entries", 0) == 0
+    assert v['treeon_cache_bytes_total{direction="read"}'] == 4 * len(first), "every hit read the store"
+    assert v['treeon_compressed_variants_total{encoding="gzip"}'] == 2, "nothing kept: compressed per response"

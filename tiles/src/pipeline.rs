@@ -38,8 +38,13 @@ pub struct TileTree {
 pub struct StageTimings {
     pub read: Duration,
     pub segment: Duration,
+    /// The network's inputs: orthophoto crops and height patches, per tree.
     pub prepare: Duration,
+    /// The reconstructor itself (for the network: its forward passes), without `densify`.
     pub infer: Duration,
+    /// The reconstructor's post-processing: top-K, densification, colours, normals (zero
+    /// for models that report none, such as the geometric stand-in).
+    pub densify: Duration,
 }
 
 /// The trees of a tile with their clouds (same order), in the dataset CRS.
@@ -458,8 +463,10 @@ pub fn compute_tile(
     out.timings.prepare = t2.elapsed();
 
     let t3 = Instant::now();
-    out.clouds = model.reconstruct(&inputs)?;
-    out.timings.infer = t3.elapsed();
+    let (clouds, post) = model.reconstruct_split(&inputs)?;
+    out.clouds = clouds;
+    out.timings.infer = t3.elapsed().saturating_sub(post);
+    out.timings.densify = post;
     Ok(out)
 }
 

@@ -1,0 +1,151 @@
+//! `treeon bench cold`: every content tile of the demo region's `tileset.json` computed
+//! cold (no tile cache), as a cache miss in `treeon serve` computes it, with the time split
+//! per stage — read, segment, prepare, infer, densify, encode — and the share of the whole
+//! that lies outside the model's inference.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use treeon_model::network::load_weights;
+use treeon_model::{GeometricStandIn, NetworkReconstructor, Reconstructor, choose_device};
+use treeon_tiles::{Dataset, tileset};
+
+use crate::app::{TileFormat, TileOptions, encode_tile};
+use crate::options::Backend;
+
+/// What to measure.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchColdArgs {
+    /// Data dir holding (or to hold) the demo region, as for `treeon serve`.
+    #[arg(long, default_value = "treeon-data")]
+    pub data_dir: PathBuf,
+    /// The network's folder (`config.json` + `model.safetensors`), or `stand-in` for the
+    /// geometric stand-in (what `treeon serve` runs without `--model`).
+    #[arg(long, default_value = "model/weights/small")]
+    pub model: String,
+    /// Compute backend of the network.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub backend: Backend,
+    /// The format each tile is encoded in (glb: the tileset's content).
+    #[arg(long, default_value = "glb")]
+    pub format: String,
+    /// Only the first N content tiles (0: all).
+    #[arg(long, default_value_t = 0)]
+    pub limit: usize,
+}
+
+/// Time per stage over all tiles.
+#[derive(Debug, Clone, Copy, Default)]
+struct Totals {
+    read: Duration,
+    segment: Duration,
+    prepare: Duration,
+    infer: Duration,
+    densify: Duration,
+    encode: Duration,
+    /// Wall-clock time of the whole tile (the stages plus what lies between them).
+    wall: Duration,
+}
+
+/// Loads the model as `treeon serve --model DIR --backend B` does, or the stand-in.
+fn model(args: &BenchColdArgs) -> anyhow::Result<Arc<dyn Reconstructor>> {
+    if args.model == "stand-in" {
+        return Ok(Arc::new(GeometricStandIn::default()));
+    }
+    let dir = PathBuf::from(&args.model);
+    let (device, label) = choose_device(args.backend.into()).context("choosing the backend")?;
+    let weights =
+        load_weights(&dir, &device).with_context(|| format!("loading {}", dir.display()))?;
+    Ok(Arc::new(NetworkReconstructor::new(weights, device, label)))
+}
+
+/// Runs the measurement and returns a Markdown report.
+pub fn run(args: &BenchColdArgs) -> anyhow::Result<String> {
+    let format = TileFormat::ALL
+        .into_iter()
+        .find(|f| f.name() == args.format)
+        .with_context(|| format!("unknown format {:?}", args.format))?;
+    std::fs::create_dir_all(&args.data_dir)?;
+    let (cfg, _) = crate::demo::ensure(&args.data_dir).context("preparing the demo region")?;
+    let ds = Dataset::open(cfg)?;
+    let model = model(args)?;
+    let info = model.info().clone();
+    let ts = tileset::tileset(&ds, "bench")?;
+    let mut tiles = tileset::content_tiles(&ts);
+    if args.limit > 0 {
+        tiles.truncate(args.limit);
+    }
+    let mut t = Totals::default();
+    let (mut trees, mut points, mut bytes) = (0usize, 0usize, 0usize);
+    for &tile in &tiles {
+        let start = Instant::now();
+        let (out, encoded, encode) =
+            encode_tile(&ds, model.as_ref(), tile, format, TileOptions::default())?;
+        t.wall += start.elapsed();
+        let s = out.timings;
+        t.read += s.read;
+        t.segment += s.segment;
+        t.prepare += s.prepare;
+        t.infer += s.infer;
+        t.densify += s.densify;
+        t.encode += encode;
+        trees += out.trees.len();
+        points += out.point_count();
+        bytes += encoded.len();
+    }
+    let staged = t.read + t.segment + t.prepare + t.infer + t.densify + t.encode;
+    let other = t.wall.saturating_sub(staged);
+    let n = tiles.len().max(1) as f64;
+    let wall = t.wall.as_secs_f64().max(1e-12);
+    let mut r = String::new();
+    writeln!(
+        r,
+        "demo region, tileset zoom {}: {} content tiles computed cold, {trees} trees, {points} points, \
+         {bytes} bytes of .{}; model {}/{} on {} ({}); {:.2} s in all, {:.0} ms per tile, {:.0} ms per tree\n",
+        ds.tileset_zoom(),
+        tiles.len(),
+        format.name(),
+        info.name,
+        info.version,
+        info.backend,
+        if info.is_network {
+            "the network"
+        } else {
+            "the geometric stand-in"
+        },
+        wall,
+        wall * 1e3 / n,
+        wall * 1e3 / trees.max(1) as f64,
+    )?;
+    writeln!(r, "| stage | seconds | ms per tile | share |")?;
+    writeln!(r, "|---|---|---|---|")?;
+    for (name, d) in [
+        ("read", t.read),
+        ("segment", t.segment),
+        ("prepare (crops, height patches)", t.prepare),
+        ("infer", t.infer),
+        ("densify (top-K, densification, colours, normals)", t.densify),
+        ("encode", t.encode),
+        ("other (between stages)", other),
+    ] {
+        writeln!(
+            r,
+            "| {name} | {:.3} | {:.1} | {:.1} % |",
+            d.as_secs_f64(),
+            d.as_secs_f64() * 1e3 / n,
+            100.0 * d.as_secs_f64() / wall,
+        )?;
+    }
+    let outside = t.wall.saturating_sub(t.infer).as_secs_f64();
+    writeln!(
+        r,
+        "\noutside inference (everything but `infer`): {:.3} s of {:.3} s = **{:.1} %** (target ≤ 20 %)",
+        outside,
+        wall,
+        100.0 * outside / wall
+    )?;
+    Ok(r)
+}
