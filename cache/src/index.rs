@@ -120,6 +120,17 @@ impl Index {
         }
     }
 
+    /// The database file of a `sqlite:` URL (none for in-memory databases or PostgreSQL).
+    pub fn sqlite_file(url: &str) -> Option<std::path::PathBuf> {
+        if !url.starts_with("sqlite:") || url.contains(":memory:") || url.contains("mode=memory") {
+            return None;
+        }
+        let opts = SqliteConnectOptions::from_str(url).ok()?;
+        let path = opts.get_filename();
+        let name = path.to_string_lossy();
+        (!name.is_empty() && !name.starts_with(':')).then(|| path.to_owned())
+    }
+
     pub fn kind(&self) -> &'static str {
         match self {
             Index::Sqlite(_) => "sqlite",

@@ -167,6 +167,29 @@ pub struct Cache {
     index: Index,
     blobs: Blobs,
     description: String,
+    /// SQLite only: a file beside the index (`index.sqlite.purges`) that every purge, by
+    /// any process, appends to, so that a process holding entries in memory learns of
+    /// purges from one `stat`.
+    purge_marker: Option<PathBuf>,
+}
+
+/// The state of a cache's purge marker (inode, size, times), as [`Cache::purge_stamp`]
+/// saw it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PurgeStamp {
+    inode: u64,
+    size: u64,
+    modified_ns: i128,
+    changed_ns: i128,
+}
+
+impl PurgeStamp {
+    const ABSENT: PurgeStamp = PurgeStamp {
+        inode: 0,
+        size: 0,
+        modified_ns: 0,
+        changed_ns: 0,
+    };
 }
 
 impl Cache {
@@ -176,13 +199,67 @@ impl Cache {
     /// `memory://`) — and applies the index's migrations.
     pub async fn open(index: &str, store: &str) -> Result<Cache, CacheError> {
         let blobs = Blobs::open(store)?;
+        let purge_marker = Index::sqlite_file(index).map(|f| {
+            let mut name = f.into_os_string();
+            name.push(".purges");
+            PathBuf::from(name)
+        });
         let index = Index::open(index).await?;
         let description = format!("{} index, {}", index.kind(), blobs.describe());
         Ok(Cache {
             index,
             blobs,
             description,
+            purge_marker,
         })
+    }
+
+    /// A cheap fingerprint of the purges made so far on this cache by any process: for a
+    /// SQLite index, the state of a marker file that every [`Cache::purge`] grows (one
+    /// `stat`, no query); `None` where there is no such signal (PostgreSQL: instances on
+    /// other hosts purge too), so entries held in memory must be checked against the index.
+    /// A different stamp than before means that something may have been purged since.
+    pub fn purge_stamp(&self) -> Option<PurgeStamp> {
+        use std::os::unix::fs::MetadataExt;
+        let marker = self.purge_marker.as_ref()?;
+        Some(match std::fs::metadata(marker) {
+            Ok(m) => PurgeStamp {
+                inode: m.ino(),
+                size: m.size(),
+                modified_ns: i128::from(m.mtime()) * 1_000_000_000 + i128::from(m.mtime_nsec()),
+                changed_ns: i128::from(m.ctime()) * 1_000_000_000 + i128::from(m.ctime_nsec()),
+            },
+            Err(_) => PurgeStamp::ABSENT,
+        })
+    }
+
+    /// Records a purge in the marker: one line appended, so its size grows with every
+    /// purge (a stat tells); past 1 MiB it is replaced by a new file, whose inode differs
+    /// from the one it replaces (both exist at the rename).
+    fn mark_purge(&self) -> Result<(), CacheError> {
+        use std::io::Write;
+        let Some(marker) = &self.purge_marker else {
+            return Ok(());
+        };
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        let line = format!("purged at {now} ns by pid {}\n", std::process::id());
+        let err = |source| CacheError::Io {
+            path: marker.clone(),
+            source,
+        };
+        if std::fs::metadata(marker).is_ok_and(|m| m.len() > 1 << 20) {
+            let temp = blobs::write_temp(marker, line.as_bytes())?;
+            return blobs::publish(&temp, marker);
+        }
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(marker)
+            .and_then(|mut f| f.write_all(line.as_bytes()))
+            .map_err(err)
     }
 
     /// E.g. `sqlite index, folder /var/lib/treeon/cache/tiles`.
@@ -272,7 +349,11 @@ impl Cache {
     /// Removes what `purge` selects: the rows in one transaction, then their bytes. Returns
     /// the number of entries removed.
     pub async fn purge(&self, purge: &Purge) -> Result<u64, CacheError> {
-        let removed = self.index.purge(purge).await?;
+        let removed = self.index.purge(purge).await;
+        // Whatever the outcome, processes holding entries in memory look again.
+        let marked = self.mark_purge();
+        let removed = removed?;
+        marked?;
         for (id, format) in &removed {
             self.blobs.delete(id, format).await?;
         }

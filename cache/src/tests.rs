@@ -129,6 +129,30 @@ async fn meta_answers_from_the_index_without_the_bytes() {
 }
 
 #[tokio::test]
+async fn every_purge_changes_the_purge_stamp_seen_by_other_handles() {
+    let f = Fixture::new();
+    let a = f.open().await;
+    let b = f.open().await; // another process on the same files
+    let before = a.purge_stamp().expect("SQLite has a marker");
+    assert_eq!(b.purge_stamp(), Some(before));
+    a.put(&key("a", 18, 1, 2, "las"), &Entry::new(b"x".to_vec(), 1))
+        .await
+        .unwrap();
+    assert_eq!(b.purge_stamp(), Some(before), "stores are not purges");
+    let mut seen = vec![before];
+    for _ in 0..3 {
+        // Even a purge that removes nothing, twice within a clock tick.
+        a.purge(&Purge::default()).await.unwrap();
+        let now = b.purge_stamp().unwrap();
+        assert!(!seen.contains(&now), "{now:?} seen before");
+        seen.push(now);
+    }
+    // PostgreSQL has no marker: callers check the index instead.
+    assert_eq!(Index::sqlite_file("postgres://u@h/db"), None);
+    assert_eq!(Index::sqlite_file("sqlite::memory:"), None);
+}
+
+#[tokio::test]
 async fn crash_before_rename_leaves_a_miss_and_a_temp_file_that_sweep_removes() {
     let f = Fixture::new();
     let c = f.open().await;

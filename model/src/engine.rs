@@ -625,7 +625,10 @@ impl Reconstructor for NetworkReconstructor {
         batch: &[TreeInput],
     ) -> Result<(Vec<TreeCloud>, std::time::Duration), ModelError> {
         let (clouds, t) = self.reconstruct_timed(batch)?;
-        Ok((clouds, std::time::Duration::from_secs_f64(t.post_s.max(0.0))))
+        Ok((
+            clouds,
+            std::time::Duration::from_secs_f64(t.post_s.max(0.0)),
+        ))
     }
 }
 

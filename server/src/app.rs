@@ -80,6 +80,9 @@ impl AppState {
         } else {
             0
         });
+        if let Some(stamp) = cache.as_ref().and_then(|c| c.purge_stamp()) {
+            hot.unchanged_since_purge(stamp);
+        }
         Self {
             load: Load::new(load, &metrics),
             metrics,
@@ -448,20 +451,30 @@ async fn tile(
                 }
                 None
             }
-            Some(v) => match cache.meta_id(&id).await {
-                Ok(Some(meta)) if meta.sha256 == v.entry.sha256 => Some(v),
-                Ok(_) => {
-                    state.hot.remove(&id);
-                    m.hot_requests.with_label_values(&["stale"]).inc();
-                    None
+            Some(v) => {
+                // SQLite: one stat of the purge marker; PostgreSQL: the entry's index row.
+                let fresh = match cache.purge_stamp() {
+                    Some(stamp) => Ok(state.hot.unchanged_since_purge(stamp)),
+                    None => cache
+                        .meta_id(&id)
+                        .await
+                        .map(|meta| meta.is_some_and(|m| m.sha256 == v.entry.sha256)),
+                };
+                match fresh {
+                    Ok(true) => Some(v),
+                    Ok(false) => {
+                        state.hot.remove(&id);
+                        m.hot_requests.with_label_values(&["stale"]).inc();
+                        None
+                    }
+                    Err(e) => {
+                        // The index is down: serve what is held (nothing can be purged now).
+                        tracing::warn!(error = %e, "cache index lookup failed: serving from memory");
+                        m.cache_errors.with_label_values(&["read"]).inc();
+                        Some(v)
+                    }
                 }
-                Err(e) => {
-                    // The index is down: serve what is held (nothing can be purged now).
-                    tracing::warn!(error = %e, "cache index lookup failed: serving from memory");
-                    m.cache_errors.with_label_values(&["read"]).inc();
-                    Some(v)
-                }
-            },
+            }
         };
         if let Some(v) = held {
             m.hot_requests.with_label_values(&["hit"]).inc();

@@ -127,7 +127,10 @@ pub fn run(args: &BenchColdArgs) -> anyhow::Result<String> {
         ("segment", t.segment),
         ("prepare (crops, height patches)", t.prepare),
         ("infer", t.infer),
-        ("densify (top-K, densification, colours, normals)", t.densify),
+        (
+            "densify (top-K, densification, colours, normals)",
+            t.densify,
+        ),
         ("encode", t.encode),
         ("other (between stages)", other),
     ] {

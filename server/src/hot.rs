@@ -15,7 +15,7 @@ use axum::http::{HeaderMap, HeaderValue, header};
 use bytes::Bytes;
 use lru::LruCache;
 use tokio::sync::OnceCell;
-use treeon_cache::Entry;
+use treeon_cache::{Entry, PurgeStamp};
 
 /// A content coding treeon sends (besides identity).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -45,8 +45,7 @@ impl Encoding {
                 let coding = parts.next().unwrap_or("").trim();
                 let mut q = 1.0;
                 for p in parts {
-                    if let Some(v) = p.trim().strip_prefix("q=").or(p.trim().strip_prefix("Q="))
-                    {
+                    if let Some(v) = p.trim().strip_prefix("q=").or(p.trim().strip_prefix("Q=")) {
                         q = v.trim().parse().unwrap_or(0.0);
                     }
                 }
@@ -202,6 +201,8 @@ struct Inner {
 pub struct Hot {
     limit: usize,
     inner: Mutex<Inner>,
+    /// The cache's purge stamp when the entries held were known good (SQLite only).
+    stamp: Mutex<Option<PurgeStamp>>,
 }
 
 impl Hot {
@@ -213,7 +214,22 @@ impl Hot {
                 used: 0,
                 evicted: 0,
             }),
+            stamp: Mutex::new(None),
         }
+    }
+
+    /// Whether the cache's purge stamp is still `now`: if not (a purge by anyone since),
+    /// everything held is dropped, `now` remembered, and the answer is false. With a
+    /// stamp a hit costs one `stat` instead of an index query.
+    pub fn unchanged_since_purge(&self, now: PurgeStamp) -> bool {
+        let mut stamp = self.stamp.lock().unwrap_or_else(|p| p.into_inner());
+        if *stamp == Some(now) {
+            return true;
+        }
+        *stamp = Some(now);
+        drop(stamp);
+        self.clear();
+        false
     }
 
     pub fn enabled(&self) -> bool {
@@ -309,7 +325,10 @@ mod tests {
 
     fn headers(accept: &str) -> HeaderMap {
         let mut h = HeaderMap::new();
-        h.insert(header::ACCEPT_ENCODING, HeaderValue::from_str(accept).unwrap());
+        h.insert(
+            header::ACCEPT_ENCODING,
+            HeaderValue::from_str(accept).unwrap(),
+        );
         h
     }
 
@@ -337,7 +356,9 @@ mod tests {
 
     #[test]
     fn compressed_variants_decompress_to_the_bytes() {
-        let data: Vec<u8> = (0..50_000u32).flat_map(|i| (i % 251).to_le_bytes()).collect();
+        let data: Vec<u8> = (0..50_000u32)
+            .flat_map(|i| (i % 251).to_le_bytes())
+            .collect();
         let gz = Encoding::Gzip.compress(&data);
         let mut back = Vec::new();
         flate2::read::GzDecoder::new(&gz[..])
@@ -393,7 +414,14 @@ mod tests {
         hot.remove("k2");
         assert_eq!(hot.stats().entries, 1);
         hot.clear();
-        assert_eq!(hot.stats(), HotStats { entries: 0, bytes: 0, evicted: 2 });
+        assert_eq!(
+            hot.stats(),
+            HotStats {
+                entries: 0,
+                bytes: 0,
+                evicted: 2
+            }
+        );
         // Off: keeps nothing.
         let off = Hot::new(0);
         off.insert("k".into(), entry(1));

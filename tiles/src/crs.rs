@@ -121,6 +121,82 @@ pub fn to_ecef(from: &str, points: &[[f64; 3]]) -> Result<Vec<[f64; 3]>, TilesEr
         .collect())
 }
 
+/// Side of the cells of [`to_ecef_local`], metres of the source CRS.
+pub const LOCAL_CELL_M: f64 = 16.0;
+
+/// [`to_ecef`] by local maps: ECEF is `G(x, y) + z · n(x, y)` exactly (the ellipsoid
+/// point under (x, y) plus the height along the normal there); the points are grouped in
+/// cells of [`LOCAL_CELL_M`] (source CRS), and in each cell `G` and `n` are taken exactly
+/// (PROJ + the closed form) at the cell centre, with their derivatives by central
+/// differences (±half a cell in x and y), and extended linearly. PROJ sees 5 points per
+/// cell instead of every point. The error, from the curvature of `G` and `n` over at most
+/// ~11 m, stays under 0.05 mm (checked against [`to_ecef`] by a test), far below the glb's
+/// quantization step. For clouds: many points close together.
+pub fn to_ecef_local(from: &str, points: &[[f64; 3]]) -> Result<Vec<[f64; 3]>, TilesError> {
+    let h = LOCAL_CELL_M / 2.0;
+    let mut cells: std::collections::HashMap<(i64, i64), usize> = Default::default();
+    let mut centres: Vec<(f64, f64)> = Vec::new();
+    let mut which = Vec::with_capacity(points.len());
+    for p in points {
+        let c = (
+            (p[0] / LOCAL_CELL_M).floor() as i64,
+            (p[1] / LOCAL_CELL_M).floor() as i64,
+        );
+        let i = *cells.entry(c).or_insert_with(|| {
+            centres.push((
+                (c.0 as f64 + 0.5) * LOCAL_CELL_M,
+                (c.1 as f64 + 0.5) * LOCAL_CELL_M,
+            ));
+            centres.len() - 1
+        });
+        which.push(i);
+    }
+    // Each centre and its four neighbours, to lon/lat.
+    let mut probes = Vec::with_capacity(centres.len() * 5);
+    for &(x, y) in &centres {
+        probes.extend([(x, y), (x + h, y), (x - h, y), (x, y + h), (x, y - h)]);
+    }
+    transform_points(from, WGS84, &mut probes)?;
+    type Map = [[f64; 3]; 6]; // G, dG/dx, dG/dy, n, dn/dx, dn/dy
+    let maps: Vec<Map> = probes
+        .chunks_exact(5)
+        .map(|ll| {
+            let g: Vec<[f64; 3]> = ll
+                .iter()
+                .map(|&(lon, lat)| geodetic_to_ecef(lon, lat, 0.0))
+                .collect();
+            let n: Vec<[f64; 3]> = ll
+                .iter()
+                .zip(&g)
+                .map(|(&(lon, lat), g)| {
+                    let up = geodetic_to_ecef(lon, lat, 1.0);
+                    [0, 1, 2].map(|k| up[k] - g[k])
+                })
+                .collect();
+            let d = |v: &[[f64; 3]], a: usize, b: usize| {
+                [0, 1, 2].map(|k| (v[a][k] - v[b][k]) / (2.0 * h))
+            };
+            [
+                g[0],
+                d(&g, 1, 2),
+                d(&g, 3, 4),
+                n[0],
+                d(&n, 1, 2),
+                d(&n, 3, 4),
+            ]
+        })
+        .collect();
+    Ok(points
+        .iter()
+        .zip(&which)
+        .map(|(p, &i)| {
+            let [g, gx, gy, n, nx, ny] = &maps[i];
+            let (u, v, z) = (p[0] - centres[i].0, p[1] - centres[i].1, p[2]);
+            [0, 1, 2].map(|k| g[k] + gx[k] * u + gy[k] * v + z * (n[k] + nx[k] * u + ny[k] * v))
+        })
+        .collect())
+}
+
 /// The CRS that point coordinates are written in.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum PointCrs {
@@ -221,6 +297,37 @@ mod tests {
         for (x, y) in corners {
             assert!(m.expand(1e-6).contains(x, y));
         }
+    }
+
+    #[test]
+    fn local_ecef_matches_the_exact_transform() {
+        // A tree's worth of points: 30 m across, 0–40 m up, at 200–400 m heights, in the
+        // demo's CRS (Austria Lambert) and in UTM; cells cut across by the points.
+        for (crs, x0, y0) in [
+            ("EPSG:31287", 600_123.4, 400_987.6),
+            ("EPSG:32633", 612_345.6, 5_380_123.4),
+        ] {
+            let mut pts = Vec::new();
+            for i in 0..4000 {
+                // Four trees side by side, each of its own ground height.
+                let f = i as f64;
+                pts.push([
+                    x0 + (f * 7.31) % 30.0 - 15.0 + (i % 4) as f64 * 40.0,
+                    y0 + (f * 3.17) % 30.0 - 15.0,
+                    // Ground 180–400 m by tree, crowns up to 45 m above it.
+                    180.0 + (i % 4) as f64 * 70.0 + (f * 11.3) % 45.0,
+                ]);
+            }
+            let exact = to_ecef(crs, &pts).unwrap();
+            let local = to_ecef_local(crs, &pts).unwrap();
+            let worst = exact
+                .iter()
+                .zip(&local)
+                .map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).abs()).fold(0.0, f64::max))
+                .fold(0.0, f64::max);
+            assert!(worst < 5e-5, "{crs}: {worst} m");
+        }
+        assert!(to_ecef_local("EPSG:31287", &[]).unwrap().is_empty());
     }
 
     #[test]

@@ -159,7 +159,9 @@ fn schema() -> Value {
 
 /// Encodes the trees of a tile (dataset CRS `dataset_wkt`) as a 3D Tiles 1.1 glb.
 pub fn encode(out: &TileOutput, dataset_wkt: &str) -> Result<Vec<u8>, TilesError> {
-    let ecef = crs::to_ecef(dataset_wkt, &out.dataset_points())?;
+    // Local maps per 16 m cell (error < 0.05 mm, well under the quantization step):
+    // PROJ on every point was most of the encoding time.
+    let ecef = crs::to_ecef_local(dataset_wkt, &out.dataset_points())?;
     if ecef.is_empty() {
         return Ok(container(
             &json!({"asset": asset(), "scene": 0, "scenes": [{}]}),
@@ -398,7 +400,9 @@ pub(crate) mod tests {
         };
         let want = crs::to_ecef("EPSG:31287", &out.dataset_points()).unwrap();
         let pos = view(&json, &bin, 0);
-        let bound = q.max_error();
+        // The quantization's bound, plus the local transform's (< 0.05 mm, see
+        // crs::to_ecef_local).
+        let bound = q.max_error().map(|b| b + 5e-5);
         for (i, w) in want.iter().enumerate() {
             let e = &pos[8 * i..8 * i + 6];
             let qi = [0, 1, 2].map(|k| i16::from_le_bytes([e[2 * k], e[2 * k + 1]]));
