@@ -15,7 +15,9 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, get, post};
 use axum::{Json, Router};
 use serde_json::json;
-use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::request_id::{
+    MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
+};
 use tower_http::trace::TraceLayer;
 use treeon_cache::{Cache, CacheKey, CacheOp, Entry, FlightError, Flights, Source};
 use treeon_model::{ModelInfo, Reconstructor};
@@ -268,8 +270,9 @@ pub fn router(state: SharedState) -> Router {
             .to_owned();
         tracing::info_span!("request", method = %req.method(), uri = %req.uri(), request_id = %id)
     };
-    // Inner to outer: 304s, compression, tags of compressed bodies, the timeout, URI
-    // limits, metrics (which so count 304s, 414s and 504s), CORS, request ids, tracing.
+    // Inner to outer: 304s, compression, tags of compressed bodies, then one layer for
+    // metrics, URI limits and the timeout (so 304s, 414s and 504s are counted), CORS,
+    // request ids, tracing. (Each layer costs a boxed service clone per request.)
     let mut app = routes()
         .into_iter()
         .fold(Router::new(), |r, (path, handler)| r.route(path, handler))
@@ -278,19 +281,53 @@ pub fn router(state: SharedState) -> Router {
         .layer(middleware::from_fn(http::conditional))
         .layer(http::compression())
         .layer(middleware::from_fn(http::tag_encoded))
-        .layer(middleware::from_fn_with_state(state.clone(), http::timeout))
-        .layer(middleware::from_fn(http::limit_uri))
         .layer(middleware::from_fn_with_state(state.clone(), track));
     if let Some(cors) = http::cors(&state.http) {
         app = app.layer(cors);
     }
     app.layer(PropagateRequestIdLayer::new(X_REQUEST_ID.clone()))
         .layer(TraceLayer::new_for_http().make_span_with(request_id))
-        .layer(SetRequestIdLayer::new(
-            X_REQUEST_ID.clone(),
-            MakeRequestUuid,
-        ))
+        .layer(SetRequestIdLayer::new(X_REQUEST_ID.clone(), FastRequestId))
         .with_state(state)
+}
+
+/// Request ids in the UUID v4 format, from a per-process random seed and a counter
+/// (SplitMix64): unique within a process, unpredictable enough across processes, and
+/// without the `getrandom` system call per request that a v4 UUID costs.
+#[derive(Clone, Copy)]
+struct FastRequestId;
+
+impl MakeRequestId for FastRequestId {
+    fn make_request_id<B>(&mut self, _: &Request<B>) -> Option<RequestId> {
+        use std::hash::{BuildHasher, Hasher};
+        use std::sync::OnceLock;
+        use std::sync::atomic::{AtomicU64, Ordering};
+        static SEED: OnceLock<u64> = OnceLock::new();
+        static COUNTER: AtomicU64 = AtomicU64::new(0);
+        let seed = *SEED.get_or_init(|| {
+            // RandomState is seeded from the OS once per process.
+            let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+            h.write_u32(std::process::id());
+            h.finish()
+        });
+        let mix = |mut z: u64| {
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^ (z >> 31)
+        };
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let a = mix(seed.wrapping_add(n.wrapping_mul(0x9e37_79b9_7f4a_7c15)));
+        let b = mix(a ^ seed.rotate_left(17));
+        let id = format!(
+            "{:08x}-{:04x}-4{:03x}-{:04x}-{:012x}",
+            a >> 32,
+            (a >> 16) & 0xffff,
+            a & 0x0fff,
+            0x8000 | ((b >> 48) & 0x3fff),
+            b & 0xffff_ffff_ffff
+        );
+        HeaderValue::from_str(&id).ok().map(RequestId::new)
+    }
 }
 
 /// Every route with its handler (the OpenAPI document is checked against this list).
@@ -312,13 +349,17 @@ pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
     ]
 }
 
-/// Counts and times every request by its route template (bounded label values).
+/// Counts and times every request by its route template (bounded label values), refuses
+/// request targets that are too long (414) and bounds the rest by the timeout (504).
 async fn track(State(state): State<SharedState>, req: Request, next: Next) -> Response {
     // MatchedPath holds an Arc<str>: cloning it allocates nothing.
     let matched = req.extensions().get::<MatchedPath>().cloned();
     let route = matched.as_ref().map_or("unmatched", MatchedPath::as_str);
     let start = Instant::now();
-    let resp = next.run(req).await;
+    let resp = match http::uri_too_long(req.uri()) {
+        Some(refused) => refused,
+        None => http::with_timeout(&state, req, next).await,
+    };
     let m = &state.metrics;
     m.latency
         .with_label_values(&[route])
@@ -924,6 +965,28 @@ async fn metrics(State(state): State<SharedState>) -> Response {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn request_ids_look_like_v4_uuids_and_differ() {
+        let req = Request::new(Body::empty());
+        let ids: std::collections::HashSet<String> = (0..1000)
+            .map(|_| {
+                let id = FastRequestId.make_request_id(&req).unwrap();
+                id.header_value().to_str().unwrap().to_owned()
+            })
+            .collect();
+        assert_eq!(ids.len(), 1000);
+        for id in &ids {
+            let parts: Vec<&str> = id.split('-').collect();
+            assert_eq!(id.len(), 36, "{id}");
+            assert_eq!(
+                parts.iter().map(|p| p.len()).collect::<Vec<_>>(),
+                [8, 4, 4, 4, 12]
+            );
+            assert!(parts[2].starts_with('4'), "{id}");
+            assert!("89ab".contains(&parts[3][..1]), "{id}");
+        }
+    }
 
     #[test]
     fn tile_paths() {

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use axum::extract::{Request, State};
+use axum::extract::Request;
 use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
@@ -181,28 +181,27 @@ pub async fn tag_encoded(req: Request, next: Next) -> Response {
     resp
 }
 
-/// Refuses request targets past [`MAX_URI_BYTES`] or queries past [`MAX_QUERY_BYTES`]
-/// (414, `uri_too_long`), before any parsing.
-pub async fn limit_uri(req: Request, next: Next) -> Response {
-    let uri = req.uri();
+/// The 414 `uri_too_long` for request targets past [`MAX_URI_BYTES`] or queries past
+/// [`MAX_QUERY_BYTES`], checked before any parsing; `None` for the others.
+pub fn uri_too_long(uri: &axum::http::Uri) -> Option<Response> {
     let total = uri.path_and_query().map_or(0, |p| p.as_str().len());
     let query = uri.query().map_or(0, str::len);
-    if total > MAX_URI_BYTES || query > MAX_QUERY_BYTES {
-        return ApiError::new(
+    (total > MAX_URI_BYTES || query > MAX_QUERY_BYTES).then(|| {
+        ApiError::new(
             StatusCode::URI_TOO_LONG,
             "uri_too_long",
             format!(
                 "request target of {total} bytes (query {query}); at most {MAX_URI_BYTES} (query {MAX_QUERY_BYTES})"
             ),
         )
-        .into_response();
-    }
-    next.run(req).await
+        .into_response()
+    })
 }
 
-/// Answers 504 `timeout` when the handler runs past the configured limit. Dropping the
-/// handler does not stop a tile computation: it runs in its own task and is cached.
-pub async fn timeout(State(state): State<SharedState>, req: Request, next: Next) -> Response {
+/// Runs the rest of the request under the configured time limit: past it, 504 `timeout`.
+/// Dropping the handler does not stop a tile computation: it runs in its own task and is
+/// cached.
+pub async fn with_timeout(state: &SharedState, req: Request, next: Next) -> Response {
     let limit = state.load.config().timeout;
     match tokio::time::timeout(limit, next.run(req)).await {
         Ok(resp) => resp,
