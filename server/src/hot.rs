@@ -3,10 +3,12 @@
 //!
 //! A cached tile is read from the cache's byte store once and then served from memory;
 //! its gzip and brotli bodies are compressed once, on the first request that accepts
-//! them, and kept beside it (counted in the same byte budget). Every hit is still checked
-//! against the cache index (one lookup, no bytes), so a purge — through this server, the
-//! CLI on the same SQLite, or another instance on a shared PostgreSQL — is seen at once:
-//! an entry whose row is gone or names other bytes is dropped and read again.
+//! them, and kept beside it (counted in the same byte budget). Every hit is checked
+//! against purges, so that one — through this server, the CLI on the same SQLite, or
+//! another instance on a shared PostgreSQL — is seen at the next request: with SQLite by
+//! one `stat` of the cache's purge marker (a change drops everything held), with
+//! PostgreSQL by the entry's index row (no bytes; a row gone or naming other bytes drops
+//! the entry).
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
