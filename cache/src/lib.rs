@@ -350,10 +350,13 @@ impl Cache {
     /// the number of entries removed.
     pub async fn purge(&self, purge: &Purge) -> Result<u64, CacheError> {
         let removed = self.index.purge(purge).await;
-        // Whatever the outcome, processes holding entries in memory look again.
-        let marked = self.mark_purge();
+        // Whatever the outcome, processes holding entries in memory look again. A marker
+        // that cannot be written does not fail the purge (what they hold is still the
+        // right bytes for its key; they would drop it later).
+        if let Err(e) = self.mark_purge() {
+            tracing::warn!(error = %e, "purge marker not written: servers keep what they hold in memory");
+        }
         let removed = removed?;
-        marked?;
         for (id, format) in &removed {
             self.blobs.delete(id, format).await?;
         }
