@@ -104,6 +104,55 @@ async fn stores_and_reads_back_across_reopen() {
 }
 
 #[tokio::test]
+async fn meta_answers_from_the_index_without_the_bytes() {
+    let f = Fixture::new();
+    let c = f.open().await;
+    let k = key("a", 18, 1, 2, "glb");
+    assert_eq!(c.meta(&k).await.unwrap(), None);
+    let e = Entry::new(b"tile bytes".to_vec(), 4);
+    c.put(&k, &e).await.unwrap();
+    let want = Meta {
+        size: 10,
+        sha256: e.sha256.clone(),
+        trees: 4,
+    };
+    assert_eq!(c.meta(&k).await.unwrap(), Some(want.clone()));
+    assert_eq!(c.meta_id(&k.id()).await.unwrap(), Some(want.clone()));
+    assert_eq!(want.etag(), e.etag());
+    // The bytes gone: the row still answers a revalidation (nothing reads the file) …
+    std::fs::remove_file(f.file(&k)).unwrap();
+    assert_eq!(c.meta(&k).await.unwrap(), Some(want));
+    // … until a read finds them missing and removes the row.
+    assert_eq!(c.get(&k).await.unwrap(), None);
+    assert_eq!(c.meta(&k).await.unwrap(), None);
+    assert_eq!(etag("0123"), "\"0123\"", "short hashes are not cut");
+}
+
+#[tokio::test]
+async fn every_purge_changes_the_purge_stamp_seen_by_other_handles() {
+    let f = Fixture::new();
+    let a = f.open().await;
+    let b = f.open().await; // another process on the same files
+    let before = a.purge_stamp().expect("SQLite has a marker");
+    assert_eq!(b.purge_stamp(), Some(before));
+    a.put(&key("a", 18, 1, 2, "las"), &Entry::new(b"x".to_vec(), 1))
+        .await
+        .unwrap();
+    assert_eq!(b.purge_stamp(), Some(before), "stores are not purges");
+    let mut seen = vec![before];
+    for _ in 0..3 {
+        // Even a purge that removes nothing, twice within a clock tick.
+        a.purge(&Purge::default()).await.unwrap();
+        let now = b.purge_stamp().unwrap();
+        assert!(!seen.contains(&now), "{now:?} seen before");
+        seen.push(now);
+    }
+    // PostgreSQL has no marker: callers check the index instead.
+    assert_eq!(Index::sqlite_file("postgres://u@h/db"), None);
+    assert_eq!(Index::sqlite_file("sqlite::memory:"), None);
+}
+
+#[tokio::test]
 async fn crash_before_rename_leaves_a_miss_and_a_temp_file_that_sweep_removes() {
     let f = Fixture::new();
     let c = f.open().await;

@@ -9,13 +9,15 @@ use axum::body::Body;
 use axum::extract::DefaultBodyLimit;
 use axum::extract::rejection::{PathRejection, QueryRejection};
 use axum::extract::{MatchedPath, Path, Query, Request, State};
-use axum::http::{HeaderName, HeaderValue, StatusCode, header};
+use axum::http::{HeaderMap, HeaderName, HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, get, post};
 use axum::{Json, Router};
 use serde_json::json;
-use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::request_id::{
+    MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
+};
 use tower_http::trace::TraceLayer;
 use treeon_cache::{Cache, CacheKey, CacheOp, Entry, FlightError, Flights, Source};
 use treeon_model::{ModelInfo, Reconstructor};
@@ -25,6 +27,7 @@ use treeon_tiles::{Dataset, TileId, TileOutput, TilesError};
 
 use crate::admin;
 use crate::error::ApiError;
+use crate::hot::{Encoding, Hot, Variants};
 use crate::http;
 use crate::load::Load;
 use crate::metrics::Metrics;
@@ -41,7 +44,10 @@ pub struct AppState {
     /// over the whole dataset) and kept for the life of the process: it depends only on the
     /// rasters, the settings and the model, which a running server does not change.
     /// One cell per dataset name: concurrent first requests build it once.
-    pub tilesets: HashMap<String, tokio::sync::OnceCell<Entry>>,
+    pub tilesets: HashMap<String, tokio::sync::OnceCell<Arc<Variants>>>,
+    /// Cached tile responses in memory with their compressed variants (see [`crate::hot`]);
+    /// used only with a cache (every hit is checked against its index).
+    pub hot: Hot,
     /// Tile computations: single-flight, through the cache when there is one.
     pub flights: Arc<Flights<ApiError>>,
     /// The built map viewer served at `/` (see [`crate::viewer`]); none: `/` answers 404.
@@ -51,6 +57,9 @@ pub struct AppState {
     pub http: HttpConfig,
     /// Bearer token of the admin endpoints; none: they are off.
     pub admin_token: Option<String>,
+    /// Header values sent on every tile response, made once.
+    model_header: HeaderValue,
+    cache_control: HeaderValue,
 }
 
 impl AppState {
@@ -68,6 +77,16 @@ impl AppState {
             .iter()
             .map(|d| (d.name().to_owned(), Default::default()))
             .collect();
+        let model_header = HeaderValue::from_str(&model.info().header_value())
+            .unwrap_or(HeaderValue::from_static("unknown"));
+        let hot = Hot::new(if cache.is_some() {
+            http.hot_cache_bytes
+        } else {
+            0
+        });
+        if let Some(stamp) = cache.as_ref().and_then(|c| c.purge_stamp()) {
+            hot.unchanged_since_purge(stamp);
+        }
         Self {
             load: Load::new(load, &metrics),
             metrics,
@@ -76,9 +95,12 @@ impl AppState {
             model,
             data_dir,
             tilesets,
+            hot,
             flights: Arc::new(Flights::new(cache)),
+            cache_control: http::cache_control(http.max_age),
             http,
             admin_token,
+            model_header,
         }
     }
 
@@ -130,6 +152,12 @@ impl TileFormat {
             Self::Glb => "glb",
             Self::Json => "json",
         }
+    }
+
+    /// Whether responses are sent compressed when the client accepts it: not LAZ, which
+    /// is compressed already (gzip saves 1.2–1.6 % of it).
+    pub fn compressible(self) -> bool {
+        self != Self::Laz
     }
 
     pub fn content_type(self) -> &'static str {
@@ -265,8 +293,9 @@ pub fn router(state: SharedState) -> Router {
             .to_owned();
         tracing::info_span!("request", method = %req.method(), uri = %req.uri(), request_id = %id)
     };
-    // Inner to outer: 304s, compression, tags of compressed bodies, the timeout, URI
-    // limits, metrics (which so count 304s, 414s and 504s), CORS, request ids, tracing.
+    // Inner to outer: 304s, compression, tags of compressed bodies, then one layer for
+    // metrics, URI limits and the timeout (so 304s, 414s and 504s are counted), CORS,
+    // request ids, tracing. (Each layer costs a boxed service clone per request.)
     let mut app = routes()
         .into_iter()
         .fold(Router::new(), |r, (path, handler)| r.route(path, handler))
@@ -275,19 +304,53 @@ pub fn router(state: SharedState) -> Router {
         .layer(middleware::from_fn(http::conditional))
         .layer(http::compression())
         .layer(middleware::from_fn(http::tag_encoded))
-        .layer(middleware::from_fn_with_state(state.clone(), http::timeout))
-        .layer(middleware::from_fn(http::limit_uri))
         .layer(middleware::from_fn_with_state(state.clone(), track));
     if let Some(cors) = http::cors(&state.http) {
         app = app.layer(cors);
     }
     app.layer(PropagateRequestIdLayer::new(X_REQUEST_ID.clone()))
         .layer(TraceLayer::new_for_http().make_span_with(request_id))
-        .layer(SetRequestIdLayer::new(
-            X_REQUEST_ID.clone(),
-            MakeRequestUuid,
-        ))
+        .layer(SetRequestIdLayer::new(X_REQUEST_ID.clone(), FastRequestId))
         .with_state(state)
+}
+
+/// Request ids in the UUID v4 format, from a per-process random seed and a counter
+/// (SplitMix64): unique within a process, unpredictable enough across processes, and
+/// without the `getrandom` system call per request that a v4 UUID costs.
+#[derive(Clone, Copy)]
+struct FastRequestId;
+
+impl MakeRequestId for FastRequestId {
+    fn make_request_id<B>(&mut self, _: &Request<B>) -> Option<RequestId> {
+        use std::hash::{BuildHasher, Hasher};
+        use std::sync::OnceLock;
+        use std::sync::atomic::{AtomicU64, Ordering};
+        static SEED: OnceLock<u64> = OnceLock::new();
+        static COUNTER: AtomicU64 = AtomicU64::new(0);
+        let seed = *SEED.get_or_init(|| {
+            // RandomState is seeded from the OS once per process.
+            let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+            h.write_u32(std::process::id());
+            h.finish()
+        });
+        let mix = |mut z: u64| {
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^ (z >> 31)
+        };
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let a = mix(seed.wrapping_add(n.wrapping_mul(0x9e37_79b9_7f4a_7c15)));
+        let b = mix(a ^ seed.rotate_left(17));
+        let id = format!(
+            "{:08x}-{:04x}-4{:03x}-{:04x}-{:012x}",
+            a >> 32,
+            (a >> 16) & 0xffff,
+            a & 0x0fff,
+            0x8000 | ((b >> 48) & 0x3fff),
+            b & 0xffff_ffff_ffff
+        );
+        HeaderValue::from_str(&id).ok().map(RequestId::new)
+    }
 }
 
 /// Every route with its handler (the OpenAPI document is checked against this list).
@@ -312,21 +375,23 @@ pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
     .collect()
 }
 
-/// Counts and times every request by its route template (bounded label values).
+/// Counts and times every request by its route template (bounded label values), refuses
+/// request targets that are too long (414) and bounds the rest by the timeout (504).
 async fn track(State(state): State<SharedState>, req: Request, next: Next) -> Response {
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map(|m| m.as_str().to_owned())
-        .unwrap_or_else(|| "unmatched".into());
+    // MatchedPath holds an Arc<str>: cloning it allocates nothing.
+    let matched = req.extensions().get::<MatchedPath>().cloned();
+    let route = matched.as_ref().map_or("unmatched", MatchedPath::as_str);
     let start = Instant::now();
-    let resp = next.run(req).await;
+    let resp = match http::uri_too_long(req.uri()) {
+        Some(refused) => refused,
+        None => http::with_timeout(&state, req, next).await,
+    };
     let m = &state.metrics;
     m.latency
-        .with_label_values(&[&route])
+        .with_label_values(&[route])
         .observe(start.elapsed().as_secs_f64());
     m.requests
-        .with_label_values(&[&route, resp.status().as_str()])
+        .with_label_values(&[route, resp.status().as_str()])
         .inc();
     resp
 }
@@ -392,22 +457,24 @@ pub(crate) fn named_dataset(state: &AppState, name: &str) -> Result<Arc<Dataset>
 
 async fn default_tile(
     State(state): State<SharedState>,
+    headers: HeaderMap,
     path: Result<Path<(String, String, String)>, PathRejection>,
     query: QueryPairs,
 ) -> Result<Response, ApiError> {
     let Path((z, x, file)) = path.map_err(path_error)?;
     let ds = default_dataset(&state)?;
-    tile(state, ds, &z, &x, &file, query).await
+    tile(state, ds, &z, &x, &file, query, &headers).await
 }
 
 async fn dataset_tile(
     State(state): State<SharedState>,
+    headers: HeaderMap,
     path: Result<Path<(String, String, String, String)>, PathRejection>,
     query: QueryPairs,
 ) -> Result<Response, ApiError> {
     let Path((name, z, x, file)) = path.map_err(path_error)?;
     let ds = named_dataset(&state, &name)?;
-    tile(state, ds, &z, &x, &file, query).await
+    tile(state, ds, &z, &x, &file, query, &headers).await
 }
 
 async fn tile(
@@ -417,6 +484,7 @@ async fn tile(
     x: &str,
     file: &str,
     query: QueryPairs,
+    headers: &HeaderMap,
 ) -> Result<Response, ApiError> {
     let (tile, format) = parse_tile(z, x, file)?;
     let Query(pairs) = query.map_err(query_error)?;
@@ -434,6 +502,81 @@ async fn tile(
     }
     let info = state.model.info();
     let key = cache_key(&ds, info, tile, format, &opts);
+    let id = key.id();
+    let m = &state.metrics;
+    let wanted = http::if_none_match(headers);
+    let encoding = format
+        .compressible()
+        .then(|| Encoding::negotiate(headers))
+        .flatten();
+    if let Some(cache) = state.flights.cache() {
+        // The response in memory, if the index still names its bytes.
+        let held = match state.hot.get(&id) {
+            None => {
+                if state.hot.enabled() {
+                    m.hot_requests.with_label_values(&["miss"]).inc();
+                }
+                None
+            }
+            Some(v) => {
+                // SQLite: one stat of the purge marker; PostgreSQL: the entry's index row.
+                let fresh = match cache.purge_stamp() {
+                    Some(stamp) => Ok(state.hot.unchanged_since_purge(stamp)),
+                    None => cache
+                        .meta_id(&id)
+                        .await
+                        .map(|meta| meta.is_some_and(|m| m.sha256 == v.entry.sha256)),
+                };
+                match fresh {
+                    Ok(true) => Some(v),
+                    Ok(false) => {
+                        state.hot.remove(&id);
+                        m.hot_requests.with_label_values(&["stale"]).inc();
+                        None
+                    }
+                    Err(e) => {
+                        // The index is down: serve what is held (nothing can be purged now).
+                        tracing::warn!(error = %e, "cache index lookup failed: serving from memory");
+                        m.cache_errors.with_label_values(&["read"]).inc();
+                        Some(v)
+                    }
+                }
+            }
+        };
+        if let Some(v) = held {
+            m.hot_requests.with_label_values(&["hit"]).inc();
+            m.cache_requests
+                .with_label_values(&[format.name(), Source::Hit.name()])
+                .inc();
+            if let Some(tag) = revalidated(&wanted, &v.etag) {
+                m.not_modified.with_label_values(&["memory"]).inc();
+                return Ok(not_modified_tile(&state, format, tag));
+            }
+            let size = v.entry.bytes.len() as u64;
+            m.cache_bytes.with_label_values(&["read"]).inc_by(size);
+            return Ok(tile_response(&state, format, &id, &v, encoding, Source::Hit).await);
+        }
+        // A revalidation is answered from the index row: the bytes are not read.
+        if !wanted.is_empty() {
+            match cache.meta_id(&id).await {
+                Ok(Some(meta)) => {
+                    let etag = HeaderValue::from_str(&meta.etag()).expect("hex in quotes");
+                    if let Some(tag) = revalidated(&wanted, &etag) {
+                        m.not_modified.with_label_values(&["index"]).inc();
+                        m.cache_requests
+                            .with_label_values(&[format.name(), Source::Hit.name()])
+                            .inc();
+                        return Ok(not_modified_tile(&state, format, tag));
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    tracing::warn!(error = %e, "cache index lookup failed");
+                    m.cache_errors.with_label_values(&["read"]).inc();
+                }
+            }
+        }
+    }
     let st = state.clone();
     let dataset = ds.clone();
     let fetched = state
@@ -448,7 +591,6 @@ async fn tile(
                 ApiError::internal("internal", "the tile computation failed unexpectedly")
             }
         })?;
-    let m = &state.metrics;
     let size = fetched.entry.bytes.len() as u64;
     m.cache_requests
         .with_label_values(&[format.name(), fetched.source.name()])
@@ -457,25 +599,109 @@ async fn tile(
         m.cache_errors.with_label_values(&[op.name()]).inc();
     }
     let cached = state.flights.cache().is_some();
+    let stored = cached && !fetched.errors.contains(&CacheOp::Write);
     match fetched.source {
         Source::Hit => m.cache_bytes.with_label_values(&["read"]).inc_by(size),
-        Source::Miss if cached && !fetched.errors.contains(&CacheOp::Write) => {
-            m.cache_bytes.with_label_values(&["written"]).inc_by(size)
-        }
+        Source::Miss if stored => m.cache_bytes.with_label_values(&["written"]).inc_by(size),
         _ => {}
     }
-    let model =
-        HeaderValue::from_str(&info.header_value()).unwrap_or(HeaderValue::from_static("unknown"));
-    let entry = fetched.entry;
-    let mut resp = cacheable(&state, format.content_type(), &entry);
+    let v = Arc::new(Variants::new(fetched.entry));
+    // Kept in memory only what the cache holds (a later hit checks the index for it).
+    if stored {
+        state.hot.insert(id.clone(), v.clone());
+    }
+    Ok(tile_response(&state, format, &id, &v, encoding, fetched.source).await)
+}
+
+/// The tag to echo when `If-None-Match` (`wanted`) names the entity tagged `etag`.
+fn revalidated(wanted: &[String], etag: &HeaderValue) -> Option<HeaderValue> {
+    let etag_str = etag.to_str().ok()?;
+    let tag = http::matching(wanted, etag_str)?;
+    if tag == "*" {
+        Some(etag.clone())
+    } else {
+        HeaderValue::from_str(tag).ok()
+    }
+}
+
+/// `Vary: Accept-Encoding` for the formats sent compressed.
+fn vary(format: TileFormat) -> Option<HeaderValue> {
+    format
+        .compressible()
+        .then(|| HeaderValue::from_static("accept-encoding"))
+}
+
+/// A tile's 304: the tag the client holds, `Cache-Control`, `Vary`, and treeon's model
+/// header (the same validators and caching headers as the 200 it stands for).
+fn not_modified_tile(state: &AppState, format: TileFormat, tag: HeaderValue) -> Response {
+    let mut resp = http::not_modified(Some(tag), Some(state.cache_control.clone()), vary(format));
+    resp.headers_mut()
+        .insert(X_TREEON_MODEL.clone(), state.model_header.clone());
+    resp
+}
+
+/// A tile's 200 from its response in memory: the body in `encoding` when that is
+/// smaller (compressed once, then kept; `tag_encoded` appends the encoding to the tag).
+async fn tile_response(
+    state: &AppState,
+    format: TileFormat,
+    id: &str,
+    v: &Arc<Variants>,
+    encoding: Option<Encoding>,
+    source: Source,
+) -> Response {
+    let mut resp = represent(state, format.content_type(), v, encoding, |added, enc| {
+        state.metrics.compressed.with_label_values(&[enc]).inc();
+        state.hot.account(id, v, added);
+    })
+    .await;
     let h = resp.headers_mut();
-    h.insert(X_TREEON_MODEL.clone(), model);
-    h.insert(X_TREEON_TREES.clone(), HeaderValue::from(entry.trees));
+    if let Some(vary) = vary(format) {
+        h.insert(header::VARY, vary);
+    }
+    h.insert(X_TREEON_MODEL.clone(), state.model_header.clone());
+    h.insert(X_TREEON_TREES.clone(), HeaderValue::from(v.entry.trees));
     h.insert(
         X_TREEON_CACHE.clone(),
-        HeaderValue::from_static(fetched.source.name()),
+        HeaderValue::from_static(source.name()),
     );
-    Ok(resp)
+    resp
+}
+
+/// A 200 with the response's bytes (or its `encoding` variant, made on first use: then
+/// `made` is told its size and the encoding), its `ETag` and the configured `Cache-Control`.
+async fn represent(
+    state: &AppState,
+    content_type: &'static str,
+    v: &Variants,
+    encoding: Option<Encoding>,
+    made: impl FnOnce(usize, &'static str),
+) -> Response {
+    let mut body = None;
+    if let Some(enc) = encoding {
+        let (packed, new) = v.encoded(enc).await;
+        if let Some(p) = packed {
+            if new {
+                made(p.len(), enc.name());
+            }
+            body = Some((p, enc));
+        }
+    }
+    let mut resp = match &body {
+        Some((p, _)) => Body::from(p.clone()).into_response(),
+        None => Body::from(v.entry.bytes.clone()).into_response(),
+    };
+    let h = resp.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    h.insert(header::ETAG, v.etag.clone());
+    h.insert(header::CACHE_CONTROL, state.cache_control.clone());
+    if let Some((_, enc)) = body {
+        h.insert(
+            header::CONTENT_ENCODING,
+            HeaderValue::from_static(enc.name()),
+        );
+    }
+    resp
 }
 
 /// The cache key of a tile response (also what `treeon seed` will fill and skip by).
@@ -551,23 +777,6 @@ pub fn encode_output(
     }
 }
 
-/// A 200 with the entry's bytes, its `ETag` and the configured `Cache-Control`.
-fn cacheable(state: &AppState, content_type: &'static str, entry: &Entry) -> Response {
-    let etag = HeaderValue::from_str(&entry.etag()).expect("hex in quotes");
-    (
-        [
-            (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
-            (header::ETAG, etag),
-            (
-                header::CACHE_CONTROL,
-                http::cache_control(state.http.max_age),
-            ),
-        ],
-        Body::from(entry.bytes.clone()),
-    )
-        .into_response()
-}
-
 /// Computes one tile (a cold cache entry): admitted by load control, run on a blocking
 /// thread that holds the compute slot until it ends, timed per stage.
 async fn compute_entry(
@@ -609,10 +818,11 @@ async fn compute_entry(
         ("segment", t.segment),
         ("prepare", t.prepare),
         ("infer", t.infer),
+        ("densify", t.densify),
         ("encode", encode),
     ];
     for (stage, d) in stages {
-        if format == TileFormat::Json && matches!(stage, "prepare" | "infer") {
+        if format == TileFormat::Json && matches!(stage, "prepare" | "infer" | "densify") {
             continue; // not run for the inventory
         }
         m.stages
@@ -632,18 +842,22 @@ async fn compute_entry(
     Ok(entry)
 }
 
-async fn default_tileset(State(state): State<SharedState>) -> Result<Response, ApiError> {
+async fn default_tileset(
+    State(state): State<SharedState>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
     let ds = default_dataset(&state)?;
-    tileset(state, ds).await
+    tileset(state, ds, &headers).await
 }
 
 async fn dataset_tileset(
     State(state): State<SharedState>,
+    headers: HeaderMap,
     path: Result<Path<String>, PathRejection>,
 ) -> Result<Response, ApiError> {
     let Path(name) = path.map_err(path_error)?;
     let ds = named_dataset(&state, &name)?;
-    tileset(state, ds).await
+    tileset(state, ds, &headers).await
 }
 
 /// `asset.tilesetVersion` of a dataset's tileset: the data and model versions.
@@ -652,7 +866,11 @@ pub fn tileset_version(ds: &Dataset, model: &ModelInfo) -> String {
 }
 
 /// The dataset's 3D Tiles `tileset.json` (built once per dataset, see [`AppState::tilesets`]).
-async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiError> {
+async fn tileset(
+    state: SharedState,
+    ds: Arc<Dataset>,
+    headers: &HeaderMap,
+) -> Result<Response, ApiError> {
     let cell = state
         .tilesets
         .get(ds.name())
@@ -663,7 +881,7 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
             let dataset = ds.clone();
             let built = tokio::task::spawn_blocking(move || {
                 treeon_tiles::tileset::tileset(&dataset, &version)
-                    .map(|t| Entry::new(t.to_string().into_bytes(), 0))
+                    .map(|t| Arc::new(Variants::new(Entry::new(t.to_string().into_bytes(), 0))))
             })
             .await
             .map_err(|_| ApiError::internal("internal", "the tileset task failed unexpectedly"))?
@@ -675,7 +893,19 @@ async fn tileset(state: SharedState, ds: Arc<Dataset>) -> Result<Response, ApiEr
             Ok::<_, ApiError>(built)
         })
         .await?;
-    Ok(cacheable(&state, "application/json", entry))
+    let mut resp = represent(
+        &state,
+        "application/json",
+        entry,
+        Encoding::negotiate(headers),
+        |_, enc| {
+            state.metrics.compressed.with_label_values(&[enc]).inc();
+        },
+    )
+    .await;
+    resp.headers_mut()
+        .insert(header::VARY, HeaderValue::from_static("accept-encoding"));
+    Ok(resp)
 }
 
 async fn openapi() -> Json<serde_json::Value> {
@@ -778,6 +1008,7 @@ async fn readyz(State(state): State<SharedState>) -> Response {
 }
 
 async fn metrics(State(state): State<SharedState>) -> Response {
+    state.metrics.observe_hot(state.hot.stats());
     (
         [(
             header::CONTENT_TYPE,
@@ -791,6 +1022,28 @@ async fn metrics(State(state): State<SharedState>) -> Response {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn request_ids_look_like_v4_uuids_and_differ() {
+        let req = Request::new(Body::empty());
+        let ids: std::collections::HashSet<String> = (0..1000)
+            .map(|_| {
+                let id = FastRequestId.make_request_id(&req).unwrap();
+                id.header_value().to_str().unwrap().to_owned()
+            })
+            .collect();
+        assert_eq!(ids.len(), 1000);
+        for id in &ids {
+            let parts: Vec<&str> = id.split('-').collect();
+            assert_eq!(id.len(), 36, "{id}");
+            assert_eq!(
+                parts.iter().map(|p| p.len()).collect::<Vec<_>>(),
+                [8, 4, 4, 4, 12]
+            );
+            assert!(parts[2].starts_with('4'), "{id}");
+            assert!("89ab".contains(&parts[3][..1]), "{id}");
+        }
+    }
 
     #[test]
     fn tile_paths() {
