@@ -551,7 +551,7 @@ fn finish(
             positions.push([0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel));
         }
     }
-    // The observed surface (the 2.5D surface over the crown cells, bilinear).
+    // The observed surface (the 2.5D surface over the crown cells).
     if let Some(patch) = surface.filter(|_| p.surface_fraction > 0.0 && !positions.is_empty()) {
         let n = (p.surface_fraction * positions.len() as f32).round() as usize;
         positions.extend(patch.surface_points(n, rng));
@@ -722,7 +722,7 @@ mod tests {
         let n = plain.len();
         assert_eq!(fused.len(), n + (0.5 * n as f32).round() as usize);
         // The network's part is unchanged; every added point lies over a crown cell of the
-        // CHM, on its bilinear surface.
+        // CHM, at that cell's height.
         assert_eq!(&fused.positions[..n], &plain.positions[..]);
         let t = tree(1);
         let chm = &t.chm;
@@ -731,8 +731,8 @@ mod tests {
             let row = ((chm.origin[1] - q[1]) / chm.cell_m).floor() as usize;
             let i = row * chm.width + col;
             assert!(chm.crown[i], "{q:?} outside the crown");
-            let h = chm.sample(q[0], q[1]);
-            assert!((q[2] - h).abs() < 1e-4 && h > 0.0, "{q:?} vs {h}");
+            let h = chm.heights[i];
+            assert!((q[2] - h).abs() < 1e-6 && h > 0.0, "{q:?} vs {h}");
         }
     }
 

@@ -43,9 +43,9 @@ impl HeightPatch {
         top * (1.0 - ty) + bottom * ty
     }
 
-    /// `n` points on the surface over the crown cells: the cells in turn, each point uniform
-    /// in its cell, at the bilinear height there ([`HeightPatch::sample`]) — the 2.5D surface
-    /// a DSM describes. Empty when the crown has no cell.
+    /// `n` points on the surface over the crown cells as a DSM gives it: the cells in turn,
+    /// each point uniform in its cell at the cell's height (the 2.5D baseline's surface).
+    /// Empty when the crown has no cell.
     pub fn surface_points(&self, n: usize, rng: &mut impl rand::Rng) -> Vec<[f32; 3]> {
         let cells: Vec<usize> = (0..self.width * self.height)
             .filter(|&i| self.crown[i])
@@ -58,8 +58,11 @@ impl HeightPatch {
             .map(|k| {
                 let i = cells[k % cells.len()];
                 let [cx, cy] = self.cell_centre(i % self.width, i / self.width);
-                let (x, y) = (cx + rng.random_range(-g..g), cy + rng.random_range(-g..g));
-                [x, y, self.sample(x, y)]
+                [
+                    cx + rng.random_range(-g..g),
+                    cy + rng.random_range(-g..g),
+                    self.heights[i],
+                ]
             })
             .collect()
     }

@@ -156,8 +156,8 @@ fn crown_cells(t: &Tree) -> Result<Vec<(f64, f64, f64)>, DataError> {
 
 type Cloud = (Vec<[f32; 3]>, Vec<[u8; 3]>);
 
-/// The DSM surface over the crown cells, as a 2.5D map draws it (bilinear between cell
-/// centres), coloured from the orthophoto.
+/// The DSM surface over the crown cells (each cell at its height), coloured from the
+/// orthophoto.
 fn surface_baseline(t: &Tree, points: usize) -> Result<Cloud, DataError> {
     let patch = crown_patch(t)?;
     let img = ortho(t)?;
