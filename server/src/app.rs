@@ -244,7 +244,7 @@ impl TileOptions {
 
 /// One tile coordinate: canonical decimal only, no sign, no leading zeros (one tile, one
 /// URL); else `invalid_tile`.
-pub(crate) fn tile_number(name: &str, v: &str) -> Result<u64, ApiError> {
+fn tile_number(name: &str, v: &str) -> Result<u64, ApiError> {
     let canonical =
         !v.is_empty() && v.bytes().all(|b| b.is_ascii_digit()) && (v == "0" || !v.starts_with('0'));
     canonical
@@ -258,19 +258,31 @@ pub(crate) fn tile_number(name: &str, v: &str) -> Result<u64, ApiError> {
         })
 }
 
-/// Parses `z`, `x` and `y.ext` into a tile and a format, with errors a client can act on.
-pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), ApiError> {
+/// The numbers of `z`, `x` and `y.ext` and the extension (every tile route's path);
+/// `formats` names the accepted extensions when the extension is missing.
+pub(crate) fn tile_parts<'a>(
+    z: &str,
+    x: &str,
+    file: &'a str,
+    formats: &str,
+) -> Result<((u64, u64, u64), &'a str), ApiError> {
     let (y, ext) = file.rsplit_once('.').ok_or_else(|| {
         ApiError::bad_request(
             "missing_format",
-            format!("{file:?} has no format extension; use one of {FORMATS}"),
+            format!("{file:?} has no format extension; use one of {formats}"),
         )
     })?;
-    let (z, x, y) = (
+    let numbers = (
         tile_number("z", z)?,
         tile_number("x", x)?,
         tile_number("y", y)?,
     );
+    Ok((numbers, ext))
+}
+
+/// Parses `z`, `x` and `y.ext` into a tile and a format, with errors a client can act on.
+pub fn parse_tile(z: &str, x: &str, file: &str) -> Result<(TileId, TileFormat), ApiError> {
+    let ((z, x, y), ext) = tile_parts(z, x, file, FORMATS)?;
     let format = TileFormat::parse(ext).ok_or_else(|| {
         ApiError::bad_request(
             "unknown_format",

@@ -33,7 +33,7 @@ use treeon_tiles::warp::{self, ImageFormat, Surface};
 use treeon_tiles::{Dataset, TileId, TilesError};
 
 use crate::app::{
-    QueryPairs, SharedState, default_dataset, named_dataset, path_error, query_error, tile_number,
+    QueryPairs, SharedState, default_dataset, named_dataset, path_error, query_error, tile_parts,
 };
 use crate::error::ApiError;
 use crate::http;
@@ -127,17 +127,7 @@ fn parse_raster_tile(
         Family::Ortho => "png, jpg",
         Family::Heights => "f32",
     };
-    let (y, ext) = file.rsplit_once('.').ok_or_else(|| {
-        ApiError::bad_request(
-            "missing_format",
-            format!("{file:?} has no format extension; use {formats}"),
-        )
-    })?;
-    let (z, x, y) = (
-        tile_number("z", z)?,
-        tile_number("x", x)?,
-        tile_number("y", y)?,
-    );
+    let ((z, x, y), ext) = tile_parts(z, x, file, formats)?;
     let unknown = || {
         ApiError::bad_request(
             "unknown_format",
