@@ -48,9 +48,14 @@ pub struct ModelInfo {
 }
 
 impl ModelInfo {
+    /// `name/version`: what the cache keys, tilesets and exports name the model by.
+    pub fn key(&self) -> String {
+        format!("{}/{}", self.name, self.version)
+    }
+
     /// The value of the `X-Treeon-Model` header: `name/version; backend` plus a warning for stand-ins.
     pub fn header_value(&self) -> String {
-        let mut s = format!("{}/{}; backend={}", self.name, self.version, self.backend);
+        let mut s = format!("{}; backend={}", self.key(), self.backend);
         if !self.is_network {
             s.push_str("; stand-in (not the trained network)");
         }

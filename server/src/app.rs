@@ -729,7 +729,7 @@ pub fn cache_key(
         data_version: ds.data_version.clone(),
         // The inventory reconstructs nothing: a new model keeps it.
         model_version: if format.needs_clouds() {
-            format!("{}/{}", model.name, model.version)
+            model.key()
         } else {
             String::new()
         },
@@ -874,7 +874,7 @@ async fn dataset_tileset(
 
 /// `asset.tilesetVersion` of a dataset's tileset: the data and model versions.
 pub fn tileset_version(ds: &Dataset, model: &ModelInfo) -> String {
-    format!("{}/{}/{}", ds.data_version, model.name, model.version)
+    format!("{}/{}", ds.data_version, model.key())
 }
 
 /// The dataset's 3D Tiles `tileset.json` (built once per dataset, see [`AppState::tilesets`]).
@@ -943,7 +943,7 @@ async fn datasets(State(state): State<SharedState>) -> Json<serde_json::Value> {
                 "min_zoom": d.config.min_zoom,
                 "max_zoom": d.config.max_zoom,
                 "trees": d.config.trees,
-                "model_version": format!("{}/{}", info.name, info.version),
+                "model_version": info.key(),
                 "model_is_network": info.is_network,
                 "data_version": d.data_version,
                 "tiles": format!("/datasets/{}/trees/{{z}}/{{x}}/{{y}}.las", d.name()),

@@ -433,11 +433,10 @@ async fn prepare(
     let cache = configured_cache(config).await?;
     let export = match export {
         Some(dir) => {
-            let info = model.info();
             let manifest = ExportManifest {
                 dataset: dataset.name().to_owned(),
                 data_version: dataset.data_version.clone(),
-                model: format!("{}/{}", info.name, info.version),
+                model: model.info().key(),
             };
             Some(ExportDir::open(dir, &manifest)?)
         }
