@@ -397,6 +397,7 @@ pub async fn run(seeder: Arc<Seeder>, feed: Feed, jobs: usize) -> Result<SeedRep
             let mut progress = Progress::new(list.len() as u64);
             // Polling for claims that expire (another worker died) or end (it finishes).
             let poll = (q.lease / 4).clamp(Duration::from_millis(200), Duration::from_secs(5));
+            let mut counted = Instant::now();
             loop {
                 if set.len() < jobs {
                     let n = jobs - set.len();
@@ -442,8 +443,13 @@ pub async fn run(seeder: Arc<Seeder>, feed: Feed, jobs: usize) -> Result<SeedRep
                     Ok(_) => q.queue.done(&q.job, queued(t)).await?,
                     Err(e) => q.queue.failed(&q.job, queued(t), &e.to_string()).await?,
                 }
-                let p = q.queue.progress(&q.job, q.lease, q.max_attempts).await?;
-                progress.update(p.done, &report);
+                // The job's counts are a query over its rows: for the display only, so at
+                // most once a second, not after every tile.
+                if counted.elapsed() >= Duration::from_secs(1) {
+                    counted = Instant::now();
+                    let p = q.queue.progress(&q.job, q.lease, q.max_attempts).await?;
+                    progress.update(p.done, &report);
+                }
             }
             progress.finish();
         }
