@@ -142,13 +142,11 @@ pub fn plan(
     let data = ds.bounds_lonlat;
     let mut tiles = Vec::new();
     for z in zooms {
-        tiles.extend(area.tiles(z).into_iter().filter(|t| {
-            let b = t.lonlat_bounds();
-            b.min_x <= data.max_x
-                && data.min_x <= b.max_x
-                && b.min_y <= data.max_y
-                && data.min_y <= b.max_y
-        }));
+        tiles.extend(
+            area.tiles(z)
+                .into_iter()
+                .filter(|t| t.lonlat_bounds().touches(&data)),
+        );
     }
     Ok(tiles)
 }

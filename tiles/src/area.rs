@@ -124,7 +124,7 @@ impl Area {
 
     /// `true` when the lon/lat rectangle touches the area.
     pub fn touches(&self, b: &Bounds) -> bool {
-        if !b.intersects(&self.bbox) && !touching(b, &self.bbox) {
+        if !b.touches(&self.bbox) {
             return false;
         }
         match &self.polygons {
@@ -165,11 +165,6 @@ impl Area {
         }
         out
     }
-}
-
-/// Boxes that share only an edge or a corner (`Bounds::intersects` wants positive area).
-fn touching(a: &Bounds, b: &Bounds) -> bool {
-    a.min_x <= b.max_x && b.min_x <= a.max_x && a.min_y <= b.max_y && b.min_y <= a.max_y
 }
 
 fn polygon(rings: &[Vec<::geojson::Position>], source: &str) -> Result<Polygon<f64>, TilesError> {
@@ -230,7 +225,7 @@ mod tests {
         assert_eq!(tiles.len(), xs.len() * ys.len());
         // Each tile overlaps the box.
         for t in &tiles {
-            assert!(touching(&t.lonlat_bounds(), &a.bbox), "{t}");
+            assert!(t.lonlat_bounds().touches(&a.bbox), "{t}");
         }
     }
 

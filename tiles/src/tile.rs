@@ -41,6 +41,14 @@ impl Bounds {
         self.min_x < o.max_x && o.min_x < self.max_x && self.min_y < o.max_y && o.min_y < self.max_y
     }
 
+    /// `true` when the two rectangles overlap or only share an edge or a corner.
+    pub fn touches(&self, o: &Bounds) -> bool {
+        self.min_x <= o.max_x
+            && o.min_x <= self.max_x
+            && self.min_y <= o.max_y
+            && o.min_y <= self.max_y
+    }
+
     /// The common part, if any.
     pub fn intersection(&self, o: &Bounds) -> Option<Bounds> {
         self.intersects(o).then(|| {
