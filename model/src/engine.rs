@@ -1,10 +1,11 @@
 //! Inference with the TreeON network (paper §3.4): per tile, all trees in batches; query
-//! points in the unit cube (stratified and jittered, then a second pass around the likely
-//! surface); top-K by occupancy probability with K scaled by the DSM's convex-hull volume;
+//! points in the unit cube, coarse to fine (a jittered grid, then the most probable cells
+//! split into eight, level by level, so the queries go to the crown and not to the empty
+//! space around it); top-K by occupancy probability with K scaled by the DSM's convex-hull volume;
 //! back to metres through the DSM's unit cube; densification by voxel resampling; colours
 //! from the nearest selected point; normals by local PCA.
 
-use std::collections::HashMap;
+use rustc_hash::FxHashMap;
 use std::time::Instant;
 
 use burn::prelude::*;
@@ -22,10 +23,13 @@ use crate::{InputSpec, ModelError, ModelInfo, Reconstructor, TreeCloud, TreeInpu
 pub struct InferenceParams {
     /// Trees per forward pass.
     pub batch: usize,
-    /// First-pass queries per tree (a jittered grid of about this many cells).
+    /// First-pass queries per tree: a grid of side ⌈∛coarse_queries⌉, one jittered query
+    /// per cell.
     pub coarse_queries: usize,
-    /// Second-pass queries per tree, around the most likely first-pass points.
-    pub fine_queries: usize,
+    /// Refinement passes, queries per tree in each: a pass splits the ⌈n / 8⌉ most probable
+    /// cells of the previous pass into 2 × 2 × 2 children, one jittered query per child (so
+    /// a pass asks 8 × ⌈n / 8⌉ queries at twice the previous resolution).
+    pub fine_queries: Vec<usize>,
     /// K = clamp(k_per_volume × hull volume in unit-cube units, k_min, k_max).
     pub k_per_volume: f64,
     pub k_min: usize,
@@ -50,12 +54,12 @@ impl Default for InferenceParams {
     fn default() -> Self {
         Self {
             batch: 8,
-            coarse_queries: 32_768,
-            fine_queries: 16_384,
-            k_per_volume: 40_000.0,
-            k_min: 4_000,
+            coarse_queries: COARSE_DEFAULT,
+            fine_queries: FINE_DEFAULT.to_vec(),
+            k_per_volume: 50_000.0,
+            k_min: 5_000,
             k_max: 12_000,
-            density_per_m3: 60.0,
+            density_per_m3: 30.0,
             normal_neighbours: 12,
             decode_rows: 16_384,
             dsm_envelope_margin: None,
@@ -98,7 +102,7 @@ pub fn image_data(img: &image::RgbImage, px: usize) -> Vec<f32> {
 /// Where one reconstruction's time went.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct InferenceTimings {
-    /// Input tensors, the encoders and both decoder passes, reading the outputs back.
+    /// Input tensors, the encoders and every decoder pass, reading the outputs back.
     pub network_s: f64,
     /// Hull, top-K, back to metres, densification, colours and normals.
     pub post_s: f64,
@@ -106,10 +110,15 @@ pub struct InferenceTimings {
 }
 
 impl InferenceParams {
-    /// Queries per tree over both passes (the first pass is a full grid of side
-    /// ⌈∛coarse_queries⌉).
+    /// Queries per tree over all passes (the first pass is a full grid of side
+    /// ⌈∛coarse_queries⌉, each refinement a multiple of 8).
     pub fn query_count(&self) -> usize {
-        self.coarse_side().pow(3) + self.fine_queries
+        self.coarse_side().pow(3)
+            + self
+                .fine_queries
+                .iter()
+                .map(|n| 8 * n.div_ceil(8))
+                .sum::<usize>()
     }
 
     fn coarse_side(&self) -> usize {
@@ -349,49 +358,48 @@ impl NetworkReconstructor {
             &self.device,
         );
         let dsm: Vec<(&Vec<[f32; 3]>, UnitCube)> = trees.iter().map(|t| (&t.dsm, t.cube)).collect();
-        // Pass 1: a jittered grid over the cube.
-        let side = p.coarse_side();
         let mut rngs: Vec<ChaCha8Rng> = trees
             .iter()
             .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
             .collect();
-        let coarse: Vec<Vec<[f32; 3]>> = rngs
-            .iter_mut()
-            .map(|rng| jittered_grid(side, rng))
-            .collect();
-        // The encoders run once per tree; both decoder passes share the latent.
+        // The encoders run once per tree; every decoder pass shares the latent.
         let latent = self.network.encode(image, dsm_t);
-        let (prob1, col1) = self.decode(latent.clone(), &coarse);
-        // Pass 2: around the most likely first-pass points, within half a grid cell.
-        let fine: Vec<Vec<[f32; 3]>> = coarse
-            .iter()
-            .zip(&prob1)
-            .zip(rngs.iter_mut())
-            .map(|((q, pr), rng)| around_best(q, pr, p.fine_queries, 0.5 / side as f32, rng))
-            .collect();
-        let (prob2, col2) = self.decode(latent, &fine);
+        // Pass 1: the whole grid; then each refinement splits the most probable cells.
+        let mut level = CellLevel::grid(p.coarse_side());
+        let mut cells: Vec<Vec<[u32; 3]>> = vec![level.all_cells(); trees.len()];
+        let mut pools: Vec<Vec<Scored>> = vec![Vec::with_capacity(p.query_count()); trees.len()];
+        for pass in 0..=p.fine_queries.len() {
+            if pass > 0 {
+                let n = p.fine_queries[pass - 1];
+                // The previous pass's queries are the last cells.len() of each pool.
+                cells = cells
+                    .iter()
+                    .zip(&pools)
+                    .map(|(c, pool)| level.split_best(c, &pool[pool.len() - c.len()..], n))
+                    .collect();
+                level = level.finer();
+            }
+            let queries: Vec<Vec<[f32; 3]>> = cells
+                .iter()
+                .zip(rngs.iter_mut())
+                .map(|(c, rng)| level.jittered(c, rng))
+                .collect();
+            let (prob, col) = self.decode(latent.clone(), &queries);
+            for (((pool, q), pr), c) in pools.iter_mut().zip(queries).zip(prob).zip(col) {
+                pool.extend(q.into_iter().zip(pr).zip(c).map(|((q, pr), c)| (pr, q, c)));
+            }
+        }
         let network_done = Instant::now();
         timings.network_s += (network_done - start).as_secs_f64();
         // Post-processing, one tree per task.
-        let jobs: Vec<(usize, ChaCha8Rng)> = rngs.into_iter().enumerate().collect();
-        let out = jobs.into_par_iter().map(|(i, mut rng)| {
+        let jobs: Vec<(usize, ChaCha8Rng, Vec<_>)> = rngs
+            .into_iter()
+            .zip(pools)
+            .enumerate()
+            .map(|(i, (rng, pool))| (i, rng, pool))
+            .collect();
+        let out = jobs.into_par_iter().map(|(i, mut rng, mut pool)| {
             let t = &trees[i];
-            let mut pool: Vec<(f32, [f32; 3], [f32; 3])> =
-                Vec::with_capacity(coarse[i].len() + fine[i].len());
-            pool.extend(
-                coarse[i]
-                    .iter()
-                    .zip(&prob1[i])
-                    .zip(&col1[i])
-                    .map(|((q, pr), c)| (*pr, *q, *c)),
-            );
-            pool.extend(
-                fine[i]
-                    .iter()
-                    .zip(&prob2[i])
-                    .zip(&col2[i])
-                    .map(|((q, pr), c)| (*pr, *q, *c)),
-            );
             if let Some(margin) = p.dsm_envelope_margin {
                 let envelope = DsmEnvelope::of(dsm[i].0);
                 pool.retain(|(_, q, _)| envelope.admits(q, margin));
@@ -466,42 +474,71 @@ impl DsmEnvelope {
 }
 
 /// `side³` points, one uniformly placed in each cell of a grid over the unit cube.
-fn jittered_grid(side: usize, rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
-    let s = side as f32;
-    let mut out = Vec::with_capacity(side * side * side);
-    for z in 0..side {
-        for y in 0..side {
-            for x in 0..side {
-                out.push([
-                    (x as f32 + rng.random::<f32>()) / s,
-                    (y as f32 + rng.random::<f32>()) / s,
-                    (z as f32 + rng.random::<f32>()) / s,
-                ]);
-            }
-        }
-    }
-    out
+/// A query with its occupancy probability and colour.
+type Scored = (f32, [f32; 3], [f32; 3]);
+
+/// The engine's default first pass: a 16³ grid.
+pub const COARSE_DEFAULT: usize = 4_096;
+/// The engine's default refinements: the best 768 cells of the 16³ grid split (32³
+/// resolution where the crown is), then the best 768 of those (64³): 16 384 queries per
+/// tree in all. Chosen on the tuning set (`target/tune-data`, seed 3), see
+/// docs/benchmarks.md: a third of the 49 152 queries of the scheme before (a 32³ grid plus
+/// 16 384 around its best points), and better on every metric there.
+pub const FINE_DEFAULT: [usize; 2] = [6_144, 6_144];
+
+/// One resolution of the coarse-to-fine query scheme: cells of side 1 / `res` of the unit
+/// cube, addressed by integer coordinates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct CellLevel {
+    res: u32,
 }
 
-/// `n` points near the most probable of `q` (uniform within ±`r`, clamped to the cube).
-fn around_best(
-    q: &[[f32; 3]],
-    prob: &[f32],
-    n: usize,
-    r: f32,
-    rng: &mut ChaCha8Rng,
-) -> Vec<[f32; 3]> {
-    let mut order: Vec<usize> = (0..q.len()).collect();
-    let keep = (n / 4).clamp(1, q.len());
-    order.select_nth_unstable_by(keep - 1, |a, b| prob[*b].total_cmp(&prob[*a]));
-    order.truncate(keep);
-    order.sort_unstable();
-    (0..n)
-        .map(|k| {
-            let c = q[order[k % keep]];
-            c.map(|v| (v + rng.random_range(-r..r)).clamp(0.0, 1.0))
-        })
-        .collect()
+impl CellLevel {
+    fn grid(side: usize) -> Self {
+        Self {
+            res: side.max(1) as u32,
+        }
+    }
+
+    fn finer(self) -> Self {
+        Self { res: self.res * 2 }
+    }
+
+    /// Every cell of the level, x fastest.
+    fn all_cells(&self) -> Vec<[u32; 3]> {
+        let r = self.res;
+        (0..r)
+            .flat_map(|z| (0..r).flat_map(move |y| (0..r).map(move |x| [x, y, z])))
+            .collect()
+    }
+
+    /// One uniformly jittered query in each cell.
+    fn jittered(&self, cells: &[[u32; 3]], rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
+        let s = self.res as f32;
+        cells
+            .iter()
+            .map(|c| c.map(|v| (v as f32 + rng.random::<f32>()) / s))
+            .collect()
+    }
+
+    /// The children (next level) of the ⌈n / 8⌉ cells whose queries `scored` (probability
+    /// first, in the order of `cells`) are the most probable; ties keep the lower index.
+    fn split_best(&self, cells: &[[u32; 3]], scored: &[Scored], n: usize) -> Vec<[u32; 3]> {
+        let keep = n.div_ceil(8).clamp(1, cells.len());
+        let mut order: Vec<usize> = (0..cells.len()).collect();
+        order.select_nth_unstable_by(keep - 1, |a, b| {
+            scored[*b].0.total_cmp(&scored[*a].0).then(a.cmp(b))
+        });
+        order.truncate(keep);
+        order.sort_unstable();
+        order
+            .into_iter()
+            .flat_map(|i| {
+                let [x, y, z] = cells[i];
+                (0..8u32).map(move |k| [2 * x + (k & 1), 2 * y + (k >> 1 & 1), 2 * z + (k >> 2)])
+            })
+            .collect()
+    }
 }
 
 /// Volume of the convex hull of the points (in their units cubed); 0 when degenerate.
@@ -532,54 +569,104 @@ fn finish(
         tree.add(q, i as u64);
     }
     let mut positions: Vec<[f32; 3]> = pts.iter().map(|p| p.0).collect();
+    // The nearest selected point of each point added by densification.
+    let mut dense_sources: Vec<usize> = Vec::new();
+    // Voxels of the size that gives one point per voxel over the hull at the selected
+    // density, and the selected points in each.
+    let voxel = (hull_m3.max(1e-6) / pts.len().max(1) as f64).cbrt() as f32;
+    let mut occupied: FxHashMap<[i32; 3], Vec<u32>> = FxHashMap::default();
+    for (i, q) in positions.iter().enumerate() {
+        occupied
+            .entry(q.map(|v| (v / voxel).floor() as i32))
+            .or_default()
+            .push(i as u32);
+    }
     let target = (p.density_per_m3 * hull_m3) as usize;
     if p.density_per_m3 > 0.0 && target > positions.len() && !positions.is_empty() {
-        // Voxels of the size that gives one point per voxel at the selected density; each
-        // occupied voxel gets extra points uniformly inside it.
-        let voxel = (hull_m3.max(1e-6) / pts.len() as f64).cbrt() as f32;
-        let mut occupied: HashMap<[i32; 3], usize> = HashMap::new();
-        for q in &positions {
-            *occupied
-                .entry(q.map(|v| (v / voxel).floor() as i32))
-                .or_default() += 1;
-        }
+        // Each occupied voxel gets extra points uniformly inside it (as many each, the
+        // first voxels in key order one more); each takes its nearest selected point's
+        // colour and normal (below).
         let mut keys: Vec<[i32; 3]> = occupied.keys().copied().collect();
         keys.sort_unstable();
         let extra = target - positions.len();
-        for k in 0..extra {
-            let cell = keys[k % keys.len()];
-            positions.push([0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel));
+        let (each, rest) = (extra / keys.len(), extra % keys.len());
+        let mut spans = Vec::with_capacity(keys.len());
+        for (j, cell) in keys.iter().enumerate() {
+            let n = each + usize::from(j < rest);
+            spans.push((*cell, positions.len(), n));
+            for _ in 0..n {
+                positions.push([0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel));
+            }
         }
+        let positions = &positions;
+        let per_voxel: Vec<Vec<usize>> = spans
+            .par_iter()
+            .map(|&(cell, start, n)| {
+                let near = VoxelCandidates::around(cell, &occupied);
+                positions[start..start + n]
+                    .iter()
+                    .map(|q| {
+                        near.nearest(q, pts, voxel).unwrap_or_else(|| {
+                            tree.nearest_one::<SquaredEuclidean>(q).item as usize
+                        })
+                    })
+                    .collect()
+            })
+            .collect();
+        dense_sources = per_voxel.into_iter().flatten().collect();
     }
     // The observed surface (the 2.5D surface over the crown cells).
     if let Some(patch) = surface.filter(|_| p.surface_fraction > 0.0 && !positions.is_empty()) {
         let n = (p.surface_fraction * positions.len() as f32).round() as usize;
         positions.extend(patch.surface_points(n, rng));
     }
-    // Normals by PCA over each selected point's neighbourhood; every point, selected or
-    // added by densification, takes the colour and normal of its nearest selected point
-    // (for a selected point: its own), which is the PCA of nearly the same neighbourhood at
-    // a fraction of the cost of one PCA per output point.
-    let normals: Vec<Vec3> = pts
-        .iter()
-        .map(|(q, _)| {
-            let nn = tree.nearest_n::<SquaredEuclidean>(q, p.normal_neighbours.max(3));
-            pca_normal(
-                nn.iter().map(|n| pts[n.item as usize].0),
-                Vec3::from_array(*q),
-            )
+    // Normals by PCA over each selected point's neighbourhood — the selected points within
+    // one voxel side, or its `normal_neighbours` nearest where fewer than half that many lie
+    // so close
+    // — and every point, selected or added by densification, takes the colour and normal of
+    // its nearest selected point (for a selected point: its own), which is the PCA of
+    // nearly the same neighbourhood at a fraction of the cost of one PCA per output point.
+    // The radius neighbourhoods come exactly from the 27 voxels around a point's voxel, at
+    // a fraction of a k-d tree k-nearest query's cost. The loops run in parallel: a tile
+    // often holds one or two trees, and the trees' own parallelism would leave a core idle.
+    let k = p.normal_neighbours.max(3);
+    let per_voxel: Vec<Vec<(u32, Vec3)>> = occupied
+        .par_iter()
+        .map(|(cell, members)| {
+            let near = VoxelCandidates::around(*cell, &occupied);
+            members
+                .iter()
+                .map(|&i| {
+                    let q = pts[i as usize].0;
+                    let close = near.within(&q, pts, voxel).map(|j| pts[j].0);
+                    let n = pca_normal_of_at_least(close, Vec3::from_array(q), k / 2)
+                        .unwrap_or_else(|| {
+                            let nn = tree.nearest_n::<SquaredEuclidean>(&q, k);
+                            pca_normal(
+                                nn.iter().map(|n| pts[n.item as usize].0),
+                                Vec3::from_array(q),
+                            )
+                        });
+                    (i, n)
+                })
+                .collect()
         })
         .collect();
+    let mut normals = vec![Vec3::Z; pts.len()];
+    for (i, n) in per_voxel.into_iter().flatten() {
+        normals[i as usize] = n;
+    }
     let mut cloud = TreeCloud {
         id,
         ..Default::default()
     };
-    for (i, q) in positions.iter().enumerate() {
-        let src = if i < pts.len() {
-            i
-        } else {
-            tree.nearest_one::<SquaredEuclidean>(q).item as usize
-        };
+    let surface_start = pts.len() + dense_sources.len();
+    let surface_sources: Vec<usize> = positions[surface_start..]
+        .par_iter()
+        .map(|q| tree.nearest_one::<SquaredEuclidean>(q).item as usize)
+        .collect();
+    let sources = dense_sources.iter().chain(&surface_sources);
+    for (q, src) in positions.iter().zip((0..pts.len()).chain(sources.copied())) {
         let colour = pts[src]
             .1
             .map(|c| (c * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
@@ -588,28 +675,124 @@ fn finish(
     cloud
 }
 
+/// The selected points of the 27 voxels around one voxel: for a query inside that voxel,
+/// one of them within a voxel's side is the nearest of all selected points (any point
+/// outside those voxels is farther than that along some axis). Gathered once per voxel,
+/// for the ~10–20 points densification adds to it: a few dozen distance tests each instead
+/// of a k-d tree query from the root (kiddo: ~320 ns each, 80 000 per tree; measured 2.5×
+/// slower than this on the cold tiles of `make bench-cold`).
+struct VoxelCandidates(Vec<u32>);
+
+impl VoxelCandidates {
+    fn around(cell: [i32; 3], occupied: &FxHashMap<[i32; 3], Vec<u32>>) -> Self {
+        let mut out = Vec::new();
+        for dz in -1..=1 {
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    if let Some(list) = occupied.get(&[cell[0] + dx, cell[1] + dy, cell[2] + dz]) {
+                        out.extend_from_slice(list);
+                    }
+                }
+            }
+        }
+        Self(out)
+    }
+
+    /// The candidates within `radius` (at most a voxel's side) of `q`: all selected points
+    /// that close.
+    fn within<'a>(
+        &'a self,
+        q: &'a [f32; 3],
+        pts: &'a [([f32; 3], [f32; 3])],
+        radius: f32,
+    ) -> impl Iterator<Item = usize> + Clone + 'a {
+        self.0.iter().map(|&i| i as usize).filter(move |&i| {
+            let p = pts[i].0;
+            (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2) <= radius * radius
+        })
+    }
+
+    /// The nearest candidate to `q` (the lower index on a tie) if it lies within `voxel`;
+    /// None: the answer may lie farther out.
+    fn nearest(&self, q: &[f32; 3], pts: &[([f32; 3], [f32; 3])], voxel: f32) -> Option<usize> {
+        let mut best = (f32::INFINITY, usize::MAX);
+        for &i in &self.0 {
+            let p = pts[i as usize].0;
+            let d = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+            if d < best.0 || (d == best.0 && (i as usize) < best.1) {
+                best = (d, i as usize);
+            }
+        }
+        (best.0 <= voxel * voxel).then_some(best.1)
+    }
+}
+
 /// The normal of a neighbourhood: the eigenvector of the smallest eigenvalue of its
 /// covariance, turned to point away from the crown's axis (outwards) and upwards.
 fn pca_normal(neighbours: impl Iterator<Item = [f32; 3]>, at: Vec3) -> Vec3 {
-    let pts: Vec<DVec3> = neighbours
-        .map(|p| DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-        .collect();
-    let mean = pts.iter().copied().sum::<DVec3>() / pts.len().max(1) as f64;
-    let mut cov = DMat3::ZERO;
-    for p in &pts {
-        let d = *p - mean;
-        cov += DMat3::from_cols(d * d.x, d * d.y, d * d.z);
-    }
-    let n = smallest_eigenvector(cov);
-    let outward = DVec3::new(at.x as f64, at.y as f64, 0.5).normalize_or(DVec3::Z);
-    let n = if n.dot(outward) < 0.0 { -n } else { n };
-    n.as_vec3()
+    pca_normal_of_at_least(neighbours, at, 0).unwrap_or(Vec3::Z)
 }
 
-/// The eigenvector of a symmetric 3 × 3 matrix's smallest eigenvalue, by power iteration on
-/// (tr(A)·I − A) — written here because glam has no eigen-solver and a full linear-algebra
-/// crate is a heavy dependency for one 3 × 3 problem.
+/// [`pca_normal`] when the neighbourhood has at least `min` points; None otherwise.
+fn pca_normal_of_at_least(
+    neighbours: impl Iterator<Item = [f32; 3]>,
+    at: Vec3,
+    min: usize,
+) -> Option<Vec3> {
+    // One pass, no allocation: the covariance from the sums of the offsets from `at` (small
+    // numbers in f64, so subtracting the mean's outer product loses nothing that matters).
+    let origin = at.as_dvec3();
+    let (mut n, mut sum, mut outer) = (0usize, DVec3::ZERO, DMat3::ZERO);
+    for p in neighbours {
+        let d = DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64) - origin;
+        n += 1;
+        sum += d;
+        outer += DMat3::from_cols(d * d.x, d * d.y, d * d.z);
+    }
+    let mean = sum / n.max(1) as f64;
+    let cov = outer - DMat3::from_cols(mean * mean.x, mean * mean.y, mean * mean.z) * n as f64;
+    if n < min {
+        return None;
+    }
+    let v = smallest_eigenvector(cov);
+    let outward = DVec3::new(at.x as f64, at.y as f64, 0.5).normalize_or(DVec3::Z);
+    Some(if v.dot(outward) < 0.0 { -v } else { v }.as_vec3())
+}
+
+/// The eigenvector of a symmetric 3 × 3 matrix's smallest eigenvalue: the eigenvalue in
+/// closed form (the trigonometric solution of the characteristic cubic), the vector as the
+/// longest cross product of two rows of A − λI; power iteration where that is degenerate
+/// (two equal small eigenvalues). Written here because glam has no eigen-solver and a full
+/// linear-algebra crate is a heavy dependency for one 3 × 3 problem.
 fn smallest_eigenvector(a: DMat3) -> DVec3 {
+    let (a11, a22, a33) = (a.x_axis.x, a.y_axis.y, a.z_axis.z);
+    let (a12, a13, a23) = (a.y_axis.x, a.z_axis.x, a.z_axis.y);
+    let off = a12 * a12 + a13 * a13 + a23 * a23;
+    let q = (a11 + a22 + a33) / 3.0;
+    let p = (((a11 - q).powi(2) + (a22 - q).powi(2) + (a33 - q).powi(2) + 2.0 * off) / 6.0).sqrt();
+    if p > 1e-300 {
+        let b = (a - DMat3::from_diagonal(DVec3::splat(q))) * (1.0 / p);
+        let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+        let phi = r.acos() / 3.0;
+        let smallest = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+        let m = a - DMat3::from_diagonal(DVec3::splat(smallest));
+        // Rows of the symmetric m are its columns.
+        let (r0, r1, r2) = (m.x_axis, m.y_axis, m.z_axis);
+        let candidates = [r0.cross(r1), r0.cross(r2), r1.cross(r2)];
+        let best = candidates
+            .into_iter()
+            .max_by(|u, v| u.length_squared().total_cmp(&v.length_squared()))
+            .unwrap_or(DVec3::ZERO);
+        let scale = (a11.abs() + a22.abs() + a33.abs()).max(1e-300);
+        if best.length_squared() > 1e-18 * scale.powi(4) {
+            return best.normalize();
+        }
+    }
+    power_smallest_eigenvector(a)
+}
+
+/// [`smallest_eigenvector`] by power iteration on (tr(A)·I − A).
+fn power_smallest_eigenvector(a: DMat3) -> DVec3 {
     let shift = a.x_axis.x + a.y_axis.y + a.z_axis.z + 1e-12;
     let b = DMat3::from_diagonal(DVec3::splat(shift)) - a;
     let mut v = DVec3::new(0.577, 0.577, 0.578);
@@ -684,7 +867,7 @@ mod tests {
         let mut e = NetworkReconstructor::new(weights, device, "cpu".into());
         e.params = InferenceParams {
             coarse_queries: 4096,
-            fine_queries: 2048,
+            fine_queries: vec![2048],
             k_min: 500,
             k_max: 1500,
             density_per_m3: 10.0,
@@ -788,6 +971,144 @@ mod tests {
         assert!(!e.admits(&[centre(16.0), 0.5, 0.2], 0.0));
         // Every DSM point is under the envelope it makes.
         assert!(dsm.iter().all(|q| e.admits(q, 0.0)));
+    }
+
+    #[test]
+    fn refinement_splits_the_most_probable_cells_into_their_children() {
+        let level = CellLevel::grid(4);
+        let cells = level.all_cells();
+        assert_eq!(cells.len(), 64);
+        assert_eq!(cells[1], [1, 0, 0]);
+        assert_eq!(cells[4], [0, 1, 0]);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let q = level.jittered(&cells, &mut rng);
+        for (c, q) in cells.iter().zip(&q) {
+            for a in 0..3 {
+                assert!(q[a] >= c[a] as f32 / 4.0 && q[a] < (c[a] + 1) as f32 / 4.0);
+            }
+        }
+        // Probable: the cells with z = 3 (the crown's top), most of all x = 0 there.
+        let scored: Vec<(f32, [f32; 3], [f32; 3])> = cells
+            .iter()
+            .zip(&q)
+            .map(|(c, q)| {
+                let p = if c[2] == 3 {
+                    0.5 + 0.1 * (c[0] == 0) as u8 as f32
+                } else {
+                    0.01
+                };
+                (p, *q, [0.0; 3])
+            })
+            .collect();
+        // 30 queries → the 4 best cells (x = 0, z = 3) → 32 children at resolution 8.
+        let children = level.split_best(&cells, &scored, 30);
+        assert_eq!(children.len(), 32);
+        let finer = level.finer();
+        assert_eq!(finer.res, 8);
+        for ch in &children {
+            assert!(ch[0] <= 1 && ch[2] >= 6, "{ch:?}");
+        }
+        let mut uniq = children.clone();
+        uniq.sort();
+        uniq.dedup();
+        assert_eq!(uniq.len(), 32, "every child once");
+        // Asking for more than there are: every cell, each split.
+        assert_eq!(level.split_best(&cells, &scored, 10_000).len(), 64 * 8);
+        // The engine's query count adds the refinements as multiples of 8.
+        let p = InferenceParams {
+            coarse_queries: 4096,
+            fine_queries: vec![30, 16],
+            ..InferenceParams::default()
+        };
+        assert_eq!(p.query_count(), 4096 + 32 + 16);
+    }
+
+    #[test]
+    fn closed_form_eigenvectors_match_power_iteration() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..500 {
+            // Covariances of random anisotropic point sets.
+            let axes = DMat3::from_cols(
+                DVec3::new(rng.random(), rng.random(), rng.random()),
+                DVec3::new(rng.random(), rng.random(), rng.random()),
+                DVec3::new(rng.random(), rng.random(), rng.random()),
+            );
+            let scale = DMat3::from_diagonal(DVec3::new(4.0, 1.0, 0.05));
+            let l = axes * scale;
+            let a = l * l.transpose();
+            let fast = smallest_eigenvector(a);
+            let slow = power_smallest_eigenvector(a);
+            assert!((fast.length() - 1.0).abs() < 1e-9);
+            // The same axis (up to sign), and A v = λ v with λ the smallest Rayleigh quotient.
+            let lambda = fast.dot(a * fast);
+            assert!((a * fast - fast * lambda).length() < 1e-6 * a.x_axis.length().max(1.0));
+            assert!(
+                lambda <= slow.dot(a * slow) + 1e-9,
+                "{lambda} vs {}",
+                slow.dot(a * slow)
+            );
+        }
+        // Degenerate: a diagonal matrix, and two equal small eigenvalues.
+        let d = smallest_eigenvector(DMat3::from_diagonal(DVec3::new(3.0, 1.0, 2.0)));
+        assert!(d.y.abs() > 0.999, "{d:?}");
+        let e = smallest_eigenvector(DMat3::from_diagonal(DVec3::new(1.0, 1.0, 5.0)));
+        assert!(e.z.abs() < 1e-6 && (e.length() - 1.0).abs() < 1e-9, "{e:?}");
+    }
+
+    #[test]
+    fn voxel_candidates_give_the_nearest_selected_point() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let pts: Vec<([f32; 3], [f32; 3])> = (0..600)
+            .map(|_| {
+                (
+                    [rng.random(), rng.random(), rng.random::<f32>() * 0.5],
+                    [0.0; 3],
+                )
+            })
+            .collect();
+        let voxel = 0.08f32;
+        let mut occupied: FxHashMap<[i32; 3], Vec<u32>> = FxHashMap::default();
+        for (i, (q, _)) in pts.iter().enumerate() {
+            occupied
+                .entry(q.map(|v| (v / voxel).floor() as i32))
+                .or_default()
+                .push(i as u32);
+        }
+        let brute = |q: &[f32; 3]| {
+            let d = |i: usize| {
+                let p = pts[i].0;
+                (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)
+            };
+            (0..pts.len())
+                .min_by(|a, b| d(*a).total_cmp(&d(*b)))
+                .unwrap()
+        };
+        let (mut answered, mut tested) = (0, 0);
+        for (cell, _) in occupied.iter() {
+            let near = VoxelCandidates::around(*cell, &occupied);
+            for _ in 0..5 {
+                let q = [0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel);
+                tested += 1;
+                if let Some(i) = near.nearest(&q, &pts, voxel) {
+                    answered += 1;
+                    assert_eq!(i, brute(&q), "{q:?}");
+                }
+                // Within: exactly the points that close.
+                let r = voxel * 0.9;
+                let mut got: Vec<usize> = near.within(&q, &pts, r).collect();
+                got.sort_unstable();
+                let want: Vec<usize> = (0..pts.len())
+                    .filter(|&i| {
+                        let p = pts[i].0;
+                        (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)
+                            <= r * r
+                    })
+                    .collect();
+                assert_eq!(got, want);
+            }
+        }
+        // Most queries are answered without the k-d tree.
+        assert!(answered * 10 > tested * 7, "{answered} of {tested}");
     }
 
     #[test]

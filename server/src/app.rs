@@ -116,7 +116,7 @@ pub type SharedState = Arc<AppState>;
 static X_TREEON_MODEL: HeaderName = HeaderName::from_static("x-treeon-model");
 static X_TREEON_TREES: HeaderName = HeaderName::from_static("x-treeon-trees");
 static X_TREEON_CACHE: HeaderName = HeaderName::from_static("x-treeon-cache");
-static X_REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
+pub(crate) static X_REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
 
 /// Output formats of `/trees/{z}/{x}/{y}.{format}`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -334,6 +334,13 @@ struct FastRequestId;
 
 impl MakeRequestId for FastRequestId {
     fn make_request_id<B>(&mut self, _: &Request<B>) -> Option<RequestId> {
+        new_request_id().map(RequestId::new)
+    }
+}
+
+/// A fresh request id (see [`FastRequestId`]).
+pub(crate) fn new_request_id() -> Option<HeaderValue> {
+    {
         use std::hash::{BuildHasher, Hasher};
         use std::sync::OnceLock;
         use std::sync::atomic::{AtomicU64, Ordering};
@@ -361,7 +368,7 @@ impl MakeRequestId for FastRequestId {
             0x8000 | ((b >> 48) & 0x3fff),
             b & 0xffff_ffff_ffff
         );
-        HeaderValue::from_str(&id).ok().map(RequestId::new)
+        HeaderValue::from_str(&id).ok()
     }
 }
 
@@ -626,7 +633,7 @@ async fn tile(
 }
 
 /// The tag to echo when `If-None-Match` (`wanted`) names the entity tagged `etag`.
-fn revalidated(wanted: &[String], etag: &HeaderValue) -> Option<HeaderValue> {
+pub(crate) fn revalidated(wanted: &[String], etag: &HeaderValue) -> Option<HeaderValue> {
     let etag_str = etag.to_str().ok()?;
     let tag = http::matching(wanted, etag_str)?;
     if tag == "*" {
@@ -645,7 +652,11 @@ fn vary(format: TileFormat) -> Option<HeaderValue> {
 
 /// A tile's 304: the tag the client holds, `Cache-Control`, `Vary`, and treeon's model
 /// header (the same validators and caching headers as the 200 it stands for).
-fn not_modified_tile(state: &AppState, format: TileFormat, tag: HeaderValue) -> Response {
+pub(crate) fn not_modified_tile(
+    state: &AppState,
+    format: TileFormat,
+    tag: HeaderValue,
+) -> Response {
     let mut resp = http::not_modified(Some(tag), Some(state.cache_control.clone()), vary(format));
     resp.headers_mut()
         .insert(X_TREEON_MODEL.clone(), state.model_header.clone());
@@ -662,11 +673,24 @@ async fn tile_response(
     encoding: Option<Encoding>,
     source: Source,
 ) -> Response {
-    let mut resp = represent(state, format.content_type(), v, encoding, |added, enc| {
+    let body = encoded_body(v, encoding, |added, enc| {
         state.metrics.compressed.with_label_values(&[enc]).inc();
         state.hot.account(id, v, added);
     })
     .await;
+    tile_response_from(state, format, v, body, source)
+}
+
+/// A tile's 200 with `body` (a compressed variant) or the identity bytes: what
+/// [`tile_response`] answers (before [`http::tag_encoded`]).
+pub(crate) fn tile_response_from(
+    state: &AppState,
+    format: TileFormat,
+    v: &Variants,
+    body: Option<(bytes::Bytes, Encoding)>,
+    source: Source,
+) -> Response {
+    let mut resp = respond(state, format.content_type(), v, body);
     let h = resp.headers_mut();
     if let Some(vary) = vary(format) {
         h.insert(header::VARY, vary);
@@ -689,16 +713,34 @@ async fn represent(
     encoding: Option<Encoding>,
     made: impl FnOnce(usize, &'static str),
 ) -> Response {
-    let mut body = None;
-    if let Some(enc) = encoding {
-        let (packed, new) = v.encoded(enc).await;
-        if let Some(p) = packed {
-            if new {
-                made(p.len(), enc.name());
-            }
-            body = Some((p, enc));
-        }
+    let body = encoded_body(v, encoding, made).await;
+    respond(state, content_type, v, body)
+}
+
+/// The response's body in `encoding` if that is smaller (made on first use: then `made`
+/// is told its size and the encoding); None: the identity bytes.
+async fn encoded_body(
+    v: &Variants,
+    encoding: Option<Encoding>,
+    made: impl FnOnce(usize, &'static str),
+) -> Option<(bytes::Bytes, Encoding)> {
+    let enc = encoding?;
+    let (packed, new) = v.encoded(enc).await;
+    let p = packed?;
+    if new {
+        made(p.len(), enc.name());
     }
+    Some((p, enc))
+}
+
+/// A 200 with `body` or the identity bytes, its identity `ETag` (the
+/// [`http::tag_encoded`] layer appends the encoding) and the configured `Cache-Control`.
+fn respond(
+    state: &AppState,
+    content_type: &'static str,
+    v: &Variants,
+    body: Option<(bytes::Bytes, Encoding)>,
+) -> Response {
     let mut resp = match &body {
         Some((p, _)) => Body::from(p.clone()).into_response(),
         None => Body::from(v.entry.bytes.clone()).into_response(),

@@ -166,19 +166,23 @@ pub async fn conditional(req: Request, next: Next) -> Response {
 /// identity tag with `-gzip` or `-br` appended (as Apache does).
 pub async fn tag_encoded(req: Request, next: Next) -> Response {
     let mut resp = next.run(req).await;
-    let enc = resp
-        .headers()
+    tag_encoding(resp.headers_mut());
+    resp
+}
+
+/// [`tag_encoded`] on one response's headers.
+pub(crate) fn tag_encoding(h: &mut HeaderMap) {
+    let enc = h
         .get(header::CONTENT_ENCODING)
         .and_then(|v| v.to_str().ok())
         .map(str::to_owned);
-    if let (Some(enc), Some(tag)) = (enc, resp.headers().get(header::ETAG).cloned())
+    if let (Some(enc), Some(tag)) = (enc, h.get(header::ETAG))
         && let Ok(tag) = tag.to_str()
         && let Some(base) = tag.strip_suffix('"')
         && let Ok(v) = HeaderValue::from_str(&format!("{base}-{enc}\""))
     {
-        resp.headers_mut().insert(header::ETAG, v);
+        h.insert(header::ETAG, v);
     }
-    resp
 }
 
 /// The 414 `uri_too_long` for request targets past [`MAX_URI_BYTES`] or queries past

@@ -15,6 +15,7 @@ pub mod bench_formats;
 pub mod demo;
 pub mod error;
 pub mod evaluate;
+pub mod fast;
 pub mod hot;
 pub mod http;
 pub mod load;

@@ -16,7 +16,7 @@ use treeon_server::seed::{
     self, ExportDir, ExportManifest, Feed, QueueFeed, SeedReport, Seeder, Shard, parse_formats,
     parse_zooms,
 };
-use treeon_server::{AppState, CacheLocation, Config, LogFormat, ServeOptions, demo, router};
+use treeon_server::{AppState, CacheLocation, Config, LogFormat, ServeOptions, demo};
 use treeon_tiles::{Area, Dataset, TileId, tileset};
 
 #[derive(Parser)]
@@ -316,7 +316,9 @@ async fn serve(config: Config) -> anyhow::Result<()> {
             );
         }
     }
-    axum::serve(listener, router(state))
+    // Cached tiles are answered in front of the router (treeon_server::fast).
+    let front = treeon_server::fast::Front::new(state);
+    axum::serve(listener, axum::ServiceExt::into_make_service(front))
         .with_graceful_shutdown(shutdown_signal(term, int))
         .await
         .context("serving")?;

@@ -371,6 +371,7 @@ mod tests {
                 max_age: 60,
                 cors_origins: Some(vec![]),
                 hot_cache_bytes: 0,
+                fast_path: true,
             },
             crate::LoadConfig::default(),
             None,

@@ -71,6 +71,11 @@ pub struct ServeOptions {
     #[arg(long, env = "TREEON_HOT_CACHE_MB", value_name = "MIB")]
     pub hot_cache_mb: Option<u64>,
 
+    /// Answer cached tiles held in memory in front of the router (the same responses,
+    /// several times the throughput); false: every request takes the router [default: true].
+    #[arg(long, env = "TREEON_FAST_PATH", value_name = "BOOL")]
+    pub fast_path: Option<bool>,
+
     /// Bearer token for the admin endpoints (`POST /admin/purge`); none: they answer 403.
     #[arg(
         long,
@@ -166,6 +171,8 @@ pub struct HttpConfig {
     pub cors_origins: Option<Vec<String>>,
     /// The hot cache's budget (cached responses and their compressed variants in memory).
     pub hot_cache_bytes: usize,
+    /// Cached tiles answered in front of the router ([`crate::fast`]).
+    pub fast_path: bool,
 }
 
 /// The hot cache's default budget, MiB.
@@ -360,6 +367,7 @@ impl ServeOptions {
                     );
                     (mb as usize) << 20
                 },
+                fast_path: self.fast_path.or(file.fast_path).unwrap_or(true),
             },
             load,
             admin_token,
@@ -410,6 +418,7 @@ max_zoom = 20
         assert_eq!(c.http.max_age, 3600);
         assert_eq!(c.http.cors_origins, Some(vec![]), "any origin");
         assert_eq!(c.http.hot_cache_bytes, 256 << 20);
+        assert!(c.http.fast_path);
         assert_eq!(c.load.max_queued, 64);
         assert!(c.load.max_concurrent >= 1);
         assert_eq!(c.admin_token, None);
@@ -434,6 +443,7 @@ cors_origins = ["https://a.example", "http://b.example:8080"]
 max_concurrent_tiles = 1
 max_queued_tiles = 0
 hot_cache_mb = 0
+fast_path = false
 request_timeout = 2.5
 admin_token = "0123456789abcdef0123"
 "#,
@@ -446,6 +456,7 @@ admin_token = "0123456789abcdef0123"
         assert_eq!(c.http.cors_origins.as_ref().unwrap().len(), 2);
         assert_eq!((c.load.max_concurrent, c.load.max_queued), (1, 0));
         assert_eq!(c.http.hot_cache_bytes, 0);
+        assert!(!c.http.fast_path);
         assert_eq!(c.load.timeout, std::time::Duration::from_millis(2500));
         assert_eq!(c.admin_token.as_deref(), Some("0123456789abcdef0123"));
         let cli = Cli::try_parse_from([

@@ -194,12 +194,15 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
     assert "| network" in p.stdout
     trees = (tmp_path / "trees.csv").read_text().splitlines()
     assert trees[0].startswith("index,species,height_m,points,cd_m2") and len(trees) == 4
-    # Fewer queries per tree: a valid evaluation with its own counts; a malformed pair is refused.
+    # Other queries per tree (a grid and two refinements) and another top-K: a valid
+    # evaluation; a malformed top-K is refused.
     p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
-            "--queries", "512,256")
+            "--queries", "512,256,256", "--top-k", "5000,100,400")
     assert "| network" in p.stdout
-    bad = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--queries", "512", ok=False)
-    assert bad.returncode != 0 and "COARSE,FINE" in bad.stderr
+    for top_k in ["5000,100", "5000,400,100"]:
+        bad = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+                  "--top-k", top_k, ok=False)
+        assert bad.returncode != 0 and "PER_VOLUME,MIN,MAX" in bad.stderr, bad.stderr
     p = run("eval", "--data", tiny_dataset, "--baseline", "ellipsoid", "--test-trees", 3)
     assert "| ellipsoid + trunk | 3 |" in p.stdout
     assert "at ≤ 2048 points per cloud" in p.stdout

@@ -236,8 +236,10 @@ pub struct EvalOptions {
     pub eps_unit: f64,
     /// F1 threshold in metres.
     pub eps_m: f64,
-    /// The network's first- and second-pass queries per tree (None: the engine's).
-    pub queries: Option<(usize, usize)>,
+    /// The network's first-pass and refinement queries per tree (None: the engine's).
+    pub queries: Option<(usize, Vec<usize>)>,
+    /// The engine's top-K (per unit volume, min, max; None: the engine's).
+    pub top_k: Option<(f64, usize, usize)>,
     /// Points per cloud in COV's |P| × |Q| Chamfer matrix (0: every point). Fewer points
     /// are cheaper but add sampling noise to every Chamfer distance: at 512 points the
     /// distance between two halves of one ground truth (median 0.73 m² on the test set) is
@@ -261,6 +263,7 @@ impl Default for EvalOptions {
             eps_unit: 0.02,
             eps_m: 0.25,
             queries: None,
+            top_k: None,
             cov_points: 2048,
             dsm_envelope_margin: None,
             diagnose: false,
@@ -285,11 +288,19 @@ pub fn evaluate(
             // Evaluated as served, without densification (the paper evaluates the top-K).
             let d = InferenceParams::default();
             let fraction = o.fuse_surface.unwrap_or(d.surface_fraction);
-            let (coarse, fine) = o.queries.unwrap_or((d.coarse_queries, d.fine_queries));
+            let (coarse, fine) = o
+                .queries
+                .clone()
+                .unwrap_or((d.coarse_queries, d.fine_queries.clone()));
+            let (k_per_volume, k_min, k_max) =
+                o.top_k.unwrap_or((d.k_per_volume, d.k_min, d.k_max));
             e.params = InferenceParams {
                 density_per_m3: 0.0,
                 coarse_queries: coarse,
                 fine_queries: fine,
+                k_per_volume,
+                k_min,
+                k_max,
                 dsm_envelope_margin: o.dsm_envelope_margin,
                 surface_fraction: fraction,
                 ..d

@@ -161,9 +161,14 @@ enum Command {
         /// Per-tree CSV.
         #[arg(long)]
         csv: Option<PathBuf>,
-        /// The network's first- and second-pass queries per tree [default: the engine's].
+        /// The network's queries per tree: the first pass's grid, then each refinement's
+        /// (COARSE[,FINE...]) [default: the engine's].
         #[arg(long, value_delimiter = ',')]
         queries: Option<Vec<usize>>,
+        /// Top-K: K = clamp(PER_VOLUME × DSM hull volume in unit-cube units, MIN, MAX)
+        /// [default: the engine's].
+        #[arg(long, value_delimiter = ',')]
+        top_k: Option<Vec<f64>>,
         /// Points per cloud in COV's Chamfer matrix (0: all). Fewer are faster but noisier.
         #[arg(long, default_value_t = 2048)]
         cov_points: usize,
@@ -542,6 +547,7 @@ fn main() -> anyhow::Result<()> {
             eps_m,
             csv,
             queries,
+            top_k,
             cov_points,
             dsm_envelope,
             diagnose,
@@ -559,8 +565,15 @@ fn main() -> anyhow::Result<()> {
             };
             let queries = match queries.as_deref() {
                 None => None,
-                Some([coarse, fine]) => Some((*coarse, *fine)),
-                Some(_) => anyhow::bail!("--queries takes COARSE,FINE"),
+                Some([coarse, fine @ ..]) => Some((*coarse, fine.to_vec())),
+                Some([]) => anyhow::bail!("--queries takes COARSE[,FINE...]"),
+            };
+            let top_k = match top_k.as_deref() {
+                None => None,
+                Some([per_volume, min, max]) if min <= max => {
+                    Some((*per_volume, *min as usize, *max as usize))
+                }
+                Some(_) => anyhow::bail!("--top-k takes PER_VOLUME,MIN,MAX with MIN ≤ MAX"),
             };
             let o = EvalOptions {
                 test_trees,
@@ -568,6 +581,7 @@ fn main() -> anyhow::Result<()> {
                 eps_unit,
                 eps_m,
                 queries,
+                top_k,
                 cov_points,
                 dsm_envelope_margin: dsm_envelope,
                 diagnose,

@@ -109,15 +109,26 @@ impl Network {
 /// the yardstick for how much of the hardware the network uses.
 pub fn matmul_gflops(device: &Device, n: usize, runs: usize) -> f64 {
     let dist = burn::tensor::Distribution::Uniform(-1.0, 1.0);
-    let a = Tensor::<2>::random([n, n], dist, device);
     let b = Tensor::<2>::random([n, n], dist, device);
-    // Warm-up (kernel compilation on wgpu).
-    let _ = a.clone().matmul(b.clone()).into_data();
+    // Each run multiplies a different matrix (made before the clock starts) and reads the
+    // full product back, so that no backend can reuse an earlier result or skip the work (a
+    // repeated identical product measured 33 TFLOP/s on lavapipe). The first run is a
+    // warm-up (kernel compilation on wgpu).
+    let lhs: Vec<Tensor<2>> = (0..=runs.max(1))
+        .map(|_| {
+            let a = Tensor::<2>::random([n, n], dist, device);
+            let _ = a.clone().into_data();
+            a
+        })
+        .collect();
     let mut best = f64::INFINITY;
-    for _ in 0..runs.max(1) {
+    for (k, a) in lhs.into_iter().enumerate() {
         let t = std::time::Instant::now();
-        let _ = a.clone().matmul(b.clone()).into_data();
-        best = best.min(t.elapsed().as_secs_f64());
+        let out = a.matmul(b.clone()).into_data();
+        if k > 0 {
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        assert_eq!(out.num_elements(), n * n);
     }
     2.0 * (n as f64).powi(3) / best / 1e9
 }
