@@ -178,10 +178,11 @@ impl FastTiles {
         // SQLite's purge marker; PostgreSQL checks the index row per hit (the router).
         let stamp = cache.purge_stamp()?;
         let id = cache_key(ds, state.model.info(), tile, format, &opts).id();
-        let v = state.hot.get(&id)?;
-        if !state.hot.unchanged_since_purge(stamp) {
+        // A purge since: the router's path drops what is held and counts it stale.
+        if !state.hot.known_unchanged(stamp) {
             return None;
         }
+        let v = state.hot.get(&id)?;
         let headers = req.headers();
         let wanted = http::if_none_match(headers);
         let counters = &self.routes[route];
@@ -431,6 +432,22 @@ mod tests {
                 .await
                 .unwrap();
             assert!(front.answer(&get(&uri, &[])).is_none(), "purged");
+            let stale = state
+                .metrics
+                .hot_requests
+                .with_label_values(&["stale"])
+                .get();
+            let resp = router.clone().oneshot(get(&uri, &[])).await.unwrap();
+            assert_eq!(resp.headers()["x-treeon-cache"], "miss");
+            assert_eq!(
+                state
+                    .metrics
+                    .hot_requests
+                    .with_label_values(&["stale"])
+                    .get(),
+                stale + 1,
+                "the router's path sees the purge and counts the entry stale"
+            );
             drop(router);
         }
     }

@@ -234,6 +234,13 @@ impl Hot {
         false
     }
 
+    /// Whether `now` is the purge stamp the entries held were last known good at, without
+    /// dropping anything when it is not (the fast path leaves that, and its counting, to
+    /// the router's path).
+    pub fn known_unchanged(&self, now: PurgeStamp) -> bool {
+        *self.stamp.lock().unwrap_or_else(|p| p.into_inner()) == Some(now)
+    }
+
     pub fn enabled(&self) -> bool {
         self.limit > 0
     }
