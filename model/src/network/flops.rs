@@ -123,8 +123,12 @@ pub fn matmul_gflops(device: &Device, n: usize, runs: usize) -> f64 {
         .collect();
     let mut best = f64::INFINITY;
     for (k, a) in lhs.into_iter().enumerate() {
+        // Nothing queued before the clock starts; everything done when it stops.
+        let _ = device.sync();
         let t = std::time::Instant::now();
-        let out = a.matmul(b.clone()).into_data();
+        let product = a.matmul(b.clone());
+        let _ = device.sync();
+        let out = product.into_data();
         if k > 0 {
             best = best.min(t.elapsed().as_secs_f64());
         }
