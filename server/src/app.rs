@@ -375,8 +375,8 @@ pub(crate) fn new_request_id() -> Option<HeaderValue> {
 /// Every route with its handler (the OpenAPI document is checked against this list).
 pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
     vec![
-        ("/trees/{z}/{x}/{file}", get(default_tile)),
-        ("/datasets/{name}/trees/{z}/{x}/{file}", get(dataset_tile)),
+        ("/trees/{z}/{x}/{file}", get(tree_tile)),
+        ("/datasets/{name}/trees/{z}/{x}/{file}", get(tree_tile)),
         ("/tileset.json", get(default_tileset)),
         ("/datasets/{name}/tileset.json", get(dataset_tileset)),
         ("/datasets", get(datasets)),
@@ -474,25 +474,52 @@ pub(crate) fn named_dataset(state: &AppState, name: &str) -> Result<Arc<Dataset>
         })
 }
 
-async fn default_tile(
-    State(state): State<SharedState>,
-    headers: HeaderMap,
-    path: Result<Path<(String, String, String)>, PathRejection>,
-    query: QueryPairs,
-) -> Result<Response, ApiError> {
-    let Path((z, x, file)) = path.map_err(path_error)?;
-    let ds = default_dataset(&state)?;
-    tile(state, ds, &z, &x, &file, query, &headers).await
+/// What a tile route names: the dataset (`/datasets/{name}/…`, or the first dataset on
+/// the short routes) and the path's `z`, `x` and `y.ext` — one extractor for every tile
+/// route of either shape (trees, and the viewer's rasters).
+pub(crate) struct TileTarget {
+    pub ds: Arc<Dataset>,
+    pub z: String,
+    pub x: String,
+    pub file: String,
 }
 
-async fn dataset_tile(
+impl axum::extract::FromRequestParts<SharedState> for TileTarget {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &SharedState,
+    ) -> Result<Self, ApiError> {
+        let Path(mut params) = Path::<Vec<(String, String)>>::from_request_parts(parts, state)
+            .await
+            .map_err(path_error)?;
+        let mut take = |name: &str| {
+            params
+                .iter()
+                .position(|(k, _)| k == name)
+                .map(|i| std::mem::take(&mut params[i].1))
+        };
+        let ds = match take("name") {
+            Some(name) => named_dataset(state, &name)?,
+            None => default_dataset(state)?,
+        };
+        Ok(Self {
+            ds,
+            z: take("z").unwrap_or_default(),
+            x: take("x").unwrap_or_default(),
+            file: take("file").unwrap_or_default(),
+        })
+    }
+}
+
+async fn tree_tile(
     State(state): State<SharedState>,
+    target: TileTarget,
     headers: HeaderMap,
-    path: Result<Path<(String, String, String, String)>, PathRejection>,
     query: QueryPairs,
 ) -> Result<Response, ApiError> {
-    let Path((name, z, x, file)) = path.map_err(path_error)?;
-    let ds = named_dataset(&state, &name)?;
+    let TileTarget { ds, z, x, file } = target;
     tile(state, ds, &z, &x, &file, query, &headers).await
 }
 

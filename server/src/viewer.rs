@@ -20,8 +20,7 @@ use std::path::{Path as FsPath, PathBuf};
 use std::sync::Arc;
 
 use axum::body::Body;
-use axum::extract::rejection::PathRejection;
-use axum::extract::{Path, Query, Request, State};
+use axum::extract::{Query, Request, State};
 use axum::http::{HeaderName, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, get};
@@ -32,9 +31,7 @@ use treeon_cache::{CacheKey, Entry, FlightError};
 use treeon_tiles::warp::{self, ImageFormat, Surface};
 use treeon_tiles::{Dataset, TileId, TilesError};
 
-use crate::app::{
-    QueryPairs, SharedState, default_dataset, named_dataset, path_error, query_error, tile_parts,
-};
+use crate::app::{QueryPairs, SharedState, TileTarget, query_error, tile_parts};
 use crate::error::ApiError;
 use crate::http;
 
@@ -43,13 +40,10 @@ pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
     vec![
         ("/", get(index)),
         ("/viewer/{*path}", get(asset)),
-        ("/ortho/{z}/{x}/{file}", get(default_ortho)),
-        ("/datasets/{name}/ortho/{z}/{x}/{file}", get(dataset_ortho)),
-        ("/heights/{z}/{x}/{file}", get(default_heights)),
-        (
-            "/datasets/{name}/heights/{z}/{x}/{file}",
-            get(dataset_heights),
-        ),
+        ("/ortho/{z}/{x}/{file}", get(ortho)),
+        ("/datasets/{name}/ortho/{z}/{x}/{file}", get(ortho)),
+        ("/heights/{z}/{x}/{file}", get(heights)),
+        ("/datasets/{name}/heights/{z}/{x}/{file}", get(heights)),
     ]
 }
 
@@ -174,46 +168,21 @@ fn parse_raster_tile(
     Ok((tile, raster))
 }
 
-type TilePath = Result<Path<(String, String, String)>, PathRejection>;
-type NamedTilePath = Result<Path<(String, String, String, String)>, PathRejection>;
-
-async fn default_ortho(
+async fn ortho(
     State(state): State<SharedState>,
-    path: TilePath,
+    target: TileTarget,
     query: QueryPairs,
 ) -> Result<Response, ApiError> {
-    let Path((z, x, file)) = path.map_err(path_error)?;
-    let ds = default_dataset(&state)?;
+    let TileTarget { ds, z, x, file } = target;
     raster_tile(state, ds, Family::Ortho, &z, &x, &file, query).await
 }
 
-async fn dataset_ortho(
+async fn heights(
     State(state): State<SharedState>,
-    path: NamedTilePath,
+    target: TileTarget,
     query: QueryPairs,
 ) -> Result<Response, ApiError> {
-    let Path((name, z, x, file)) = path.map_err(path_error)?;
-    let ds = named_dataset(&state, &name)?;
-    raster_tile(state, ds, Family::Ortho, &z, &x, &file, query).await
-}
-
-async fn default_heights(
-    State(state): State<SharedState>,
-    path: TilePath,
-    query: QueryPairs,
-) -> Result<Response, ApiError> {
-    let Path((z, x, file)) = path.map_err(path_error)?;
-    let ds = default_dataset(&state)?;
-    raster_tile(state, ds, Family::Heights, &z, &x, &file, query).await
-}
-
-async fn dataset_heights(
-    State(state): State<SharedState>,
-    path: NamedTilePath,
-    query: QueryPairs,
-) -> Result<Response, ApiError> {
-    let Path((name, z, x, file)) = path.map_err(path_error)?;
-    let ds = named_dataset(&state, &name)?;
+    let TileTarget { ds, z, x, file } = target;
     raster_tile(state, ds, Family::Heights, &z, &x, &file, query).await
 }
 
