@@ -18,7 +18,9 @@ fn error(description: &str) -> Value {
            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}})
 }
 
-fn tile_operation(named: bool) -> Value {
+/// The path parameters of a tile route: the dataset's name where the route has one, z, x,
+/// y and the format extension (`format`: its description and schema).
+fn tile_path_params(named: bool, format: (&str, Value)) -> Vec<Value> {
     let mut params = Vec::new();
     if named {
         params.push(path_param(
@@ -29,10 +31,31 @@ fn tile_operation(named: bool) -> Value {
     }
     let int = json!({"type": "integer", "minimum": 0});
     params.extend([
-        path_param("z", "Zoom (within the dataset's min_zoom..max_zoom)", json!({"type": "integer", "minimum": 0, "maximum": 30})),
-        path_param("x", "Column, 0 at the antimeridian, growing eastwards", int.clone()),
+        path_param(
+            "z",
+            "Zoom (within the dataset's min_zoom..max_zoom)",
+            json!({"type": "integer", "minimum": 0, "maximum": 30}),
+        ),
+        path_param(
+            "x",
+            "Column, 0 at the antimeridian, growing eastwards",
+            int.clone(),
+        ),
         path_param("y", "Row, 0 at the north edge, growing southwards", int),
-        path_param("format", "Output format", json!({"type": "string", "enum": TileFormat::ALL.map(TileFormat::name)})),
+        path_param("format", format.0, format.1),
+    ]);
+    params
+}
+
+fn tile_operation(named: bool) -> Value {
+    let mut params = tile_path_params(
+        named,
+        (
+            "Output format",
+            json!({"type": "string", "enum": TileFormat::ALL.map(TileFormat::name)}),
+        ),
+    );
+    params.extend([
         json!({"name": "crs", "in": "query", "required": false,
                "description": "las, laz only: CRS of the coordinates (dataset: the dataset's own; 4978: WGS84 ECEF; 3857: web mercator)",
                "schema": {"type": "string", "enum": ["dataset", "4978", "3857"], "default": "dataset"}}),
@@ -102,38 +125,15 @@ fn tileset_operation(named: bool) -> Value {
 }
 
 fn raster_operation(named: bool, heights: bool) -> Value {
-    let mut params = Vec::new();
-    if named {
-        params.push(path_param(
-            "name",
-            "Dataset name (see /datasets)",
-            json!({"type": "string"}),
-        ));
-    }
-    let int = json!({"type": "integer", "minimum": 0});
     let formats: Vec<&str> = if heights {
         vec!["f32"]
     } else {
         ImageFormat::ALL.map(ImageFormat::extension).to_vec()
     };
-    params.extend([
-        path_param(
-            "z",
-            "Zoom (within the dataset's min_zoom..max_zoom)",
-            json!({"type": "integer", "minimum": 0, "maximum": 30}),
-        ),
-        path_param(
-            "x",
-            "Column, 0 at the antimeridian, growing eastwards",
-            int.clone(),
-        ),
-        path_param("y", "Row, 0 at the north edge, growing southwards", int),
-        path_param(
-            "format",
-            "Encoding",
-            json!({"type": "string", "enum": formats}),
-        ),
-    ]);
+    let mut params = tile_path_params(
+        named,
+        ("Encoding", json!({"type": "string", "enum": formats})),
+    );
     if heights {
         params.push(json!({"name": "surface", "in": "query", "required": false,
             "description": "dsm: the surface model (the 2.5D view; the CHM for CHM-only datasets); dtm: the ground (0 for CHM-only datasets; 404 no_dtm for DSM-only ones)",
