@@ -23,8 +23,8 @@ use treeon_model::network::{ModelConfig, Network, save_weights};
 
 use crate::data::{DataError, Part, Tree, load_part};
 use crate::losses::{
-    LossWeights, Perceptual, PerceptualChoice, bce_with_logits, masked_colour_l2, shadow_loss_with,
-    silhouette_loss_with, top_k,
+    LossWeights, Perceptual, PerceptualChoice, bce_with_logits, masked_colour_l2, shadow_loss,
+    silhouette_loss, top_k,
 };
 use crate::lpips::LpipsError;
 
@@ -305,7 +305,7 @@ pub fn losses(net: &Network, batch: &Batch, o: &FitOptions, perceptual: &Percept
         let (pts, w) = top_k(&batch.queries, &out.logits, k);
         let metres = (pts - 0.5) * batch.dsm_scale.clone() + batch.dsm_centre.clone();
         let sh = if o.terms.shadow {
-            shadow_loss_with(
+            shadow_loss(
                 &metres,
                 &w,
                 &batch.gt_m,
@@ -320,7 +320,7 @@ pub fn losses(net: &Network, batch: &Batch, o: &FitOptions, perceptual: &Percept
         };
         let sil = if o.terms.silhouette {
             let to_gt = |m: Tensor<3>| (m - batch.gt_centre.clone()) / batch.gt_scale.clone() + 0.5;
-            silhouette_loss_with(
+            silhouette_loss(
                 &to_gt(metres),
                 &w,
                 &to_gt(batch.gt_m.clone()),

@@ -199,19 +199,8 @@ pub fn top_k(queries: &Tensor<3>, logits: &Tensor<2>, k: usize) -> (Tensor<3>, T
 
 /// Silhouette loss over the five views: predicted points `p` (`[B, K, 3]`) with weights `w`
 /// and ground-truth points `g` (`[B, M, 3]`, weight 1), both in the ground-truth unit cube;
-/// images compared by [`image_distance`].
+/// images compared by `perceptual` ([`image_distance`] for the substitute).
 pub fn silhouette_loss(
-    p: &Tensor<3>,
-    w: &Tensor<2>,
-    g: &Tensor<3>,
-    size: usize,
-    sigma_px: f64,
-) -> Tensor<1> {
-    silhouette_loss_with(p, w, g, size, sigma_px, &Perceptual::Substitute)
-}
-
-/// [`silhouette_loss`] with the images compared by `perceptual`.
-pub fn silhouette_loss_with(
     p: &Tensor<3>,
     w: &Tensor<2>,
     g: &Tensor<3>,
@@ -269,32 +258,10 @@ pub fn shadow_coordinates(
 }
 
 /// Shadow loss: the predicted points' shadow against the ground truth's under the same sun
-/// (`p`, `g` in metres); images compared by [`image_distance`].
+/// (`p`, `g` in metres); images compared by `perceptual` ([`image_distance`] for the
+/// substitute).
 #[allow(clippy::too_many_arguments)]
 pub fn shadow_loss(
-    p: &Tensor<3>,
-    w: &Tensor<2>,
-    g: &Tensor<3>,
-    sun: &Tensor<2>,
-    extent_m: &Tensor<1>,
-    size: usize,
-    sigma_px: f64,
-) -> Tensor<1> {
-    shadow_loss_with(
-        p,
-        w,
-        g,
-        sun,
-        extent_m,
-        size,
-        sigma_px,
-        &Perceptual::Substitute,
-    )
-}
-
-/// [`shadow_loss`] with the images compared by `perceptual`.
-#[allow(clippy::too_many_arguments)]
-pub fn shadow_loss_with(
     p: &Tensor<3>,
     w: &Tensor<2>,
     g: &Tensor<3>,
@@ -384,7 +351,7 @@ mod tests {
             &d,
         );
         let w = t2(vec![0.3, 0.3], [1, 2], &d).require_grad();
-        let loss = silhouette_loss(&p, &w, &g, 32, 1.5);
+        let loss = silhouette_loss(&p, &w, &g, 32, 1.5, &Perceptual::Substitute);
         let grads = loss.backward();
         let gw = w
             .grad(&grads)
@@ -409,8 +376,8 @@ mod tests {
             &d,
         );
         let w = t2(vec![0.3, 0.3], [1, 2], &d).require_grad();
-        let sub: f32 = silhouette_loss(&p, &w, &g, 32, 1.5).into_scalar();
-        let loss = silhouette_loss_with(&p, &w, &g, 32, 1.5, &lpips);
+        let sub: f32 = silhouette_loss(&p, &w, &g, 32, 1.5, &Perceptual::Substitute).into_scalar();
+        let loss = silhouette_loss(&p, &w, &g, 32, 1.5, &lpips);
         let grads = loss.backward();
         let v: f32 = loss.into_scalar();
         assert!(v.is_finite() && v > 0.0 && v != sub, "{v} {sub}");
@@ -427,8 +394,9 @@ mod tests {
         // The shadow loss takes the same choice.
         let sun = t2(vec![0.6, 0.0, 0.8], [1, 3], &d);
         let ext = Tensor::<1>::from_data(TensorData::new(vec![2.0f32], [1]), &d);
-        let a: f32 = shadow_loss(&p, &w, &g, &sun, &ext, 32, 2.0).into_scalar();
-        let b: f32 = shadow_loss_with(&p, &w, &g, &sun, &ext, 32, 2.0, &lpips).into_scalar();
+        let a: f32 =
+            shadow_loss(&p, &w, &g, &sun, &ext, 32, 2.0, &Perceptual::Substitute).into_scalar();
+        let b: f32 = shadow_loss(&p, &w, &g, &sun, &ext, 32, 2.0, &lpips).into_scalar();
         assert!(b.is_finite() && a != b, "{a} {b}");
     }
 
