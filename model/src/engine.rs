@@ -43,11 +43,19 @@ pub struct InferenceParams {
     /// Keep only query points under the DSM's upper envelope (see [`DsmEnvelope`]), at most
     /// this far above it in unit-cube units; None keeps every query (the paper's top-K).
     pub dsm_envelope_margin: Option<f32>,
-    /// Observed crown surface added to each cloud: this many points per output point,
-    /// sampled over the DSM's crown cells at their measured heights (coloured like the
-    /// densified points, from the nearest selected point). The DSM measures the crown's top;
-    /// the network supplies what it cannot see. 0: the network's points only (the paper).
+    /// Observed crown surface added to each cloud: this many points per selected (top-K)
+    /// point, sampled over the DSM's crown cells at their measured heights (coloured like
+    /// the densified points, from the nearest selected point). The DSM measures the crown's
+    /// top and outline; the network supplies what it cannot see. 0: the network's points
+    /// only (the paper's method). Default 0.6 within 5 m, chosen on a selection set
+    /// (docs/evaluation.md).
     pub surface_fraction: f32,
+    /// With the observed surface: keep only its points within this many metres of a
+    /// selected network point (None: all of them). Drops the crown cells far from the crown
+    /// the network draws, which cost Chamfer distance (CD 1.7 m² without a gap, 1.0 within
+    /// 5 m, on the selection set), and keeps the measured outline the network's crowns fall
+    /// short of (their median radius is 18 % under the ground truth's).
+    pub surface_gap_m: Option<f32>,
 }
 
 impl Default for InferenceParams {
@@ -63,7 +71,8 @@ impl Default for InferenceParams {
             normal_neighbours: 12,
             decode_rows: 16_384,
             dsm_envelope_margin: None,
-            surface_fraction: 0.0,
+            surface_fraction: 0.6,
+            surface_gap_m: Some(5.0),
         }
     }
 }
@@ -123,6 +132,22 @@ impl InferenceParams {
 
     fn coarse_side(&self) -> usize {
         (self.coarse_queries as f64).cbrt().ceil() as usize
+    }
+
+    /// The version of the outputs of weights `weights_version` under these settings:
+    /// `<weights>-<settings>`, 8 hex digits of SHA-256 over every setting that changes the
+    /// points (all but `batch` and `decode_rows`, which only change how the work is cut),
+    /// so that a cache keyed by it never serves a tile made under other settings.
+    pub fn version_of(&self, weights_version: &str) -> String {
+        use sha2::{Digest, Sha256};
+        let outputs = Self {
+            batch: 0,
+            decode_rows: 0,
+            ..self.clone()
+        };
+        let digest = Sha256::digest(format!("{outputs:?}").as_bytes());
+        let hex: String = digest.iter().take(4).map(|b| format!("{b:02x}")).collect();
+        format!("{weights_version}-{hex}")
     }
 }
 
@@ -192,7 +217,9 @@ pub struct NetworkReconstructor {
     config: ModelConfig,
     device: Device,
     info: ModelInfo,
-    pub params: InferenceParams,
+    /// The weights' content hash ([`LoadedWeights::version`]).
+    weights_version: String,
+    params: InferenceParams,
 }
 
 impl std::fmt::Debug for NetworkReconstructor {
@@ -206,18 +233,31 @@ impl std::fmt::Debug for NetworkReconstructor {
 impl NetworkReconstructor {
     /// Wraps loaded weights; `backend` names the device for reports.
     pub fn new(weights: LoadedWeights, device: Device, backend: String) -> Self {
+        let params = InferenceParams::default();
         Self {
             info: ModelInfo {
                 name: "treeon-network".into(),
-                version: weights.version,
+                version: params.version_of(&weights.version),
                 is_network: true,
                 backend,
             },
+            weights_version: weights.version,
             network: weights.network,
             config: weights.config,
             device,
-            params: InferenceParams::default(),
+            params,
         }
+    }
+
+    /// How it samples and keeps points.
+    pub fn params(&self) -> &InferenceParams {
+        &self.params
+    }
+
+    /// Other inference settings; the model's version follows them.
+    pub fn set_params(&mut self, params: InferenceParams) {
+        self.info.version = params.version_of(&self.weights_version);
+        self.params = params;
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -615,10 +655,26 @@ fn finish(
             .collect();
         dense_sources = per_voxel.into_iter().flatten().collect();
     }
-    // The observed surface (the 2.5D surface over the crown cells).
-    if let Some(patch) = surface.filter(|_| p.surface_fraction > 0.0 && !positions.is_empty()) {
-        let n = (p.surface_fraction * positions.len() as f32).round() as usize;
-        positions.extend(patch.surface_points(n, rng));
+    // The observed surface (the 2.5D surface over the crown cells), as many points per
+    // selected point as asked (so served and evaluated clouds hold the same share whatever
+    // the densification), each with its nearest selected point for colour and normal; with
+    // a gap, only those within it of a selected point.
+    let mut surface_sources: Vec<usize> = Vec::new();
+    if let Some(patch) = surface.filter(|_| p.surface_fraction > 0.0 && !pts.is_empty()) {
+        let n = (p.surface_fraction * pts.len() as f32).round() as usize;
+        let g2 = p.surface_gap_m.map_or(f32::INFINITY, |g| g * g);
+        let kept: Vec<([f32; 3], usize)> = patch
+            .surface_points(n, rng)
+            .into_par_iter()
+            .filter_map(|q| {
+                let near = tree.nearest_one::<SquaredEuclidean>(&q);
+                (near.distance <= g2).then_some((q, near.item as usize))
+            })
+            .collect();
+        for (q, src) in kept {
+            positions.push(q);
+            surface_sources.push(src);
+        }
     }
     // Normals by PCA over each selected point's neighbourhood — the selected points within
     // one voxel side, or its `normal_neighbours` nearest where fewer than half that many lie
@@ -660,11 +716,6 @@ fn finish(
         id,
         ..Default::default()
     };
-    let surface_start = pts.len() + dense_sources.len();
-    let surface_sources: Vec<usize> = positions[surface_start..]
-        .par_iter()
-        .map(|q| tree.nearest_one::<SquaredEuclidean>(q).item as usize)
-        .collect();
     let sources = dense_sources.iter().chain(&surface_sources);
     for (q, src) in positions.iter().zip((0..pts.len()).chain(sources.copied())) {
         let colour = pts[src]
@@ -865,14 +916,15 @@ mod tests {
             version: "test".into(),
         };
         let mut e = NetworkReconstructor::new(weights, device, "cpu".into());
-        e.params = InferenceParams {
+        e.set_params(InferenceParams {
             coarse_queries: 4096,
             fine_queries: vec![2048],
             k_min: 500,
             k_max: 1500,
             density_per_m3: 10.0,
+            surface_fraction: 0.0,
             ..InferenceParams::default()
-        };
+        });
         e
     }
 
@@ -899,6 +951,9 @@ mod tests {
     #[test]
     fn the_surface_fraction_adds_points_on_the_measured_crown_top() {
         let mut e = engine();
+        // Without densification the plain cloud is the K selected points.
+        e.params.density_per_m3 = 0.0;
+        e.params.surface_gap_m = None;
         let plain = e.reconstruct(&[tree(1)]).unwrap().remove(0);
         e.params.surface_fraction = 0.5;
         let fused = e.reconstruct(&[tree(1)]).unwrap().remove(0);
@@ -917,6 +972,59 @@ mod tests {
             let h = chm.heights[i];
             assert!((q[2] - h).abs() < 1e-6 && h > 0.0, "{q:?} vs {h}");
         }
+    }
+
+    #[test]
+    fn the_surface_gap_keeps_only_observed_points_near_the_network_cloud() {
+        let mut e = engine();
+        e.params.surface_fraction = 0.5;
+        e.params.surface_gap_m = None;
+        let all = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        e.params.surface_gap_m = Some(0.2);
+        let near = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        e.params.surface_fraction = 0.0;
+        let plain = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        let n = plain.len();
+        assert_eq!(&near.positions[..n], &plain.positions[..]);
+        assert!(near.len() < all.len(), "{} of {}", near.len(), all.len());
+        // Every observed point kept lies within the gap of the network's cloud.
+        for q in &near.positions[n..] {
+            let d2 = plain
+                .positions
+                .iter()
+                .map(|p| (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f32>())
+                .fold(f32::INFINITY, f32::min);
+            assert!(d2 <= 0.2 * 0.2 + 1e-6, "{q:?} at {} m", d2.sqrt());
+        }
+    }
+
+    #[test]
+    fn the_version_follows_the_settings_that_change_the_points() {
+        let mut e = engine();
+        let v = e.info().version.clone();
+        assert!(
+            v.starts_with("test-") && v.len() == "test-".len() + 8,
+            "{v}"
+        );
+        // How the work is cut changes nothing.
+        e.set_params(InferenceParams {
+            batch: 3,
+            decode_rows: 1000,
+            ..e.params().clone()
+        });
+        assert_eq!(e.info().version, v);
+        // Any setting that changes the points changes the version.
+        e.set_params(InferenceParams {
+            k_max: 1499,
+            ..e.params().clone()
+        });
+        assert_ne!(e.info().version, v);
+        e.set_params(InferenceParams {
+            k_max: 1500,
+            surface_gap_m: Some(1.0),
+            ..e.params().clone()
+        });
+        assert_ne!(e.info().version, v);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use treeon_model::network::{LoadedWeights, ModelConfig, Network, load_weights, matmul_gflops};
-use treeon_model::{BackendChoice, NetworkReconstructor, choose_device, fixtures};
+use treeon_model::{BackendChoice, InferenceParams, NetworkReconstructor, choose_device, fixtures};
 
 /// What to measure.
 #[derive(Debug, Clone, clap::Args)]
@@ -109,10 +109,13 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
             };
             let flops = loaded.network.flops(config.image_px, config.dsm_points);
             let mut engine = NetworkReconstructor::new(loaded, device.clone(), label.clone());
-            let queries = engine.params.query_count();
+            let queries = engine.params().query_count();
             let gflop = flops.per_tree(queries) as f64 / 1e9;
             for &batch in &args.batches {
-                engine.params.batch = batch.max(1);
+                engine.set_params(InferenceParams {
+                    batch: batch.max(1),
+                    ..engine.params().clone()
+                });
                 let trees: Vec<_> = (0..batch.max(1) as u64)
                     .map(|i| fixtures::dome_tree(i + 1, args.radius_m))
                     .collect();

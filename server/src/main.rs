@@ -9,7 +9,9 @@ use clap::{Parser, Subcommand};
 use tokio::signal;
 use treeon_cache::{Cache, SeedQueue, redact};
 use treeon_model::network::load_weights;
-use treeon_model::{GeometricStandIn, NetworkReconstructor, Reconstructor, choose_device};
+use treeon_model::{
+    GeometricStandIn, InferenceParams, NetworkReconstructor, Reconstructor, choose_device,
+};
 use treeon_server::admin::PurgeRequest;
 use treeon_server::app::{TileFormat, tileset_version};
 use treeon_server::seed::{
@@ -243,7 +245,12 @@ fn load_model(config: &Config) -> anyhow::Result<Arc<dyn Reconstructor>> {
             let weights = load_weights(dir, &device)
                 .with_context(|| format!("loading the network from {}", dir.display()))?;
             tracing::info!(dir = %dir.display(), version = %weights.version, backend = %label, "network loaded");
-            Arc::new(NetworkReconstructor::new(weights, device, label))
+            let mut network = NetworkReconstructor::new(weights, device, label);
+            network.set_params(InferenceParams {
+                surface_fraction: config.observed_surface,
+                ..network.params().clone()
+            });
+            Arc::new(network)
         }
         None => {
             let m = Arc::new(GeometricStandIn::default());

@@ -51,6 +51,12 @@ pub struct ServeOptions {
     #[arg(long, env = "TREEON_BACKEND", value_enum)]
     pub backend: Option<Backend>,
 
+    /// The DSM's measured crown surface added to the network's trees, this many points per
+    /// network point (those within 5 m of the network's crown); 0: the network's points
+    /// only, the paper's method [default: 0.6; docs/evaluation.md].
+    #[arg(long, env = "TREEON_OBSERVED_SURFACE", value_name = "FRACTION")]
+    pub observed_surface: Option<f32>,
+
     /// Cache index: `sqlite:PATH`, `postgres://USER:PASS@HOST/DB` (shared by several
     /// instances, with an object store as --cache-store) or `off` [default:
     /// sqlite:DATA_DIR/cache/index.sqlite].
@@ -155,6 +161,8 @@ pub struct Config {
     pub datasets: Vec<DatasetConfig>,
     pub model: Option<PathBuf>,
     pub backend: Backend,
+    /// [`treeon_model::InferenceParams::surface_fraction`] for the network.
+    pub observed_surface: f32,
     pub cache: Option<CacheLocation>,
     pub http: HttpConfig,
     pub load: LoadConfig,
@@ -352,6 +360,17 @@ impl ServeOptions {
             datasets: file.datasets,
             model: self.model.or(file.model),
             backend: self.backend.or(file.backend).unwrap_or_default(),
+            observed_surface: {
+                let f = self
+                    .observed_surface
+                    .or(file.observed_surface)
+                    .unwrap_or(treeon_model::InferenceParams::default().surface_fraction);
+                anyhow::ensure!(
+                    (0.0..=10.0).contains(&f),
+                    "observed_surface must be between 0 and 10 points per network point, got {f}"
+                );
+                f
+            },
             cache,
             http: HttpConfig {
                 max_age: self.cache_max_age.or(file.cache_max_age).unwrap_or(3600),
@@ -419,6 +438,7 @@ max_zoom = 20
         assert_eq!(c.http.cors_origins, Some(vec![]), "any origin");
         assert_eq!(c.http.hot_cache_bytes, 256 << 20);
         assert!(c.http.fast_path);
+        assert_eq!(c.observed_surface, 0.6);
         assert_eq!(c.load.max_queued, 64);
         assert!(c.load.max_concurrent >= 1);
         assert_eq!(c.admin_token, None);
@@ -427,6 +447,18 @@ max_zoom = 20
             ..Default::default()
         };
         assert_eq!(empty.resolve().unwrap().admin_token, None, "empty = none");
+    }
+
+    #[test]
+    fn observed_surface_out_of_range_is_refused() {
+        for f in [-0.1, 10.5, f32::NAN] {
+            let o = ServeOptions {
+                observed_surface: Some(f),
+                ..Default::default()
+            };
+            let e = o.resolve().unwrap_err().to_string();
+            assert!(e.contains("observed_surface"), "{e}");
+        }
     }
 
     #[test]
@@ -444,6 +476,7 @@ max_concurrent_tiles = 1
 max_queued_tiles = 0
 hot_cache_mb = 0
 fast_path = false
+observed_surface = 0
 request_timeout = 2.5
 admin_token = "0123456789abcdef0123"
 "#,
@@ -457,6 +490,7 @@ admin_token = "0123456789abcdef0123"
         assert_eq!((c.load.max_concurrent, c.load.max_queued), (1, 0));
         assert_eq!(c.http.hot_cache_bytes, 0);
         assert!(!c.http.fast_path);
+        assert_eq!(c.observed_surface, 0.0);
         assert_eq!(c.load.timeout, std::time::Duration::from_millis(2500));
         assert_eq!(c.admin_token.as_deref(), Some("0123456789abcdef0123"));
         let cli = Cli::try_parse_from([

@@ -43,15 +43,18 @@ def test_network_serves_tiles(demo_data, demo_region, tmp_path):
     try:
         status, body = s.get_json("/readyz")
         assert status == 200
-        assert body["model"]["is_network"] is True and body["model"]["version"] == version
+        # The served version: the weights' hash, then the inference settings' (8 hex digits).
+        served = body["model"]["version"]
+        assert body["model"]["is_network"] is True and served.startswith(version + "-"), served
+        assert len(served) == len(version) + 9
         assert "cpu" in body["model"]["backend"]
         _, ds = s.get_json("/datasets")
-        assert ds["datasets"][0]["model_version"] == f"treeon-network/{version}"
+        assert ds["datasets"][0]["model_version"] == f"treeon-network/{served}"
         _, trees = demo_region
         (z, x, y), _ = isolated_tile(trees)
         status, headers, raw = s.get(f"/trees/{z}/{x}/{y}.las")
         assert status == 200, raw[:300]
-        assert headers["x-treeon-model"].startswith(f"treeon-network/{version}")
+        assert headers["x-treeon-model"].startswith(f"treeon-network/{served};")
         assert "stand-in" not in headers["x-treeon-model"]
         las = laspy.read(io.BytesIO(raw))
         n_trees = int(headers["x-treeon-trees"])

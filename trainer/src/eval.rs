@@ -32,6 +32,13 @@ pub enum EvalError {
     Weights(#[from] treeon_model::network::WeightsError),
     #[error(transparent)]
     Model(#[from] treeon_model::ModelError),
+    #[error(transparent)]
+    Write(#[from] treeon_synth::SynthError),
+    #[error("creating {path}: {source}")]
+    CreateDir {
+        path: std::path::PathBuf,
+        source: std::io::Error,
+    },
 }
 
 /// What is evaluated.
@@ -40,6 +47,10 @@ pub enum Method {
     Network(std::path::PathBuf),
     Surface25d,
     Ellipsoid,
+    /// Clouds made elsewhere: `DIR/<sample index>.las` per test tree, in the tree's
+    /// metres (trunk foot at the origin, as `gt.las`), coloured (grey where not) — what
+    /// `--save-clouds` writes, or any other method's output.
+    Clouds(std::path::PathBuf),
 }
 
 impl Method {
@@ -48,6 +59,7 @@ impl Method {
             Method::Network(p) => format!("network {}", p.display()),
             Method::Surface25d => "2.5D surface".into(),
             Method::Ellipsoid => "ellipsoid + trunk".into(),
+            Method::Clouds(d) => format!("clouds {}", d.display()),
         }
     }
 }
@@ -253,6 +265,10 @@ pub struct EvalOptions {
     /// The engine's [`InferenceParams::surface_fraction`] (None: the engine's default, as
     /// served; 0: the network's points only, the paper's method).
     pub fuse_surface: Option<f32>,
+    /// The engine's [`InferenceParams::surface_gap_m`] (None: the engine's default).
+    pub surface_gap_m: Option<f32>,
+    /// Write each evaluated cloud (tree metres, with colours) to `DIR/<index>.las`.
+    pub save_clouds: Option<std::path::PathBuf>,
 }
 
 impl Default for EvalOptions {
@@ -268,6 +284,8 @@ impl Default for EvalOptions {
             dsm_envelope_margin: None,
             diagnose: false,
             fuse_surface: None,
+            surface_gap_m: None,
+            save_clouds: None,
         }
     }
 }
@@ -294,7 +312,7 @@ pub fn evaluate(
                 .unwrap_or((d.coarse_queries, d.fine_queries.clone()));
             let (k_per_volume, k_min, k_max) =
                 o.top_k.unwrap_or((d.k_per_volume, d.k_min, d.k_max));
-            e.params = InferenceParams {
+            e.set_params(InferenceParams {
                 density_per_m3: 0.0,
                 coarse_queries: coarse,
                 fine_queries: fine,
@@ -303,8 +321,9 @@ pub fn evaluate(
                 k_max,
                 dsm_envelope_margin: o.dsm_envelope_margin,
                 surface_fraction: fraction,
+                surface_gap_m: o.surface_gap_m.or(d.surface_gap_m),
                 ..d
-            };
+            });
             (Some(e), px, pts)
         }
         // Baselines see every DSM point of the sample.
@@ -317,11 +336,17 @@ pub fn evaluate(
     let mut rows = Vec::with_capacity(trees.len());
     let mut preds: Vec<Vec<[f32; 3]>> = Vec::new();
     let mut gts: Vec<Vec<[f32; 3]>> = Vec::new();
+    if let Some(dir) = &o.save_clouds {
+        std::fs::create_dir_all(dir).map_err(|source| EvalError::CreateDir {
+            path: dir.clone(),
+            source,
+        })?;
+    }
     for t in &trees {
         let (p, c): Cloud = match (method, &engine) {
             (Method::Network(_), Some(e)) => {
                 // The crown's DSM, as the server's engine gets it from its CHM.
-                let surface = if e.params.surface_fraction > 0.0 {
+                let surface = if e.params().surface_fraction > 0.0 {
                     Some(crown_patch(t)?)
                 } else {
                     None
@@ -339,8 +364,26 @@ pub fn evaluate(
                 (cloud.positions, cloud.colours)
             }
             (Method::Surface25d, _) => surface_baseline(t, t.gt_m.len())?,
+            (Method::Clouds(dir), _) => {
+                let points =
+                    crate::data::read_las(&dir.join(format!("{:05}.las", t.record.index)))?;
+                let rgb = |c: [f32; 3]| c.map(|v| (v * 255.0).round() as u8);
+                points
+                    .into_iter()
+                    .map(|(q, c)| (q, c.map_or([128; 3], rgb)))
+                    .unzip()
+            }
             _ => ellipsoid_baseline(t, t.gt_m.len())?,
         };
+        if let Some(dir) = &o.save_clouds {
+            let points: Vec<_> = p
+                .iter()
+                .zip(&c)
+                .map(|(q, rgb)| (glam::DVec3::from(q.map(f64::from)), Some(*rgb), false))
+                .collect();
+            let path = dir.join(format!("{:05}.las", t.record.index));
+            treeon_synth::sample::write_las(&path, &points)?;
+        }
         let gt_rgb: Vec<[u8; 3]> = t
             .gt_rgb
             .iter()

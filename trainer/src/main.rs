@@ -142,8 +142,12 @@ enum Command {
         #[arg(long)]
         data: PathBuf,
         /// Weights to evaluate (a folder with config.json + model.safetensors).
-        #[arg(long, required_unless_present = "baseline")]
+        #[arg(long, required_unless_present_any = ["baseline", "clouds"])]
         weights: Option<PathBuf>,
+        /// Clouds made elsewhere instead: DIR/<sample index>.las per test tree, in the
+        /// tree's metres like gt.las (what --save-clouds writes).
+        #[arg(long, value_name = "DIR")]
+        clouds: Option<PathBuf>,
         /// A baseline instead: 2.5d (the DSM surface) or ellipsoid (crown + trunk).
         #[arg(long)]
         baseline: Option<String>,
@@ -186,6 +190,14 @@ enum Command {
         /// only (the paper's method).
         #[arg(long)]
         fuse_surface: Option<f32>,
+        /// With the observed surface: keep only its points within this many metres of a
+        /// network point [default: the engine's].
+        #[arg(long, value_name = "METRES")]
+        surface_gap: Option<f32>,
+        /// Write each evaluated cloud (the tree's metres, trunk foot at the origin, with
+        /// colours) to DIR/<sample index>.las, beside the dataset's gt.las.
+        #[arg(long, value_name = "DIR")]
+        save_clouds: Option<PathBuf>,
     },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
@@ -339,7 +351,7 @@ fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
         ("all", &[]),
     ];
     let mut table = format!(
-        "# Ablations\n\n{} epochs, {} queries, seed {}, data {}\n\n| inputs | losses {}\n",
+        "# Ablations\n\n{} epochs, {} queries, seed {}, data {}\n\n| inputs | losses{}\n",
         a.epochs,
         a.queries,
         a.seed,
@@ -370,6 +382,8 @@ fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
                 &EvalOptions {
                     test_trees: a.test_trees,
                     limit: eval_limit,
+                    // The network's own points: the ablation compares inputs and losses.
+                    fuse_surface: Some(0.0),
                     ..EvalOptions::default()
                 },
             )?;
@@ -540,6 +554,7 @@ fn main() -> anyhow::Result<()> {
         Command::Eval {
             data,
             weights,
+            clouds,
             baseline,
             test_trees,
             limit,
@@ -552,16 +567,21 @@ fn main() -> anyhow::Result<()> {
             dsm_envelope,
             diagnose,
             fuse_surface,
+            surface_gap,
+            save_clouds,
         } => {
             use treeon_trainer::eval::{
                 EvalOptions, Method, SUMMARY_HEADER, evaluate, rows_csv, summary_row,
             };
-            let method = match (weights, baseline.as_deref()) {
-                (Some(w), None) => Method::Network(w),
-                (None, Some("2.5d")) => Method::Surface25d,
-                (None, Some("ellipsoid")) => Method::Ellipsoid,
-                (None, Some(other)) => anyhow::bail!("--baseline {other}: 2.5d or ellipsoid"),
-                _ => anyhow::bail!("give --weights or --baseline, not both"),
+            let method = match (weights, clouds, baseline.as_deref()) {
+                (Some(w), None, None) => Method::Network(w),
+                (None, Some(d), None) => Method::Clouds(d),
+                (None, None, Some("2.5d")) => Method::Surface25d,
+                (None, None, Some("ellipsoid")) => Method::Ellipsoid,
+                (None, None, Some(other)) => {
+                    anyhow::bail!("--baseline {other}: 2.5d or ellipsoid")
+                }
+                _ => anyhow::bail!("give one of --weights, --clouds and --baseline"),
             };
             let queries = match queries.as_deref() {
                 None => None,
@@ -586,6 +606,8 @@ fn main() -> anyhow::Result<()> {
                 dsm_envelope_margin: dsm_envelope,
                 diagnose,
                 fuse_surface,
+                surface_gap_m: surface_gap,
+                save_clouds,
             };
             let (summary, rows) = evaluate(&data, &method, &o)
                 .with_context(|| format!("evaluating on {}", data.display()))?;
