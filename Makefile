@@ -26,7 +26,7 @@ export TREEON_REAL_DATA
 ## open the URL it prints (the map viewer at /).
 demo: deps viewer build-release
 	@echo "treeon demo: the map viewer opens at http://$(LISTEN)/ once the server is up"
-	./target/release/treeon serve --listen $(LISTEN) --data-dir $(DATA_DIR) --viewer-dir viewer/dist
+	./target/release/treeon serve --listen $(LISTEN) --data-dir $(DATA_DIR) --viewer-dir viewer/dist --model model/weights/small
 
 ## Runs every test: Rust unit and integration tests, then the end-to-end suite.
 test: deps deps-test viewer
@@ -117,7 +117,7 @@ bench-serve: deps
 	python3 tests/bench/serve.py --bin target/release/treeon $(BENCH_SERVE_ARGS)
 
 ## Cold tiles: every content tile of the demo region computed without a cache, by the
-## interim network on the CPU (MODEL=stand-in: the geometric stand-in), the time split per
+## shipped network on the CPU (MODEL=stand-in: the geometric stand-in), the time split per
 ## stage and the share outside inference (docs/benchmarks.md).
 MODEL ?= model/weights/small
 bench-cold: deps

@@ -39,11 +39,12 @@ RUN apt-get update \
 # The map viewer at http://localhost:8080/ (TREEON_VIEWER_DIR).
 COPY --from=viewer /usr/share/treeon/viewer /usr/share/treeon/viewer
 COPY --from=build /usr/local/bin/treeon /usr/local/bin/treeon-train /usr/local/bin/
-# The trained weights that ship in the repository (serve them with TREEON_MODEL).
+# The trained weights that ship in the repository, served by default (TREEON_MODEL).
 COPY --from=build /src/model/weights /opt/treeon/weights
 USER treeon
 ENV TREEON_LISTEN=0.0.0.0:8080 \
     TREEON_DATA_DIR=/var/lib/treeon \
+    TREEON_MODEL=/opt/treeon/weights/small \
     TREEON_VIEWER_DIR=/usr/share/treeon/viewer \
     TREEON_LOG_FORMAT=json
 EXPOSE 8080

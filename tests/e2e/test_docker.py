@@ -79,6 +79,11 @@ def test_runtime_image_has_every_library_the_binary_loads():
     assert not missing, f"the runtime stage lacks {sorted(set(missing.values()))} for {missing}"
     # What the rest of the stage copies exists in the build (the weights ship with the image).
     assert (ROOT / "model" / "weights").is_dir()
+    # The image serves the shipped network: TREEON_MODEL names a weights folder it copies.
+    m = re.search(r"TREEON_MODEL=/opt/treeon/weights/(\S+)", stage)
+    assert m, "the runtime stage sets no TREEON_MODEL"
+    shipped = ROOT / "model" / "weights" / m.group(1)
+    assert (shipped / "config.json").is_file() and (shipped / "model.safetensors").is_file(), shipped
     assert re.search(r'^ENTRYPOINT \["treeon"\]', stage, flags=re.M)
     assert re.search(r'^CMD \["serve"\]', stage, flags=re.M)
 

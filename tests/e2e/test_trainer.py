@@ -229,3 +229,54 @@ def test_ablations_train_and_evaluate_twelve_runs(tiny_dataset, tmp_path):
     # The runs leave their checkpoints; a rerun resumes them instead of refusing.
     assert (out / "both-all" / "checkpoint" / "state.json").exists()
     run("ablations", *tiny_fit_args(tiny_dataset, out))
+
+
+def summary(stdout):
+    """The summary row's metrics: CD, NCD, F1 unit, F1 m, COV, ΔE00."""
+    row = next(l for l in stdout.splitlines() if l.startswith("| ") and "| 3 |" in l)
+    cells = [c.strip() for c in row.strip("|").split("|")][2:]
+    return [float(c.rstrip(" %")) for c in cells]
+
+
+def test_saved_clouds_read_back_and_evaluate_to_the_same_metrics(tiny_dataset, tmp_path):
+    # The network with the observed surface: every evaluated cloud written as LAS.
+    weights = tmp_path / "w"
+    run("init-model", "--preset", "tiny", "--seed", 2, "--out", weights)
+    clouds = tmp_path / "clouds"
+    plain = run("eval", "--data", tiny_dataset, "--weights", weights, "--test-trees", 3,
+                "--fuse-surface", 0, "--csv", tmp_path / "plain.csv")
+    p = run("eval", "--data", tiny_dataset, "--weights", weights, "--test-trees", 3,
+            "--fuse-surface", 1.0, "--surface-gap", "inf", "--save-clouds", clouds,
+            "--csv", tmp_path / "fused.csv")
+    files = sorted(clouds.glob("*.las"))
+    assert [f.name for f in files] == ["00013.las", "00014.las", "00015.las"]
+    points = {int(l.split(",")[0]): int(l.split(",")[3])
+              for l in (tmp_path / "fused.csv").read_text().splitlines()[1:]}
+    plain_points = {int(l.split(",")[0]): int(l.split(",")[3])
+                    for l in (tmp_path / "plain.csv").read_text().splitlines()[1:]}
+    for f in files:
+        las = laspy.read(f)
+        i = int(f.stem)
+        # Every point of the evaluated cloud, with colours; with the whole surface at one
+        # point per network point, twice the network's own.
+        assert len(las.points) == points[i] == 2 * plain_points[i]
+        assert las.header.point_format.id == 7 and np.asarray(las.red).max() > 0
+        gt = laspy.read(tiny_dataset / "samples" / f"{i:05d}" / "gt.las")
+        # The same frame as the ground truth (the tree's metres, trunk foot at the origin).
+        gx = np.asarray(gt.x)
+        assert gx.min() - 1 <= float(np.median(las.x)) <= gx.max() + 1
+    # The saved clouds evaluated as "clouds made elsewhere" give the network's metrics back
+    # (LAS keeps millimetres; colours are 8-bit either way).
+    again = run("eval", "--data", tiny_dataset, "--clouds", clouds, "--test-trees", 3)
+    assert "| clouds " in again.stdout
+    a, b = summary(p.stdout), summary(again.stdout)
+    assert all(abs(x - y) <= 0.002 * max(1.0, abs(x)) for x, y in zip(a, b)), (a, b)
+    assert summary(plain.stdout) != a
+    # A gap of 0 m keeps no surface point: the network's own cloud.
+    none = run("eval", "--data", tiny_dataset, "--weights", weights, "--test-trees", 3,
+               "--fuse-surface", 1.0, "--surface-gap", 0)
+    assert summary(none.stdout) == summary(plain.stdout)
+    # A missing cloud is an error naming the file.
+    files[0].unlink()
+    bad = run("eval", "--data", tiny_dataset, "--clouds", clouds, "--test-trees", 3, ok=False)
+    assert bad.returncode != 0 and "00013.las" in bad.stderr, bad.stderr
