@@ -137,18 +137,28 @@ pub fn to_ecef_local(from: &str, points: &[[f64; 3]]) -> Result<Vec<[f64; 3]>, T
     let mut cells: std::collections::HashMap<(i64, i64), usize> = Default::default();
     let mut centres: Vec<(f64, f64)> = Vec::new();
     let mut which = Vec::with_capacity(points.len());
+    // Successive points mostly share a cell (a tree spans a few): the last one's index
+    // saves most of the map lookups.
+    let mut last: Option<((i64, i64), usize)> = None;
     for p in points {
         let c = (
             (p[0] / LOCAL_CELL_M).floor() as i64,
             (p[1] / LOCAL_CELL_M).floor() as i64,
         );
-        let i = *cells.entry(c).or_insert_with(|| {
-            centres.push((
-                (c.0 as f64 + 0.5) * LOCAL_CELL_M,
-                (c.1 as f64 + 0.5) * LOCAL_CELL_M,
-            ));
-            centres.len() - 1
-        });
+        let i = match last {
+            Some((k, i)) if k == c => i,
+            _ => {
+                let i = *cells.entry(c).or_insert_with(|| {
+                    centres.push((
+                        (c.0 as f64 + 0.5) * LOCAL_CELL_M,
+                        (c.1 as f64 + 0.5) * LOCAL_CELL_M,
+                    ));
+                    centres.len() - 1
+                });
+                last = Some((c, i));
+                i
+            }
+        };
         which.push(i);
     }
     // Each centre and its four neighbours, to lon/lat.
