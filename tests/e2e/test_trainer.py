@@ -6,6 +6,7 @@ import json
 import os
 import struct
 import subprocess
+import sys
 from pathlib import Path
 
 import laspy
@@ -238,6 +239,10 @@ def summary(stdout):
     return [float(c.rstrip(" %")) for c in cells]
 
 
+def xyz_of(las):
+    return np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], 1)
+
+
 def test_saved_clouds_read_back_and_evaluate_to_the_same_metrics(tiny_dataset, tmp_path):
     # The network with the observed surface: every evaluated cloud written as LAS.
     weights = tmp_path / "w"
@@ -272,6 +277,19 @@ def test_saved_clouds_read_back_and_evaluate_to_the_same_metrics(tiny_dataset, t
     a, b = summary(p.stdout), summary(again.stdout)
     assert all(abs(x - y) <= 0.002 * max(1.0, abs(x)) for x, y in zip(a, b)), (a, b)
     assert summary(plain.stdout) != a
+    # The analysis script reads them too: statistics against gt.las, and a thinned copy
+    # that evaluates (fewer points, every one of them from the saved cloud).
+    script = ROOT / "trainer" / "scripts" / "clouds.py"
+    st = subprocess.run([sys.executable, str(script), "stats", str(tiny_dataset), str(clouds)],
+                        capture_output=True, text=True, timeout=120)
+    assert st.returncode == 0 and "3 clouds" in st.stdout and "radius p50" in st.stdout, st.stderr
+    thin = tmp_path / "thin"
+    subprocess.run([sys.executable, str(script), "thin", str(clouds), str(thin), "0.5"], check=True, timeout=120)
+    for f in files:
+        a_, t_ = xyz_of(laspy.read(f)), xyz_of(laspy.read(thin / f.name))
+        assert 0 < len(t_) < len(a_)
+        assert {tuple(p) for p in t_.round(3)} <= {tuple(p) for p in a_.round(3)}
+    run("eval", "--data", tiny_dataset, "--clouds", thin, "--test-trees", 3)
     # A gap of 0 m keeps no surface point: the network's own cloud.
     none = run("eval", "--data", tiny_dataset, "--weights", weights, "--test-trees", 3,
                "--fuse-surface", 1.0, "--surface-gap", 0)
