@@ -365,12 +365,10 @@ pub fn evaluate(
             }
             (Method::Surface25d, _) => surface_baseline(t, t.gt_m.len())?,
             (Method::Clouds(dir), _) => {
-                let points =
-                    crate::data::read_las(&dir.join(format!("{:05}.las", t.record.index)))?;
-                let rgb = |c: [f32; 3]| c.map(|v| (v * 255.0).round() as u8);
+                let points = crate::data::read_las(&cloud_file(dir, t))?;
                 points
                     .into_iter()
-                    .map(|(q, c)| (q, c.map_or([128; 3], rgb)))
+                    .map(|(q, c)| (q, c.map_or([128; 3], to_u8)))
                     .unzip()
             }
             _ => ellipsoid_baseline(t, t.gt_m.len())?,
@@ -381,14 +379,9 @@ pub fn evaluate(
                 .zip(&c)
                 .map(|(q, rgb)| (glam::DVec3::from(q.map(f64::from)), Some(*rgb), false))
                 .collect();
-            let path = dir.join(format!("{:05}.las", t.record.index));
-            treeon_synth::sample::write_las(&path, &points)?;
+            treeon_synth::sample::write_las(&cloud_file(dir, t), &points)?;
         }
-        let gt_rgb: Vec<[u8; 3]> = t
-            .gt_rgb
-            .iter()
-            .map(|c| c.map(|v| (v * 255.0).round() as u8))
-            .collect();
+        let gt_rgb: Vec<[u8; 3]> = t.gt_rgb.iter().copied().map(to_u8).collect();
         let m = compare(&p, Some(&c), &t.gt_m, Some(&gt_rgb), o.eps_m);
         let cube = t.record.gt_unit_cube;
         let unit = |v: &[[f32; 3]]| -> Vec<[f32; 3]> {
@@ -431,6 +424,16 @@ pub fn evaluate(
             .then(|| diagnose_coverage(&preds, &gts, o.cov_points, &nearest)),
     };
     Ok((summary, rows))
+}
+
+/// A saved or given cloud of tree `t` in `dir` (`--save-clouds`, `--clouds`).
+fn cloud_file(dir: &Path, t: &Tree) -> std::path::PathBuf {
+    dir.join(format!("{:05}.las", t.record.index))
+}
+
+/// A colour in [0, 1] as 8 bits.
+fn to_u8(c: [f32; 3]) -> [u8; 3] {
+    c.map(|v| (v * 255.0).round() as u8)
 }
 
 /// The per-tree CSV.
