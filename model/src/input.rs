@@ -47,6 +47,30 @@ impl HeightPatch {
     /// each point uniform in its cell at the cell's height (the 2.5D baseline's surface).
     /// Empty when the crown has no cell.
     pub fn surface_points(&self, n: usize, rng: &mut impl rand::Rng) -> Vec<[f32; 3]> {
+        self.points_over_crown(n, rng, |_, _, i| self.heights[i])
+    }
+
+    /// `n` points over the crown cells (the cells in turn, each point uniform in its cell) on
+    /// the crown surface interpolated between cell centres: bilinear, where a neighbouring
+    /// centre outside the crown counts at the point's own cell's height, so the surface has
+    /// no terraces and its edge is not pulled down to the ground; never more than half a
+    /// cell (nor 0.5 m) above its own cell's measured height (the engine's envelope). Empty
+    /// without crown cells.
+    pub fn interpolated_surface_points(&self, n: usize, rng: &mut impl rand::Rng) -> Vec<[f32; 3]> {
+        let margin = (0.5 * self.cell_m).min(0.5);
+        self.points_over_crown(n, rng, |x, y, i| {
+            self.crown_surface(x, y, i).min(self.heights[i] + margin)
+        })
+    }
+
+    /// `n` points over the crown cells, the cells in turn, each uniform in its cell at the
+    /// height `z(x, y, cell)`.
+    fn points_over_crown(
+        &self,
+        n: usize,
+        rng: &mut impl rand::Rng,
+        z: impl Fn(f32, f32, usize) -> f32,
+    ) -> Vec<[f32; 3]> {
         let cells: Vec<usize> = (0..self.width * self.height)
             .filter(|&i| self.crown[i])
             .collect();
@@ -58,13 +82,32 @@ impl HeightPatch {
             .map(|k| {
                 let i = cells[k % cells.len()];
                 let [cx, cy] = self.cell_centre(i % self.width, i / self.width);
-                [
-                    cx + rng.random_range(-g..g),
-                    cy + rng.random_range(-g..g),
-                    self.heights[i],
-                ]
+                let (x, y) = (cx + rng.random_range(-g..g), cy + rng.random_range(-g..g));
+                [x, y, z(x, y, i)]
             })
             .collect()
+    }
+
+    /// The crown surface at (x, y) inside crown cell `own`: bilinear between the four
+    /// nearest cell centres, those outside the crown (or the patch) at `own`'s height.
+    fn crown_surface(&self, x: f32, y: f32, own: usize) -> f32 {
+        let fc = (x - self.origin[0]) / self.cell_m - 0.5;
+        let fr = (self.origin[1] - y) / self.cell_m - 0.5;
+        let (c0, r0) = (fc.floor(), fr.floor());
+        let (tx, ty) = (fc - c0, fr - r0);
+        let h = |c: f32, r: f32| {
+            let inside =
+                c >= 0.0 && r >= 0.0 && (c as usize) < self.width && (r as usize) < self.height;
+            let i = r as usize * self.width + c as usize;
+            if inside && self.crown[i] {
+                self.heights[i]
+            } else {
+                self.heights[own]
+            }
+        };
+        let top = h(c0, r0) * (1.0 - tx) + h(c0 + 1.0, r0) * tx;
+        let bottom = h(c0, r0 + 1.0) * (1.0 - tx) + h(c0 + 1.0, r0 + 1.0) * tx;
+        top * (1.0 - ty) + bottom * ty
     }
 
     /// `n` points uniformly distributed in the volume between the ground (z = 0) and the
@@ -236,6 +279,37 @@ mod tests {
         let tall = pts.iter().filter(|pt| in_cell(pt, 1.0, 1.0)).count();
         assert!((1350..1650).contains(&tall), "{tall}");
         assert!(pts.iter().all(|pt| pt[2] >= 0.0 && pt[2] <= 6.0));
+    }
+
+    #[test]
+    fn the_interpolated_surface_has_no_terraces() {
+        use rand::SeedableRng;
+        // Three rows of crown cells rising 1 m per cell, west to east.
+        let p = HeightPatch {
+            cell_m: 1.0,
+            width: 4,
+            height: 3,
+            origin: [0.0, 1.5],
+            heights: [1.0, 2.0, 3.0, 4.0].repeat(3),
+            crown: vec![true; 12],
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let pts = p.interpolated_surface_points(1200, &mut rng);
+        for q in &pts {
+            // Between the centres of the middle row the surface follows the ramp: z = x + 0.5.
+            if (0.5..=3.5).contains(&q[0]) && q[1].abs() < 0.5 {
+                assert!((q[2] - (q[0] + 0.5)).abs() < 1e-4, "{q:?}");
+            }
+            // Past the outer centres it stays at the edge cell's height.
+            let own = p.heights[(q[0].floor() as usize).min(3)];
+            assert!(q[2] <= own + 0.5 + 1e-6, "{q:?}");
+        }
+        // The flat surface: every point at its cell's height.
+        let flat = p.surface_points(400, &mut rng);
+        assert!(
+            flat.iter()
+                .all(|q| q[2] == p.heights[(q[0].floor() as usize).min(3)])
+        );
     }
 
     #[test]

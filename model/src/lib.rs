@@ -17,14 +17,17 @@ mod engine;
 mod error;
 pub mod fixtures;
 mod input;
+pub mod local;
 pub mod network;
 mod output;
+pub mod quality;
 mod standin;
 mod unit;
 
 pub use engine::{
-    BackendChoice, DsmEnvelope, InferenceParams, InferenceTimings, NetworkReconstructor,
-    PreparedTree, choose_device, hull_volume, image_data,
+    BackendChoice, DsmEnvelope, HeightEnvelope, InferenceParams, InferenceTimings,
+    NetworkReconstructor, PreparedTree, choose_device, hull_volume, image_data, image_from_data,
+    local_inputs,
 };
 pub use error::ModelError;
 pub use input::{HeightPatch, TreeInput};

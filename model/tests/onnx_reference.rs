@@ -9,7 +9,9 @@ use std::sync::OnceLock;
 use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use treeon_model::network::{ModelConfig, Network, export_onnx, load_weights, save_weights};
+use treeon_model::network::{
+    LocalInputs, ModelConfig, Network, export_onnx, load_weights, save_weights,
+};
 
 const BATCH: usize = 2;
 const QUERIES: usize = 600;
@@ -42,10 +44,17 @@ fn uniform(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.random::<f32>()).collect()
 }
 
+/// Values with their shape.
+type Shaped<T, const D: usize> = (Vec<T>, [usize; D]);
+
 struct Inputs {
     image: (Vec<f32>, [usize; 4]),
     dsm: (Vec<f32>, [usize; 3]),
     queries: (Vec<f32>, [usize; 3]),
+    /// A locally conditioned network's inputs: height features, and pixel taps with their
+    /// weights (random indices into the pixel map, weights summing to 1 per query).
+    heights: Option<(Vec<f32>, [usize; 3])>,
+    taps: Option<(Shaped<i64, 2>, Shaped<f32, 3>)>,
 }
 
 impl Inputs {
@@ -54,20 +63,55 @@ impl Inputs {
         let img = [BATCH, 3, c.image_px, c.image_px];
         let dsm = [BATCH, c.dsm_points, 3];
         let q = [BATCH, QUERIES, 3];
+        let heights = c.height_features.then(|| {
+            let s = [BATCH, QUERIES, 4];
+            (uniform(&mut rng, s.iter().product()), s)
+        });
+        let taps = c.pixel_features.then(|| {
+            let cells = c.pixel_map_side().pow(2) as i64;
+            let idx = (0..BATCH * QUERIES * 4)
+                .map(|_| rng.random_range(0..cells))
+                .collect();
+            let mut w = uniform(&mut rng, BATCH * QUERIES * 4);
+            for q in w.chunks_exact_mut(4) {
+                let sum: f32 = q.iter().sum();
+                q.iter_mut().for_each(|v| *v /= sum);
+            }
+            ((idx, [BATCH, QUERIES * 4]), (w, [BATCH, QUERIES, 4]))
+        });
         Self {
             image: (uniform(&mut rng, img.iter().product()), img),
             dsm: (uniform(&mut rng, dsm.iter().product()), dsm),
             queries: (uniform(&mut rng, q.iter().product()), q),
+            heights,
+            taps,
+        }
+    }
+
+    /// The local inputs as tensors on `device`.
+    fn local(&self, device: &Device) -> LocalInputs {
+        LocalInputs {
+            heights: self
+                .heights
+                .as_ref()
+                .map(|(v, s)| Tensor::from_data(TensorData::new(v.clone(), *s), device)),
+            taps: self.taps.as_ref().map(|((i, si), (w, sw))| {
+                (
+                    Tensor::<2, Int>::from_data(TensorData::new(i.clone(), *si), device),
+                    Tensor::from_data(TensorData::new(w.clone(), *sw), device),
+                )
+            }),
         }
     }
 }
 
 /// (logits, colours) of our network on `device`.
 fn ours(net: &Network, x: &Inputs, device: &Device) -> (Vec<f32>, Vec<f32>) {
-    let out = net.forward(
+    let out = net.forward_local(
         Tensor::from_data(TensorData::new(x.image.0.clone(), x.image.1), device),
         Tensor::from_data(TensorData::new(x.dsm.0.clone(), x.dsm.1), device),
         Tensor::from_data(TensorData::new(x.queries.0.clone(), x.queries.1), device),
+        Some(&x.local(device)),
     );
     (
         out.logits.into_data().try_into_vec::<f32>().unwrap(),
@@ -90,13 +134,22 @@ fn onnxruntime(onnx: &[u8], x: &Inputs) -> (Vec<f32>, Vec<f32>) {
         .unwrap()
         .commit_from_memory(onnx)
         .expect("onnxruntime accepts the exported graph");
-    let outputs = session
-        .run(ort::inputs![
-            "image" => OrtTensor::from_array((x.image.1, x.image.0.clone())).unwrap(),
-            "dsm" => OrtTensor::from_array((x.dsm.1, x.dsm.0.clone())).unwrap(),
-            "queries" => OrtTensor::from_array((x.queries.1, x.queries.0.clone())).unwrap(),
-        ])
-        .expect("onnxruntime runs the graph");
+    let mut inputs = ort::inputs![
+        "image" => OrtTensor::from_array((x.image.1, x.image.0.clone())).unwrap(),
+        "dsm" => OrtTensor::from_array((x.dsm.1, x.dsm.0.clone())).unwrap(),
+        "queries" => OrtTensor::from_array((x.queries.1, x.queries.0.clone())).unwrap(),
+    ];
+    if let Some((v, s)) = &x.heights {
+        let t = OrtTensor::from_array((*s, v.clone())).unwrap();
+        inputs.push(("heights".into(), t.into()));
+    }
+    if let Some(((i, si), (w, sw))) = &x.taps {
+        let t = OrtTensor::from_array((*si, i.clone())).unwrap();
+        inputs.push(("taps".into(), t.into()));
+        let t = OrtTensor::from_array((*sw, w.clone())).unwrap();
+        inputs.push(("tap_weights".into(), t.into()));
+    }
+    let outputs = session.run(inputs).expect("onnxruntime runs the graph");
     let get = |name: &str, shape: &[i64]| {
         let (s, v) = outputs[name].try_extract_tensor::<f32>().unwrap();
         assert_eq!(&s[..], shape, "shape of {name}");
@@ -122,10 +175,11 @@ fn warmed_network(c: &ModelConfig) -> Network {
     for seed in 0..3 {
         let x = Inputs::new(c, 100 + seed);
         let scale = 1.0 + seed as f32;
-        let _ = net.forward(
+        let _ = net.forward_local(
             Tensor::from_data(TensorData::new(x.image.0.clone(), x.image.1), &train) * scale,
             Tensor::from_data(TensorData::new(x.dsm.0.clone(), x.dsm.1), &train),
             Tensor::from_data(TensorData::new(x.queries.0.clone(), x.queries.1), &train),
+            Some(&x.local(&train)),
         );
     }
     net.valid()
@@ -188,6 +242,21 @@ fn onnxruntime_matches_our_backends() {
             image_px: 32,
             dsm_points: 256,
             ..ModelConfig::small()
+        },
+        true,
+    );
+}
+
+/// The locally conditioned network (height- and pixel-aligned features) on the CPU, and a
+/// narrower input of it on wgpu.
+#[test]
+fn onnxruntime_matches_the_local_network() {
+    check(&ModelConfig::local(), false);
+    check(
+        &ModelConfig {
+            image_px: 32,
+            dsm_points: 256,
+            ..ModelConfig::local()
         },
         true,
     );

@@ -22,6 +22,7 @@ pub mod load;
 pub mod metrics;
 pub mod openapi;
 pub mod options;
+pub mod quality_eval;
 pub mod seed;
 pub mod viewer;
 

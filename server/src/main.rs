@@ -48,6 +48,9 @@ enum Command {
         #[arg(long)]
         real_data: Option<std::path::PathBuf>,
     },
+    /// Reconstructs every tree of an orthophoto + CHM and checks each against its own
+    /// inputs (top-view IoU, points above the surface, colour); a contact sheet to look at.
+    QualityEval(treeon_server::quality_eval::QualityArgs),
     /// Removes tile cache entries: all, a dataset's, or those overlapping a bbox in a zoom
     /// range; on the configured cache, or through a running server (--server).
     Purge(PurgeArgs),
@@ -608,6 +611,11 @@ fn main() -> anyhow::Result<()> {
                 "{}",
                 treeon_server::evaluate::run(&work, regions, real.as_deref())?
             );
+            Ok(())
+        }
+        Command::QualityEval(args) => {
+            init_logging(LogFormat::Text);
+            print!("{}", treeon_server::quality_eval::run(&args)?);
             Ok(())
         }
         Command::Purge(args) => {

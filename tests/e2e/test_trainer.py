@@ -1,5 +1,6 @@
 """The offline generator through its command line: files read back with laspy and GDAL."""
 
+import csv
 import re
 import hashlib
 import json
@@ -216,6 +217,53 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
     assert m, p.stdout
     share, own, other, noise = map(float, m.groups())
     assert 0 <= share <= 100 and own > 0 and other > 0 and noise > 0
+
+
+def test_a_locally_conditioned_network_trains_stays_under_the_surface_and_exports(tiny_dataset, tmp_path):
+    out = tmp_path / "local"
+    args = tiny_fit_args(tiny_dataset, out)
+    args[args.index("tiny")] = "tiny-local"
+    p = run("fit", *args, "--augment")
+    assert "finished 1 epochs" in p.stdout
+    config = json.loads((out / "best" / "config.json").read_text())
+    assert config["height_features"] and config["pixel_features"]
+    # The served pipeline keeps every point under the measured surface (the envelope): no
+    # point more than 0.5 m above it; without the envelope an untrained network's do float.
+    p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+            "--csv", tmp_path / "local.csv")
+    assert "| network" in p.stdout and "top-view IoU" in p.stdout and "| species |" in p.stdout
+    rows = list(csv.DictReader((tmp_path / "local.csv").open()))
+    assert len(rows) == 3 and all(float(r["above_share"]) == 0.0 for r in rows), rows
+    assert all(0.0 < float(r["top_iou"]) <= 1.0 for r in rows), rows
+    run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+        "--envelope", "false", "--csv", tmp_path / "loose.csv")
+    loose = list(csv.DictReader((tmp_path / "loose.csv").open()))
+    assert max(float(r["above_share"]) for r in loose) > 0.0, loose
+    # The colours follow the orthophoto's crown (matched), closer than the network's own.
+    run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+        "--colour-match", "false", "--csv", tmp_path / "own.csv")
+    own = list(csv.DictReader((tmp_path / "own.csv").open()))
+    matched = sum(float(r["delta_e_top"]) for r in rows)
+    assert matched < sum(float(r["delta_e_top"]) for r in own), (rows, own)
+    # ONNX: the local inputs are graph inputs, and onnxruntime runs the graph.
+    onnx_file = tmp_path / "local.onnx"
+    run("export-onnx", "--weights", out / "best", "--out", onnx_file)
+    import onnxruntime as ort
+    s = ort.InferenceSession(str(onnx_file))
+    names = [i.name for i in s.get_inputs()]
+    assert names == ["image", "dsm", "queries", "heights", "taps", "tap_weights"], names
+    b, n, px, side = 2, 50, config["image_px"], config["image_px"] // 4
+    rng = np.random.default_rng(1)
+    w = rng.random((b, n, 4), dtype=np.float32)
+    logits, = s.run(["logits"], {
+        "image": rng.random((b, 3, px, px), dtype=np.float32),
+        "dsm": rng.random((b, config["dsm_points"], 3), dtype=np.float32),
+        "queries": rng.random((b, n, 3), dtype=np.float32),
+        "heights": rng.random((b, n, 4), dtype=np.float32),
+        "taps": rng.integers(0, side * side, (b, n * 4)).astype(np.int64),
+        "tap_weights": w / w.sum(2, keepdims=True),
+    })
+    assert logits.shape == (b, n) and np.isfinite(logits).all()
 
 
 def test_ablations_train_and_evaluate_twelve_runs(tiny_dataset, tmp_path):

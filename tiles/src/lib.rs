@@ -31,5 +31,7 @@ pub mod warp;
 pub use area::Area;
 pub use dataset::{Dataset, DatasetConfig, TreeSelection};
 pub use error::TilesError;
-pub use pipeline::{StageTimings, TileOutput, TileTree, compute_tile, detect_trees, tile_trees};
+pub use pipeline::{
+    StageTimings, TileOutput, TileTree, area_inputs, compute_tile, detect_trees, tile_trees,
+};
 pub use tile::{Bounds, TileId};

@@ -371,6 +371,37 @@ pub fn detect_trees(ds: &Dataset, area: Bounds) -> Result<Vec<TileTree>, TilesEr
         .unwrap_or_default())
 }
 
+/// Every selected tree whose apex lies in `area` (as [`detect_trees`]) with the inputs
+/// `model` gets for it, cut exactly as tiles cut them: for checking reconstructions of a
+/// whole area against their own inputs.
+pub fn area_inputs(
+    ds: &Dataset,
+    area: Bounds,
+    model: &dyn Reconstructor,
+) -> Result<Vec<(TileTree, TreeInput)>, TilesError> {
+    let window = area.expand(2.0 * ds.config.max_crown_radius_m);
+    let Some((chm, found)) = detect(ds, window, &mut StageTimings::default())? else {
+        return Ok(Vec::new());
+    };
+    let ortho = ds.orthophoto.handle()?;
+    found
+        .into_iter()
+        .filter(|f| area.contains(f.tree.x, f.tree.y))
+        .map(|f| {
+            let input = tree_input(
+                ds,
+                &ortho,
+                &chm,
+                &f.seg,
+                f.tree.id,
+                (f.tree.x, f.tree.y),
+                model,
+            )?;
+            Ok((f.tree, input))
+        })
+        .collect()
+}
+
 /// The trees of one tile with their segmentation, before reconstruction: fills `out`'s
 /// bounds, trees and read/segment timings, and returns the height grid with each tree's
 /// segment (in the order of `out.trees`). `None` when the tile holds no data.

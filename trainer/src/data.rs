@@ -10,7 +10,8 @@ use kiddo::{KdTree, SquaredEuclidean};
 use rayon::prelude::*;
 use serde::Deserialize;
 use thiserror::Error;
-use treeon_model::UnitCube;
+use treeon_model::local::ImageFrame;
+use treeon_model::{HeightPatch, UnitCube};
 
 /// Why a dataset could not be read.
 #[derive(Debug, Error)]
@@ -82,6 +83,55 @@ pub struct Tree {
     pub gt_rgb: Vec<[f32; 3]>,
     /// Nearest-neighbour index over `gt_dsm`.
     pub kd: KdTree<f32, 3>,
+    /// The crown's canopy heights as the server's engine gets them from its CHM
+    /// ([`crown_patch`]).
+    pub chm: HeightPatch,
+}
+
+impl Tree {
+    /// Where the orthophoto lies in the sample's frame.
+    pub fn image_frame(&self) -> ImageFrame {
+        let (west, north) = self.record.window_north_west();
+        ImageFrame {
+            west: west as f32,
+            north: north as f32,
+            side_m: self.record.footprint_m as f32,
+        }
+    }
+}
+
+/// The crown's canopy height patch of a sample: `dsm.png`'s heights over the window, the
+/// crown the cells that hold DSM volume points (`dsm_m`, metres).
+pub fn crown_patch(
+    dir: &Path,
+    r: &TreeRecord,
+    dsm_m: &[[f32; 3]],
+) -> Result<HeightPatch, DataError> {
+    let p = dir.join("dsm.png");
+    let img = image::open(&p).map_err(|e| file_err(&p, e))?.to_luma8();
+    let n = r.dsm_px;
+    let res = r.footprint_m / n as f64;
+    let (west, north) = r.window_north_west();
+    let mut crown = vec![false; n * n];
+    for q in dsm_m {
+        let c = ((q[0] as f64 - west) / res).floor();
+        let row = ((north - q[1] as f64) / res).floor();
+        if c >= 0.0 && row >= 0.0 && (c as usize) < n && (row as usize) < n {
+            crown[row as usize * n + c as usize] = true;
+        }
+    }
+    let heights = img
+        .pixels()
+        .map(|v| (v.0[0] as f64 / 255.0 * r.dsm_png_max_m) as f32)
+        .collect();
+    Ok(HeightPatch {
+        cell_m: res as f32,
+        width: n,
+        height: n,
+        origin: [west as f32, north as f32],
+        heights,
+        crown,
+    })
 }
 
 impl Tree {
@@ -224,6 +274,8 @@ pub fn load_tree(
     for (i, p) in gt_dsm.iter().enumerate() {
         kd.add(p, i as u64);
     }
+    let all_dsm: Vec<[f32; 3]> = dsm_m.iter().map(|(p, _)| *p).collect();
+    let chm = crown_patch(&sdir, &record, &all_dsm)?;
     let record = TreeRecord {
         dsm_unit_cube: cube,
         ..record
@@ -237,6 +289,7 @@ pub fn load_tree(
         gt_dsm,
         gt_rgb,
         kd,
+        chm,
     })
 }
 

@@ -16,9 +16,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use treeon_model::network::load_weights;
-use treeon_model::{
-    HeightPatch, InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree,
-};
+use treeon_model::quality::median;
+use treeon_model::{InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree};
 
 use crate::data::{DataError, Part, Tree, load_part};
 use crate::metrics::{compare, coverage_of, diagnose_coverage, hull_volume, nearest_ground_truths};
@@ -76,6 +75,20 @@ pub struct TreeRow {
     pub f1_unit: f64,
     pub f1_m: f64,
     pub delta_e00: f64,
+    /// Top-view footprint against the crown cells ([`treeon_model::quality`]).
+    pub top_iou: f64,
+    /// Share of points more than 0.5 m above the measured surface.
+    pub above_share: f64,
+    /// ΔE00 between the top view's mean colour and the orthophoto's crown pixels.
+    pub delta_e_top: f64,
+    /// Correlation of the radius profiles (10 heights) of the cloud and the ground truth.
+    pub profile_r: f64,
+    /// Crown radius of the cloud over the ground truth's, minus 1.
+    pub radius_bias: f64,
+    /// Slopes of the cloud's and the ground truth's radius profiles in the crown's upper
+    /// two thirds (m per tenth of the height; negative: narrowing upwards).
+    pub profile_slope: f64,
+    pub gt_profile_slope: f64,
 }
 
 /// The summary over the test set.
@@ -91,6 +104,13 @@ pub struct Summary {
     pub delta_e00: f64,
     pub eps_unit: f64,
     pub eps_m: f64,
+    /// Medians over the trees of the [`TreeRow`] fields of the same names (the share above
+    /// the surface: over all points of all trees).
+    pub top_iou: f64,
+    pub above_share: f64,
+    pub delta_e_top: f64,
+    pub profile_r: f64,
+    pub radius_bias: f64,
     pub diagnosis: Option<crate::metrics::CoverageDiagnosis>,
 }
 
@@ -116,47 +136,9 @@ fn ortho_colour(img: &image::RgbImage, t: &Tree, x: f64, y: f64) -> [u8; 3] {
     img.get_pixel(c, row).0
 }
 
-/// The DSM under the target crown as a height patch in the sample's metres: `dsm.png`'s
-/// heights on its grid, the crown = the cells holding the target's DSM volume points (all
-/// of `dsm_points.las`, whatever number the network reads) — what the server's engine gets
-/// from its CHM and segmentation.
-fn crown_patch(t: &Tree) -> Result<HeightPatch, DataError> {
-    let r = &t.record;
-    let p = t.dir.join("dsm.png");
-    let img = image::open(&p)
-        .map_err(|e| DataError::File {
-            path: p.clone(),
-            problem: e.to_string(),
-        })?
-        .to_luma8();
-    let n = r.dsm_px;
-    let res = r.footprint_m / n as f64;
-    let (west, north) = r.window_north_west();
-    let mut crown = vec![false; n * n];
-    for (q, _) in crate::data::read_las(&t.dir.join("dsm_points.las"))? {
-        let c = ((q[0] as f64 - west) / res).floor();
-        let row = ((north - q[1] as f64) / res).floor();
-        if c >= 0.0 && row >= 0.0 && (c as usize) < n && (row as usize) < n {
-            crown[row as usize * n + c as usize] = true;
-        }
-    }
-    let heights = img
-        .pixels()
-        .map(|v| (v.0[0] as f64 / 255.0 * r.dsm_png_max_m) as f32)
-        .collect();
-    Ok(HeightPatch {
-        cell_m: res as f32,
-        width: n,
-        height: n,
-        origin: [west as f32, north as f32],
-        heights,
-        crown,
-    })
-}
-
 /// The crown cells of a patch: (x, y, surface height) at cell centres.
 fn crown_cells(t: &Tree) -> Result<Vec<(f64, f64, f64)>, DataError> {
-    let patch = crown_patch(t)?;
+    let patch = &t.chm;
     Ok((0..patch.width * patch.height)
         .filter(|&i| patch.crown[i])
         .map(|i| {
@@ -171,7 +153,7 @@ type Cloud = (Vec<[f32; 3]>, Vec<[u8; 3]>);
 /// The DSM surface over the crown cells (each cell at its height), coloured from the
 /// orthophoto.
 fn surface_baseline(t: &Tree, points: usize) -> Result<Cloud, DataError> {
-    let patch = crown_patch(t)?;
+    let patch = &t.chm;
     let img = ortho(t)?;
     let mut rng = ChaCha8Rng::seed_from_u64(t.record.index as u64);
     let p = patch.surface_points(points, &mut rng);
@@ -269,6 +251,12 @@ pub struct EvalOptions {
     pub surface_gap_m: Option<f32>,
     /// Write each evaluated cloud (tree metres, with colours) to `DIR/<index>.las`.
     pub save_clouds: Option<std::path::PathBuf>,
+    /// The engine's [`InferenceParams::height_envelope`] (None: the engine's default).
+    pub height_envelope: Option<bool>,
+    /// The engine's [`InferenceParams::surface_interpolated`] (None: the engine's default).
+    pub surface_interpolated: Option<bool>,
+    /// The engine's [`InferenceParams::colour_match`] (None: the engine's default).
+    pub colour_match: Option<bool>,
 }
 
 impl Default for EvalOptions {
@@ -286,6 +274,9 @@ impl Default for EvalOptions {
             fuse_surface: None,
             surface_gap_m: None,
             save_clouds: None,
+            height_envelope: None,
+            surface_interpolated: None,
+            colour_match: None,
         }
     }
 }
@@ -322,6 +313,9 @@ pub fn evaluate(
                 dsm_envelope_margin: o.dsm_envelope_margin,
                 surface_fraction: fraction,
                 surface_gap_m: o.surface_gap_m.or(d.surface_gap_m),
+                height_envelope: o.height_envelope.unwrap_or(d.height_envelope),
+                surface_interpolated: o.surface_interpolated.unwrap_or(d.surface_interpolated),
+                colour_match: o.colour_match.unwrap_or(d.colour_match),
                 ..d
             });
             (Some(e), px, pts)
@@ -342,21 +336,18 @@ pub fn evaluate(
             source,
         })?;
     }
+    let (mut above_points, mut all_points) = (0usize, 0usize);
     for t in &trees {
         let (p, c): Cloud = match (method, &engine) {
             (Method::Network(_), Some(e)) => {
                 // The crown's DSM, as the server's engine gets it from its CHM.
-                let surface = if e.params().surface_fraction > 0.0 {
-                    Some(crown_patch(t)?)
-                } else {
-                    None
-                };
                 let prepared = PreparedTree {
                     id: t.record.index as u64,
                     image: t.images[0].clone(),
                     dsm: t.dsm.clone(),
                     cube: t.record.dsm_unit_cube,
-                    surface,
+                    chm: t.chm.clone(),
+                    image_frame: t.image_frame(),
                 };
                 let cloud = e
                     .reconstruct_prepared(&[prepared], &mut InferenceTimings::default())?
@@ -391,6 +382,7 @@ pub fn evaluate(
         };
         let mu = compare(&unit(&p), None, &unit(&t.gt_m), None, o.eps_unit);
         let v = hull_volume(&t.gt_m).max(1e-9);
+        let q = tree_quality(t, &p, &c)?;
         rows.push(TreeRow {
             index: t.record.index,
             species: t.record.species.clone(),
@@ -401,7 +393,16 @@ pub fn evaluate(
             f1_unit: mu.f1,
             f1_m: m.f1,
             delta_e00: m.delta_e00,
+            top_iou: q.0,
+            above_share: q.1,
+            delta_e_top: q.2,
+            profile_r: q.3,
+            radius_bias: q.4,
+            profile_slope: q.5,
+            gt_profile_slope: q.6,
         });
+        above_points += (q.1 * p.len() as f64).round() as usize;
+        all_points += p.len();
         preds.push(p);
         gts.push(t.gt_m.clone());
     }
@@ -419,11 +420,92 @@ pub fn evaluate(
         delta_e00: mean(&|r| r.delta_e00),
         eps_unit: o.eps_unit,
         eps_m: o.eps_m,
+        top_iou: median(rows.iter().map(|r| r.top_iou)),
+        above_share: above_points as f64 / all_points.max(1) as f64,
+        delta_e_top: median(rows.iter().map(|r| r.delta_e_top)),
+        profile_r: median(rows.iter().map(|r| r.profile_r)),
+        radius_bias: median(rows.iter().map(|r| r.radius_bias)),
         diagnosis: o
             .diagnose
             .then(|| diagnose_coverage(&preds, &gts, o.cov_points, &nearest)),
     };
     Ok((summary, rows))
+}
+
+/// A tree's label-free measures and its shape against the ground truth: (top-view IoU,
+/// share more than 0.5 m above the surface, ΔE00 of the top view against the orthophoto,
+/// radius-profile correlation, radius bias, the two profiles' upper slopes).
+type TreeQuality = (f64, f64, f64, f64, f64, f64, f64);
+
+fn tree_quality(t: &Tree, p: &[[f32; 3]], c: &[[u8; 3]]) -> Result<TreeQuality, DataError> {
+    use treeon_model::quality;
+    let img = ortho(t)?;
+    let delta_e_top = match (
+        quality::top_view_colour(p, c, &t.chm),
+        quality::ortho_crown_colour(&img, t.image_frame(), &t.chm),
+    ) {
+        (Some(a), Some(b)) => quality::delta_e00(a, b),
+        _ => f64::NAN,
+    };
+    let axis = [t.record.apex[0] as f32, t.record.apex[1] as f32];
+    let (prof, gt_prof) = (
+        quality::radius_profile(p, axis),
+        quality::radius_profile(&t.gt_m, axis),
+    );
+    let profile_r = quality::correlation(&prof, &gt_prof);
+    let gt_r = quality::crown_radius(&t.gt_m, axis).max(1e-3);
+    Ok((
+        quality::top_view_iou(p, &t.chm),
+        quality::above_surface_share(p, &t.chm, 0.5),
+        delta_e_top,
+        profile_r,
+        (quality::crown_radius(p, axis) / gt_r - 1.0) as f64,
+        quality::upper_profile_slope(&prof),
+        quality::upper_profile_slope(&gt_prof),
+    ))
+}
+
+/// The quality measures of a summary as one Markdown table row ([`QUALITY_HEADER`]).
+pub fn quality_row(s: &Summary) -> String {
+    format!(
+        "| {} | {:.3} | {:.2} % | {:.2} | {:.3} | {:+.1} % |",
+        s.method,
+        s.top_iou,
+        100.0 * s.above_share,
+        s.delta_e_top,
+        s.profile_r,
+        100.0 * s.radius_bias
+    )
+}
+
+pub const QUALITY_HEADER: &str = "| method | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | radius-profile r (median) | crown-radius bias (median) |\n|---|---|---|---|---|---|";
+
+/// Per species: trees, mean CD, F1 @ ε unit, and the medians of top-view IoU and
+/// radius-profile correlation.
+pub fn species_table(rows: &[TreeRow]) -> String {
+    let mut species: Vec<&str> = rows.iter().map(|r| r.species.as_str()).collect();
+    species.sort_unstable();
+    species.dedup();
+    let mut s = String::from(
+        "| species | trees | CD (m²) | F1 @ ε unit | top-view IoU | radius-profile r | radius bias | upper profile slope: cloud / truth |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for sp in species {
+        let of: Vec<&TreeRow> = rows.iter().filter(|r| r.species == sp).collect();
+        let n = of.len() as f64;
+        let _ = writeln!(
+            s,
+            "| {sp} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.1} % | {:+.2} / {:+.2} |",
+            of.len(),
+            of.iter().map(|r| r.cd_m2).sum::<f64>() / n,
+            of.iter().map(|r| r.f1_unit).sum::<f64>() / n,
+            median(of.iter().map(|r| r.top_iou)),
+            median(of.iter().map(|r| r.profile_r)),
+            100.0 * median(of.iter().map(|r| r.radius_bias)),
+            median(of.iter().map(|r| r.profile_slope)),
+            median(of.iter().map(|r| r.gt_profile_slope)),
+        );
+    }
+    s
 }
 
 /// A saved or given cloud of tree `t` in `dir` (`--save-clouds`, `--clouds`).
@@ -438,11 +520,13 @@ fn to_u8(c: [f32; 3]) -> [u8; 3] {
 
 /// The per-tree CSV.
 pub fn rows_csv(rows: &[TreeRow]) -> String {
-    let mut s = String::from("index,species,height_m,points,cd_m2,ncd,f1_unit,f1_m,delta_e00\n");
+    let mut s = String::from(
+        "index,species,height_m,points,cd_m2,ncd,f1_unit,f1_m,delta_e00,top_iou,above_share,delta_e_top,profile_r,radius_bias\n",
+    );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{:.2},{},{:.5},{:.5},{:.4},{:.4},{:.3}",
+            "{},{},{:.2},{},{:.5},{:.5},{:.4},{:.4},{:.3},{:.4},{:.4},{:.3},{:.4},{:.4}",
             r.index,
             r.species,
             r.height_m,
@@ -451,7 +535,12 @@ pub fn rows_csv(rows: &[TreeRow]) -> String {
             r.ncd,
             r.f1_unit,
             r.f1_m,
-            r.delta_e00
+            r.delta_e00,
+            r.top_iou,
+            r.above_share,
+            r.delta_e_top,
+            r.profile_r,
+            r.radius_bias
         );
     }
     s

@@ -19,7 +19,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
-use treeon_model::network::{ModelConfig, Network, save_weights};
+use treeon_model::local::LocalGeometry;
+use treeon_model::local_inputs;
+use treeon_model::network::{LocalInputs, ModelConfig, Network, save_weights};
 
 use crate::data::{DataError, Part, Tree, load_part};
 use crate::losses::{
@@ -116,6 +118,10 @@ pub struct FitOptions {
     /// option read as the substitute.
     #[serde(default)]
     pub perceptual: PerceptualChoice,
+    /// Orthophoto augmentations that span real imagery (`crate::augment`). Checkpoints from
+    /// before this option read as off.
+    #[serde(default)]
+    pub augment: bool,
 }
 
 impl Default for FitOptions {
@@ -144,6 +150,7 @@ impl Default for FitOptions {
             seed: 1,
             init: None,
             perceptual: PerceptualChoice::Substitute,
+            augment: false,
         }
     }
 }
@@ -176,6 +183,8 @@ pub struct Batch {
     pub gt_m: Tensor<3>,
     pub sun: Tensor<2>,
     pub shadow_extent_m: Tensor<1>,
+    /// The queries' local inputs, for a locally conditioned network.
+    pub local: Option<LocalInputs>,
 }
 
 fn mix(a: u64, b: u64) -> u64 {
@@ -209,6 +218,7 @@ pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) 
         let s = rng.random_range(0..t.images.len());
         match o.inputs {
             Inputs::Dsm => image.extend(std::iter::repeat_n(0.0, 3 * px * px)),
+            _ if o.augment => image.extend(crate::augment::augment(&t.images[s], px, &mut rng)),
             _ => image.extend_from_slice(&t.images[s]),
         }
         match o.inputs {
@@ -242,6 +252,14 @@ pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) 
         sun.extend(r.suns[s].vector.map(|v| v as f32));
         extent.push((2.5 * r.height_m).max(5.0) as f32);
     }
+    let local = (o.config.height_features || o.config.pixel_features).then(|| {
+        let geometry: Vec<LocalGeometry> = trees
+            .iter()
+            .map(|t| LocalGeometry::new(&t.chm, t.record.dsm_unit_cube, t.image_frame()))
+            .collect();
+        let per_tree: Vec<&[[f32; 3]]> = queries.chunks_exact(q * 3).map(unflatten).collect();
+        local_inputs(&o.config, &geometry, &per_tree, device)
+    });
     let t3 = |v: Vec<f32>, s: [usize; 3]| Tensor::<3>::from_data(TensorData::new(v, s), device);
     Batch {
         image: Tensor::from_data(TensorData::new(image, [b, 3, px, px]), device),
@@ -256,7 +274,15 @@ pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) 
         gt_m: t3(gt_m, [b, m, 3]),
         sun: Tensor::from_data(TensorData::new(sun, [b, 3]), device),
         shadow_extent_m: Tensor::from_data(TensorData::new(extent, [b]), device),
+        local,
     }
+}
+
+/// A flat `[x, y, z, x, y, z, …]` slice as points.
+fn unflatten(flat: &[f32]) -> &[[f32; 3]] {
+    let (points, rest) = flat.as_chunks::<3>();
+    debug_assert!(rest.is_empty());
+    points
 }
 
 /// A standard normal variate (Box–Muller).
@@ -277,10 +303,11 @@ pub const PART_NAMES: [&str; 4] = ["occupancy", "colour", "shadow", "silhouette"
 /// The losses of `batch`; `perceptual` is `o.perceptual` loaded
 /// ([`PerceptualChoice::load`]).
 pub fn losses(net: &Network, batch: &Batch, o: &FitOptions, perceptual: &Perceptual) -> Losses {
-    let out = net.forward(
+    let out = net.forward_local(
         batch.image.clone(),
         batch.dsm.clone(),
         batch.queries.clone(),
+        batch.local.as_ref(),
     );
     let device = batch.labels.device();
     let zero = || Tensor::<1>::zeros([1], &device);

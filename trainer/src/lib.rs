@@ -7,6 +7,7 @@
 //! Depends on: `treeon-model` (the network) and `treeon-synth` (the generator, for the
 //! `synth` and `region` commands). Never on the server or HTTP.
 
+pub mod augment;
 pub mod data;
 pub mod eval;
 pub mod fit;

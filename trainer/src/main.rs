@@ -23,7 +23,7 @@ use treeon_synth::{RegionSpec, generate_region};
 #[command(
     name = "treeon-train",
     version,
-    about = "treeon's offline tools: synthetic data (training and evaluation to come)"
+    about = "treeon's offline tools: synthetic data, training, evaluation, ONNX export"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -38,8 +38,16 @@ enum Preset {
     Reference,
     /// Small enough to train on a 2-core CPU.
     Small,
+    /// `small` with local conditioning (height- and pixel-aligned features per query).
+    Local,
+    /// `local` without the pixel-aligned features (ablation).
+    LocalHeight,
+    /// `local` without the height-aligned features (ablation).
+    LocalPixel,
     /// The smallest network: smoke tests only.
     Tiny,
+    /// `tiny` with local conditioning: smoke tests of the local path.
+    TinyLocal,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -198,6 +206,18 @@ enum Command {
         /// colours) to DIR/<sample index>.las, beside the dataset's gt.las.
         #[arg(long, value_name = "DIR")]
         save_clouds: Option<PathBuf>,
+        /// Keep the network's points under the measured surface and within a cell of the
+        /// crown (true/false) [default: the engine's, true].
+        #[arg(long)]
+        envelope: Option<bool>,
+        /// The observed surface on the interpolated crown surface (true) or flat at each
+        /// cell's height (false) [default: the engine's, true].
+        #[arg(long)]
+        surface_interpolated: Option<bool>,
+        /// Match the cloud's top-view colour to the orthophoto's crown (true/false)
+        /// [default: the engine's, true].
+        #[arg(long)]
+        colour_match: Option<bool>,
     },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
@@ -268,7 +288,21 @@ fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
         Preset::Paper => ModelConfig::paper(),
         Preset::Reference => ModelConfig::reference(),
         Preset::Small => ModelConfig::small(),
+        Preset::Local => ModelConfig::local(),
+        Preset::LocalHeight => ModelConfig {
+            pixel_features: false,
+            ..ModelConfig::local()
+        },
+        Preset::LocalPixel => ModelConfig {
+            height_features: false,
+            ..ModelConfig::local()
+        },
         Preset::Tiny => ModelConfig::tiny(),
+        Preset::TinyLocal => ModelConfig {
+            height_features: true,
+            pixel_features: true,
+            ..ModelConfig::tiny()
+        },
     }
 }
 
@@ -337,6 +371,10 @@ struct FitArgs {
     /// substitute, SSIM + L1 + edges]. Needs --image-size ≥ 31.
     #[arg(long, value_name = "FILE")]
     lpips: Option<PathBuf>,
+    /// Orthophoto augmentations that span real imagery (resolution, blur, JPEG, colour
+    /// temperature, saturation, gamma, noise).
+    #[arg(long)]
+    augment: bool,
 }
 
 fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
@@ -433,6 +471,7 @@ fn run_fit(a: FitArgs) -> anyhow::Result<()> {
         inputs: a.inputs,
         terms,
         seed: a.seed,
+        augment: a.augment,
         perceptual: match &a.lpips {
             None => PerceptualChoice::Substitute,
             Some(p) => PerceptualChoice::Lpips(treeon_trainer::lpips::LpipsFile::new(p)?),
@@ -569,9 +608,13 @@ fn main() -> anyhow::Result<()> {
             fuse_surface,
             surface_gap,
             save_clouds,
+            envelope,
+            surface_interpolated,
+            colour_match,
         } => {
             use treeon_trainer::eval::{
-                EvalOptions, Method, SUMMARY_HEADER, evaluate, rows_csv, summary_row,
+                EvalOptions, Method, QUALITY_HEADER, SUMMARY_HEADER, evaluate, quality_row,
+                rows_csv, species_table, summary_row,
             };
             let method = match (weights, clouds, baseline.as_deref()) {
                 (Some(w), None, None) => Method::Network(w),
@@ -608,6 +651,9 @@ fn main() -> anyhow::Result<()> {
                 fuse_surface,
                 surface_gap_m: surface_gap,
                 save_clouds,
+                height_envelope: envelope,
+                surface_interpolated,
+                colour_match,
             };
             let (summary, rows) = evaluate(&data, &method, &o)
                 .with_context(|| format!("evaluating on {}", data.display()))?;
@@ -616,6 +662,8 @@ fn main() -> anyhow::Result<()> {
                     .with_context(|| format!("writing {}", p.display()))?;
             }
             println!("{SUMMARY_HEADER}\n{}", summary_row(&summary));
+            println!("\n{QUALITY_HEADER}\n{}\n", quality_row(&summary));
+            println!("{}", species_table(&rows));
             println!(
                 "ε = {eps_unit} (unit cube), {eps_m} m; COV over {} test trees at {}",
                 summary.trees,

@@ -26,6 +26,16 @@ pub struct ModelConfig {
     pub refine: Vec<usize>,
     pub dropout: f64,
     pub leaky_slope: f64,
+    /// Local conditioning: each query also gets the crown's surface height at its (x, y),
+    /// its depth below it, the crown mask and the signed distance to the outline
+    /// ([`crate::local`]). Off in the paper's network.
+    #[serde(default)]
+    pub height_features: bool,
+    /// Local conditioning: each query also gets the image encoder's first-stage feature map
+    /// (stride 4) and the image, sampled bilinearly at its ground position. Off in the
+    /// paper's network.
+    #[serde(default)]
+    pub pixel_features: bool,
 }
 
 impl ModelConfig {
@@ -42,6 +52,8 @@ impl ModelConfig {
             refine: vec![64, 32],
             dropout: 0.3,
             leaky_slope: 0.01,
+            height_features: false,
+            pixel_features: false,
         }
     }
 
@@ -68,6 +80,20 @@ impl ModelConfig {
             refine: vec![32, 16],
             dropout: 0.1,
             leaky_slope: 0.01,
+            height_features: false,
+            pixel_features: false,
+        }
+    }
+
+    /// `small` with local conditioning: height-aligned and pixel-aligned features per query
+    /// (issue 15), on 96 px crops (the synthetic orthophotos' own resolution at 0.3 m), so
+    /// the stride-4 map has 24 × 24 cells.
+    pub fn local() -> Self {
+        Self {
+            image_px: 96,
+            height_features: true,
+            pixel_features: true,
+            ..Self::small()
         }
     }
 
@@ -84,11 +110,13 @@ impl ModelConfig {
             refine: vec![8],
             dropout: 0.0,
             leaky_slope: 0.01,
+            height_features: false,
+            pixel_features: false,
         }
     }
 
     /// The named configurations, for command lines.
-    pub const PRESETS: [&'static str; 4] = ["paper", "reference", "small", "tiny"];
+    pub const PRESETS: [&'static str; 5] = ["paper", "reference", "small", "local", "tiny"];
 
     /// The configuration called `name` (one of [`ModelConfig::PRESETS`]).
     pub fn preset(name: &str) -> Option<Self> {
@@ -96,6 +124,7 @@ impl ModelConfig {
             "paper" => Some(Self::paper()),
             "reference" => Some(Self::reference()),
             "small" => Some(Self::small()),
+            "local" => Some(Self::local()),
             "tiny" => Some(Self::tiny()),
             _ => None,
         }
@@ -106,7 +135,25 @@ impl ModelConfig {
         3 + 6 * self.fourier_bands
     }
 
+    /// Side of the pixel map the pixel-aligned features are sampled from (stride 4).
+    pub fn pixel_map_side(&self) -> usize {
+        self.image_px / 4
+    }
+
+    /// Width of the per-query local inputs: 4 height features, and the first stage's
+    /// channels plus RGB for the pixel features.
+    pub fn local_dims(&self) -> usize {
+        usize::from(self.height_features) * crate::local::HEIGHT_FEATURES
+            + usize::from(self.pixel_features) * (self.resnet_width + 3)
+    }
+
     pub fn validate(&self) -> Result<(), String> {
+        if self.pixel_features && !self.image_px.is_multiple_of(8) {
+            return Err(format!(
+                "image_px {} must be a multiple of 8 for pixel features",
+                self.image_px
+            ));
+        }
         if self.image_px < 32 || self.image_px > 1024 {
             return Err(format!("image_px {} must be 32–1024", self.image_px));
         }

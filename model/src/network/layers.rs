@@ -143,18 +143,48 @@ impl ImageEncoder {
         }
     }
 
-    /// `[B, 3, H, W]` in [0, 1] → `[B, latent]`.
-    fn forward(&self, img: Tensor<4>) -> Tensor<2> {
+    /// `[B, 3, H, W]` in [0, 1] → `[B, latent]`, and with `pixels` the first stage's
+    /// feature map (stride 4) with the image averaged to its grid, flattened:
+    /// `[B, width + 3, (H / 4) · (W / 4)]`.
+    fn forward(&self, img: Tensor<4>, pixels: bool) -> (Tensor<2>, Option<Tensor<3>>) {
         let mut x = self
             .pool
-            .forward(relu(self.stem_bn.forward(self.stem.forward(img))));
-        for b in &self.blocks {
+            .forward(relu(self.stem_bn.forward(self.stem.forward(img.clone()))));
+        let mut map = None;
+        for (i, b) in self.blocks.iter().enumerate() {
             x = b.forward(x);
+            if pixels && i == 1 {
+                map = Some(pixel_map(x.clone(), img.clone()));
+            }
         }
         let x: Tensor<2> = self.gap.forward(x).flatten(1, 3);
         let x = leaky_relu(self.head_bn.forward(self.head1.forward(x)), self.slope);
-        l2_normalize(self.head2.forward(x))
+        (l2_normalize(self.head2.forward(x)), map)
     }
+}
+
+/// A stride-4 feature map `[B, C, S, S]` and the image `[B, 3, 4S, 4S]` averaged over 4 × 4
+/// blocks, side by side and flattened: `[B, C + 3, S²]`.
+fn pixel_map(features: Tensor<4>, img: Tensor<4>) -> Tensor<3> {
+    let [b, c, s, _] = features.dims();
+    let rgb: Tensor<4> = img
+        .reshape([b, 3, s, 4, s, 4])
+        .mean_dim(5)
+        .mean_dim(3)
+        .reshape([b, 3, s, s]);
+    Tensor::cat(vec![features, rgb], 1).reshape([b, c + 3, s * s])
+}
+
+/// Samples `[B, C, S²]` maps at bilinear taps (`[B, N · 4]` indices, `[B, N, 4]` weights):
+/// `[B, N, C]`.
+pub fn sample_taps(map: Tensor<3>, taps: Tensor<2, Int>, weights: Tensor<3>) -> Tensor<3> {
+    let [b, c, _] = map.dims();
+    let [_, n, k] = weights.dims();
+    let idx: Tensor<3, Int> = taps.unsqueeze_dim::<3>(1).expand([b, c, n * k]);
+    let picked = map.gather(2, idx).reshape([b, c, n, k]);
+    let w: Tensor<4> = weights.unsqueeze_dim(1);
+    let sampled: Tensor<3> = (picked * w).sum_dim(3).reshape([b, c, n]);
+    sampled.swap_dims(1, 2)
 }
 
 /// PointNet: shared 1-D convolutions 3 → … → latent with BatchNorm (LeakyReLU between,
@@ -223,6 +253,26 @@ pub struct NetworkOutput {
     pub colours: Tensor<3>,
 }
 
+/// The per-query local inputs of a locally conditioned network (see [`crate::local`]).
+#[derive(Debug, Clone)]
+pub struct LocalInputs {
+    /// `[B, N, 4]` height-aligned features (present when the network uses them).
+    pub heights: Option<Tensor<3>>,
+    /// `[B, N · 4]` bilinear tap indices into the pixel map and `[B, N, 4]` their weights
+    /// (present when the network uses pixel-aligned features).
+    pub taps: Option<(Tensor<2, Int>, Tensor<3>)>,
+}
+
+/// What the encoders give a tree: the fused latent and, for pixel-aligned features, the
+/// flattened pixel map.
+#[derive(Debug, Clone)]
+pub struct Encoded {
+    /// `[B, 2 · latent]`.
+    pub latent: Tensor<2>,
+    /// `[B, C, S²]`.
+    pub pixels: Option<Tensor<3>>,
+}
+
 /// The whole network.
 #[derive(Module, Debug)]
 pub struct Network {
@@ -235,6 +285,8 @@ pub struct Network {
     pub(super) refine_out: Linear,
     pub(super) bands: usize,
     pub(super) slope: f64,
+    pub(super) height_features: bool,
+    pub(super) pixel_features: bool,
 }
 
 impl Network {
@@ -242,7 +294,7 @@ impl Network {
     pub fn new(c: &ModelConfig, device: &Device) -> Self {
         let z = 2 * c.latent;
         let mut layers = Vec::new();
-        let mut cin = c.query_dims();
+        let mut cin = c.query_dims() + c.local_dims();
         for &w in &c.decoder {
             layers.push(DecoderLayer {
                 features: LinearConfig::new(cin, w).init(device),
@@ -271,22 +323,77 @@ impl Network {
             dsm: DsmEncoder::new(c, device),
             layers,
             occupancy: LinearConfig::new(cin, 1).init(device),
-            colour: LinearConfig::new(cin + c.query_dims(), 3).init(device),
+            colour: LinearConfig::new(cin + c.query_dims() + c.local_dims(), 3).init(device),
             refine,
             refine_out: LinearConfig::new(rin, 1).init(device),
             bands: c.fourier_bands,
             slope: c.leaky_slope,
+            height_features: c.height_features,
+            pixel_features: c.pixel_features,
         }
+    }
+
+    /// Whether the decoder takes per-query local inputs.
+    pub fn is_local(&self) -> bool {
+        self.height_features || self.pixel_features
     }
 
     /// The fused latent of each tree: `[B, 2 · latent]`.
     pub fn encode(&self, image: Tensor<4>, dsm: Tensor<3>) -> Tensor<2> {
-        Tensor::cat(vec![self.dsm.forward(dsm), self.image.forward(image)], 1)
+        self.encode_all(image, dsm).latent
     }
 
-    /// Decodes query points `[B, N, 3]` (unit cube) for fused latents `[B, 2 · latent]`.
+    /// The fused latent and, for pixel-aligned features, the pixel map.
+    pub fn encode_all(&self, image: Tensor<4>, dsm: Tensor<3>) -> Encoded {
+        let (img, pixels) = self.image.forward(image, self.pixel_features);
+        Encoded {
+            latent: Tensor::cat(vec![self.dsm.forward(dsm), img], 1),
+            pixels,
+        }
+    }
+
+    /// Decodes query points `[B, N, 3]` (unit cube) for fused latents `[B, 2 · latent]` (a
+    /// network without local conditioning).
     pub fn decode(&self, latent: Tensor<2>, queries: Tensor<3>) -> NetworkOutput {
-        let pe = fourier_encode(queries, self.bands);
+        let enc = Encoded {
+            latent,
+            pixels: None,
+        };
+        self.decode_local(&enc, queries, None)
+    }
+
+    /// The decoder's per-query input: the Fourier encoding and the local features.
+    fn query_input(
+        &self,
+        enc: &Encoded,
+        queries: Tensor<3>,
+        local: Option<&LocalInputs>,
+    ) -> Tensor<3> {
+        let mut parts = vec![fourier_encode(queries, self.bands)];
+        if self.height_features {
+            let h = local.and_then(|l| l.heights.clone());
+            parts.push(h.expect("a height-conditioned network needs height features"));
+        }
+        if self.pixel_features {
+            let (taps, w) = local
+                .and_then(|l| l.taps.clone())
+                .expect("a pixel-conditioned network needs pixel taps");
+            let map = enc.pixels.clone().expect("encode_all gives the pixel map");
+            parts.push(sample_taps(map, taps, w));
+        }
+        Tensor::cat(parts, 2)
+    }
+
+    /// Decodes query points `[B, N, 3]` with their local inputs (required, and only used,
+    /// when the network is locally conditioned).
+    pub fn decode_local(
+        &self,
+        enc: &Encoded,
+        queries: Tensor<3>,
+        local: Option<&LocalInputs>,
+    ) -> NetworkOutput {
+        let latent = enc.latent.clone();
+        let pe = self.query_input(enc, queries, local);
         let mut x = pe.clone();
         for l in &self.layers {
             // The latent's share: one [B, w] projection per tree, broadcast over its points.
@@ -309,10 +416,21 @@ impl Network {
         }
     }
 
-    /// Encode and decode in one go.
+    /// Encode and decode in one go (a network without local conditioning).
     pub fn forward(&self, image: Tensor<4>, dsm: Tensor<3>, queries: Tensor<3>) -> NetworkOutput {
-        let latent = self.encode(image, dsm);
-        self.decode(latent, queries)
+        self.forward_local(image, dsm, queries, None)
+    }
+
+    /// Encode and decode in one go, with the queries' local inputs.
+    pub fn forward_local(
+        &self,
+        image: Tensor<4>,
+        dsm: Tensor<3>,
+        queries: Tensor<3>,
+        local: Option<&LocalInputs>,
+    ) -> NetworkOutput {
+        let enc = self.encode_all(image, dsm);
+        self.decode_local(&enc, queries, local)
     }
 }
 

@@ -8,7 +8,10 @@
 //! Inputs: `image` `[batch, 3, image_px, image_px]` in [0, 1], `dsm` `[batch, points, 3]`
 //! and `queries` `[batch, queries, 3]` in the unit cube. Outputs: `coarse` and `logits`
 //! `[batch, queries]`, `colours` `[batch, queries, 3]` — the fields of `NetworkOutput`.
-//! Dropout is the identity at inference and has no node.
+//! A locally conditioned network also takes `heights` `[batch, queries, 4]` (height-aligned
+//! features) and `taps` `[batch, queries · 4]` (int64) with `tap_weights`
+//! `[batch, queries, 4]` (pixel-aligned features), computed outside the graph as
+//! `crate::local` does. Dropout is the identity at inference and has no node.
 
 use burn::nn::conv::{Conv1d, Conv2d};
 use burn::nn::{BatchNorm, LayerNorm, Linear, PaddingConfig1d, PaddingConfig2d};
@@ -57,9 +60,9 @@ pub fn export_onnx(net: &Network, config: &ModelConfig) -> Result<Vec<u8>, OnnxE
 pub fn onnx_model(net: &Network, config: &ModelConfig) -> Result<ModelProto, OnnxError> {
     let mut g = Builder::default();
     let latent_dsm = g.dsm_encoder(&net.dsm, "dsm")?;
-    let latent_img = g.image_encoder(&net.image, "image")?;
+    let (latent_img, pixels) = g.image_encoder(&net.image, "image", net.pixel_features)?;
     let latent = g.node("Concat", &[&latent_dsm, &latent_img], vec![int("axis", 1)]);
-    let (coarse, logits, colours) = g.decoder(net, &latent, "queries")?;
+    let (coarse, logits, colours) = g.decoder(net, &latent, pixels.as_deref(), "queries")?;
     g.rename(&coarse, "coarse");
     g.rename(&logits, "logits");
     g.rename(&colours, "colours");
@@ -76,7 +79,27 @@ pub fn onnx_model(net: &Network, config: &ModelConfig) -> Result<ModelProto, Onn
             ),
             value_info("dsm", &[Dim::P("batch"), Dim::P("points"), Dim::V(3)]),
             value_info("queries", &[Dim::P("batch"), Dim::P("queries"), Dim::V(3)]),
-        ],
+        ]
+        .into_iter()
+        .chain(
+            net.height_features
+                .then(|| value_info("heights", &[Dim::P("batch"), Dim::P("queries"), Dim::V(4)])),
+        )
+        .chain(
+            net.pixel_features
+                .then(|| {
+                    [
+                        int64_value_info("taps", &[Dim::P("batch"), Dim::P("taps")]),
+                        value_info(
+                            "tap_weights",
+                            &[Dim::P("batch"), Dim::P("queries"), Dim::V(4)],
+                        ),
+                    ]
+                })
+                .into_iter()
+                .flatten(),
+        )
+        .collect(),
         output: vec![
             value_info("coarse", &[Dim::P("batch"), Dim::P("queries")]),
             value_info("logits", &[Dim::P("batch"), Dim::P("queries")]),
@@ -104,6 +127,15 @@ pub fn onnx_model(net: &Network, config: &ModelConfig) -> Result<ModelProto, Onn
 enum Dim {
     V(i64),
     P(&'static str),
+}
+
+fn int64_value_info(name: &str, dims: &[Dim]) -> ValueInfoProto {
+    let mut v = value_info(name, dims);
+    if let Some(type_proto::Value::TensorType(t)) = v.r#type.as_mut().and_then(|t| t.value.as_mut())
+    {
+        t.elem_type = Some(DataType::Int64 as i32);
+    }
+    v
 }
 
 fn value_info(name: &str, dims: &[Dim]) -> ValueInfoProto {
@@ -400,7 +432,13 @@ impl Builder {
         Ok(self.node("Relu", &[&sum], vec![]))
     }
 
-    fn image_encoder(&mut self, e: &ImageEncoder, input: &str) -> Result<String, OnnxError> {
+    /// The image latent and, with `pixels`, the flattened pixel map (`layers::pixel_map`).
+    fn image_encoder(
+        &mut self,
+        e: &ImageEncoder,
+        input: &str,
+        pixels: bool,
+    ) -> Result<(String, Option<String>), OnnxError> {
         let x = self.conv2d(&e.stem, input)?;
         let x = self.batch_norm(&e.stem_bn, &x, false)?;
         let x = self.node("Relu", &[&x], vec![]);
@@ -418,8 +456,12 @@ impl Builder {
                 ints("pads", &pads),
             ],
         );
-        for b in &e.blocks {
+        let mut map = None;
+        for (i, b) in e.blocks.iter().enumerate() {
             x = self.block(b, &x)?;
+            if pixels && i == 1 {
+                map = Some(self.pixel_map(&x, input, b.conv2.weight.dims()[0]));
+            }
         }
         // AdaptiveAvgPool2d to 1 × 1, flattened.
         let x = self.node("GlobalAveragePool", &[&x], vec![]);
@@ -428,7 +470,36 @@ impl Builder {
         let x = self.batch_norm(&e.head_bn, &x, true)?;
         let x = self.leaky(&x, e.slope);
         let x = self.linear(&e.head2, &x)?;
-        Ok(self.l2_normalize(&x))
+        Ok((self.l2_normalize(&x), map))
+    }
+
+    /// `layers::pixel_map`: the `[B, C, S, S]` features beside the image averaged over 4 × 4
+    /// blocks, as `[B, C + 3, S²]`.
+    fn pixel_map(&mut self, features: &str, image: &str, channels: usize) -> String {
+        let rgb = self.node(
+            "AveragePool",
+            &[image],
+            vec![ints("kernel_shape", &[4, 4]), ints("strides", &[4, 4])],
+        );
+        let both = self.node("Concat", &[features, &rgb], vec![int("axis", 1)]);
+        let shape = self.i64_tensor("shape", &[0, channels as i64 + 3, -1]);
+        self.node("Reshape", &[&both, &shape], vec![])
+    }
+
+    /// `layers::sample_taps`: the map `[B, C, S²]` at the taps, as `[B, N, C]`.
+    fn sample_taps(&mut self, map: &str, channels: usize) -> String {
+        let axes = self.i64_tensor("axes", &[1]);
+        let idx = self.node("Unsqueeze", &["taps", &axes], vec![]);
+        let shape = self.i64_tensor("shape", &[1, channels as i64, 1]);
+        let idx = self.node("Expand", &[&idx, &shape], vec![]);
+        let picked = self.node("GatherElements", &[map, &idx], vec![int("axis", 2)]);
+        let shape = self.i64_tensor("shape", &[0, 0, -1, 4]);
+        let picked = self.node("Reshape", &[&picked, &shape], vec![]);
+        let w = self.node("Unsqueeze", &["tap_weights", &axes], vec![]);
+        let weighted = self.node("Mul", &[&picked, &w], vec![]);
+        let axes3 = self.i64_tensor("axes", &[3]);
+        let sampled = self.node("ReduceSum", &[&weighted, &axes3], vec![int("keepdims", 0)]);
+        self.node("Transpose", &[&sampled], vec![ints("perm", &[0, 2, 1])])
     }
 
     fn dsm_encoder(&mut self, e: &DsmEncoder, input: &str) -> Result<String, OnnxError> {
@@ -494,9 +565,23 @@ impl Builder {
         &mut self,
         net: &Network,
         latent: &str,
+        pixels: Option<&str>,
         queries: &str,
     ) -> Result<(String, String, String), OnnxError> {
-        let pe = self.fourier(queries, net.bands);
+        let mut parts = vec![self.fourier(queries, net.bands)];
+        if net.height_features {
+            parts.push("heights".to_string());
+        }
+        if let Some(map) = pixels {
+            let channels = net.image.blocks[1].conv2.weight.dims()[0] + 3;
+            parts.push(self.sample_taps(map, channels));
+        }
+        let pe = if parts.len() == 1 {
+            parts.remove(0)
+        } else {
+            let refs: Vec<&str> = parts.iter().map(String::as_str).collect();
+            self.node("Concat", &refs, vec![int("axis", 2)])
+        };
         let mut x = pe.clone();
         for l in &net.layers {
             x = self.decoder_layer(l, &x, latent, net.slope)?;

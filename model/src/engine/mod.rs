@@ -1,0 +1,655 @@
+//! Inference with the TreeON network (paper §3.4): per tile, all trees in batches; query
+//! points in the unit cube, coarse to fine (a jittered grid, then the most probable cells
+//! split into eight, level by level, so the queries go to the crown and not to the empty
+//! space around it); top-K by occupancy probability with K scaled by the DSM's convex-hull volume;
+//! back to metres through the DSM's unit cube; densification by voxel resampling; colours
+//! from the nearest selected point; normals by local PCA.
+
+mod params;
+mod post;
+mod queries;
+
+use std::time::Instant;
+
+use burn::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+pub use params::{BackendChoice, InferenceParams, choose_device};
+use post::finish;
+pub use post::hull_volume;
+pub use queries::DsmEnvelope;
+pub use queries::HeightEnvelope;
+use queries::{CellLevel, Scored};
+
+use crate::local::{ImageFrame, LocalBatch, LocalGeometry, TAPS};
+use crate::network::{Encoded, LoadedWeights, LocalInputs, ModelConfig, Network};
+use crate::{
+    HeightPatch, InputSpec, ModelError, ModelInfo, Reconstructor, TreeCloud, TreeInput, UnitCube,
+};
+
+/// The local inputs of `queries` (one slice per tree, all of one length) for a network of
+/// shape `config` (the trainer builds its batches with it too).
+pub fn local_inputs(
+    config: &ModelConfig,
+    geometry: &[LocalGeometry],
+    queries: &[&[[f32; 3]]],
+    device: &Device,
+) -> LocalInputs {
+    let (b, n) = (queries.len(), queries.first().map_or(0, |q| q.len()));
+    let side = if config.pixel_features {
+        config.pixel_map_side()
+    } else {
+        0
+    };
+    let mut batch = LocalBatch::default();
+    for (g, q) in geometry.iter().zip(queries) {
+        batch.push(g, q, side);
+    }
+    let heights = config.height_features.then(|| {
+        Tensor::<3>::from_data(
+            TensorData::new(batch.heights, [b, n, crate::local::HEIGHT_FEATURES]),
+            device,
+        )
+    });
+    let taps = config.pixel_features.then(|| {
+        (
+            Tensor::<2, Int>::from_data(TensorData::new(batch.taps, [b, n * TAPS]), device),
+            Tensor::<3>::from_data(TensorData::new(batch.weights, [b, n, TAPS]), device),
+        )
+    });
+    LocalInputs { heights, taps }
+}
+
+/// One tree's network inputs (see [`NetworkReconstructor::prepare`]).
+#[derive(Debug, Clone)]
+pub struct PreparedTree {
+    pub id: u64,
+    /// `[3, image_px, image_px]` in [0, 1].
+    pub image: Vec<f32>,
+    /// DSM points in their unit cube.
+    pub dsm: Vec<[f32; 3]>,
+    /// The DSM points' cube: outputs go back to metres through it.
+    pub cube: UnitCube,
+    /// The crown's canopy heights in metres, in the frame the cube maps back to: the local
+    /// features, the height envelope and the observed surface come from it.
+    pub chm: HeightPatch,
+    /// Where the orthophoto crop lies in that frame.
+    pub image_frame: ImageFrame,
+}
+
+/// The orthophoto crop resized to `px` as `[3, px, px]` in [0, 1] (the network's input; the
+/// trainer feeds its samples through the same function).
+pub fn image_data(img: &image::RgbImage, px: usize) -> Vec<f32> {
+    let img = image::imageops::resize(
+        img,
+        px as u32,
+        px as u32,
+        image::imageops::FilterType::Triangle,
+    );
+    let mut data = Vec::with_capacity(3 * px * px);
+    for ch in 0..3 {
+        data.extend(img.pixels().map(|p| p.0[ch] as f32 / 255.0));
+    }
+    data
+}
+
+/// A `[3, px, px]` image in [0, 1] (the network's input) back as 8-bit RGB.
+pub fn image_from_data(data: &[f32], px: usize) -> image::RgbImage {
+    let n = px * px;
+    image::RgbImage::from_fn(px as u32, px as u32, |x, y| {
+        let i = y as usize * px + x as usize;
+        image::Rgb([0, 1, 2].map(|k| (data[k * n + i] * 255.0).round().clamp(0.0, 255.0) as u8))
+    })
+}
+
+/// Where one reconstruction's time went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct InferenceTimings {
+    /// Input tensors, the encoders and every decoder pass, reading the outputs back.
+    pub network_s: f64,
+    /// Hull, top-K, back to metres, densification, colours and normals.
+    pub post_s: f64,
+    pub trees: usize,
+}
+
+/// The trained network as the reconstruction stage.
+pub struct NetworkReconstructor {
+    network: Network,
+    config: ModelConfig,
+    device: Device,
+    info: ModelInfo,
+    /// The weights' content hash ([`LoadedWeights::version`]).
+    weights_version: String,
+    params: InferenceParams,
+}
+
+impl std::fmt::Debug for NetworkReconstructor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("NetworkReconstructor")
+            .field("info", &self.info)
+            .finish()
+    }
+}
+
+impl NetworkReconstructor {
+    /// Wraps loaded weights; `backend` names the device for reports.
+    pub fn new(weights: LoadedWeights, device: Device, backend: String) -> Self {
+        let params = InferenceParams::default();
+        Self {
+            info: ModelInfo {
+                name: "treeon-network".into(),
+                version: params.version_of(&weights.version),
+                is_network: true,
+                backend,
+            },
+            weights_version: weights.version,
+            network: weights.network,
+            config: weights.config,
+            device,
+            params,
+        }
+    }
+
+    /// How it samples and keeps points.
+    pub fn params(&self) -> &InferenceParams {
+        &self.params
+    }
+
+    /// Other inference settings; the model's version follows them.
+    pub fn set_params(&mut self, params: InferenceParams) {
+        self.info.version = params.version_of(&self.weights_version);
+        self.params = params;
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// [`Reconstructor::reconstruct`], also saying where the time went.
+    pub fn reconstruct_timed(
+        &self,
+        batch: &[TreeInput],
+    ) -> Result<(Vec<TreeCloud>, InferenceTimings), ModelError> {
+        let mut out = Vec::with_capacity(batch.len());
+        for t in batch {
+            t.validate()?;
+        }
+        let mut timings = InferenceTimings::default();
+        for chunk in batch.chunks(self.params.batch.max(1)) {
+            out.extend(self.chunk(chunk, &mut timings)?);
+        }
+        Ok((out, timings))
+    }
+
+    /// The network's inputs for one tree: the crop resized to `image_px` as `[3, px, px]`
+    /// in [0, 1], and `dsm_points` DSM points in their unit cube.
+    pub fn prepare(&self, t: &TreeInput) -> Result<PreparedTree, ModelError> {
+        let (dsm, cube) = t.dsm_points(self.config.dsm_points);
+        if dsm.is_empty() {
+            return Err(ModelError::InvalidInput {
+                tree: t.id,
+                reason: "the crown has no height above ground".into(),
+            });
+        }
+        Ok(PreparedTree {
+            id: t.id,
+            image: image_data(&t.ortho, self.config.image_px),
+            dsm,
+            cube,
+            chm: t.chm.clone(),
+            image_frame: ImageFrame::centred(t.ortho_half_extent_m),
+        })
+    }
+
+    /// Probabilities and colours of `queries` for trees encoded as `enc`, with their local
+    /// geometry (one per tree) when the network is locally conditioned.
+    fn decode(
+        &self,
+        enc: &Encoded,
+        queries: &[Vec<[f32; 3]>],
+        local: &[LocalGeometry],
+    ) -> (Vec<Vec<f32>>, Vec<Vec<[f32; 3]>>) {
+        let (b, n) = (queries.len(), queries[0].len());
+        // Queries go through the decoder in slices of about `decode_rows` rows (trees ×
+        // queries): activations stay in cache instead of streaming [B, N, width] tensors
+        // through memory, and the peak memory no longer grows with the query count.
+        let per_pass = (self.params.decode_rows / b.max(1)).clamp(1, n.max(1));
+        let mut probs: Vec<Vec<f32>> = vec![Vec::with_capacity(n); b];
+        let mut cols: Vec<Vec<[f32; 3]>> = vec![Vec::with_capacity(n); b];
+        let mut start = 0;
+        while start < n {
+            let m = per_pass.min(n - start);
+            let flat: Vec<f32> = queries
+                .iter()
+                .flat_map(|q| q[start..start + m].iter().flatten().copied())
+                .collect();
+            let q = Tensor::<3>::from_data(TensorData::new(flat, [b, m, 3]), &self.device);
+            let inputs = (!local.is_empty()).then(|| {
+                let slices: Vec<&[[f32; 3]]> =
+                    queries.iter().map(|q| &q[start..start + m]).collect();
+                local_inputs(&self.config, local, &slices, &self.device)
+            });
+            let out = self.network.decode_local(enc, q, inputs.as_ref());
+            let logits = out
+                .logits
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap_or_default();
+            let rgb = out
+                .colours
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap_or_default();
+            for i in 0..b {
+                probs[i].extend(
+                    logits[i * m..(i + 1) * m]
+                        .iter()
+                        .map(|l| 1.0 / (1.0 + (-l).exp())),
+                );
+                cols[i].extend(
+                    rgb[i * m * 3..(i + 1) * m * 3]
+                        .chunks_exact(3)
+                        .map(|c| [c[0], c[1], c[2]]),
+                );
+            }
+            start += m;
+        }
+        (probs, cols)
+    }
+
+    fn chunk(
+        &self,
+        trees: &[TreeInput],
+        timings: &mut InferenceTimings,
+    ) -> Result<Vec<TreeCloud>, ModelError> {
+        let start = Instant::now();
+        let prepared = trees
+            .iter()
+            .map(|t| self.prepare(t))
+            .collect::<Result<Vec<_>, _>>()?;
+        // Preparing the inputs counts as the network's time.
+        timings.network_s += start.elapsed().as_secs_f64();
+        self.reconstruct_prepared(&prepared, timings)
+    }
+
+    /// Reconstructs prepared trees (the trainer's evaluation feeds its samples here).
+    pub fn reconstruct_prepared(
+        &self,
+        trees: &[PreparedTree],
+        timings: &mut InferenceTimings,
+    ) -> Result<Vec<TreeCloud>, ModelError> {
+        let p = &self.params;
+        let start = Instant::now();
+        let px = self.config.image_px;
+        let n = self.config.dsm_points;
+        for t in trees {
+            if t.dsm.len() != n || t.image.len() != 3 * px * px {
+                return Err(ModelError::InvalidInput {
+                    tree: t.id,
+                    reason: format!(
+                        "{} DSM points and {} image values; the network takes {n} and {}",
+                        t.dsm.len(),
+                        t.image.len(),
+                        3 * px * px
+                    ),
+                });
+            }
+        }
+        let flat: Vec<f32> = trees
+            .iter()
+            .flat_map(|d| d.dsm.iter().flatten().copied())
+            .collect();
+        let dsm_t =
+            Tensor::<3>::from_data(TensorData::new(flat, [trees.len(), n, 3]), &self.device);
+        let data: Vec<f32> = trees.iter().flat_map(|t| t.image.iter().copied()).collect();
+        let image = Tensor::<4>::from_data(
+            TensorData::new(data, [trees.len(), 3, px, px]),
+            &self.device,
+        );
+        let dsm: Vec<(&Vec<[f32; 3]>, UnitCube)> = trees.iter().map(|t| (&t.dsm, t.cube)).collect();
+        let mut rngs: Vec<ChaCha8Rng> = trees
+            .iter()
+            .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
+            .collect();
+        // The encoders run once per tree; every decoder pass shares the latent.
+        let enc = self.network.encode_all(image, dsm_t);
+        let local: Vec<LocalGeometry> = if self.network.is_local() {
+            trees
+                .iter()
+                .map(|t| LocalGeometry::new(&t.chm, t.cube, t.image_frame))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        // Pass 1: the whole grid; then each refinement splits the most probable cells.
+        let mut level = CellLevel::grid(p.coarse_side());
+        let mut cells: Vec<Vec<[u32; 3]>> = vec![level.all_cells(); trees.len()];
+        let mut pools: Vec<Vec<Scored>> = vec![Vec::with_capacity(p.query_count()); trees.len()];
+        for pass in 0..=p.fine_queries.len() {
+            if pass > 0 {
+                let n = p.fine_queries[pass - 1];
+                // The previous pass's queries are the last cells.len() of each pool.
+                cells = cells
+                    .iter()
+                    .zip(&pools)
+                    .map(|(c, pool)| level.split_best(c, &pool[pool.len() - c.len()..], n))
+                    .collect();
+                level = level.finer();
+            }
+            let queries: Vec<Vec<[f32; 3]>> = cells
+                .iter()
+                .zip(rngs.iter_mut())
+                .map(|(c, rng)| level.jittered(c, rng))
+                .collect();
+            let (prob, col) = self.decode(&enc, &queries, &local);
+            for (((pool, q), pr), c) in pools.iter_mut().zip(queries).zip(prob).zip(col) {
+                pool.extend(q.into_iter().zip(pr).zip(c).map(|((q, pr), c)| (pr, q, c)));
+            }
+        }
+        let network_done = Instant::now();
+        timings.network_s += (network_done - start).as_secs_f64();
+        // Post-processing, one tree per task.
+        let jobs: Vec<(usize, ChaCha8Rng, Vec<_>)> = rngs
+            .into_iter()
+            .zip(pools)
+            .enumerate()
+            .map(|(i, (rng, pool))| (i, rng, pool))
+            .collect();
+        let out = jobs.into_par_iter().map(|(i, mut rng, mut pool)| {
+            let t = &trees[i];
+            if let Some(margin) = p.dsm_envelope_margin {
+                let envelope = DsmEnvelope::of(dsm[i].0);
+                pool.retain(|(_, q, _)| envelope.admits(q, margin));
+            }
+            let cube = dsm[i].1;
+            let envelope = p.height_envelope.then(|| HeightEnvelope::new(&t.chm));
+            if let Some(env) = &envelope {
+                pool.retain(|(_, q, _)| {
+                    env.admits(cube.invert(q.map(f64::from)).map(|v| v as f32))
+                });
+            }
+            let hull = hull_volume(dsm[i].0);
+            let k = ((p.k_per_volume * hull) as usize)
+                .clamp(p.k_min, p.k_max)
+                .min(pool.len());
+            pool.select_nth_unstable_by(k.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
+            pool.truncate(k);
+            pool.sort_by(|a, b| {
+                b.0.total_cmp(&a.0)
+                    .then(a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
+            });
+            let metres: Vec<([f32; 3], [f32; 3])> = pool
+                .iter()
+                .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
+                .collect();
+            let hull_m3 = hull * cube.scale.powi(3);
+            let surface = (p.surface_fraction > 0.0).then_some(&t.chm);
+            let mut cloud = finish(
+                t.id,
+                &metres,
+                hull_m3,
+                surface,
+                envelope.as_ref(),
+                p,
+                &mut rng,
+            );
+            if p.colour_match {
+                let crop = image_from_data(&t.image, px);
+                if let Some(target) =
+                    crate::quality::ortho_crown_colour(&crop, t.image_frame, &t.chm)
+                {
+                    post::match_colours(&mut cloud, &t.chm, target);
+                }
+            }
+            cloud
+        });
+        let out: Vec<TreeCloud> = out.collect();
+        timings.post_s += network_done.elapsed().as_secs_f64();
+        timings.trees += trees.len();
+        Ok(out)
+    }
+}
+
+impl Reconstructor for NetworkReconstructor {
+    fn info(&self) -> &ModelInfo {
+        &self.info
+    }
+
+    fn input_spec(&self) -> InputSpec {
+        InputSpec::default()
+    }
+
+    fn reconstruct(&self, batch: &[TreeInput]) -> Result<Vec<TreeCloud>, ModelError> {
+        Ok(self.reconstruct_timed(batch)?.0)
+    }
+
+    fn reconstruct_split(
+        &self,
+        batch: &[TreeInput],
+    ) -> Result<(Vec<TreeCloud>, std::time::Duration), ModelError> {
+        let (clouds, t) = self.reconstruct_timed(batch)?;
+        Ok((
+            clouds,
+            std::time::Duration::from_secs_f64(t.post_s.max(0.0)),
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::network::Network;
+    use glam::Vec3;
+
+    fn tiny() -> ModelConfig {
+        ModelConfig {
+            dsm_points: 200,
+            decoder: vec![16, 8],
+            ..ModelConfig::tiny()
+        }
+    }
+
+    fn tree(id: u64) -> TreeInput {
+        crate::fixtures::crown(
+            id,
+            3.5,
+            9.0,
+            crate::fixtures::CrownShape::Cone,
+            [50, 110, 40],
+        )
+    }
+
+    fn engine() -> NetworkReconstructor {
+        let device = Device::flex();
+        let c = tiny();
+        let network = Network::new(&c, &device);
+        let weights = LoadedWeights {
+            network,
+            config: c,
+            version: "test".into(),
+        };
+        let mut e = NetworkReconstructor::new(weights, device, "cpu".into());
+        e.set_params(InferenceParams {
+            coarse_queries: 4096,
+            fine_queries: vec![2048],
+            k_min: 500,
+            k_max: 1500,
+            density_per_m3: 10.0,
+            surface_fraction: 0.0,
+            ..InferenceParams::default()
+        });
+        e
+    }
+
+    #[test]
+    fn clouds_stay_in_the_dsm_cube_with_unit_normals() {
+        let e = engine();
+        let out = e.reconstruct(&[tree(1), tree(2), tree(3)]).unwrap();
+        assert_eq!(out.len(), 3);
+        for c in &out {
+            assert!(c.len() >= 500, "{}", c.len());
+            assert_eq!(c.colours.len(), c.len());
+            for (p, n) in c.positions.iter().zip(&c.normals) {
+                // The DSM cube: x, y within the crown (3.5 m) plus a voxel, z within 0–9 m.
+                assert!(
+                    p[0].abs() <= 5.5 && p[1].abs() <= 5.5 && p[2] >= -1.0 && p[2] <= 10.5,
+                    "{p:?}"
+                );
+                assert!((Vec3::from_array(*n).length() - 1.0).abs() < 1e-3);
+            }
+        }
+        assert_eq!(out[0].id, 1);
+    }
+
+    #[test]
+    fn the_surface_fraction_adds_points_on_the_measured_crown_top() {
+        let mut e = engine();
+        // Without densification the plain cloud is the K selected points.
+        e.params.density_per_m3 = 0.0;
+        e.params.surface_gap_m = None;
+        e.params.surface_interpolated = false;
+        let plain = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        e.params.surface_fraction = 0.5;
+        let fused = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        let n = plain.len();
+        assert_eq!(fused.len(), n + (0.5 * n as f32).round() as usize);
+        // The network's part is unchanged; every added point lies over a crown cell of the
+        // CHM, at that cell's height.
+        assert_eq!(&fused.positions[..n], &plain.positions[..]);
+        let t = tree(1);
+        let chm = &t.chm;
+        for q in &fused.positions[n..] {
+            let col = ((q[0] - chm.origin[0]) / chm.cell_m).floor() as usize;
+            let row = ((chm.origin[1] - q[1]) / chm.cell_m).floor() as usize;
+            let i = row * chm.width + col;
+            assert!(chm.crown[i], "{q:?} outside the crown");
+            let h = chm.heights[i];
+            assert!((q[2] - h).abs() < 1e-6 && h > 0.0, "{q:?} vs {h}");
+        }
+    }
+
+    #[test]
+    fn every_point_lies_under_the_measured_surface_and_within_a_cell_of_the_crown() {
+        let mut e = engine();
+        e.params.surface_fraction = 0.5;
+        let t = tree(3);
+        let env = HeightEnvelope::new(&t.chm);
+        let out = e.reconstruct(std::slice::from_ref(&t)).unwrap().remove(0);
+        assert!(out.len() > 500, "{}", out.len());
+        assert!(out.positions.iter().all(|q| env.admits(*q)));
+        // Without the envelope, an untrained network's points spread over the whole cube.
+        e.params.height_envelope = false;
+        let loose = e.reconstruct(&[t]).unwrap().remove(0);
+        assert!(loose.positions.iter().any(|q| !env.admits(*q)));
+    }
+
+    #[test]
+    fn a_locally_conditioned_network_reconstructs_within_the_envelope() {
+        let device = Device::flex();
+        let c = ModelConfig {
+            height_features: true,
+            pixel_features: true,
+            ..tiny()
+        };
+        let weights = LoadedWeights {
+            network: Network::new(&c, &device),
+            config: c,
+            version: "local".into(),
+        };
+        let mut e = NetworkReconstructor::new(weights, device, "cpu".into());
+        e.set_params(engine().params().clone());
+        let t = tree(5);
+        let env = HeightEnvelope::new(&t.chm);
+        let cone = e.reconstruct(std::slice::from_ref(&t)).unwrap().remove(0);
+        assert!(cone.len() >= 500, "{}", cone.len());
+        assert!(cone.positions.iter().all(|q| env.admits(*q)));
+        // The same in a batch beside another tree.
+        e.params.batch = 2;
+        let both = e.reconstruct(&[tree(6), t]).unwrap();
+        assert_eq!(both[1].positions, cone.positions);
+    }
+
+    #[test]
+    fn the_surface_gap_keeps_only_observed_points_near_the_network_cloud() {
+        let mut e = engine();
+        e.params.surface_fraction = 0.5;
+        e.params.surface_gap_m = None;
+        let all = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        e.params.surface_gap_m = Some(0.2);
+        let near = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        e.params.surface_fraction = 0.0;
+        let plain = e.reconstruct(&[tree(1)]).unwrap().remove(0);
+        let n = plain.len();
+        assert_eq!(&near.positions[..n], &plain.positions[..]);
+        assert!(near.len() < all.len(), "{} of {}", near.len(), all.len());
+        // Every observed point kept lies within the gap of the network's cloud.
+        for q in &near.positions[n..] {
+            let d2 = plain
+                .positions
+                .iter()
+                .map(|p| (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f32>())
+                .fold(f32::INFINITY, f32::min);
+            assert!(d2 <= 0.2 * 0.2 + 1e-6, "{q:?} at {} m", d2.sqrt());
+        }
+    }
+
+    #[test]
+    fn the_version_follows_the_settings_that_change_the_points() {
+        let mut e = engine();
+        let v = e.info().version.clone();
+        assert!(
+            v.starts_with("test-") && v.len() == "test-".len() + 8,
+            "{v}"
+        );
+        // How the work is cut changes nothing.
+        e.set_params(InferenceParams {
+            batch: 3,
+            decode_rows: 1000,
+            ..e.params().clone()
+        });
+        assert_eq!(e.info().version, v);
+        // Any setting that changes the points changes the version.
+        e.set_params(InferenceParams {
+            k_max: 1499,
+            ..e.params().clone()
+        });
+        assert_ne!(e.info().version, v);
+        e.set_params(InferenceParams {
+            k_max: 1500,
+            surface_gap_m: Some(1.0),
+            ..e.params().clone()
+        });
+        assert_ne!(e.info().version, v);
+    }
+
+    #[test]
+    fn top_k_follows_the_hull_volume() {
+        // Without densification a tree keeps exactly K = clamp(k_per_volume × hull, k_min,
+        // k_max) points, K growing with the DSM hull's volume (unit-cube units).
+        let mut e = engine();
+        e.params.density_per_m3 = 0.0;
+        e.params.k_per_volume = 5_000.0;
+        e.params.k_min = 100;
+        e.params.k_max = 5_000;
+        let t = tree(4);
+        let prepared = e.prepare(&t).unwrap();
+        let hull = hull_volume(&prepared.dsm);
+        assert!(hull > 0.01, "{hull}");
+        let want = ((5_000.0 * hull) as usize).clamp(100, 5_000);
+        let out = e.reconstruct(&[t]).unwrap();
+        assert_eq!(out[0].len(), want);
+        e.params.k_max = 150;
+        assert_eq!(e.reconstruct(&[tree(4)]).unwrap()[0].len(), 150);
+    }
+
+    #[test]
+    fn deterministic_and_independent_of_batching() {
+        let mut e = engine();
+        let a = e.reconstruct(&[tree(7)]).unwrap();
+        e.params.batch = 2;
+        let b = e.reconstruct(&[tree(8), tree(7)]).unwrap();
+        assert_eq!(a[0].positions, b[1].positions);
+    }
+}

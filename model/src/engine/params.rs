@@ -1,0 +1,180 @@
+//! Inference settings and the compute device: how many queries, how many points are kept,
+//! the densification and the observed surface; which backend serves the network.
+
+use burn::prelude::*;
+
+use crate::ModelError;
+
+/// How inference samples and keeps points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InferenceParams {
+    /// Trees per forward pass.
+    pub batch: usize,
+    /// First-pass queries per tree: a grid of side ⌈∛coarse_queries⌉, one jittered query
+    /// per cell.
+    pub coarse_queries: usize,
+    /// Refinement passes, queries per tree in each: a pass splits the ⌈n / 8⌉ most probable
+    /// cells of the previous pass into 2 × 2 × 2 children, one jittered query per child (so
+    /// a pass asks 8 × ⌈n / 8⌉ queries at twice the previous resolution).
+    pub fine_queries: Vec<usize>,
+    /// K = clamp(k_per_volume × hull volume in unit-cube units, k_min, k_max).
+    pub k_per_volume: f64,
+    pub k_min: usize,
+    pub k_max: usize,
+    /// Points per cubic metre of crown hull after densification (0: no densification).
+    pub density_per_m3: f64,
+    /// Neighbours for the PCA normals.
+    pub normal_neighbours: usize,
+    /// Rows (trees × queries) per decoder pass.
+    pub decode_rows: usize,
+    /// Keep only query points under the DSM's upper envelope (see [`DsmEnvelope`]), at most
+    /// this far above it in unit-cube units; None keeps every query (the paper's top-K).
+    pub dsm_envelope_margin: Option<f32>,
+    /// Observed crown surface added to each cloud: this many points per selected (top-K)
+    /// point, sampled over the DSM's crown cells at their measured heights (coloured like
+    /// the densified points, from the nearest selected point). The DSM measures the crown's
+    /// top and outline; the network supplies what it cannot see. 0: the network's points
+    /// only (the paper's method). Default 0.6 within 5 m, chosen on a selection set
+    /// (docs/evaluation.md).
+    pub surface_fraction: f32,
+    /// With the observed surface: keep only its points within this many metres of a
+    /// selected network point (None: all of them). Drops the crown cells far from the crown
+    /// the network draws, which cost Chamfer distance (CD 1.7 m² without a gap, 1.0 within
+    /// 5 m, on the selection set), and keeps the measured outline the network's crowns fall
+    /// short of (their median radius is 18 % under the ground truth's).
+    pub surface_gap_m: Option<f32>,
+    /// The observed surface's points on the crown surface interpolated between crown cells
+    /// (bilinear, a cell's outside neighbours taking its own height) instead of flat at each
+    /// cell's height (terraces: "planks" in side views).
+    pub surface_interpolated: bool,
+    /// Keep only points under the measured surface and within one cell of the crown
+    /// ([`crate::HeightEnvelope`]): queries before top-K, and every added point.
+    pub height_envelope: bool,
+    /// Match the cloud's top-view colour to the orthophoto's crown pixels (per-channel
+    /// gains, see `post::match_colours`).
+    pub colour_match: bool,
+}
+
+impl Default for InferenceParams {
+    fn default() -> Self {
+        Self {
+            batch: 8,
+            coarse_queries: COARSE_DEFAULT,
+            fine_queries: FINE_DEFAULT.to_vec(),
+            k_per_volume: 50_000.0,
+            k_min: 5_000,
+            k_max: 12_000,
+            density_per_m3: 30.0,
+            normal_neighbours: 12,
+            decode_rows: 16_384,
+            dsm_envelope_margin: None,
+            surface_fraction: 0.6,
+            surface_gap_m: Some(5.0),
+            surface_interpolated: true,
+            height_envelope: true,
+            colour_match: true,
+        }
+    }
+}
+
+impl InferenceParams {
+    /// Queries per tree over all passes (the first pass is a full grid of side
+    /// ⌈∛coarse_queries⌉, each refinement a multiple of 8).
+    pub fn query_count(&self) -> usize {
+        self.coarse_side().pow(3)
+            + self
+                .fine_queries
+                .iter()
+                .map(|n| 8 * n.div_ceil(8))
+                .sum::<usize>()
+    }
+
+    pub(crate) fn coarse_side(&self) -> usize {
+        (self.coarse_queries as f64).cbrt().ceil() as usize
+    }
+
+    /// The version of the outputs of weights `weights_version` under these settings:
+    /// `<weights>-<settings>`, 8 hex digits of SHA-256 over every setting that changes the
+    /// points (all but `batch` and `decode_rows`, which only change how the work is cut),
+    /// so that a cache keyed by it never serves a tile made under other settings.
+    pub fn version_of(&self, weights_version: &str) -> String {
+        use sha2::{Digest, Sha256};
+        let outputs = Self {
+            batch: 0,
+            decode_rows: 0,
+            ..self.clone()
+        };
+        let digest = Sha256::digest(format!("{outputs:?}").as_bytes());
+        let hex: String = digest.iter().take(4).map(|b| format!("{b:02x}")).collect();
+        format!("{weights_version}-{hex}")
+    }
+}
+
+/// The engine's default first pass: a 16³ grid.
+pub(crate) const COARSE_DEFAULT: usize = 4_096;
+/// The engine's default refinements: the best 768 cells of the 16³ grid split (32³
+/// resolution where the crown is), then the best 768 of those (64³): 16 384 queries per
+/// tree in all. Chosen on the tuning set (`target/tune-data`, seed 3), see
+/// docs/benchmarks.md: a third of the 49 152 queries of the scheme before (a 32³ grid plus
+/// 16 384 around its best points), and better on every metric there.
+pub(crate) const FINE_DEFAULT: [usize; 2] = [6_144, 6_144];
+
+/// Which compute backend serves the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendChoice {
+    /// wgpu when the adapter is a real GPU, else the CPU.
+    #[default]
+    Auto,
+    Wgpu,
+    Cpu,
+}
+
+/// The chosen device and how it was chosen (for `/readyz` and `/metrics`).
+pub fn choose_device(choice: BackendChoice) -> Result<(Device, String), ModelError> {
+    match choice {
+        BackendChoice::Cpu => Ok((Device::flex(), "cpu (burn flex)".into())),
+        BackendChoice::Wgpu | BackendChoice::Auto => wgpu_device(choice),
+    }
+}
+
+#[cfg(feature = "wgpu")]
+fn wgpu_device(choice: BackendChoice) -> Result<(Device, String), ModelError> {
+    use burn::tensor::wgpu::wgpu::DeviceType;
+    match Device::wgpu_options()
+        .device_kind(DeviceKind::DefaultDevice)
+        .init_with_setup()
+    {
+        Ok((device, setup)) => {
+            let info = setup.adapter.get_info();
+            let software = info.device_type == DeviceType::Cpu;
+            let label = format!(
+                "wgpu ({}, {:?}, {:?})",
+                info.name, info.device_type, info.backend
+            );
+            if software && choice == BackendChoice::Auto {
+                // A software adapter (Mesa lavapipe) runs 10–60× slower than flex here.
+                return Ok((
+                    Device::flex(),
+                    format!("cpu (burn flex; {label} is a software adapter)"),
+                ));
+            }
+            Ok((device, label))
+        }
+        Err(e) if choice == BackendChoice::Auto => Ok((
+            Device::flex(),
+            format!("cpu (burn flex; no wgpu adapter: {e})"),
+        )),
+        Err(e) => Err(ModelError::Backend(format!("wgpu: {e}"))),
+    }
+}
+
+#[cfg(not(feature = "wgpu"))]
+fn wgpu_device(choice: BackendChoice) -> Result<(Device, String), ModelError> {
+    match choice {
+        BackendChoice::Wgpu => Err(ModelError::Backend(
+            "this build has no wgpu backend (feature `wgpu`)".into(),
+        )),
+        _ => Ok((Device::flex(), "cpu (burn flex; built without wgpu)".into())),
+    }
+}

@@ -1,0 +1,281 @@
+//! Where the network is asked: the coarse-to-fine query cells over the unit cube, and the
+//! DSM's upper envelope that can restrict them.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::HeightPatch;
+
+/// The measured surface as a hard envelope, in metres: a tree lies under its DSM and within
+/// its crown. A point is admitted when its cell is a crown cell or touches one (the crown's
+/// footprint grown by one cell) and it lies at most half a cell (and at most 0.5 m) above
+/// that cell's measured height, and no more than that below the ground.
+#[derive(Debug, Clone)]
+pub struct HeightEnvelope {
+    cell_m: f32,
+    width: usize,
+    height: usize,
+    origin: [f32; 2],
+    /// Highest admitted z per cell; −∞ outside the grown footprint.
+    top: Vec<f32>,
+}
+
+impl HeightEnvelope {
+    pub fn new(patch: &HeightPatch) -> Self {
+        let (w, h) = (patch.width, patch.height);
+        let margin = Self::margin(patch.cell_m);
+        let near_crown = |col: usize, row: usize| {
+            (row.saturating_sub(1)..(row + 2).min(h))
+                .any(|r| (col.saturating_sub(1)..(col + 2).min(w)).any(|c| patch.crown[r * w + c]))
+        };
+        let top = (0..w * h)
+            .map(|i| {
+                if near_crown(i % w, i / w) {
+                    patch.heights[i] + margin
+                } else {
+                    f32::NEG_INFINITY
+                }
+            })
+            .collect();
+        Self {
+            cell_m: patch.cell_m,
+            width: w,
+            height: h,
+            origin: patch.origin,
+            top,
+        }
+    }
+
+    /// How far above a cell's measured height a point may lie: half a cell, at most 0.5 m.
+    pub fn margin(cell_m: f32) -> f32 {
+        (0.5 * cell_m).min(0.5)
+    }
+
+    /// Whether a point (local metres) lies inside the envelope.
+    pub fn admits(&self, p: [f32; 3]) -> bool {
+        let col = ((p[0] - self.origin[0]) / self.cell_m).floor();
+        let row = ((self.origin[1] - p[1]) / self.cell_m).floor();
+        if col < 0.0 || row < 0.0 || col >= self.width as f32 || row >= self.height as f32 {
+            return false;
+        }
+        let top = self.top[row as usize * self.width + col as usize];
+        p[2] <= top && p[2] >= -Self::margin(self.cell_m)
+    }
+}
+
+/// The DSM's upper envelope in the unit cube: a tree lies under its surface model and
+/// inside its footprint. From the DSM volume points on a grid of
+/// [`DsmEnvelope::CELLS`]² columns: a column's top is the highest DSM point in it and its 8
+/// neighbours (the dilation makes up for the volume points' sparse tops and for crown edges
+/// that fall between columns); a column with no DSM point within one column is outside.
+#[derive(Debug, Clone)]
+pub struct DsmEnvelope {
+    top: Vec<f32>,
+}
+
+impl DsmEnvelope {
+    /// Columns per side: about one 1 m DSM cell of a 24 m tree.
+    pub const CELLS: usize = 24;
+
+    fn cell(v: f32) -> usize {
+        ((v * Self::CELLS as f32).floor().max(0.0) as usize).min(Self::CELLS - 1)
+    }
+
+    pub fn of(dsm: &[[f32; 3]]) -> Self {
+        let n = Self::CELLS;
+        let mut highest = vec![f32::NEG_INFINITY; n * n];
+        for q in dsm {
+            let c = Self::cell(q[1]) * n + Self::cell(q[0]);
+            highest[c] = highest[c].max(q[2]);
+        }
+        let mut top = vec![f32::NEG_INFINITY; n * n];
+        for row in 0..n {
+            for col in 0..n {
+                for r in row.saturating_sub(1)..(row + 2).min(n) {
+                    for c in col.saturating_sub(1)..(col + 2).min(n) {
+                        top[row * n + col] = top[row * n + col].max(highest[r * n + c]);
+                    }
+                }
+            }
+        }
+        Self { top }
+    }
+
+    /// Whether `q` is inside the footprint and at most `margin` above the envelope.
+    pub fn admits(&self, q: &[f32; 3], margin: f32) -> bool {
+        q[2] <= self.top[Self::cell(q[1]) * Self::CELLS + Self::cell(q[0])] + margin
+    }
+}
+
+/// A query with its occupancy probability and colour.
+pub(crate) type Scored = (f32, [f32; 3], [f32; 3]);
+
+/// One resolution of the coarse-to-fine query scheme: cells of side 1 / `res` of the unit
+/// cube, addressed by integer coordinates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct CellLevel {
+    pub(crate) res: u32,
+}
+
+impl CellLevel {
+    pub(crate) fn grid(side: usize) -> Self {
+        Self {
+            res: side.max(1) as u32,
+        }
+    }
+
+    pub(crate) fn finer(self) -> Self {
+        Self { res: self.res * 2 }
+    }
+
+    /// Every cell of the level, x fastest.
+    pub(crate) fn all_cells(&self) -> Vec<[u32; 3]> {
+        let r = self.res;
+        (0..r)
+            .flat_map(|z| (0..r).flat_map(move |y| (0..r).map(move |x| [x, y, z])))
+            .collect()
+    }
+
+    /// One uniformly jittered query in each cell.
+    pub(crate) fn jittered(&self, cells: &[[u32; 3]], rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
+        let s = self.res as f32;
+        cells
+            .iter()
+            .map(|c| c.map(|v| (v as f32 + rng.random::<f32>()) / s))
+            .collect()
+    }
+
+    /// The children (next level) of the ⌈n / 8⌉ cells whose queries `scored` (probability
+    /// first, in the order of `cells`) are the most probable; ties keep the lower index.
+    pub(crate) fn split_best(
+        &self,
+        cells: &[[u32; 3]],
+        scored: &[Scored],
+        n: usize,
+    ) -> Vec<[u32; 3]> {
+        let keep = n.div_ceil(8).clamp(1, cells.len());
+        let mut order: Vec<usize> = (0..cells.len()).collect();
+        order.select_nth_unstable_by(keep - 1, |a, b| {
+            scored[*b].0.total_cmp(&scored[*a].0).then(a.cmp(b))
+        });
+        order.truncate(keep);
+        order.sort_unstable();
+        order
+            .into_iter()
+            .flat_map(|i| {
+                let [x, y, z] = cells[i];
+                (0..8u32).map(move |k| [2 * x + (k & 1), 2 * y + (k >> 1 & 1), 2 * z + (k >> 2)])
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::InferenceParams;
+    use rand::SeedableRng;
+
+    #[test]
+    fn the_height_envelope_admits_the_crown_under_its_surface_and_one_cell_around() {
+        // A 5 × 5 patch of 1 m cells; one crown cell of 6 m in the middle, a 9 m neighbour
+        // in the corner.
+        let mut heights = vec![0.0; 25];
+        let mut crown = vec![false; 25];
+        heights[12] = 6.0;
+        crown[12] = true;
+        heights[0] = 9.0;
+        let e = HeightEnvelope::new(&HeightPatch {
+            cell_m: 1.0,
+            width: 5,
+            height: 5,
+            origin: [-2.5, 2.5],
+            heights,
+            crown,
+        });
+        assert!(e.admits([0.0, 0.0, 6.4]));
+        assert!(!e.admits([0.0, 0.0, 6.6]), "more than half a cell above");
+        assert!(!e.admits([0.0, 0.0, -0.6]), "under the ground");
+        // The ring around the crown: admitted up to its own height + half a cell.
+        assert!(e.admits([1.0, 0.0, 0.4]));
+        assert!(!e.admits([1.0, 0.0, 3.0]));
+        // Two cells out (the tall neighbour): outside the footprint; outside the patch too.
+        assert!(!e.admits([-2.0, 2.0, 1.0]));
+        assert!(!e.admits([10.0, 0.0, 1.0]));
+    }
+
+    #[test]
+    fn the_dsm_envelope_keeps_the_crown_and_drops_what_floats_or_strays() {
+        // A column of DSM points up to 0.5 at x, y ∈ [0.4, 0.6).
+        let mut dsm: Vec<[f32; 3]> = vec![];
+        for x in 0..20 {
+            for y in 0..20 {
+                for z in [0.0, 0.25, 0.5] {
+                    dsm.push([0.4 + 0.01 * x as f32, 0.4 + 0.01 * y as f32, z]);
+                }
+            }
+        }
+        let e = DsmEnvelope::of(&dsm);
+        assert!(e.admits(&[0.5, 0.5, 0.3], 0.0));
+        assert!(e.admits(&[0.5, 0.5, 0.51], 0.02));
+        assert!(!e.admits(&[0.5, 0.5, 0.6], 0.02), "above the surface");
+        assert!(!e.admits(&[0.1, 0.9, 0.1], 0.02), "outside the footprint");
+        // The footprint covers columns 9..=14: column 15 is still in (dilation), 16 not.
+        let centre = |c: f32| (c + 0.5) / DsmEnvelope::CELLS as f32;
+        assert!(e.admits(&[centre(14.0), 0.5, 0.2], 0.0));
+        assert!(e.admits(&[centre(15.0), 0.5, 0.2], 0.0));
+        assert!(!e.admits(&[centre(16.0), 0.5, 0.2], 0.0));
+        // Every DSM point is under the envelope it makes.
+        assert!(dsm.iter().all(|q| e.admits(q, 0.0)));
+    }
+
+    #[test]
+    fn refinement_splits_the_most_probable_cells_into_their_children() {
+        let level = CellLevel::grid(4);
+        let cells = level.all_cells();
+        assert_eq!(cells.len(), 64);
+        assert_eq!(cells[1], [1, 0, 0]);
+        assert_eq!(cells[4], [0, 1, 0]);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let q = level.jittered(&cells, &mut rng);
+        for (c, q) in cells.iter().zip(&q) {
+            for a in 0..3 {
+                assert!(q[a] >= c[a] as f32 / 4.0 && q[a] < (c[a] + 1) as f32 / 4.0);
+            }
+        }
+        // Probable: the cells with z = 3 (the crown's top), most of all x = 0 there.
+        let scored: Vec<(f32, [f32; 3], [f32; 3])> = cells
+            .iter()
+            .zip(&q)
+            .map(|(c, q)| {
+                let p = if c[2] == 3 {
+                    0.5 + 0.1 * (c[0] == 0) as u8 as f32
+                } else {
+                    0.01
+                };
+                (p, *q, [0.0; 3])
+            })
+            .collect();
+        // 30 queries → the 4 best cells (x = 0, z = 3) → 32 children at resolution 8.
+        let children = level.split_best(&cells, &scored, 30);
+        assert_eq!(children.len(), 32);
+        let finer = level.finer();
+        assert_eq!(finer.res, 8);
+        for ch in &children {
+            assert!(ch[0] <= 1 && ch[2] >= 6, "{ch:?}");
+        }
+        let mut uniq = children.clone();
+        uniq.sort();
+        uniq.dedup();
+        assert_eq!(uniq.len(), 32, "every child once");
+        // Asking for more than there are: every cell, each split.
+        assert_eq!(level.split_best(&cells, &scored, 10_000).len(), 64 * 8);
+        // The engine's query count adds the refinements as multiples of 8.
+        let p = InferenceParams {
+            coarse_queries: 4096,
+            fine_queries: vec![30, 16],
+            ..InferenceParams::default()
+        };
+        assert_eq!(p.query_count(), 4096 + 32 + 16);
+    }
+}

@@ -1,0 +1,308 @@
+//! Local conditioning: per query, where it lies relative to the measured crown (height-aligned
+//! features) and where it falls in the orthophoto (bilinear taps into a feature map). Computed
+//! outside the network's graph from the tree's height patch, its DSM cube and the crop's
+//! footprint, the same way for training samples and served trees.
+
+use crate::{HeightPatch, UnitCube};
+
+/// Height-aligned features per query: the crown surface's height at the query's (x, y) in
+/// the unit cube, the query's depth below it, the crown mask there and the signed distance to
+/// the crown outline (cube units, positive inside).
+pub const HEIGHT_FEATURES: usize = 4;
+
+/// Bilinear taps per query into a feature map.
+pub const TAPS: usize = 4;
+
+/// Where an orthophoto crop lies in the tree's frame: its north-west corner and side, metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImageFrame {
+    pub west: f32,
+    pub north: f32,
+    pub side_m: f32,
+}
+
+impl ImageFrame {
+    /// A square crop centred on the origin with half side `half_extent_m` (a [`crate::TreeInput`]'s).
+    pub fn centred(half_extent_m: f32) -> Self {
+        Self {
+            west: -half_extent_m,
+            north: half_extent_m,
+            side_m: 2.0 * half_extent_m,
+        }
+    }
+}
+
+/// One tree's geometry for the local features: the crown's surface, mask and signed distance
+/// to the outline on the height patch's grid, the DSM cube the queries live in, and the crop.
+#[derive(Debug, Clone)]
+pub struct LocalGeometry {
+    cell_m: f32,
+    width: usize,
+    height: usize,
+    origin: [f32; 2],
+    /// Canopy height over crown cells, 0 elsewhere (metres).
+    surface: Vec<f32>,
+    mask: Vec<f32>,
+    /// Signed distance from each cell centre to the crown outline, metres (+ inside).
+    sdf: Vec<f32>,
+    cube: UnitCube,
+    image: ImageFrame,
+}
+
+impl LocalGeometry {
+    pub fn new(patch: &HeightPatch, cube: UnitCube, image: ImageFrame) -> Self {
+        let n = patch.width * patch.height;
+        let surface = (0..n)
+            .map(|i| {
+                if patch.crown[i] {
+                    patch.heights[i]
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let mask = patch
+            .crown
+            .iter()
+            .map(|&c| f32::from(u8::from(c)))
+            .collect();
+        Self {
+            cell_m: patch.cell_m,
+            width: patch.width,
+            height: patch.height,
+            origin: patch.origin,
+            surface,
+            mask,
+            sdf: signed_distance(patch),
+            cube,
+            image,
+        }
+    }
+
+    /// The DSM cube queries are expressed in.
+    pub fn cube(&self) -> &UnitCube {
+        &self.cube
+    }
+
+    /// `grid` at local (x, y), bilinear between cell centres, clamped at the patch edge (as
+    /// [`HeightPatch::sample`]).
+    fn bilinear(&self, grid: &[f32], x: f32, y: f32) -> f32 {
+        let fc = ((x - self.origin[0]) / self.cell_m - 0.5).clamp(0.0, (self.width - 1) as f32);
+        let fr = ((self.origin[1] - y) / self.cell_m - 0.5).clamp(0.0, (self.height - 1) as f32);
+        let (c0, r0) = (fc.floor() as usize, fr.floor() as usize);
+        let (c1, r1) = ((c0 + 1).min(self.width - 1), (r0 + 1).min(self.height - 1));
+        let (tx, ty) = (fc - c0 as f32, fr - r0 as f32);
+        let g = |c: usize, r: usize| grid[r * self.width + c];
+        let top = g(c0, r0) * (1.0 - tx) + g(c1, r0) * tx;
+        let bottom = g(c0, r1) * (1.0 - tx) + g(c1, r1) * tx;
+        top * (1.0 - ty) + bottom * ty
+    }
+
+    /// The query's local (x, y) in metres.
+    fn ground(&self, q: [f32; 3]) -> [f32; 2] {
+        let m = self.cube.invert(q.map(f64::from));
+        [m[0] as f32, m[1] as f32]
+    }
+
+    /// The [`HEIGHT_FEATURES`] of a query in the unit cube.
+    pub fn height_features(&self, q: [f32; 3]) -> [f32; HEIGHT_FEATURES] {
+        let [x, y] = self.ground(q);
+        let s = self.bilinear(&self.surface, x, y) as f64;
+        let scale = self.cube.scale;
+        let s_unit = ((s - self.cube.centre[2]) / scale + 0.5) as f32;
+        let sdf = (self.bilinear(&self.sdf, x, y) as f64 / scale) as f32;
+        [
+            s_unit,
+            s_unit - q[2],
+            self.bilinear(&self.mask, x, y),
+            sdf.clamp(-1.0, 1.0),
+        ]
+    }
+
+    /// Bilinear taps of a query's ground position into a `side` × `side` map over the crop
+    /// (pixel centres at (i + 0.5) / side, clamped at the edge): flat indices and weights.
+    pub fn taps(&self, q: [f32; 3], side: usize) -> ([i64; TAPS], [f32; TAPS]) {
+        let [x, y] = self.ground(q);
+        let f = self.image;
+        let s = side as f32;
+        let max = (side - 1) as f32;
+        let u = ((x - f.west) / f.side_m * s - 0.5).clamp(0.0, max);
+        let v = ((f.north - y) / f.side_m * s - 0.5).clamp(0.0, max);
+        let (c0, r0) = (u.floor() as usize, v.floor() as usize);
+        let (c1, r1) = ((c0 + 1).min(side - 1), (r0 + 1).min(side - 1));
+        let (tx, ty) = (u - c0 as f32, v - r0 as f32);
+        let idx = |c: usize, r: usize| (r * side + c) as i64;
+        (
+            [idx(c0, r0), idx(c1, r0), idx(c0, r1), idx(c1, r1)],
+            [
+                (1.0 - tx) * (1.0 - ty),
+                tx * (1.0 - ty),
+                (1.0 - tx) * ty,
+                tx * ty,
+            ],
+        )
+    }
+}
+
+/// The local inputs of a batch of trees × queries, flat in the network's tensor order.
+#[derive(Debug, Clone, Default)]
+pub struct LocalBatch {
+    /// `[B, N, HEIGHT_FEATURES]`.
+    pub heights: Vec<f32>,
+    /// `[B, N · TAPS]` flat indices into the `side²` feature map.
+    pub taps: Vec<i64>,
+    /// `[B, N, TAPS]` bilinear weights.
+    pub weights: Vec<f32>,
+}
+
+impl LocalBatch {
+    /// Appends one tree's queries; `side` is the feature map's side (0: no pixel taps).
+    pub fn push(&mut self, g: &LocalGeometry, queries: &[[f32; 3]], side: usize) {
+        for q in queries {
+            self.heights.extend(g.height_features(*q));
+            if side > 0 {
+                let (i, w) = g.taps(*q, side);
+                self.taps.extend(i);
+                self.weights.extend(w);
+            }
+        }
+    }
+}
+
+/// Signed distance from each cell centre of the patch to the crown's outline, metres:
+/// half a cell plus the distance to the nearest centre of the other kind (inside cells
+/// positive, outside negative); ± the patch's diagonal when there is no other kind.
+fn signed_distance(p: &HeightPatch) -> Vec<f32> {
+    let (w, h) = (p.width, p.height);
+    // Only cells with a neighbour of the other kind can be another cell's nearest of that kind.
+    let boundary = |inside: bool| -> Vec<[f32; 2]> {
+        (0..w * h)
+            .filter(|&i| p.crown[i] == inside)
+            .filter(|&i| {
+                let (c, r) = ((i % w) as i64, (i / w) as i64);
+                [(-1, 0), (1, 0), (0, -1), (0, 1)].iter().any(|(dc, dr)| {
+                    let (cc, rr) = (c + dc, r + dr);
+                    cc >= 0
+                        && rr >= 0
+                        && (cc as usize) < w
+                        && (rr as usize) < h
+                        && p.crown[rr as usize * w + cc as usize] != inside
+                })
+            })
+            .map(|i| p.cell_centre(i % w, i / w))
+            .collect()
+    };
+    let (edge_in, edge_out) = (boundary(true), boundary(false));
+    let far = p.cell_m * ((w * w + h * h) as f32).sqrt();
+    (0..w * h)
+        .map(|i| {
+            let inside = p.crown[i];
+            let others = if inside { &edge_out } else { &edge_in };
+            let [x, y] = p.cell_centre(i % w, i / w);
+            let d = others
+                .iter()
+                .map(|o| ((o[0] - x).powi(2) + (o[1] - y).powi(2)).sqrt())
+                .fold(f32::INFINITY, f32::min);
+            let d = if d.is_finite() {
+                d - 0.5 * p.cell_m
+            } else {
+                far
+            };
+            if inside { d } else { -d }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 5 × 5 patch of 1 m cells centred on the origin; the middle 3 × 3 are crown, 6 m
+    /// in the middle and 3 m around it.
+    fn patch() -> HeightPatch {
+        let mut heights = vec![0.0; 25];
+        let mut crown = vec![false; 25];
+        for r in 1..4 {
+            for c in 1..4 {
+                heights[r * 5 + c] = if (r, c) == (2, 2) { 6.0 } else { 3.0 };
+                crown[r * 5 + c] = true;
+            }
+        }
+        // A neighbour's cell: tall but not this crown.
+        heights[0] = 9.0;
+        HeightPatch {
+            cell_m: 1.0,
+            width: 5,
+            height: 5,
+            origin: [-2.5, 2.5],
+            heights,
+            crown,
+        }
+    }
+
+    fn cube() -> UnitCube {
+        // Metres → cube: z = 0 … 10 m maps to 0 … 1.
+        UnitCube {
+            centre: [0.0, 0.0, 5.0],
+            scale: 10.0,
+        }
+    }
+
+    #[test]
+    fn height_features_follow_the_crown() {
+        let g = LocalGeometry::new(&patch(), cube(), ImageFrame::centred(2.5));
+        // Over the apex cell's centre, 2 m up: surface 6 m = 0.6, depth 0.4, inside.
+        let q = cube().apply([0.0, 0.0, 2.0]).map(|v| v as f32);
+        let f = g.height_features(q);
+        assert!((f[0] - 0.6).abs() < 1e-6, "{f:?}");
+        assert!((f[1] - 0.4).abs() < 1e-6, "{f:?}");
+        assert_eq!(f[2], 1.0);
+        // The apex cell's centre is 1.5 cells from the outline.
+        assert!((f[3] - 0.15).abs() < 1e-6, "{f:?}");
+        // Over the neighbour's cell (not crown): no surface, outside, negative distance.
+        let q = cube().apply([-2.0, 2.0, 1.0]).map(|v| v as f32);
+        let f = g.height_features(q);
+        assert!((f[0] - 0.0).abs() < 1e-6, "{f:?}");
+        assert!(f[1] < 0.0 && f[2].abs() < 1e-6 && f[3] < 0.0, "{f:?}");
+        // Half way between a crown edge centre and the cell outside it: on the outline.
+        let q = cube().apply([1.5, 0.0, 1.0]).map(|v| v as f32);
+        let f = g.height_features(q);
+        assert!(f[3].abs() < 1e-6 && (f[2] - 0.5).abs() < 1e-6, "{f:?}");
+    }
+
+    #[test]
+    fn taps_are_bilinear_and_stay_on_the_map() {
+        let g = LocalGeometry::new(&patch(), cube(), ImageFrame::centred(2.5));
+        // A 5 × 5 map over the 5 m crop: the origin is the centre of pixel (2, 2).
+        let q = cube().apply([0.0, 0.0, 1.0]).map(|v| v as f32);
+        let (i, w) = g.taps(q, 5);
+        assert_eq!(i[0], 12);
+        assert!((w[0] - 1.0).abs() < 1e-6 && w[1..].iter().all(|v| v.abs() < 1e-6));
+        // Half a pixel east: two taps, half each.
+        let q = cube().apply([0.5, 0.0, 1.0]).map(|v| v as f32);
+        let (i, w) = g.taps(q, 5);
+        assert_eq!(&i[..2], &[12, 13]);
+        assert!(
+            (w[0] - 0.5).abs() < 1e-6 && (w[1] - 0.5).abs() < 1e-6,
+            "{w:?}"
+        );
+        // Far outside: clamped to the north-west corner pixel, all the weight on it.
+        let q = cube().apply([-50.0, 50.0, 1.0]).map(|v| v as f32);
+        let (i, w) = g.taps(q, 5);
+        assert_eq!(i[0], 0);
+        assert!((w[0] - 1.0).abs() < 1e-6 && (w.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        let mut b = LocalBatch::default();
+        b.push(&g, &[q, q], 5);
+        assert_eq!((b.heights.len(), b.taps.len(), b.weights.len()), (8, 8, 8));
+    }
+
+    #[test]
+    fn signed_distance_without_an_outline_is_the_patch_size() {
+        let mut p = patch();
+        p.crown = vec![true; 25];
+        let sdf = signed_distance(&p);
+        assert!(sdf.iter().all(|&d| d > 5.0));
+        p.crown = vec![false; 25];
+        assert!(signed_distance(&p).iter().all(|&d| d < -5.0));
+    }
+}

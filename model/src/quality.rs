@@ -1,0 +1,302 @@
+//! Quality measures of a reconstructed tree against its own inputs, needing no ground truth
+//! (so they run on real data as on synthetic): the top view's footprint against the
+//! segmented crown, the share of points above the measured surface, the top view's colour
+//! against the orthophoto's crown pixels; and the crown-radius profile that is compared
+//! with a ground truth where there is one.
+
+use palette::color_difference::Ciede2000;
+use palette::{IntoColor, Lab, Srgb};
+use rustc_hash::FxHashSet;
+
+use crate::HeightPatch;
+use crate::local::ImageFrame;
+
+/// Heights at which the radius profile is measured.
+pub const PROFILE_BINS: usize = 10;
+
+/// The patch cell holding local (x, y), as signed (col, row): outside the patch too.
+fn cell_of(patch: &HeightPatch, x: f32, y: f32) -> (i64, i64) {
+    (
+        ((x - patch.origin[0]) / patch.cell_m).floor() as i64,
+        ((patch.origin[1] - y) / patch.cell_m).floor() as i64,
+    )
+}
+
+fn index_in(patch: &HeightPatch, (c, r): (i64, i64)) -> Option<usize> {
+    (c >= 0 && r >= 0 && (c as usize) < patch.width && (r as usize) < patch.height)
+        .then(|| r as usize * patch.width + c as usize)
+}
+
+/// Intersection over union of the cells the cloud covers seen from above and the crown's
+/// cells (cells outside the patch count as outside the crown).
+pub fn top_view_iou(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
+    let covered: FxHashSet<(i64, i64)> =
+        points.iter().map(|p| cell_of(patch, p[0], p[1])).collect();
+    let crown = patch.crown.iter().filter(|&&c| c).count();
+    let both = covered
+        .iter()
+        .filter(|&&cell| index_in(patch, cell).is_some_and(|i| patch.crown[i]))
+        .count();
+    let union = covered.len() + crown - both;
+    if union == 0 {
+        return 0.0;
+    }
+    both as f64 / union as f64
+}
+
+/// Share of points more than `margin_m` above the measured surface of their cell (the
+/// nearest edge cell for points off the patch).
+pub fn above_surface_share(points: &[[f32; 3]], patch: &HeightPatch, margin_m: f32) -> f64 {
+    if points.is_empty() {
+        return 0.0;
+    }
+    let above = points
+        .iter()
+        .filter(|p| {
+            let (c, r) = cell_of(patch, p[0], p[1]);
+            let c = c.clamp(0, patch.width as i64 - 1) as usize;
+            let r = r.clamp(0, patch.height as i64 - 1) as usize;
+            p[2] > patch.heights[r * patch.width + c] + margin_m
+        })
+        .count();
+    above as f64 / points.len() as f64
+}
+
+/// The mean colour of the cloud seen from above: the highest point of each crown cell the
+/// cloud covers. None when it covers none.
+pub fn top_view_colour(
+    points: &[[f32; 3]],
+    colours: &[[u8; 3]],
+    patch: &HeightPatch,
+) -> Option<[u8; 3]> {
+    let mut top: Vec<Option<(f32, [u8; 3])>> = vec![None; patch.width * patch.height];
+    for (p, c) in points.iter().zip(colours) {
+        let cell = index_in(patch, cell_of(patch, p[0], p[1])).filter(|&i| patch.crown[i]);
+        if let Some(i) = cell
+            && top[i].is_none_or(|(z, _)| p[2] > z)
+        {
+            top[i] = Some((p[2], *c));
+        }
+    }
+    mean_colour(top.into_iter().flatten().map(|(_, c)| c))
+}
+
+/// The mean colour of the orthophoto's pixels whose centres lie in crown cells.
+pub fn ortho_crown_colour(
+    ortho: &image::RgbImage,
+    frame: ImageFrame,
+    patch: &HeightPatch,
+) -> Option<[u8; 3]> {
+    let (w, h) = ortho.dimensions();
+    let (sx, sy) = (frame.side_m / w as f32, frame.side_m / h as f32);
+    mean_colour(ortho.enumerate_pixels().filter_map(|(x, y, p)| {
+        let gx = frame.west + (x as f32 + 0.5) * sx;
+        let gy = frame.north - (y as f32 + 0.5) * sy;
+        index_in(patch, cell_of(patch, gx, gy))
+            .filter(|&i| patch.crown[i])
+            .map(|_| p.0)
+    }))
+}
+
+fn mean_colour(colours: impl Iterator<Item = [u8; 3]>) -> Option<[u8; 3]> {
+    let (mut sum, mut n) = ([0.0f64; 3], 0usize);
+    for c in colours {
+        for k in 0..3 {
+            sum[k] += c[k] as f64;
+        }
+        n += 1;
+    }
+    (n > 0).then(|| sum.map(|s| (s / n as f64).round() as u8))
+}
+
+/// CIEDE2000 difference of two sRGB colours.
+pub fn delta_e00(a: [u8; 3], b: [u8; 3]) -> f64 {
+    let lab = |c: [u8; 3]| -> Lab {
+        Srgb::new(c[0], c[1], c[2])
+            .into_format::<f32>()
+            .into_color()
+    };
+    lab(a).difference(lab(b)) as f64
+}
+
+/// The crown's radius at [`PROFILE_BINS`] heights: the 90th percentile of the points'
+/// horizontal distance from the axis through `axis` (x, y), in equal height bins from the
+/// ground to the highest point; 0 for an empty bin.
+pub fn radius_profile(points: &[[f32; 3]], axis: [f32; 2]) -> [f32; PROFILE_BINS] {
+    let top = points.iter().map(|p| p[2]).fold(0.0f32, f32::max);
+    let mut bins: Vec<Vec<f32>> = vec![Vec::new(); PROFILE_BINS];
+    if top <= 0.0 {
+        return [0.0; PROFILE_BINS];
+    }
+    for p in points {
+        let b = ((p[2].max(0.0) / top) * PROFILE_BINS as f32) as usize;
+        let r = ((p[0] - axis[0]).powi(2) + (p[1] - axis[1]).powi(2)).sqrt();
+        bins[b.min(PROFILE_BINS - 1)].push(r);
+    }
+    let mut out = [0.0; PROFILE_BINS];
+    for (o, mut b) in out.iter_mut().zip(bins) {
+        if !b.is_empty() {
+            b.sort_by(f32::total_cmp);
+            *o = b[((b.len() - 1) as f32 * 0.9).round() as usize];
+        }
+    }
+    out
+}
+
+/// The crown radius: the 95th percentile of the points' horizontal distance from the axis.
+pub fn crown_radius(points: &[[f32; 3]], axis: [f32; 2]) -> f32 {
+    let mut r: Vec<f32> = points
+        .iter()
+        .map(|p| ((p[0] - axis[0]).powi(2) + (p[1] - axis[1]).powi(2)).sqrt())
+        .collect();
+    if r.is_empty() {
+        return 0.0;
+    }
+    r.sort_by(f32::total_cmp);
+    r[((r.len() - 1) as f32 * 0.95).round() as usize]
+}
+
+/// The median of the finite values (NaN when there is none).
+pub fn median(values: impl IntoIterator<Item = f64>) -> f64 {
+    let mut v: Vec<f64> = values.into_iter().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
+}
+
+/// Pearson's correlation of two profiles (0 when either is constant).
+pub fn correlation(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len().min(b.len()) as f64;
+    let ma = a.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let mb = b.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (&x, &y) in a.iter().zip(b) {
+        let (dx, dy) = (x as f64 - ma, y as f64 - mb);
+        sab += dx * dy;
+        saa += dx * dx;
+        sbb += dy * dy;
+    }
+    if saa <= 0.0 || sbb <= 0.0 {
+        return 0.0;
+    }
+    sab / (saa * sbb).sqrt()
+}
+
+/// The slope of a profile's radius against height in the crown's upper two thirds, metres
+/// of radius per bin (negative: the crown narrows upwards, as a conifer's does).
+pub fn upper_profile_slope(profile: &[f32; PROFILE_BINS]) -> f64 {
+    let lo = PROFILE_BINS / 3;
+    let xs: Vec<f32> = (lo..PROFILE_BINS).map(|i| i as f32).collect();
+    let ys = &profile[lo..];
+    let mx = xs.iter().sum::<f32>() / xs.len() as f32;
+    let my = ys.iter().sum::<f32>() / ys.len() as f32;
+    let num: f32 = xs.iter().zip(ys).map(|(x, y)| (x - mx) * (y - my)).sum();
+    let den: f32 = xs.iter().map(|x| (x - mx).powi(2)).sum();
+    (num / den) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn patch() -> HeightPatch {
+        // 4 × 4 cells of 1 m; the middle 2 × 2 are crown at 5 m.
+        let mut heights = vec![0.0; 16];
+        let mut crown = vec![false; 16];
+        for i in [5, 6, 9, 10] {
+            heights[i] = 5.0;
+            crown[i] = true;
+        }
+        HeightPatch {
+            cell_m: 1.0,
+            width: 4,
+            height: 4,
+            origin: [-2.0, 2.0],
+            heights,
+            crown,
+        }
+    }
+
+    #[test]
+    fn top_view_iou_counts_cells() {
+        let p = patch();
+        // One point in each crown cell: IoU 1.
+        let inside = [
+            [-0.5, 0.5, 4.0],
+            [0.5, 0.5, 4.0],
+            [-0.5, -0.5, 4.0],
+            [0.5, -0.5, 4.0],
+        ];
+        assert!((top_view_iou(&inside, &p) - 1.0).abs() < 1e-12);
+        // Two crown cells and two outside (one off the patch): 2 / 6.
+        let mixed = [
+            [-0.5, 0.5, 4.0],
+            [0.5, 0.5, 4.0],
+            [1.5, 1.5, 1.0],
+            [9.0, 9.0, 1.0],
+        ];
+        assert!((top_view_iou(&mixed, &p) - 2.0 / 6.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn points_above_the_surface_are_counted() {
+        let p = patch();
+        let pts = [
+            [0.5, 0.5, 5.4],
+            [0.5, 0.5, 5.6],
+            [1.5, 1.5, 0.6],
+            [-0.5, -0.5, 1.0],
+        ];
+        assert!((above_surface_share(&pts, &p, 0.5) - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn top_view_colour_takes_the_highest_point_per_crown_cell() {
+        let p = patch();
+        let pts = [
+            [0.5, 0.5, 5.0],
+            [0.5, 0.5, 2.0],
+            [-0.5, 0.5, 4.0],
+            [1.5, 1.5, 9.0],
+        ];
+        let cols = [[100, 0, 0], [0, 0, 0], [0, 100, 0], [255, 255, 255]];
+        assert_eq!(top_view_colour(&pts, &cols, &p), Some([50, 50, 0]));
+        let ortho = image::RgbImage::from_fn(4, 4, |x, y| {
+            if (1..3).contains(&x) && (1..3).contains(&y) {
+                image::Rgb([10, 200, 10])
+            } else {
+                image::Rgb([200, 200, 200])
+            }
+        });
+        let frame = ImageFrame::centred(2.0);
+        assert_eq!(ortho_crown_colour(&ortho, frame, &p), Some([10, 200, 10]));
+        assert!(delta_e00([10, 200, 10], [10, 200, 10]).abs() < 1e-9);
+        assert!(delta_e00([0, 0, 0], [255, 255, 255]) > 99.0);
+    }
+
+    #[test]
+    fn a_cone_narrows_upwards_and_correlates_with_itself() {
+        // A cone: radius 3 m at the ground to 0 at 10 m.
+        let mut pts = Vec::new();
+        for k in 0..2000 {
+            let z = (k % 100) as f32 * 0.1;
+            let r = 3.0 * (1.0 - z / 10.0);
+            let a = k as f32 * 0.7;
+            pts.push([r * a.cos(), r * a.sin(), z]);
+        }
+        let prof = radius_profile(&pts, [0.0, 0.0]);
+        assert!(prof.windows(2).all(|w| w[1] < w[0]), "{prof:?}");
+        assert!(upper_profile_slope(&prof) < -0.2);
+        assert!((correlation(&prof, &prof) - 1.0).abs() < 1e-9);
+        let flipped: Vec<f32> = prof.iter().rev().copied().collect();
+        assert!(correlation(&prof, &flipped) < -0.9);
+        assert!((crown_radius(&pts, [0.0, 0.0]) - 3.0).abs() < 0.4);
+    }
+}
