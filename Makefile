@@ -26,7 +26,7 @@ export TREEON_REAL_DATA
 ## open the URL it prints (the map viewer at /).
 demo: deps viewer build-release
 	@echo "treeon demo: the map viewer opens at http://$(LISTEN)/ once the server is up"
-	./target/release/treeon serve --listen $(LISTEN) --data-dir $(DATA_DIR) --viewer-dir viewer/dist --model model/weights/small
+	./target/release/treeon serve --listen $(LISTEN) --data-dir $(DATA_DIR) --viewer-dir viewer/dist --model model/weights/local
 
 ## Runs every test: Rust unit and integration tests, then the end-to-end suite.
 test: deps deps-test viewer
@@ -119,7 +119,7 @@ bench-serve: deps
 ## Cold tiles: every content tile of the demo region computed without a cache, by the
 ## shipped network on the CPU (MODEL=stand-in: the geometric stand-in), the time split per
 ## stage and the share outside inference (docs/benchmarks.md).
-MODEL ?= model/weights/small
+MODEL ?= model/weights/local
 bench-cold: deps
 	cargo build --release --locked -p treeon-server
 	TREEON_LOG=warn ./target/release/treeon bench cold --data-dir $(DATA_DIR) --model $(MODEL) --backend cpu

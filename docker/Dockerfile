@@ -44,7 +44,7 @@ COPY --from=build /src/model/weights /opt/treeon/weights
 USER treeon
 ENV TREEON_LISTEN=0.0.0.0:8080 \
     TREEON_DATA_DIR=/var/lib/treeon \
-    TREEON_MODEL=/opt/treeon/weights/small \
+    TREEON_MODEL=/opt/treeon/weights/local \
     TREEON_VIEWER_DIR=/usr/share/treeon/viewer \
     TREEON_LOG_FORMAT=json
 EXPOSE 8080

@@ -29,7 +29,7 @@ x-treeon: &treeon
     AWS_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-treeon}
     AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:-treeon-secret}
     # TREEON_CONFIG: /etc/treeon.toml
-    # TREEON_MODEL: /opt/treeon/weights/small
+    # TREEON_MODEL: /opt/treeon/weights/local
   volumes:
     # The data dir (the demo region, made on first start): server and seeders must see the
     # rasters at the same path, which is part of the data version in the cache key.

@@ -24,7 +24,7 @@ pub struct BenchColdArgs {
     pub data_dir: PathBuf,
     /// The network's folder (`config.json` + `model.safetensors`), or `stand-in` for the
     /// geometric stand-in (what `treeon serve` runs without `--model`).
-    #[arg(long, default_value = "model/weights/small")]
+    #[arg(long, default_value = "model/weights/local")]
     pub model: String,
     /// Compute backend of the network.
     #[arg(long, value_enum, default_value = "cpu")]

@@ -139,7 +139,8 @@ def test_grey_images_are_replicated(weights, tmp_path):
         Image.fromarray(np.repeat(p[:, :, None], 3, axis=2), "RGB").save(rgb[-1])
     a = run("lpips", "--weights", weights, *grey).stdout.strip()
     b = run("lpips", "--weights", weights, *rgb).stdout.strip()
-    assert a == b and float(a) > 0
+    # The same distance; printed floats may differ in the last digit (two code paths).
+    assert abs(float(a) - float(b)) <= 1e-6 * max(1.0, abs(float(b))) and float(a) > 0, (a, b)
 
 
 def test_bad_inputs_are_clear_errors(weights, tmp_path):

@@ -257,6 +257,8 @@ pub struct EvalOptions {
     pub surface_interpolated: Option<bool>,
     /// The engine's [`InferenceParams::colour_match`] (None: the engine's default).
     pub colour_match: Option<bool>,
+    /// The engine's [`InferenceParams::envelope_after_top_k`] (None: the engine's default).
+    pub envelope_after_top_k: Option<bool>,
 }
 
 impl Default for EvalOptions {
@@ -277,6 +279,7 @@ impl Default for EvalOptions {
             height_envelope: None,
             surface_interpolated: None,
             colour_match: None,
+            envelope_after_top_k: None,
         }
     }
 }
@@ -316,6 +319,7 @@ pub fn evaluate(
                 height_envelope: o.height_envelope.unwrap_or(d.height_envelope),
                 surface_interpolated: o.surface_interpolated.unwrap_or(d.surface_interpolated),
                 colour_match: o.colour_match.unwrap_or(d.colour_match),
+                envelope_after_top_k: o.envelope_after_top_k.unwrap_or(d.envelope_after_top_k),
                 ..d
             });
             (Some(e), px, pts)

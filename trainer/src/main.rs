@@ -218,6 +218,10 @@ enum Command {
         /// [default: the engine's, true].
         #[arg(long)]
         colour_match: Option<bool>,
+        /// Apply the envelope to the top-K points instead of the queries (true/false)
+        /// [default: the engine's, true].
+        #[arg(long)]
+        envelope_after_top_k: Option<bool>,
     },
     /// Writes the network in WEIGHTS (config.json + model.safetensors) as an ONNX file
     /// (opset 17; inputs image, dsm, queries; outputs coarse, logits, colours).
@@ -611,6 +615,7 @@ fn main() -> anyhow::Result<()> {
             envelope,
             surface_interpolated,
             colour_match,
+            envelope_after_top_k,
         } => {
             use treeon_trainer::eval::{
                 EvalOptions, Method, QUALITY_HEADER, SUMMARY_HEADER, evaluate, quality_row,
@@ -654,6 +659,7 @@ fn main() -> anyhow::Result<()> {
                 height_envelope: envelope,
                 surface_interpolated,
                 colour_match,
+                envelope_after_top_k,
             };
             let (summary, rows) = evaluate(&data, &method, &o)
                 .with_context(|| format!("evaluating on {}", data.display()))?;

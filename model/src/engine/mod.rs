@@ -365,17 +365,40 @@ impl NetworkReconstructor {
             }
             let cube = dsm[i].1;
             let envelope = p.height_envelope.then(|| HeightEnvelope::new(&t.chm));
-            if let Some(env) = &envelope {
-                pool.retain(|(_, q, _)| {
-                    env.admits(cube.invert(q.map(f64::from)).map(|v| v as f32))
-                });
-            }
+            let inside = |q: &[f32; 3]| {
+                envelope
+                    .as_ref()
+                    .is_none_or(|env| env.admits(cube.invert(q.map(f64::from)).map(|v| v as f32)))
+            };
             let hull = hull_volume(dsm[i].0);
-            let k = ((p.k_per_volume * hull) as usize)
-                .clamp(p.k_min, p.k_max)
-                .min(pool.len());
-            pool.select_nth_unstable_by(k.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
-            pool.truncate(k);
+            let k_of = |n: usize| {
+                ((p.k_per_volume * hull) as usize)
+                    .clamp(p.k_min, p.k_max)
+                    .min(n)
+            };
+            let top_k = |pool: &mut Vec<Scored>| {
+                let k = k_of(pool.len());
+                pool.select_nth_unstable_by(k.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
+                pool.truncate(k);
+            };
+            if p.envelope_after_top_k {
+                // The network's top-K inside the envelope; where the network strays so far
+                // that under half of them are inside (an untrained or lost network), K from
+                // inside instead.
+                let mut top = pool.clone();
+                top_k(&mut top);
+                let k = top.len();
+                top.retain(|(_, q, _)| inside(q));
+                if 2 * top.len() < k {
+                    pool.retain(|(_, q, _)| inside(q));
+                    top_k(&mut pool);
+                } else {
+                    pool = top;
+                }
+            } else {
+                pool.retain(|(_, q, _)| inside(q));
+                top_k(&mut pool);
+            }
             pool.sort_by(|a, b| {
                 b.0.total_cmp(&a.0)
                     .then(a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
@@ -630,6 +653,8 @@ mod tests {
         // k_max) points, K growing with the DSM hull's volume (unit-cube units).
         let mut e = engine();
         e.params.density_per_m3 = 0.0;
+        // The envelope would drop the untrained network's stray top-K points.
+        e.params.height_envelope = false;
         e.params.k_per_volume = 5_000.0;
         e.params.k_min = 100;
         e.params.k_max = 5_000;

@@ -34,7 +34,8 @@ pub struct InferenceParams {
     /// point, sampled over the DSM's crown cells at their measured heights (coloured like
     /// the densified points, from the nearest selected point). The DSM measures the crown's
     /// top and outline; the network supplies what it cannot see. 0: the network's points
-    /// only (the paper's method). Default 0.6 within 5 m, chosen on a selection set
+    /// only (the paper's method), the default since the `local` network (issue 15: on the
+    /// tuning set the surface no longer helps it); `small` was served with 0.6 within 5 m
     /// (docs/evaluation.md).
     pub surface_fraction: f32,
     /// With the observed surface: keep only its points within this many metres of a
@@ -50,6 +51,10 @@ pub struct InferenceParams {
     /// Keep only points under the measured surface and within one cell of the crown
     /// ([`crate::HeightEnvelope`]): queries before top-K, and every added point.
     pub height_envelope: bool,
+    /// Apply the envelope to the top-K points (fewer points where the network strays; the
+    /// default, better on every metric of the tuning set) instead of to the queries before
+    /// top-K (K points from inside it).
+    pub envelope_after_top_k: bool,
     /// Match the cloud's top-view colour to the orthophoto's crown pixels (per-channel
     /// gains, see `post::match_colours`).
     pub colour_match: bool,
@@ -68,10 +73,11 @@ impl Default for InferenceParams {
             normal_neighbours: 12,
             decode_rows: 16_384,
             dsm_envelope_margin: None,
-            surface_fraction: 0.6,
+            surface_fraction: 0.0,
             surface_gap_m: Some(5.0),
             surface_interpolated: true,
             height_envelope: true,
+            envelope_after_top_k: true,
             colour_match: true,
         }
     }
