@@ -53,7 +53,8 @@ pub struct ServeOptions {
 
     /// The DSM's measured crown surface added to the network's trees, this many points per
     /// network point (those within 5 m of the network's crown); 0: the network's points
-    /// only, the paper's method [default: 0.6; docs/evaluation.md].
+    /// only, the paper's method [default: 0, since the `local` network; `small` needed 0.6;
+    /// docs/evaluation.md].
     #[arg(long, env = "TREEON_OBSERVED_SURFACE", value_name = "FRACTION")]
     pub observed_surface: Option<f32>,
 
@@ -438,7 +439,7 @@ max_zoom = 20
         assert_eq!(c.http.cors_origins, Some(vec![]), "any origin");
         assert_eq!(c.http.hot_cache_bytes, 256 << 20);
         assert!(c.http.fast_path);
-        assert_eq!(c.observed_surface, 0.6);
+        assert_eq!(c.observed_surface, 0.0);
         assert_eq!(c.load.max_queued, 64);
         assert!(c.load.max_concurrent >= 1);
         assert_eq!(c.admin_token, None);
