@@ -109,6 +109,31 @@ fn mean_colour(colours: impl Iterator<Item = [u8; 3]>) -> Option<[u8; 3]> {
     (n > 0).then(|| sum.map(|s| (s / n as f64).round() as u8))
 }
 
+/// ΔE00 between the cloud's top-view colour ([`top_view_colour`]) and the orthophoto's
+/// crown pixels ([`ortho_crown_colour`]); NaN when either has no crown cell.
+pub fn top_view_delta_e(
+    points: &[[f32; 3]],
+    colours: &[[u8; 3]],
+    ortho: &image::RgbImage,
+    frame: ImageFrame,
+    patch: &HeightPatch,
+) -> f64 {
+    match (
+        top_view_colour(points, colours, patch),
+        ortho_crown_colour(ortho, frame, patch),
+    ) {
+        (Some(a), Some(b)) => delta_e00(a, b),
+        _ => f64::NAN,
+    }
+}
+
+/// The points' horizontal distances from the vertical axis through `axis`.
+fn radii<'a>(points: &'a [[f32; 3]], axis: [f32; 2]) -> impl Iterator<Item = f32> + 'a {
+    points
+        .iter()
+        .map(move |p| ((p[0] - axis[0]).powi(2) + (p[1] - axis[1]).powi(2)).sqrt())
+}
+
 /// CIEDE2000 difference of two sRGB colours.
 pub fn delta_e00(a: [u8; 3], b: [u8; 3]) -> f64 {
     let lab = |c: [u8; 3]| -> Lab {
@@ -128,9 +153,8 @@ pub fn radius_profile(points: &[[f32; 3]], axis: [f32; 2]) -> [f32; PROFILE_BINS
     if top <= 0.0 {
         return [0.0; PROFILE_BINS];
     }
-    for p in points {
+    for (p, r) in points.iter().zip(radii(points, axis)) {
         let b = ((p[2].max(0.0) / top) * PROFILE_BINS as f32) as usize;
-        let r = ((p[0] - axis[0]).powi(2) + (p[1] - axis[1]).powi(2)).sqrt();
         bins[b.min(PROFILE_BINS - 1)].push(r);
     }
     let mut out = [0.0; PROFILE_BINS];
@@ -145,10 +169,7 @@ pub fn radius_profile(points: &[[f32; 3]], axis: [f32; 2]) -> [f32; PROFILE_BINS
 
 /// The crown radius: the 95th percentile of the points' horizontal distance from the axis.
 pub fn crown_radius(points: &[[f32; 3]], axis: [f32; 2]) -> f32 {
-    let mut r: Vec<f32> = points
-        .iter()
-        .map(|p| ((p[0] - axis[0]).powi(2) + (p[1] - axis[1]).powi(2)).sqrt())
-        .collect();
+    let mut r: Vec<f32> = radii(points, axis).collect();
     if r.is_empty() {
         return 0.0;
     }

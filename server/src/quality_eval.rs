@@ -127,13 +127,7 @@ pub fn run(args: &QualityArgs) -> anyhow::Result<String> {
 fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
     let p = &cloud.positions;
     let frame = ImageFrame::centred(input.ortho_half_extent_m);
-    let delta_e_top = match (
-        quality::top_view_colour(p, &cloud.colours, &input.chm),
-        quality::ortho_crown_colour(&input.ortho, frame, &input.chm),
-    ) {
-        (Some(a), Some(b)) => quality::delta_e00(a, b),
-        _ => f64::NAN,
-    };
+    let delta_e_top = quality::top_view_delta_e(p, &cloud.colours, &input.ortho, frame, &input.chm);
     Row {
         tree: tree.clone(),
         points: p.len(),

@@ -444,13 +444,7 @@ type TreeQuality = (f64, f64, f64, f64, f64, f64, f64);
 fn tree_quality(t: &Tree, p: &[[f32; 3]], c: &[[u8; 3]]) -> Result<TreeQuality, DataError> {
     use treeon_model::quality;
     let img = ortho(t)?;
-    let delta_e_top = match (
-        quality::top_view_colour(p, c, &t.chm),
-        quality::ortho_crown_colour(&img, t.image_frame(), &t.chm),
-    ) {
-        (Some(a), Some(b)) => quality::delta_e00(a, b),
-        _ => f64::NAN,
-    };
+    let delta_e_top = quality::top_view_delta_e(p, c, &img, t.image_frame(), &t.chm);
     let axis = [t.record.apex[0] as f32, t.record.apex[1] as f32];
     let (prof, gt_prof) = (
         quality::radius_profile(p, axis),
