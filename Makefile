@@ -16,9 +16,14 @@ PY := $(VENV)/bin/python
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 LISTEN ?= 127.0.0.1:8080
 DATA_DIR ?= treeon-data
-# Real datasets for the tests that use them (CI sets the same).
+# Real datasets for the tests that use them (CI sets the same). Without them (no
+# ../shared/data/real, e.g. a clone of your own) nothing is exported and those checks skip.
 TREEON_REAL_DATA ?= $(wildcard $(abspath ../shared/data/real))
+ifneq ($(strip $(TREEON_REAL_DATA)),)
 export TREEON_REAL_DATA
+else
+unexport TREEON_REAL_DATA
+endif
 
 .PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats bench-serve bench-cold
 

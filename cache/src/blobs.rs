@@ -29,7 +29,7 @@ fn relative(id: &str, format: &str) -> String {
     format!("{}/{id}.{format}", &id[..2])
 }
 
-const TEMP_MARK: &str = ".tmp-";
+pub(crate) const TEMP_MARK: &str = ".tmp-";
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CacheError + '_ {
     move |source| CacheError::Io {
@@ -116,27 +116,6 @@ impl Blobs {
         }
     }
 
-    /// The stored size, `None` when absent.
-    pub async fn size(&self, id: &str, format: &str) -> Result<Option<u64>, CacheError> {
-        match self {
-            Blobs::Dir(dir) => {
-                let path = dir.join(relative(id, format));
-                match tokio::fs::metadata(&path).await {
-                    Ok(m) => Ok(Some(m.len())),
-                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-                    Err(e) => Err(io_err(&path)(e)),
-                }
-            }
-            Blobs::Object { store, prefix, .. } => {
-                match store.head(&Self::object_path(prefix, id, format)).await {
-                    Ok(m) => Ok(Some(m.size)),
-                    Err(object_store::Error::NotFound { .. }) => Ok(None),
-                    Err(e) => Err(e.into()),
-                }
-            }
-        }
-    }
-
     /// Deletes the bytes; absent bytes are no error.
     pub async fn delete(&self, id: &str, format: &str) -> Result<(), CacheError> {
         match self {
@@ -156,7 +135,10 @@ impl Blobs {
         }
     }
 
-    pub async fn sweep(&self) -> Result<usize, CacheError> {
+    /// Removes the temporary files in the folder last modified at least `min_age` ago
+    /// (zero: all of them, for the owner at its start; a purge passes a longer age so it
+    /// never takes a file a running writer is still filling).
+    pub async fn sweep(&self, min_age: std::time::Duration) -> Result<usize, CacheError> {
         let Blobs::Dir(dir) = self else {
             return Ok(0);
         };
@@ -171,7 +153,12 @@ impl Blobs {
                 for f in std::fs::read_dir(&sub).map_err(io_err(&sub))? {
                     let f = f.map_err(io_err(&sub))?.path();
                     let name = f.file_name().and_then(|n| n.to_str()).unwrap_or("");
-                    if name.starts_with('.') && name.contains(TEMP_MARK) {
+                    let old_enough = || {
+                        std::fs::metadata(&f)
+                            .and_then(|m| m.modified())
+                            .is_ok_and(|t| t.elapsed().is_ok_and(|age| age >= min_age))
+                    };
+                    if name.starts_with('.') && name.contains(TEMP_MARK) && old_enough() {
                         std::fs::remove_file(&f).map_err(io_err(&f))?;
                         removed += 1;
                     }
@@ -192,16 +179,27 @@ pub(crate) fn write_temp(target: &Path, bytes: &[u8]) -> Result<PathBuf, CacheEr
     let name = target.file_name().and_then(|n| n.to_str()).unwrap_or("x");
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
     let temp = dir.join(format!(".{name}{TEMP_MARK}{}-{n}", std::process::id()));
-    let mut f = std::fs::File::create(&temp).map_err(io_err(&temp))?;
-    f.write_all(bytes).map_err(io_err(&temp))?;
-    f.sync_all().map_err(io_err(&temp))?;
-    Ok(temp)
+    let written = std::fs::File::create(&temp).and_then(|mut f| {
+        f.write_all(bytes)?;
+        f.sync_all()
+    });
+    match written {
+        Ok(()) => Ok(temp),
+        Err(e) => {
+            // A full disk or a failing one: leave nothing behind (a partial file is useless).
+            let _ = std::fs::remove_file(&temp);
+            Err(io_err(&temp)(e))
+        }
+    }
 }
 
 /// Renames the complete temporary file over `target` and fsyncs the folder, so the new
 /// name survives a crash: step two (the row is committed only after this).
 pub(crate) fn publish(temp: &Path, target: &Path) -> Result<(), CacheError> {
-    std::fs::rename(temp, target).map_err(io_err(target))?;
+    if let Err(e) = std::fs::rename(temp, target) {
+        let _ = std::fs::remove_file(temp);
+        return Err(io_err(target)(e));
+    }
     let dir = target.parent().expect("cache paths have a folder");
     std::fs::File::open(dir)
         .and_then(|d| d.sync_all())

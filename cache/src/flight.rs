@@ -12,7 +12,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use tokio::sync::watch;
 
-use crate::{Cache, CacheKey, Entry};
+use crate::{Cache, CacheKey, Damage, Entry, Read};
 
 /// Where a response came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -40,6 +40,8 @@ impl Source {
 pub enum CacheOp {
     Read,
     Write,
+    /// Stored bytes that failed their digest (removed, and the tile recomputed).
+    Verify,
 }
 
 impl CacheOp {
@@ -47,6 +49,7 @@ impl CacheOp {
         match self {
             CacheOp::Read => "read",
             CacheOp::Write => "write",
+            CacheOp::Verify => "verify",
         }
     }
 }
@@ -134,15 +137,16 @@ impl<E: Clone + Send + Sync + 'static> Flights<E> {
         let id = key.id();
         let mut errors = Vec::new();
         if let Some(cache) = &self.cache {
-            match cache.get_id(&id).await {
-                Ok(Some(entry)) => {
+            match cache.read_id(&id).await {
+                Ok(Read::Found(entry)) => {
                     return Ok(Fetched {
                         entry,
                         source: Source::Hit,
                         errors,
                     });
                 }
-                Ok(None) => {}
+                Ok(Read::Repaired(Damage::Altered)) => errors.push(CacheOp::Verify),
+                Ok(Read::Absent | Read::Repaired(Damage::Incomplete)) => {}
                 Err(e) => {
                     tracing::warn!(error = %e, "cache read failed: computing instead");
                     errors.push(CacheOp::Read);

@@ -101,6 +101,20 @@ impl Index {
                 .connect_with(opts)
                 .await
                 .map_err(connect)?;
+            // Checked before the migrations, which would fail on a damaged file with a
+            // message that says less.
+            let problems = match sqlite_damage(&pool).await {
+                Ok(problems) => problems,
+                // Bad enough damage fails the check itself.
+                Err(e) => vec![e.to_string()],
+            };
+            if !problems.is_empty() {
+                pool.close().await;
+                return Err(CacheError::Damaged {
+                    index: redact(url),
+                    problems,
+                });
+            }
             sqlx::migrate!("../migrations/sqlite").run(&pool).await?;
             Ok(Index::Sqlite(pool))
         } else if url.starts_with("postgres://") || url.starts_with("postgresql://") {
@@ -129,6 +143,10 @@ impl Index {
         let path = opts.get_filename();
         let name = path.to_string_lossy();
         (!name.is_empty() && !name.starts_with(':')).then(|| path.to_owned())
+    }
+
+    pub async fn close(&self) {
+        on_pool!(self, pool => pool.close().await)
     }
 
     pub fn kind(&self) -> &'static str {
@@ -221,6 +239,15 @@ impl Index {
             Ok(n.max(0) as u64)
         })
     }
+}
+
+/// SQLite's `PRAGMA quick_check`: the problems it lists (at most ten), none when the file is
+/// sound. (PostgreSQL checks its own pages.)
+async fn sqlite_damage(pool: &SqlitePool) -> Result<Vec<String>, sqlx::Error> {
+    let lines: Vec<String> = sqlx::query_scalar("PRAGMA quick_check(10)")
+        .fetch_all(pool)
+        .await?;
+    Ok(lines.into_iter().filter(|l| l != "ok").collect())
 }
 
 /// The URL without its password, for messages.

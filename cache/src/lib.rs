@@ -13,8 +13,10 @@
 //! - several instances: a PostgreSQL index plus an S3-compatible object store
 //!   (`object_store`; its puts are atomic), shared by all of them.
 //!
-//! Either way a row without its bytes, or bytes of the wrong length, read as a miss and the
-//! row is removed; bytes without a row are a miss and are overwritten by the next store.
+//! Either way the bytes read are checked against the row (length and sha256): a row without
+//! its bytes, or with bytes of the wrong length or digest (a disk or a store that altered
+//! them), reads as a miss and is removed, so the tile is recomputed; bytes without a row
+//! are a miss and are overwritten by the next store.
 //! [`Flights`] adds single-flight: concurrent requests for one cold tile compute it once.
 //!
 //! Depends on nothing of treeon: tile ranges for purges come in as numbers.
@@ -62,6 +64,17 @@ pub enum CacheError {
     Object(#[from] object_store::Error),
     #[error("cache configuration: {0}")]
     Config(String),
+    /// The SQLite index failed its integrity check (see docs/operations.md, "A damaged
+    /// cache index", for the recovery).
+    #[error(
+        "cache index {index} is damaged ({}): move it aside (with its -wal and -shm files) \
+         and start again with an empty one",
+        problems.join("; ")
+    )]
+    Damaged {
+        index: String,
+        problems: Vec<String>,
+    },
     #[error("cache task failed: {0}")]
     Task(#[from] tokio::task::JoinError),
 }
@@ -154,6 +167,27 @@ impl Meta {
     }
 }
 
+/// A temporary file this old belongs to no write in progress (a write is one file of a few
+/// MB, fsynced): a full purge removes it.
+const STALE_TEMP: std::time::Duration = std::time::Duration::from_secs(600);
+
+/// What a read found under an id.
+pub(crate) enum Read {
+    Found(Entry),
+    Absent,
+    /// A row whose bytes were damaged: removed, so a miss.
+    Repaired(Damage),
+}
+
+/// How stored bytes failed their row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Damage {
+    /// Missing or of another length.
+    Incomplete,
+    /// Of the right length but another digest.
+    Altered,
+}
+
 /// The tiles `x_min..=x_max` × `y_min..=y_max` at zoom `z`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TileRange {
@@ -206,7 +240,9 @@ impl Cache {
     /// Opens (creating where needed) the index at `index` — `sqlite:PATH` or
     /// `postgres://…` — and the byte store `store` — a folder, or an object store URL
     /// (`s3://bucket/prefix` with the usual `AWS_*` variables, `file:///path`,
-    /// `memory://`) — and applies the index's migrations.
+    /// `memory://`) — and applies the index's migrations. A SQLite index is checked first
+    /// (`PRAGMA quick_check`, a few ms per MB of index): a damaged one is refused with
+    /// [`CacheError::Damaged`] rather than used, since every lookup in it would fail.
     pub async fn open(index: &str, store: &str) -> Result<Cache, CacheError> {
         let blobs = Blobs::open(store)?;
         let purge_marker = Index::sqlite_file(index).map(|f| {
@@ -272,6 +308,11 @@ impl Cache {
             .map_err(err)
     }
 
+    /// Closes the index's connections (SQLite: checkpoints its write-ahead log).
+    pub async fn close(&self) {
+        self.index.close().await
+    }
+
     /// E.g. `sqlite index, folder /var/lib/treeon/cache/tiles`.
     pub fn describe(&self) -> &str {
         &self.description
@@ -284,16 +325,42 @@ impl Cache {
     }
 
     async fn get_id(&self, id: &str) -> Result<Option<Entry>, CacheError> {
+        Ok(match self.read_id(id).await? {
+            Read::Found(entry) => Some(entry),
+            Read::Absent | Read::Repaired(_) => None,
+        })
+    }
+
+    /// The entry of `id` with its bytes checked against the index (length, then sha256). A
+    /// row whose bytes are missing, short or altered is removed with its bytes, logged, and
+    /// read as [`Read::Repaired`]: the caller recomputes it.
+    pub(crate) async fn read_id(&self, id: &str) -> Result<Read, CacheError> {
         let Some(row) = self.index.lookup(id).await? else {
-            return Ok(None);
+            return Ok(Read::Absent);
         };
         let found = self.blobs.get(id, &row.format).await?;
-        match found {
-            Some(bytes) if bytes.len() as u64 == row.size => Ok(Some(Entry {
-                bytes,
-                sha256: row.sha256,
-                trees: row.trees,
-            })),
+        let damage = match found {
+            Some(bytes) if bytes.len() as u64 == row.size => {
+                let (bytes, digest) = tokio::task::spawn_blocking(move || {
+                    let digest = format!("{:x}", Sha256::digest(&bytes));
+                    (bytes, digest)
+                })
+                .await?;
+                if digest == row.sha256 {
+                    return Ok(Read::Found(Entry {
+                        bytes,
+                        sha256: row.sha256,
+                        trees: row.trees,
+                    }));
+                }
+                tracing::error!(
+                    id,
+                    expected = %row.sha256,
+                    found = %digest,
+                    "cached bytes do not match their digest (altered on disk or in the store): removing them"
+                );
+                Damage::Altered
+            }
             other => {
                 tracing::warn!(
                     id,
@@ -301,11 +368,12 @@ impl Cache {
                     expected = row.size,
                     "cache row without its complete bytes: removing it"
                 );
-                self.blobs.delete(id, &row.format).await?;
-                self.index.remove(id).await?;
-                Ok(None)
+                Damage::Incomplete
             }
-        }
+        };
+        self.blobs.delete(id, &row.format).await?;
+        self.index.remove(id).await?;
+        Ok(Read::Repaired(damage))
     }
 
     /// The index row of `key`, without reading its bytes (one index lookup; the bytes are
@@ -324,19 +392,10 @@ impl Cache {
         }))
     }
 
-    /// Whether `key` is cached completely (for seeding: skip what is there). Repairs as
-    /// [`Cache::get`] does, without reading the bytes.
+    /// Whether `key` is cached completely and intact (for seeding: skip what is there).
+    /// Reads the bytes to check their digest, and repairs as [`Cache::get`] does.
     pub async fn contains(&self, key: &CacheKey) -> Result<bool, CacheError> {
-        let id = key.id();
-        let Some(row) = self.index.lookup(&id).await? else {
-            return Ok(false);
-        };
-        if self.blobs.size(&id, &row.format).await? == Some(row.size) {
-            return Ok(true);
-        }
-        self.blobs.delete(&id, &row.format).await?;
-        self.index.remove(&id).await?;
-        Ok(false)
+        Ok(matches!(self.read_id(&key.id()).await?, Read::Found(_)))
     }
 
     /// Stores `entry` under `key`: the bytes first (complete, atomically), then the row in
@@ -370,6 +429,14 @@ impl Cache {
         for (id, format) in &removed {
             self.blobs.delete(id, format).await?;
         }
+        if purge.dataset.is_none() && purge.tiles.is_none() {
+            // Purging everything also takes the temporary files a crashed or failed writer
+            // left (older than any write in progress could be).
+            let swept = self.blobs.sweep(STALE_TEMP).await?;
+            if swept > 0 {
+                tracing::info!(swept, "purge removed stale temporary files");
+            }
+        }
         Ok(removed.len() as u64)
     }
 
@@ -377,7 +444,7 @@ impl Cache {
     /// object stores, whose puts leave none). Only for the one instance that owns the
     /// folder, at its start. Returns how many it removed.
     pub async fn sweep(&self) -> Result<usize, CacheError> {
-        self.blobs.sweep().await
+        self.blobs.sweep(std::time::Duration::ZERO).await
     }
 
     /// Number of entries in the index.

@@ -209,6 +209,106 @@ async fn a_row_without_its_complete_file_is_a_miss_and_is_removed() {
     assert_eq!(c.len().await.unwrap(), 0, "both rows repaired away");
 }
 
+/// Bytes altered in place (same length: a flipped bit, a disk that lies) fail their digest:
+/// a miss, the row and file removed, the fetch recomputes and reports a `verify` error, and
+/// seeding (`contains`) does not skip it.
+#[tokio::test]
+async fn altered_bytes_fail_their_digest_and_are_recomputed() {
+    let f = Fixture::new();
+    let c = Arc::new(f.open().await);
+    let (seeded, served) = (key("a", 18, 1, 2, "las"), key("a", 18, 1, 3, "glb"));
+    for k in [&seeded, &served] {
+        c.put(k, &Entry::new(vec![7u8; 100], 1)).await.unwrap();
+        let mut bytes = std::fs::read(f.file(k)).unwrap();
+        bytes[50..58].iter_mut().for_each(|b| *b ^= 0xff);
+        std::fs::write(f.file(k), &bytes).unwrap();
+    }
+    assert!(!c.contains(&seeded).await.unwrap(), "seeding recomputes it");
+    assert!(!f.file(&seeded).exists());
+    let flights: Arc<Flights<String>> = Arc::new(Flights::new(Some(c.clone())));
+    let got = flights
+        .fetch(served.clone(), || async {
+            Ok(Entry::new(vec![7u8; 100], 1))
+        })
+        .await
+        .unwrap();
+    assert_eq!(got.source, Source::Miss);
+    assert_eq!(got.errors, vec![CacheOp::Verify]);
+    assert_eq!(got.entry.bytes, Bytes::from(vec![7u8; 100]));
+    assert_eq!(c.get(&served).await.unwrap(), Some(got.entry), "repaired");
+    assert_eq!(c.len().await.unwrap(), 1);
+}
+
+/// A store that fails (here the rename: a folder sits at the entry's name) leaves no
+/// temporary file behind; a full purge also removes stale ones a crash left.
+#[tokio::test]
+async fn failed_stores_leave_no_temporary_files_and_purge_sweeps_stale_ones() {
+    let f = Fixture::new();
+    let c = f.open().await;
+    let k = key("a", 18, 1, 2, "glb");
+    std::fs::create_dir_all(f.file(&k).join("in-the-way")).unwrap();
+    assert!(c.put(&k, &Entry::new(b"bytes".to_vec(), 1)).await.is_err());
+    let folder = f.file(&k).parent().unwrap().to_owned();
+    let temps = |folder: &std::path::Path| {
+        std::fs::read_dir(folder)
+            .unwrap()
+            .filter(|e| {
+                let name = e.as_ref().unwrap().file_name();
+                name.to_string_lossy().contains(blobs::TEMP_MARK)
+            })
+            .count()
+    };
+    assert_eq!(
+        temps(&folder),
+        0,
+        "the failed store's temporary file is removed"
+    );
+    // A crash leaves one; a young one (a write in progress) survives a full purge.
+    let other = key("a", 18, 1, 3, "glb");
+    let stale = blobs::write_temp(&f.file(&other), b"crashed").unwrap();
+    let young = blobs::write_temp(&f.file(&other), b"in progress").unwrap();
+    let hour_ago = std::time::SystemTime::now() - Duration::from_secs(3600);
+    std::fs::File::options()
+        .write(true)
+        .open(&stale)
+        .unwrap()
+        .set_modified(hour_ago)
+        .unwrap();
+    c.purge(&Purge::default()).await.unwrap();
+    assert!(
+        !stale.exists(),
+        "a stale temporary file is swept by purge --all"
+    );
+    assert!(young.exists(), "a write in progress is left alone");
+}
+
+/// Noise written into the middle of the SQLite index: opening it is refused with the
+/// integrity check's findings, not accepted to fail on every lookup.
+#[tokio::test]
+async fn a_damaged_sqlite_index_is_refused_at_open() {
+    use std::io::{Seek, SeekFrom, Write};
+    let f = Fixture::new();
+    let c = f.open().await;
+    fill(&c).await;
+    c.close().await;
+    let file = f.dir.path().join("index.sqlite");
+    let len = std::fs::metadata(&file).unwrap().len();
+    assert!(len >= 16 * 1024, "index of {len} bytes");
+    let mut db = std::fs::File::options().write(true).open(&file).unwrap();
+    db.seek(SeekFrom::Start(len / 2 / 4096 * 4096)).unwrap();
+    let noise: Vec<u8> = (0..4096u32)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+        .collect();
+    db.write_all(&noise).unwrap();
+    drop(db);
+    let err = Cache::open(&f.index(), f.store().to_str().unwrap())
+        .await
+        .err()
+        .expect("a damaged index is refused");
+    assert!(matches!(err, CacheError::Damaged { .. }), "{err}");
+    assert!(err.to_string().contains("move it aside"), "{err}");
+}
+
 /// A 4 × 4 block of tiles at z17..=19 in two datasets.
 async fn fill(c: &Cache) -> Vec<CacheKey> {
     let mut keys = Vec::new();

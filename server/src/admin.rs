@@ -99,10 +99,25 @@ impl PurgeRequest {
     }
 }
 
-/// Compares digests of the two tokens, so the comparison's time says nothing about how
-/// much of the token was right.
+/// Compares digests of the two tokens (equal lengths whatever was sent) in constant time,
+/// so the comparison's time says nothing about how much of the token was right.
 fn token_matches(given: &str, expected: &str) -> bool {
-    Sha256::digest(given.as_bytes()) == Sha256::digest(expected.as_bytes())
+    use subtle::ConstantTimeEq;
+    let (given, expected) = (
+        Sha256::digest(given.as_bytes()),
+        Sha256::digest(expected.as_bytes()),
+    );
+    given.as_slice().ct_eq(expected.as_slice()).into()
+}
+
+/// The credentials of an `Authorization: Bearer TOKEN` header; the scheme's name is
+/// case-insensitive (RFC 9110 §11.1), the spaces after it any number.
+fn bearer(value: &str) -> Option<&str> {
+    let (scheme, token) = value.split_once(' ')?;
+    scheme
+        .eq_ignore_ascii_case("bearer")
+        .then(|| token.trim())
+        .filter(|t| !t.is_empty())
 }
 
 /// 403 without a configured token; 401 (with `WWW-Authenticate`) for a missing or wrong one.
@@ -118,9 +133,9 @@ pub fn authorize(state: &SharedState, headers: &HeaderMap) -> Result<(), Respons
     let given = headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "));
+        .and_then(bearer);
     match given {
-        Some(t) if token_matches(t.trim(), expected) => Ok(()),
+        Some(t) if token_matches(t, expected) => Ok(()),
         _ => {
             let mut resp = ApiError::new(
                 StatusCode::UNAUTHORIZED,
@@ -269,5 +284,11 @@ mod tests {
         assert!(token_matches("0123456789abcdef", "0123456789abcdef"));
         assert!(!token_matches("0123456789abcde", "0123456789abcdef"));
         assert!(!token_matches("", "0123456789abcdef"));
+        for header in ["Bearer t0k", "bearer t0k", "BEARER  t0k ", "BeArEr t0k"] {
+            assert_eq!(bearer(header), Some("t0k"), "{header:?}");
+        }
+        for header in ["Basic t0k", "Bearer", "Bearer ", "Bearert0k", "t0k"] {
+            assert_eq!(bearer(header), None, "{header:?}");
+        }
     }
 }

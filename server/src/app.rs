@@ -57,6 +57,9 @@ pub struct AppState {
     pub http: HttpConfig,
     /// Bearer token of the admin endpoints; none: they are off.
     pub admin_token: Option<String>,
+    /// Why the configured cache is off (its index failed the integrity check at start):
+    /// `/readyz` says degraded and `treeon_cache_degraded` is 1.
+    pub cache_damage: Option<String>,
     /// Header values sent on every tile response, made once.
     model_header: HeaderValue,
     cache_control: HeaderValue,
@@ -100,13 +103,22 @@ impl AppState {
             cache_control: http::cache_control(http.max_age),
             http,
             admin_token,
+            cache_damage: None,
             model_header,
         }
     }
 
+    /// Records that the configured cache could not be used (see [`AppState::cache_damage`]).
+    pub fn with_cache_damage(mut self, damage: Option<String>) -> Self {
+        self.metrics.cache_degraded.set(i64::from(damage.is_some()));
+        self.cache_damage = damage;
+        self
+    }
+
     /// Serves the map viewer from `dir` (a built `viewer/dist`).
     pub fn with_viewer(mut self, dir: Option<PathBuf>) -> Self {
-        self.viewer_dir = dir;
+        // Canonical, so that files are checked to resolve inside it (links included).
+        self.viewer_dir = dir.map(|d| d.canonicalize().unwrap_or(d));
         self
     }
 }
@@ -323,6 +335,7 @@ pub fn router(state: SharedState) -> Router {
     app.layer(PropagateRequestIdLayer::new(X_REQUEST_ID.clone()))
         .layer(TraceLayer::new_for_http().make_span_with(request_id))
         .layer(SetRequestIdLayer::new(X_REQUEST_ID.clone(), FastRequestId))
+        .layer(middleware::map_request(http::drop_odd_request_id))
         .with_state(state)
 }
 
@@ -494,6 +507,19 @@ impl axum::extract::FromRequestParts<SharedState> for TileTarget {
         let Path(mut params) = Path::<Vec<(String, String)>>::from_request_parts(parts, state)
             .await
             .map_err(path_error)?;
+        // Tile numbers and the format are written as they are: `%31%38` is not zoom 18.
+        if parts
+            .uri
+            .path()
+            .rsplit('/')
+            .take(3)
+            .any(|s| s.contains('%'))
+        {
+            return Err(ApiError::bad_request(
+                "invalid_tile",
+                "tile numbers and the format are plain digits and letters, not percent-encoded",
+            ));
+        }
         let mut take = |name: &str| {
             params
                 .iter()
@@ -1073,9 +1099,19 @@ async fn readyz(State(state): State<SharedState>) -> Response {
     let model = state.model.info();
     let model_json = json!({"name": model.name, "version": model.version, "backend": model.backend, "is_network": model.is_network});
     if failed.is_empty() {
+        // A damaged cache index turned the cache off: tiles are still served (computed),
+        // so the instance stays ready, but says so.
+        let (status, body) = match &state.cache_damage {
+            None => ("ready", body),
+            Some(damage) => {
+                let mut body = body;
+                body.push(json!({"check": "cache_index", "target": "the tile cache", "ok": false, "error": damage}));
+                ("degraded", body)
+            }
+        };
         (
             StatusCode::OK,
-            Json(json!({"status": "ready", "model": model_json, "checks": body})),
+            Json(json!({"status": status, "model": model_json, "checks": body})),
         )
             .into_response()
     } else {

@@ -218,7 +218,9 @@ impl FastTiles {
         for (name, value) in cors {
             h.append(name, value.clone());
         }
-        let request_id = headers.get(&X_REQUEST_ID).cloned().or_else(new_request_id);
+        let request_id = http::client_request_id(headers)
+            .cloned()
+            .or_else(new_request_id);
         if let Some(id) = request_id {
             h.insert(X_REQUEST_ID.clone(), id);
         }

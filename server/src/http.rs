@@ -21,6 +21,29 @@ pub const MAX_URI_BYTES: usize = 2048;
 /// The longest query string accepted (the tile options are a few bytes).
 pub const MAX_QUERY_BYTES: usize = 256;
 
+/// The longest client-sent `x-request-id` echoed back; a longer or odd one is replaced by
+/// a fresh id (a client must not make the server repeat kilobytes of its choosing).
+pub const MAX_REQUEST_ID_BYTES: usize = 128;
+
+/// The client's `x-request-id`, if it is one worth echoing: visible ASCII (no spaces), at
+/// most [`MAX_REQUEST_ID_BYTES`].
+pub fn client_request_id(headers: &HeaderMap) -> Option<&HeaderValue> {
+    headers.get(&crate::app::X_REQUEST_ID).filter(|v| {
+        let b = v.as_bytes();
+        !b.is_empty() && b.len() <= MAX_REQUEST_ID_BYTES && b.iter().all(|c| c.is_ascii_graphic())
+    })
+}
+
+/// Drops a client's `x-request-id` that [`client_request_id`] refuses, so that a fresh one
+/// is made for the request and its response.
+pub async fn drop_odd_request_id(mut req: Request) -> Request {
+    let headers = req.headers_mut();
+    if headers.contains_key(&crate::app::X_REQUEST_ID) && client_request_id(headers).is_none() {
+        headers.remove(&crate::app::X_REQUEST_ID);
+    }
+    req
+}
+
 /// Headers a browser script may read on a cross-origin response.
 const EXPOSED: [&str; 5] = [
     "etag",

@@ -18,6 +18,7 @@ pub mod evaluate;
 pub mod fast;
 pub mod hot;
 pub mod http;
+pub mod listen;
 pub mod load;
 pub mod metrics;
 pub mod openapi;

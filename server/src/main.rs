@@ -194,6 +194,7 @@ fn init_logging(format: LogFormat) {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),
     }
+    treeon_tiles::configure_gdal();
 }
 
 /// Waits for SIGTERM or SIGINT. The handlers are registered by the caller before the
@@ -264,6 +265,8 @@ fn load_model(config: &Config) -> anyhow::Result<Arc<dyn Reconstructor>> {
 }
 
 /// The configured cache, opened and swept of temporary files (`None`: cache_index = off).
+/// A damaged index is an error here ([`treeon_cache::CacheError::Damaged`]); `serve` alone
+/// goes on without the cache.
 async fn configured_cache(config: &Config) -> anyhow::Result<Option<Arc<Cache>>> {
     let Some(loc) = &config.cache else {
         return Ok(None);
@@ -278,11 +281,27 @@ async fn configured_cache(config: &Config) -> anyhow::Result<Option<Arc<Cache>>>
     Ok(Some(Arc::new(cache)))
 }
 
+/// [`configured_cache`] for the server, and why it is off when its index is damaged: then
+/// every tile is served uncached and `/readyz` and `/metrics` say so, rather than failing
+/// every lookup or refusing to start.
+async fn serving_cache(config: &Config) -> anyhow::Result<(Option<Arc<Cache>>, Option<String>)> {
+    match configured_cache(config).await {
+        Ok(cache) => Ok((cache, None)),
+        Err(e) => match e.downcast_ref::<treeon_cache::CacheError>() {
+            Some(damaged @ treeon_cache::CacheError::Damaged { .. }) => {
+                tracing::error!(error = %damaged, "the tile cache is off: serving every tile uncached (docs/operations.md, \"A damaged cache index\")");
+                Ok((None, Some(damaged.to_string())))
+            }
+            _ => Err(e),
+        },
+    }
+}
+
 async fn serve(config: Config) -> anyhow::Result<()> {
     let datasets = open_datasets(&config).await?;
     let model = load_model(&config)?;
-    let cache = configured_cache(&config).await?;
-    if cache.is_none() {
+    let (cache, cache_damage) = serving_cache(&config).await?;
+    if cache.is_none() && cache_damage.is_none() {
         tracing::warn!("cache_index = off: every tile is computed on request");
     }
     if config.admin_token.is_none() {
@@ -298,7 +317,8 @@ async fn serve(config: Config) -> anyhow::Result<()> {
             config.load,
             config.admin_token.clone(),
         )
-        .with_viewer(config.viewer_dir.clone()),
+        .with_viewer(config.viewer_dir.clone())
+        .with_cache_damage(cache_damage),
     );
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
@@ -327,11 +347,21 @@ async fn serve(config: Config) -> anyhow::Result<()> {
         }
     }
     // Cached tiles are answered in front of the router (treeon_server::fast).
+    let conn = treeon_server::options::ConnConfig {
+        max_connections: treeon_server::listen::fit_open_files(config.conn.max_connections),
+        ..config.conn
+    };
+    tracing::info!(
+        max_connections = conn.max_connections,
+        header_timeout_s = conn.header_timeout.as_secs_f64(),
+        "accepting connections"
+    );
+    let metrics = treeon_server::listen::ConnMetrics {
+        open: state.metrics.connections_open.clone(),
+        limited: state.metrics.connections_limited.clone(),
+    };
     let front = treeon_server::fast::Front::new(state);
-    axum::serve(listener, axum::ServiceExt::into_make_service(front))
-        .with_graceful_shutdown(shutdown_signal(term, int))
-        .await
-        .context("serving")?;
+    treeon_server::listen::serve(listener, front, conn, metrics, shutdown_signal(term, int)).await;
     tracing::info!("stopped");
     Ok(())
 }

@@ -25,6 +25,8 @@ pub struct Metrics {
     pub cache_bytes: IntCounterVec,
     pub cache_errors: IntCounterVec,
     pub cache_purged: IntCounterVec,
+    /// 1 while the cache is off because its index failed the integrity check at start.
+    pub cache_degraded: IntGauge,
     /// Tile computations running now / admitted and waiting for a slot.
     pub tiles_in_flight: IntGauge,
     pub tiles_queued: IntGauge,
@@ -43,6 +45,10 @@ pub struct Metrics {
     /// 304 tile answers by what the tag was checked against: `memory` (the hot cache)
     /// or `index` (the cache index row; the bytes are not read).
     pub not_modified: IntCounterVec,
+    /// Client connections open now, and the accepts that waited because the connection
+    /// limit was reached ([`crate::listen`]).
+    pub connections_open: IntGauge,
+    pub connections_limited: IntCounter,
 }
 
 /// Registers a collector built from static names; a failure is a programming error.
@@ -128,6 +134,10 @@ impl Metrics {
         );
         let plain_gauge =
             |name: &str, help: &str| register(r, IntGauge::with_opts(Opts::new(name, help)));
+        let cache_degraded = plain_gauge(
+            "cache_degraded",
+            "1 when the cache index failed its integrity check at start and tiles are served uncached",
+        );
         let tiles_in_flight = plain_gauge("tiles_in_flight", "Tile computations running now");
         let tiles_queued = plain_gauge(
             "tiles_queued",
@@ -153,6 +163,14 @@ impl Metrics {
             IntCounter::with_opts(Opts::new(
                 "hot_cache_evictions_total",
                 "Responses evicted from the hot cache to stay within its budget",
+            )),
+        );
+        let connections_open = plain_gauge("http_connections", "Client connections open now");
+        let connections_limited = register(
+            r,
+            IntCounter::with_opts(Opts::new(
+                "http_connections_limited_total",
+                "Accepts that waited for a connection to close (max_connections reached)",
             )),
         );
         let compressed = counter(
@@ -193,6 +211,7 @@ impl Metrics {
             cache_bytes,
             cache_errors,
             cache_purged,
+            cache_degraded,
             tiles_in_flight,
             tiles_queued,
             rejected,
@@ -202,6 +221,8 @@ impl Metrics {
             hot_evictions,
             compressed,
             not_modified,
+            connections_open,
+            connections_limited,
         }
     }
 

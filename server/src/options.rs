@@ -114,6 +114,17 @@ pub struct ServeOptions {
     #[arg(long, env = "TREEON_REQUEST_TIMEOUT", value_name = "SECONDS")]
     pub request_timeout: Option<f64>,
 
+    /// Seconds a client has to send a request's headers, counted from when the connection
+    /// is ready for the next request — so also how long a kept-alive connection may sit idle.
+    /// Past it the connection is closed [default: 30].
+    #[arg(long, env = "TREEON_HEADER_TIMEOUT", value_name = "SECONDS")]
+    pub header_timeout: Option<f64>,
+
+    /// Open client connections at most; past it new ones wait in the listen backlog until
+    /// one closes (lowered to fit the open-file limit) [default: 4096].
+    #[arg(long, env = "TREEON_MAX_CONNECTIONS", value_name = "N")]
+    pub max_connections: Option<usize>,
+
     /// The built map viewer served at `/` (`viewer/dist` after `make viewer`) [default: the
     /// first built one of ./viewer/dist, beside the binary in a checkout, and
     /// /usr/share/treeon/viewer].
@@ -167,6 +178,7 @@ pub struct Config {
     pub cache: Option<CacheLocation>,
     pub http: HttpConfig,
     pub load: LoadConfig,
+    pub conn: ConnConfig,
     pub admin_token: Option<String>,
     /// The built viewer; none found: `/` answers 404 `viewer_not_installed`.
     pub viewer_dir: Option<PathBuf>,
@@ -182,6 +194,27 @@ pub struct HttpConfig {
     pub hot_cache_bytes: usize,
     /// Cached tiles answered in front of the router ([`crate::fast`]).
     pub fast_path: bool,
+}
+
+/// Client connections ([`crate::listen`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConnConfig {
+    /// Time to send a request's headers (and the idle limit between requests).
+    pub header_timeout: std::time::Duration,
+    pub max_connections: usize,
+    /// Request line and headers together, bytes; more: 431.
+    pub max_header_bytes: usize,
+}
+
+impl Default for ConnConfig {
+    fn default() -> Self {
+        Self {
+            header_timeout: std::time::Duration::from_secs(30),
+            max_connections: 4096,
+            // Browsers send 1–2 KiB; nginx's default tops out at 4 × 8 KiB lines.
+            max_header_bytes: 32 * 1024,
+        }
+    }
 }
 
 /// The hot cache's default budget, MiB.
@@ -207,6 +240,24 @@ impl Default for LoadConfig {
             timeout: std::time::Duration::from_secs(300),
         }
     }
+}
+
+/// A duration option given in seconds (fractions allowed), checked to lie in `range`.
+fn seconds(
+    name: &str,
+    value: Option<f64>,
+    range: std::ops::RangeInclusive<f64>,
+) -> anyhow::Result<Option<std::time::Duration>> {
+    let Some(t) = value else {
+        return Ok(None);
+    };
+    anyhow::ensure!(
+        t.is_finite() && range.contains(&t),
+        "{name} must be between {} and {} seconds, got {t}",
+        range.start(),
+        range.end()
+    );
+    Ok(Some(std::time::Duration::from_secs_f64(t)))
 }
 
 /// `*` alone (or nothing): any origin; `none` alone: no CORS; else a list of origins.
@@ -305,13 +356,11 @@ impl ServeOptions {
             }),
         };
         let defaults = LoadConfig::default();
-        let timeout = self.request_timeout.or(file.request_timeout);
-        if let Some(t) = timeout {
-            anyhow::ensure!(
-                t.is_finite() && (0.001..=86_400.0).contains(&t),
-                "request_timeout must be between 0.001 and 86400 seconds, got {t}"
-            );
-        }
+        let timeout = seconds(
+            "request_timeout",
+            self.request_timeout.or(file.request_timeout),
+            0.001..=86_400.0,
+        )?;
         let load = LoadConfig {
             max_concurrent: self
                 .max_concurrent_tiles
@@ -321,13 +370,29 @@ impl ServeOptions {
                 .max_queued_tiles
                 .or(file.max_queued_tiles)
                 .unwrap_or(defaults.max_queued),
-            timeout: timeout
-                .map(std::time::Duration::from_secs_f64)
-                .unwrap_or(defaults.timeout),
+            timeout: timeout.unwrap_or(defaults.timeout),
         };
         anyhow::ensure!(
             load.max_concurrent >= 1,
             "max_concurrent_tiles must be at least 1"
+        );
+        let conn_defaults = ConnConfig::default();
+        let header_timeout = seconds(
+            "header_timeout",
+            self.header_timeout.or(file.header_timeout),
+            0.1..=3_600.0,
+        )?;
+        let conn = ConnConfig {
+            header_timeout: header_timeout.unwrap_or(conn_defaults.header_timeout),
+            max_connections: self
+                .max_connections
+                .or(file.max_connections)
+                .unwrap_or(conn_defaults.max_connections),
+            ..conn_defaults
+        };
+        anyhow::ensure!(
+            conn.max_connections >= 1,
+            "max_connections must be at least 1"
         );
         // An empty value is no token (compose's `${TREEON_ADMIN_TOKEN:-}` when unset).
         let admin_token = self
@@ -390,6 +455,7 @@ impl ServeOptions {
                 fast_path: self.fast_path.or(file.fast_path).unwrap_or(true),
             },
             load,
+            conn,
             admin_token,
             viewer_dir,
         })
@@ -442,6 +508,8 @@ max_zoom = 20
         assert_eq!(c.observed_surface, 0.0);
         assert_eq!(c.load.max_queued, 64);
         assert!(c.load.max_concurrent >= 1);
+        assert_eq!(c.conn, ConnConfig::default());
+        assert_eq!(c.conn.header_timeout, std::time::Duration::from_secs(30));
         assert_eq!(c.admin_token, None);
         let empty = ServeOptions {
             admin_token: Some(String::new()),
@@ -479,6 +547,8 @@ hot_cache_mb = 0
 fast_path = false
 observed_surface = 0
 request_timeout = 2.5
+header_timeout = 0.5
+max_connections = 64
 admin_token = "0123456789abcdef0123"
 "#,
         )
@@ -493,6 +563,8 @@ admin_token = "0123456789abcdef0123"
         assert!(!c.http.fast_path);
         assert_eq!(c.observed_surface, 0.0);
         assert_eq!(c.load.timeout, std::time::Duration::from_millis(2500));
+        assert_eq!(c.conn.header_timeout, std::time::Duration::from_millis(500));
+        assert_eq!(c.conn.max_connections, 64);
         assert_eq!(c.admin_token.as_deref(), Some("0123456789abcdef0123"));
         let cli = Cli::try_parse_from([
             "t",
@@ -524,6 +596,9 @@ admin_token = "0123456789abcdef0123"
             "--max-concurrent-tiles=0",
             "--request-timeout=0",
             "--request-timeout=nan",
+            "--header-timeout=0",
+            "--header-timeout=7200",
+            "--max-connections=0",
         ] {
             let cli = Cli::try_parse_from(["t", bad]).unwrap();
             assert!(cli.opts.resolve().is_err(), "{bad}");

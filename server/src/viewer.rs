@@ -358,6 +358,16 @@ async fn serve_file(state: &SharedState, path: &str, mut req: Request) -> Respon
         return ApiError::bad_request("invalid_path", format!("{path:?} is not a valid path"))
             .into_response();
     };
+    let (root, wanted) = (dir.clone(), path.to_owned());
+    let inside = tokio::task::spawn_blocking(move || confined(&root, &wanted))
+        .await
+        .unwrap_or(false);
+    if !inside {
+        // A link that leads out of the folder (or to something other than a file) is
+        // answered as if absent: nothing says what it points at.
+        return ApiError::not_found("file_not_found", format!("no viewer file {path}"))
+            .into_response();
+    }
     *req.uri_mut() = uri;
     let served = ServeDir::new(dir)
         .precompressed_br()
@@ -373,6 +383,19 @@ async fn serve_file(state: &SharedState, path: &str, mut req: Request) -> Respon
         StatusCode::NOT_FOUND => {
             return ApiError::not_found("file_not_found", format!("no viewer file {path}"))
                 .into_response();
+        }
+        StatusCode::RANGE_NOT_SATISFIABLE => {
+            let mut err = ApiError::new(
+                StatusCode::RANGE_NOT_SATISFIABLE,
+                "range_not_satisfiable",
+                format!("the requested range is outside viewer file {path}"),
+            )
+            .into_response();
+            if let Some(range) = resp.headers().get(header::CONTENT_RANGE) {
+                err.headers_mut()
+                    .insert(header::CONTENT_RANGE, range.clone());
+            }
+            return err;
         }
         s if s != StatusCode::OK && s != StatusCode::PARTIAL_CONTENT => return resp,
         _ => {}
@@ -405,6 +428,37 @@ async fn serve_file(state: &SharedState, path: &str, mut req: Request) -> Respon
     // The body depends on Accept-Encoding whenever a precompressed sibling exists.
     h.append(header::VARY, HeaderValue::from_static("accept-encoding"));
     resp
+}
+
+/// Whether the file `path` (a URL path, percent-encoded) names under the canonical folder
+/// `dir`, and the precompressed siblings `ServeDir` may send instead, are regular files
+/// inside `dir` once every link is resolved. Absent siblings are fine; an absent file is
+/// left to `ServeDir` (404).
+fn confined(dir: &FsPath, path: &str) -> bool {
+    let Ok(decoded) = percent_encoding::percent_decode_str(path).decode_utf8() else {
+        return false;
+    };
+    let rel = FsPath::new(decoded.trim_start_matches('/'));
+    if !rel
+        .components()
+        .all(|c| matches!(c, std::path::Component::Normal(_)))
+    {
+        return false;
+    }
+    let file = dir.join(rel);
+    let sibling = |ext: &str| {
+        let mut name = file.clone().into_os_string();
+        name.push(ext);
+        PathBuf::from(name)
+    };
+    [file.clone(), sibling(".br"), sibling(".gz")]
+        .iter()
+        .all(|p| match p.symlink_metadata() {
+            Err(_) => true,
+            Ok(_) => p
+                .canonicalize()
+                .is_ok_and(|real| real.starts_with(dir) && real.is_file()),
+        })
 }
 
 #[cfg(test)]
@@ -505,5 +559,35 @@ mod tests {
         std::fs::create_dir(tmp.path().join("cesium")).unwrap();
         std::fs::write(tmp.path().join("cesium/Cesium.js"), "").unwrap();
         assert!(is_viewer_dir(tmp.path()));
+    }
+
+    /// Links are followed only where they stay inside the folder and end at a file; the
+    /// precompressed siblings are held to the same rule.
+    #[test]
+    fn viewer_files_are_confined_to_their_folder() {
+        use std::os::unix::fs::symlink;
+        let outside = tempfile::tempdir().unwrap();
+        std::fs::write(outside.path().join("secret.txt"), "secret").unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().canonicalize().unwrap();
+        std::fs::create_dir(dir.join("cesium")).unwrap();
+        std::fs::write(dir.join("app.js"), "js").unwrap();
+        std::fs::write(dir.join("a b.js"), "js").unwrap();
+        std::fs::write(dir.join("style.css"), "css").unwrap();
+        symlink(dir.join("app.js"), dir.join("alias.js")).unwrap();
+        symlink(outside.path().join("secret.txt"), dir.join("secret.txt")).unwrap();
+        symlink(outside.path(), dir.join("elsewhere")).unwrap();
+        symlink(outside.path().join("secret.txt"), dir.join("style.css.gz")).unwrap();
+        assert!(confined(&dir, "/app.js"));
+        assert!(confined(&dir, "/a%20b.js"));
+        assert!(confined(&dir, "/alias.js"), "a link inside the folder");
+        assert!(confined(&dir, "/missing.js"), "absent: ServeDir's 404");
+        assert!(!confined(&dir, "/secret.txt"));
+        assert!(!confined(&dir, "/elsewhere/secret.txt"));
+        assert!(!confined(&dir, "/style.css"), "its .gz sibling leads out");
+        assert!(!confined(&dir, "/cesium"), "a folder is not a file");
+        assert!(!confined(&dir, "/../secret.txt"));
+        assert!(!confined(&dir, "/%2e%2e/secret.txt"));
+        assert!(!confined(&dir, "/%ff.js"), "not UTF-8");
     }
 }

@@ -87,6 +87,51 @@ pub fn transform_bounds(from: &str, to: &str, b: Bounds) -> Result<Bounds, Tiles
     })
 }
 
+/// The scale factor of the projected CRS `crs` at (`x`, `y`) in it: how many metres of
+/// its plane one metre on the ground becomes there (web mercator at 48.6° N: 1.51, UTM on
+/// its central meridian: 0.9996) — the quantity PROJ's `proj_factors` reports, the
+/// geometric mean of its meridional scale h and parallel scale k (equal in the conformal
+/// CRSs maps use; an equal-area CRS's anisotropy is ignored). Computed as `proj_factors`
+/// computes it for most projections, by central differences of the projection (here
+/// PROJ's own transform from WGS84 longitude/latitude), over the WGS84 ellipsoid's radii of
+/// curvature: h = |∂(x, y)/∂φ| / M, k = |∂(x, y)/∂λ| / (N cos φ). (`proj_factors` itself is
+/// not in the `proj` crate, and its raw binding would need `unsafe`, which this workspace
+/// forbids.) Multiply by the CRS's units per metre for map units.
+pub fn scale_factor(crs: &str, x: f64, y: f64) -> Result<f64, TilesError> {
+    let mut centre = [(x, y)];
+    transform_points(crs, WGS84, &mut centre)?;
+    let (lon, lat) = centre[0];
+    // 1e-5° (about a metre): well inside the projection's smooth part, far above rounding.
+    let d = 1e-5;
+    let mut p = [
+        (lon - d, lat),
+        (lon + d, lat),
+        (lon, lat - d),
+        (lon, lat + d),
+    ];
+    transform_points(WGS84, crs, &mut p)?;
+    let rad = d.to_radians() * 2.0;
+    let along =
+        |a: (f64, f64), b: (f64, f64)| ((b.0 - a.0).powi(2) + (b.1 - a.1).powi(2)).sqrt() / rad;
+    let (d_lambda, d_phi) = (along(p[0], p[1]), along(p[2], p[3]));
+    let phi = lat.to_radians();
+    let e2 = WGS84_F * (2.0 - WGS84_F);
+    let w = (1.0 - e2 * phi.sin().powi(2)).sqrt();
+    let n = WGS84_A / w;
+    let m = WGS84_A * (1.0 - e2) / w.powi(3);
+    let (h, k) = (d_phi / m, d_lambda / (n * phi.cos()));
+    let scale = (h * k).sqrt();
+    if scale.is_finite() && scale > 0.0 {
+        Ok(scale)
+    } else {
+        Err(crs_err(
+            crs,
+            "its scale factor",
+            format!("no finite scale at ({x}, {y})"),
+        ))
+    }
+}
+
 /// WGS84 geodetic (longitude and latitude in degrees, height above the ellipsoid in metres)
 /// to ECEF (EPSG:4978) metres.
 ///
@@ -386,6 +431,35 @@ mod tests {
         assert!(epsg_wkt(4978).unwrap().contains("WGS 84"));
         assert!(epsg_wkt(3857).unwrap().contains("Pseudo-Mercator"));
         assert!(epsg_wkt(999_999).is_err());
+    }
+
+    /// Web mercator is about 1/cos φ too large; UTM is 0.9996 on its central meridian and
+    /// grows away from it; a national Lambert is close to 1. Reference values from
+    /// `proj_factors` (pyproj 3.7, `Proj(crs).get_factors(lon, lat)`, h = k for all three):
+    /// EPSG:3857 at 16.5° E 48.6° N 1.512146 (PROJ takes web mercator's factors on its
+    /// sphere; against the WGS84 ellipsoid, what ground metres are, h and k differ by
+    /// 0.3 % and their mean is 0.03 % smaller), EPSG:32633 at 15° E 0.999600 and at 18° E
+    /// 1.000201, EPSG:31287 at 16.566° E 48.572° N 0.999832.
+    #[test]
+    fn scale_factors_are_projs() {
+        let at = |crs: &str, lon: f64, lat: f64| {
+            let mut p = [(lon, lat)];
+            transform_points(WGS84, crs, &mut p).unwrap();
+            scale_factor(crs, p[0].0, p[0].1).unwrap()
+        };
+        let k = at(WEB_MERCATOR, 16.5, 48.6);
+        let (s2, c) = (
+            48.6f64.to_radians().sin().powi(2),
+            48.6f64.to_radians().cos(),
+        );
+        let e2 = WGS84_F * (2.0 - WGS84_F);
+        let exact =
+            ((1.0 - e2 * s2).sqrt() / c * (1.0 - e2 * s2).powf(1.5) / ((1.0 - e2) * c)).sqrt();
+        assert!((k - exact).abs() < 1e-6, "{k} against {exact}");
+        assert!((k / 1.512146 - 1.0).abs() < 5e-4, "{k}");
+        assert!((at("EPSG:32633", 15.0, 48.6) - 0.999600).abs() < 2e-6);
+        assert!((at("EPSG:32633", 18.0, 48.6) - 1.000201).abs() < 2e-6);
+        assert!((at("EPSG:31287", 16.566, 48.572) - 0.999832).abs() < 2e-5);
     }
 
     #[test]

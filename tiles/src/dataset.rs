@@ -146,7 +146,15 @@ pub struct Dataset {
     /// Fingerprint of the rasters (path, size, modification time) and of the settings that
     /// change the output: part of every cache key.
     pub data_version: String,
+    /// Metres per unit of the CRS's axes (1 for metre grids, 0.3048 for feet).
+    pub unit_m: f64,
+    /// [`Dataset::map_per_metre`] at the centre of the data (for dataset-wide choices such
+    /// as zoom levels; per-tile work asks at the tile).
+    pub centre_scale: f64,
 }
+
+/// The smallest height raster accepted, cells per side.
+const MIN_HEIGHT_CELLS: usize = 3;
 
 impl Dataset {
     /// Opens every raster of the configuration and checks that they fit together.
@@ -218,6 +226,18 @@ impl Dataset {
         }
         for r in &rasters {
             if r.kind == RasterKind::Heights {
+                // A tree spans several cells: a smaller raster is a mistake (a thumbnail, a
+                // wrong band or file), not data.
+                if r.width < MIN_HEIGHT_CELLS || r.height < MIN_HEIGHT_CELLS {
+                    return Err(TilesError::Raster {
+                        role: r.role,
+                        path: r.path.clone(),
+                        problem: format!(
+                            "is {} × {} cells: too small to hold a tree (at least {MIN_HEIGHT_CELLS} × {MIN_HEIGHT_CELLS})",
+                            r.width, r.height
+                        ),
+                    });
+                }
                 r.check_has_data()?;
             }
         }
@@ -242,16 +262,23 @@ impl Dataset {
             })?;
         }
         let epsg = base.auth_code().ok().and_then(|c| u32::try_from(c).ok());
+        let unit_m = match base.linear_units() {
+            u if u.is_finite() && u > 0.0 => u,
+            _ => 1.0,
+        };
         let crs_name = base.name().unwrap_or_default();
         let bounds_mercator = crs::transform_bounds(&wkt, WEB_MERCATOR, bounds)?;
         let bounds_lonlat = crs::transform_bounds(&wkt, WGS84, bounds)?;
         // Raise min_zoom until a tile's read window (tile + two crown radii on each side)
-        // fits the cell limit at the dataset's latitude.
+        // fits the cell limit at the dataset's latitude, in ground metres.
         let (res, _) = heights.primary().pixel_size();
         let lat = bounds_lonlat.centre()[1].to_radians();
+        let centre = bounds.centre();
+        let scale = crs::scale_factor(&wkt, centre[0], centre[1])? / unit_m;
+        let res_m = res / scale;
         let cells_at = |z: u8| {
             let side = crate::TileId::size_m(z) * lat.cos() + 4.0 * config.max_crown_radius_m;
-            ((side / res).ceil() as u64).pow(2)
+            ((side / res_m).ceil() as u64).pow(2)
         };
         let first =
             (config.min_zoom..=config.max_zoom).find(|&z| cells_at(z) <= config.max_window_cells);
@@ -287,6 +314,8 @@ impl Dataset {
             bounds_mercator,
             bounds_lonlat,
             data_version,
+            unit_m,
+            centre_scale: scale,
         })
     }
 
@@ -308,6 +337,21 @@ impl Dataset {
         self.config
             .ground_window_m
             .unwrap_or(2.5 * self.config.max_crown_radius_m)
+    }
+
+    /// CRS units per ground metre at (`x`, `y`): PROJ's scale factor there over the unit's
+    /// length. Every size in metres (crown radii, windows, crops, cells) becomes CRS units
+    /// through it, and back.
+    pub fn map_per_metre(&self, x: f64, y: f64) -> Result<f64, TilesError> {
+        Ok(crs::scale_factor(&self.wkt, x, y)? / self.unit_m)
+    }
+
+    /// `b` grown by `metres` of ground on every side, and the scale used ([`Self::map_per_metre`]
+    /// at its centre).
+    pub fn expand_m(&self, b: Bounds, metres: f64) -> Result<(Bounds, f64), TilesError> {
+        let c = b.centre();
+        let scale = self.map_per_metre(c[0], c[1])?;
+        Ok((b.expand(metres * scale), scale))
     }
 
     /// Height cells a read of `b` would cover (before clipping to the raster).
@@ -364,6 +408,8 @@ fn fingerprint(config: &DatasetConfig, rasters: &[&RasterSource]) -> String {
         "max_crown_radius_m": config.max_crown_radius_m,
     "segmentation": config.segmentation,
         "ground_window_m": config.ground_window_m,
+        // Sizes in ground metres through PROJ's scale factors (before: in CRS units).
+        "sizes": "ground-metres",
     });
     // (min_zoom and max_window_cells only decide which tiles are served, not their content.)
     h.update(settings.to_string().as_bytes());
@@ -531,5 +577,14 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("empty.tif") && e.contains("only nodata"), "{e}");
+        let dot = tmp.path().join("dot.tif");
+        write_tif(&dot, 1, 1, 1, &[12.0f32], GEO, Some(31287), None);
+        let e = Dataset::open(DatasetConfig::new("d", &o, &dot, &s))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("dot.tif") && e.contains("1 × 1 cells: too small"),
+            "{e}"
+        );
     }
 }

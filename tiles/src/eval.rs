@@ -139,6 +139,7 @@ pub fn chm_from_points(points: &[[f64; 3]], res: f64) -> Grid {
         data,
         col0: 0,
         row0: 0,
+        scale: 1.0,
     }
 }
 

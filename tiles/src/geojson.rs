@@ -191,6 +191,7 @@ mod tests {
             confidence: 0.8,
             // Clockwise exterior and counter-clockwise hole: the wrong way round for GeoJSON.
             crown: geo::Polygon::new(square(x, y, 4.0, false), vec![square(x, y, 1.0, true)]),
+            scale: 1.0,
         });
         out
     }

@@ -302,6 +302,7 @@ pub(crate) mod tests {
             isolated,
             confidence: 0.5,
             crown: geo::Polygon::new(geo::LineString::new(vec![]), vec![]),
+            scale: 1.0,
         }
     }
 

@@ -142,6 +142,7 @@ mod tests {
                 isolated: true,
                 confidence: 0.9,
                 crown: geo::Polygon::new(geo::LineString::new(vec![]), vec![]),
+                scale: 1.0,
             }],
             clouds: vec![TreeCloud {
                 id: 4242,

@@ -35,3 +35,24 @@ pub use pipeline::{
     StageTimings, TileOutput, TileTree, area_inputs, compute_tile, detect_trees, tile_trees,
 };
 pub use tile::{Bounds, TileId};
+
+/// GDAL set up for a server: its own messages (its `ERROR 1: …` and `Warning 1: …` lines
+/// on stderr) go to the log, in the log's format, under target `gdal` — failures that
+/// matter also come back as errors naming the file, so they are logged as warnings — and
+/// its block cache is capped at [`GDAL_CACHE_MB`] unless `GDAL_CACHEMAX` says otherwise
+/// (GDAL's default, 5 % of the RAM, let one huge raster's startup check hold 1.3 GB).
+pub fn configure_gdal() {
+    use gdal::errors::CplErrType;
+    gdal::config::set_error_handler(|class, code, message| match class {
+        CplErrType::None | CplErrType::Debug => tracing::debug!(target: "gdal", code, "{message}"),
+        _ => tracing::warn!(target: "gdal", code, class = ?class, "{message}"),
+    });
+    if std::env::var_os("GDAL_CACHEMAX").is_none()
+        && let Err(e) = gdal::config::set_config_option("GDAL_CACHEMAX", &GDAL_CACHE_MB.to_string())
+    {
+        tracing::warn!(error = %e, "GDAL_CACHEMAX not set");
+    }
+}
+
+/// GDAL's block cache, MB (a tile reads a few MB of rasters).
+pub const GDAL_CACHE_MB: u32 = 256;

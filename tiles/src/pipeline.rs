@@ -31,6 +31,10 @@ pub struct TileTree {
     pub confidence: f32,
     /// The crown's outline in the dataset CRS.
     pub crown: geo::Polygon<f64>,
+    /// CRS units per ground metre at the tree ([`Dataset::map_per_metre`]): its cloud, in
+    /// metres, is scaled by it horizontally to sit in the map at its true size.
+    #[serde(skip)]
+    pub scale: f64,
 }
 
 /// Wall-clock time per stage.
@@ -71,8 +75,8 @@ impl TileOutput {
         for (tree, cloud) in self.trees.iter().zip(&self.clouds) {
             pts.extend(cloud.positions.iter().map(|p| {
                 [
-                    tree.x + p[0] as f64,
-                    tree.y + p[1] as f64,
+                    tree.x + p[0] as f64 * tree.scale,
+                    tree.y + p[1] as f64 * tree.scale,
                     tree.ground_z + p[2] as f64,
                 ]
             }));
@@ -173,8 +177,27 @@ fn morph(data: &[f32], w: usize, h: usize, r: usize, pick: fn(f32, f32) -> f32) 
     pass(&rows, h, w, &|line, i| i * w + line)
 }
 
-/// Reads the CHM (and the ground) over `b`.
-fn read_chm(ds: &Dataset, b: Bounds) -> Result<Option<(Grid, Option<Grid>)>, TilesError> {
+/// Reads the CHM (and the ground) over `b`, where the CRS has `scale` units per ground
+/// metre (the grids carry it).
+fn read_chm(
+    ds: &Dataset,
+    b: Bounds,
+    scale: f64,
+) -> Result<Option<(Grid, Option<Grid>)>, TilesError> {
+    let scaled = |found: Option<(Grid, Option<Grid>)>| {
+        found.map(|(mut chm, ground)| {
+            chm.scale = scale;
+            (chm, ground.map(|g| Grid { scale, ..g }))
+        })
+    };
+    Ok(scaled(read_unscaled_chm(ds, b, scale)?))
+}
+
+fn read_unscaled_chm(
+    ds: &Dataset,
+    b: Bounds,
+    scale: f64,
+) -> Result<Option<(Grid, Option<Grid>)>, TilesError> {
     match &ds.heights {
         Heights::Canopy { chm } => Ok(chm.read_heights(b)?.map(|mut g| {
             for v in &mut g.data {
@@ -202,10 +225,10 @@ fn read_chm(ds: &Dataset, b: Bounds) -> Result<Option<(Grid, Option<Grid>)>, Til
             // Read far enough round the window that the opening sees the ground beside
             // every crown inside it, then keep the window.
             let span = ds.ground_window_m();
-            let Some(wide) = dsm.read_heights(b.expand(span))? else {
+            let Some(wide) = dsm.read_heights(b.expand(span * scale))? else {
                 return Ok(None);
             };
-            let window = (span / wide.res_x).ceil() as usize | 1;
+            let window = (span * scale / wide.res_x).ceil() as usize | 1;
             let ground = estimate_ground(&wide, window);
             let mut chm = wide.clone();
             for (s, g) in chm.data.iter_mut().zip(&ground) {
@@ -229,10 +252,10 @@ fn tree_input(
     ortho: &gdal::Dataset,
     chm: &Grid,
     seg: &Segment,
-    id: u64,
-    apex: (f64, f64),
+    tree: &TileTree,
     model: &dyn Reconstructor,
 ) -> Result<TreeInput, TilesError> {
+    let (id, apex, scale) = (tree.id, (tree.x, tree.y), tree.scale);
     let (mut c0, mut r0, mut c1, mut r1) = (usize::MAX, usize::MAX, 0, 0);
     for &i in &seg.cells {
         let (c, r) = (i % chm.width, i / chm.width);
@@ -257,12 +280,14 @@ fn tree_input(
     let west = chm.west + c0 as f64 * chm.res_x;
     let north = chm.north - r0 as f64 * chm.res_y;
     let spec = model.input_spec();
+    // The crop is so many ground metres wide: that many CRS units times the scale.
     let e = spec.half_extent_m(seg.radius_max_m as f32);
+    let e_map = e as f64 * scale;
     let crop = Bounds::new(
-        apex.0 - e as f64,
-        apex.1 - e as f64,
-        apex.0 + e as f64,
-        apex.1 + e as f64,
+        apex.0 - e_map,
+        apex.1 - e_map,
+        apex.0 + e_map,
+        apex.1 + e_map,
     );
     let ortho = if ds.orthophoto.foreign_crs {
         // Pixel centres of the crop in the dataset CRS, through PROJ into the orthophoto's.
@@ -292,10 +317,13 @@ fn tree_input(
         ortho,
         ortho_half_extent_m: e,
         chm: HeightPatch {
-            cell_m: chm.res_x as f32,
+            cell_m: (chm.res_x / scale) as f32,
             width: w,
             height: h,
-            origin: [(west - apex.0) as f32, (north - apex.1) as f32],
+            origin: [
+                ((west - apex.0) / scale) as f32,
+                ((north - apex.1) / scale) as f32,
+            ],
             heights,
             crown,
         },
@@ -314,21 +342,25 @@ struct Found {
 fn detect(
     ds: &Dataset,
     window: Bounds,
+    scale: f64,
     timings: &mut StageTimings,
 ) -> Result<Option<(Grid, Vec<Found>)>, TilesError> {
     let t0 = Instant::now();
-    let Some((chm, ground)) = read_chm(ds, window)? else {
+    let Some((chm, ground)) = read_chm(ds, window, scale)? else {
         return Ok(None);
     };
     timings.read = t0.elapsed();
     let t1 = Instant::now();
     let raster_width = ds.heights.primary().width as u64;
     let mut found = Vec::new();
-    for seg in segment::segment(&chm, &ds.config.segmentation, ds.config.max_crown_radius_m) {
+    for mut seg in segment::segment(&chm, &ds.config.segmentation, ds.config.max_crown_radius_m) {
         if ds.config.trees == TreeSelection::Isolated && !seg.isolated {
             continue;
         }
         let (x, y) = chm.cell_centre(seg.apex.0, seg.apex.1);
+        // Sizes at the tree's own scale: the same whichever window found it.
+        let scale = ds.map_per_metre(x, y)?;
+        seg.measure(chm.res_x / scale, chm.res_y / scale);
         let ground_z = match &ground {
             Some(g) => g.at(seg.apex.0, seg.apex.1) as f64,
             None => 0.0,
@@ -349,6 +381,7 @@ fn detect(
             isolated: seg.isolated,
             confidence: seg.confidence,
             crown: seg.outline(&chm),
+            scale,
         };
         found.push(Found { seg, tree });
     }
@@ -359,8 +392,8 @@ fn detect(
 /// Every selected tree whose apex lies in `area` (dataset CRS), segmented in one piece with
 /// the same margin as tiles get. For whole-area analyses (accuracy checks, inventories).
 pub fn detect_trees(ds: &Dataset, area: Bounds) -> Result<Vec<TileTree>, TilesError> {
-    let window = area.expand(2.0 * ds.config.max_crown_radius_m);
-    Ok(detect(ds, window, &mut StageTimings::default())?
+    let (window, scale) = ds.expand_m(area, 2.0 * ds.config.max_crown_radius_m)?;
+    Ok(detect(ds, window, scale, &mut StageTimings::default())?
         .map(|(_, found)| {
             found
                 .into_iter()
@@ -379,8 +412,8 @@ pub fn area_inputs(
     area: Bounds,
     model: &dyn Reconstructor,
 ) -> Result<Vec<(TileTree, TreeInput)>, TilesError> {
-    let window = area.expand(2.0 * ds.config.max_crown_radius_m);
-    let Some((chm, found)) = detect(ds, window, &mut StageTimings::default())? else {
+    let (window, scale) = ds.expand_m(area, 2.0 * ds.config.max_crown_radius_m)?;
+    let Some((chm, found)) = detect(ds, window, scale, &mut StageTimings::default())? else {
         return Ok(Vec::new());
     };
     let ortho = ds.orthophoto.handle()?;
@@ -388,15 +421,7 @@ pub fn area_inputs(
         .into_iter()
         .filter(|f| area.contains(f.tree.x, f.tree.y))
         .map(|f| {
-            let input = tree_input(
-                ds,
-                &ortho,
-                &chm,
-                &f.seg,
-                f.tree.id,
-                (f.tree.x, f.tree.y),
-                model,
-            )?;
+            let input = tree_input(ds, &ortho, &chm, &f.seg, &f.tree, model)?;
             Ok((f.tree, input))
         })
         .collect()
@@ -425,7 +450,7 @@ fn owned_trees(
     }
     // Reach past the tile far enough that a crown whose apex is inside is read whole, and
     // its neighbours too, so the segmentation near the edge matches the neighbour tile's.
-    let window = bounds.expand(2.0 * ds.config.max_crown_radius_m);
+    let (window, scale) = ds.expand_m(bounds, 2.0 * ds.config.max_crown_radius_m)?;
     let cells = ds.window_cells(&window);
     if cells > ds.config.max_window_cells {
         return Err(TilesError::TileTooLarge {
@@ -434,7 +459,7 @@ fn owned_trees(
             limit: ds.config.max_window_cells,
         });
     }
-    let Some((chm, found)) = detect(ds, window, &mut out.timings)? else {
+    let Some((chm, found)) = detect(ds, window, scale, &mut out.timings)? else {
         return Ok(None);
     };
 
@@ -481,15 +506,7 @@ pub fn compute_tile(
     let ortho = ds.orthophoto.handle()?;
     let mut inputs = Vec::with_capacity(segs.len());
     for (seg, tree) in segs.iter().zip(&out.trees) {
-        inputs.push(tree_input(
-            ds,
-            &ortho,
-            &chm,
-            seg,
-            tree.id,
-            (tree.x, tree.y),
-            model,
-        )?);
+        inputs.push(tree_input(ds, &ortho, &chm, seg, tree, model)?);
     }
     out.timings.prepare = t2.elapsed();
 
@@ -581,6 +598,7 @@ mod tests {
             data,
             col0: 0,
             row0: 0,
+            scale: 1.0,
         };
         let ground = estimate_ground(&g, 21);
         // Away from the edges (where windows are cut short; the pipeline reads a margin and

@@ -38,6 +38,12 @@ pub struct RasterSource {
     pub foreign_crs: bool,
 }
 
+/// Cells a height raster may have for its data check to read all of it when a sample finds
+/// nothing (256 M Float32 cells: 1 GB, read in strips of 1 M cells).
+pub const DATA_CHECK_CELLS: usize = 256 << 20;
+/// Cells read at most, in whole rows spread over it, from a bigger one.
+pub const DATA_SAMPLE_CELLS: usize = 16 << 20;
+
 /// A north-up window of heights. Nodata cells are NaN.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Grid {
@@ -53,9 +59,18 @@ pub struct Grid {
     /// Position of cell (0, 0) in the source raster, for ids that are stable across windows.
     pub col0: usize,
     pub row0: usize,
+    /// CRS units per ground metre over the window (PROJ's scale factor at its centre over
+    /// the CRS's unit; [`crate::Dataset::map_per_metre`]): 1.51 in web mercator at 48.6° N,
+    /// about 1 in a national grid in metres. Sizes in metres are cells × [`Grid::cell_m`].
+    pub scale: f64,
 }
 
 impl Grid {
+    /// A cell's width and height in ground metres.
+    pub fn cell_m(&self) -> (f64, f64) {
+        (self.res_x / self.scale, self.res_y / self.scale)
+    }
+
     pub fn at(&self, col: usize, row: usize) -> f32 {
         self.data[row * self.width + col]
     }
@@ -221,8 +236,13 @@ impl RasterSource {
         })
     }
 
-    /// Checks that the raster holds some valid data: a decimated read first (cheap), then,
-    /// only if that saw nodata alone, every row in strips.
+    /// Checks that the raster holds valid cells, in bounded time and memory whatever its
+    /// size: a 64 × 64 sampled read (from overviews where there are some); if that finds
+    /// none, every cell of a raster of at most [`DATA_CHECK_CELLS`] (an all-nodata one is
+    /// refused), or whole rows spread over a bigger one, [`DATA_SAMPLE_CELLS`] at most.
+    /// Finding none there is no proof (its data may be one small patch of a huge mosaic),
+    /// so that is a warning, not a refusal. (GDAL's block-level data coverage would say
+    /// for sparse files, but only through `unsafe` FFI, which this workspace forbids.)
     pub fn check_has_data(&self) -> Result<(), TilesError> {
         let ds = self.handle()?;
         let band = ds.rasterband(1).map_err(|e| self.err(e))?;
@@ -232,26 +252,56 @@ impl RasterSource {
                     .nodata
                     .is_none_or(|nd| *v != nd.clamp(f32::MIN as f64, f32::MAX as f64) as f32)
         };
-        let (w, h) = (self.width.min(256), self.height.min(256));
+        let rows_hold_data = |r0: usize, n: usize| -> Result<bool, TilesError> {
+            let buf = band
+                .read_as::<f32>((0, r0 as isize), (self.width, n), (self.width, n), None)
+                .map_err(|e| self.err(format!("read failed: {e}")))?;
+            Ok(buf.data().iter().any(valid))
+        };
+        // 64 × 64 samples touch at most 4096 blocks (a bigger sample of a huge raster reads
+        // a block per sample: seconds of decoding for nothing).
+        let (w, h) = (self.width.min(64), self.height.min(64));
         let quick = band
             .read_as::<f32>((0, 0), (self.width, self.height), (w, h), None)
             .map_err(|e| self.err(format!("read failed: {e}")))?;
         if quick.data().iter().any(valid) {
             return Ok(());
         }
-        let strip = (1 << 20) / self.width.max(1) + 1;
-        let mut row = 0;
-        while row < self.height {
-            let n = strip.min(self.height - row);
-            let buf = band
-                .read_as::<f32>((0, row as isize), (self.width, n), (self.width, n), None)
-                .map_err(|e| self.err(format!("read failed: {e}")))?;
-            if buf.data().iter().any(valid) {
+        let started = std::time::Instant::now();
+        let cells = self.width.saturating_mul(self.height);
+        tracing::info!(
+            raster = %self.path.display(),
+            width = self.width,
+            height = self.height,
+            "no valid cell in a sampled read: looking closer (bounded)"
+        );
+        if cells <= DATA_CHECK_CELLS {
+            let strip = ((1 << 20) / self.width.max(1)).max(1);
+            let mut row = 0;
+            while row < self.height {
+                let n = strip.min(self.height - row);
+                if rows_hold_data(row, n)? {
+                    return Ok(());
+                }
+                row += n;
+            }
+            return Err(self.err("holds only nodata (no valid cell)"));
+        }
+        let rows = (DATA_SAMPLE_CELLS / self.width.max(1)).clamp(1, self.height);
+        let step = self.height as f64 / rows as f64;
+        for i in 0..rows {
+            let r = (((i as f64 + 0.5) * step) as usize).min(self.height - 1);
+            if rows_hold_data(r, 1)? {
                 return Ok(());
             }
-            row += n;
         }
-        Err(self.err("holds only nodata (no valid cell)"))
+        tracing::warn!(
+            raster = %self.path.display(),
+            sampled_rows = rows,
+            elapsed_s = started.elapsed().as_secs_f64(),
+            "no valid cell found in a sample of this large raster: serving it, but it may hold only nodata (tiles without data are empty; overviews, gdaladdo, make the check thorough)"
+        );
+        Ok(())
     }
 
     /// The colours at `points` (in this raster's CRS), bilinear from one window read at
@@ -389,6 +439,8 @@ impl RasterSource {
             data,
             col0: c0,
             row0: r0,
+            // Set by the caller, which knows the dataset's CRS (the raster's may differ).
+            scale: 1.0,
         }))
     }
 

@@ -62,6 +62,8 @@ pub struct Segment {
     pub diameter_m: f64,
     /// Largest distance from the apex to the far edge of a crown cell.
     pub radius_max_m: f64,
+    /// The same, in cells (the metres follow from the cell size: [`Segment::measure`]).
+    pub radius_max_cells: f64,
     /// No cell of the crown touches another crown, nodata, or the edge of the window.
     pub isolated: bool,
     /// In [0, 1]: the share of the crown's outline that borders open ground, times its
@@ -70,6 +72,15 @@ pub struct Segment {
 }
 
 impl Segment {
+    /// Sets the crown's sizes in metres from its cells, for cells of `cell_x` × `cell_y`
+    /// ground metres — at the tree itself, so they do not depend on the window it was found
+    /// in (whose scale is taken at its centre).
+    pub fn measure(&mut self, cell_x: f64, cell_y: f64) {
+        self.area_m2 = self.cells.len() as f64 * cell_x * cell_y;
+        self.diameter_m = 2.0 * (self.area_m2 / std::f64::consts::PI).sqrt();
+        self.radius_max_m = self.radius_max_cells * cell_x.min(cell_y);
+    }
+
     /// The crown's outline as a polygon in the grid's CRS: the boundary of its cells traced
     /// edge by edge (mask on the left, so the outer ring runs counter-clockwise), then
     /// simplified by a quarter cell. Holes (gaps inside a crown) become interior rings.
@@ -230,7 +241,9 @@ const NEIGHBOURS: [(isize, isize); 8] = [
 /// Segments the trees of a CHM grid (heights above ground; NaN = nodata).
 pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> Vec<Segment> {
     let (w, h) = (chm.width, chm.height);
-    let res = chm.res_x.min(chm.res_y);
+    // Every size here is in ground metres: cells × their ground size.
+    let (cell_x, cell_y) = chm.cell_m();
+    let res = cell_x.min(cell_y);
     let smooth = gaussian_smooth(&chm.data, w, h, p.smoothing_sigma_m / res as f32);
 
     // Treetops.
@@ -326,11 +339,10 @@ pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> V
             cells[l as usize].push(i);
         }
     }
-    let cell_area = chm.res_x * chm.res_y;
+    let cell_area = cell_x * cell_y;
     let mut out = Vec::new();
     for (l, crown) in cells.into_iter().enumerate().skip(1) {
-        let area = crown.len() as f64 * cell_area;
-        if area < p.min_crown_area_m2 as f64 {
+        if crown.len() as f64 * cell_area < p.min_crown_area_m2 as f64 {
             continue;
         }
         let apex_idx = *crown
@@ -339,12 +351,11 @@ pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> V
             .expect("crown has cells");
         let (ac, ar) = (apex_idx % w, apex_idx / w);
         let (mut ground, mut others, mut isolated) = (0usize, 0usize, true);
-        let mut radius_max: f64 = 0.0;
+        let mut radius_cells: f64 = 0.0;
         for &i in &crown {
             let (col, row) = ((i % w) as isize, (i / w) as isize);
-            let d = (((col - ac as isize).pow(2) + (row - ar as isize).pow(2)) as f64).sqrt() * res
-                + 0.5 * res;
-            radius_max = radius_max.max(d);
+            let d = (((col - ac as isize).pow(2) + (row - ar as isize).pow(2)) as f64).sqrt() + 0.5;
+            radius_cells = radius_cells.max(d);
             for (dc, dr) in NEIGHBOURS {
                 let (c, r) = (col + dc, row + dr);
                 if c < 0 || r < 0 || c as usize >= w || r as usize >= h {
@@ -374,17 +385,24 @@ pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> V
         } else {
             ground as f64 / (ground + others) as f64
         };
-        let compact = (area / (std::f64::consts::PI * radius_max * radius_max)).min(1.0);
-        out.push(Segment {
+        // In cells, so that it does not depend on the scale (a ratio of areas).
+        let aspect = chm.res_x.max(chm.res_y) / chm.res_x.min(chm.res_y);
+        let compact = (crown.len() as f64 * aspect
+            / (std::f64::consts::PI * radius_cells * radius_cells))
+            .min(1.0);
+        let mut seg = Segment {
             apex: (ac, ar),
             height_m: raw(apex_idx),
             cells: crown,
-            area_m2: area,
-            diameter_m: 2.0 * (area / std::f64::consts::PI).sqrt(),
-            radius_max_m: radius_max,
+            area_m2: 0.0,
+            diameter_m: 0.0,
+            radius_max_m: 0.0,
+            radius_max_cells: radius_cells,
             isolated,
             confidence: (contact * compact).clamp(0.0, 1.0) as f32,
-        });
+        };
+        seg.measure(cell_x, cell_y);
+        out.push(seg);
     }
     out
 }
@@ -410,6 +428,7 @@ mod tests {
             data,
             col0: 0,
             row0: 0,
+            scale: 1.0,
         }
     }
 

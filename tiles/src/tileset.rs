@@ -130,7 +130,7 @@ fn leaves(ds: &Dataset, z: u8) -> Result<BTreeMap<TileId, Region>, TilesError> {
             if !b.intersects(&ds.bounds) {
                 continue;
             }
-            let footprint = b.expand(reach);
+            let (footprint, _) = ds.expand_m(b, reach)?;
             let Some((lo, hi)) = heights_in(ds, footprint)? else {
                 continue;
             };
@@ -328,6 +328,7 @@ mod tests {
             data: vec![f32::NAN, 5.0, -2.0],
             col0: 0,
             row0: 0,
+            scale: 1.0,
         };
         assert_eq!(min_max([&g]), Some((-2.0, 5.0)));
         let empty = Grid {

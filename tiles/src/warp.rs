@@ -454,8 +454,19 @@ pub fn native_zoom(cell_m: f64, steps: usize, lat_deg: f64, min: u8, max: u8) ->
 pub fn ortho_native_zoom(ds: &Dataset) -> u8 {
     let (px, py) = ds.orthophoto.pixel_size();
     let c = &ds.config;
+    // In ground metres (the orthophoto's CRS may differ from the dataset's; the scale of
+    // its own CRS is what matters, and it is the dataset's when they agree).
+    let scale = if ds.orthophoto.foreign_crs {
+        let c = ds.bounds_lonlat.centre();
+        let mut p = [(c[0], c[1])];
+        crate::crs::transform_points(crate::crs::WGS84, &ds.orthophoto.wkt, &mut p)
+            .and_then(|_| crate::crs::scale_factor(&ds.orthophoto.wkt, p[0].0, p[0].1))
+            .unwrap_or(1.0)
+    } else {
+        ds.centre_scale
+    };
     native_zoom(
-        px.min(py),
+        px.min(py) / scale,
         IMAGE_TILE_PX,
         ds.bounds_lonlat.centre()[1],
         c.min_zoom,
@@ -468,7 +479,7 @@ pub fn heights_native_zoom(ds: &Dataset) -> u8 {
     let (px, py) = ds.heights.primary().pixel_size();
     let c = &ds.config;
     native_zoom(
-        px.min(py),
+        px.min(py) / ds.centre_scale,
         HEIGHTMAP_SIZE - 1,
         ds.bounds_lonlat.centre()[1],
         c.min_zoom,

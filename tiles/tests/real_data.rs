@@ -9,8 +9,11 @@ use treeon_tiles::raster::{RasterKind, RasterSource};
 use treeon_tiles::segment::{SegmentationParams, segment};
 
 fn real() -> Option<PathBuf> {
-    let Some(dir) = std::env::var_os("TREEON_REAL_DATA") else {
-        eprintln!("TREEON_REAL_DATA not set: real-data checks skipped");
+    // Unset and empty alike mean "no real data here" (a clone without ../shared).
+    let Some(dir) = std::env::var_os("TREEON_REAL_DATA").filter(|d| !d.is_empty()) else {
+        eprintln!(
+            "TREEON_REAL_DATA not set: real-data checks skipped (the data: ../shared/data/real, see README)"
+        );
         return None;
     };
     let dir = PathBuf::from(dir);

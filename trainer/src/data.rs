@@ -304,7 +304,9 @@ pub fn load_part(
     suns: Option<usize>,
 ) -> Result<Vec<Tree>, DataError> {
     let total = dataset_size(dir)?;
-    if test >= total {
+    // A held-out set is evaluated whole: asking for more test trees than it holds takes
+    // them all. Only training needs trees left over.
+    if test >= total && part != Part::Test {
         return Err(DataError::Split(format!(
             "{test} test trees leave none of the {total} for training"
         )));

@@ -204,6 +204,9 @@ fn evaluation_scores_the_network_and_both_baselines() {
     }
     // A crown fitted to the DSM lies near the tree: metres, not tens of metres.
     assert!(ellipsoid_cd < 25.0, "ellipsoid CD {ellipsoid_cd}");
+    // A held-out dataset smaller than the test size is evaluated whole, not refused.
+    let (s, _) = evaluate(&data, &Method::Surface25d, &EvalOptions::default()).unwrap();
+    assert_eq!(s.trees, 14);
 }
 
 #[test]

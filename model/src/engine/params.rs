@@ -144,29 +144,37 @@ pub fn choose_device(choice: BackendChoice) -> Result<(Device, String), ModelErr
     }
 }
 
+/// The default wgpu adapter, set up once per process: burn registers its runtime only once,
+/// so a second `init_with_setup` fails ("Service already initialized"). Holds the device,
+/// its label and whether it is a software adapter, or the setup error.
+#[cfg(feature = "wgpu")]
+fn default_wgpu() -> &'static Result<(Device, String, bool), String> {
+    use burn::tensor::wgpu::wgpu::DeviceType;
+    static ADAPTER: std::sync::OnceLock<Result<(Device, String, bool), String>> =
+        std::sync::OnceLock::new();
+    ADAPTER.get_or_init(|| {
+        let (device, setup) = Device::wgpu_options()
+            .device_kind(DeviceKind::DefaultDevice)
+            .init_with_setup()
+            .map_err(|e| e.to_string())?;
+        let info = setup.adapter.get_info();
+        let label = format!(
+            "wgpu ({}, {:?}, {:?})",
+            info.name, info.device_type, info.backend
+        );
+        Ok((device, label, info.device_type == DeviceType::Cpu))
+    })
+}
+
 #[cfg(feature = "wgpu")]
 fn wgpu_device(choice: BackendChoice) -> Result<(Device, String), ModelError> {
-    use burn::tensor::wgpu::wgpu::DeviceType;
-    match Device::wgpu_options()
-        .device_kind(DeviceKind::DefaultDevice)
-        .init_with_setup()
-    {
-        Ok((device, setup)) => {
-            let info = setup.adapter.get_info();
-            let software = info.device_type == DeviceType::Cpu;
-            let label = format!(
-                "wgpu ({}, {:?}, {:?})",
-                info.name, info.device_type, info.backend
-            );
-            if software && choice == BackendChoice::Auto {
-                // A software adapter (Mesa lavapipe) runs 10–60× slower than flex here.
-                return Ok((
-                    Device::flex(),
-                    format!("cpu (burn flex; {label} is a software adapter)"),
-                ));
-            }
-            Ok((device, label))
-        }
+    match default_wgpu() {
+        // A software adapter (Mesa lavapipe) runs 10–60× slower than flex here.
+        Ok((_, label, true)) if choice == BackendChoice::Auto => Ok((
+            Device::flex(),
+            format!("cpu (burn flex; {label} is a software adapter)"),
+        )),
+        Ok((device, label, _)) => Ok((device.clone(), label.clone())),
         Err(e) if choice == BackendChoice::Auto => Ok((
             Device::flex(),
             format!("cpu (burn flex; no wgpu adapter: {e})"),
@@ -182,5 +190,25 @@ fn wgpu_device(choice: BackendChoice) -> Result<(Device, String), ModelError> {
             "this build has no wgpu backend (feature `wgpu`)".into(),
         )),
         _ => Ok((Device::flex(), "cpu (burn flex; built without wgpu)".into())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The adapter is set up once per process: asking again, from any thread, gives the same
+    /// answer instead of burn's "Service already initialized".
+    #[test]
+    fn the_backend_can_be_chosen_twice() {
+        let first = choose_device(BackendChoice::Auto).unwrap().1;
+        let again = std::thread::spawn(|| choose_device(BackendChoice::Auto).unwrap().1)
+            .join()
+            .unwrap();
+        assert_eq!(first, again);
+        assert_eq!(
+            choose_device(BackendChoice::Cpu).unwrap().1,
+            "cpu (burn flex)"
+        );
     }
 }
