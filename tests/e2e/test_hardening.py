@@ -277,3 +277,37 @@ def test_huge_rasters_are_checked_in_bounded_time_and_memory(demo_region, tmp_pa
             assert (int(h["x-treeon-trees"]) > 0) == written, h
         finally:
             assert s.stop() == 0
+
+
+def raw_answer(server, request):
+    """Sends raw bytes on a fresh connection; the answer's head and body."""
+    host, port = server.url.removeprefix("http://").split(":")
+    c = socket.create_connection((host, int(port)))
+    c.settimeout(10)
+    c.sendall(request)
+    got = b""
+    while True:
+        try:
+            part = c.recv(65536)
+        except ConnectionResetError:
+            break
+        if not part:
+            break
+        got += part
+    c.close()
+    head, _, body = got.partition(b"\r\n\r\n")
+    return head.decode(), body
+
+
+def test_requests_hyper_cannot_parse_get_json_errors(server):
+    for request, status, code in [
+        (b"GET /healthz HTTP/1.1\r\nHo st: x\r\n\r\n", 400, "bad_request"),
+        (b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"p" * 40_000 + b"\r\n\r\n", 431, "headers_too_large"),
+    ]:
+        head, body = raw_answer(server, request)
+        assert head.startswith(f"HTTP/1.1 {status} "), head
+        assert "content-type: application/json" in head, head
+        assert json.loads(body)["error"] == code
+    # An ordinary answer is untouched.
+    head, body = raw_answer(server, b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+    assert head.startswith("HTTP/1.1 200 ") and json.loads(body) == {"status": "ok"}
