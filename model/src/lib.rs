@@ -10,8 +10,8 @@
 //!
 //! Implementations of [`Reconstructor`]:
 //! - [`GeometricStandIn`]: a plain geometric stand-in (crown points lifted from the canopy
-//!   height model, a trunk below) that serves until the trained TreeON network lands. It says
-//!   so in its [`ModelInfo`].
+//!   height model, a trunk below), served when no weights are given (`treeon serve` without
+//!   `--model`) and in tests. It says so in its [`ModelInfo`].
 
 mod engine;
 mod error;

@@ -177,6 +177,58 @@ pub fn crown_radius(points: &[[f32; 3]], axis: [f32; 2]) -> f32 {
     r[((r.len() - 1) as f32 * 0.95).round() as usize]
 }
 
+/// The crown's shape as its height model shows it, for any crown (real or synthetic, no
+/// cloud needed): at [`PROFILE_BINS`] levels, bin centres from the ground to the crown's
+/// top cell, the 90th-percentile distance from `axis` of the crown cells at least that
+/// high, over the same for every crown cell. A cone falls linearly to 0 above its base, a
+/// dome stays near 1 until close to the top; all 0 for a crown without cells.
+pub fn surface_profile(patch: &HeightPatch, axis: [f32; 2]) -> [f32; PROFILE_BINS] {
+    let cells: Vec<(f32, f32)> = (0..patch.width * patch.height)
+        .filter(|&i| patch.crown[i])
+        .map(|i| {
+            let x = patch.origin[0] + ((i % patch.width) as f32 + 0.5) * patch.cell_m;
+            let y = patch.origin[1] - ((i / patch.width) as f32 + 0.5) * patch.cell_m;
+            (
+                patch.heights[i],
+                ((x - axis[0]).powi(2) + (y - axis[1]).powi(2)).sqrt(),
+            )
+        })
+        .collect();
+    let top = cells.iter().map(|c| c.0).fold(0.0f32, f32::max);
+    let p90 = |level: f32| {
+        let mut r: Vec<f32> = cells.iter().filter(|c| c.0 >= level).map(|c| c.1).collect();
+        r.sort_by(f32::total_cmp);
+        r.get(((r.len().max(1) - 1) as f32 * 0.9).round() as usize)
+            .copied()
+    };
+    let mut out = [0.0; PROFILE_BINS];
+    let Some(whole) = p90(f32::NEG_INFINITY).filter(|&r| r > 0.0 && top > 0.0) else {
+        return out;
+    };
+    for (k, o) in out.iter_mut().enumerate() {
+        let level = top * (k as f32 + 0.5) / PROFILE_BINS as f32;
+        *o = p90(level).map_or(0.0, |r| r / whole);
+    }
+    out
+}
+
+/// The per-level median of profiles ([`surface_profile`], [`radius_profile`]).
+pub fn median_profile<'a>(
+    profiles: impl IntoIterator<Item = &'a [f32; PROFILE_BINS]>,
+) -> [f32; PROFILE_BINS] {
+    let all: Vec<&[f32; PROFILE_BINS]> = profiles.into_iter().collect();
+    std::array::from_fn(|k| median(all.iter().map(|p| p[k] as f64)) as f32)
+}
+
+/// A profile as text: its levels to two decimals.
+pub fn profile_text(profile: &[f32; PROFILE_BINS]) -> String {
+    profile
+        .iter()
+        .map(|v| format!("{v:.2}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
 /// The median of the finite values (NaN when there is none).
 pub fn median(values: impl IntoIterator<Item = f64>) -> f64 {
     let mut v: Vec<f64> = values.into_iter().filter(|x| x.is_finite()).collect();
@@ -319,5 +371,45 @@ mod tests {
         let flipped: Vec<f32> = prof.iter().rev().copied().collect();
         assert!(correlation(&prof, &flipped) < -0.9);
         assert!((crown_radius(&pts, [0.0, 0.0]) - 3.0).abs() < 0.4);
+    }
+
+    #[test]
+    fn the_surface_profile_tells_a_cone_from_a_dome() {
+        // 21 × 21 cells of 0.5 m around the axis; a crown of radius 5 m either conical
+        // (20 m at the axis down to 6 m at the edge) or a dome (flat 20 m, falling at the rim).
+        let crown_of = |height: &dyn Fn(f32) -> f32| {
+            let n = 21;
+            let mut heights = vec![0.0; n * n];
+            let mut crown = vec![false; n * n];
+            for i in 0..n * n {
+                let (x, y) = ((i % n) as f32 * 0.5 - 5.0, 5.0 - (i / n) as f32 * 0.5);
+                let r = (x * x + y * y).sqrt();
+                if r <= 5.0 {
+                    heights[i] = height(r);
+                    crown[i] = true;
+                }
+            }
+            HeightPatch {
+                cell_m: 0.5,
+                width: n,
+                height: n,
+                origin: [-5.25, 5.25],
+                heights,
+                crown,
+            }
+        };
+        let cone = surface_profile(&crown_of(&|r| 20.0 - 2.8 * r), [0.0, 0.0]);
+        let dome = surface_profile(&crown_of(&|r| 20.0 - 0.6 * r * r / 5.0), [0.0, 0.0]);
+        // Below the lowest crown cell every cell counts.
+        assert_eq!(cone[0], 1.0);
+        assert_eq!(dome[0], 1.0);
+        // At 0.75 of the height the cone has ~a third of its radius left, the dome all.
+        assert!((0.25..0.45).contains(&cone[7]), "{cone:?}");
+        assert!(dome[7] > 0.9, "{dome:?}");
+        assert!(cone.windows(2).all(|w| w[1] <= w[0]), "{cone:?}");
+        assert_eq!(
+            surface_profile(&crown_of(&|_| 0.0), [0.0, 0.0]),
+            [0.0; PROFILE_BINS]
+        );
     }
 }

@@ -55,6 +55,8 @@ struct Row {
     above_share: f64,
     delta_e_top: f64,
     profile_slope: f64,
+    /// The crown's shape in the height model ([`quality::surface_profile`]).
+    surface: [f32; quality::PROFILE_BINS],
 }
 
 fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
@@ -135,6 +137,7 @@ fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
         above_share: quality::above_surface_share(p, &input.chm, 0.5),
         delta_e_top,
         profile_slope: quality::upper_profile_slope(&quality::radius_profile(p, [0.0, 0.0])),
+        surface: quality::surface_profile(&input.chm, [0.0, 0.0]),
     }
 }
 
@@ -189,6 +192,22 @@ fn summary(rows: &[Row], model: &str) -> String {
             of.len(),
             100.0 * narrowing as f64 / of.len() as f64
         );
+    }
+    s.push_str(
+        "\nThe crowns in the height model (`quality::surface_profile`, medians): the radius of the \
+         crown cells at least as high as 5, 15, …, 95 % of the top, over the crown's radius.\n\n\
+         | trees | surface profile |\n|---|---|\n",
+    );
+    for (label, keep) in [("all", false), ("isolated", true)] {
+        let of: Vec<&[f32; quality::PROFILE_BINS]> = rows
+            .iter()
+            .filter(|r| !keep || r.tree.isolated)
+            .map(|r| &r.surface)
+            .collect();
+        if !of.is_empty() {
+            let m = quality::median_profile(of);
+            let _ = writeln!(s, "| {label} | {} |", quality::profile_text(&m));
+        }
     }
     s
 }

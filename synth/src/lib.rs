@@ -7,7 +7,8 @@
 //! 1 m), all GeoTIFFs in a real projected CRS, with the ground-truth tree list beside them.
 //! The demo region of `treeon serve` and the end-to-end tests use it.
 //!
-//! Depends on: GDAL (for writing GeoTIFFs); no other treeon crate.
+//! Depends on: GDAL (for writing GeoTIFFs); `treeon-model` for the types the network and
+//! the generator share (the DSM volume sampler's `HeightPatch`, `UnitCube`).
 //!
 //! Same spec → same bytes: every random choice comes from a ChaCha8 stream seeded from the
 //! spec, and rendering is plain sequential arithmetic.

@@ -3,6 +3,7 @@ inputs; the CSV read back with the csv module, the contact sheet with Pillow."""
 
 import csv
 import os
+import re
 import subprocess
 
 from PIL import Image
@@ -32,6 +33,13 @@ def test_kootenay_trees_are_measured_and_drawn(tmp_path):
     # The stand-in lifts its crown from the CHM: it covers the crown from above.
     ious = sorted(float(r["top_iou"]) for r in rows)
     assert ious[len(ious) // 2] > 0.5, ious
+    # The crowns' shape in the height model: full width low down, narrowing to the top
+    # (kootenay's trees are conifers).
+    summary = (out / "summary.md").read_text()
+    m = re.search(r"\| all \| ((?:[0-9.]+ ){9}[0-9.]+) \|", summary)
+    assert m, summary
+    profile = [float(v) for v in m.group(1).split()]
+    assert profile[0] == 1.0 and profile[-1] < 0.6 and profile == sorted(profile, reverse=True)
     sheet = Image.open(out / "contact-sheet.png")
     # Three 200 px panels with 6 px gaps, one row per tree.
     assert sheet.size == (3 * 200 + 4 * 6, 4 * 206 + 6), sheet.size

@@ -196,6 +196,23 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
     assert "| network" in p.stdout
     trees = (tmp_path / "trees.csv").read_text().splitlines()
     assert trees[0].startswith("index,species,height_m,points,cd_m2") and len(trees) == 4
+    # F1's two parts, per tree and as means; F1 is their harmonic mean.
+    for row in csv.DictReader(trees):
+        pr, rc, f1 = (float(row[k]) for k in ["precision_unit", "recall_unit", "f1_unit"])
+        assert 0 <= pr <= 1 and 0 <= rc <= 1
+        assert abs(f1 - (2 * pr * rc / (pr + rc) if pr + rc > 0 else 0)) < 2e-4, row
+    assert re.search(r"F1 @ ε unit from precision [0-9.]+, recall [0-9.]+", p.stdout), p.stdout
+    # The crowns' shape in each sample's height model, per species: ten levels in [0, 1].
+    m = re.search(r"\| [A-Za-z ]+ \| \d+ \| ((?:[0-9.]+ ){9}[0-9.]+) \|", p.stdout)
+    assert m and all(0 <= float(v) <= 1 for v in m.group(1).split()), p.stdout
+    # The paper's plain top-K and another spread are valid; a malformed spread is refused.
+    for spread in ["0", "32,0.4"]:
+        p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+                "--spread", spread)
+        assert "| network" in p.stdout
+    bad = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+              "--spread", "48", ok=False)
+    assert bad.returncode != 0 and "CELLS,MIN_P" in bad.stderr, bad.stderr
     # Other queries per tree (a grid and two refinements) and another top-K: a valid
     # evaluation; a malformed top-K is refused.
     p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,

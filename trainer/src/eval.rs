@@ -73,6 +73,10 @@ pub struct TreeRow {
     pub cd_m2: f64,
     pub ncd: f64,
     pub f1_unit: f64,
+    /// F1 @ ε unit's two parts: the share of the cloud within ε of the ground truth, and
+    /// of the ground truth within ε of the cloud.
+    pub precision_unit: f64,
+    pub recall_unit: f64,
     pub f1_m: f64,
     pub delta_e00: f64,
     /// Top-view footprint against the crown cells ([`treeon_model::quality`]).
@@ -89,6 +93,9 @@ pub struct TreeRow {
     /// two thirds (m per tenth of the height; negative: narrowing upwards).
     pub profile_slope: f64,
     pub gt_profile_slope: f64,
+    /// The crown's shape in the sample's height model
+    /// ([`treeon_model::quality::surface_profile`]; the input, whatever the method).
+    pub surface_profile: [f32; treeon_model::quality::PROFILE_BINS],
 }
 
 /// The summary over the test set.
@@ -99,6 +106,9 @@ pub struct Summary {
     pub cd_m2: f64,
     pub ncd: f64,
     pub f1_unit: f64,
+    /// Means over the trees of [`TreeRow::precision_unit`] and [`TreeRow::recall_unit`].
+    pub precision_unit: f64,
+    pub recall_unit: f64,
     pub f1_m: f64,
     pub cov: f64,
     pub delta_e00: f64,
@@ -234,6 +244,9 @@ pub struct EvalOptions {
     pub queries: Option<(usize, Vec<usize>)>,
     /// The engine's top-K (per unit volume, min, max; None: the engine's).
     pub top_k: Option<(f64, usize, usize)>,
+    /// The engine's [`InferenceParams::spread`] (None: the engine's default; Some(None):
+    /// the plain top-K).
+    pub spread: Option<Option<(u32, f32)>>,
     /// Points per cloud in COV's |P| × |Q| Chamfer matrix (0: every point). Fewer points
     /// are cheaper but add sampling noise to every Chamfer distance: at 512 points the
     /// distance between two halves of one ground truth (median 0.73 m² on the test set) is
@@ -270,6 +283,7 @@ impl Default for EvalOptions {
             eps_m: 0.25,
             queries: None,
             top_k: None,
+            spread: None,
             cov_points: 2048,
             dsm_envelope_margin: None,
             diagnose: false,
@@ -313,6 +327,7 @@ pub fn evaluate(
                 k_per_volume,
                 k_min,
                 k_max,
+                spread: o.spread.unwrap_or(d.spread),
                 dsm_envelope_margin: o.dsm_envelope_margin,
                 surface_fraction: fraction,
                 surface_gap_m: o.surface_gap_m.or(d.surface_gap_m),
@@ -395,6 +410,8 @@ pub fn evaluate(
             cd_m2: m.cd,
             ncd: m.cd / v.powf(2.0 / 3.0),
             f1_unit: mu.f1,
+            precision_unit: mu.precision,
+            recall_unit: mu.recall,
             f1_m: m.f1,
             delta_e00: m.delta_e00,
             top_iou: q.0,
@@ -404,6 +421,10 @@ pub fn evaluate(
             radius_bias: q.4,
             profile_slope: q.5,
             gt_profile_slope: q.6,
+            surface_profile: treeon_model::quality::surface_profile(
+                &t.chm,
+                [t.record.apex[0] as f32, t.record.apex[1] as f32],
+            ),
         });
         above_points += (q.1 * p.len() as f64).round() as usize;
         all_points += p.len();
@@ -419,6 +440,8 @@ pub fn evaluate(
         cd_m2: mean(&|r| r.cd_m2),
         ncd: mean(&|r| r.ncd),
         f1_unit: mean(&|r| r.f1_unit),
+        precision_unit: mean(&|r| r.precision_unit),
+        recall_unit: mean(&|r| r.recall_unit),
         f1_m: mean(&|r| r.f1_m),
         cov: coverage_of(&nearest, gts.len()),
         delta_e00: mean(&|r| r.delta_e00),
@@ -478,17 +501,24 @@ pub fn quality_row(s: &Summary) -> String {
 
 pub const QUALITY_HEADER: &str = "| method | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | radius-profile r (median) | crown-radius bias (median) |\n|---|---|---|---|---|---|";
 
-/// Per species: trees, mean CD, F1 @ ε unit, and the medians of top-view IoU and
-/// radius-profile correlation.
-pub fn species_table(rows: &[TreeRow]) -> String {
+/// The rows of each species, species in alphabetical order.
+fn by_species(rows: &[TreeRow]) -> Vec<(&str, Vec<&TreeRow>)> {
     let mut species: Vec<&str> = rows.iter().map(|r| r.species.as_str()).collect();
     species.sort_unstable();
     species.dedup();
+    species
+        .into_iter()
+        .map(|sp| (sp, rows.iter().filter(|r| r.species == sp).collect()))
+        .collect()
+}
+
+/// Per species: trees, mean CD, F1 @ ε unit, and the medians of top-view IoU and
+/// radius-profile correlation.
+pub fn species_table(rows: &[TreeRow]) -> String {
     let mut s = String::from(
         "| species | trees | CD (m²) | F1 @ ε unit | top-view IoU | radius-profile r | radius bias | upper profile slope: cloud / truth |\n|---|---|---|---|---|---|---|---|\n",
     );
-    for sp in species {
-        let of: Vec<&TreeRow> = rows.iter().filter(|r| r.species == sp).collect();
+    for (sp, of) in by_species(rows) {
         let n = of.len() as f64;
         let _ = writeln!(
             s,
@@ -506,6 +536,21 @@ pub fn species_table(rows: &[TreeRow]) -> String {
     s
 }
 
+/// Per species, the median crown shape of the height models
+/// ([`TreeRow::surface_profile`]): to compare the generator's crowns with real ones
+/// (`treeon quality-eval` prints the same for a real height model).
+pub fn surface_profile_table(rows: &[TreeRow]) -> String {
+    use treeon_model::quality::{median_profile, profile_text};
+    let mut s = String::from(
+        "| species | trees | height-model surface profile (5, 15, …, 95 % of the top) |\n|---|---|---|\n",
+    );
+    for (sp, of) in by_species(rows) {
+        let m = median_profile(of.iter().map(|r| &r.surface_profile));
+        let _ = writeln!(s, "| {sp} | {} | {} |", of.len(), profile_text(&m));
+    }
+    s
+}
+
 /// A saved or given cloud of tree `t` in `dir` (`--save-clouds`, `--clouds`).
 fn cloud_file(dir: &Path, t: &Tree) -> std::path::PathBuf {
     dir.join(format!("{:05}.las", t.record.index))
@@ -519,12 +564,12 @@ fn to_u8(c: [f32; 3]) -> [u8; 3] {
 /// The per-tree CSV.
 pub fn rows_csv(rows: &[TreeRow]) -> String {
     let mut s = String::from(
-        "index,species,height_m,points,cd_m2,ncd,f1_unit,f1_m,delta_e00,top_iou,above_share,delta_e_top,profile_r,radius_bias\n",
+        "index,species,height_m,points,cd_m2,ncd,f1_unit,precision_unit,recall_unit,f1_m,delta_e00,top_iou,above_share,delta_e_top,profile_r,radius_bias\n",
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{:.2},{},{:.5},{:.5},{:.4},{:.4},{:.3},{:.4},{:.4},{:.3},{:.4},{:.4}",
+            "{},{},{:.2},{},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.3},{:.4},{:.4},{:.3},{:.4},{:.4}",
             r.index,
             r.species,
             r.height_m,
@@ -532,6 +577,8 @@ pub fn rows_csv(rows: &[TreeRow]) -> String {
             r.cd_m2,
             r.ncd,
             r.f1_unit,
+            r.precision_unit,
+            r.recall_unit,
             r.f1_m,
             r.delta_e00,
             r.top_iou,

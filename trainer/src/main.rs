@@ -2,8 +2,8 @@
 //!
 //! Pipeline stage: offline, before any tile is served. It writes the synthetic training set
 //! (`treeon-train synth`, `contact-sheet`) and synthetic regions (`treeon-train region`),
-//! the data the demo, the segmentation checks and the end-to-end tests run on. Training and
-//! evaluation of the network join it here.
+//! the data the demo, the segmentation checks and the end-to-end tests run on; it trains the
+//! network, evaluates it (and the baselines), runs the ablations and exports ONNX.
 //!
 //! Depends on: `treeon-synth` (the generator) and `treeon-model` (the network, once trained
 //! here). Never on the server or HTTP.
@@ -44,6 +44,8 @@ enum Preset {
     LocalHeight,
     /// `local` without the height-aligned features (ablation).
     LocalPixel,
+    /// `local` without either: the global latent only, on `local`'s 96 px crops (ablation).
+    LocalGlobal,
     /// The smallest network: smoke tests only.
     Tiny,
     /// `tiny` with local conditioning: smoke tests of the local path.
@@ -181,6 +183,11 @@ enum Command {
         /// [default: the engine's].
         #[arg(long, value_delimiter = ',')]
         top_k: Option<Vec<f64>>,
+        /// Spread the top-K over CELLS³ cells of the unit cube, among the queries at least
+        /// MIN_P probable (CELLS,MIN_P; 0: the plain top-K, the paper's) [default: the
+        /// engine's].
+        #[arg(long, value_delimiter = ',')]
+        spread: Option<Vec<f32>>,
         /// Points per cloud in COV's Chamfer matrix (0: all). Fewer are faster but noisier.
         #[arg(long, default_value_t = 2048)]
         cov_points: usize,
@@ -299,6 +306,11 @@ fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
         },
         Preset::LocalPixel => ModelConfig {
             height_features: false,
+            ..ModelConfig::local()
+        },
+        Preset::LocalGlobal => ModelConfig {
+            height_features: false,
+            pixel_features: false,
             ..ModelConfig::local()
         },
         Preset::Tiny => ModelConfig::tiny(),
@@ -606,6 +618,7 @@ fn main() -> anyhow::Result<()> {
             csv,
             queries,
             top_k,
+            spread,
             cov_points,
             dsm_envelope,
             diagnose,
@@ -619,7 +632,7 @@ fn main() -> anyhow::Result<()> {
         } => {
             use treeon_trainer::eval::{
                 EvalOptions, Method, QUALITY_HEADER, SUMMARY_HEADER, evaluate, quality_row,
-                rows_csv, species_table, summary_row,
+                rows_csv, species_table, summary_row, surface_profile_table,
             };
             let method = match (weights, clouds, baseline.as_deref()) {
                 (Some(w), None, None) => Method::Network(w),
@@ -643,6 +656,12 @@ fn main() -> anyhow::Result<()> {
                 }
                 Some(_) => anyhow::bail!("--top-k takes PER_VOLUME,MIN,MAX with MIN ≤ MAX"),
             };
+            let spread = match spread.as_deref() {
+                None => None,
+                Some([off]) if *off == 0.0 => Some(None),
+                Some([cells, min_p]) if *cells >= 1.0 => Some(Some((*cells as u32, *min_p))),
+                Some(_) => anyhow::bail!("--spread takes CELLS,MIN_P with CELLS ≥ 1, or 0"),
+            };
             let o = EvalOptions {
                 test_trees,
                 limit,
@@ -650,6 +669,7 @@ fn main() -> anyhow::Result<()> {
                 eps_m,
                 queries,
                 top_k,
+                spread,
                 cov_points,
                 dsm_envelope_margin: dsm_envelope,
                 diagnose,
@@ -670,8 +690,12 @@ fn main() -> anyhow::Result<()> {
             println!("{SUMMARY_HEADER}\n{}", summary_row(&summary));
             println!("\n{QUALITY_HEADER}\n{}\n", quality_row(&summary));
             println!("{}", species_table(&rows));
+            println!("{}", surface_profile_table(&rows));
             println!(
-                "ε = {eps_unit} (unit cube), {eps_m} m; COV over {} test trees at {}",
+                "ε = {eps_unit} (unit cube), {eps_m} m; F1 @ ε unit from precision {:.3}, \
+                 recall {:.3} (means); COV over {} test trees at {}",
+                summary.precision_unit,
+                summary.recall_unit,
                 summary.trees,
                 if cov_points == 0 {
                     "every point".to_string()

@@ -21,7 +21,7 @@ use post::finish;
 pub use post::hull_volume;
 pub use queries::DsmEnvelope;
 pub use queries::HeightEnvelope;
-use queries::{CellLevel, Scored};
+use queries::{CellLevel, Scored, spread_top_k};
 
 use crate::local::{ImageFrame, LocalBatch, LocalGeometry, TAPS};
 use crate::network::{Encoded, LoadedWeights, LocalInputs, ModelConfig, Network};
@@ -376,10 +376,13 @@ impl NetworkReconstructor {
                     .clamp(p.k_min, p.k_max)
                     .min(n)
             };
-            let top_k = |pool: &mut Vec<Scored>| {
-                let k = k_of(pool.len());
-                pool.select_nth_unstable_by(k.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
-                pool.truncate(k);
+            let top_k = |pool: &mut Vec<Scored>| match p.spread {
+                Some((cells, min_p)) => spread_top_k(pool, k_of(pool.len()), p.k_min, cells, min_p),
+                None => {
+                    let k = k_of(pool.len());
+                    pool.select_nth_unstable_by(k.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
+                    pool.truncate(k);
+                }
             };
             if p.envelope_after_top_k {
                 // The network's top-K inside the envelope; where the network strays so far
@@ -650,8 +653,10 @@ mod tests {
     #[test]
     fn top_k_follows_the_hull_volume() {
         // Without densification a tree keeps exactly K = clamp(k_per_volume × hull, k_min,
-        // k_max) points, K growing with the DSM hull's volume (unit-cube units).
+        // k_max) points, K growing with the DSM hull's volume (unit-cube units); the spread
+        // selection keeps at most K and at least k_min.
         let mut e = engine();
+        e.params.spread = None;
         e.params.density_per_m3 = 0.0;
         // The envelope would drop the untrained network's stray top-K points.
         e.params.height_envelope = false;
@@ -665,6 +670,10 @@ mod tests {
         let want = ((5_000.0 * hull) as usize).clamp(100, 5_000);
         let out = e.reconstruct(&[t]).unwrap();
         assert_eq!(out[0].len(), want);
+        e.params.spread = Some((48, 0.5));
+        let spread = e.reconstruct(&[tree(4)]).unwrap()[0].len();
+        assert!((100..=want).contains(&spread), "{spread} of {want}");
+        e.params.spread = None;
         e.params.k_max = 150;
         assert_eq!(e.reconstruct(&[tree(4)]).unwrap()[0].len(), 150);
     }

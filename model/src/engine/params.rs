@@ -21,6 +21,11 @@ pub struct InferenceParams {
     pub k_per_volume: f64,
     pub k_min: usize,
     pub k_max: usize,
+    /// Spatially spread top-K: `(cells, min_probability)` keeps, of the queries at least
+    /// that probable (at least the `k_min` most probable), the most probable one in each of
+    /// `cells`³ cells of the unit cube first, then the second of each, and so on, up to K
+    /// (None: the K most probable, the paper's selection).
+    pub spread: Option<(u32, f32)>,
     /// Points per cubic metre of crown hull after densification (0: no densification).
     pub density_per_m3: f64,
     /// Neighbours for the PCA normals.
@@ -69,6 +74,7 @@ impl Default for InferenceParams {
             k_per_volume: 50_000.0,
             k_min: 5_000,
             k_max: 12_000,
+            spread: Some((48, 0.5)),
             density_per_m3: 30.0,
             normal_neighbours: 12,
             decode_rows: 16_384,

@@ -110,6 +110,32 @@ impl DsmEnvelope {
 /// A query with its occupancy probability and colour.
 pub(crate) type Scored = (f32, [f32; 3], [f32; 3]);
 
+/// Keeps at most `k` of the queries at least `min_p` probable (or the `floor` most
+/// probable, when fewer are: an untrained or lost network still gives points), spread over
+/// `cells`³ cells of the unit cube: every cell's most probable query first (most probable
+/// first), then every cell's second, and so on — so the points cover the whole occupied
+/// volume instead of crowding where the finest queries went.
+pub(crate) fn spread_top_k(pool: &mut Vec<Scored>, k: usize, floor: usize, cells: u32, min_p: f32) {
+    pool.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let probable = pool.partition_point(|s| s.0 >= min_p);
+    pool.truncate(probable.max(floor));
+    let side = cells.max(1) as f32;
+    let mut seen: rustc_hash::FxHashMap<[u32; 3], u32> = Default::default();
+    let mut ranked: Vec<(u32, Scored)> = pool
+        .drain(..)
+        .map(|s| {
+            let cell =
+                s.1.map(|v| (v.clamp(0.0, 1.0) * side).min(side - 1.0) as u32);
+            let rank = seen.entry(cell).or_insert(0);
+            *rank += 1;
+            (*rank, s)
+        })
+        .collect();
+    // Stable: within a rank, still the most probable first.
+    ranked.sort_by_key(|(rank, _)| *rank);
+    pool.extend(ranked.into_iter().take(k).map(|(_, s)| s));
+}
+
 /// One resolution of the coarse-to-fine query scheme: cells of side 1 / `res` of the unit
 /// cube, addressed by integer coordinates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -277,5 +303,37 @@ mod tests {
             ..InferenceParams::default()
         };
         assert_eq!(p.query_count(), 4096 + 32 + 16);
+    }
+
+    #[test]
+    fn the_spread_top_k_covers_every_occupied_cell_before_a_second_point_in_any() {
+        // Two cells of a 2³ grid: nine probable queries crowd the first, one the second;
+        // one improbable query sits in a third.
+        let mut pool: Vec<Scored> = (0..9)
+            .map(|i| {
+                (
+                    0.9 - 0.01 * i as f32,
+                    [0.1 + 0.01 * i as f32, 0.1, 0.1],
+                    [0.0; 3],
+                )
+            })
+            .collect();
+        pool.push((0.6, [0.9, 0.9, 0.9], [1.0; 3]));
+        pool.push((0.2, [0.9, 0.1, 0.1], [0.5; 3]));
+        let mut top = pool.clone();
+        spread_top_k(&mut top, 2, 0, 2, 0.5);
+        // Plain top-2 would take two of the crowded cell.
+        assert_eq!(top.iter().map(|s| s.0).collect::<Vec<_>>(), [0.9, 0.6]);
+        // Asking for more: the crowded cell's next points, most probable first, and never
+        // the improbable one.
+        let mut top = pool.clone();
+        spread_top_k(&mut top, 100, 0, 2, 0.5);
+        assert_eq!(top.len(), 10);
+        assert_eq!(top[2].0, 0.89);
+        assert!(top.iter().all(|s| s.0 >= 0.5));
+        // With a floor above the probable count, the most probable of the rest too.
+        let mut top = pool.clone();
+        spread_top_k(&mut top, 100, 11, 2, 0.5);
+        assert_eq!(top.len(), 11);
     }
 }

@@ -176,15 +176,20 @@ fn pixel_map(features: Tensor<4>, img: Tensor<4>) -> Tensor<3> {
 }
 
 /// Samples `[B, C, S²]` maps at bilinear taps (`[B, N · 4]` indices, `[B, N, 4]` weights):
-/// `[B, N, C]`.
+/// `[B, N, C]`. The map is laid out as rows of C channels and the taps pick whole rows
+/// (`select`), so a batch streams `[B, 4N, C]` once instead of gathering every channel
+/// through an index expanded to `[B, C, 4N]`.
 pub fn sample_taps(map: Tensor<3>, taps: Tensor<2, Int>, weights: Tensor<3>) -> Tensor<3> {
-    let [b, c, _] = map.dims();
+    let [b, c, cells] = map.dims();
     let [_, n, k] = weights.dims();
-    let idx: Tensor<3, Int> = taps.unsqueeze_dim::<3>(1).expand([b, c, n * k]);
-    let picked = map.gather(2, idx).reshape([b, c, n, k]);
-    let w: Tensor<4> = weights.unsqueeze_dim(1);
-    let sampled: Tensor<3> = (picked * w).sum_dim(3).reshape([b, c, n]);
-    sampled.swap_dims(1, 2)
+    let rows: Tensor<2> = map.swap_dims(1, 2).reshape([b * cells, c]);
+    let first_row: Tensor<2, Int> = Tensor::<1, Int>::arange(0..b as i64, &rows.device())
+        .mul_scalar(cells as i64)
+        .unsqueeze_dim(1);
+    let idx: Tensor<1, Int> = (taps + first_row).reshape([b * n * k]);
+    let picked: Tensor<4> = rows.select(0, idx).reshape([b, n, k, c]);
+    let w: Tensor<4> = weights.unsqueeze_dim(3);
+    (picked * w).sum_dim(2).reshape([b, n, c])
 }
 
 /// PointNet: shared 1-D convolutions 3 → … → latent with BatchNorm (LeakyReLU between,
@@ -480,6 +485,39 @@ mod tests {
         let rgb = out.colours.into_data().try_to_vec::<f32>().unwrap();
         assert!(rgb.iter().all(|v| (0.0..=1.0).contains(v)));
         assert_eq!(fourier_encode(q, 2).dims(), [2, 70, 3 + 12]);
+    }
+
+    #[test]
+    fn taps_weigh_the_map_cells_they_name() {
+        let device = Device::flex();
+        let (b, c, cells, n) = (2, 3, 5, 2);
+        let map: Vec<f32> = (0..b * c * cells).map(|i| i as f32).collect();
+        let taps: Vec<i64> = vec![0, 1, 4, 4, 2, 3, 3, 0, 1, 1, 2, 3, 4, 0, 2, 1];
+        let w: Vec<f32> = (0..b * n * 4).map(|i| 0.1 * (i % 4 + 1) as f32).collect();
+        let out = sample_taps(
+            Tensor::<3>::from_data(TensorData::new(map.clone(), [b, c, cells]), &device),
+            Tensor::<2, Int>::from_data(TensorData::new(taps.clone(), [b, n * 4]), &device),
+            Tensor::<3>::from_data(TensorData::new(w.clone(), [b, n, 4]), &device),
+        );
+        assert_eq!(out.dims(), [b, n, c]);
+        let got = out.into_data().try_to_vec::<f32>().unwrap();
+        for bi in 0..b {
+            for ni in 0..n {
+                for ci in 0..c {
+                    let want: f32 = (0..4)
+                        .map(|k| {
+                            let cell = taps[bi * n * 4 + ni * 4 + k] as usize;
+                            w[bi * n * 4 + ni * 4 + k] * map[bi * c * cells + ci * cells + cell]
+                        })
+                        .sum();
+                    let v = got[bi * n * c + ni * c + ci];
+                    assert!(
+                        (v - want).abs() < 1e-4,
+                        "({bi}, {ni}, {ci}): {v} against {want}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
