@@ -4,6 +4,8 @@
     clouds.py stats DATA DIR            per-cloud shape statistics, predicted vs gt.las
     clouds.py widen DIR OUT FACTOR      each cloud scaled about its vertical axis
     clouds.py thin DIR OUT VOXEL_M      one point per voxel of VOXEL_M metres
+    clouds.py sheet DATA OUT.png DIR...  per tree: orthophoto crop | side view of gt.las |
+                                        side view of each DIR's cloud (looking north)
 
 `widen` and `thin` write clouds that `treeon-train eval --clouds OUT` evaluates. Needs numpy
 and laspy (tests/requirements.txt). docs/evaluation.md ("The observed surface") uses them.
@@ -67,12 +69,68 @@ def thin(las, voxel):
     las.points = las.points[np.sort(first)]
 
 
+PANEL = 200
+
+
+def side_view(points, colours, half, top):
+    """A side view looking north (x across, z up), far points first, in [-half, half] x [0, top]."""
+    from PIL import Image
+    img = np.full((PANEL, PANEL, 3), 235, np.uint8)
+    scale = (PANEL - 1) / max(2 * half, top)
+    order = np.argsort(-points[:, 1])  # the nearest (southmost) points drawn last
+    u = np.round((points[order, 0] + half) * scale).astype(int)
+    v = np.round(PANEL - 1 - points[order, 2] * scale).astype(int)
+    ok = (u >= 0) & (u < PANEL) & (v >= 0) & (v < PANEL)
+    img[v[ok], u[ok]] = colours[order][ok]
+    img[PANEL - 1, :] = (120, 100, 80)  # the ground
+    return Image.fromarray(img)
+
+
+def las_points(path):
+    las = laspy.read(path)
+    rgb = np.stack([las.red, las.green, las.blue], 1)
+    rgb = (rgb >> 8 if rgb.max() > 255 else rgb).astype(np.uint8)
+    return xyz(las), rgb
+
+
+def sheet(data, out, dirs, gap=6):
+    import json
+    from PIL import Image
+    names = sorted(os.path.basename(p) for p in clouds(dirs[0]))
+    cols = 2 + len(dirs)
+    page = Image.new("RGB", (cols * PANEL + (cols + 1) * gap, len(names) * (PANEL + gap) + gap), "white")
+    for row, name in enumerate(names):
+        sample = os.path.join(data, "samples", name[:-4])
+        rec = json.load(open(os.path.join(sample, "tree.json")))
+        gt, gt_rgb = las_points(os.path.join(sample, "gt.las"))
+        ax, ay = rec["apex"][0], rec["apex"][1]
+        centre = np.array([ax, ay, 0.0])
+        half = 1.1 * max(np.abs(gt[:, :2] - centre[:2]).max(), 1.0)
+        top = 1.05 * gt[:, 2].max()
+        # The orthophoto around the apex, the side views' ground width.
+        ortho = Image.open(os.path.join(sample, "ortho_00.png")).convert("RGB")
+        px_per_m = rec["ortho_px"] / rec["footprint_m"]
+        west, north = rec["window_centre"][0] - rec["footprint_m"] / 2, rec["window_centre"][1] + rec["footprint_m"] / 2
+        c, r = (ax - west) * px_per_m, (north - ay) * px_per_m
+        h = max(2 * half, top) / 2 * px_per_m
+        crop = ortho.crop((int(c - h), int(r - h), int(c + h), int(r + h))).resize((PANEL, PANEL))
+        y0 = gap + row * (PANEL + gap)
+        page.paste(crop, (gap, y0))
+        page.paste(side_view(gt - centre, gt_rgb, half, top), (2 * gap + PANEL, y0))
+        for k, d in enumerate(dirs):
+            pts, rgb = las_points(os.path.join(d, name))
+            page.paste(side_view(pts - centre, rgb, half, top), ((3 + k) * gap + (2 + k) * PANEL, y0))
+    page.save(out)
+
+
 def main(argv):
     if len(argv) == 3 and argv[0] == "stats":
         stats(argv[1], argv[2])
     elif len(argv) == 4 and argv[0] in ("widen", "thin"):
         f = float(argv[3])
         rewrite(argv[1], argv[2], (lambda l: widen(l, f)) if argv[0] == "widen" else (lambda l: thin(l, f)))
+    elif len(argv) >= 4 and argv[0] == "sheet":
+        sheet(argv[1], argv[2], argv[3:])
     else:
         sys.exit(__doc__)
 
