@@ -12,7 +12,7 @@ use treeon_model::{BackendChoice, InferenceParams, NetworkReconstructor, choose_
 /// What to measure.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchModelArgs {
-    /// Network configurations by preset name (paper, reference, small, tiny).
+    /// Network configurations by preset name (paper, reference, small, local, local-height, tiny).
     #[arg(long, value_delimiter = ',', default_value = "small,paper")]
     pub presets: Vec<String>,
     /// Trained weights to measure as well (a folder with config.json + model.safetensors).

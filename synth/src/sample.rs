@@ -671,4 +671,45 @@ mod tests {
         let c = build_sample(&small(), 6, None);
         assert_ne!(a.dsm, c.dsm);
     }
+
+    /// The height-model profile of a lone crown of `species` (median of a few trees).
+    fn dsm_profile(species: &str) -> Vec<f32> {
+        let sp = SPECIES.iter().position(|s| s.name == species).unwrap();
+        let spec = SampleSpec {
+            neighbour_share: 0.0,
+            ..small()
+        };
+        let profiles: Vec<_> = (0..5)
+            .map(|i| {
+                let s = build_sample(&spec, i, Some(sp));
+                let r = &s.record;
+                let g = Grid {
+                    cx: r.window_centre[0],
+                    cy: r.window_centre[1],
+                    n: r.dsm_px,
+                    res: r.dsm_res_m,
+                };
+                let patch = treeon_model::HeightPatch {
+                    cell_m: r.dsm_res_m as f32,
+                    width: r.dsm_px,
+                    height: r.dsm_px,
+                    origin: [g.west() as f32, g.north() as f32],
+                    crown: s.dsm.iter().map(|&h| h > 0.5).collect(),
+                    heights: s.dsm,
+                };
+                treeon_model::quality::surface_profile(&patch, [r.apex[0] as f32, r.apex[1] as f32])
+            })
+            .collect();
+        treeon_model::quality::median_profile(profiles.iter()).to_vec()
+    }
+
+    #[test]
+    fn spruce_keeps_its_width_low_and_tapers_high_in_its_height_model() {
+        // Kootenay's real conifers: full width to ~55 % of the height, then tapering
+        // (docs/evaluation.md); the fir tapers from a quarter of its height.
+        let (spruce, fir) = (dsm_profile("Spruce"), dsm_profile("Fir"));
+        assert!(spruce[3] >= 0.95 && spruce[4] >= 0.9, "spruce {spruce:?}");
+        assert!(spruce[8] <= 0.65 && spruce[9] <= 0.5, "spruce {spruce:?}");
+        assert!(spruce[4] > fir[4] + 0.05, "spruce {spruce:?} fir {fir:?}");
+    }
 }

@@ -139,6 +139,22 @@ fn pack(k: [i64; 3]) -> u64 {
     f(k[0]) | f(k[1]) << 21 | f(k[2]) << 42
 }
 
+/// The 27 cells around a cell, itself first.
+const NEIGHBOURS: [[i64; 3]; 27] = {
+    let mut out = [[0; 3]; 27];
+    let mut k = 1;
+    let mut i = 0;
+    while i < 27 {
+        let d = [i as i64 / 9 - 1, (i as i64 / 3) % 3 - 1, i as i64 % 3 - 1];
+        if d[0] != 0 || d[1] != 0 || d[2] != 0 {
+            out[k] = d;
+            k += 1;
+        }
+        i += 1;
+    }
+    out
+};
+
 /// Greedy Poisson-disk elimination in the given (shuffled) order.
 fn thin(points: &[ColouredPoint], r: f64) -> Vec<usize> {
     let mut grid = CellMap::with_capacity_and_hasher(points.len() / 2, Default::default());
@@ -147,21 +163,15 @@ fn thin(points: &[ColouredPoint], r: f64) -> Vec<usize> {
     let cell = r.max(1e-6);
     for (i, pt) in points.iter().enumerate() {
         let k = key(pt.p, cell);
-        let mut ok = true;
-        'n: for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    if let Some((list, n)) = grid.get(&pack([k[0] + dx, k[1] + dy, k[2] + dz]))
-                        && list[..*n as usize]
-                            .iter()
-                            .any(|&j| points[j as usize].p.distance_squared(pt.p) < r2)
-                    {
-                        ok = false;
-                        break 'n;
-                    }
-                }
-            }
-        }
+        // The point's own cell first: most rejections are found there.
+        let ok = NEIGHBOURS.iter().all(|[dx, dy, dz]| {
+            grid.get(&pack([k[0] + dx, k[1] + dy, k[2] + dz]))
+                .is_none_or(|(list, n)| {
+                    list[..*n as usize]
+                        .iter()
+                        .all(|&j| points[j as usize].p.distance_squared(pt.p) >= r2)
+                })
+        });
         if ok {
             let (list, n) = grid.entry(pack(k)).or_insert(([0; 8], 0));
             if (*n as usize) < list.len() {

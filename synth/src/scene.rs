@@ -239,8 +239,10 @@ pub fn top_down(splats: &[Splat], terrain: &impl Ground, grid: Grid, with_albedo
         }
     }
     let ground = z.clone();
-    let mut owner = vec![0u16; n * n];
-    for s in splats {
+    // The winning splat per cell; normals, colours and owners are filled in once at the end
+    // (a cell is overwritten many times while the splats are drawn in arbitrary order).
+    let mut winner = vec![u32::MAX; n * n];
+    for (k, s) in splats.iter().enumerate() {
         // (`as usize` truncates and saturates at 0: the floor of the non-negative values)
         let c0 = ((s.c.x - s.rh - west) / grid.res) as usize;
         let c1 = (((s.c.x + s.rh - west) / grid.res).ceil().min(n as f64)) as usize;
@@ -255,19 +257,29 @@ pub fn top_down(splats: &[Splat], terrain: &impl Ground, grid: Grid, with_albedo
                 if d2 >= 1.0 {
                     continue;
                 }
-                let h = s.rv * (1.0 - d2).sqrt();
-                let top = s.c.z + h;
+                let top = s.c.z + s.rv * (1.0 - d2).sqrt();
                 let i = row * n + col;
                 if top > z[i] {
                     z[i] = top;
-                    normal[i] = DVec3::new(dx * inv, dy * inv, h / (s.rv * s.rv)).normalize();
-                    if with_albedo {
-                        albedo[i] = s.colour.map(|c| c as f64);
-                    }
-                    owner[i] = s.owner;
+                    winner[i] = k as u32;
                 }
             }
         }
+    }
+    let mut owner = vec![0u16; n * n];
+    for (i, &k) in winner.iter().enumerate() {
+        let Some(s) = splats.get(k as usize) else {
+            continue;
+        };
+        let (x, y) = grid.centre(i % n, i / n);
+        let (dx, dy) = (x - s.c.x, y - s.c.y);
+        let inv = 1.0 / (s.rh * s.rh);
+        let h = s.rv * (1.0 - (dx * dx + dy * dy) * inv).sqrt();
+        normal[i] = DVec3::new(dx * inv, dy * inv, h / (s.rv * s.rv)).normalize();
+        if with_albedo {
+            albedo[i] = s.colour.map(|c| c as f64);
+        }
+        owner[i] = s.owner;
     }
     TopDown {
         grid,
@@ -287,6 +299,8 @@ pub struct ShadowMap {
     a0: f64,
     b0: f64,
     res: f64,
+    /// 1 / `res`: the filters' taps multiply rather than divide.
+    inv_res: f64,
     w: usize,
     h: usize,
     depth: Vec<f32>,
@@ -362,6 +376,7 @@ impl ShadowMap {
             a0,
             b0,
             res,
+            inv_res: 1.0 / res,
             w,
             h,
             depth,
@@ -396,7 +411,7 @@ impl ShadowMap {
     }
 
     fn at(&self, a: f64, b: f64) -> f32 {
-        let (c, r) = ((a - self.a0) / self.res, (b - self.b0) / self.res);
+        let (c, r) = ((a - self.a0) * self.inv_res, (b - self.b0) * self.inv_res);
         if c < 0.0 || r < 0.0 || c >= self.w as f64 || r >= self.h as f64 {
             return f32::NEG_INFINITY;
         }

@@ -1,8 +1,10 @@
-//! The 17 species of the TreeON paper with the parameters of their habit.
+//! The 17 species of the TreeON paper, and Norway spruce, with the parameters of their habit.
 //!
 //! Values are plausible ranges for open-grown trees of central Europe (habit, height, crown
 //! width to height ratio, crown base, branch angles, bark and foliage colours); the
-//! generator draws each tree's parameters inside them.
+//! generator draws each tree's parameters inside them. Spruce is not in the paper's list:
+//! it is the commonest conifer of the forests treeon maps, and its crown (near-cylindrical
+//! below, a pointed paraboloid above) is the one real height models show (docs/evaluation.md).
 
 use serde::Serialize;
 
@@ -12,6 +14,8 @@ use serde::Serialize;
 pub enum Habit {
     /// Widest at the base, pointed top (fir).
     Conical,
+    /// Near-cylindrical lower crown under a pointed paraboloid (spruce).
+    Spruce,
     /// Broad ovoid (beech, linden, hornbeam, maples, alder).
     Ovoid,
     /// Broad, round and wide-spreading (oak, plane, elm, ash).
@@ -34,6 +38,15 @@ impl Habit {
         let pi = std::f64::consts::PI;
         match self {
             Habit::Conical => (1.0 - t).powf(0.9) * (0.6 + 0.4 * (t * 6.0).min(1.0)),
+            // Full width up to 40 % of the crown, then r ∝ (1 − t)^0.6 to the apex: the
+            // shape kootenay's height model shows (full width to ~55 % of the height).
+            Habit::Spruce => {
+                if t < 0.4 {
+                    0.88 + 0.12 * t / 0.4
+                } else {
+                    ((1.0 - t) / 0.6).powf(0.6)
+                }
+            }
             Habit::Ovoid => (pi * t.powf(0.85)).sin().max(0.0).powf(0.75),
             Habit::Spreading => (pi * t.powf(0.75)).sin().max(0.0).powf(0.5),
             Habit::Columnar => (pi * t.powf(0.9)).sin().max(0.0).powf(0.7),
@@ -113,8 +126,8 @@ const fn sp(
 
 use Habit::*;
 
-/// The paper's 17 species: 13 broadleaves, 4 conifers.
-pub const SPECIES: [Species; 17] = [
+/// The paper's 17 species and spruce: 13 broadleaves, 5 conifers.
+pub const SPECIES: [Species; 18] = [
     sp(
         "Beech",
         false,
@@ -326,6 +339,21 @@ pub const SPECIES: [Species; 17] = [
         0.45,
     ),
     sp(
+        "Spruce",
+        true,
+        Spruce,
+        (12.0, 45.0),
+        (0.11, 0.16),
+        (0.05, 0.25),
+        (75.0, 100.0),
+        -0.2,
+        true,
+        [108, 86, 72],
+        [28, 56, 36],
+        (0.3, 0.55),
+        0.5,
+    ),
+    sp(
         "Austrian Pine",
         true,
         RoundPine,
@@ -377,9 +405,9 @@ mod tests {
     use super::*;
 
     #[test]
-    fn seventeen_species_four_conifers_valid_ranges() {
-        assert_eq!(SPECIES.len(), 17);
-        assert_eq!(SPECIES.iter().filter(|s| s.conifer).count(), 4);
+    fn eighteen_species_five_conifers_valid_ranges() {
+        assert_eq!(SPECIES.len(), 18);
+        assert_eq!(SPECIES.iter().filter(|s| s.conifer).count(), 5);
         for s in &SPECIES {
             assert!(s.height_m.0 >= 5.0 && s.height_m.1 <= 50.0, "{}", s.name);
             for (a, b) in [
@@ -398,6 +426,7 @@ mod tests {
     fn envelopes_are_bounded_and_shaped() {
         for h in [
             Conical,
+            Spruce,
             Ovoid,
             Spreading,
             Columnar,
@@ -413,5 +442,8 @@ mod tests {
         // Fir is widest low down, the stone pine high up.
         assert!(Conical.envelope(0.15) > Conical.envelope(0.7));
         assert!(Umbrella.envelope(0.6) > Umbrella.envelope(0.2));
+        // Spruce keeps its width through the lower crown, then tapers to a point.
+        assert!(Spruce.envelope(0.05) > 0.85 && Spruce.envelope(0.39) > 0.99);
+        assert!(Spruce.envelope(0.7) < 0.8 && Spruce.envelope(0.97) < 0.2);
     }
 }

@@ -61,16 +61,24 @@ pub fn silhouette(points: &[DVec3], view: View, size: usize, sigma_px: f64) -> G
     let taps = (2 * r + 1) as usize;
     let mut wx = vec![0.0; taps];
     let mut wy = vec![0.0; taps];
+    // The Gaussian is separable, and with f the offset from the nearest pixel,
+    // exp(−(d − f)² c) = exp(−d² c) · exp(2fc)^d · exp(−f² c): per point and axis two
+    // exponentials and a table, not 2r + 1 exponentials.
+    let table: Vec<f64> = (-r..=r).map(|d| (-((d * d) as f64) * inv).exp()).collect();
+    let weights = |w: &mut [f64], f: f64| {
+        let step = (2.0 * f * inv).exp();
+        let mut pow = (-(r as f64) * 2.0 * f * inv - f * f * inv).exp();
+        for (wk, g) in w.iter_mut().zip(&table) {
+            *wk = g * pow;
+            pow *= step;
+        }
+    };
     for q in points {
         let (u, v, _) = view.project(*q);
         let (px, py) = (u * size as f64 - 0.5, (1.0 - v) * size as f64 - 0.5);
         let (cx, cy) = (px.round() as i64, py.round() as i64);
-        // The Gaussian is separable: 2 × (2r + 1) exponentials per point, not (2r + 1)².
-        for k in 0..taps {
-            let d = k as i64 - r;
-            wx[k] = (-((cx + d) as f64 - px).powi(2) * inv).exp();
-            wy[k] = (-((cy + d) as f64 - py).powi(2) * inv).exp();
-        }
+        weights(&mut wx, px - cx as f64);
+        weights(&mut wy, py - cy as f64);
         for (ky, wyk) in wy.iter().enumerate() {
             let y = cy + ky as i64 - r;
             if y < 0 || y >= size as i64 {
@@ -135,6 +143,29 @@ mod tests {
         let top = silhouette(&pts, View::Top, 90, 1.5);
         assert!(top.get_pixel(45, 45).0[0] > 250);
         assert_eq!(top.get_pixel(45, 10).0[0], 0);
+    }
+
+    #[test]
+    fn a_point_splats_the_gaussian_it_names() {
+        let q = DVec3::new(0.537, 0.5, 0.4213);
+        let (size, sigma) = (64usize, 1.5);
+        let img = silhouette(&[q], View::Top, size, sigma);
+        let (px, py) = (q.x * size as f64 - 0.5, (1.0 - q.y) * size as f64 - 0.5);
+        for (x, y, p) in img.enumerate_pixels() {
+            let d2 = (x as f64 - px).powi(2) + (y as f64 - py).powi(2);
+            let near = (x as f64 - px.round()).abs() <= 5.0 && (y as f64 - py.round()).abs() <= 5.0;
+            let s = if near {
+                (-d2 / (2.0 * sigma * sigma)).exp()
+            } else {
+                0.0
+            };
+            let want = (s / (s + 1.0) * 255.0).round();
+            assert!(
+                (p.0[0] as f64 - want).abs() <= 1.0,
+                "({x}, {y}): {} vs {want}",
+                p.0[0]
+            );
+        }
     }
 
     #[test]

@@ -55,7 +55,7 @@ def dataset(tmp_path_factory):
 def test_sample_files_are_standard_and_consistent(dataset):
     manifest = json.loads((dataset / "manifest.json").read_text())
     assert manifest["trees"] == 4 and manifest["spec"]["suns"] == 2
-    assert len(json.loads((dataset / "species.json").read_text())) == 17
+    assert len(json.loads((dataset / "species.json").read_text())) == 18
     for i in range(4):
         d = dataset / "samples" / f"{i:05d}"
         rec = json.loads((d / "tree.json").read_text())

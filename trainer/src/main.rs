@@ -300,10 +300,7 @@ fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
         Preset::Reference => ModelConfig::reference(),
         Preset::Small => ModelConfig::small(),
         Preset::Local => ModelConfig::local(),
-        Preset::LocalHeight => ModelConfig {
-            pixel_features: false,
-            ..ModelConfig::local()
-        },
+        Preset::LocalHeight => ModelConfig::local_height(),
         Preset::LocalPixel => ModelConfig {
             height_features: false,
             ..ModelConfig::local()

@@ -97,6 +97,15 @@ impl ModelConfig {
         }
     }
 
+    /// `local` without the pixel-aligned features: the height features carry the gain of
+    /// local conditioning (docs/evaluation.md, the ablation) at less cost per query.
+    pub fn local_height() -> Self {
+        Self {
+            pixel_features: false,
+            ..Self::local()
+        }
+    }
+
     /// The smallest sensible network: for tests and smoke checks, not for trees.
     pub fn tiny() -> Self {
         Self {
@@ -116,7 +125,14 @@ impl ModelConfig {
     }
 
     /// The named configurations, for command lines.
-    pub const PRESETS: [&'static str; 5] = ["paper", "reference", "small", "local", "tiny"];
+    pub const PRESETS: [&'static str; 6] = [
+        "paper",
+        "reference",
+        "small",
+        "local",
+        "local-height",
+        "tiny",
+    ];
 
     /// The configuration called `name` (one of [`ModelConfig::PRESETS`]).
     pub fn preset(name: &str) -> Option<Self> {
@@ -125,6 +141,7 @@ impl ModelConfig {
             "reference" => Some(Self::reference()),
             "small" => Some(Self::small()),
             "local" => Some(Self::local()),
+            "local-height" => Some(Self::local_height()),
             "tiny" => Some(Self::tiny()),
             _ => None,
         }
