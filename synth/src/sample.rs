@@ -180,6 +180,18 @@ pub struct SampleRecord {
     pub silhouette_sigma_px: f64,
 }
 
+impl SampleRecord {
+    /// The north-up grid of the sample's DSM, centred on the window.
+    fn dsm_grid(&self) -> Grid {
+        Grid {
+            cx: self.window_centre[0],
+            cy: self.window_centre[1],
+            n: self.dsm_px,
+            res: self.dsm_res_m,
+        }
+    }
+}
+
 /// A rendered sample, in memory.
 pub struct Sample {
     pub record: SampleRecord,
@@ -584,14 +596,7 @@ impl Sample {
             save_png(img, &dir.join(name))?;
         }
         save_png(&self.dsm_image, &dir.join("dsm.png"))?;
-        let r = &self.record;
-        let grid = Grid {
-            cx: r.window_centre[0],
-            cy: r.window_centre[1],
-            n: r.dsm_px,
-            res: r.dsm_res_m,
-        };
-        write_dsm_tif(&dir.join("dsm.tif"), grid, &self.dsm)?;
+        write_dsm_tif(&dir.join("dsm.tif"), self.record.dsm_grid(), &self.dsm)?;
         let path = dir.join("tree.json");
         let text =
             serde_json::to_string_pretty(&self.record).map_err(|source| SynthError::Json {
@@ -683,12 +688,7 @@ mod tests {
             .map(|i| {
                 let s = build_sample(&spec, i, Some(sp));
                 let r = &s.record;
-                let g = Grid {
-                    cx: r.window_centre[0],
-                    cy: r.window_centre[1],
-                    n: r.dsm_px,
-                    res: r.dsm_res_m,
-                };
+                let g = r.dsm_grid();
                 let patch = treeon_model::HeightPatch {
                     cell_m: r.dsm_res_m as f32,
                     width: r.dsm_px,

@@ -123,13 +123,17 @@ def clouds(s, name, tile):
 
 
 def test_clouds_agree_within_a_cell(three_crs, inventories):
-    """Each tree found again has a cloud in the same place (centroid within a 1 m cell) and
-    of the same size (spread within half a cell), in ECEF metres."""
+    """Each tree found again with the same crown (diameter within 10 %: the warp resamples
+    the heights, and a crown cut differently has another cloud by construction, which the
+    test above bounds) has a cloud in the same place (centroid within a 1 m cell) and of the
+    same size (spread within half a cell), in ECEF metres."""
     s, _ = three_crs
-    native = [t for t in inventories["native"] if t[3] >= 6.0][:12]
+    native = [t for t in inventories["native"] if t[3] >= 6.0][:16]
     for name in ["merc", "utm"]:
         compared = 0
         for t, o, _ in matches(native, inventories[name]):
+            if abs(o[3] / t[3] - 1) > 0.1:
+                continue
             ref, got = clouds(s, "native", t[5]).get(t[4]), clouds(s, name, o[5]).get(o[4])
             assert ref is not None and got is not None, (name, t)
             assert np.linalg.norm(got.mean(0) - ref.mean(0)) < 1.0, (name, t, got.mean(0) - ref.mean(0))

@@ -158,7 +158,7 @@ def test_region_with_ground_truth_clouds(tmp_path):
 def test_contact_sheet(tmp_path):
     out = tmp_path / "sheet.png"
     run("contact-sheet", "--suns", 1, "--points", 1500, "--dsm-points", 500, "--out", out)
-    assert png_size(out) == (480, 160 * 17)
+    assert png_size(out) == (480, 160 * 18)  # one row per species
 
 
 def tiny_fit_args(data, out, *extra):

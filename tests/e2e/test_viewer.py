@@ -111,9 +111,11 @@ def test_ortho_tile_inside_the_data(viewer_server, demo, inventory):
     assert (a[..., 3] == 255).all(), "a tile inside the data is opaque"
     assert a[..., :3].std() > 10, "the tile has content"
     # Where the inventory puts a tree's apex, the orthophoto shows its crown: greener than
-    # the tile on average (fields are brown, yellow or green; crowns a deeper green).
+    # the tile on average (fields are brown, yellow or green; crowns a deeper green). The
+    # excess green of the chromaticity, (2G − R − B) / (R + G + B), so that dark conifers
+    # count as green as bright meadows do.
     west, south, east, north = tile_bounds_merc(z, x, y)
-    greenness = a[..., 1] - (a[..., 0] + a[..., 2]) / 2
+    greenness = (2 * a[..., 1] - a[..., 0] - a[..., 2]) / np.maximum(a[..., :3].sum(-1), 1)
     at_apex = []
     for t in inventory:
         mx, my = ll_to_merc.transform(t["lon"], t["lat"])
@@ -121,7 +123,7 @@ def test_ortho_tile_inside_the_data(viewer_server, demo, inventory):
         if 2 <= c < 254 and 2 <= r < 254:
             at_apex.append(greenness[r - 1 : r + 2, c - 1 : c + 2].mean())
     assert at_apex, "the centre tile holds trees"
-    assert np.mean(at_apex) > greenness.mean() + 5, (np.mean(at_apex), greenness.mean())
+    assert np.mean(at_apex) > greenness.mean() + 0.1, (np.mean(at_apex), greenness.mean())
     # The named route serves the same bytes; a second request is a cache hit, same tag.
     status, h2, named = viewer_server.get(f"/datasets/{demo['name']}/ortho/{z}/{x}/{y}.png")
     assert status == 200 and named == body and h2["etag"] == headers["etag"]

@@ -7,7 +7,8 @@
 //! 3. Crowns: marker-controlled region growing (a watershed from the treetops): cells are
 //!    taken in descending height order by the first crown that reaches them, if they are
 //!    above the minimum height and a fraction of that crown's apex height, and within the
-//!    maximum crown radius of its apex.
+//!    maximum crown radius of its apex; touching crowns whose highest pass nearly reaches
+//!    the lower apex are merged (one broad crown with several tops).
 //! 4. Per crown: apex (highest raw cell), height, area, diameter of the circle of equal area,
 //!    the largest apex-to-cell distance, an `isolated` flag and a confidence (see
 //!    [`Segment`]).
@@ -31,6 +32,10 @@ pub struct SegmentationParams {
     pub crown_height_fraction: f32,
     /// Crowns smaller than this are dropped (square metres).
     pub min_crown_area_m2: f32,
+    /// Two touching crowns are one when the highest pass between them is at least this
+    /// fraction of the lower apex (a broad crown with several near-equal tops); above 1
+    /// nothing is merged.
+    pub merge_saddle_fraction: f32,
 }
 
 impl Default for SegmentationParams {
@@ -40,6 +45,7 @@ impl Default for SegmentationParams {
             smoothing_sigma_m: 0.7,
             crown_height_fraction: 0.3,
             min_crown_area_m2: 4.0,
+            merge_saddle_fraction: 0.95,
         }
     }
 }
@@ -238,6 +244,104 @@ const NEIGHBOURS: [(isize, isize); 8] = [
     (1, 1),
 ];
 
+/// Merges touching crowns whose highest pass (the largest min(h_i, h_j) over neighbouring
+/// cells of the two) reaches `fraction` × the lower apex, highest passes first (the
+/// watershed's "dynamics"), where one of the two touches no third crown and their treetops
+/// lie within `max_radius_cells`. A wide crown with several near-equal tops (a spreading
+/// oak) is then one tree; two trees keep the dip between them, and a closed canopy is left
+/// as the watershed cut it.
+fn merge_high_saddles(
+    label: &mut [u32],
+    (w, h): (usize, usize),
+    raw: &impl Fn(usize) -> f32,
+    apex_h: &[f32],
+    seeds: &[usize],
+    fraction: f32,
+    max_radius_cells: f64,
+) {
+    if fraction > 1.0 || seeds.len() < 2 {
+        return;
+    }
+    let mut saddles: std::collections::HashMap<(u32, u32), f32> = Default::default();
+    for row in 0..h {
+        for col in 0..w {
+            let i = row * w + col;
+            let a = label[i];
+            if a == 0 {
+                continue;
+            }
+            // Each neighbouring pair once: east, south-west, south, south-east.
+            for (dc, dr) in [(1isize, 0isize), (-1, 1), (0, 1), (1, 1)] {
+                let (c, r) = (col as isize + dc, row as isize + dr);
+                if c < 0 || c as usize >= w || r as usize >= h {
+                    continue;
+                }
+                let j = r as usize * w + c as usize;
+                let b = label[j];
+                if b == 0 || b == a {
+                    continue;
+                }
+                let pass = raw(i).min(raw(j));
+                let s = saddles.entry((a.min(b), a.max(b))).or_insert(pass);
+                *s = s.max(pass);
+            }
+        }
+    }
+    let mut pairs: Vec<((u32, u32), f32)> = saddles.into_iter().collect();
+    pairs.sort_by(|x, y| y.1.total_cmp(&x.1).then(x.0.cmp(&y.0)));
+    let mut touching: Vec<Vec<u32>> = vec![Vec::new(); apex_h.len()];
+    for &((a, b), _) in &pairs {
+        touching[a as usize].push(b);
+        touching[b as usize].push(a);
+    }
+    let mut parent: Vec<u32> = (0..apex_h.len() as u32).collect();
+    // The labels of each group, under its root.
+    let mut members: Vec<Vec<u32>> = (0..apex_h.len() as u32).map(|l| vec![l]).collect();
+    fn root(parent: &mut [u32], mut l: u32) -> u32 {
+        while parent[l as usize] != l {
+            parent[l as usize] = parent[parent[l as usize] as usize];
+            l = parent[l as usize];
+        }
+        l
+    }
+    for ((a, b), pass) in pairs {
+        let (ra, rb) = (root(&mut parent, a), root(&mut parent, b));
+        if ra == rb {
+            continue;
+        }
+        // A group is named by its highest treetop.
+        let (hi, lo) = if apex_h[ra as usize] >= apex_h[rb as usize] {
+            (ra, rb)
+        } else {
+            (rb, ra)
+        };
+        let (sh, sl) = (seeds[hi as usize - 1], seeds[lo as usize - 1]);
+        let d2 = ((sh % w) as f64 - (sl % w) as f64).powi(2)
+            + ((sh / w) as f64 - (sl / w) as f64).powi(2);
+        if pass < fraction * apex_h[lo as usize] || d2 > max_radius_cells * max_radius_cells {
+            continue;
+        }
+        // Only where one of the two touches no third crown: in a closed canopy, where every
+        // crown has several neighbours, high passes are between trees, not limbs.
+        let alone = |parent: &mut [u32], r: u32| {
+            members[r as usize].iter().all(|&l| {
+                touching[l as usize].iter().all(|&n| {
+                    let rn = root(parent, n);
+                    rn == ra || rn == rb
+                })
+            })
+        };
+        if alone(&mut parent, ra) || alone(&mut parent, rb) {
+            parent[lo as usize] = hi;
+            let moved = std::mem::take(&mut members[lo as usize]);
+            members[hi as usize].extend(moved);
+        }
+    }
+    for l in label.iter_mut().filter(|l| **l != 0) {
+        *l = root(&mut parent, *l);
+    }
+}
+
 /// Segments the trees of a CHM grid (heights above ground; NaN = nodata).
 pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> Vec<Segment> {
     let (w, h) = (chm.width, chm.height);
@@ -332,6 +436,16 @@ pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> V
         }
     }
 
+    merge_high_saddles(
+        &mut label,
+        (w, h),
+        &raw,
+        &apex_h,
+        &seeds,
+        p.merge_saddle_fraction,
+        max_crown_radius_m / res,
+    );
+
     // Per-crown properties.
     let mut cells: Vec<Vec<usize>> = vec![Vec::new(); seeds.len() + 1];
     for (i, &l) in label.iter().enumerate() {
@@ -342,7 +456,8 @@ pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> V
     let cell_area = cell_x * cell_y;
     let mut out = Vec::new();
     for (l, crown) in cells.into_iter().enumerate().skip(1) {
-        if crown.len() as f64 * cell_area < p.min_crown_area_m2 as f64 {
+        // (merged crowns leave their label empty)
+        if crown.is_empty() || crown.len() as f64 * cell_area < p.min_crown_area_m2 as f64 {
             continue;
         }
         let apex_idx = *crown
@@ -470,6 +585,38 @@ mod tests {
         assert_eq!(s.len(), 2, "{s:?}");
         assert!(s.iter().all(|t| !t.isolated));
         assert!(s.iter().all(|t| t.confidence < 0.95));
+    }
+
+    #[test]
+    fn a_broad_crown_with_two_tops_is_one_isolated_tree() {
+        // A spreading crown (radius 9 m) with two limbs' tops 7 m apart, 0.3 m apart in
+        // height, the pass between them about 0.6 m below the lower.
+        let g = grid(50, 50, |x, y| {
+            let crown = dome(x, y, 25.0, 25.0, 9.0, 20.0);
+            let top = |cx: f64, hgt: f64| {
+                let d2 = (x - cx).powi(2) + (y - 25.0).powi(2);
+                (hgt * (-d2 / 4.0).exp()) as f32
+            };
+            if crown > 0.0 {
+                crown + top(21.5, 2.0).max(top(28.5, 1.7))
+            } else {
+                0.0
+            }
+        });
+        let s = segment(&g, &SegmentationParams::default(), 12.0);
+        assert_eq!(s.len(), 1, "{s:?}");
+        assert!(
+            s[0].isolated && (s[0].diameter_m - 18.0).abs() < 2.0,
+            "{s:?}"
+        );
+        // Without merging the two tops are two touching crowns.
+        let split = SegmentationParams {
+            merge_saddle_fraction: 1.5,
+            ..Default::default()
+        };
+        let s = segment(&g, &split, 12.0);
+        assert_eq!(s.len(), 2, "{s:?}");
+        assert!(s.iter().all(|t| !t.isolated));
     }
 
     #[test]

@@ -109,11 +109,12 @@ fn every_tree_once_in_the_tile_owning_its_apex() {
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .unwrap();
-        // Flat-topped crowns have several near-equal tops, so the detected apex (a DSM
-        // cell) may sit a little off the true treetop; detection accuracy proper is
-        // measured by the segmentation benchmark, this test is about tiles.
+        // Flat-topped crowns have several near-equal tops, so the detected apex (the
+        // crown's highest DSM cell) may sit off the true treetop, up to about half the
+        // crown's radius; detection accuracy proper is measured by the segmentation
+        // benchmark, this test is about tiles.
         assert!(
-            best.0 <= 2.5,
+            best.0 <= 2.5f64.max(0.5 * gt.crown_radius_m),
             "tree at {:.1},{:.1} missed (nearest {:.1} m)",
             gt.apex[0],
             gt.apex[1],
@@ -125,10 +126,18 @@ fn every_tree_once_in_the_tile_owning_its_apex() {
             best.1.height_m,
             gt.height_m
         );
+        let near: Vec<String> = found
+            .iter()
+            .filter(|t| t.id != best.1.id)
+            .map(|t| ((t.x - gt.apex[0]).hypot(t.y - gt.apex[1]), t.height_m))
+            .filter(|(d, _)| *d < 3.0 * gt.crown_radius_m)
+            .map(|(d, h)| format!("{d:.1} m away, {h:.1} m high"))
+            .collect();
         assert!(
             best.1.isolated,
-            "isolated tree at {:.1},{:.1} not flagged isolated",
-            gt.apex[0], gt.apex[1]
+            "isolated {} at {:.1},{:.1} (crown radius {:.1} m) not flagged isolated; detected \
+             trees near it: {near:?}",
+            gt.species, gt.apex[0], gt.apex[1], gt.crown_radius_m
         );
     }
 }
