@@ -27,12 +27,15 @@ use futures_util::future::{Either, Ready, ready};
 use prometheus::{Histogram, IntCounter};
 use tower::{Layer, Service};
 
-use crate::app::{
-    self, SharedState, TileFormat, TileOptions, X_REQUEST_ID, cache_key, new_request_id,
-    not_modified_tile, parse_tile, tile_response_from,
-};
-use crate::hot::Encoding;
+use crate::hot::Variants;
 use crate::http;
+use crate::request_id::{X_REQUEST_ID, client_request_id, new_request_id};
+use crate::routes::trees::{
+    ROUTES, not_modified_tile, revalidated, tile_encoding, tile_request, tile_response_from,
+};
+use crate::routes::{self};
+use crate::state::SharedState;
+use crate::tile::{TileFormat, TileRequest};
 
 /// The router with the cached-tile path in front of it (what `treeon serve` serves).
 #[derive(Clone)]
@@ -49,7 +52,7 @@ impl Front {
                 .http
                 .fast_path
                 .then(|| Arc::new(FastTiles::new(state.clone()))),
-            router: app::router(state),
+            router: routes::router(state),
         }
     }
 }
@@ -70,12 +73,6 @@ impl Service<Request> for Front {
         }
     }
 }
-
-/// The two tile routes, as the router's metrics label them.
-const ROUTES: [&str; 2] = [
-    "/trees/{z}/{x}/{file}",
-    "/datasets/{name}/trees/{z}/{x}/{file}",
-];
 
 /// Metric handles resolved once (a labelled lookup hashes its labels per call).
 struct RouteCounters {
@@ -150,6 +147,38 @@ impl FastTiles {
         } else {
             &self.cors_plain
         };
+        let (route, request) = self.tile_request(req)?;
+        let v = self.held(&request)?;
+        let headers = req.headers();
+        let wanted = http::if_none_match(headers);
+        let counters = &self.routes[route];
+        let format = request.format;
+        let mut resp = if let Some(tag) = revalidated(&wanted, &v.etag) {
+            self.not_modified_memory.inc();
+            counters.not_modified.inc();
+            not_modified_tile(&self.state, format, tag)
+        } else {
+            // A variant not made yet is made by the router's path (on a blocking thread).
+            let body = match tile_encoding(format, headers) {
+                None => None,
+                Some(enc) => v.encoded_now(enc)?.map(|b| (b, enc)),
+            };
+            self.read_bytes.inc_by(v.entry.bytes.len() as u64);
+            counters.ok.inc();
+            tile_response_from(&self.state, format, &v, body, treeon_cache::Source::Hit)
+        };
+        self.hot_hits.inc();
+        if let Some(i) = TileFormat::ALL.iter().position(|f| *f == format) {
+            self.hits[i].inc();
+        }
+        finish(&mut resp, headers, cors);
+        counters.latency.observe(start.elapsed().as_secs_f64());
+        Some(resp)
+    }
+
+    /// The tile route (an index into [`ROUTES`]) and the valid tile request of `req`,
+    /// parsed as the router parses it; None for anything else.
+    fn tile_request(&self, req: &Request) -> Option<(usize, TileRequest)> {
         let state = &self.state;
         let path = req.uri().path();
         let (route, ds, rest) = if let Some(rest) = path.strip_prefix("/trees/") {
@@ -163,69 +192,42 @@ impl FastTiles {
         if parts.next().is_some() {
             return None;
         }
-        let (tile, format) = parse_tile(z, x, file).ok()?;
-        if tile.z < ds.config.min_zoom || tile.z > ds.config.max_zoom {
-            return None;
-        }
-        let opts = match req.uri().query() {
-            None => TileOptions::default(),
-            Some(_) => {
-                let Query(pairs) = Query::<Vec<(String, String)>>::try_from_uri(req.uri()).ok()?;
-                TileOptions::parse(format, &pairs).ok()?
-            }
-        };
+        let query = Query::<Vec<(String, String)>>::try_from_uri(req.uri());
+        let request = tile_request(ds.clone(), z, x, file, query).ok()?;
+        Some((route, request))
+    }
+
+    /// The response held in memory for `request`, while a SQLite cache's purge marker says
+    /// nothing was purged since (PostgreSQL checks the index row per hit: the router).
+    fn held(&self, request: &TileRequest) -> Option<Arc<Variants>> {
+        let state = &self.state;
         let cache = state.flights.cache()?;
-        // SQLite's purge marker; PostgreSQL checks the index row per hit (the router).
         let stamp = cache.purge_stamp()?;
-        let id = cache_key(ds, state.model.info(), tile, format, &opts).id();
+        let id = request.cache_key(state.model.info()).id();
         // A purge since: the router's path drops what is held and counts it stale.
         if !state.hot.known_unchanged(stamp) {
             return None;
         }
-        let v = state.hot.get(&id)?;
-        let headers = req.headers();
-        let wanted = http::if_none_match(headers);
-        let counters = &self.routes[route];
-        let mut resp = if let Some(tag) = app::revalidated(&wanted, &v.etag) {
-            self.not_modified_memory.inc();
-            counters.not_modified.inc();
-            not_modified_tile(state, format, tag)
-        } else {
-            let encoding = format
-                .compressible()
-                .then(|| Encoding::negotiate(headers))
-                .flatten();
-            // A variant not made yet is made by the router's path (on a blocking thread).
-            let body = match encoding {
-                None => None,
-                Some(enc) => v.encoded_now(enc)?.map(|b| (b, enc)),
-            };
-            self.read_bytes.inc_by(v.entry.bytes.len() as u64);
-            counters.ok.inc();
-            tile_response_from(state, format, &v, body, treeon_cache::Source::Hit)
-        };
-        self.hot_hits.inc();
-        if let Some(i) = TileFormat::ALL.iter().position(|f| *f == format) {
-            self.hits[i].inc();
-        }
-        // As the router's response (axum sets it from the body's exact size, 0 on a 304).
-        if let Some(n) = axum::body::HttpBody::size_hint(resp.body()).exact() {
-            resp.headers_mut()
-                .insert(header::CONTENT_LENGTH, HeaderValue::from(n));
-        }
-        let h = resp.headers_mut();
-        http::tag_encoding(h);
-        for (name, value) in cors {
-            h.append(name, value.clone());
-        }
-        let request_id = http::client_request_id(headers)
-            .cloned()
-            .or_else(new_request_id);
-        if let Some(id) = request_id {
-            h.insert(X_REQUEST_ID.clone(), id);
-        }
-        counters.latency.observe(start.elapsed().as_secs_f64());
-        Some(resp)
+        state.hot.get(&id)
+    }
+}
+
+/// What the router's layers add to a tile response: `Content-Length`, the encoding's tag,
+/// the CORS headers and the request id.
+fn finish(resp: &mut Response, headers: &HeaderMap, cors: &HeaderMap) {
+    // As the router's response (axum sets it from the body's exact size, 0 on a 304).
+    if let Some(n) = axum::body::HttpBody::size_hint(resp.body()).exact() {
+        resp.headers_mut()
+            .insert(header::CONTENT_LENGTH, HeaderValue::from(n));
+    }
+    let h = resp.headers_mut();
+    http::tag_encoding(h);
+    for (name, value) in cors {
+        h.append(name, value.clone());
+    }
+    let request_id = client_request_id(headers).cloned().or_else(new_request_id);
+    if let Some(id) = request_id {
+        h.insert(X_REQUEST_ID.clone(), id);
     }
 }
 
@@ -287,7 +289,7 @@ mod tests {
         ))
     }
 
-    use crate::app::AppState;
+    use crate::state::AppState;
 
     fn get(uri: &str, headers: &[(&str, &str)]) -> Request {
         let mut b = Request::builder().uri(uri);
@@ -337,7 +339,7 @@ mod tests {
         ] {
             let state = state(tmp.path(), cors.clone()).await;
             let (z, x, y) = centre_tile(&state);
-            let router = app::router(state.clone());
+            let router = routes::router(state.clone());
             let front = FastTiles::new(state.clone());
             let cases: Vec<(String, Vec<(&str, &str)>)> = vec![
                 (format!("/trees/{z}/{x}/{y}.las"), vec![]),

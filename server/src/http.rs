@@ -1,5 +1,5 @@
 //! Response behaviours shared by the routes: CORS, compression, entity tags with
-//! `If-None-Match` → 304, `Cache-Control`, request-size limits and the request timeout.
+//! `If-None-Match` → 304, `Cache-Control` and request-size limits.
 
 use std::time::Duration;
 
@@ -11,38 +11,13 @@ use tower_http::compression::predicate::{DefaultPredicate, NotForContentType, Pr
 use tower_http::compression::{CompressionLayer, CompressionLevel};
 use tower_http::cors::{AllowOrigin, Any, CorsLayer};
 
-use crate::app::SharedState;
-use crate::error::ApiError;
-use crate::load::timeout_error;
+use crate::error::{ApiError, ErrorCode};
 use crate::options::HttpConfig;
 
 /// The longest request target (path and query) accepted; tile URLs are under 100 bytes.
 pub const MAX_URI_BYTES: usize = 2048;
 /// The longest query string accepted (the tile options are a few bytes).
 pub const MAX_QUERY_BYTES: usize = 256;
-
-/// The longest client-sent `x-request-id` echoed back; a longer or odd one is replaced by
-/// a fresh id (a client must not make the server repeat kilobytes of its choosing).
-pub const MAX_REQUEST_ID_BYTES: usize = 128;
-
-/// The client's `x-request-id`, if it is one worth echoing: visible ASCII (no spaces), at
-/// most [`MAX_REQUEST_ID_BYTES`].
-pub fn client_request_id(headers: &HeaderMap) -> Option<&HeaderValue> {
-    headers.get(&crate::app::X_REQUEST_ID).filter(|v| {
-        let b = v.as_bytes();
-        !b.is_empty() && b.len() <= MAX_REQUEST_ID_BYTES && b.iter().all(|c| c.is_ascii_graphic())
-    })
-}
-
-/// Drops a client's `x-request-id` that [`client_request_id`] refuses, so that a fresh one
-/// is made for the request and its response.
-pub async fn drop_odd_request_id(mut req: Request) -> Request {
-    let headers = req.headers_mut();
-    if headers.contains_key(&crate::app::X_REQUEST_ID) && client_request_id(headers).is_none() {
-        headers.remove(&crate::app::X_REQUEST_ID);
-    }
-    req
-}
 
 /// Headers a browser script may read on a cross-origin response.
 const EXPOSED: [&str; 5] = [
@@ -216,27 +191,13 @@ pub fn uri_too_long(uri: &axum::http::Uri) -> Option<Response> {
     (total > MAX_URI_BYTES || query > MAX_QUERY_BYTES).then(|| {
         ApiError::new(
             StatusCode::URI_TOO_LONG,
-            "uri_too_long",
+            ErrorCode::UriTooLong,
             format!(
                 "request target of {total} bytes (query {query}); at most {MAX_URI_BYTES} (query {MAX_QUERY_BYTES})"
             ),
         )
         .into_response()
     })
-}
-
-/// Runs the rest of the request under the configured time limit: past it, 504 `timeout`.
-/// Dropping the handler does not stop a tile computation: it runs in its own task and is
-/// cached.
-pub async fn with_timeout(state: &SharedState, req: Request, next: Next) -> Response {
-    let limit = state.load.config().timeout;
-    match tokio::time::timeout(limit, next.run(req)).await {
-        Ok(resp) => resp,
-        Err(_) => {
-            state.metrics.rejected.with_label_values(&["timeout"]).inc();
-            timeout_error(limit).into_response()
-        }
-    }
 }
 
 #[cfg(test)]

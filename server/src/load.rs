@@ -7,11 +7,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use axum::extract::Request;
 use axum::http::StatusCode;
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
 use prometheus::IntGauge;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
-use crate::error::ApiError;
+use crate::error::{ApiError, ErrorCode};
 use crate::metrics::Metrics;
 use crate::options::LoadConfig;
 
@@ -108,7 +111,7 @@ impl Load {
             let after = self.retry_after();
             ApiError::new(
                 StatusCode::SERVICE_UNAVAILABLE,
-                "overloaded",
+                ErrorCode::Overloaded,
                 format!(
                     "{} tiles are being computed and {} wait; retry in {after} s",
                     self.config.max_concurrent, self.config.max_queued
@@ -124,6 +127,20 @@ impl Load {
             mean_ms: self.mean_ms.clone(),
         })
     }
+
+    /// Runs the rest of the request under the configured time limit: past it, 504
+    /// `timeout`. Dropping the handler does not stop a tile computation: it runs in its
+    /// own task and is cached.
+    pub async fn with_timeout(&self, req: Request, next: Next) -> Response {
+        let limit = self.config.timeout;
+        match tokio::time::timeout(limit, next.run(req)).await {
+            Ok(resp) => resp,
+            Err(_) => {
+                self.metrics.rejected.with_label_values(&["timeout"]).inc();
+                timeout_error(limit).into_response()
+            }
+        }
+    }
 }
 
 impl Admitted {
@@ -132,7 +149,7 @@ impl Admitted {
         let compute = self.compute.clone().acquire_owned().await.map_err(|_| {
             ApiError::new(
                 StatusCode::SERVICE_UNAVAILABLE,
-                "shutting_down",
+                ErrorCode::ShuttingDown,
                 "the server is shutting down",
             )
         })?;
@@ -148,10 +165,10 @@ impl Admitted {
 }
 
 /// The 504 answer to a request that ran past the timeout.
-pub fn timeout_error(limit: Duration) -> ApiError {
+fn timeout_error(limit: Duration) -> ApiError {
     ApiError::new(
         StatusCode::GATEWAY_TIMEOUT,
-        "timeout",
+        ErrorCode::Timeout,
         format!(
             "the request took longer than {} s; a tile still being computed is cached when done, so retry later",
             limit.as_secs_f64()

@@ -1,5 +1,5 @@
 //! The OpenAPI 3 document served at `/openapi.json`, maintained by hand beside the router;
-//! the tests check it against [`crate::app::routes`] (every route documented, nothing
+//! the tests check it against [`crate::routes::routes`] (every route documented, nothing
 //! documented that is not routed, every path parameter declared) and send a request to
 //! every documented path.
 
@@ -7,7 +7,18 @@ use serde_json::{Value, json};
 
 use treeon_tiles::warp::ImageFormat;
 
-use crate::app::TileFormat;
+use crate::error::ErrorCode::{self, *};
+use crate::tile::TileFormat;
+
+/// What a tile request can get wrong (400), on every tile route.
+const TILE_REQUEST: &[ErrorCode] = &[
+    InvalidTile,
+    InvalidPath,
+    InvalidQuery,
+    UnknownFormat,
+    MissingFormat,
+    TileTooLarge,
+];
 
 fn path_param(name: &str, description: &str, schema: Value) -> Value {
     json!({"name": name, "in": "path", "required": true, "description": description, "schema": schema})
@@ -88,14 +99,17 @@ fn tile_operation(named: bool) -> Value {
                                 "ETag": {"description": "Strong tag from the content hash; -gzip / -br appended for compressed bodies", "schema": {"type": "string"}},
                                 "Cache-Control": {"description": "public, max-age=N (cache_max_age)", "schema": {"type": "string"}}}},
             "304": {"description": "Not Modified: If-None-Match names the current ETag"},
-            "400": error("invalid_tile, invalid_path, invalid_query, unknown_format, missing_format or tile_too_large"),
-            "404": error("zoom_out_of_range, unknown_dataset or no_dataset"),
-            "414": error("uri_too_long"),
-            "500": error("tile_failed"),
-            "503": {"description": "overloaded: every compute slot busy and the queue full",
+            "400": error(&ErrorCode::list(TILE_REQUEST)),
+            "404": error(&ErrorCode::list(&[ZoomOutOfRange, UnknownDataset, NoDataset])),
+            "414": error(UriTooLong.as_str()),
+            "500": error(TileFailed.as_str()),
+            "503": {"description": format!("{}: every compute slot busy and the queue full", Overloaded.as_str()),
                     "headers": {"Retry-After": {"description": "Seconds", "schema": {"type": "integer"}}},
                     "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}},
-            "504": error("timeout: the request ran past request_timeout (the tile is still cached when done)"),
+            "504": error(&format!(
+                "{}: the request ran past request_timeout (the tile is still cached when done)",
+                Timeout.as_str()
+            )),
         }
     })
 }
@@ -118,8 +132,8 @@ fn tileset_operation(named: bool) -> Value {
             "200": {"description": "tileset.json", "content": {"application/json": {"schema": {"type": "object"}}},
                     "headers": {"ETag": {"description": "Strong tag from the content hash", "schema": {"type": "string"}}}},
             "304": {"description": "Not Modified: If-None-Match names the current ETag"},
-            "404": error("unknown_dataset or no_dataset"),
-            "500": error("tileset_failed"),
+            "404": error(&ErrorCode::list(&[UnknownDataset, NoDataset])),
+            "500": error(TilesetFailed.as_str()),
         }
     })
 }
@@ -174,14 +188,21 @@ fn raster_operation(named: bool, heights: bool) -> Value {
                                 "Cache-Control": {"description": "public, max-age=N (cache_max_age)", "schema": {"type": "string"}},
                                 "X-Treeon-Cache": {"description": "hit, miss or joined", "schema": {"type": "string", "enum": ["hit", "miss", "joined"]}}}},
             "304": {"description": "Not Modified: If-None-Match names the current ETag"},
-            "400": error("invalid_tile, invalid_path, invalid_query, unknown_format, missing_format or tile_too_large (the tile would read more than 4096² source pixels: add overviews)"),
-            "404": error(if heights { "outside_data (the tile misses the raster), no_dtm, zoom_out_of_range, unknown_dataset or no_dataset" } else { "outside_data (the tile misses the orthophoto), zoom_out_of_range, unknown_dataset or no_dataset" }),
-            "414": error("uri_too_long"),
-            "500": error(if heights { "heights_failed" } else { "ortho_failed" }),
-            "503": {"description": "overloaded: every compute slot busy and the queue full",
+            "400": error(&format!(
+                "{} (the tile would read more than 4096² source pixels: add overviews)",
+                ErrorCode::list(TILE_REQUEST)
+            )),
+            "404": error(&if heights {
+                format!("{} (the tile misses the raster), {}", OutsideData.as_str(), ErrorCode::list(&[NoDtm, ZoomOutOfRange, UnknownDataset, NoDataset]))
+            } else {
+                format!("{} (the tile misses the orthophoto), {}", OutsideData.as_str(), ErrorCode::list(&[ZoomOutOfRange, UnknownDataset, NoDataset]))
+            }),
+            "414": error(UriTooLong.as_str()),
+            "500": error(if heights { HeightsFailed } else { OrthoFailed }.as_str()),
+            "503": {"description": format!("{}: every compute slot busy and the queue full", Overloaded.as_str()),
                     "headers": {"Retry-After": {"description": "Seconds", "schema": {"type": "integer"}}},
                     "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}},
-            "504": error("timeout"),
+            "504": error(Timeout.as_str()),
         }
     })
 }
@@ -194,7 +215,10 @@ fn viewer_operations() -> (Value, Value) {
                     "headers": {"ETag": {"description": "From the file's path, size and modification time", "schema": {"type": "string"}},
                                 "Cache-Control": {"description": "no-cache (revalidated on every load)", "schema": {"type": "string"}}}},
             "304": {"description": "Not Modified"},
-            "404": error("viewer_not_installed: no built viewer (make viewer, or viewer_dir)"),
+            "404": error(&format!(
+                "{}: no built viewer (make viewer, or viewer_dir)",
+                ViewerNotInstalled.as_str()
+            )),
         }
     });
     let asset = json!({
@@ -205,7 +229,11 @@ fn viewer_operations() -> (Value, Value) {
                     "headers": {"Cache-Control": {"description": "public, max-age=N (cache_max_age)", "schema": {"type": "string"}}}},
             "206": {"description": "Partial Content (Range)"},
             "304": {"description": "Not Modified"},
-            "404": error("file_not_found (no such file; paths cannot leave the folder) or viewer_not_installed"),
+            "404": error(&format!(
+                "{} (no such file; paths cannot leave the folder) or {}",
+                FileNotFound.as_str(),
+                ViewerNotInstalled.as_str()
+            )),
         }
     });
     (page, asset)
@@ -219,12 +247,12 @@ fn purge_operation() -> Value {
         "responses": {
             "200": {"description": "{\"purged\": N}", "content": {"application/json": {"schema": {"type": "object",
                     "properties": {"purged": {"type": "integer"}}}}}},
-            "400": error("invalid_purge"),
-            "401": error("unauthorized: no or a wrong bearer token"),
-            "403": error("admin_disabled: no admin token is configured"),
-            "409": error("no_cache: the cache is off"),
-            "413": error("body_too_large"),
-            "500": error("purge_failed"),
+            "400": error(InvalidPurge.as_str()),
+            "401": error(&format!("{}: no or a wrong bearer token", Unauthorized.as_str())),
+            "403": error(&format!("{}: no admin token is configured", AdminDisabled.as_str())),
+            "409": error(&format!("{}: the cache is off", NoCache.as_str())),
+            "413": error(BodyTooLarge.as_str()),
+            "500": error(PurgeFailed.as_str()),
         }
     })
 }
@@ -253,7 +281,7 @@ pub fn document() -> Value {
             "/healthz": {"get": simple("Liveness: 200 while the process serves", "application/json")},
             "/readyz": {"get": {"summary": "Readiness: rasters readable, model loaded, data dir writable",
                 "responses": {"200": {"description": "ready", "content": {"application/json": {"schema": {"type": "object"}}}},
-                              "503": error("not_ready")}}},
+                              "503": error(NotReady.as_str())}}},
             "/metrics": {"get": simple("Prometheus metrics", "text/plain")},
             "/openapi.json": {"get": simple("This document", "application/json")},
             "/admin/purge": {"post": purge_operation()},
@@ -282,14 +310,6 @@ pub fn document() -> Value {
     })
 }
 
-/// An OpenAPI path as the router spells it: the tile routes take `{y}.{format}` as one
-/// segment, `{file}`; the viewer's files are a wildcard, `{*path}`.
-pub fn router_path(openapi_path: &str) -> String {
-    openapi_path
-        .replace("{y}.{format}", "{file}")
-        .replace("/viewer/{path}", "/viewer/{*path}")
-}
-
 #[cfg(test)]
 mod tests {
     use std::collections::BTreeSet;
@@ -301,7 +321,17 @@ mod tests {
     use treeon_model::{GeometricStandIn, Reconstructor};
 
     use super::*;
-    use crate::app::{AppState, routes};
+    use crate::routes::routes;
+
+    /// An OpenAPI path as the router spells it: the tile routes take `{y}.{format}` as one
+    /// segment, `{file}`; the viewer's files are a wildcard, `{*path}`.
+    fn router_path(openapi_path: &str) -> String {
+        openapi_path
+            .replace("{y}.{format}", "{file}")
+            .replace("/viewer/{path}", "/viewer/{*path}")
+    }
+
+    use crate::state::AppState;
 
     fn paths() -> Vec<String> {
         document()["paths"]
@@ -376,7 +406,7 @@ mod tests {
             crate::LoadConfig::default(),
             None,
         ));
-        let app = crate::app::router(state);
+        let app = crate::routes::router(state);
         let doc = document();
         for p in paths() {
             let method = doc["paths"][&p]

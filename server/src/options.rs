@@ -4,10 +4,37 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
 use clap::{Args, ValueEnum};
 use serde::Deserialize;
 use treeon_tiles::DatasetConfig;
+
+/// Why the options cannot be used: the file, or a value (the message names the option).
+#[derive(Debug, thiserror::Error)]
+pub enum OptionsError {
+    #[error("reading config file {}", path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("config file {}", path.display())]
+    Parse {
+        path: PathBuf,
+        #[source]
+        source: Box<toml::de::Error>,
+    },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// `Err(OptionsError::Invalid(message))` unless `cond`.
+macro_rules! ensure {
+    ($cond:expr, $($message:tt)+) => {
+        if !$cond {
+            return Err(OptionsError::Invalid(format!($($message)+)));
+        }
+    };
+}
 
 /// Log output format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Deserialize, Default)]
@@ -247,11 +274,11 @@ fn seconds(
     name: &str,
     value: Option<f64>,
     range: std::ops::RangeInclusive<f64>,
-) -> anyhow::Result<Option<std::time::Duration>> {
+) -> Result<Option<std::time::Duration>, OptionsError> {
     let Some(t) = value else {
         return Ok(None);
     };
-    anyhow::ensure!(
+    ensure!(
         t.is_finite() && range.contains(&t),
         "{name} must be between {} and {} seconds, got {t}",
         range.start(),
@@ -261,7 +288,7 @@ fn seconds(
 }
 
 /// `*` alone (or nothing): any origin; `none` alone: no CORS; else a list of origins.
-fn cors_origins(list: Option<Vec<String>>) -> anyhow::Result<Option<Vec<String>>> {
+fn cors_origins(list: Option<Vec<String>>) -> Result<Option<Vec<String>>, OptionsError> {
     let list: Vec<String> = list
         .unwrap_or_default()
         .into_iter()
@@ -273,11 +300,11 @@ fn cors_origins(list: Option<Vec<String>>) -> anyhow::Result<Option<Vec<String>>
         ["none"] => Ok(None),
         _ => {
             for o in &list {
-                anyhow::ensure!(
+                ensure!(
                     o.starts_with("http://") || o.starts_with("https://"),
                     "cors_origins: {o:?} is not an origin (scheme://host[:port]), * or none"
                 );
-                anyhow::ensure!(
+                ensure!(
                     axum::http::HeaderValue::from_str(o).is_ok(),
                     "cors_origins: {o:?} is not a valid header value"
                 );
@@ -288,11 +315,16 @@ fn cors_origins(list: Option<Vec<String>>) -> anyhow::Result<Option<Vec<String>>
 }
 
 impl ServeOptions {
-    fn from_file(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading config file {}", path.display()))?;
+    fn from_file(path: &Path) -> Result<Self, OptionsError> {
+        let text = std::fs::read_to_string(path).map_err(|source| OptionsError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
         let mut opts: ServeOptions =
-            toml::from_str(&text).with_context(|| format!("config file {}", path.display()))?;
+            toml::from_str(&text).map_err(|source| OptionsError::Parse {
+                path: path.to_owned(),
+                source: Box::new(source),
+            })?;
         // Relative raster paths are relative to the config file.
         let base = path.parent().unwrap_or(Path::new("."));
         let fix = |p: &mut PathBuf| {
@@ -333,17 +365,65 @@ impl ServeOptions {
 
     /// Flags and environment (already in `self`, parsed by clap) win over the file, which
     /// wins over the defaults.
-    pub fn resolve(self) -> anyhow::Result<Config> {
+    pub fn resolve(self) -> Result<Config, OptionsError> {
         let file = match &self.config {
             Some(p) => Self::from_file(p)?,
             None => ServeOptions::default(),
         };
-        let data_dir = self
+        let o = self.over(file);
+        let data_dir = o
             .data_dir
-            .or(file.data_dir)
+            .clone()
             .unwrap_or_else(|| PathBuf::from("treeon-data"));
-        let index = self.cache_index.or(file.cache_index);
-        let cache = match index.as_deref() {
+        Ok(Config {
+            listen: o.listen.unwrap_or_else(|| ([127, 0, 0, 1], 8080).into()),
+            cache: o.cache_location(&data_dir),
+            data_dir,
+            log_format: o.log_format.unwrap_or_default(),
+            model: o.model.clone(),
+            backend: o.backend.unwrap_or_default(),
+            // In this order, as errors are reported.
+            load: o.load()?,
+            conn: o.conn()?,
+            admin_token: o.admin_token()?,
+            viewer_dir: o.viewer_dir()?,
+            observed_surface: o.observed_surface()?,
+            http: o.http()?,
+            datasets: o.datasets,
+        })
+    }
+
+    /// Every option of `self` that is set, else the file's (the datasets: the file's).
+    fn over(self, file: ServeOptions) -> ServeOptions {
+        ServeOptions {
+            config: self.config,
+            listen: self.listen.or(file.listen),
+            data_dir: self.data_dir.or(file.data_dir),
+            log_format: self.log_format.or(file.log_format),
+            model: self.model.or(file.model),
+            backend: self.backend.or(file.backend),
+            observed_surface: self.observed_surface.or(file.observed_surface),
+            cache_index: self.cache_index.or(file.cache_index),
+            cache_store: self.cache_store.or(file.cache_store),
+            cache_max_age: self.cache_max_age.or(file.cache_max_age),
+            hot_cache_mb: self.hot_cache_mb.or(file.hot_cache_mb),
+            fast_path: self.fast_path.or(file.fast_path),
+            admin_token: self.admin_token.or(file.admin_token),
+            cors_origins: self.cors_origins.or(file.cors_origins),
+            max_concurrent_tiles: self.max_concurrent_tiles.or(file.max_concurrent_tiles),
+            max_queued_tiles: self.max_queued_tiles.or(file.max_queued_tiles),
+            request_timeout: self.request_timeout.or(file.request_timeout),
+            header_timeout: self.header_timeout.or(file.header_timeout),
+            max_connections: self.max_connections.or(file.max_connections),
+            viewer_dir: self.viewer_dir.or(file.viewer_dir),
+            datasets: file.datasets,
+        }
+    }
+
+    /// The cache's index and store (under the data dir by default); None: `off`.
+    fn cache_location(&self, data_dir: &Path) -> Option<CacheLocation> {
+        let index = self.cache_index.clone();
+        match index.as_deref() {
             Some("off") => None,
             _ => Some(CacheLocation {
                 index: index.unwrap_or_else(|| {
@@ -351,115 +431,117 @@ impl ServeOptions {
                 }),
                 store: self
                     .cache_store
-                    .or(file.cache_store)
+                    .clone()
                     .unwrap_or_else(|| data_dir.join("cache/tiles").to_string_lossy().into_owned()),
             }),
-        };
+        }
+    }
+
+    fn observed_surface(&self) -> Result<f32, OptionsError> {
+        let f = self
+            .observed_surface
+            .unwrap_or(treeon_model::InferenceParams::default().surface_fraction);
+        ensure!(
+            (0.0..=10.0).contains(&f),
+            "observed_surface must be between 0 and 10 points per network point, got {f}"
+        );
+        Ok(f)
+    }
+
+    fn http(&self) -> Result<HttpConfig, OptionsError> {
+        let mb = self.hot_cache_mb.unwrap_or(DEFAULT_HOT_CACHE_MB);
+        ensure!(
+            mb <= 1 << 20,
+            "hot_cache_mb must be at most 1048576 (1 TiB), got {mb}"
+        );
+        Ok(HttpConfig {
+            max_age: self.cache_max_age.unwrap_or(3600),
+            cors_origins: cors_origins(self.cors_origins.clone())?,
+            hot_cache_bytes: (mb as usize) << 20,
+            fast_path: self.fast_path.unwrap_or(true),
+        })
+    }
+
+    fn load(&self) -> Result<LoadConfig, OptionsError> {
         let defaults = LoadConfig::default();
-        let timeout = seconds(
-            "request_timeout",
-            self.request_timeout.or(file.request_timeout),
-            0.001..=86_400.0,
-        )?;
+        let timeout = seconds("request_timeout", self.request_timeout, 0.001..=86_400.0)?;
         let load = LoadConfig {
-            max_concurrent: self
-                .max_concurrent_tiles
-                .or(file.max_concurrent_tiles)
-                .unwrap_or(defaults.max_concurrent),
-            max_queued: self
-                .max_queued_tiles
-                .or(file.max_queued_tiles)
-                .unwrap_or(defaults.max_queued),
+            max_concurrent: self.max_concurrent_tiles.unwrap_or(defaults.max_concurrent),
+            max_queued: self.max_queued_tiles.unwrap_or(defaults.max_queued),
             timeout: timeout.unwrap_or(defaults.timeout),
         };
-        anyhow::ensure!(
+        ensure!(
             load.max_concurrent >= 1,
             "max_concurrent_tiles must be at least 1"
         );
-        let conn_defaults = ConnConfig::default();
-        let header_timeout = seconds(
-            "header_timeout",
-            self.header_timeout.or(file.header_timeout),
-            0.1..=3_600.0,
-        )?;
+        Ok(load)
+    }
+
+    fn conn(&self) -> Result<ConnConfig, OptionsError> {
+        let defaults = ConnConfig::default();
+        let header_timeout = seconds("header_timeout", self.header_timeout, 0.1..=3_600.0)?;
         let conn = ConnConfig {
-            header_timeout: header_timeout.unwrap_or(conn_defaults.header_timeout),
-            max_connections: self
-                .max_connections
-                .or(file.max_connections)
-                .unwrap_or(conn_defaults.max_connections),
-            ..conn_defaults
+            header_timeout: header_timeout.unwrap_or(defaults.header_timeout),
+            max_connections: self.max_connections.unwrap_or(defaults.max_connections),
+            ..defaults
         };
-        anyhow::ensure!(
+        ensure!(
             conn.max_connections >= 1,
             "max_connections must be at least 1"
         );
-        // An empty value is no token (compose's `${TREEON_ADMIN_TOKEN:-}` when unset).
-        let admin_token = self
-            .admin_token
-            .or(file.admin_token)
-            .filter(|t| !t.is_empty());
-        if let Some(t) = &admin_token {
-            anyhow::ensure!(
+        Ok(conn)
+    }
+
+    /// The admin token, checked; an empty value is no token (compose's
+    /// `${TREEON_ADMIN_TOKEN:-}` when unset).
+    fn admin_token(&self) -> Result<Option<String>, OptionsError> {
+        let token = self.admin_token.clone().filter(|t| !t.is_empty());
+        if let Some(t) = &token {
+            ensure!(
                 t.len() >= 16 && t.bytes().all(|b| b.is_ascii_graphic()),
                 "admin_token must be at least 16 printable ASCII characters, without spaces"
             );
         }
-        let viewer_dir = match self.viewer_dir.or(file.viewer_dir) {
+        Ok(token)
+    }
+
+    /// The viewer folder given (checked to hold a built viewer), else the one found.
+    fn viewer_dir(&self) -> Result<Option<PathBuf>, OptionsError> {
+        Ok(match &self.viewer_dir {
             Some(d) => {
-                anyhow::ensure!(
-                    crate::viewer::is_viewer_dir(&d),
+                ensure!(
+                    is_viewer_dir(d),
                     "viewer_dir {}: no built viewer there (index.html and cesium/Cesium.js); build it with `make viewer`",
                     d.display()
                 );
-                Some(d)
+                Some(d.clone())
             }
-            None => crate::viewer::default_viewer_dir(),
-        };
-        Ok(Config {
-            listen: self
-                .listen
-                .or(file.listen)
-                .unwrap_or_else(|| ([127, 0, 0, 1], 8080).into()),
-            data_dir,
-            log_format: self.log_format.or(file.log_format).unwrap_or_default(),
-            datasets: file.datasets,
-            model: self.model.or(file.model),
-            backend: self.backend.or(file.backend).unwrap_or_default(),
-            observed_surface: {
-                let f = self
-                    .observed_surface
-                    .or(file.observed_surface)
-                    .unwrap_or(treeon_model::InferenceParams::default().surface_fraction);
-                anyhow::ensure!(
-                    (0.0..=10.0).contains(&f),
-                    "observed_surface must be between 0 and 10 points per network point, got {f}"
-                );
-                f
-            },
-            cache,
-            http: HttpConfig {
-                max_age: self.cache_max_age.or(file.cache_max_age).unwrap_or(3600),
-                cors_origins: cors_origins(self.cors_origins.or(file.cors_origins))?,
-                hot_cache_bytes: {
-                    let mb = self
-                        .hot_cache_mb
-                        .or(file.hot_cache_mb)
-                        .unwrap_or(DEFAULT_HOT_CACHE_MB);
-                    anyhow::ensure!(
-                        mb <= 1 << 20,
-                        "hot_cache_mb must be at most 1048576 (1 TiB), got {mb}"
-                    );
-                    (mb as usize) << 20
-                },
-                fast_path: self.fast_path.or(file.fast_path).unwrap_or(true),
-            },
-            load,
-            conn,
-            admin_token,
-            viewer_dir,
+            None => default_viewer_dir(),
         })
     }
+}
+
+/// Where the built viewer is looked for when `viewer_dir` is not set: beside the working
+/// directory (a checkout), beside the binary (`target/{debug,release}/treeon` of a
+/// checkout), and where the container image installs it.
+pub fn default_viewer_dir() -> Option<PathBuf> {
+    let mut candidates = vec![PathBuf::from("viewer/dist")];
+    if let Ok(exe) = std::env::current_exe()
+        && let Some(bin) = exe.parent()
+    {
+        candidates.push(bin.join("../../viewer/dist"));
+        candidates.push(bin.join("../share/treeon/viewer"));
+    }
+    candidates.push(PathBuf::from("/usr/share/treeon/viewer"));
+    candidates
+        .into_iter()
+        .find(|d| is_viewer_dir(d))
+        .map(|d| d.canonicalize().unwrap_or(d))
+}
+
+/// A built viewer: `index.html` and Cesium beside it.
+pub fn is_viewer_dir(dir: &Path) -> bool {
+    dir.join("index.html").is_file() && dir.join("cesium/Cesium.js").is_file()
 }
 
 #[cfg(test)]
@@ -652,5 +734,16 @@ admin_token = "0123456789abcdef0123"
             ..Default::default()
         };
         assert!(format!("{:#}", opts.resolve().unwrap_err()).contains("none.toml"));
+    }
+
+    #[test]
+    fn viewer_dirs_need_the_page_and_cesium() {
+        let tmp = tempfile::tempdir().unwrap();
+        assert!(!is_viewer_dir(tmp.path()));
+        std::fs::write(tmp.path().join("index.html"), "<html>").unwrap();
+        assert!(!is_viewer_dir(tmp.path()));
+        std::fs::create_dir(tmp.path().join("cesium")).unwrap();
+        std::fs::write(tmp.path().join("cesium/Cesium.js"), "").unwrap();
+        assert!(is_viewer_dir(tmp.path()));
     }
 }

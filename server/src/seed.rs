@@ -24,7 +24,7 @@ use treeon_cache::{Cache, CacheError, Entry, QueuedTile, SeedQueue};
 use treeon_model::Reconstructor;
 use treeon_tiles::{Area, Dataset, TileId, TilesError};
 
-use crate::app::{TileFormat, TileOptions, cache_key, compute_output, encode_output};
+use crate::tile::{TileFormat, TileOptions, TileRequest, compute_output};
 
 /// Errors of seeding and exporting.
 #[derive(Debug, thiserror::Error)]
@@ -204,11 +204,16 @@ impl Seeder {
     /// the cache (if any) and written to the folder (if any).
     pub async fn tile(&self, tile: TileId, formats: &[TileFormat]) -> Result<TileDone, SeedError> {
         let info = self.model.info();
-        let opts = TileOptions::default();
+        let request = |format| TileRequest {
+            dataset: self.dataset.clone(),
+            tile,
+            format,
+            options: TileOptions::default(),
+        };
         let mut done = TileDone::default();
         let mut missing = Vec::new();
         for &f in formats {
-            let key = cache_key(&self.dataset, info, tile, f, &opts);
+            let key = request(f).cache_key(info);
             match (&self.cache, &self.export) {
                 (_, Some(x)) if x.exists(tile, f) => {}
                 (Some(c), Some(x)) => match c.get(&key).await? {
@@ -230,13 +235,13 @@ impl Seeder {
             return Ok(done);
         }
         let clouds = missing.iter().any(|f| f.needs_clouds());
-        let (ds, model) = (self.dataset.clone(), self.model.clone());
-        let todo = missing.clone();
+        let model = self.model.clone();
+        let todo: Vec<TileRequest> = missing.iter().map(|&f| request(f)).collect();
         let (trees, encoded) = tokio::task::spawn_blocking(move || {
-            let out = compute_output(&ds, model.as_ref(), tile, clouds)?;
+            let out = compute_output(&todo[0].dataset, model.as_ref(), tile, clouds)?;
             let encoded = todo
                 .iter()
-                .map(|&f| encode_output(&ds, &out, f, opts))
+                .map(|r| r.encode(&out))
                 .collect::<Result<Vec<_>, TilesError>>()?;
             Ok::<_, TilesError>((out.trees.len() as u64, encoded))
         })
@@ -245,8 +250,7 @@ impl Seeder {
             done.bytes += bytes.len() as u64;
             let entry = Entry::new(bytes, trees);
             if let Some(c) = &self.cache {
-                c.put(&cache_key(&self.dataset, info, tile, f, &opts), &entry)
-                    .await?;
+                c.put(&request(f).cache_key(info), &entry).await?;
             }
             if let Some(x) = &self.export {
                 x.write(tile, f, &entry.bytes)?;
@@ -360,97 +364,13 @@ pub async fn run(seeder: Arc<Seeder>, feed: Feed, jobs: usize) -> Result<SeedRep
     let jobs = jobs.max(1);
     let start = Instant::now();
     let mut report = SeedReport::default();
-    let mut set: JoinSet<(TileId, Result<TileDone, SeedError>)> = JoinSet::new();
-    let spawn = |set: &mut JoinSet<_>, t: TileId, formats: Vec<TileFormat>| {
-        let s = seeder.clone();
-        set.spawn(async move { (t, s.tile(t, &formats).await) });
+    let tiles = Tiles {
+        seeder,
+        set: JoinSet::new(),
     };
     match feed {
-        Feed::List(work) => {
-            let mut progress = Progress::new(work.len() as u64);
-            let mut pending = work.into_iter();
-            loop {
-                while set.len() < jobs {
-                    let Some((t, f)) = pending.next() else { break };
-                    spawn(&mut set, t, f);
-                }
-                let Some(joined) = set.join_next().await else {
-                    break;
-                };
-                let (t, r) = joined?;
-                account(&mut report, t, &r);
-                progress.update(report.tiles, &report);
-            }
-            progress.finish();
-        }
-        Feed::Queue(q) => {
-            let formats: BTreeMap<QueuedTile, Vec<TileFormat>> = q
-                .work
-                .iter()
-                .map(|(t, f)| (queued(*t), f.clone()))
-                .collect();
-            let list: Vec<QueuedTile> = formats.keys().copied().collect();
-            let added = q.queue.enqueue(&q.job, &list).await?;
-            tracing::info!(job = %q.job, tiles = list.len(), added, worker = %q.worker, "joined the seed queue");
-            let mut progress = Progress::new(list.len() as u64);
-            // Polling for claims that expire (another worker died) or end (it finishes).
-            let poll = (q.lease / 4).clamp(Duration::from_millis(200), Duration::from_secs(5));
-            let mut counted = Instant::now();
-            loop {
-                if set.len() < jobs {
-                    let n = jobs - set.len();
-                    let claimed = q
-                        .queue
-                        .claim(&q.job, &q.worker, n, q.lease, q.max_attempts)
-                        .await?;
-                    for c in claimed {
-                        let t = TileId {
-                            z: c.z,
-                            x: c.x,
-                            y: c.y,
-                        };
-                        // A tile of the job this worker did not plan (another version of
-                        // the binary planned the job): every format it plans itself.
-                        let f = formats.get(&c).cloned().unwrap_or_else(|| {
-                            q.work.first().map(|w| w.1.clone()).unwrap_or_default()
-                        });
-                        spawn(&mut set, t, f);
-                    }
-                }
-                if set.is_empty() {
-                    let p = q.queue.progress(&q.job, q.lease, q.max_attempts).await?;
-                    progress.update(p.done, &report);
-                    if p.open() == 0 {
-                        // A tile that failed here may have been retried and stored since:
-                        // what counts is the job's tiles out of attempts.
-                        report.failed = p.failed;
-                        for (t, e) in q.queue.failures(&q.job, 20).await? {
-                            tracing::error!(tile = %format!("{}/{}/{}", t.z, t.x, t.y), error = %e, "tile failed for good");
-                        }
-                        break;
-                    }
-                    tokio::time::sleep(poll).await;
-                    continue;
-                }
-                let Some(joined) = set.join_next().await else {
-                    continue;
-                };
-                let (t, r) = joined?;
-                account(&mut report, t, &r);
-                match &r {
-                    Ok(_) => q.queue.done(&q.job, queued(t)).await?,
-                    Err(e) => q.queue.failed(&q.job, queued(t), &e.to_string()).await?,
-                }
-                // The job's counts are a query over its rows: for the display only, so at
-                // most once a second, not after every tile.
-                if counted.elapsed() >= Duration::from_secs(1) {
-                    counted = Instant::now();
-                    let p = q.queue.progress(&q.job, q.lease, q.max_attempts).await?;
-                    progress.update(p.done, &report);
-                }
-            }
-            progress.finish();
-        }
+        Feed::List(work) => run_list(tiles, work, jobs, &mut report).await?,
+        Feed::Queue(q) => run_queue(tiles, q, jobs, &mut report).await?,
     }
     report.seconds = start.elapsed().as_secs_f64();
     if report.failed > 0 {
@@ -459,6 +379,122 @@ pub async fn run(seeder: Arc<Seeder>, feed: Feed, jobs: usize) -> Result<SeedRep
         });
     }
     Ok(report)
+}
+
+/// The tiles in flight.
+struct Tiles {
+    seeder: Arc<Seeder>,
+    set: JoinSet<(TileId, Result<TileDone, SeedError>)>,
+}
+
+impl Tiles {
+    fn spawn(&mut self, t: TileId, formats: Vec<TileFormat>) {
+        let s = self.seeder.clone();
+        self.set
+            .spawn(async move { (t, s.tile(t, &formats).await) });
+    }
+}
+
+/// Runs a list of tiles, `jobs` at a time.
+async fn run_list(
+    mut tiles: Tiles,
+    work: Vec<(TileId, Vec<TileFormat>)>,
+    jobs: usize,
+    report: &mut SeedReport,
+) -> Result<(), SeedError> {
+    let mut progress = Progress::new(work.len() as u64);
+    let mut pending = work.into_iter();
+    loop {
+        while tiles.set.len() < jobs {
+            let Some((t, f)) = pending.next() else { break };
+            tiles.spawn(t, f);
+        }
+        let Some(joined) = tiles.set.join_next().await else {
+            break;
+        };
+        let (t, r) = joined?;
+        account(report, t, &r);
+        progress.update(report.tiles, report);
+    }
+    progress.finish();
+    Ok(())
+}
+
+/// Claims tiles from the queue, `jobs` at a time, until the job has no open tile.
+async fn run_queue(
+    mut tiles: Tiles,
+    q: QueueFeed,
+    jobs: usize,
+    report: &mut SeedReport,
+) -> Result<(), SeedError> {
+    let formats: BTreeMap<QueuedTile, Vec<TileFormat>> = q
+        .work
+        .iter()
+        .map(|(t, f)| (queued(*t), f.clone()))
+        .collect();
+    let list: Vec<QueuedTile> = formats.keys().copied().collect();
+    let added = q.queue.enqueue(&q.job, &list).await?;
+    tracing::info!(job = %q.job, tiles = list.len(), added, worker = %q.worker, "joined the seed queue");
+    let mut progress = Progress::new(list.len() as u64);
+    // Polling for claims that expire (another worker died) or end (it finishes).
+    let poll = (q.lease / 4).clamp(Duration::from_millis(200), Duration::from_secs(5));
+    let mut counted = Instant::now();
+    loop {
+        if tiles.set.len() < jobs {
+            let n = jobs - tiles.set.len();
+            let claimed = q
+                .queue
+                .claim(&q.job, &q.worker, n, q.lease, q.max_attempts)
+                .await?;
+            for c in claimed {
+                let t = TileId {
+                    z: c.z,
+                    x: c.x,
+                    y: c.y,
+                };
+                // A tile of the job this worker did not plan (another version of
+                // the binary planned the job): every format it plans itself.
+                let f = formats
+                    .get(&c)
+                    .cloned()
+                    .unwrap_or_else(|| q.work.first().map(|w| w.1.clone()).unwrap_or_default());
+                tiles.spawn(t, f);
+            }
+        }
+        if tiles.set.is_empty() {
+            let p = q.queue.progress(&q.job, q.lease, q.max_attempts).await?;
+            progress.update(p.done, report);
+            if p.open() == 0 {
+                // A tile that failed here may have been retried and stored since:
+                // what counts is the job's tiles out of attempts.
+                report.failed = p.failed;
+                for (t, e) in q.queue.failures(&q.job, 20).await? {
+                    tracing::error!(tile = %format!("{}/{}/{}", t.z, t.x, t.y), error = %e, "tile failed for good");
+                }
+                break;
+            }
+            tokio::time::sleep(poll).await;
+            continue;
+        }
+        let Some(joined) = tiles.set.join_next().await else {
+            continue;
+        };
+        let (t, r) = joined?;
+        account(report, t, &r);
+        match &r {
+            Ok(_) => q.queue.done(&q.job, queued(t)).await?,
+            Err(e) => q.queue.failed(&q.job, queued(t), &e.to_string()).await?,
+        }
+        // The job's counts are a query over its rows: for the display only, so at
+        // most once a second, not after every tile.
+        if counted.elapsed() >= Duration::from_secs(1) {
+            counted = Instant::now();
+            let p = q.queue.progress(&q.job, q.lease, q.max_attempts).await?;
+            progress.update(p.done, report);
+        }
+    }
+    progress.finish();
+    Ok(())
 }
 
 /// Adds one tile's outcome to the totals (a failure is logged).

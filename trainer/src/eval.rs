@@ -304,8 +304,75 @@ pub fn evaluate(
     method: &Method,
     o: &EvalOptions,
 ) -> Result<(Summary, Vec<TreeRow>), EvalError> {
-    // The network's input size; baselines read the DSM at the default network's size.
-    let (engine, px, pts) = match method {
+    let (engine, px, pts) = engine_for(data, method, o)?;
+    // Only the first sun's orthophoto is evaluated on.
+    // The baselines read the full-size orthophoto themselves ([`ortho`]).
+    let suns = usize::from(engine.is_some());
+    let trees = load_part(data, Part::Test, o.test_trees, px, pts, o.limit, Some(suns))?;
+    let mut rows = Vec::with_capacity(trees.len());
+    let mut preds: Vec<Vec<[f32; 3]>> = Vec::new();
+    let mut gts: Vec<Vec<[f32; 3]>> = Vec::new();
+    if let Some(dir) = &o.save_clouds {
+        std::fs::create_dir_all(dir).map_err(|source| EvalError::CreateDir {
+            path: dir.clone(),
+            source,
+        })?;
+    }
+    let (mut above_points, mut all_points) = (0usize, 0usize);
+    for t in &trees {
+        let (p, c) = cloud_of(method, engine.as_ref(), t)?;
+        if let Some(dir) = &o.save_clouds {
+            let points: Vec<_> = p
+                .iter()
+                .zip(&c)
+                .map(|(q, rgb)| (glam::DVec3::from(q.map(f64::from)), Some(*rgb), false))
+                .collect();
+            treeon_synth::sample::write_las(&cloud_file(dir, t), &points)?;
+        }
+        let row = tree_row(t, &p, &c, o)?;
+        above_points += (row.above_share * p.len() as f64).round() as usize;
+        rows.push(row);
+        all_points += p.len();
+        preds.push(p);
+        gts.push(t.gt_m.clone());
+    }
+    let n = rows.len().max(1) as f64;
+    let mean = |f: &dyn Fn(&TreeRow) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    let nearest = nearest_ground_truths(&preds, &gts, o.cov_points, false);
+    let summary = Summary {
+        method: method.name(),
+        trees: rows.len(),
+        cd_m2: mean(&|r| r.cd_m2),
+        ncd: mean(&|r| r.ncd),
+        f1_unit: mean(&|r| r.f1_unit),
+        precision_unit: mean(&|r| r.precision_unit),
+        recall_unit: mean(&|r| r.recall_unit),
+        f1_m: mean(&|r| r.f1_m),
+        cov: coverage_of(&nearest, gts.len()),
+        delta_e00: mean(&|r| r.delta_e00),
+        eps_unit: o.eps_unit,
+        eps_m: o.eps_m,
+        top_iou: median(rows.iter().map(|r| r.top_iou)),
+        above_share: above_points as f64 / all_points.max(1) as f64,
+        delta_e_top: median(rows.iter().map(|r| r.delta_e_top)),
+        profile_r: median(rows.iter().map(|r| r.profile_r)),
+        radius_bias: median(rows.iter().map(|r| r.radius_bias)),
+        diagnosis: o
+            .diagnose
+            .then(|| diagnose_coverage(&preds, &gts, o.cov_points, &nearest)),
+    };
+    Ok((summary, rows))
+}
+
+/// The network configured as served (without densification: the paper evaluates the
+/// top-K) with the options' overrides, and its input sizes; baselines read the DSM at the
+/// default network's size and see every DSM point of the sample.
+fn engine_for(
+    data: &Path,
+    method: &Method,
+    o: &EvalOptions,
+) -> Result<(Option<NetworkReconstructor>, usize, usize), EvalError> {
+    Ok(match method {
         Method::Network(w) => {
             let device = burn::prelude::Device::flex();
             let loaded = load_weights(w, &device)?;
@@ -341,122 +408,85 @@ pub fn evaluate(
         }
         // Baselines see every DSM point of the sample.
         _ => (None, 64, crate::data::dataset_dsm_points(data)?),
-    };
-    // Only the first sun's orthophoto is evaluated on.
-    // The baselines read the full-size orthophoto themselves ([`ortho`]).
-    let suns = usize::from(engine.is_some());
-    let trees = load_part(data, Part::Test, o.test_trees, px, pts, o.limit, Some(suns))?;
-    let mut rows = Vec::with_capacity(trees.len());
-    let mut preds: Vec<Vec<[f32; 3]>> = Vec::new();
-    let mut gts: Vec<Vec<[f32; 3]>> = Vec::new();
-    if let Some(dir) = &o.save_clouds {
-        std::fs::create_dir_all(dir).map_err(|source| EvalError::CreateDir {
-            path: dir.clone(),
-            source,
-        })?;
-    }
-    let (mut above_points, mut all_points) = (0usize, 0usize);
-    for t in &trees {
-        let (p, c): Cloud = match (method, &engine) {
-            (Method::Network(_), Some(e)) => {
-                // The crown's DSM, as the server's engine gets it from its CHM.
-                let prepared = PreparedTree {
-                    id: t.record.index as u64,
-                    image: t.images[0].clone(),
-                    dsm: t.dsm.clone(),
-                    cube: t.record.dsm_unit_cube,
-                    chm: t.chm.clone(),
-                    image_frame: t.image_frame(),
-                };
-                let cloud = e
-                    .reconstruct_prepared(&[prepared], &mut InferenceTimings::default())?
-                    .remove(0);
-                (cloud.positions, cloud.colours)
-            }
-            (Method::Surface25d, _) => surface_baseline(t, t.gt_m.len())?,
-            (Method::Clouds(dir), _) => {
-                let points = crate::data::read_las(&cloud_file(dir, t))?;
-                points
-                    .into_iter()
-                    .map(|(q, c)| (q, c.map_or([128; 3], to_u8)))
-                    .unzip()
-            }
-            _ => ellipsoid_baseline(t, t.gt_m.len())?,
-        };
-        if let Some(dir) = &o.save_clouds {
-            let points: Vec<_> = p
-                .iter()
-                .zip(&c)
-                .map(|(q, rgb)| (glam::DVec3::from(q.map(f64::from)), Some(*rgb), false))
-                .collect();
-            treeon_synth::sample::write_las(&cloud_file(dir, t), &points)?;
+    })
+}
+
+/// The cloud `method` gives for test tree `t`.
+fn cloud_of(
+    method: &Method,
+    engine: Option<&NetworkReconstructor>,
+    t: &Tree,
+) -> Result<Cloud, EvalError> {
+    Ok(match (method, engine) {
+        (Method::Network(_), Some(e)) => {
+            // The crown's DSM, as the server's engine gets it from its CHM.
+            let prepared = PreparedTree {
+                id: t.record.index as u64,
+                image: t.images[0].clone(),
+                dsm: t.dsm.clone(),
+                cube: t.record.dsm_unit_cube,
+                chm: t.chm.clone(),
+                image_frame: t.image_frame(),
+            };
+            let cloud = e
+                .reconstruct_prepared(&[prepared], &mut InferenceTimings::default())?
+                .remove(0);
+            (cloud.positions, cloud.colours)
         }
-        let gt_rgb: Vec<[u8; 3]> = t.gt_rgb.iter().copied().map(to_u8).collect();
-        let m = compare(&p, Some(&c), &t.gt_m, Some(&gt_rgb), o.eps_m);
-        let cube = t.record.gt_unit_cube;
-        let unit = |v: &[[f32; 3]]| -> Vec<[f32; 3]> {
-            v.iter()
-                .map(|q| cube.apply(q.map(|x| x as f64)).map(|x| x as f32))
-                .collect()
-        };
-        let mu = compare(&unit(&p), None, &unit(&t.gt_m), None, o.eps_unit);
-        let v = hull_volume(&t.gt_m).max(1e-9);
-        let q = tree_quality(t, &p, &c)?;
-        rows.push(TreeRow {
-            index: t.record.index,
-            species: t.record.species.clone(),
-            height_m: t.record.height_m,
-            points: p.len(),
-            cd_m2: m.cd,
-            ncd: m.cd / v.powf(2.0 / 3.0),
-            f1_unit: mu.f1,
-            precision_unit: mu.precision,
-            recall_unit: mu.recall,
-            f1_m: m.f1,
-            delta_e00: m.delta_e00,
-            top_iou: q.0,
-            above_share: q.1,
-            delta_e_top: q.2,
-            profile_r: q.3,
-            radius_bias: q.4,
-            profile_slope: q.5,
-            gt_profile_slope: q.6,
-            surface_profile: treeon_model::quality::surface_profile(
-                &t.chm,
-                [t.record.apex[0] as f32, t.record.apex[1] as f32],
-            ),
-        });
-        above_points += (q.1 * p.len() as f64).round() as usize;
-        all_points += p.len();
-        preds.push(p);
-        gts.push(t.gt_m.clone());
-    }
-    let n = rows.len().max(1) as f64;
-    let mean = |f: &dyn Fn(&TreeRow) -> f64| rows.iter().map(f).sum::<f64>() / n;
-    let nearest = nearest_ground_truths(&preds, &gts, o.cov_points, false);
-    let summary = Summary {
-        method: method.name(),
-        trees: rows.len(),
-        cd_m2: mean(&|r| r.cd_m2),
-        ncd: mean(&|r| r.ncd),
-        f1_unit: mean(&|r| r.f1_unit),
-        precision_unit: mean(&|r| r.precision_unit),
-        recall_unit: mean(&|r| r.recall_unit),
-        f1_m: mean(&|r| r.f1_m),
-        cov: coverage_of(&nearest, gts.len()),
-        delta_e00: mean(&|r| r.delta_e00),
-        eps_unit: o.eps_unit,
-        eps_m: o.eps_m,
-        top_iou: median(rows.iter().map(|r| r.top_iou)),
-        above_share: above_points as f64 / all_points.max(1) as f64,
-        delta_e_top: median(rows.iter().map(|r| r.delta_e_top)),
-        profile_r: median(rows.iter().map(|r| r.profile_r)),
-        radius_bias: median(rows.iter().map(|r| r.radius_bias)),
-        diagnosis: o
-            .diagnose
-            .then(|| diagnose_coverage(&preds, &gts, o.cov_points, &nearest)),
+        (Method::Surface25d, _) => surface_baseline(t, t.gt_m.len())?,
+        (Method::Clouds(dir), _) => {
+            let points = crate::data::read_las(&cloud_file(dir, t))?;
+            points
+                .into_iter()
+                .map(|(q, c)| (q, c.map_or([128; 3], to_u8)))
+                .unzip()
+        }
+        _ => ellipsoid_baseline(t, t.gt_m.len())?,
+    })
+}
+
+/// Test tree `t`'s row for its cloud (`p`, `c`).
+fn tree_row(
+    t: &Tree,
+    p: &[[f32; 3]],
+    c: &[[u8; 3]],
+    o: &EvalOptions,
+) -> Result<TreeRow, EvalError> {
+    let gt_rgb: Vec<[u8; 3]> = t.gt_rgb.iter().copied().map(to_u8).collect();
+    let m = compare(p, Some(c), &t.gt_m, Some(&gt_rgb), o.eps_m);
+    let cube = t.record.gt_unit_cube;
+    let unit = |v: &[[f32; 3]]| -> Vec<[f32; 3]> {
+        v.iter()
+            .map(|q| cube.apply(q.map(|x| x as f64)).map(|x| x as f32))
+            .collect()
     };
-    Ok((summary, rows))
+    let mu = compare(&unit(p), None, &unit(&t.gt_m), None, o.eps_unit);
+    let v = hull_volume(&t.gt_m).max(1e-9);
+    let q = tree_quality(t, p, c)?;
+    Ok(TreeRow {
+        index: t.record.index,
+        species: t.record.species.clone(),
+        height_m: t.record.height_m,
+        points: p.len(),
+        cd_m2: m.cd,
+        ncd: m.cd / v.powf(2.0 / 3.0),
+        f1_unit: mu.f1,
+        precision_unit: mu.precision,
+        recall_unit: mu.recall,
+        f1_m: m.f1,
+        delta_e00: m.delta_e00,
+        top_iou: q.0,
+        above_share: q.1,
+        delta_e_top: q.2,
+        profile_r: q.3,
+        radius_bias: q.4,
+        profile_slope: q.5,
+        gt_profile_slope: q.6,
+        surface_profile: treeon_model::quality::surface_profile(
+            &t.chm,
+            [t.record.apex[0] as f32, t.record.apex[1] as f32],
+        ),
+    })
 }
 
 /// A tree's label-free measures and its shape against the ground truth: (top-view IoU,

@@ -166,6 +166,25 @@ pub struct RunState {
     pub seconds: f64,
 }
 
+impl RunState {
+    /// ReduceLROnPlateau after an epoch's validation loss `val`: true when it is the best
+    /// so far; after `patience` epochs without one the learning rate is multiplied by
+    /// `lr_factor`.
+    pub fn after_validation(&mut self, val: f64, o: &FitOptions) -> bool {
+        if val < self.best_val {
+            self.best_val = val;
+            self.epochs_without_improvement = 0;
+            return true;
+        }
+        self.epochs_without_improvement += 1;
+        if self.epochs_without_improvement >= o.patience {
+            self.lr *= o.lr_factor;
+            self.epochs_without_improvement = 0;
+        }
+        false
+    }
+}
+
 /// One batch on the device.
 pub struct Batch {
     pub image: Tensor<4>,
@@ -629,78 +648,35 @@ pub fn fit(
             val.len()
         )));
     }
-    let csv = out.join("log.csv");
-    if !csv.exists() {
-        std::fs::write(
-            &csv,
-            "epoch,lr,seconds,samples_per_s,train_total,train_occupancy,train_colour,train_shadow,train_silhouette,val_total,val_occupancy,val_colour,val_shadow,val_silhouette\n",
-        )
-        .map_err(|e| file_err(&csv, e))?;
-    }
+    let log = CsvLog::open(out.join("log.csv"))?;
     let eval_device = device.clone().without_autodiff();
     while state.epoch < o.epochs {
-        let epoch = state.epoch as u64;
         let started = Instant::now();
-        let mut order: Vec<usize> = (0..train.len()).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(o.seed, epoch ^ 0x5EED)));
-        let steps = order.len().div_ceil(o.batch);
-        let mut sums = [0.0f64; 5];
-        for (k, chunk) in order.chunks(o.batch).enumerate() {
-            // BatchNorm needs two or more samples per batch in training mode.
-            if chunk.len() < 2 {
-                continue;
-            }
-            let trees: Vec<&Tree> = chunk.iter().map(|&i| &train[i]).collect();
-            let batch = make_batch(&trees, o, epoch, device);
-            let vals;
-            (net, vals) = step(net, &mut optim, state.lr, &batch, o, &perceptual);
-            for (s, v) in sums.iter_mut().zip(vals) {
-                *s += v * chunk.len() as f64;
-            }
-            on_step(k + 1, steps, &vals);
-        }
+        let train_means;
+        (net, train_means) = train_epoch(
+            net,
+            &mut optim,
+            &state,
+            &train,
+            o,
+            &perceptual,
+            device,
+            on_step,
+        );
         let secs = started.elapsed().as_secs_f64();
-        let train_means = sums.map(|s| s / train.len() as f64);
         let eval_net = net.clone().valid().to_device(&eval_device);
         let val_losses = validate(&eval_net, &val, o, &perceptual, &eval_device);
-        // ReduceLROnPlateau.
-        if val_losses[0] < state.best_val {
-            state.best_val = val_losses[0];
-            state.epochs_without_improvement = 0;
+        if state.after_validation(val_losses[0], o) {
             let best = out.join("best");
             save_weights(&eval_net, &o.config, &best).map_err(|e| file_err(&best, e))?;
-        } else {
-            state.epochs_without_improvement += 1;
-            if state.epochs_without_improvement >= o.patience {
-                state.lr *= o.lr_factor;
-                state.epochs_without_improvement = 0;
-            }
         }
         state.epoch += 1;
         state.seconds += started.elapsed().as_secs_f64();
         let samples_per_s = train.len() as f64 / secs.max(1e-9);
-        let mut f = std::fs::OpenOptions::new()
-            .append(true)
-            .open(&csv)
-            .map_err(|e| file_err(&csv, e))?;
-        let row: Vec<String> = train_means
-            .iter()
-            .chain(&val_losses)
-            .map(|v| format!("{v:.6}"))
-            .collect();
-        writeln!(
-            f,
-            "{},{},{:.1},{:.2},{}",
-            state.epoch,
-            state.lr,
-            state.seconds,
-            samples_per_s,
-            row.join(",")
-        )
-        .map_err(|e| file_err(&csv, e))?;
+        log.append(&state, samples_per_s, &train_means, &val_losses)?;
         save_checkpoint(out, &net, &optim, o, &state)?;
         // The curves so far; a missing font costs the picture, not the run.
-        if let Err(e) = crate::plot::plot_log(&csv, &out.join("log.png")) {
+        if let Err(e) = crate::plot::plot_log(&log.path, &out.join("log.png")) {
             tracing::warn!("training curves not drawn: {e}");
         }
         on_epoch(&EpochReport {
@@ -711,4 +687,142 @@ pub fn fit(
         });
     }
     Ok(state)
+}
+
+/// One pass over the training trees in the epoch's order; returns the network and the
+/// mean losses (total, parts).
+#[allow(clippy::too_many_arguments)]
+fn train_epoch(
+    mut net: Network,
+    optim: &mut ModuleOptimizer,
+    state: &RunState,
+    train: &[Tree],
+    o: &FitOptions,
+    perceptual: &Perceptual,
+    device: &Device,
+    on_step: &mut dyn FnMut(usize, usize, &[f64; 5]),
+) -> (Network, [f64; 5]) {
+    let epoch = state.epoch as u64;
+    let mut order: Vec<usize> = (0..train.len()).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix(o.seed, epoch ^ 0x5EED)));
+    let steps = order.len().div_ceil(o.batch);
+    let mut sums = [0.0f64; 5];
+    for (k, chunk) in order.chunks(o.batch).enumerate() {
+        // BatchNorm needs two or more samples per batch in training mode.
+        if chunk.len() < 2 {
+            continue;
+        }
+        let trees: Vec<&Tree> = chunk.iter().map(|&i| &train[i]).collect();
+        let batch = make_batch(&trees, o, epoch, device);
+        let vals;
+        (net, vals) = step(net, optim, state.lr, &batch, o, perceptual);
+        for (s, v) in sums.iter_mut().zip(vals) {
+            *s += v * chunk.len() as f64;
+        }
+        on_step(k + 1, steps, &vals);
+    }
+    (net, sums.map(|s| s / train.len() as f64))
+}
+
+/// A run's `log.csv`: a header, then one row per epoch (appended, so a resumed run goes on
+/// where it stopped).
+struct CsvLog {
+    path: PathBuf,
+}
+
+impl CsvLog {
+    const HEADER: &str = "epoch,lr,seconds,samples_per_s,train_total,train_occupancy,train_colour,train_shadow,train_silhouette,val_total,val_occupancy,val_colour,val_shadow,val_silhouette\n";
+
+    /// The log at `path`, created with its header when absent.
+    fn open(path: PathBuf) -> Result<CsvLog, FitError> {
+        if !path.exists() {
+            std::fs::write(&path, Self::HEADER).map_err(|e| file_err(&path, e))?;
+        }
+        Ok(CsvLog { path })
+    }
+
+    fn append(
+        &self,
+        state: &RunState,
+        samples_per_s: f64,
+        train: &[f64; 5],
+        val: &[f64; 5],
+    ) -> Result<(), FitError> {
+        let err = |e| file_err(&self.path, e);
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&self.path)
+            .map_err(err)?;
+        let row: Vec<String> = train.iter().chain(val).map(|v| format!("{v:.6}")).collect();
+        writeln!(
+            f,
+            "{},{},{:.1},{:.2},{}",
+            state.epoch,
+            state.lr,
+            state.seconds,
+            samples_per_s,
+            row.join(",")
+        )
+        .map_err(err)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_learning_rate_halves_after_patience_epochs_without_a_better_validation() {
+        let o = FitOptions {
+            lr: 1e-3,
+            patience: 2,
+            ..FitOptions::default()
+        };
+        let mut s = RunState {
+            epoch: 0,
+            lr: o.lr,
+            best_val: f64::INFINITY,
+            epochs_without_improvement: 0,
+            seconds: 0.0,
+        };
+        let improved: Vec<bool> = [0.5, 0.4, 0.45, 0.41, 0.42, 0.3]
+            .iter()
+            .map(|&v| s.after_validation(v, &o))
+            .collect();
+        assert_eq!(improved, [true, true, false, false, false, true]);
+        assert_eq!(s.best_val, 0.3);
+        assert_eq!(s.lr, 1e-3 * o.lr_factor, "halved once, after 0.45 and 0.41");
+        assert_eq!(s.epochs_without_improvement, 0);
+    }
+
+    #[test]
+    fn the_csv_log_keeps_its_header_and_appends_rows() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("log.csv");
+        let state = RunState {
+            epoch: 3,
+            lr: 5e-4,
+            best_val: 0.1,
+            epochs_without_improvement: 0,
+            seconds: 12.34,
+        };
+        CsvLog::open(path.clone())
+            .unwrap()
+            .append(&state, 7.5, &[0.1; 5], &[0.2; 5])
+            .unwrap();
+        // Opened again (a resumed run): the header is not written twice.
+        CsvLog::open(path.clone())
+            .unwrap()
+            .append(&state, 7.5, &[0.1; 5], &[0.2; 5])
+            .unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 3);
+        assert_eq!(lines[0].split(',').count(), 14);
+        assert_eq!(
+            lines[1],
+            "3,0.0005,12.3,7.50,0.100000,0.100000,0.100000,0.100000,0.100000,0.200000,0.200000,0.200000,0.200000,0.200000"
+        );
+        assert_eq!(lines[1], lines[2]);
+    }
 }

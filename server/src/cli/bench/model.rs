@@ -62,9 +62,12 @@ fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
 }
 
-/// Runs the benchmark and returns a Markdown report.
-pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
-    let mut networks: Vec<(String, ModelConfig, Option<std::path::PathBuf>)> = Vec::new();
+/// A network to measure: its label, configuration and weights (none: untrained).
+type Candidate = (String, ModelConfig, Option<std::path::PathBuf>);
+
+/// The presets and weights asked for.
+fn candidates(args: &BenchModelArgs) -> anyhow::Result<Vec<Candidate>> {
+    let mut networks = Vec::new();
     for p in &args.presets {
         let c = ModelConfig::preset(p).with_context(|| {
             format!(
@@ -83,6 +86,12 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
             Some(w.clone()),
         ));
     }
+    Ok(networks)
+}
+
+/// Runs the benchmark and returns a Markdown report.
+pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
+    let networks = candidates(args)?;
     let mut out = String::new();
     let mut rows = Vec::new();
     for backend in &args.backends {
@@ -112,27 +121,7 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
             let queries = engine.params().query_count();
             let gflop = flops.per_tree(queries) as f64 / 1e9;
             for &batch in &args.batches {
-                engine.set_params(InferenceParams {
-                    batch: batch.max(1),
-                    ..engine.params().clone()
-                });
-                let trees: Vec<_> = (0..batch.max(1) as u64)
-                    .map(|i| fixtures::dome_tree(i + 1, args.radius_m))
-                    .collect();
-                engine.reconstruct_timed(&trees)?; // warm-up
-                let reset = reset_peak_rss();
-                let mut best: Option<(f64, treeon_model::InferenceTimings, usize)> = None;
-                for _ in 0..args.runs.max(1) {
-                    let t = Instant::now();
-                    let (clouds, timings) = engine.reconstruct_timed(&trees)?;
-                    let secs = t.elapsed().as_secs_f64();
-                    let points = clouds.iter().map(|c| c.len()).sum::<usize>();
-                    if best.as_ref().is_none_or(|b| secs < b.0) {
-                        best = Some((secs, timings, points));
-                    }
-                }
-                let (secs, timings, points) = best.expect("at least one run");
-                let n = trees.len() as f64;
+                let (n, secs, timings, points, peak) = measure(&mut engine, batch, args)?;
                 let row = Row {
                     network: name.clone(),
                     backend: backend.clone(),
@@ -144,8 +133,8 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
                     gflop_per_tree: gflop,
                     achieved_gflops: gflop * n / timings.network_s.max(1e-12),
                     matmul_fraction: gflop * n / timings.network_s.max(1e-12) / rate,
-                    points_per_tree: points / trees.len(),
-                    peak_rss_mib: if reset { peak_rss_mib() } else { None },
+                    points_per_tree: points / n as usize,
+                    peak_rss_mib: peak,
                 };
                 eprintln!("{row:?}");
                 rows.push(row);
@@ -153,12 +142,49 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
         }
     }
     writeln!(out)?;
+    table(&mut out, &rows)?;
+    Ok(out)
+}
+
+/// The best of `args.runs` reconstructions of a batch of `batch` dome trees (after a
+/// warm-up): trees, seconds, the timings, points, and the peak RSS during the runs.
+fn measure(
+    engine: &mut NetworkReconstructor,
+    batch: usize,
+    args: &BenchModelArgs,
+) -> anyhow::Result<(f64, f64, treeon_model::InferenceTimings, usize, Option<f64>)> {
+    engine.set_params(InferenceParams {
+        batch: batch.max(1),
+        ..engine.params().clone()
+    });
+    let trees: Vec<_> = (0..batch.max(1) as u64)
+        .map(|i| fixtures::dome_tree(i + 1, args.radius_m))
+        .collect();
+    engine.reconstruct_timed(&trees)?; // warm-up
+    let reset = reset_peak_rss();
+    let mut best: Option<(f64, treeon_model::InferenceTimings, usize)> = None;
+    for _ in 0..args.runs.max(1) {
+        let t = Instant::now();
+        let (clouds, timings) = engine.reconstruct_timed(&trees)?;
+        let secs = t.elapsed().as_secs_f64();
+        let points = clouds.iter().map(|c| c.len()).sum::<usize>();
+        if best.as_ref().is_none_or(|b| secs < b.0) {
+            best = Some((secs, timings, points));
+        }
+    }
+    let (secs, timings, points) = best.expect("at least one run");
+    let peak = if reset { peak_rss_mib() } else { None };
+    Ok((trees.len() as f64, secs, timings, points, peak))
+}
+
+/// The report's table and what its columns count.
+fn table(out: &mut String, rows: &[Row]) -> std::fmt::Result {
     writeln!(
         out,
         "| network | backend | batch | ms/tree | network ms | post ms | trees/s | GFLOP/tree | GFLOP/s | of matmul | points/tree | peak RSS MiB |"
     )?;
     writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|---|")?;
-    for r in &rows {
+    for r in rows {
         writeln!(
             out,
             "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {:.1} | {:.0} % | {} | {} |",
@@ -183,6 +209,5 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
          GFLOP/s and the matmul fraction count the network's time only. Peak RSS is the \
          process's peak during the timed runs of that row (it includes the weights and the \
          runtime)."
-    )?;
-    Ok(out)
+    )
 }

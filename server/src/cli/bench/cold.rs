@@ -13,8 +13,8 @@ use treeon_model::network::load_weights;
 use treeon_model::{GeometricStandIn, NetworkReconstructor, Reconstructor, choose_device};
 use treeon_tiles::{Dataset, tileset};
 
-use crate::app::{TileFormat, TileOptions, encode_tile};
-use crate::options::Backend;
+use treeon_server::options::Backend;
+use treeon_server::tile::{TileFormat, TileOptions, TileRequest};
 
 /// What to measure.
 #[derive(Debug, Clone, clap::Args)]
@@ -48,6 +48,43 @@ struct Totals {
     encode: Duration,
     /// Wall-clock time of the whole tile (the stages plus what lies between them).
     wall: Duration,
+    trees: usize,
+    points: usize,
+    bytes: usize,
+}
+
+impl Totals {
+    /// Adds one computed tile.
+    fn add(&mut self, out: &treeon_tiles::TileOutput, encoded: usize, encode: Duration) {
+        let s = out.timings;
+        self.read += s.read;
+        self.segment += s.segment;
+        self.prepare += s.prepare;
+        self.infer += s.infer;
+        self.densify += s.densify;
+        self.encode += encode;
+        self.trees += out.trees.len();
+        self.points += out.point_count();
+        self.bytes += encoded;
+    }
+
+    /// The stages' table rows, with what lies between the stages.
+    fn stages(&self) -> [(&'static str, Duration); 7] {
+        let staged =
+            self.read + self.segment + self.prepare + self.infer + self.densify + self.encode;
+        [
+            ("read", self.read),
+            ("segment", self.segment),
+            ("prepare (crops, height patches)", self.prepare),
+            ("infer", self.infer),
+            (
+                "densify (top-K, densification, colours, normals)",
+                self.densify,
+            ),
+            ("encode", self.encode),
+            ("other (between stages)", self.wall.saturating_sub(staged)),
+        ]
+    }
 }
 
 /// Loads the model as `treeon serve --model DIR --backend B` does, or the stand-in.
@@ -69,8 +106,9 @@ pub fn run(args: &BenchColdArgs) -> anyhow::Result<String> {
         .find(|f| f.name() == args.format)
         .with_context(|| format!("unknown format {:?}", args.format))?;
     std::fs::create_dir_all(&args.data_dir)?;
-    let (cfg, _) = crate::demo::ensure(&args.data_dir).context("preparing the demo region")?;
-    let ds = Dataset::open(cfg)?;
+    let (cfg, _) =
+        treeon_server::demo::ensure(&args.data_dir).context("preparing the demo region")?;
+    let ds = Arc::new(Dataset::open(cfg)?);
     let model = model(args)?;
     let info = model.info().clone();
     let ts = tileset::tileset(&ds, "bench")?;
@@ -79,27 +117,21 @@ pub fn run(args: &BenchColdArgs) -> anyhow::Result<String> {
         tiles.truncate(args.limit);
     }
     let mut t = Totals::default();
-    let (mut trees, mut points, mut bytes) = (0usize, 0usize, 0usize);
     for &tile in &tiles {
         let start = Instant::now();
-        let (out, encoded, encode) =
-            encode_tile(&ds, model.as_ref(), tile, format, TileOptions::default())?;
+        let request = TileRequest {
+            dataset: ds.clone(),
+            tile,
+            format,
+            options: TileOptions::default(),
+        };
+        let (out, encoded, encode) = request.run(model.as_ref())?;
         t.wall += start.elapsed();
-        let s = out.timings;
-        t.read += s.read;
-        t.segment += s.segment;
-        t.prepare += s.prepare;
-        t.infer += s.infer;
-        t.densify += s.densify;
-        t.encode += encode;
-        trees += out.trees.len();
-        points += out.point_count();
-        bytes += encoded.len();
+        t.add(&out, encoded.len(), encode);
     }
-    let staged = t.read + t.segment + t.prepare + t.infer + t.densify + t.encode;
-    let other = t.wall.saturating_sub(staged);
     let n = tiles.len().max(1) as f64;
     let wall = t.wall.as_secs_f64().max(1e-12);
+    let (trees, points, bytes) = (t.trees, t.points, t.bytes);
     let mut r = String::new();
     writeln!(
         r,
@@ -122,18 +154,7 @@ pub fn run(args: &BenchColdArgs) -> anyhow::Result<String> {
     )?;
     writeln!(r, "| stage | seconds | ms per tile | share |")?;
     writeln!(r, "|---|---|---|---|")?;
-    for (name, d) in [
-        ("read", t.read),
-        ("segment", t.segment),
-        ("prepare (crops, height patches)", t.prepare),
-        ("infer", t.infer),
-        (
-            "densify (top-K, densification, colours, normals)",
-            t.densify,
-        ),
-        ("encode", t.encode),
-        ("other (between stages)", other),
-    ] {
+    for (name, d) in t.stages() {
         writeln!(
             r,
             "| {name} | {:.3} | {:.1} | {:.1} % |",

@@ -7,12 +7,15 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
+use treeon_server::LogFormat;
 use treeon_synth::{Layout, RegionSpec, generate_region};
 use treeon_tiles::dataset::Dataset;
 use treeon_tiles::eval::{chm_from_points, match_nearest, read_las};
 use treeon_tiles::raster::{RasterKind, RasterSource};
 use treeon_tiles::segment::{SegmentationParams, segment};
 use treeon_tiles::{DatasetConfig, TreeSelection, detect_trees};
+
+use crate::cli::setup::init_logging;
 
 /// Treetops closer than this are a match (the issue's criterion).
 const MATCH_M: f64 = 1.5;
@@ -54,8 +57,29 @@ impl Counts {
 
 const HEADER: &str = "| set | true trees | detections | matched | precision | recall | F1 |\n|---|---|---|---|---|---|---|\n";
 
+#[derive(clap::Args)]
+pub struct SegmentationArgs {
+    /// Folder for the generated regions (reused between runs).
+    #[arg(long, default_value = "target/segmentation-eval")]
+    work: PathBuf,
+    /// Number of synthetic regions (seeds 1..=N).
+    #[arg(long, default_value_t = 3)]
+    regions: u64,
+    /// The real datasets [default: $TREEON_REAL_DATA].
+    #[arg(long)]
+    real_data: Option<PathBuf>,
+}
+
+/// `treeon segmentation-eval`: prints the report.
+pub fn run(args: SegmentationArgs) -> anyhow::Result<()> {
+    init_logging(LogFormat::Text);
+    let real = real_data_dir(args.real_data);
+    print!("{}", report(&args.work, args.regions, real.as_deref())?);
+    Ok(())
+}
+
 /// Runs every experiment; returns the report.
-pub fn run(work: &Path, regions: u64, real: Option<&Path>) -> anyhow::Result<String> {
+pub fn report(work: &Path, regions: u64, real: Option<&Path>) -> anyhow::Result<String> {
     let mut out = String::new();
     let params = SegmentationParams::default();
     writeln!(
@@ -63,7 +87,17 @@ pub fn run(work: &Path, regions: u64, real: Option<&Path>) -> anyhow::Result<Str
         "Segmentation parameters: {params:?}; match distance {MATCH_M} m between treetops.\n"
     )?;
 
-    // Synthetic regions with ground truth.
+    synthetic(&mut out, work, regions)?;
+    if let Some(real) = real {
+        real_data(&mut out, real, &params)?;
+    }
+    speed(&mut out, work, &params)?;
+    Ok(out)
+}
+
+/// Synthetic regions with ground truth: all trees, isolated trees, and the height and
+/// crown-diameter errors of the matched isolated ones.
+fn synthetic(out: &mut String, work: &Path, regions: u64) -> anyhow::Result<()> {
     let mut all = Counts::default();
     // Isolated trees: recall over the true isolated trees (found by any detection);
     // precision over the detections flagged isolated (what the service reconstructs by
@@ -152,74 +186,80 @@ pub fn run(work: &Path, regions: u64, real: Option<&Path>) -> anyhow::Result<Str
         dh.len()
     )?;
 
-    // Real data.
-    if let Some(real) = real {
-        out.push_str("Real data (`TREEON_REAL_DATA`):\n\n");
-        out.push_str(HEADER);
-        let mut lines = String::new();
-        // MixedConifer: CHM rasterised from the LiDAR (highest return per 0.5 m cell).
-        let laz = real.join("mixedconifer/MixedConifer.laz");
-        let (pts, ids) =
-            read_las(&laz, Some("treeID")).with_context(|| laz.display().to_string())?;
-        let ids = ids.expect("asked for treeID");
-        let mut tops: std::collections::BTreeMap<u64, [f64; 3]> = std::collections::BTreeMap::new();
-        for (p, id) in pts.iter().zip(&ids) {
-            if id.is_finite() && *id > 0.0 && *id < 1e9 {
-                let e = tops.entry(*id as u64).or_insert(*p);
-                if p[2] > e[2] {
-                    *e = *p;
-                }
+    Ok(())
+}
+
+/// The real datasets: mixedconifer against its LiDAR's tree tops, pycrown and kootenay as
+/// detections per hectare.
+fn real_data(out: &mut String, real: &Path, params: &SegmentationParams) -> anyhow::Result<()> {
+    out.push_str("Real data (`TREEON_REAL_DATA`):\n\n");
+    out.push_str(HEADER);
+    let mut lines = String::new();
+    // MixedConifer: CHM rasterised from the LiDAR (highest return per 0.5 m cell).
+    let laz = real.join("mixedconifer/MixedConifer.laz");
+    let (pts, ids) = read_las(&laz, Some("treeID")).with_context(|| laz.display().to_string())?;
+    let ids = ids.expect("asked for treeID");
+    let mut tops: std::collections::BTreeMap<u64, [f64; 3]> = std::collections::BTreeMap::new();
+    for (p, id) in pts.iter().zip(&ids) {
+        if id.is_finite() && *id > 0.0 && *id < 1e9 {
+            let e = tops.entry(*id as u64).or_insert(*p);
+            if p[2] > e[2] {
+                *e = *p;
             }
         }
-        let truth: Vec<(f64, f64)> = tops
-            .values()
-            .filter(|p| p[2] >= params.min_height_m as f64)
-            .map(|p| (p[0], p[1]))
-            .collect();
-        let chm = chm_from_points(&pts, 0.5);
-        let segs = segment(&chm, &params, 12.0);
-        let det: Vec<(f64, f64)> = segs
-            .iter()
-            .map(|s| chm.cell_centre(s.apex.0, s.apex.1))
-            .collect();
-        let c = Counts {
-            truth: truth.len(),
-            detected: det.len(),
-            matched: match_nearest(&det, &truth, MATCH_M).len(),
-        };
-        out.push_str(&c.row("mixedconifer (CHM 0.5 m from LiDAR, lidR treeID tops ≥ 2 m)"));
-        let area_ha = chm.width as f64 * chm.height as f64 * 0.25 / 1e4;
+    }
+    let truth: Vec<(f64, f64)> = tops
+        .values()
+        .filter(|p| p[2] >= params.min_height_m as f64)
+        .map(|p| (p[0], p[1]))
+        .collect();
+    let chm = chm_from_points(&pts, 0.5);
+    let segs = segment(&chm, params, 12.0);
+    let det: Vec<(f64, f64)> = segs
+        .iter()
+        .map(|s| chm.cell_centre(s.apex.0, s.apex.1))
+        .collect();
+    let c = Counts {
+        truth: truth.len(),
+        detected: det.len(),
+        matched: match_nearest(&det, &truth, MATCH_M).len(),
+    };
+    out.push_str(&c.row("mixedconifer (CHM 0.5 m from LiDAR, lidR treeID tops ≥ 2 m)"));
+    let area_ha = chm.width as f64 * chm.height as f64 * 0.25 / 1e4;
+    writeln!(
+        lines,
+        "- mixedconifer: {:.1} detections/ha over {area_ha:.2} ha ({} trees/ha in the truth)",
+        det.len() as f64 / area_ha,
+        (truth.len() as f64 / area_ha).round()
+    )?;
+    // CHM rasters without tree-level truth: detections per hectare.
+    for (name, file) in [
+        ("pycrown", "pycrown/CHM.tif"),
+        ("kootenay", "kootenay/kootenayCHM.tif"),
+    ] {
+        let path = real.join(file);
+        let r = RasterSource::open("CHM", &path, RasterKind::Heights)?;
+        let g = r.read_heights(r.bounds())?.context("empty CHM")?;
+        let valid = g.data.iter().filter(|v| v.is_finite()).count();
+        let area_ha = valid as f64 * g.res_x * g.res_y / 1e4;
+        let segs = segment(&g, params, 12.0);
+        let iso_n = segs.iter().filter(|s| s.isolated).count();
         writeln!(
             lines,
-            "- mixedconifer: {:.1} detections/ha over {area_ha:.2} ha ({} trees/ha in the truth)",
-            det.len() as f64 / area_ha,
-            (truth.len() as f64 / area_ha).round()
+            "- {name}: {} detections over {area_ha:.2} ha = {:.0}/ha ({iso_n} flagged isolated); no tree-level truth",
+            segs.len(),
+            segs.len() as f64 / area_ha
         )?;
-        // CHM rasters without tree-level truth: detections per hectare.
-        for (name, file) in [
-            ("pycrown", "pycrown/CHM.tif"),
-            ("kootenay", "kootenay/kootenayCHM.tif"),
-        ] {
-            let path = real.join(file);
-            let r = RasterSource::open("CHM", &path, RasterKind::Heights)?;
-            let g = r.read_heights(r.bounds())?.context("empty CHM")?;
-            let valid = g.data.iter().filter(|v| v.is_finite()).count();
-            let area_ha = valid as f64 * g.res_x * g.res_y / 1e4;
-            let segs = segment(&g, &params, 12.0);
-            let iso_n = segs.iter().filter(|s| s.isolated).count();
-            writeln!(
-                lines,
-                "- {name}: {} detections over {area_ha:.2} ha = {:.0}/ha ({iso_n} flagged isolated); no tree-level truth",
-                segs.len(),
-                segs.len() as f64 / area_ha
-            )?;
-        }
-        out.push('\n');
-        out.push_str(&lines);
-        out.push('\n');
     }
+    out.push('\n');
+    out.push_str(&lines);
+    out.push('\n');
 
-    // Speed: segmentation of a 1 km² CHM at 1 m.
+    Ok(())
+}
+
+/// Speed: segmentation of a 1 km² CHM at 1 m, and the whole detection.
+fn speed(out: &mut String, work: &Path, params: &SegmentationParams) -> anyhow::Result<()> {
     let spec = RegionSpec {
         size_m: 1000.0,
         trees: 360,
@@ -246,7 +286,7 @@ pub fn run(work: &Path, regions: u64, real: Option<&Path>) -> anyhow::Result<Str
     let t0 = Instant::now();
     let mut n = 0;
     for _ in 0..runs {
-        n = segment(&s, &params, 12.0).len();
+        n = segment(&s, params, 12.0).len();
     }
     let seg_s = t0.elapsed().as_secs_f64() / runs as f64;
     let t1 = Instant::now();
@@ -260,11 +300,11 @@ pub fn run(work: &Path, regions: u64, real: Option<&Path>) -> anyhow::Result<Str
          read DSM + DTM, CHM, segmentation, outlines {all_s:.3} s/km².",
         s.width * s.height
     )?;
-    Ok(out)
+    Ok(())
 }
 
 /// Where the real datasets are: the flag, else `TREEON_REAL_DATA`.
-pub fn real_data_dir(flag: Option<PathBuf>) -> Option<PathBuf> {
+fn real_data_dir(flag: Option<PathBuf>) -> Option<PathBuf> {
     flag.or_else(|| std::env::var_os("TREEON_REAL_DATA").map(PathBuf::from))
         .filter(|p| p.is_dir())
 }

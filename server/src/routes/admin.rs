@@ -4,8 +4,7 @@
 use axum::Json;
 use axum::extract::State;
 use axum::extract::rejection::JsonRejection;
-use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
-use axum::response::{IntoResponse, Response};
+use axum::http::{HeaderMap, StatusCode, header};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use sha2::{Digest, Sha256};
@@ -13,8 +12,8 @@ use treeon_cache::{Purge, TileRange};
 use treeon_tiles::tile::{MAX_ZOOM, lonlat_to_mercator};
 use treeon_tiles::{Bounds, TileId};
 
-use crate::app::SharedState;
-use crate::error::ApiError;
+use crate::error::{ApiError, ErrorCode};
+use crate::state::SharedState;
 
 /// The largest admin request body accepted (a purge request is under 200 bytes).
 pub const MAX_BODY_BYTES: usize = 16 * 1024;
@@ -121,14 +120,13 @@ fn bearer(value: &str) -> Option<&str> {
 }
 
 /// 403 without a configured token; 401 (with `WWW-Authenticate`) for a missing or wrong one.
-pub fn authorize(state: &SharedState, headers: &HeaderMap) -> Result<(), Response> {
+pub fn authorize(state: &SharedState, headers: &HeaderMap) -> Result<(), ApiError> {
     let Some(expected) = state.admin_token.as_deref() else {
         return Err(ApiError::new(
             StatusCode::FORBIDDEN,
-            "admin_disabled",
+            ErrorCode::AdminDisabled,
             "no admin token is configured (admin_token / TREEON_ADMIN_TOKEN): admin endpoints are off",
-        )
-        .into_response());
+        ));
     };
     let given = headers
         .get(header::AUTHORIZATION)
@@ -136,19 +134,30 @@ pub fn authorize(state: &SharedState, headers: &HeaderMap) -> Result<(), Respons
         .and_then(bearer);
     match given {
         Some(t) if token_matches(t, expected) => Ok(()),
-        _ => {
-            let mut resp = ApiError::new(
-                StatusCode::UNAUTHORIZED,
-                "unauthorized",
-                "send the admin token as Authorization: Bearer TOKEN",
-            )
-            .into_response();
-            resp.headers_mut().insert(
-                header::WWW_AUTHENTICATE,
-                HeaderValue::from_static("Bearer realm=\"treeon admin\""),
-            );
-            Err(resp)
-        }
+        _ => Err(ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            ErrorCode::Unauthorized,
+            "send the admin token as Authorization: Bearer TOKEN",
+        )
+        .with_challenge("Bearer realm=\"treeon admin\"")),
+    }
+}
+
+/// The purge request of a JSON body (413 past [`MAX_BODY_BYTES`]).
+fn purge_request(
+    body: Result<Json<PurgeRequest>, JsonRejection>,
+) -> Result<PurgeRequest, ApiError> {
+    match body {
+        Ok(Json(r)) => Ok(r),
+        Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            ErrorCode::BodyTooLarge,
+            format!("admin request bodies are at most {MAX_BODY_BYTES} bytes"),
+        )),
+        Err(e) => Err(ApiError::bad_request(
+            ErrorCode::InvalidPurge,
+            e.body_text(),
+        )),
     }
 }
 
@@ -157,58 +166,39 @@ pub async fn purge(
     State(state): State<SharedState>,
     headers: HeaderMap,
     body: Result<Json<PurgeRequest>, JsonRejection>,
-) -> Response {
-    if let Err(resp) = authorize(&state, &headers) {
-        return resp;
-    }
-    let request = match body {
-        Ok(Json(r)) => r,
-        Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
-            return ApiError::new(
-                StatusCode::PAYLOAD_TOO_LARGE,
-                "body_too_large",
-                format!("admin request bodies are at most {MAX_BODY_BYTES} bytes"),
-            )
-            .into_response();
-        }
-        Err(e) => return ApiError::bad_request("invalid_purge", e.body_text()).into_response(),
-    };
-    let purge = match request.to_purge() {
-        Ok(p) => p,
-        Err(m) => return ApiError::bad_request("invalid_purge", m).into_response(),
-    };
-    let Some(cache) = state.flights.cache() else {
-        return ApiError::new(
+) -> Result<Json<serde_json::Value>, ApiError> {
+    authorize(&state, &headers)?;
+    let request = purge_request(body)?;
+    let purge = request
+        .to_purge()
+        .map_err(|m| ApiError::bad_request(ErrorCode::InvalidPurge, m))?;
+    let cache = state.flights.cache().ok_or_else(|| {
+        ApiError::new(
             StatusCode::CONFLICT,
-            "no_cache",
+            ErrorCode::NoCache,
             "the cache is off (cache_index = off): nothing to purge",
         )
-        .into_response();
-    };
+    })?;
     let purged = cache.purge(&purge).await;
     // Hot entries of purged rows would be dropped at their next hit (each hit checks the
     // index); dropping them all now frees their memory at once.
     state.hot.clear();
-    match purged {
-        Ok(n) => {
-            state
-                .metrics
-                .cache_purged
-                .with_label_values(&["http"])
-                .inc_by(n);
-            tracing::info!(purged = n, ?request, "cache purged");
-            Json(json!({ "purged": n })).into_response()
-        }
-        Err(e) => {
-            state
-                .metrics
-                .cache_errors
-                .with_label_values(&["purge"])
-                .inc();
-            tracing::error!(error = %e, "purge failed");
-            ApiError::internal("purge_failed", e.to_string()).into_response()
-        }
-    }
+    let n = purged.map_err(|e| {
+        state
+            .metrics
+            .cache_errors
+            .with_label_values(&["purge"])
+            .inc();
+        tracing::error!(error = %e, "purge failed");
+        ApiError::internal(ErrorCode::PurgeFailed, e.to_string())
+    })?;
+    state
+        .metrics
+        .cache_purged
+        .with_label_values(&["http"])
+        .inc_by(n);
+    tracing::info!(purged = n, ?request, "cache purged");
+    Ok(Json(json!({ "purged": n })))
 }
 
 #[cfg(test)]

@@ -48,7 +48,8 @@ const FORMATS: [(&str, Encoder); 7] = [
 /// Runs the measurement and returns a Markdown report.
 pub fn run(args: &BenchFormatsArgs) -> anyhow::Result<String> {
     std::fs::create_dir_all(&args.data_dir)?;
-    let (cfg, _) = crate::demo::ensure(&args.data_dir).context("preparing the demo region")?;
+    let (cfg, _) =
+        treeon_server::demo::ensure(&args.data_dir).context("preparing the demo region")?;
     let ds = Dataset::open(cfg)?;
     let t = Instant::now();
     let ts = tileset::tileset(&ds, "bench")?;

@@ -11,7 +11,10 @@ use anyhow::Context;
 use image::{Rgb, RgbImage};
 use treeon_model::local::ImageFrame;
 use treeon_model::{HeightPatch, Reconstructor, TreeCloud, TreeInput, quality};
+use treeon_server::LogFormat;
 use treeon_tiles::{Dataset, DatasetConfig, TileTree, TreeSelection};
+
+use crate::cli::setup::init_logging;
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct QualityArgs {
@@ -78,8 +81,15 @@ fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
     })
 }
 
+/// `treeon quality-eval`: prints the summary.
+pub fn run(args: &QualityArgs) -> anyhow::Result<()> {
+    init_logging(LogFormat::Text);
+    print!("{}", evaluate(args)?);
+    Ok(())
+}
+
 /// Runs the evaluation; returns the summary (also written to `OUT/summary.md`).
-pub fn run(args: &QualityArgs) -> anyhow::Result<String> {
+fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
     let mut config = DatasetConfig::new("quality", &args.orthophoto, &args.chm, &args.chm);
     config.dsm = None;
     config.dtm = None;

@@ -1,0 +1,293 @@
+//! `treeon-train fit` and `ablations`: training runs (checkpointed, resumable) and the
+//! paper's ablation study.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::ValueEnum;
+use indicatif::{ProgressBar, ProgressStyle};
+use treeon_trainer::fit::{FitOptions, PART_NAMES, Terms, fit};
+use treeon_trainer::losses::PerceptualChoice;
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum Preset {
+    /// The paper's network.
+    Paper,
+    /// The authors' code (8 Fourier bands, 2500 DSM points).
+    Reference,
+    /// Small enough to train on a 2-core CPU.
+    Small,
+    /// `small` with local conditioning (height- and pixel-aligned features per query).
+    Local,
+    /// `local` without the pixel-aligned features (ablation).
+    LocalHeight,
+    /// `local` without the height-aligned features (ablation).
+    LocalPixel,
+    /// `local` without either: the global latent only, on `local`'s 96 px crops (ablation).
+    LocalGlobal,
+    /// The smallest network: smoke tests only.
+    Tiny,
+    /// `tiny` with local conditioning: smoke tests of the local path.
+    TinyLocal,
+}
+
+pub fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
+    use treeon_model::network::ModelConfig;
+    match preset {
+        Preset::Paper => ModelConfig::paper(),
+        Preset::Reference => ModelConfig::reference(),
+        Preset::Small => ModelConfig::small(),
+        Preset::Local => ModelConfig::local(),
+        Preset::LocalHeight => ModelConfig::local_height(),
+        Preset::LocalPixel => ModelConfig {
+            height_features: false,
+            ..ModelConfig::local()
+        },
+        Preset::LocalGlobal => ModelConfig {
+            height_features: false,
+            pixel_features: false,
+            ..ModelConfig::local()
+        },
+        Preset::Tiny => ModelConfig::tiny(),
+        Preset::TinyLocal => ModelConfig {
+            height_features: true,
+            pixel_features: true,
+            ..ModelConfig::tiny()
+        },
+    }
+}
+
+/// `treeon-train fit` options (defaults: the paper's, at the `small` network's size).
+#[derive(clap::Args)]
+pub struct FitArgs {
+    /// The dataset (from `treeon-train synth`).
+    #[arg(long)]
+    data: PathBuf,
+    /// The run's folder: log.csv, checkpoint/, best/.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_enum, default_value_t = Preset::Small)]
+    preset: Preset,
+    #[arg(long, default_value_t = 700)]
+    epochs: usize,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-2)]
+    lr: f64,
+    /// Epochs without a validation improvement before the learning rate is halved.
+    #[arg(long, default_value_t = 20)]
+    patience: usize,
+    /// Adam's weight decay.
+    #[arg(long, default_value_t = 1e-3)]
+    weight_decay: f64,
+    /// Start from these weights (e.g. an earlier run's best/) with a fresh optimiser.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Query points per tree and step.
+    #[arg(long, default_value_t = 4096)]
+    queries: usize,
+    /// Points splatted per tree in the silhouette and shadow losses.
+    #[arg(long, default_value_t = 1024)]
+    splat_points: usize,
+    /// Side of the silhouette and shadow images, pixels (the authors' code: 90).
+    #[arg(long, default_value_t = 90)]
+    image_size: usize,
+    /// Occupancy threshold τ (DSM unit-cube units).
+    #[arg(long, default_value_t = 0.026)]
+    tau: f64,
+    /// Test trees at the end of the dataset (never trained on).
+    #[arg(long, default_value_t = 500)]
+    test_trees: usize,
+    /// Use only the first N training trees.
+    #[arg(long)]
+    train_limit: Option<usize>,
+    /// Validation trees per epoch.
+    #[arg(long, default_value_t = 128)]
+    val_limit: usize,
+    #[arg(long, value_enum, default_value_t = treeon_trainer::fit::Inputs::Both)]
+    inputs: treeon_trainer::fit::Inputs,
+    /// Loss terms to leave out (occupancy, colour, shadow, silhouette), for ablations.
+    #[arg(long, value_delimiter = ',')]
+    without: Vec<String>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Continue the run in OUT from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// cpu (burn flex) or wgpu.
+    #[arg(long, default_value = "cpu")]
+    backend: String,
+    /// Real LPIPS (AlexNet, v0.1) weights for the silhouette and shadow losses, a
+    /// safetensors file from trainer/scripts/lpips_weights.py [default: the documented
+    /// substitute, SSIM + L1 + edges]. Needs --image-size ≥ 31.
+    #[arg(long, value_name = "FILE")]
+    lpips: Option<PathBuf>,
+    /// Orthophoto augmentations that span real imagery (resolution, blur, JPEG, colour
+    /// temperature, saturation, gamma, noise).
+    #[arg(long)]
+    augment: bool,
+}
+
+#[derive(clap::Args)]
+pub struct AblationsArgs {
+    #[command(flatten)]
+    pub fit: FitArgs,
+    /// Evaluate on only the first N test trees.
+    #[arg(long)]
+    pub eval_limit: Option<usize>,
+}
+
+/// `treeon-train ablations`.
+pub fn ablations(args: AblationsArgs) -> anyhow::Result<()> {
+    run_ablations(args.fit, args.eval_limit)
+}
+
+fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
+    use treeon_trainer::eval::{EvalOptions, Method, SUMMARY_HEADER, evaluate, summary_row};
+    use treeon_trainer::fit::Inputs;
+    let root = a.out.clone();
+    std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
+    let regimes: [(&str, &[&str]); 4] = [
+        ("bce", &["shadow", "silhouette"]),
+        ("bce+shadow", &["silhouette"]),
+        ("bce+silhouette", &["shadow"]),
+        ("all", &[]),
+    ];
+    let mut table = format!(
+        "# Ablations\n\n{} epochs, {} queries, seed {}, data {}\n\n| inputs | losses{}\n",
+        a.epochs,
+        a.queries,
+        a.seed,
+        a.data.display(),
+        SUMMARY_HEADER
+            .trim_start_matches("| method")
+            .replacen("|---|", "|---|---|", 1)
+    );
+    for inputs in [Inputs::Dsm, Inputs::Ortho, Inputs::Both] {
+        for (name, without) in regimes {
+            let label = format!("{inputs:?}-{name}").to_lowercase();
+            let run = FitArgs {
+                out: root.join(&label),
+                inputs,
+                without: without.iter().map(|s| s.to_string()).collect(),
+                resume: a.resume || root.join(&label).join("checkpoint").exists(),
+                data: a.data.clone(),
+                backend: a.backend.clone(),
+                init: a.init.clone(),
+                lpips: a.lpips.clone(),
+                ..a
+            };
+            println!("== {label}");
+            run_fit(run)?;
+            let (summary, _) = evaluate(
+                &a.data,
+                &Method::Network(root.join(&label).join("best")),
+                &EvalOptions {
+                    test_trees: a.test_trees,
+                    limit: eval_limit,
+                    // The network's own points: the ablation compares inputs and losses.
+                    fuse_surface: Some(0.0),
+                    ..EvalOptions::default()
+                },
+            )?;
+            let row = summary_row(&summary);
+            let row = row.replacen(
+                &format!("| {} |", summary.method),
+                &format!("| {inputs:?} | {name} |"),
+                1,
+            );
+            table.push_str(&row);
+            table.push('\n');
+            std::fs::write(root.join("ablations.md"), &table)?;
+        }
+    }
+    print!("{table}");
+    Ok(())
+}
+
+/// `treeon-train fit`.
+pub fn run_fit(a: FitArgs) -> anyhow::Result<()> {
+    let o = fit_options(&a)?;
+    let device = match a.backend.as_str() {
+        "cpu" => burn::prelude::Device::flex(),
+        "wgpu" => treeon_model::choose_device(treeon_model::BackendChoice::Wgpu)?.0,
+        other => anyhow::bail!("--backend {other}: cpu or wgpu"),
+    }
+    .autodiff();
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps {msg}")
+            .expect("static template"),
+    );
+    let state = fit(
+        &a.data,
+        &a.out,
+        &o,
+        a.resume,
+        &device,
+        &mut |done, total, l| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+            bar.set_message(format!(
+                "loss {:.4} (occ {:.4} col {:.4} sh {:.4} sil {:.4})",
+                l[0], l[1], l[2], l[3], l[4]
+            ));
+        },
+        &mut |r| {
+            // Printed plainly (also when stdout is a log file and the bar is hidden).
+            bar.suspend(|| println!(
+                "epoch {} lr {:.2e}: train {:.4} val {:.4} (occ {:.4} col {:.4} sh {:.4} sil {:.4}); {:.2} samples/s",
+                r.state.epoch, r.state.lr, r.train[0], r.val[0], r.val[1], r.val[2], r.val[3], r.val[4], r.samples_per_s
+            ))
+        },
+    )
+    .with_context(|| format!("training into {}", a.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "finished {} epochs in {:.0} s; best validation loss {:.4}; weights in {}",
+        state.epoch,
+        state.seconds,
+        state.best_val,
+        a.out.join("best").display()
+    );
+    Ok(())
+}
+
+/// The training options of the flags (`--without` checked against the loss terms).
+fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
+    let mut terms = Terms::ALL;
+    for w in &a.without {
+        match w.as_str() {
+            "occupancy" => terms.occupancy = false,
+            "colour" => terms.colour = false,
+            "shadow" => terms.shadow = false,
+            "silhouette" => terms.silhouette = false,
+            other => anyhow::bail!("--without {other}: one of {}", PART_NAMES.join(", ")),
+        }
+    }
+    Ok(FitOptions {
+        config: preset_config(a.preset),
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr,
+        patience: a.patience,
+        weight_decay: a.weight_decay,
+        init: a.init.clone(),
+        queries: a.queries,
+        splat_points: a.splat_points,
+        image_size: a.image_size,
+        tau: a.tau,
+        test_trees: a.test_trees,
+        train_limit: a.train_limit,
+        val_limit: Some(a.val_limit),
+        inputs: a.inputs,
+        terms,
+        seed: a.seed,
+        augment: a.augment,
+        perceptual: match &a.lpips {
+            None => PerceptualChoice::Substitute,
+            Some(p) => PerceptualChoice::Lpips(treeon_trainer::lpips::LpipsFile::new(p)?),
+        },
+        ..FitOptions::default()
+    })
+}
