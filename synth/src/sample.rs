@@ -256,24 +256,7 @@ pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> 
     let terrain = Terrain::random(&mut rng);
     let mut all = splats(&tree, DVec3::ZERO, 1);
     let target_splats = all.len();
-    let mut neighbours = 0;
-    if rng.random_bool(spec.neighbour_share) {
-        let k = rng.random_range(1..=3);
-        for n in 0..k {
-            let other: TreeModel = grow(pick_species(&mut rng, spec.conifer_share), &mut rng);
-            let (olo, ohi) = other.bounds();
-            let r = 0.5 * (ohi.x - olo.x).max(ohi.y - olo.y);
-            let d = crown_r + r + rng.random_range(1.0..8.0);
-            let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-            let (x, y) = (apex.x + d * a.cos(), apex.y + d * a.sin());
-            all.extend(splats(
-                &other,
-                DVec3::new(x, y, terrain.height(x, y)),
-                2 + n as u16,
-            ));
-            neighbours += 1;
-        }
-    }
+    let neighbours = add_neighbours(&mut all, spec, &terrain, apex, crown_r, &mut rng);
 
     let side = spec.footprint.side_m(crown_r);
     let ortho_res = spec.ortho_res_m.max(side / spec.max_ortho_px as f64);
@@ -299,111 +282,10 @@ pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> 
         res: ortho_res,
     };
 
-    let spins: Vec<(f64, f64)> = (0..ortho_n * ortho_n)
-        .map(|i| spin(i % ortho_n, i / ortho_n))
-        .collect();
-    let mut orthos = Vec::new();
-    let mut shadows = Vec::new();
-    let mut suns = Vec::new();
-    for k in 0..spec.suns {
-        let sun = Sun::random(&mut rng);
-        let v = sun.vector();
-        let map = ShadowMap::new(&all, v, 0.15);
-        let target_map = (neighbours > 0).then(|| ShadowMap::new(&all[..target_splats], v, 0.15));
-        let sigma = rng.random_range(1.5..5.0);
-        let gain = [0, 1, 2].map(|_| rng.random_range(0.93..1.07));
-        let exposure = rng.random_range(0.9..1.1);
-        let mut noise = PixelNoise(rng.random::<u64>() | 1);
-        let tan_half = sun.tan_half();
-        let mut img = RgbImage::new(ortho_n as u32, ortho_n as u32);
-        let mut shadow = GrayImage::new(ortho_n as u32, ortho_n as u32);
-        for row in 0..ortho_n {
-            for col in 0..ortho_n {
-                // Shading per sub-sample, the shadow once per pixel at the mean surface point.
-                let subs = [(0, 0), (0, 1), (1, 0), (1, 1)]
-                    .map(|(dr, dc)| (row * 2 + dr) * fine.grid.n + col * 2 + dc);
-                let (x, y) = plain.centre(col, row);
-                let z = subs.iter().map(|&i| fine.z[i]).sum::<f64>() * 0.25;
-                let twirl = spins[row * ortho_n + col];
-                let lit = map.lit(DVec3::new(x, y, z), tan_half, 0.3, twirl);
-                let mut acc = [0.0; 3];
-                for &i in &subs {
-                    let c = shade(fine.albedo[i], fine.normal[i].dot(v), lit);
-                    for ch in 0..3 {
-                        acc[ch] += c[ch] * 0.25;
-                    }
-                }
-                // (+0.5 and truncation: rounding for the non-negative values that survive the clamp)
-                let px = [0, 1, 2].map(|ch| {
-                    (acc[ch] * gain[ch] * exposure + noise.normal() * sigma + 0.5).clamp(0.0, 255.0)
-                        as u8
-                });
-                img.put_pixel(col as u32, row as u32, Rgb(px));
-                // The target's cast shadow on the ground (0 = full shadow, 255 = lit): the
-                // pixel's own value where the ground is visible and nothing else casts.
-                let ground_visible = subs.iter().all(|&i| fine.owner[i] == 0);
-                let ground = DVec3::new(
-                    x,
-                    y,
-                    subs.iter().map(|&i| fine.ground[i]).sum::<f64>() * 0.25,
-                );
-                let ground_lit = match &target_map {
-                    None if ground_visible => lit,
-                    Some(m) => m.lit(ground, tan_half, 0.3, twirl),
-                    None => map.lit(ground, tan_half, 0.3, twirl),
-                };
-                shadow.put_pixel(
-                    col as u32,
-                    row as u32,
-                    Luma([(ground_lit * 255.0 + 0.5) as u8]),
-                );
-            }
-        }
-        suns.push(SunRecord {
-            sun,
-            vector: v.to_array(),
-            noise_sigma: sigma,
-            channel_gain: gain,
-            ortho: format!("ortho_{k:02}.png"),
-            shadow: format!("shadow_{k:02}.png"),
-        });
-        orthos.push(img);
-        shadows.push(shadow);
-    }
+    let target = (neighbours > 0).then_some(target_splats);
+    let (orthos, shadows, suns) = orthophotos(spec, &all, target, &fine, plain, &mut rng);
 
-    // DSM: 4 × 4 samples per cell, the highest kept (first return), heights above ground.
-    let sub = 4;
-    let dfine = top_down(
-        &all,
-        &terrain,
-        Grid {
-            cx,
-            cy,
-            n: dsm_n * sub,
-            res: spec.dsm_res_m / sub as f64,
-        },
-        false,
-    );
-    let mut dsm = vec![0.0f32; dsm_n * dsm_n];
-    let mut dsm_owner = vec![0u16; dsm_n * dsm_n];
-    for row in 0..dsm_n {
-        for col in 0..dsm_n {
-            let (mut best, mut owner) = (f64::NEG_INFINITY, 0);
-            for r in 0..sub {
-                for c in 0..sub {
-                    let (fr, fc) = (row * sub + r, col * sub + c);
-                    let i = fr * dfine.grid.n + fc;
-                    let h = dfine.z[i] - dfine.ground[i];
-                    if h > best {
-                        best = h;
-                        owner = dfine.owner[i];
-                    }
-                }
-            }
-            dsm[row * dsm_n + col] = best.max(0.0) as f32;
-            dsm_owner[row * dsm_n + col] = owner;
-        }
-    }
+    let (dsm, dsm_owner) = dsm_of(&all, &terrain, cx, cy, dsm_n, spec.dsm_res_m);
     let dsm_max = dsm.iter().cloned().fold(0.0f32, f32::max).max(1e-3) as f64;
     let dsm_image = GrayImage::from_fn(dsm_n as u32, dsm_n as u32, |c, r| {
         Luma([((dsm[r as usize * dsm_n + c as usize] as f64 / dsm_max) * 255.0).round() as u8])
@@ -486,6 +368,169 @@ pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> 
         dsm_cloud,
         silhouettes,
     }
+}
+
+/// Up to three neighbouring trees around the target, for `spec.neighbour_share` of the
+/// samples, their splats added to `all` (owners 2, 3, 4); returns how many.
+fn add_neighbours(
+    all: &mut Vec<crate::scene::Splat>,
+    spec: &SampleSpec,
+    terrain: &Terrain,
+    apex: DVec3,
+    crown_r: f64,
+    rng: &mut ChaCha8Rng,
+) -> usize {
+    let mut neighbours = 0;
+    if rng.random_bool(spec.neighbour_share) {
+        let k = rng.random_range(1..=3);
+        for n in 0..k {
+            let other: TreeModel = grow(pick_species(rng, spec.conifer_share), rng);
+            let (olo, ohi) = other.bounds();
+            let r = 0.5 * (ohi.x - olo.x).max(ohi.y - olo.y);
+            let d = crown_r + r + rng.random_range(1.0..8.0);
+            let a: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+            let (x, y) = (apex.x + d * a.cos(), apex.y + d * a.sin());
+            all.extend(splats(
+                &other,
+                DVec3::new(x, y, terrain.height(x, y)),
+                2 + n as u16,
+            ));
+            neighbours += 1;
+        }
+    }
+    neighbours
+}
+
+/// One orthophoto per sun (shaded from the 2 × 2 supersampled `fine` view, with soft
+/// shadows, sensor gain, exposure and noise) and the target's cast-shadow mask;
+/// `target`: the target's splats are the first N of `all` (neighbours follow).
+fn orthophotos(
+    spec: &SampleSpec,
+    all: &[crate::scene::Splat],
+    target: Option<usize>,
+    fine: &crate::scene::TopDown,
+    plain: Grid,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<RgbImage>, Vec<GrayImage>, Vec<SunRecord>) {
+    let ortho_n = plain.n;
+    let spins: Vec<(f64, f64)> = (0..ortho_n * ortho_n)
+        .map(|i| spin(i % ortho_n, i / ortho_n))
+        .collect();
+    let mut orthos = Vec::new();
+    let mut shadows = Vec::new();
+    let mut suns = Vec::new();
+    for k in 0..spec.suns {
+        let sun = Sun::random(rng);
+        let v = sun.vector();
+        let map = ShadowMap::new(all, v, 0.15);
+        let target_map = target.map(|n| ShadowMap::new(&all[..n], v, 0.15));
+        let sigma = rng.random_range(1.5..5.0);
+        let gain = [0, 1, 2].map(|_| rng.random_range(0.93..1.07));
+        let exposure = rng.random_range(0.9..1.1);
+        let mut noise = PixelNoise(rng.random::<u64>() | 1);
+        let tan_half = sun.tan_half();
+        let mut img = RgbImage::new(ortho_n as u32, ortho_n as u32);
+        let mut shadow = GrayImage::new(ortho_n as u32, ortho_n as u32);
+        for row in 0..ortho_n {
+            for col in 0..ortho_n {
+                // Shading per sub-sample, the shadow once per pixel at the mean surface point.
+                let subs = [(0, 0), (0, 1), (1, 0), (1, 1)]
+                    .map(|(dr, dc)| (row * 2 + dr) * fine.grid.n + col * 2 + dc);
+                let (x, y) = plain.centre(col, row);
+                let z = subs.iter().map(|&i| fine.z[i]).sum::<f64>() * 0.25;
+                let twirl = spins[row * ortho_n + col];
+                let lit = map.lit(DVec3::new(x, y, z), tan_half, 0.3, twirl);
+                let mut acc = [0.0; 3];
+                for &i in &subs {
+                    let c = shade(fine.albedo[i], fine.normal[i].dot(v), lit);
+                    for ch in 0..3 {
+                        acc[ch] += c[ch] * 0.25;
+                    }
+                }
+                // (+0.5 and truncation: rounding for the non-negative values that survive the clamp)
+                let px = [0, 1, 2].map(|ch| {
+                    (acc[ch] * gain[ch] * exposure + noise.normal() * sigma + 0.5).clamp(0.0, 255.0)
+                        as u8
+                });
+                img.put_pixel(col as u32, row as u32, Rgb(px));
+                // The target's cast shadow on the ground (0 = full shadow, 255 = lit): the
+                // pixel's own value where the ground is visible and nothing else casts.
+                let ground_visible = subs.iter().all(|&i| fine.owner[i] == 0);
+                let ground = DVec3::new(
+                    x,
+                    y,
+                    subs.iter().map(|&i| fine.ground[i]).sum::<f64>() * 0.25,
+                );
+                let ground_lit = match &target_map {
+                    None if ground_visible => lit,
+                    Some(m) => m.lit(ground, tan_half, 0.3, twirl),
+                    None => map.lit(ground, tan_half, 0.3, twirl),
+                };
+                shadow.put_pixel(
+                    col as u32,
+                    row as u32,
+                    Luma([(ground_lit * 255.0 + 0.5) as u8]),
+                );
+            }
+        }
+        suns.push(SunRecord {
+            sun,
+            vector: v.to_array(),
+            noise_sigma: sigma,
+            channel_gain: gain,
+            ortho: format!("ortho_{k:02}.png"),
+            shadow: format!("shadow_{k:02}.png"),
+        });
+        orthos.push(img);
+        shadows.push(shadow);
+    }
+
+    (orthos, shadows, suns)
+}
+
+/// The DSM: 4 × 4 samples per cell, the highest kept (first return), heights above
+/// ground; and the owner of each cell's highest sample (1: the target).
+fn dsm_of(
+    all: &[crate::scene::Splat],
+    terrain: &Terrain,
+    cx: f64,
+    cy: f64,
+    dsm_n: usize,
+    dsm_res_m: f64,
+) -> (Vec<f32>, Vec<u16>) {
+    let sub = 4;
+    let dfine = top_down(
+        all,
+        terrain,
+        Grid {
+            cx,
+            cy,
+            n: dsm_n * sub,
+            res: dsm_res_m / sub as f64,
+        },
+        false,
+    );
+    let mut dsm = vec![0.0f32; dsm_n * dsm_n];
+    let mut dsm_owner = vec![0u16; dsm_n * dsm_n];
+    for row in 0..dsm_n {
+        for col in 0..dsm_n {
+            let (mut best, mut owner) = (f64::NEG_INFINITY, 0);
+            for r in 0..sub {
+                for c in 0..sub {
+                    let (fr, fc) = (row * sub + r, col * sub + c);
+                    let i = fr * dfine.grid.n + fc;
+                    let h = dfine.z[i] - dfine.ground[i];
+                    if h > best {
+                        best = h;
+                        owner = dfine.owner[i];
+                    }
+                }
+            }
+            dsm[row * dsm_n + col] = best.max(0.0) as f32;
+            dsm_owner[row * dsm_n + col] = owner;
+        }
+    }
+    (dsm, dsm_owner)
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
