@@ -107,6 +107,9 @@ pub struct ApiError {
     pub challenge: Option<&'static str>,
 }
 
+/// An error's message followed by its sources' (`a: b: c`), for clients and the log.
+pub use treeon_tiles::error_chain as chain;
+
 /// What a client is told when a computation's task panicked (the log has the rest).
 const UNEXPECTED: &str = "the tile computation failed unexpectedly";
 
@@ -168,7 +171,7 @@ impl From<TilesError> for ApiError {
                 Self::bad_request(ErrorCode::TileTooLarge, e.to_string())
             }
             TilesError::Unavailable { .. } => Self::not_found(ErrorCode::NoDtm, e.to_string()),
-            e => Self::internal(ErrorCode::TileFailed, e.to_string()),
+            e => Self::internal(ErrorCode::TileFailed, chain(&e)),
         }
     }
 }

@@ -24,6 +24,7 @@ use treeon_cache::{Cache, CacheError, Entry, QueuedTile, SeedQueue};
 use treeon_model::Reconstructor;
 use treeon_tiles::{Area, Dataset, TileId, TilesError};
 
+use crate::error::chain;
 use crate::tile::{TileFormat, TileOptions, TileRequest, compute_output};
 
 /// Errors of seeding and exporting.
@@ -483,7 +484,7 @@ async fn run_queue(
         account(report, t, &r);
         match &r {
             Ok(_) => q.queue.done(&q.job, queued(t)).await?,
-            Err(e) => q.queue.failed(&q.job, queued(t), &e.to_string()).await?,
+            Err(e) => q.queue.failed(&q.job, queued(t), &chain(e)).await?,
         }
         // The job's counts are a query over its rows: for the display only, so at
         // most once a second, not after every tile.
@@ -512,7 +513,7 @@ fn account(report: &mut SeedReport, t: TileId, r: &Result<TileDone, SeedError>) 
         }
         Err(e) => {
             report.failed += 1;
-            tracing::error!(tile = %t, error = %e, "tile failed");
+            tracing::error!(tile = %t, error = %chain(e), "tile failed");
         }
     }
 }

@@ -19,11 +19,13 @@ const apexes = JSON.parse(readFileSync(apexFile, "utf8"));
 const origin = new URL(url).origin;
 const WIDTH = 1024;
 const HEIGHT = 640;
-const t0 = Date.now();
+const t0 = Date.now(); // TREEON_READY_TIMEOUT_S: how long to wait for each view (default 300 s)
 const since = () => (Date.now() - t0) / 1000;
 
 const result = { console_errors: [], page_errors: [], failed_requests: [], offline_violations: [], timings: {}, max_zoom: {} };
 const browser = await puppeteer.launch({
+  // Heavy point content keeps SwiftShader's main thread busy for minutes: allow calls that long.
+  protocolTimeout: 900_000,
   executablePath: process.env.CHROMIUM ?? "/usr/bin/chromium",
   headless: true,
   args: [
@@ -65,7 +67,7 @@ try {
   await page.goto(url, { waitUntil: "load", timeout: 120_000 });
   const ready = async (what) => {
     await page.waitForFunction(() => window.treeonReady === true || window.treeonErrors.length > 0, {
-      timeout: 300_000,
+      timeout: Number(process.env.TREEON_READY_TIMEOUT_S ?? 300) * 1000,
       polling: 250,
     });
     result.timings[what] = since();

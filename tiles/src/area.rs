@@ -63,15 +63,23 @@ impl Area {
     /// refused: an area needs an inside.
     pub fn from_geojson_file(path: &Path) -> Result<Area, TilesError> {
         let src = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| area_err(&src, e.to_string()))?;
+        let text = std::fs::read_to_string(path).map_err(|e| TilesError::AreaFile {
+            origin: src.clone(),
+            what: "cannot be read",
+            source: e.into(),
+        })?;
         Self::from_geojson_str(&text, &src)
     }
 
     /// [`Area::from_geojson_file`] of a string; `source` names it in messages.
     pub fn from_geojson_str(text: &str, source: &str) -> Result<Area, TilesError> {
-        let gj: ::geojson::GeoJson = text
-            .parse()
-            .map_err(|e| area_err(source, format!("not GeoJSON: {e}")))?;
+        let gj = text
+            .parse::<::geojson::GeoJson>()
+            .map_err(|e| TilesError::AreaFile {
+                origin: source.to_owned(),
+                what: "not GeoJSON",
+                source: e.into(),
+            })?;
         let mut geometries = Vec::new();
         match gj {
             ::geojson::GeoJson::Geometry(g) => geometries.push(g),

@@ -29,12 +29,25 @@ thread_local! {
 }
 
 fn crs_err(from: &str, to: &str, problem: impl ToString) -> TilesError {
-    let short = |s: &str| s.chars().take(60).collect::<String>();
     TilesError::Crs {
         from: short(from),
         to: short(to),
         problem: problem.to_string(),
     }
+}
+
+/// PROJ's (or GDAL's) error `source` on the transformation `from` -> `to`, kept as the source.
+fn proj_err(
+    from: &str,
+    to: &str,
+) -> impl FnOnce(Box<dyn std::error::Error + Send + Sync>) -> TilesError + use<> {
+    let (from, to) = (short(from), short(to));
+    move |source| TilesError::Proj { from, to, source }
+}
+
+/// A CRS definition cut to 60 characters for messages (a WKT runs to kilobytes).
+fn short(s: &str) -> String {
+    s.chars().take(60).collect()
 }
 
 fn with_proj<T>(
@@ -47,7 +60,9 @@ fn with_proj<T>(
     let proj = match proj {
         Some(p) => p,
         None => {
-            let p = Rc::new(Proj::new_known_crs(from, to, None).map_err(|e| crs_err(from, to, e))?);
+            let p = Rc::new(
+                Proj::new_known_crs(from, to, None).map_err(|e| proj_err(from, to)(e.into()))?,
+            );
             CACHE.with(|c| c.borrow_mut().insert(key, p.clone()));
             p
         }
@@ -62,7 +77,8 @@ pub fn transform_points(from: &str, to: &str, points: &mut [(f64, f64)]) -> Resu
         return Ok(());
     }
     with_proj(from, to, |p| {
-        p.convert_array(points).map_err(|e| crs_err(from, to, e))?;
+        p.convert_array(points)
+            .map_err(|e| proj_err(from, to)(e.into()))?;
         if points
             .iter()
             .any(|(x, y)| !(x.is_finite() && y.is_finite()))
@@ -82,7 +98,7 @@ pub fn transform_bounds(from: &str, to: &str, b: Bounds) -> Result<Bounds, Tiles
     with_proj(from, to, |p| {
         let [w, s, e, n] = p
             .transform_bounds(b.min_x, b.min_y, b.max_x, b.max_y, 21)
-            .map_err(|e| crs_err(from, to, e))?;
+            .map_err(|e| proj_err(from, to)(e.into()))?;
         Ok(Bounds::new(w, s, e, n))
     })
 }
@@ -311,7 +327,7 @@ pub fn epsg_wkt(code: u32) -> Result<String, TilesError> {
     let name = format!("EPSG:{code}");
     gdal::spatial_ref::SpatialRef::from_epsg(code)
         .and_then(|s| s.to_wkt())
-        .map_err(|e| crs_err(&name, "WKT", e))
+        .map_err(|e| proj_err(&name, "WKT")(e.into()))
 }
 
 #[cfg(test)]

@@ -156,64 +156,183 @@ pub struct Dataset {
 /// The smallest height raster accepted, cells per side.
 const MIN_HEIGHT_CELLS: usize = 3;
 
+/// A configuration problem of `config`.
+fn config_error(config: &DatasetConfig, problem: String) -> TilesError {
+    TilesError::Config {
+        dataset: config.name.clone(),
+        problem,
+    }
+}
+
+/// The checks of a configuration that need no raster: its name, zoom range and crown radius.
+fn check_config(config: &DatasetConfig) -> Result<(), TilesError> {
+    if config.name.is_empty()
+        || !config
+            .name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+    {
+        return Err(config_error(
+            config,
+            format!("name {:?} must be letters, digits, '-' or '_'", config.name),
+        ));
+    }
+    if config.min_zoom > config.max_zoom || config.max_zoom > 24 {
+        return Err(config_error(
+            config,
+            format!(
+                "zoom range {}..{} must satisfy min ≤ max ≤ 24",
+                config.min_zoom, config.max_zoom
+            ),
+        ));
+    }
+    if !(config.max_crown_radius_m > 0.0 && config.max_crown_radius_m <= 50.0) {
+        return Err(config_error(
+            config,
+            format!(
+                "max_crown_radius_m {} must be in (0, 50]",
+                config.max_crown_radius_m
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The height rasters of a configuration: DSM + DTM, a CHM, or a DSM alone.
+fn open_heights(config: &DatasetConfig) -> Result<Heights, TilesError> {
+    Ok(match (&config.dsm, &config.dtm, &config.chm) {
+        (Some(dsm), Some(dtm), None) => Heights::SurfaceAndTerrain {
+            dsm: RasterSource::open("DSM", dsm, RasterKind::Heights)?,
+            dtm: RasterSource::open("DTM", dtm, RasterKind::Heights)?,
+        },
+        (None, None, Some(chm)) => Heights::Canopy {
+            chm: RasterSource::open("CHM", chm, RasterKind::Heights)?,
+        },
+        (Some(dsm), None, None) => Heights::Surface {
+            dsm: RasterSource::open("DSM", dsm, RasterKind::Heights)?,
+        },
+        (None, Some(_), None) => return Err(config_error(config, "a DTM needs a DSM".into())),
+        (None, None, None) => {
+            return Err(config_error(
+                config,
+                "no heights: give dsm + dtm, or chm".into(),
+            ));
+        }
+        _ => {
+            return Err(config_error(
+                config,
+                "give either dsm + dtm or chm, not both".into(),
+            ));
+        }
+    })
+}
+
+/// A height raster must span a tree (a smaller one is a mistake: a thumbnail, a wrong band or
+/// file, not data) and hold data.
+fn check_height_raster(r: &RasterSource) -> Result<(), TilesError> {
+    if r.width < MIN_HEIGHT_CELLS || r.height < MIN_HEIGHT_CELLS {
+        return Err(TilesError::Raster {
+            role: r.role,
+            path: r.path.clone(),
+            problem: format!(
+                "is {} × {} cells: too small to hold a tree (at least {MIN_HEIGHT_CELLS} × {MIN_HEIGHT_CELLS})",
+                r.width, r.height
+            ),
+        });
+    }
+    r.check_has_data()
+}
+
+/// The extent every raster covers, in the CRS `wkt` of the `primary` height raster.
+fn common_bounds(
+    rasters: &[&RasterSource],
+    primary: &RasterSource,
+    wkt: &str,
+) -> Result<Bounds, TilesError> {
+    let mut bounds = primary.bounds();
+    for r in rasters {
+        let extent = if r.foreign_crs {
+            crs::transform_bounds(&r.wkt, wkt, r.bounds()).map_err(|e| TilesError::Raster {
+                role: r.role,
+                path: r.path.clone(),
+                problem: format!(
+                    "extent cannot be transformed to the {} CRS: {}",
+                    primary.role,
+                    crate::error::chain(&e)
+                ),
+            })?
+        } else {
+            r.bounds()
+        };
+        bounds = bounds
+            .intersection(&extent)
+            .ok_or_else(|| TilesError::Raster {
+                role: r.role,
+                path: r.path.clone(),
+                problem: format!(
+                    "extent {extent:?} does not overlap the other rasters' common extent {bounds:?}"
+                ),
+            })?;
+    }
+    Ok(bounds)
+}
+
+/// Raises `min_zoom` until a tile's read window (tile + two crown radii on each side) fits
+/// the cell limit at latitude `lat_deg`, in ground metres (`res`: the height raster's cell
+/// in CRS units, `res_m` in ground metres); an error when not even `max_zoom` fits.
+fn fit_min_zoom(
+    config: &mut DatasetConfig,
+    res: f64,
+    res_m: f64,
+    lat_deg: f64,
+) -> Result<(), TilesError> {
+    let lat = lat_deg.to_radians();
+    let cells_at = |z: u8| {
+        let side = crate::TileId::size_m(z) * lat.cos() + 4.0 * config.max_crown_radius_m;
+        ((side / res_m).ceil() as u64).pow(2)
+    };
+    let first =
+        (config.min_zoom..=config.max_zoom).find(|&z| cells_at(z) <= config.max_window_cells);
+    match first {
+        Some(z) if z > config.min_zoom => {
+            tracing::warn!(
+                dataset = %config.name,
+                from = config.min_zoom,
+                to = z,
+                "min_zoom raised: shallower tiles would read more than max_window_cells"
+            );
+            config.min_zoom = z;
+            Ok(())
+        }
+        Some(_) => Ok(()),
+        None => Err(config_error(
+            config,
+            format!(
+                "even zoom {} tiles read {} cells at {res} m, more than max_window_cells = {}",
+                config.max_zoom,
+                cells_at(config.max_zoom),
+                config.max_window_cells
+            ),
+        )),
+    }
+}
+
 impl Dataset {
     /// Opens every raster of the configuration and checks that they fit together.
     pub fn open(mut config: DatasetConfig) -> Result<Self, TilesError> {
-        let problem = |p: String| TilesError::Config {
-            dataset: config.name.clone(),
-            problem: p,
-        };
-        if config.name.is_empty()
-            || !config
-                .name
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-        {
-            return Err(problem(format!(
-                "name {:?} must be letters, digits, '-' or '_'",
-                config.name
-            )));
-        }
-        if config.min_zoom > config.max_zoom || config.max_zoom > 24 {
-            return Err(problem(format!(
-                "zoom range {}..{} must satisfy min ≤ max ≤ 24",
-                config.min_zoom, config.max_zoom
-            )));
-        }
-        if !(config.max_crown_radius_m > 0.0 && config.max_crown_radius_m <= 50.0) {
-            return Err(problem(format!(
-                "max_crown_radius_m {} must be in (0, 50]",
-                config.max_crown_radius_m
-            )));
-        }
-        let orthophoto = RasterSource::open("orthophoto", &config.orthophoto, RasterKind::Rgb)?;
-        let heights = match (&config.dsm, &config.dtm, &config.chm) {
-            (Some(dsm), Some(dtm), None) => Heights::SurfaceAndTerrain {
-                dsm: RasterSource::open("DSM", dsm, RasterKind::Heights)?,
-                dtm: RasterSource::open("DTM", dtm, RasterKind::Heights)?,
-            },
-            (None, None, Some(chm)) => Heights::Canopy {
-                chm: RasterSource::open("CHM", chm, RasterKind::Heights)?,
-            },
-            (Some(dsm), None, None) => Heights::Surface {
-                dsm: RasterSource::open("DSM", dsm, RasterKind::Heights)?,
-            },
-            (None, Some(_), None) => return Err(problem("a DTM needs a DSM".into())),
-            (None, None, None) => return Err(problem("no heights: give dsm + dtm, or chm".into())),
-            _ => return Err(problem("give either dsm + dtm or chm, not both".into())),
-        };
+        check_config(&config)?;
+        let mut orthophoto = RasterSource::open("orthophoto", &config.orthophoto, RasterKind::Rgb)?;
+        let mut heights = open_heights(&config)?;
         let srs = |r: &RasterSource| {
-            gdal::spatial_ref::SpatialRef::from_wkt(&r.wkt).map_err(|e| TilesError::Raster {
-                role: r.role,
-                path: r.path.clone(),
-                problem: format!("unreadable CRS: {e}"),
-            })
+            gdal::spatial_ref::SpatialRef::from_wkt(&r.wkt).map_err(crate::raster::gdal_error(
+                r.role,
+                &r.path,
+                "unreadable CRS".into(),
+            ))
         };
         // Rasters in another CRS than the height raster are read through PROJ.
         let base = srs(heights.primary())?;
         let wkt = heights.primary().wkt.clone();
-        let mut orthophoto = orthophoto;
-        let mut heights = heights;
         orthophoto.foreign_crs = srs(&orthophoto)? != base;
         if let Heights::SurfaceAndTerrain { dtm, .. } = &mut heights {
             dtm.foreign_crs = srs(dtm)? != base;
@@ -224,43 +343,10 @@ impl Dataset {
             Heights::Surface { dsm } => rasters.push(dsm),
             Heights::Canopy { chm } => rasters.push(chm),
         }
-        for r in &rasters {
-            if r.kind == RasterKind::Heights {
-                // A tree spans several cells: a smaller raster is a mistake (a thumbnail, a
-                // wrong band or file), not data.
-                if r.width < MIN_HEIGHT_CELLS || r.height < MIN_HEIGHT_CELLS {
-                    return Err(TilesError::Raster {
-                        role: r.role,
-                        path: r.path.clone(),
-                        problem: format!(
-                            "is {} × {} cells: too small to hold a tree (at least {MIN_HEIGHT_CELLS} × {MIN_HEIGHT_CELLS})",
-                            r.width, r.height
-                        ),
-                    });
-                }
-                r.check_has_data()?;
-            }
+        for r in rasters.iter().filter(|r| r.kind == RasterKind::Heights) {
+            check_height_raster(r)?;
         }
-        let mut bounds = heights.primary().bounds();
-        for r in &rasters {
-            let extent = if r.foreign_crs {
-                crs::transform_bounds(&r.wkt, &wkt, r.bounds()).map_err(|e| TilesError::Raster {
-                    role: r.role,
-                    path: r.path.clone(),
-                    problem: format!(
-                        "extent cannot be transformed to the {} CRS: {e}",
-                        heights.primary().role
-                    ),
-                })?
-            } else {
-                r.bounds()
-            };
-            bounds = bounds.intersection(&extent).ok_or_else(|| TilesError::Raster {
-                role: r.role,
-                path: r.path.clone(),
-                problem: format!("extent {extent:?} does not overlap the other rasters' common extent {bounds:?}"),
-            })?;
-        }
+        let bounds = common_bounds(&rasters, heights.primary(), &wkt)?;
         let epsg = base.auth_code().ok().and_then(|c| u32::try_from(c).ok());
         let unit_m = match base.linear_units() {
             u if u.is_finite() && u > 0.0 => u,
@@ -269,39 +355,10 @@ impl Dataset {
         let crs_name = base.name().unwrap_or_default();
         let bounds_mercator = crs::transform_bounds(&wkt, WEB_MERCATOR, bounds)?;
         let bounds_lonlat = crs::transform_bounds(&wkt, WGS84, bounds)?;
-        // Raise min_zoom until a tile's read window (tile + two crown radii on each side)
-        // fits the cell limit at the dataset's latitude, in ground metres.
         let (res, _) = heights.primary().pixel_size();
-        let lat = bounds_lonlat.centre()[1].to_radians();
         let centre = bounds.centre();
         let scale = crs::scale_factor(&wkt, centre[0], centre[1])? / unit_m;
-        let res_m = res / scale;
-        let cells_at = |z: u8| {
-            let side = crate::TileId::size_m(z) * lat.cos() + 4.0 * config.max_crown_radius_m;
-            ((side / res_m).ceil() as u64).pow(2)
-        };
-        let first =
-            (config.min_zoom..=config.max_zoom).find(|&z| cells_at(z) <= config.max_window_cells);
-        match first {
-            Some(z) if z > config.min_zoom => {
-                tracing::warn!(
-                    dataset = %config.name,
-                    from = config.min_zoom,
-                    to = z,
-                    "min_zoom raised: shallower tiles would read more than max_window_cells"
-                );
-                config.min_zoom = z;
-            }
-            Some(_) => {}
-            None => {
-                return Err(problem(format!(
-                    "even zoom {} tiles read {} cells at {res} m, more than max_window_cells = {}",
-                    config.max_zoom,
-                    cells_at(config.max_zoom),
-                    config.max_window_cells
-                )));
-            }
-        }
+        fit_min_zoom(&mut config, res, res / scale, bounds_lonlat.centre()[1])?;
         let data_version = fingerprint(&config, &rasters);
         Ok(Self {
             config,

@@ -28,18 +28,43 @@ pub enum TilesError {
         cells: u64,
         limit: u64,
     },
+    /// GDAL failed on a raster: the file, what was being done, and GDAL's error.
+    #[error("{role} raster {path}: {what}")]
+    Gdal {
+        role: &'static str,
+        path: PathBuf,
+        what: String,
+        #[source]
+        source: Box<gdal::errors::GdalError>,
+    },
     /// A dataset configuration that cannot work.
     #[error("dataset {dataset}: {problem}")]
     Config { dataset: String, problem: String },
     /// An area to seed or export that cannot be used (`origin`: `--bbox` or the file).
     #[error("area {origin}: {problem}")]
     Area { origin: String, problem: String },
-    /// PROJ could not build or run a transformation.
+    /// An area file that cannot be read or parsed: the file, what failed, and why.
+    #[error("area {origin}: {what}")]
+    AreaFile {
+        origin: String,
+        what: &'static str,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// A transformation that gave no usable result.
     #[error("CRS transformation {from} -> {to}: {problem}")]
     Crs {
         from: String,
         to: String,
         problem: String,
+    },
+    /// PROJ (or GDAL, for a CRS definition) failed: the CRSs and its error.
+    #[error("CRS transformation {from} -> {to}")]
+    Proj {
+        from: String,
+        to: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
     /// A dataset lacks what was asked of it (e.g. the DTM heightmap of a DSM-only dataset).
     #[error("dataset {dataset} has no {what}")]
@@ -48,9 +73,25 @@ pub enum TilesError {
     #[error(transparent)]
     Model(#[from] treeon_model::ModelError),
     /// The LAS/LAZ encoder failed.
-    #[error("LAS encoding: {0}")]
-    Las(String),
+    #[error("LAS encoding")]
+    Las(#[source] Box<las::Error>),
+    /// The GeoJSON encoder failed.
+    #[error("GeoJSON encoding")]
+    Json(#[source] serde_json::Error),
     /// Another encoder failed.
     #[error("encoding {0}")]
     Encode(String),
+}
+
+/// An error's message followed by its sources': `a: b: c` (errors keep the error they come
+/// from as their source; a client and a log are told the whole chain).
+pub fn chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        text.push_str(": ");
+        text.push_str(&s.to_string());
+        source = s.source();
+    }
+    text
 }

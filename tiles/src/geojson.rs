@@ -141,7 +141,7 @@ pub fn encode(
         features,
         foreign_members: None,
     };
-    serde_json::to_vec(&fc).map_err(|e| TilesError::Encode(format!("GeoJSON: {e}")))
+    serde_json::to_vec(&fc).map_err(TilesError::Json)
 }
 
 #[cfg(test)]

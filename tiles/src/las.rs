@@ -40,7 +40,7 @@ pub fn encode(
     crs: PointCrs,
     compress: bool,
 ) -> Result<Vec<u8>, TilesError> {
-    let err = |e: las::Error| TilesError::Las(e.to_string());
+    let err = |e: las::Error| TilesError::Las(Box::new(e));
     let points = crs.transform(dataset_wkt, out.dataset_points())?;
     let wkt = crs.wkt(dataset_wkt)?;
     let mut format = Format::new(7).map_err(err)?;

@@ -30,7 +30,7 @@ pub mod warp;
 
 pub use area::Area;
 pub use dataset::{Dataset, DatasetConfig, TreeSelection};
-pub use error::TilesError;
+pub use error::{TilesError, chain as error_chain};
 pub use pipeline::{
     StageTimings, TileOutput, TileTree, area_inputs, compute_tile, detect_trees, tile_trees,
 };

@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use gdal::Dataset as GdalDataset;
+use gdal::errors::GdalError;
 use gdal::raster::{GdalDataType, ResampleAlg};
 use image::RgbImage;
 
@@ -134,6 +135,22 @@ fn is_virtual(path: &Path) -> bool {
     path.to_string_lossy().starts_with("/vsi")
 }
 
+/// A GDAL error on the raster `path` (in `role`), while doing `what`, as a
+/// [`TilesError::Gdal`] that keeps GDAL's error as its source.
+pub(crate) fn gdal_error(
+    role: &'static str,
+    path: &Path,
+    what: String,
+) -> impl FnOnce(GdalError) -> TilesError + use<> {
+    let path = path.to_owned();
+    move |source| TilesError::Gdal {
+        role,
+        path,
+        what,
+        source: Box::new(source),
+    }
+}
+
 impl RasterSource {
     /// Opens and validates a raster: it must exist, be a raster GDAL reads, carry a projected
     /// CRS in metres, be north-up, and have the bands `kind` needs.
@@ -149,8 +166,11 @@ impl RasterSource {
         if !is_virtual(path) && path.is_dir() {
             return Err(bad("is a folder, not a raster file".into()));
         }
-        let ds = GdalDataset::open(path)
-            .map_err(|e| bad(format!("not a raster GDAL can read ({e})")))?;
+        let ds = GdalDataset::open(path).map_err(gdal_error(
+            role,
+            path,
+            "not a raster GDAL can read".into(),
+        ))?;
         let bands = ds.raster_count();
         if bands == 0 {
             return Err(bad("has no raster bands (a vector file?)".into()));
@@ -163,7 +183,7 @@ impl RasterSource {
         }
         let srs = ds
             .spatial_ref()
-            .map_err(|e| bad(format!("unreadable CRS: {e}")))?;
+            .map_err(gdal_error(role, path, "unreadable CRS".into()))?;
         if !srs.is_projected() {
             return Err(bad("CRS is not projected; treeon needs a projected CRS in metres (reproject with gdalwarp -t_srs)".into()));
         }
@@ -171,9 +191,9 @@ impl RasterSource {
         if (unit - 1.0).abs() > 1e-9 {
             return Err(bad(format!("CRS unit is {unit} m, not metres")));
         }
-        let geo = ds
-            .geo_transform()
-            .map_err(|e| bad(format!("has no geotransform ({e})")))?;
+        let geo =
+            ds.geo_transform()
+                .map_err(gdal_error(role, path, "has no geotransform".into()))?;
         if geo[2] != 0.0 || geo[4] != 0.0 || geo[1] <= 0.0 || geo[5] >= 0.0 {
             return Err(bad(
                 "is not a north-up raster (rotated or flipped geotransform); warp it first".into(),
@@ -185,7 +205,9 @@ impl RasterSource {
                 geo[1], -geo[5]
             )));
         }
-        let band = ds.rasterband(1).map_err(|e| bad(e.to_string()))?;
+        let band = ds
+            .rasterband(1)
+            .map_err(gdal_error(role, path, "band 1".into()))?;
         let band_type = band.band_type();
         match kind {
             RasterKind::Heights => {
@@ -245,7 +267,7 @@ impl RasterSource {
     /// for sparse files, but only through `unsafe` FFI, which this workspace forbids.)
     pub fn check_has_data(&self) -> Result<(), TilesError> {
         let ds = self.handle()?;
-        let band = ds.rasterband(1).map_err(|e| self.err(e))?;
+        let band = ds.rasterband(1).map_err(self.gdal("band 1".into()))?;
         let valid = |v: &f32| {
             v.is_finite()
                 && self
@@ -255,7 +277,7 @@ impl RasterSource {
         let rows_hold_data = |r0: usize, n: usize| -> Result<bool, TilesError> {
             let buf = band
                 .read_as::<f32>((0, r0 as isize), (self.width, n), (self.width, n), None)
-                .map_err(|e| self.err(format!("read failed: {e}")))?;
+                .map_err(self.gdal("read failed".into()))?;
             Ok(buf.data().iter().any(valid))
         };
         // 64 × 64 samples touch at most 4096 blocks (a bigger sample of a huge raster reads
@@ -263,7 +285,7 @@ impl RasterSource {
         let (w, h) = (self.width.min(64), self.height.min(64));
         let quick = band
             .read_as::<f32>((0, 0), (self.width, self.height), (w, h), None)
-            .map_err(|e| self.err(format!("read failed: {e}")))?;
+            .map_err(self.gdal("read failed".into()))?;
         if quick.data().iter().any(valid) {
             return Ok(());
         }
@@ -330,10 +352,12 @@ impl RasterSource {
         };
         let mut bands = Vec::with_capacity(3);
         for band_no in 1..=3 {
-            let band = ds.rasterband(band_no).map_err(|e| self.err(e))?;
+            let band = ds
+                .rasterband(band_no)
+                .map_err(self.gdal(format!("band {band_no}")))?;
             let buf = band
                 .read_as::<u8>((c0 as isize, r0 as isize), (w, h), (w, h), None)
-                .map_err(|e| self.err(format!("read failed: {e}")))?;
+                .map_err(self.gdal("read failed".into()))?;
             bands.push(buf.into_shape_and_vec().1);
         }
         for (o, (x, y)) in out.iter_mut().zip(points) {
@@ -373,6 +397,11 @@ impl RasterSource {
         (self.geo[1], -self.geo[5])
     }
 
+    /// A GDAL error on this raster, while doing `what`.
+    fn gdal(&self, what: String) -> impl FnOnce(GdalError) -> TilesError + use<> {
+        gdal_error(self.role, &self.path, what)
+    }
+
     fn err(&self, problem: impl ToString) -> TilesError {
         TilesError::Raster {
             role: self.role,
@@ -383,8 +412,7 @@ impl RasterSource {
 
     /// A fresh GDAL handle on the file, for a series of reads on one thread.
     pub fn handle(&self) -> Result<GdalDataset, TilesError> {
-        GdalDataset::open(&self.path)
-            .map_err(|e| self.err(format!("cannot be opened any more: {e}")))
+        GdalDataset::open(&self.path).map_err(self.gdal("cannot be opened any more".into()))
     }
 
     /// Whole-cell window (col, row, width, height) covering `b`, clipped to the raster.
@@ -413,10 +441,10 @@ impl RasterSource {
             return Ok(None);
         };
         let ds = self.handle()?;
-        let band = ds.rasterband(1).map_err(|e| self.err(e))?;
+        let band = ds.rasterband(1).map_err(self.gdal("band 1".into()))?;
         let buf = band
             .read_as::<f32>((c0 as isize, r0 as isize), (w, h), (w, h), None)
-            .map_err(|e| self.err(format!("read of window {c0},{r0} {w}x{h} failed: {e}")))?;
+            .map_err(self.gdal(format!("read of window {c0},{r0} {w}x{h} failed")))?;
         let (_, mut data) = buf.into_shape_and_vec();
         // GDAL clamps values outside Float32's range when it converts (a Float64 nodata
         // of -1.7e308 arrives as -f32::MAX), so compare against the clamped value.
@@ -480,10 +508,12 @@ impl RasterSource {
         let window = (c0 as isize, r0 as isize);
         let window_size = ((c1 - c0) as usize, (r1 - r0) as usize);
         for band_no in 0..3 {
-            let band = ds.rasterband(band_no + 1).map_err(|e| self.err(e))?;
+            let band = ds
+                .rasterband(band_no + 1)
+                .map_err(self.gdal(format!("band {}", band_no + 1)))?;
             let buf = band
                 .read_as::<u8>(window, window_size, (ow, oh), Some(ResampleAlg::Bilinear))
-                .map_err(|e| self.err(format!("read failed: {e}")))?;
+                .map_err(self.gdal("read failed".into()))?;
             for (i, v) in buf.data().iter().enumerate() {
                 let (x, y) = (ox0 + (i % ow) as u32, oy0 + (i / ow) as u32);
                 img.get_pixel_mut(x, y).0[band_no] = *v;

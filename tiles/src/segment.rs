@@ -344,13 +344,42 @@ fn merge_high_saddles(
 
 /// Segments the trees of a CHM grid (heights above ground; NaN = nodata).
 pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> Vec<Segment> {
-    let (w, h) = (chm.width, chm.height);
     // Every size here is in ground metres: cells × their ground size.
     let (cell_x, cell_y) = chm.cell_m();
     let res = cell_x.min(cell_y);
-    let smooth = gaussian_smooth(&chm.data, w, h, p.smoothing_sigma_m / res as f32);
+    let smooth = gaussian_smooth(
+        &chm.data,
+        chm.width,
+        chm.height,
+        p.smoothing_sigma_m / res as f32,
+    );
+    let seeds = treetops(chm, &smooth, p, res);
+    let (mut label, apex_h) = watershed(chm, &smooth, &seeds, p, res, max_crown_radius_m);
+    merge_high_saddles(
+        &mut label,
+        (chm.width, chm.height),
+        &|i| raw_height(chm, i),
+        &apex_h,
+        &seeds,
+        p.merge_saddle_fraction,
+        max_crown_radius_m / res,
+    );
+    crowns(chm, &label, seeds.len(), p)
+}
 
-    // Treetops.
+/// The CHM's height at cell `i`, nodata as ground (0).
+fn raw_height(chm: &Grid, i: usize) -> f32 {
+    if chm.data[i].is_finite() {
+        chm.data[i]
+    } else {
+        0.0
+    }
+}
+
+/// Treetops: the cells of the smoothed CHM that are the highest within a window that grows
+/// with their height, in raster order.
+fn treetops(chm: &Grid, smooth: &[f32], p: &SegmentationParams, res: f64) -> Vec<usize> {
+    let (w, h) = (chm.width, chm.height);
     let mut seeds = Vec::new();
     for row in 0..h {
         for col in 0..w {
@@ -385,15 +414,22 @@ pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> V
             }
         }
     }
+    seeds
+}
 
-    // Crowns: a watershed from the treetops on the raw CHM.
-    let raw = |i: usize| {
-        if chm.data[i].is_finite() {
-            chm.data[i]
-        } else {
-            0.0
-        }
-    };
+/// Crowns: a watershed from the treetops on the raw CHM, bounded by the minimum height, the
+/// crown-height fraction of the apex and the maximum crown radius. Returns each cell's
+/// label (0: none; k + 1: the crown of `seeds[k]`) and each label's apex height.
+fn watershed(
+    chm: &Grid,
+    smooth: &[f32],
+    seeds: &[usize],
+    p: &SegmentationParams,
+    res: f64,
+    max_crown_radius_m: f64,
+) -> (Vec<u32>, Vec<f32>) {
+    let (w, h) = (chm.width, chm.height);
+    let raw = |i: usize| raw_height(chm, i);
     let mut label = vec![0u32; w * h];
     let mut heap = BinaryHeap::new();
     let mut apex_h = vec![0.0f32];
@@ -435,91 +471,99 @@ pub fn segment(chm: &Grid, p: &SegmentationParams, max_crown_radius_m: f64) -> V
             }
         }
     }
+    (label, apex_h)
+}
 
-    merge_high_saddles(
-        &mut label,
-        (w, h),
-        &raw,
-        &apex_h,
-        &seeds,
-        p.merge_saddle_fraction,
-        max_crown_radius_m / res,
-    );
-
-    // Per-crown properties.
-    let mut cells: Vec<Vec<usize>> = vec![Vec::new(); seeds.len() + 1];
+/// The crowns of a labelling (`labels` of them; merged crowns leave their label empty) that
+/// are large enough, measured.
+fn crowns(chm: &Grid, label: &[u32], labels: usize, p: &SegmentationParams) -> Vec<Segment> {
+    let mut cells: Vec<Vec<usize>> = vec![Vec::new(); labels + 1];
     for (i, &l) in label.iter().enumerate() {
         if l != 0 {
             cells[l as usize].push(i);
         }
     }
+    let (cell_x, cell_y) = chm.cell_m();
     let cell_area = cell_x * cell_y;
     let mut out = Vec::new();
     for (l, crown) in cells.into_iter().enumerate().skip(1) {
-        // (merged crowns leave their label empty)
         if crown.is_empty() || crown.len() as f64 * cell_area < p.min_crown_area_m2 as f64 {
             continue;
         }
-        let apex_idx = *crown
-            .iter()
-            .max_by(|a, b| raw(**a).total_cmp(&raw(**b)).then(b.cmp(a)))
-            .expect("crown has cells");
-        let (ac, ar) = (apex_idx % w, apex_idx / w);
-        let (mut ground, mut others, mut isolated) = (0usize, 0usize, true);
-        let mut radius_cells: f64 = 0.0;
-        for &i in &crown {
-            let (col, row) = ((i % w) as isize, (i / w) as isize);
-            let d = (((col - ac as isize).pow(2) + (row - ar as isize).pow(2)) as f64).sqrt() + 0.5;
-            radius_cells = radius_cells.max(d);
-            for (dc, dr) in NEIGHBOURS {
-                let (c, r) = (col + dc, row + dr);
-                if c < 0 || r < 0 || c as usize >= w || r as usize >= h {
-                    isolated = false;
-                    continue;
-                }
-                let j = r as usize * w + c as usize;
-                match label[j] {
-                    x if x == l as u32 => {}
-                    0 if chm.data[j].is_finite() && raw(j) < p.min_height_m => ground += 1,
-                    0 => {
-                        // Tree-high but unclaimed (below the crown fraction) or nodata.
-                        others += 1;
-                        if !chm.data[j].is_finite() {
-                            isolated = false;
-                        }
-                    }
-                    _ => {
-                        others += 1;
-                        isolated = false;
-                    }
-                }
-            }
-        }
-        let contact = if ground + others == 0 {
-            0.0
-        } else {
-            ground as f64 / (ground + others) as f64
-        };
-        // In cells, so that it does not depend on the scale (a ratio of areas).
-        let aspect = chm.res_x.max(chm.res_y) / chm.res_x.min(chm.res_y);
-        let compact = (crown.len() as f64 * aspect
-            / (std::f64::consts::PI * radius_cells * radius_cells))
-            .min(1.0);
-        let mut seg = Segment {
-            apex: (ac, ar),
-            height_m: raw(apex_idx),
-            cells: crown,
-            area_m2: 0.0,
-            diameter_m: 0.0,
-            radius_max_m: 0.0,
-            radius_max_cells: radius_cells,
-            isolated,
-            confidence: (contact * compact).clamp(0.0, 1.0) as f32,
-        };
+        let mut seg = crown_segment(chm, label, l as u32, crown, p);
         seg.measure(cell_x, cell_y);
         out.push(seg);
     }
     out
+}
+
+/// The segment of crown `l` (its `crown` cells): apex, radius, whether it is isolated, and a
+/// confidence from its ground contact and compactness; its sizes are measured by the caller.
+fn crown_segment(
+    chm: &Grid,
+    label: &[u32],
+    l: u32,
+    crown: Vec<usize>,
+    p: &SegmentationParams,
+) -> Segment {
+    let (w, h) = (chm.width, chm.height);
+    let raw = |i: usize| raw_height(chm, i);
+    let apex_idx = *crown
+        .iter()
+        .max_by(|a, b| raw(**a).total_cmp(&raw(**b)).then(b.cmp(a)))
+        .expect("crown has cells");
+    let (ac, ar) = (apex_idx % w, apex_idx / w);
+    let (mut ground, mut others, mut isolated) = (0usize, 0usize, true);
+    let mut radius_cells: f64 = 0.0;
+    for &i in &crown {
+        let (col, row) = ((i % w) as isize, (i / w) as isize);
+        let d = (((col - ac as isize).pow(2) + (row - ar as isize).pow(2)) as f64).sqrt() + 0.5;
+        radius_cells = radius_cells.max(d);
+        for (dc, dr) in NEIGHBOURS {
+            let (c, r) = (col + dc, row + dr);
+            if c < 0 || r < 0 || c as usize >= w || r as usize >= h {
+                isolated = false;
+                continue;
+            }
+            let j = r as usize * w + c as usize;
+            match label[j] {
+                x if x == l => {}
+                0 if chm.data[j].is_finite() && raw(j) < p.min_height_m => ground += 1,
+                0 => {
+                    // Tree-high but unclaimed (below the crown fraction) or nodata.
+                    others += 1;
+                    if !chm.data[j].is_finite() {
+                        isolated = false;
+                    }
+                }
+                _ => {
+                    others += 1;
+                    isolated = false;
+                }
+            }
+        }
+    }
+    let contact = if ground + others == 0 {
+        0.0
+    } else {
+        ground as f64 / (ground + others) as f64
+    };
+    // In cells, so that it does not depend on the scale (a ratio of areas).
+    let aspect = chm.res_x.max(chm.res_y) / chm.res_x.min(chm.res_y);
+    let compact = (crown.len() as f64 * aspect
+        / (std::f64::consts::PI * radius_cells * radius_cells))
+        .min(1.0);
+    Segment {
+        apex: (ac, ar),
+        height_m: raw(apex_idx),
+        cells: crown,
+        area_m2: 0.0,
+        diameter_m: 0.0,
+        radius_max_m: 0.0,
+        radius_max_cells: radius_cells,
+        isolated,
+        confidence: (contact * compact).clamp(0.0, 1.0) as f32,
+    }
 }
 
 #[cfg(test)]

@@ -149,12 +149,8 @@ impl Layout {
     }
 }
 
-fn gdal_err(source: &RasterSource, what: &str, e: impl std::fmt::Display) -> TilesError {
-    TilesError::Raster {
-        role: source.role,
-        path: source.path.clone(),
-        problem: format!("{what}: {e}"),
-    }
+fn gdal_err(source: &RasterSource, what: &str, e: gdal::errors::GdalError) -> TilesError {
+    crate::raster::gdal_error(source.role, &source.path, what.to_owned())(e)
 }
 
 /// The overview to read for a target cell size: the coarsest whose cells are not larger

@@ -12,7 +12,7 @@ use treeon_cache::{Purge, TileRange};
 use treeon_tiles::tile::{MAX_ZOOM, lonlat_to_mercator};
 use treeon_tiles::{Bounds, TileId};
 
-use crate::error::{ApiError, ErrorCode};
+use crate::error::{ApiError, ErrorCode, chain};
 use crate::state::SharedState;
 
 /// The largest admin request body accepted (a purge request is under 200 bytes).
@@ -189,8 +189,9 @@ pub async fn purge(
             .cache_errors
             .with_label_values(&["purge"])
             .inc();
+        let e = chain(&e);
         tracing::error!(error = %e, "purge failed");
-        ApiError::internal(ErrorCode::PurgeFailed, e.to_string())
+        ApiError::internal(ErrorCode::PurgeFailed, e)
     })?;
     state
         .metrics

@@ -9,7 +9,7 @@ use axum::routing::{MethodRouter, get};
 use serde_json::{Value, json};
 use treeon_tiles::Dataset;
 
-use crate::error::ErrorCode;
+use crate::error::{ErrorCode, chain};
 use crate::state::{AppState, SharedState};
 use crate::tile::TileFormat;
 
@@ -75,7 +75,7 @@ type Check = (&'static str, String, Result<(), String>);
 fn checks(state: &AppState) -> Vec<Check> {
     let mut checks = Vec::new();
     for d in &state.datasets {
-        let r = d.check_readable().map_err(|e| e.to_string());
+        let r = d.check_readable().map_err(|e| chain(&e));
         checks.push(("rasters", d.name().to_owned(), r));
     }
     let info = state.model.info();

@@ -23,7 +23,7 @@ use treeon_tiles::{Dataset, TileId, TilesError};
 
 use super::compute::{fetch, run_admitted};
 use super::extract::{QueryPairs, TileTarget, check_zoom, pairs, tile_parts};
-use crate::error::{ApiError, ErrorCode};
+use crate::error::{ApiError, ErrorCode, chain};
 use crate::http;
 use crate::state::SharedState;
 
@@ -239,7 +239,7 @@ async fn compute(
                 TilesError::TileTooLarge { .. } | TilesError::Unavailable { .. }
             ) {
                 state.metrics.errors.with_label_values(&["tile"]).inc();
-                tracing::error!(error = %e, %tile, dataset = ds.name(), "raster tile failed");
+                tracing::error!(error = %chain(e), %tile, dataset = ds.name(), "raster tile failed");
             }
         })
         .map_err(|e| ApiError::from(e).failed(failed, format!("tile {tile}")))?

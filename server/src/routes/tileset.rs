@@ -13,7 +13,7 @@ use treeon_tiles::Dataset;
 
 use super::extract::{default_dataset, named_dataset, path_error};
 use super::represent::represent;
-use crate::error::{ApiError, ErrorCode};
+use crate::error::{ApiError, ErrorCode, chain};
 use crate::hot::{Encoding, Variants};
 use crate::state::{AppState, SharedState};
 use crate::tile::tileset_version;
@@ -80,6 +80,7 @@ async fn build(state: &AppState, ds: Arc<Dataset>) -> Result<Arc<Variants>, ApiE
     .map_err(|_| ApiError::internal(ErrorCode::Internal, "the tileset task failed unexpectedly"))?
     .map_err(|e| {
         state.metrics.errors.with_label_values(&["tileset"]).inc();
+        let e = chain(&e);
         tracing::error!(error = %e, dataset = ds.name(), "tileset failed");
         ApiError::internal(
             ErrorCode::TilesetFailed,

@@ -15,7 +15,7 @@ use treeon_tiles::{Dataset, TileId};
 use super::compute::{fetch, run_admitted};
 use super::extract::{QueryPairs, TileTarget, check_zoom, pairs, tile_parts};
 use super::represent::{encoded_body, respond};
-use crate::error::{ApiError, ErrorCode};
+use crate::error::{ApiError, ErrorCode, chain};
 use crate::hot::{Encoding, Variants};
 use crate::http;
 use crate::state::{AppState, SharedState};
@@ -348,7 +348,7 @@ async fn compute_entry(state: SharedState, request: TileRequest) -> Result<Entry
         .inspect_err(|e| {
             if !matches!(e, treeon_tiles::TilesError::TileTooLarge { .. }) {
                 state.metrics.errors.with_label_values(&["tile"]).inc();
-                tracing::error!(error = %e, %tile, dataset = ds.name(), "tile failed");
+                tracing::error!(error = %chain(e), %tile, dataset = ds.name(), "tile failed");
             }
         })
         .map_err(|e| ApiError::from(e).failed(ErrorCode::TileFailed, format!("tile {tile}")))?;
