@@ -647,4 +647,22 @@ pub(crate) mod tests {
         write_tif(&float_rgb, 4, 4, 3, &[1.0f32; 16], GEO, Some(31287), None);
         check(&float_rgb, RasterKind::Rgb, "8-bit");
     }
+
+    #[test]
+    fn gdal_errors_stay_the_source_and_the_chain_tells_them() {
+        let tmp = tempfile::tempdir().unwrap();
+        let txt = tmp.path().join("notes.tif");
+        std::fs::write(&txt, "this is not a raster").unwrap();
+        let e = RasterSource::open("DSM", &txt, RasterKind::Heights).unwrap_err();
+        assert!(matches!(e, TilesError::Gdal { .. }), "{e:?}");
+        let source = std::error::Error::source(&e).expect("GDAL's error is the source");
+        let chain = crate::error_chain(&e);
+        assert_eq!(
+            chain,
+            format!(
+                "DSM raster {}: not a raster GDAL can read: {source}",
+                txt.display()
+            )
+        );
+    }
 }
