@@ -280,23 +280,54 @@ impl NetworkReconstructor {
         trees: &[PreparedTree],
         timings: &mut InferenceTimings,
     ) -> Result<Vec<TreeCloud>, ModelError> {
-        let p = &self.params;
         let start = Instant::now();
-        let px = self.config.image_px;
-        let n = self.config.dsm_points;
-        for t in trees {
-            if t.dsm.len() != n || t.image.len() != 3 * px * px {
-                return Err(ModelError::InvalidInput {
-                    tree: t.id,
-                    reason: format!(
-                        "{} DSM points and {} image values; the network takes {n} and {}",
-                        t.dsm.len(),
-                        t.image.len(),
-                        3 * px * px
-                    ),
-                });
-            }
+        self.check_prepared(trees)?;
+        let mut rngs: Vec<ChaCha8Rng> = trees
+            .iter()
+            .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
+            .collect();
+        let pools = self.query_passes(trees, &mut rngs);
+        let network_done = Instant::now();
+        timings.network_s += (network_done - start).as_secs_f64();
+        // Post-processing, one tree per task.
+        let (p, px) = (&self.params, self.config.image_px);
+        let out: Vec<TreeCloud> = trees
+            .par_iter()
+            .zip(rngs)
+            .zip(pools)
+            .map(|((t, mut rng), pool)| cloud_of(p, px, t, pool, &mut rng))
+            .collect();
+        timings.post_s += network_done.elapsed().as_secs_f64();
+        timings.trees += trees.len();
+        Ok(out)
+    }
+
+    /// Every prepared tree has the DSM points and image values the network takes.
+    fn check_prepared(&self, trees: &[PreparedTree]) -> Result<(), ModelError> {
+        let (px, n) = (self.config.image_px, self.config.dsm_points);
+        match trees
+            .iter()
+            .find(|t| t.dsm.len() != n || t.image.len() != 3 * px * px)
+        {
+            Some(t) => Err(ModelError::InvalidInput {
+                tree: t.id,
+                reason: format!(
+                    "{} DSM points and {} image values; the network takes {n} and {}",
+                    t.dsm.len(),
+                    t.image.len(),
+                    3 * px * px
+                ),
+            }),
+            None => Ok(()),
         }
+    }
+
+    /// The network's answers for every tree: the encoders once, then the decoder on the
+    /// whole coarse grid and on each refinement, which splits the most probable cells of the
+    /// pass before. Returns every query with its probability and colour, per tree.
+    fn query_passes(&self, trees: &[PreparedTree], rngs: &mut [ChaCha8Rng]) -> Vec<Vec<Scored>> {
+        let p = &self.params;
+        let (px, n) = (self.config.image_px, self.config.dsm_points);
         let flat: Vec<f32> = trees
             .iter()
             .flat_map(|d| d.dsm.iter().flatten().copied())
@@ -308,11 +339,6 @@ impl NetworkReconstructor {
             TensorData::new(data, [trees.len(), 3, px, px]),
             &self.device,
         );
-        let dsm: Vec<(&Vec<[f32; 3]>, UnitCube)> = trees.iter().map(|t| (&t.dsm, t.cube)).collect();
-        let mut rngs: Vec<ChaCha8Rng> = trees
-            .iter()
-            .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
-            .collect();
         // The encoders run once per tree; every decoder pass shares the latent.
         let enc = self.network.encode_all(image, dsm_t);
         let local: Vec<LocalGeometry> = if self.network.is_local() {
@@ -323,7 +349,6 @@ impl NetworkReconstructor {
         } else {
             Vec::new()
         };
-        // Pass 1: the whole grid; then each refinement splits the most probable cells.
         let mut level = CellLevel::grid(p.coarse_side());
         let mut cells: Vec<Vec<[u32; 3]>> = vec![level.all_cells(); trees.len()];
         let mut pools: Vec<Vec<Scored>> = vec![Vec::with_capacity(p.query_count()); trees.len()];
@@ -348,94 +373,91 @@ impl NetworkReconstructor {
                 pool.extend(q.into_iter().zip(pr).zip(c).map(|((q, pr), c)| (pr, q, c)));
             }
         }
-        let network_done = Instant::now();
-        timings.network_s += (network_done - start).as_secs_f64();
-        // Post-processing, one tree per task.
-        let jobs: Vec<(usize, ChaCha8Rng, Vec<_>)> = rngs
-            .into_iter()
-            .zip(pools)
-            .enumerate()
-            .map(|(i, (rng, pool))| (i, rng, pool))
-            .collect();
-        let out = jobs.into_par_iter().map(|(i, mut rng, mut pool)| {
-            let t = &trees[i];
-            if let Some(margin) = p.dsm_envelope_margin {
-                let envelope = DsmEnvelope::of(dsm[i].0);
-                pool.retain(|(_, q, _)| envelope.admits(q, margin));
-            }
-            let cube = dsm[i].1;
-            let envelope = p.height_envelope.then(|| HeightEnvelope::new(&t.chm));
-            let inside = |q: &[f32; 3]| {
-                envelope
-                    .as_ref()
-                    .is_none_or(|env| env.admits(cube.invert(q.map(f64::from)).map(|v| v as f32)))
-            };
-            let hull = hull_volume(dsm[i].0);
-            let k_of = |n: usize| {
-                ((p.k_per_volume * hull) as usize)
-                    .clamp(p.k_min, p.k_max)
-                    .min(n)
-            };
-            let top_k = |pool: &mut Vec<Scored>| match p.spread {
-                Some((cells, min_p)) => spread_top_k(pool, k_of(pool.len()), p.k_min, cells, min_p),
-                None => {
-                    let k = k_of(pool.len());
-                    pool.select_nth_unstable_by(k.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
-                    pool.truncate(k);
-                }
-            };
-            if p.envelope_after_top_k {
-                // The network's top-K inside the envelope; where the network strays so far
-                // that under half of them are inside (an untrained or lost network), K from
-                // inside instead.
-                let mut top = pool.clone();
-                top_k(&mut top);
-                let k = top.len();
-                top.retain(|(_, q, _)| inside(q));
-                if 2 * top.len() < k {
-                    pool.retain(|(_, q, _)| inside(q));
-                    top_k(&mut pool);
-                } else {
-                    pool = top;
-                }
-            } else {
-                pool.retain(|(_, q, _)| inside(q));
-                top_k(&mut pool);
-            }
-            pool.sort_by(|a, b| {
-                b.0.total_cmp(&a.0)
-                    .then(a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
-            });
-            let metres: Vec<([f32; 3], [f32; 3])> = pool
-                .iter()
-                .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
-                .collect();
-            let hull_m3 = hull * cube.scale.powi(3);
-            let surface = (p.surface_fraction > 0.0).then_some(&t.chm);
-            let mut cloud = finish(
-                t.id,
-                &metres,
-                hull_m3,
-                surface,
-                envelope.as_ref(),
-                p,
-                &mut rng,
-            );
-            if p.colour_match {
-                let crop = image_from_data(&t.image, px);
-                if let Some(target) =
-                    crate::quality::ortho_crown_colour(&crop, t.image_frame, &t.chm)
-                {
-                    post::match_colours(&mut cloud, &t.chm, target);
-                }
-            }
-            cloud
-        });
-        let out: Vec<TreeCloud> = out.collect();
-        timings.post_s += network_done.elapsed().as_secs_f64();
-        timings.trees += trees.len();
-        Ok(out)
+        pools
     }
+}
+
+/// One tree's cloud from its scored queries (`image_px`: the crop's side): the envelopes,
+/// top-K, back to metres, densification ([`finish`]) and the colour match to the orthophoto.
+fn cloud_of(
+    p: &InferenceParams,
+    image_px: usize,
+    t: &PreparedTree,
+    mut pool: Vec<Scored>,
+    rng: &mut ChaCha8Rng,
+) -> TreeCloud {
+    if let Some(margin) = p.dsm_envelope_margin {
+        let envelope = DsmEnvelope::of(&t.dsm);
+        pool.retain(|(_, q, _)| envelope.admits(q, margin));
+    }
+    let cube = t.cube;
+    let envelope = p.height_envelope.then(|| HeightEnvelope::new(&t.chm));
+    let inside = |q: &[f32; 3]| {
+        envelope
+            .as_ref()
+            .is_none_or(|env| env.admits(cube.invert(q.map(f64::from)).map(|v| v as f32)))
+    };
+    let hull = hull_volume(&t.dsm);
+    let pool = select(p, pool, hull, inside);
+    let metres: Vec<([f32; 3], [f32; 3])> = pool
+        .iter()
+        .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
+        .collect();
+    let hull_m3 = hull * cube.scale.powi(3);
+    let surface = (p.surface_fraction > 0.0).then_some(&t.chm);
+    let mut cloud = finish(t.id, &metres, hull_m3, surface, envelope.as_ref(), p, rng);
+    if p.colour_match {
+        let crop = image_from_data(&t.image, image_px);
+        if let Some(target) = crate::quality::ortho_crown_colour(&crop, t.image_frame, &t.chm) {
+            post::match_colours(&mut cloud, &t.chm, target);
+        }
+    }
+    cloud
+}
+
+/// The queries that become the cloud, most probable first: top-K (K from the DSM's hull
+/// volume `hull`, spread or plain) of those `inside` the height envelope.
+fn select(
+    p: &InferenceParams,
+    mut pool: Vec<Scored>,
+    hull: f64,
+    inside: impl Fn(&[f32; 3]) -> bool,
+) -> Vec<Scored> {
+    let k_of = |n: usize| {
+        ((p.k_per_volume * hull) as usize)
+            .clamp(p.k_min, p.k_max)
+            .min(n)
+    };
+    let top_k = |pool: &mut Vec<Scored>| match p.spread {
+        Some((cells, min_p)) => spread_top_k(pool, k_of(pool.len()), p.k_min, cells, min_p),
+        None => {
+            let k = k_of(pool.len());
+            pool.select_nth_unstable_by(k.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
+            pool.truncate(k);
+        }
+    };
+    if p.envelope_after_top_k {
+        // The network's top-K inside the envelope; where the network strays so far that
+        // under half of them are inside (an untrained or lost network), K from inside instead.
+        let mut top = pool.clone();
+        top_k(&mut top);
+        let k = top.len();
+        top.retain(|(_, q, _)| inside(q));
+        if 2 * top.len() < k {
+            pool.retain(|(_, q, _)| inside(q));
+            top_k(&mut pool);
+        } else {
+            pool = top;
+        }
+    } else {
+        pool.retain(|(_, q, _)| inside(q));
+        top_k(&mut pool);
+    }
+    pool.sort_by(|a, b| {
+        b.0.total_cmp(&a.0)
+            .then(a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
+    });
+    pool
 }
 
 impl Reconstructor for NetworkReconstructor {
