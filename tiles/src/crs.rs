@@ -40,9 +40,13 @@ fn crs_err(from: &str, to: &str, problem: impl ToString) -> TilesError {
 fn proj_err(
     from: &str,
     to: &str,
-) -> impl FnOnce(Box<dyn std::error::Error + Send + Sync>) -> TilesError + use<> {
-    let (from, to) = (short(from), short(to));
-    move |source| TilesError::Proj { from, to, source }
+    source: impl Into<Box<dyn std::error::Error + Send + Sync>>,
+) -> TilesError {
+    TilesError::Proj {
+        from: short(from),
+        to: short(to),
+        source: source.into(),
+    }
 }
 
 /// A CRS definition cut to 60 characters for messages (a WKT runs to kilobytes).
@@ -60,9 +64,8 @@ fn with_proj<T>(
     let proj = match proj {
         Some(p) => p,
         None => {
-            let p = Rc::new(
-                Proj::new_known_crs(from, to, None).map_err(|e| proj_err(from, to)(e.into()))?,
-            );
+            let p =
+                Rc::new(Proj::new_known_crs(from, to, None).map_err(|e| proj_err(from, to, e))?);
             CACHE.with(|c| c.borrow_mut().insert(key, p.clone()));
             p
         }
@@ -77,8 +80,7 @@ pub fn transform_points(from: &str, to: &str, points: &mut [(f64, f64)]) -> Resu
         return Ok(());
     }
     with_proj(from, to, |p| {
-        p.convert_array(points)
-            .map_err(|e| proj_err(from, to)(e.into()))?;
+        p.convert_array(points).map_err(|e| proj_err(from, to, e))?;
         if points
             .iter()
             .any(|(x, y)| !(x.is_finite() && y.is_finite()))
@@ -98,7 +100,7 @@ pub fn transform_bounds(from: &str, to: &str, b: Bounds) -> Result<Bounds, Tiles
     with_proj(from, to, |p| {
         let [w, s, e, n] = p
             .transform_bounds(b.min_x, b.min_y, b.max_x, b.max_y, 21)
-            .map_err(|e| proj_err(from, to)(e.into()))?;
+            .map_err(|e| proj_err(from, to, e))?;
         Ok(Bounds::new(w, s, e, n))
     })
 }
@@ -327,7 +329,7 @@ pub fn epsg_wkt(code: u32) -> Result<String, TilesError> {
     let name = format!("EPSG:{code}");
     gdal::spatial_ref::SpatialRef::from_epsg(code)
         .and_then(|s| s.to_wkt())
-        .map_err(|e| proj_err(&name, "WKT")(e.into()))
+        .map_err(|e| proj_err(&name, "WKT", e))
 }
 
 #[cfg(test)]
