@@ -25,7 +25,7 @@ else
 unexport TREEON_REAL_DATA
 endif
 
-.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats bench-serve bench-cold
+.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats bench-serve bench-cold bench-scale
 
 ## Builds the release binary and the map viewer, and serves the embedded demo region:
 ## open the URL it prints (the map viewer at /).
@@ -101,10 +101,18 @@ bench-model: deps
 	./target/release/treeon bench model --presets small --backends wgpu --batches 1 --runs 1
 
 ## Bytes per tree and per point, and encoding time, of every tile format (LAS, LAZ, glb,
-## GeoJSON) over the demo region's tileset content tiles (docs/benchmarks.md).
+## GeoJSON) over the demo region's tileset leaves, and the glb per level of detail, with
+## the geometric stand-in and with the shipped network (docs/benchmarks.md).
 bench-formats: deps
 	cargo build --release --locked -p treeon-server
 	TREEON_LOG=warn ./target/release/treeon bench formats --data-dir $(DATA_DIR)
+	TREEON_LOG=warn ./target/release/treeon bench formats --data-dir $(DATA_DIR) --model model/weights/local
+
+## The service over a 1 024 km² mosaic (64 × 64 copies of the demo region in VRTs):
+## startup, memory, tileset.json, subtrees and the bytes of three views (docs/benchmarks.md).
+bench-scale: deps
+	cargo build --release --locked -p treeon-server
+	python3 tests/bench/scale.py --bin target/release/treeon --work target/bench-scale
 
 ## Cached-tile throughput and p50/p99 latency beside nginx serving the same bytes as static
 ## files, under wrk (docs/benchmarks.md): every content tile of the demo region, every

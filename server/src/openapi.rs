@@ -124,16 +124,66 @@ fn tileset_operation(named: bool) -> Value {
     } else {
         vec![]
     };
+    let mut params = params;
+    params.push(json!({"name": "tiling", "in": "query", "required": false,
+        "description": "implicit (default): 3D Tiles 1.1 implicit tiling of the geographic quadtree (one root: the globe; y from the south), subtrees/{level}/{x}/{y}.subtree and content/{level}/{x}/{y}.glb, each tile's region and error as tile metadata; explicit: the whole quadtree of XYZ web-mercator tiles down to the dataset's tileset_zoom, content URIs trees/{z}/{x}/{y}.glb (what treeon export writes)",
+        "schema": {"type": "string", "enum": ["implicit", "explicit"]}}));
     json!({
         "summary": "The dataset's 3D Tiles 1.1 tileset",
-        "description": "An explicit quadtree of XYZ tiles down to the dataset's tileset_zoom; content URIs (trees/{z}/{x}/{y}.glb) are relative to this document.",
+        "description": "Levels of detail: the leaves at tileset_zoom and lod_levels zooms above them carry the trees thinned, refine REPLACE; every URI is relative to this document.",
         "parameters": params,
         "responses": {
             "200": {"description": "tileset.json", "content": {"application/json": {"schema": {"type": "object"}}},
                     "headers": {"ETag": {"description": "Strong tag from the content hash", "schema": {"type": "string"}}}},
             "304": {"description": "Not Modified: If-None-Match names the current ETag"},
+            "400": error(InvalidQuery.as_str()),
             "404": error(&ErrorCode::list(&[UnknownDataset, NoDataset])),
             "500": error(TilesetFailed.as_str()),
+        }
+    })
+}
+
+/// `/subtrees/…` and `/content/…` of the implicit tileset.
+fn implicit_operation(named: bool, subtree: bool) -> Value {
+    let ext = if subtree { "subtree" } else { "glb" };
+    let mut params = tile_path_params(
+        named,
+        ("The extension", json!({"type": "string", "enum": [ext]})),
+    );
+    for p in &mut params {
+        if p["name"] == "y" {
+            p["description"] = json!(
+                "Tile row counted from the south (2^z − 1 − the XYZ row), as implicit tiling counts it"
+            );
+        }
+    }
+    let (summary, content, not_found) = if subtree {
+        (
+            "A subtree of the implicit tileset: tile, content and child-subtree availability, each tile's region and geometric error (binary .subtree)",
+            "application/octet-stream",
+            format!(
+                "{} (no tile of the dataset there), {}",
+                OutsideData.as_str(),
+                ErrorCode::list(&[ZoomOutOfRange, UnknownDataset, NoDataset])
+            ),
+        )
+    } else {
+        (
+            "Content of the implicit tileset: the tree tile trees/{z}/{x}/{2^z − 1 − y}.glb",
+            "model/gltf-binary",
+            ErrorCode::list(&[ZoomOutOfRange, UnknownDataset, NoDataset]),
+        )
+    };
+    json!({
+        "summary": if named { format!("{summary}, of a named dataset") } else { format!("{summary}, of the first dataset") },
+        "parameters": params,
+        "responses": {
+            "200": {"description": summary, "content": {content: {"schema": {"type": "string", "format": "binary"}}},
+                    "headers": {"ETag": {"description": "Strong tag from the content hash", "schema": {"type": "string"}}}},
+            "304": {"description": "Not Modified: If-None-Match names the current ETag"},
+            "400": error(&ErrorCode::list(&[InvalidTile, MissingFormat, UnknownFormat, InvalidQuery])),
+            "404": error(&not_found),
+            "500": error(if subtree { TilesetFailed } else { TileFailed }.as_str()),
         }
     })
 }
@@ -277,6 +327,10 @@ pub fn document() -> Value {
             "/datasets/{name}/trees/{z}/{x}/{y}.{format}": {"get": tile_operation(true)},
             "/tileset.json": {"get": tileset_operation(false)},
             "/datasets/{name}/tileset.json": {"get": tileset_operation(true)},
+            "/subtrees/{z}/{x}/{y}.{format}": {"get": implicit_operation(false, true)},
+            "/datasets/{name}/subtrees/{z}/{x}/{y}.{format}": {"get": implicit_operation(true, true)},
+            "/content/{z}/{x}/{y}.{format}": {"get": implicit_operation(false, false)},
+            "/datasets/{name}/content/{z}/{x}/{y}.{format}": {"get": implicit_operation(true, false)},
             "/datasets": {"get": simple("The datasets served, with CRS, bounds, zoom range and model", "application/json")},
             "/healthz": {"get": simple("Liveness: 200 while the process serves", "application/json")},
             "/readyz": {"get": {"summary": "Readiness: rasters readable, model loaded, data dir writable",

@@ -25,7 +25,9 @@ use treeon_model::Reconstructor;
 use treeon_tiles::{Area, Dataset, TileId, TilesError};
 
 use crate::error::chain;
-use crate::tile::{TileFormat, TileOptions, TileRequest, compute_output};
+use crate::tile::{TileFormat, TileOptions, TileRequest, compute_lod, compute_output};
+use treeon_tiles::Tiling;
+use treeon_tiles::lod::{LodSpec, LodTile};
 
 /// Errors of seeding and exporting.
 #[derive(Debug, thiserror::Error)]
@@ -199,6 +201,34 @@ pub struct Seeder {
 }
 
 impl Seeder {
+    /// A leaf's level-of-detail tile: from the cache, or computed (and stored there).
+    async fn lod(&self, leaf: TileId) -> Result<LodTile, SeedError> {
+        let request = TileRequest {
+            dataset: self.dataset.clone(),
+            tile: leaf,
+            format: TileFormat::Glb,
+            options: TileOptions::default(),
+            tiling: Tiling::Mercator,
+        };
+        let key = request.lod_key(leaf, self.model.info());
+        if let Some(c) = &self.cache
+            && let Some(e) = c.get(&key).await?
+        {
+            return Ok(LodTile::from_bytes(&e.bytes)?);
+        }
+        let model = self.model.clone();
+        let ds = self.dataset.clone();
+        let (out, lod) = tokio::task::spawn_blocking(move || {
+            compute_lod(&ds, model.as_ref(), leaf, Tiling::Mercator)
+        })
+        .await??;
+        if let Some(c) = &self.cache {
+            c.put(&key, &Entry::new(lod.to_bytes(), out.trees.len() as u64))
+                .await?;
+        }
+        Ok(lod)
+    }
+
     /// Makes sure every format of `formats` of the tile is stored: formats present (in the
     /// cache when seeding, in the folder when exporting) are skipped; an export takes the
     /// bytes from the cache when they are there; the rest are computed together, stored in
@@ -210,6 +240,7 @@ impl Seeder {
             tile,
             format,
             options: TileOptions::default(),
+            tiling: Tiling::Mercator,
         };
         let mut done = TileDone::default();
         let mut missing = Vec::new();
@@ -235,19 +266,46 @@ impl Seeder {
         if missing.is_empty() {
             return Ok(done);
         }
-        let clouds = missing.iter().any(|f| f.needs_clouds());
-        let model = self.model.clone();
-        let todo: Vec<TileRequest> = missing.iter().map(|&f| request(f)).collect();
-        let (trees, encoded) = tokio::task::spawn_blocking(move || {
-            let out = compute_output(&todo[0].dataset, model.as_ref(), tile, clouds)?;
-            let encoded = todo
-                .iter()
-                .map(|r| r.encode(&out))
-                .collect::<Result<Vec<_>, TilesError>>()?;
-            Ok::<_, TilesError>((out.trees.len() as u64, encoded))
-        })
-        .await??;
-        for (f, bytes) in missing.into_iter().zip(encoded) {
+        let leaves = request(TileFormat::Glb).lod_leaves();
+        let is_leaf = tile.z == self.dataset.tileset_zoom();
+        let mut trees = 0;
+        let mut encoded = Vec::new();
+        if missing.contains(&TileFormat::Glb) && leaves != [tile] {
+            // A glb above the leaves: made of their level-of-detail tiles.
+            let mut lods = Vec::with_capacity(leaves.len());
+            for leaf in leaves {
+                lods.push(self.lod(leaf).await?);
+            }
+            let req = request(TileFormat::Glb);
+            let (out, bytes) = tokio::task::spawn_blocking(move || req.glb(&lods)).await??;
+            trees = out.trees.len() as u64;
+            encoded.push((TileFormat::Glb, bytes));
+            missing.retain(|&f| f != TileFormat::Glb);
+        }
+        if !missing.is_empty() {
+            let clouds = missing.iter().any(|f| f.needs_clouds());
+            let model = self.model.clone();
+            let todo: Vec<TileRequest> = missing.iter().map(|&f| request(f)).collect();
+            let lod_key = request(TileFormat::Glb).lod_key(tile, info);
+            let (n, bytes, lod) = tokio::task::spawn_blocking(move || {
+                let out = compute_output(&todo[0].dataset, model.as_ref(), tile, clouds)?;
+                let bytes = todo
+                    .iter()
+                    .map(|r| r.encode(&out))
+                    .collect::<Result<Vec<_>, TilesError>>()?;
+                // The leaf's level-of-detail tile, for the glbs above it.
+                let lod = (clouds && is_leaf)
+                    .then(|| LodTile::from_output(&out, &LodSpec::of(&todo[0].dataset)));
+                Ok::<_, TilesError>((out.trees.len() as u64, bytes, lod))
+            })
+            .await??;
+            if let (Some(c), Some(lod)) = (&self.cache, lod) {
+                c.put(&lod_key, &Entry::new(lod.to_bytes(), n)).await?;
+            }
+            trees = n;
+            encoded.extend(missing.iter().copied().zip(bytes));
+        }
+        for (f, bytes) in encoded {
             done.bytes += bytes.len() as u64;
             let entry = Entry::new(bytes, trees);
             if let Some(c) = &self.cache {

@@ -17,6 +17,14 @@ use crate::load::Load;
 use crate::metrics::Metrics;
 use crate::options::{HttpConfig, LoadConfig};
 
+/// A dataset's two tilesets: implicit (constant, the default) and explicit (the whole
+/// quadtree; it reads the height rasters over the whole dataset).
+#[derive(Default)]
+pub struct Tilesets {
+    pub implicit: tokio::sync::OnceCell<Arc<Variants>>,
+    pub explicit: tokio::sync::OnceCell<Arc<Variants>>,
+}
+
 /// Shared by every request.
 pub struct AppState {
     /// The first dataset also answers the short routes (`/trees/…`).
@@ -24,11 +32,11 @@ pub struct AppState {
     pub model: Arc<dyn Reconstructor>,
     pub metrics: Metrics,
     pub data_dir: PathBuf,
-    /// Each dataset's `tileset.json`, built on first request (it reads the height rasters
-    /// over the whole dataset) and kept for the life of the process: it depends only on the
-    /// rasters, the settings and the model, which a running server does not change.
-    /// One cell per dataset name: concurrent first requests build it once.
-    pub tilesets: HashMap<String, tokio::sync::OnceCell<Arc<Variants>>>,
+    /// Each dataset's `tileset.json`s, built on first request and kept for the life of the
+    /// process: they depend only on the rasters, the settings and the model, which a
+    /// running server does not change. Cells per dataset name: concurrent first requests
+    /// build one once.
+    pub tilesets: HashMap<String, Tilesets>,
     /// Cached tile responses in memory with their compressed variants (see [`crate::hot`]);
     /// used only with a cache (every hit is checked against its index).
     pub hot: Hot,

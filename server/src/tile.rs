@@ -9,7 +9,8 @@ use treeon_cache::CacheKey;
 use treeon_model::{ModelInfo, Reconstructor};
 use treeon_tiles::crs::PointCrs;
 use treeon_tiles::geojson::FeatureGeometry;
-use treeon_tiles::{Dataset, TileId, TileOutput, TilesError};
+use treeon_tiles::lod::{LodSpec, LodTile};
+use treeon_tiles::{Dataset, TileId, TileOutput, TilesError, Tiling};
 
 /// Output formats of `/trees/{z}/{x}/{y}.{format}`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -94,11 +95,50 @@ pub struct TileRequest {
     pub tile: TileId,
     pub format: TileFormat,
     pub options: TileOptions,
+    /// XYZ web mercator (every route but one), or the implicit tileset's geographic tiles
+    /// (its glb content).
+    pub tiling: Tiling,
 }
 
 impl TileRequest {
     /// The cache key of the tile's bytes (what `treeon seed` fills and skips by).
     pub fn cache_key(&self, model: &ModelInfo) -> CacheKey {
+        let mut key = self.key_of(self.tile, self.format.name(), model);
+        if self.format == TileFormat::Glb {
+            key.variant = self.lod_variant();
+        }
+        key
+    }
+
+    /// The leaf tiles whose level-of-detail tiles a glb is made of: the 4^ℓ leaves under a
+    /// tile ℓ levels above the leaves, the tile itself at or below them.
+    pub fn lod_leaves(&self) -> Vec<TileId> {
+        LodSpec::of(&self.dataset).leaves_under(self.tile)
+    }
+
+    /// Whether the bytes are made of level-of-detail tiles kept in the cache: a glb at or
+    /// above the leaves (a deeper one is thinned from its own pipeline run).
+    pub fn uses_lod_tiles(&self) -> bool {
+        self.format == TileFormat::Glb && self.tile.z <= self.dataset.tileset_zoom()
+    }
+
+    /// The cache key of a leaf's level-of-detail tile (format `lod`, never served).
+    pub fn lod_key(&self, leaf: TileId, model: &ModelInfo) -> CacheKey {
+        let mut key = self.key_of(leaf, "lod", model);
+        key.variant = self.lod_variant();
+        key
+    }
+
+    /// [`lod_variant`], and the tiling where it is not XYZ (the same numbers name another
+    /// tile).
+    fn lod_variant(&self) -> String {
+        match self.tiling {
+            Tiling::Mercator => lod_variant(&self.dataset),
+            Tiling::Geographic => format!("{}&tiling=geographic", lod_variant(&self.dataset)),
+        }
+    }
+
+    fn key_of(&self, tile: TileId, format: &str, model: &ModelInfo) -> CacheKey {
         let ds = &self.dataset;
         CacheKey {
             dataset: ds.name().to_owned(),
@@ -109,27 +149,55 @@ impl TileRequest {
             } else {
                 String::new()
             },
-            z: self.tile.z,
-            x: self.tile.x,
-            y: self.tile.y,
-            format: self.format.name().to_owned(),
+            z: tile.z,
+            x: tile.x,
+            y: tile.y,
+            format: format.to_owned(),
             variant: self.options.variant(),
         }
     }
 
     /// Computes and encodes the tile (blocking): the pipeline's output, the bytes and the
-    /// encoding time.
+    /// encoding time. A glb above the leaves computes each leaf under it (no cache: what
+    /// the benchmarks time; the routes and `seed` take the leaves' level-of-detail tiles
+    /// from the cache, [`TileRequest::glb`]).
     pub fn run(
         &self,
         model: &dyn Reconstructor,
     ) -> Result<(TileOutput, Vec<u8>, Duration), TilesError> {
+        let leaves = self.lod_leaves();
+        if self.format == TileFormat::Glb && leaves != [self.tile] {
+            let mut out = TileOutput::default();
+            let mut lods = Vec::with_capacity(leaves.len());
+            for leaf in leaves {
+                let (o, lod) = compute_lod(&self.dataset, model, leaf, self.tiling)?;
+                out.timings += o.timings;
+                lods.push(lod);
+            }
+            let t = Instant::now();
+            let (glb_out, bytes) = self.glb(&lods)?;
+            out.trees = glb_out.trees;
+            out.clouds = glb_out.clouds;
+            return Ok((out, bytes, t.elapsed()));
+        }
         let out = compute_output(&self.dataset, model, self.tile, self.format.needs_clouds())?;
         let t = Instant::now();
         let bytes = self.encode(&out)?;
         Ok((out, bytes, t.elapsed()))
     }
 
-    /// Encodes a computed tile: the bytes a tile route answers with.
+    /// The glb of the tile from the level-of-detail tiles of its leaves
+    /// ([`Self::lod_leaves`], in that order): the trees at the tile's level, and the bytes.
+    pub fn glb(&self, lods: &[LodTile]) -> Result<(TileOutput, Vec<u8>), TilesError> {
+        let spec = LodSpec::of(&self.dataset);
+        let level = spec.level(self.tile.z).unwrap_or(spec.levels);
+        let out = LodTile::output(lods, level, Some(self.tile));
+        let bytes = treeon_tiles::glb::encode(&out, &self.dataset.wkt)?;
+        Ok((out, bytes))
+    }
+
+    /// Encodes a computed tile: the bytes a tile route answers with (a glb: of a tile at
+    /// or below the leaves, whose output this is).
     pub fn encode(&self, out: &TileOutput) -> Result<Vec<u8>, TilesError> {
         let wkt = &self.dataset.wkt;
         match self.format {
@@ -137,7 +205,10 @@ impl TileRequest {
                 let compressed = self.format == TileFormat::Laz;
                 treeon_tiles::las::encode(out, wkt, self.options.crs, compressed)
             }
-            TileFormat::Glb => treeon_tiles::glb::encode(out, wkt),
+            TileFormat::Glb => {
+                let lod = LodTile::from_output(out, &LodSpec::of(&self.dataset));
+                Ok(self.glb(&[lod])?.1)
+            }
             TileFormat::Json => treeon_tiles::geojson::encode(out, wkt, self.options.geometry),
         }
     }
@@ -157,6 +228,28 @@ pub fn compute_output(
     } else {
         treeon_tiles::tile_trees(dataset, tile)
     }
+}
+
+/// A leaf's level-of-detail tile (blocking): the pipeline over it, and its trees thinned.
+pub fn compute_lod(
+    dataset: &Dataset,
+    model: &dyn Reconstructor,
+    leaf: TileId,
+    tiling: Tiling,
+) -> Result<(TileOutput, LodTile), TilesError> {
+    let out = treeon_tiles::compute_tile_in(dataset, leaf, tiling, model)?;
+    let lod = LodTile::from_output(&out, &LodSpec::of(dataset));
+    Ok((out, lod))
+}
+
+/// The cache variant of glb and level-of-detail tiles: their content's layout and the
+/// dataset's thinning settings (a change of either makes new entries).
+pub(crate) fn lod_variant(ds: &Dataset) -> String {
+    let spec = LodSpec::of(ds);
+    format!(
+        "content=2&leaf={}&levels={}&spacing={}",
+        spec.leaf_zoom, spec.levels, spec.spacing_m
+    )
 }
 
 /// `asset.tilesetVersion` of a dataset's tileset: the data and model versions.

@@ -321,9 +321,10 @@ def test_purge_removes_exactly_what_it_should(fresh, demo_region):
     )
     assert status == 413 and json.loads(raw)["error"] == "body_too_large"
     assert all(cached().values())
-    # Tile a's box at zoom 18 only: a's two formats, not its z19 child, not b.
+    # Tile a's box at zoom 18 only: a's two formats (and the level-of-detail entry its glb
+    # is made of), not its z19 child, not b.
     status, _, body = purge(s, {"dataset": "demo", "bbox": lonlat_box(*a), "min_zoom": 18, "max_zoom": 18})
-    assert status == 200 and body == {"purged": 2}
+    assert status == 200 and body == {"purged": 3}
     assert cached() == {"a": False, "a_glb": False, "b": True, "child": True}
     # Another dataset's name removes nothing of demo's.
     assert purge(s, {"dataset": "other"})[2] == {"purged": 0}
@@ -337,12 +338,12 @@ def test_purge_removes_exactly_what_it_should(fresh, demo_region):
     assert cached() == {"a": True, "a_glb": True, "b": False, "child": True}  # cached() refilled a and b
     out = subprocess.run([str(BIN), "purge", "--data-dir", str(d), "--dataset", "demo"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert "purged 4 " in out.stdout, out.stdout
+    assert "purged 5 " in out.stdout, out.stdout  # four tiles and a_glb's lod entry
     assert not any(cached().values())
     status, _, body = purge(s, {"all": True})
-    assert body == {"purged": 4}
+    assert body == {"purged": 5}
     v = metrics(s)
-    assert v['treeon_cache_purged_total{origin="http"}'] == 2 + 1 + 4
+    assert v['treeon_cache_purged_total{origin="http"}'] == 3 + 1 + 5
 
 
 def test_cache_persists_across_restart(fresh, demo_region):
@@ -413,7 +414,8 @@ def test_postgres_and_object_store_shared_by_two_instances(store, postgres, fres
         assert not (d / "cache" / "index.sqlite").exists(), "no SQLite when PostgreSQL is the index"
         rows = subprocess.run(psql + ["SELECT dataset, z, x, y, format FROM tiles"],
                               capture_output=True, text=True, timeout=30, check=True).stdout.split()
-        assert rows == [f"demo|{z}|{x}|{y}|glb"]
+        # The glb and the leaf's level-of-detail entry it is made of.
+        assert sorted(rows) == [f"demo|{z}|{x}|{y}|glb", f"demo|{z}|{x}|{y}|lod"]
         migrations = subprocess.run(psql + ["SELECT count(*) FROM _sqlx_migrations"],
                                     capture_output=True, text=True, timeout=30, check=True).stdout.strip()
         assert migrations == str(len(list((ROOT / "migrations" / "postgres").glob("*.sql"))))
@@ -423,11 +425,11 @@ def test_postgres_and_object_store_shared_by_two_instances(store, postgres, fres
         assert s2.get(other_path)[1]["x-treeon-cache"] == "miss"
         assert s1.get(other_path)[1]["x-treeon-cache"] == "hit"
         status, _, body = purge(s1, {"bbox": lonlat_box(*other), "min_zoom": 18, "max_zoom": 18})
-        assert status == 200 and body == {"purged": 1}
+        assert status == 200 and body == {"purged": 2}  # the glb and its lod entry
         assert len(objects_in(where)) == 1
         assert s2.get(path)[1]["x-treeon-cache"] == "hit"
         status, _, body = purge(s2, {"dataset": "demo"})
-        assert status == 200 and body == {"purged": 1}
+        assert status == 200 and body == {"purged": 2}
         assert objects_in(where) == [], "the purged object is gone"
         assert s1.get(path)[1]["x-treeon-cache"] == "miss"
         assert s2.get(path)[1]["x-treeon-cache"] == "hit"
@@ -528,7 +530,7 @@ def test_hot_cache_sees_purges_by_others_and_can_be_off(fresh, demo_region):
     _, h, first = s.get(path)
     assert s.get(path)[1]["x-treeon-cache"] == "hit"
     out = subprocess.run([str(BIN), "purge", "--data-dir", str(d), "--all"], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and "purged 1 " in out.stdout, out.stderr
+    assert out.returncode == 0 and "purged 2 " in out.stdout, out.stderr  # the glb, its lod entry
     _, h2, again = s.get(path)
     assert h2["x-treeon-cache"] == "miss" and again == first
     v = metrics(s)

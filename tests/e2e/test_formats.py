@@ -20,6 +20,7 @@ import shapely.geometry
 from test_tiles import DEMO_EPSG, isolated_tile, tile_bounds_merc, tile_of
 
 VALIDATOR = Path(__file__).with_name("validate_gltf.js")
+DECODER = Path(__file__).with_name("decode_meshopt.mjs")
 
 ecef_to_ll = pyproj.Transformer.from_crs(4978, 4979, always_xy=True)
 ds_to_ll = pyproj.Transformer.from_crs(DEMO_EPSG, 4326, always_xy=True)
@@ -35,6 +36,48 @@ def validate(paths):
     reports = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
     assert len(reports) == len(paths)
     return reports
+
+
+def decode_glbs(paths):
+    """Plain glbs (bytes) of meshopt-compressed ones, decoded by meshoptimizer's own decoder
+    (npm): their paths with `.plain.glb`."""
+    outs = [p.with_suffix(".plain.glb") for p in paths]
+    args = [str(a) for pair in zip(paths, outs) for a in pair]
+    subprocess.run(["node", str(DECODER), *args], check=True, capture_output=True, text=True, timeout=600)
+    return outs
+
+
+def validate_content(paths):
+    """Validates content glbs as served (no errors; the validator does not know
+    EXT_meshopt_compression, which it reports as an unsupported extension) and decoded (no
+    errors, no warnings); returns the decoded files."""
+    plain = decode_glbs(paths)
+    reports = validate([*paths, *plain])
+    for rep in reports[: len(paths)]:
+        assert rep["numErrors"] == 0, rep
+    for rep in reports[len(paths) :]:
+        assert rep["numErrors"] == 0 and rep["numWarnings"] == 0, rep
+    return plain
+
+
+def near(points, ref, tol=0.01):
+    """Whether every row of `points` lies within `tol` (each axis) of some row of `ref`."""
+    cells = {}
+    for i, k in enumerate(map(tuple, np.floor(ref / tol).astype(np.int64))):
+        cells.setdefault(k, []).append(i)
+    for p in points:
+        k = np.floor(p / tol).astype(np.int64)
+        found = False
+        for d in np.ndindex(3, 3, 3):
+            for j in cells.get(tuple(k + np.array(d) - 1), ()):
+                if np.abs(ref[j] - p).max() <= tol:
+                    found = True
+                    break
+            if found:
+                break
+        if not found:
+            return False
+    return True
 
 
 def parse_glb(body):
@@ -131,15 +174,11 @@ def test_glb_tile(server, demo_tile, artifacts, tmp_path):
     (artifacts / f"demo-tile-{z}-{x}-{y}.glb").write_bytes(body)
     f = tmp_path / "tile.glb"
     f.write_bytes(body)
-    [report] = validate([f])
-    assert report["numErrors"] == 0, report["messages"]
-    assert report["numWarnings"] == 0, report["messages"]
-
-    doc, binary = parse_glb(body)
+    [plain] = validate_content([f])
+    served, _ = parse_glb(body)
+    assert {"KHR_mesh_quantization", "EXT_meshopt_compression"} <= set(served["extensionsRequired"])
+    doc, binary = parse_glb(plain.read_bytes())
     assert doc["asset"]["version"] == "2.0"
-    assert "KHR_mesh_quantization" in doc["extensionsRequired"]
-    assert {"EXT_mesh_features", "EXT_structural_metadata"} <= set(doc["extensionsUsed"])
-    assert doc["meshes"][0]["primitives"][0]["mode"] == 0  # POINTS
     ecef, linear = glb_points(doc, binary)
 
     # Feature ids and the property table agree with each other and with the tree count.
@@ -154,19 +193,26 @@ def test_glb_tile(server, demo_tile, artifacts, tmp_path):
     assert np.all((cols["confidence"][:count] >= 0) & (cols["confidence"][:count] <= 1))
     assert cols["isolated"].all()  # the demo serves isolated trees only
 
-    # The same points as the LAS of the tile, tree by tree, in the same order.
+    # The leaf's points: each tree's LAS points thinned (to one per 0.4 m voxel), in the
+    # tree order of the LAS; compressed to at most 0.2 MB per tree.
     las = laspy.read(io.BytesIO(server.get(f"/trees/{z}/{x}/{y}.las")[2]))
-    assert len(las.points) == len(ecef)
+    assert 0 < len(ecef) < len(las.points)
+    assert len(body) <= 200_000 * trees, (len(body), trees)
     las_ids = np.asarray(las.tree_id)
-    assert np.array_equal(cols["id"][:count][ids.astype(int)], las_ids)
-    want = to_ecef_like_treeon(np.asarray(las.x), np.asarray(las.y), np.asarray(las.z))
-    err = np.abs(ecef - want).max()
-    assert err < 0.01, err  # 2 mm quantization + 1 mm LAS scale
+    glb_ids = cols["id"][:count][ids.astype(int)]
+    assert [int(i) for i in dict.fromkeys(glb_ids)] == [int(i) for i in dict.fromkeys(las_ids)]
+    las_ecef = to_ecef_like_treeon(np.asarray(las.x), np.asarray(las.y), np.asarray(las.z))
     r = np.linalg.norm(ecef, axis=1)
     assert r.min() > 6.36e6 and r.max() < 6.37e6
-    # Colours: the LAS sRGB, linearised.
-    srgb = np.stack([las.red, las.green, las.blue], axis=1) / 257.0
-    assert np.abs(linear - srgb_to_linear(srgb)).max() < 1e-4
+    srgb_all = np.stack([las.red, las.green, las.blue], axis=1) / 257.0
+    for tree in np.unique(las_ids):
+        g, l = glb_ids == tree, las_ids == tree
+        assert 0.05 * l.sum() < g.sum() < l.sum()
+        # 2 mm quantization + 1 mm LAS scale
+        assert near(ecef[g], las_ecef[l], 0.01), tree
+    # Colours: the LAS sRGB, linearised (the colours of kept points are LAS colours).
+    lin = srgb_to_linear(srgb_all)
+    assert near(linear, lin, 1e-4)
     # Properties carry the ids of the GeoJSON inventory too.
     status, _, gj = server.get(f"/trees/{z}/{x}/{y}.json")
     inventory = {f["properties"]["id"]: f["properties"] for f in json.loads(gj)["features"]}
@@ -190,13 +236,16 @@ def test_empty_glb_is_valid(server, tmp_path):
     assert "meshes" not in doc and binary == b""
 
 
-def walk(node, parent=None, leaves=None):
-    """Checks the 3D Tiles rules on the subtree; returns the leaves."""
+def walk(node, parent=None, leaves=None, contents=None):
+    """Checks the 3D Tiles rules on the subtree; returns the leaves (every node with content
+    goes to `contents`)."""
     leaves = [] if leaves is None else leaves
     r = node["boundingVolume"]["region"]
     assert len(r) == 6 and r[0] < r[2] and r[1] < r[3] and r[4] < r[5]
     assert -math.pi <= r[0] and r[2] <= math.pi and -math.pi / 2 <= r[1] and r[3] <= math.pi / 2
-    assert node.get("refine", "ADD") == "ADD"
+    assert node["refine"] == "REPLACE"
+    if "content" in node and contents is not None:
+        contents.append(node)
     if parent is not None:
         pr = parent["boundingVolume"]["region"]
         assert pr[0] <= r[0] and pr[1] <= r[1] and pr[2] >= r[2] and pr[3] >= r[3], (pr, r)
@@ -204,22 +253,210 @@ def walk(node, parent=None, leaves=None):
         assert node["geometricError"] < parent["geometricError"]
     kids = node.get("children", [])
     if not kids:
-        assert node["geometricError"] == 0
+        # The leaves' point spacing (the demo's point_spacing_m).
+        assert node["geometricError"] == pytest.approx(0.4)
         assert "content" in node
         leaves.append(node)
     for c in kids:
-        walk(c, node, leaves)
+        walk(c, node, leaves, contents)
     return leaves
 
 
-def test_tileset(server, demo_region, tmp_path):
+def parse_subtree(body):
+    """(JSON, binary chunk) of a binary subtree file, checking its header and padding."""
+    magic, version, jlen, blen = struct.unpack_from("<4sIQQ", body, 0)
+    assert magic == b"subt" and version == 1 and jlen % 8 == 0 and blen % 8 == 0
+    assert len(body) == 24 + jlen + blen
+    doc = json.loads(body[24 : 24 + jlen])
+    assert doc["buffers"] == [{"byteLength": blen}]
+    return doc, body[24 + jlen :]
+
+
+def subtree_bits(doc, binary, avail, n):
+    """An availability (constant or bitstream, bit i = byte i // 8, bit i % 8) as n bools."""
+    if "constant" in avail:
+        return [bool(avail["constant"])] * n
+    v = doc["bufferViews"][avail["bitstream"]]
+    assert v["byteOffset"] % 8 == 0 and v["byteLength"] == (n + 7) // 8
+    b = binary[v["byteOffset"] : v["byteOffset"] + v["byteLength"]]
+    out = [bool((b[i // 8] >> (i % 8)) & 1) for i in range(n)]
+    assert sum(out) == avail.get("availableCount", sum(out))
+    return out
+
+
+def demorton(m):
+    """(x, y) of a Morton index (x in the even bits)."""
+    x = y = 0
+    for bit in range(16):
+        x |= ((m >> (2 * bit)) & 1) << bit
+        y |= ((m >> (2 * bit + 1)) & 1) << bit
+    return x, y
+
+
+def walk_implicit(server, prefix):
+    """Reads the implicit tileset at {prefix}tileset.json and every subtree it makes
+    available (3D Tiles 1.1, quadtree of the geographic root, y from the south): {(z, x, y):
+    (region, error, content)} of every available tile, checking the availability rules."""
+    status, _, body = server.get(prefix + "tileset.json")
+    assert status == 200
+    ts = json.loads(body)
+    root = ts["root"]
+    it = root["implicitTiling"]
+    assert it["subdivisionScheme"] == "QUADTREE" and root["refine"] == "REPLACE"
+    assert root["boundingVolume"]["region"][:4] == [-math.pi, -math.pi / 2, math.pi, math.pi / 2]
+    props = ts["schema"]["classes"]["tile"]["properties"]
+    assert props["region"]["semantic"] == "TILE_BOUNDING_REGION" and props["region"]["count"] == 6
+    assert props["geometricError"]["semantic"] == "TILE_GEOMETRIC_ERROR"
+    n, levels = it["subtreeLevels"], it["availableLevels"]
+    template = it["subtrees"]["uri"]
+    tiles, queue = {}, [(0, 0, 0)]
+    while queue:
+        z0, x0, y0 = queue.pop()
+        uri = template.replace("{level}", str(z0)).replace("{x}", str(x0)).replace("{y}", str(y0))
+        status, h, body = server.get(prefix + uri)
+        assert status == 200 and h["content-type"] == "application/octet-stream", (uri, body[:200])
+        doc, binary = parse_subtree(body)
+        count = (4**n - 1) // 3
+        avail = subtree_bits(doc, binary, doc["tileAvailability"], count)
+        content = subtree_bits(doc, binary, doc["contentAvailability"][0], count)
+        child = subtree_bits(doc, binary, doc["childSubtreeAvailability"], 4**n)
+        assert avail[0], "a subtree made available has its root tile"
+        table = doc["propertyTables"][doc["tileMetadata"]]
+        assert table["class"] == "tile" and table["count"] == sum(avail)
+
+        def values(name):
+            v = doc["bufferViews"][table["properties"][name]["values"]]
+            return np.frombuffer(binary[v["byteOffset"] : v["byteOffset"] + v["byteLength"]], dtype="<f8")
+
+        regions, errors = values("region").reshape(-1, 6), values("geometricError")
+        assert len(regions) == len(errors) == table["count"]
+        row, offset, here = 0, 0, set()
+        for level in range(n):
+            side = 1 << level
+            for m in range(side * side):
+                i = offset + m
+                assert not content[i] or avail[i]
+                if not avail[i]:
+                    continue
+                xl, yl = demorton(m)
+                z, x, y = z0 + level, (x0 << level) + xl, (y0 << level) + yl
+                assert z < levels
+                if level:
+                    assert (z - 1, x // 2, y // 2) in here, "an available tile's parent is available"
+                here.add((z, x, y))
+                tiles[(z, x, y)] = (regions[row], errors[row], content[i])
+                row += 1
+            offset += side * side
+        for m, on in enumerate(child):
+            if on:
+                xl, yl = demorton(m)
+                z, x, y = z0 + n, (x0 << n) + xl, (y0 << n) + yl
+                assert z < levels and (z - 1, x // 2, y // 2) in here
+                queue.append((z, x, y))
+    return ts, tiles
+
+
+def geographic_bounds(z, x, y):
+    """West, south, east, north (radians) of a tile of the geographic quadtree."""
+    w, s = 2 * math.pi / 2**z, math.pi / 2**z
+    return -math.pi + x * w, -math.pi / 2 + y * s, -math.pi + (x + 1) * w, -math.pi / 2 + (y + 1) * s
+
+
+def test_implicit_tileset(server, tmp_path):
+    """The default tileset is implicit: small and constant. Its subtrees make tiles
+    available where the data is, each tile's region holding its geographic square and its
+    children's; its content holds every tree of the explicit (XYZ) tileset's leaves once at
+    the leaves, thinned the same way, and the levels above nest like the explicit ones."""
     status, headers, body = server.get("/tileset.json")
+    assert status == 200 and len(body) < 10_000
+    ts, tiles = walk_implicit(server, "/")
+    assert json.loads(server.get("/datasets/demo/tileset.json")[2]) == ts
+    leaf = ts["root"]["implicitTiling"]["availableLevels"] - 1
+    for (z, x, y), (r, e, content) in tiles.items():
+        w, s_, ea, n = geographic_bounds(z, x, y)
+        assert r[0] <= w and r[1] <= s_ and r[2] >= ea and r[3] >= n, ((z, x, y), r)
+        assert content == (leaf - 2 <= z <= leaf)
+        assert e == pytest.approx(0.4 * 2 ** (leaf - z)) if content else e > 1.6
+        for c in [(z + 1, 2 * x + dx, 2 * y + dy) for dx in (0, 1) for dy in (0, 1)]:
+            if c in tiles:
+                cr, ce, _ = tiles[c]
+                assert cr[0] >= r[0] - 1e-9 and cr[1] >= r[1] - 1e-9 and cr[2] <= r[2] + 1e-9 and cr[3] <= r[3] + 1e-9, (c, cr, r)
+                assert cr[4] >= r[4] - 0.01 and cr[5] <= r[5] + 0.01 and ce < e
+    # The content: valid glbs, points inside their tile's region.
+    contents = sorted(t for t, v in tiles.items() if v[2])
+    files = []
+    for i, (z, x, y) in enumerate(contents):
+        status, h, glb = server.get(f"/content/{z}/{x}/{y}.glb")
+        assert status == 200 and h["content-type"] == "model/gltf-binary", (z, x, y)
+        f = tmp_path / f"implicit-{i}.glb"
+        f.write_bytes(glb)
+        files.append(f)
+    assert server.get("/datasets/demo/content/%d/%d/%d.glb" % contents[-1])[2] == files[-1].read_bytes()
+    decoded = {}
+    for t, f in zip(contents, validate_content(files)):
+        doc, binary = parse_glb(f.read_bytes())
+        if "meshes" not in doc:
+            decoded[t] = {}
+            continue
+        ecef, _ = glb_points(doc, binary)
+        lon, lat, h = ecef_to_ll.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
+        r = tiles[t][0]
+        lon, lat = np.radians(lon), np.radians(lat)
+        assert lon.min() >= r[0] and lon.max() <= r[2] and lat.min() >= r[1] and lat.max() <= r[3], t
+        assert h.min() >= r[4] - 0.01 and h.max() <= r[5] + 0.01, t
+        _, ids, count, cols = metadata(doc, binary)
+        tree_of = cols["id"][:count][ids.astype(int)]
+        decoded[t] = {int(i): ecef[tree_of == i] for i in cols["id"][:count]}
+    # Each tree in one leaf, and the same trees with the same points as the XYZ leaves.
+    implicit_trees = {}
+    for t in contents:
+        if t[0] == leaf:
+            assert not set(decoded[t]) & set(implicit_trees), "a tree in two leaves"
+            implicit_trees.update(decoded[t])
+    explicit = json.loads(server.get("/tileset.json?tiling=explicit")[2])
+    xyz_trees = {}
+    for leaf_node in walk(explicit["root"]):
+        doc, binary = parse_glb(decode_glbs([write(tmp_path / "x.glb", server.get("/" + leaf_node["content"]["uri"])[2])])[0].read_bytes())
+        if "meshes" in doc:
+            ecef, _ = glb_points(doc, binary)
+            _, ids, count, cols = metadata(doc, binary)
+            tree_of = cols["id"][:count][ids.astype(int)]
+            xyz_trees.update({int(i): ecef[tree_of == i] for i in cols["id"][:count]})
+    assert set(implicit_trees) == set(xyz_trees) and len(xyz_trees) >= 10
+    for i, pts in implicit_trees.items():
+        assert len(pts) == len(xyz_trees[i]) and near(pts, xyz_trees[i], 0.021), i
+    # Levels above the leaves: the trees of the tiles below, fewer points, the same ones.
+    for (z, x, y) in contents:
+        if z == leaf:
+            continue
+        below = {}
+        for c in [(z + 1, 2 * x + dx, 2 * y + dy) for dx in (0, 1) for dy in (0, 1)]:
+            below.update(decoded.get(c, {}))
+        assert set(decoded[(z, x, y)]) == set(below), (z, x, y)
+        for i, pts in decoded[(z, x, y)].items():
+            assert len(pts) < len(below[i]) and near(pts, below[i], 0.021), i
+    # Errors: a subtree off the subtree levels or outside the data, a wrong extension,
+    # content above the levels of detail.
+    assert json.loads(server.get("/subtrees/1/0/0.subtree")[2])["error"] == "zoom_out_of_range"
+    assert json.loads(server.get("/subtrees/3/0/0.subtree")[2])["error"] == "outside_data"
+    assert json.loads(server.get("/subtrees/0/0/0.glb")[2])["error"] == "unknown_format"
+    assert json.loads(server.get("/content/15/0/0.glb")[2])["error"] == "zoom_out_of_range"
+    assert json.loads(server.get("/tileset.json?tiling=octree")[2])["error"] == "invalid_query"
+
+
+def write(path, data):
+    path.write_bytes(data)
+    return path
+
+
+def test_tileset(server, demo_region, tmp_path):
+    status, headers, body = server.get("/tileset.json?tiling=explicit")
     assert status == 200 and headers["content-type"] == "application/json"
     ts = json.loads(body)
     assert ts["geometricError"] > ts["root"]["geometricError"]
-    assert ts["root"]["refine"] == "ADD"
+    assert ts["root"]["refine"] == "REPLACE"
     assert "transform" not in ts["root"]
-    status, _, named = server.get("/datasets/demo/tileset.json")
+    status, _, named = server.get("/datasets/demo/tileset.json?tiling=explicit")
     assert status == 200 and json.loads(named) == ts
     # Every content URI resolves (relative to the tileset, both routes) to a valid glb whose
     # points lie inside the leaf's region; each tree appears in one leaf only.
@@ -387,49 +624,85 @@ def test_bench_formats_reports_every_format(demo_data, tmp_path):
                          timeout=600, env={**os.environ, "TREEON_LOG": "warn"}).stdout
     m = re.search(r"(\d+) content tiles, (\d+) trees, (\d+) points", out)
     assert m and int(m.group(1)) >= 4 and int(m.group(2)) >= 1, out
-    rows = {r.split("|")[1].strip(): r.split("|")[2:6] for r in out.splitlines() if r.startswith("| ") and "---" not in r}
-    for fmt in ["las", "laz", "las?crs=4978", "laz?crs=4978", "glb", "json", "json?geometry=crown"]:
+    table, levels = out.split("\n\n")[1:3]
+    rows = {r.split("|")[1].strip(): r.split("|")[2:6] for r in table.splitlines() if r.startswith("| ") and "---" not in r}
+    served = "glb (as served: the leaves thinned to 0.4 m)"
+    for fmt in ["las", "laz", "las?crs=4978", "laz?crs=4978", "glb (every point)", served, "json", "json?geometry=crown"]:
         assert fmt in rows, out
         assert float(rows[fmt][1]) > 0, (fmt, rows[fmt])
     per_tree = {k: float(v[1]) for k, v in rows.items() if k != "format"}
-    # The compressed and quantized formats are smaller than plain LAS.
-    assert per_tree["laz"] < per_tree["las"] and per_tree["glb"] < per_tree["las"]
+    # The compressed and quantized formats are smaller than plain LAS; the served glb
+    # (thinned) smaller than every point's.
+    assert per_tree["laz"] < per_tree["las"] and per_tree["glb (every point)"] < per_tree["las"]
+    assert per_tree[served] < per_tree["glb (every point)"]
+    # The levels: every tree at every level, fewer points and bytes per level up.
+    lv = [[c.strip() for c in r.split("|")[1:-1]] for r in levels.splitlines()[2:]]
+    assert [int(r[0]) for r in lv] == [18, 17, 16] and [float(r[1]) for r in lv] == [0.4, 0.8, 1.6]
+    assert len({r[3] for r in lv}) == 1 and int(lv[0][3]) == int(m.group(2))
+    points, size = [float(r[4]) for r in lv], [float(r[5]) for r in lv]
+    assert points[0] > points[1] > points[2] > 0 and size[0] > size[1] > size[2] > 0
+    assert size[0] == per_tree[served]
 
 
 def check_tileset(server, prefix, tmp_path):
     """Fetches {prefix}tileset.json, checks its rules, validates and decodes every content
-    tile (points inside the leaf's region, each tree in one leaf); returns (leaves, trees)."""
-    status, headers, body = server.get(prefix + "tileset.json")
+    tile (points inside the tile's region, each tree in one leaf; a tile above the leaves
+    holds the trees of the leaves under it, each a subset of its points there, fewer per
+    level up); returns (leaves, trees)."""
+    status, headers, body = server.get(prefix + "tileset.json?tiling=explicit")
     assert status == 200 and headers["content-type"] == "application/json"
     ts = json.loads(body)
     assert ts["asset"]["version"] == "1.1"
-    leaves = walk(ts["root"])
-    seen, files = set(), []
-    for i, leaf in enumerate(leaves):
-        path = urllib.parse.urljoin(prefix + "tileset.json", leaf["content"]["uri"])
+    contents = []
+    leaves = walk(ts["root"], contents=contents)
+    seen, files, decoded = set(), [], {}
+    uris = [node["content"]["uri"] for node in contents]
+    for i, uri in enumerate(uris):
+        path = urllib.parse.urljoin(prefix + "tileset.json?tiling=explicit", uri)
         status, headers, glb = server.get(path)
         assert status == 200 and headers["content-type"] == "model/gltf-binary", path
-        f = tmp_path / ("leaf-%d.glb" % i)
+        assert int(headers["x-treeon-trees"]) >= 0
+        f = tmp_path / ("content-%d.glb" % i)
         f.write_bytes(glb)
         files.append(f)
-        doc, binary = parse_glb(glb)
+    plain = validate_content(files)
+    for node, uri, f in zip(contents, uris, plain):
+        doc, binary = parse_glb(f.read_bytes())
         if "meshes" not in doc:
-            assert headers["x-treeon-trees"] == "0"
+            decoded[uri] = {}
             continue
         ecef, _ = glb_points(doc, binary)
         lon, lat, h = ecef_to_ll.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
-        w, s, e, n, lo, hi = leaf["boundingVolume"]["region"]
+        w, s_, e, n, lo, hi = node["boundingVolume"]["region"]
         lon, lat = np.radians(lon), np.radians(lat)
-        assert lon.min() >= w and lon.max() <= e and lat.min() >= s and lat.max() <= n, path
-        assert h.min() >= lo - 0.01 and h.max() <= hi + 0.01, (path, h.min(), h.max(), lo, hi)
+        assert lon.min() >= w and lon.max() <= e and lat.min() >= s_ and lat.max() <= n, uri
+        assert h.min() >= lo - 0.01 and h.max() <= hi + 0.01, (uri, h.min(), h.max(), lo, hi)
         fid, ids, count, cols = metadata(doc, binary)
-        assert fid["featureCount"] == count == int(headers["x-treeon-trees"])
+        assert fid["featureCount"] == count
         assert sorted(np.unique(ids).astype(int).tolist()) == list(range(count))
-        tree_ids = set(cols["id"][:count].tolist())
-        assert not tree_ids & seen, "a tree in two leaves"
-        seen |= tree_ids
-    for rep in validate(files):
-        assert rep["numErrors"] == 0, rep
+        tree_of_point = cols["id"][:count][ids.astype(int)]
+        decoded[uri] = {int(t): ecef[tree_of_point == t] for t in cols["id"][:count]}
+        if node in leaves:
+            tree_ids = set(decoded[uri])
+            assert not tree_ids & seen, "a tree in two leaves"
+            seen |= tree_ids
+    # Levels of detail: a tile's trees are its leaves' (every one with a point at the
+    # level), each a subset of the tree's points one level down, with fewer points.
+    levels = 0
+    for node in contents:
+        kids = [c for c in node.get("children", []) if "content" in c]
+        if not kids:
+            continue
+        levels += 1
+        below = {}
+        for c in kids:
+            below.update(decoded[c["content"]["uri"]])
+        here = decoded[node["content"]["uri"]]
+        assert set(here) <= set(below) and len(here) >= 0.5 * len(below), node["content"]["uri"]
+        for t, pts in here.items():
+            # Each tile snaps positions to its own 1 cm grid.
+            assert len(pts) < len(below[t]) and near(pts, below[t], 0.021), t
+    assert levels >= 1, "no level of detail above the leaves"
     return leaves, seen
 
 

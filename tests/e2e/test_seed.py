@@ -16,7 +16,7 @@ import laspy
 import pytest
 
 from conftest import BIN, start_server
-from test_formats import validate
+from test_formats import validate_content
 
 # The demo region at zoom 19 is 121 tiles (at 18: 36), each a fraction of a second with
 # the stand-in: long enough to be killed halfway.
@@ -83,12 +83,17 @@ def test_seed_fills_the_cache_the_server_then_hits(data):
     r = report(run("seed", "--formats", "glb,laz,json", data_dir=data))
     assert r["tiles"] == total and r["computed"] == total and r["failed"] == 0
     assert r["trees"] > 0
-    rows = index_rows(data)
-    assert len(rows) == len(set(rows)) == 3 * total
+    every = index_rows(data)
+    assert len(every) == len(set(every))
+    # The three formats of each tile, and the leaves' level-of-detail tiles (internal
+    # entries the glbs above the leaves are made of).
+    rows = [r for r in every if r[3] != "lod"]
+    assert len(rows) == 3 * total
+    assert {r[:3] for r in every if r[3] == "lod"} == {r[:3] for r in rows if r[0] == 18}
     # A second run finds everything and computes nothing.
     again = report(run("seed", "--formats", "glb,laz,json", data_dir=data))
     assert (again["computed"], again["skipped"]) == (0, total)
-    assert len(index_rows(data)) == 3 * total
+    assert len(index_rows(data)) == len(every)
     # The server answers every seeded tile from the cache, and the bytes read back.
     s = start_server(data)
     try:
@@ -241,14 +246,13 @@ def test_export_writes_a_static_folder(data, tmp_path):
     assert uris and all((out / u).is_file() for u in uris), "every content URI resolves"
     glbs = sorted(out.rglob("*.glb"))
     assert len(glbs) == len(uris)
-    reports = validate(glbs[:8])
-    assert all(rep["numErrors"] == 0 for rep in reports), reports
+    validate_content(glbs[:8])
     for f in sorted(out.rglob("*.laz"))[:5]:
         check_blob("laz", f.read_bytes())
     # The same bytes as the server's, and the same tileset for the whole dataset.
     s = start_server(data, args=["--cache-index", "off"])
     try:
-        _, _, served = s.get("/tileset.json")
+        _, _, served = s.get("/tileset.json?tiling=explicit")  # what an export writes
         assert json.loads(served) == ts
         z, x, y = uris[0].removeprefix("trees/").removesuffix(".glb").split("/")
         _, _, body = s.get(f"/trees/{z}/{x}/{y}.glb")

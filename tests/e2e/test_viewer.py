@@ -49,12 +49,12 @@ def demo(viewer_server):
 @pytest.fixture(scope="module")
 def inventory(viewer_server):
     """Every tree of the tileset's content tiles, from their GeoJSON inventories."""
-    status, ts = viewer_server.get_json("/tileset.json")
+    status, ts = viewer_server.get_json("/tileset.json?tiling=explicit")
     assert status == 200
     uris = []
 
     def walk(node):
-        if "content" in node:
+        if "content" in node and not node.get("children"):  # the leaves: each tree once
             uris.append(node["content"]["uri"])
         for c in node.get("children", []):
             walk(c)
@@ -350,11 +350,13 @@ def test_viewer_renders_the_trees_in_chromium(viewer_server, inventory, artifact
     assert r["console_errors"] == [] and r["page_errors"] == [] and r["errors_in_page"] == []
     assert r["timings"]["trees_ready_s"] < 300
     # No raster tile deeper than the rasters' resolution was asked for (the viewer
-    # magnifies those), and the trees came from the tileset's content zoom.
+    # magnifies those), and the trees came from the implicit tileset's content zooms (the
+    # levels of detail down to the leaves), found through its subtrees.
     _, body = viewer_server.get_json("/datasets")
     ds = body["datasets"][0]
     assert r["max_zoom"]["ortho"] <= ds["ortho_native_zoom"] and r["max_zoom"]["heights"] <= ds["heights_native_zoom"]
-    assert r["max_zoom"]["trees"] == ds["tileset_zoom"]
+    assert ds["tileset_zoom"] - 2 <= r["max_zoom"]["trees"] <= ds["tileset_zoom"]
+    assert r.get("subtrees", 0) >= 5
 
     trees = np.asarray(Image.open(out / "trees.png").convert("RGB")).astype(int)
     bare = np.asarray(Image.open(out / "bare.png").convert("RGB")).astype(int)

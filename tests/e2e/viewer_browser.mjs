@@ -47,8 +47,11 @@ try {
     const u = req.url();
     if (u.startsWith("data:") || u.startsWith("blob:") || u.startsWith(origin + "/")) {
       // The deepest raster tiles asked for, per route.
-      const m = u.match(/\/(ortho|heights|trees)\/(\d+)\//);
-      if (m) result.max_zoom[m[1]] = Math.max(result.max_zoom[m[1]] ?? 0, Number(m[2]));
+      // The implicit tileset's content is the tree tiles (content/{z}/…: the trees' zoom).
+      const m = u.match(/\/(ortho|heights|trees|content)\/(\d+)\//);
+      const family = m && (m[1] === "content" ? "trees" : m[1]);
+      if (m) result.max_zoom[family] = Math.max(result.max_zoom[family] ?? 0, Number(m[2]));
+      if (/\/subtrees\//.test(u)) result.subtrees = (result.subtrees ?? 0) + 1;
       req.continue();
     } else {
       result.offline_violations.push(u);

@@ -25,8 +25,8 @@ BROWSER = Path(__file__).with_name("viewer_browser.mjs")
 
 
 def content_uris(node):
-    """The content URIs of a tileset node and its descendants."""
-    uris = [node["content"]["uri"]] if "content" in node else []
+    """The content URIs of the leaves under a tileset node (each tree is in one leaf)."""
+    uris = [node["content"]["uri"]] if "content" in node and not node.get("children") else []
     for child in node.get("children", []):
         uris += content_uris(child)
     return uris
@@ -46,7 +46,7 @@ def main():
         timeout=600,
     )
     try:
-        status, tileset = server.get_json("/tileset.json")
+        status, tileset = server.get_json("/tileset.json?tiling=explicit")
         assert status == 200, tileset
         apexes = []
         for uri in content_uris(tileset["root"]):

@@ -33,6 +33,12 @@ fn default_max_crown_radius() -> f64 {
 fn default_max_window_cells() -> u64 {
     16_000_000
 }
+fn default_lod_levels() -> u8 {
+    2
+}
+fn default_point_spacing() -> f64 {
+    0.4
+}
 
 /// One `[[datasets]]` entry of the configuration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,6 +84,13 @@ pub struct DatasetConfig {
     /// open until a tile's window fits.
     #[serde(default = "default_max_window_cells")]
     pub max_window_cells: u64,
+    /// Zoom levels above `tileset_zoom` whose tiles carry thinned trees in the tileset
+    /// (levels of detail; at most down to `min_zoom`).
+    #[serde(default = "default_lod_levels")]
+    pub lod_levels: u8,
+    /// Point spacing of the tileset's leaves, ground metres (doubling per level above).
+    #[serde(default = "default_point_spacing")]
+    pub point_spacing_m: f64,
 }
 
 impl DatasetConfig {
@@ -97,6 +110,8 @@ impl DatasetConfig {
             segmentation: SegmentationParams::default(),
             max_window_cells: default_max_window_cells(),
             ground_window_m: None,
+            lod_levels: default_lod_levels(),
+            point_spacing_m: default_point_spacing(),
         }
     }
 }
@@ -151,6 +166,9 @@ pub struct Dataset {
     /// [`Dataset::map_per_metre`] at the centre of the data (for dataset-wide choices such
     /// as zoom levels; per-tile work asks at the tile).
     pub centre_scale: f64,
+    /// The height range of the implicit tileset's tiles above the content zooms (from the
+    /// rasters' statistics, looked up once: [`crate::implicit`]).
+    pub(crate) coarse_heights: std::sync::Arc<std::sync::OnceLock<(f64, f64)>>,
 }
 
 /// The smallest height raster accepted, cells per side.
@@ -192,6 +210,15 @@ fn check_config(config: &DatasetConfig) -> Result<(), TilesError> {
             format!(
                 "max_crown_radius_m {} must be in (0, 50]",
                 config.max_crown_radius_m
+            ),
+        ));
+    }
+    if !(config.point_spacing_m >= 0.05 && config.point_spacing_m <= 5.0) || config.lod_levels > 6 {
+        return Err(config_error(
+            config,
+            format!(
+                "point_spacing_m {} must be in [0.05, 5] and lod_levels {} at most 6",
+                config.point_spacing_m, config.lod_levels
             ),
         ));
     }
@@ -373,6 +400,7 @@ impl Dataset {
             data_version,
             unit_m,
             centre_scale: scale,
+            coarse_heights: Default::default(),
         })
     }
 
@@ -387,6 +415,13 @@ impl Dataset {
             .tileset_zoom
             .unwrap_or(18)
             .clamp(self.config.min_zoom, self.config.max_zoom)
+    }
+
+    /// Levels of detail above the tileset's leaves: `lod_levels`, at most down to `min_zoom`.
+    pub fn lod_levels(&self) -> u8 {
+        self.config
+            .lod_levels
+            .min(self.tileset_zoom() - self.config.min_zoom)
     }
 
     /// Width of the ground-estimating opening for DSM-only datasets, metres.

@@ -81,6 +81,12 @@ pub enum TilesError {
     /// Another encoder failed.
     #[error("encoding {0}")]
     Encode(String),
+    /// The meshopt vertex codec failed (glb content).
+    #[error("meshopt vertex encoding")]
+    Meshopt(#[source] meshopt::Error),
+    /// A stored level-of-detail tile ([`crate::lod::LodTile`]) could not be read.
+    #[error("level-of-detail tile: {0}")]
+    LodTile(String),
 }
 
 /// An error's message followed by its sources': `a: b: c` (errors keep the error they come

@@ -2,9 +2,10 @@
 //!
 //! - Positions in ECEF (EPSG:4978, see [`crate::crs::to_ecef`] for the heights), stored
 //!   relative to the points' centre and quantized to normalized SHORTs
-//!   (`KHR_mesh_quantization`); the node's `translation` carries the centre and its `scale`
-//!   the half extent, so the dequantized position is `translation + scale · q / 32767`. No
-//!   `RTC_CENTER` and no tile transform: the offset lives in the node only.
+//!   (`KHR_mesh_quantization`) in 1 cm steps (coarser only past a 655 m box); the node's
+//!   `translation` carries the centre and its `scale` 32767 steps, so the dequantized
+//!   position is `translation + scale · q / 32767`. No `RTC_CENTER` and no tile transform:
+//!   the offset lives in the node only.
 //! - glTF is y-up and 3D Tiles applies the y-up → z-up rotation to glTF content, so ECEF
 //!   (X, Y, Z) is written as glTF (X, Z, −Y).
 //! - `COLOR_0`: the orthophoto's sRGB converted to linear (glTF colours are linear), as
@@ -15,10 +16,14 @@
 //!   row per tree: `id` (UINT64, the stable tree id), `height_m`, `crown_diameter_m`,
 //!   `isolated` (BOOLEAN), `confidence`.
 //! - An unlit material (`KHR_materials_unlit`): points carry no normals to light.
+//! - The three vertex streams compressed with meshoptimizer's vertex codec
+//!   (`EXT_meshopt_compression`, required; the `meshopt` crate binds the reference
+//!   encoder): their views point into a fallback buffer without bytes, and the extension
+//!   into the GLB buffer. The property table stays uncompressed.
 //!
 //! The JSON is built with `serde_json` (the extension objects are not in `gltf-json`'s
 //! types, and it has no normalized SHORT positions); the binary chunk is laid out by hand:
-//! every buffer view starts on an 8-byte boundary (the metadata spec asks that of property
+//! every buffer view (for compressed ones: its data) starts on an 8-byte boundary (the metadata spec asks that of property
 //! values; glTF asks 4 of vertex data), and each vertex attribute has its own view with a
 //! `byteStride` that is a multiple of 4 (SHORT VEC3 = 6 bytes padded to 8).
 //!
@@ -48,41 +53,63 @@ pub fn srgb_to_linear(c: u8) -> f64 {
     }
 }
 
-/// The quantization of positions: per axis, the centre and the half extent.
+/// The finest quantization step of positions, metres: a finer one holds nothing a viewer
+/// shows (points are tens of centimetres apart) and costs the vertex codec bytes (its
+/// deltas grow with the step count). LAS keeps the full precision.
+const POSITION_STEP_M: f64 = 0.01;
+
+/// The quantization of positions: per axis, the centre and the step; `q · step` spans at
+/// most ±32767 steps (the node's `scale` is `step · 32767`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Quantization {
     pub centre: [f64; 3],
-    pub half: [f64; 3],
+    pub step: [f64; 3],
 }
 
 impl Quantization {
-    /// The box of the points (glTF axes); a flat axis gets a 1 mm half extent (a zero scale
-    /// would make the node's matrix singular).
+    /// The box of the points (glTF axes), in steps of [`POSITION_STEP_M`] or the box's
+    /// half extent / 32767 where that is larger.
     pub fn of(points: &[[f64; 3]]) -> Self {
         let (lo, hi) = crate::las::point_extent(points);
         Self {
             centre: [0, 1, 2].map(|i| (lo[i] + hi[i]) * 0.5),
-            half: [0, 1, 2].map(|i| ((hi[i] - lo[i]) * 0.5).max(1e-3)),
+            step: [0, 1, 2].map(|i| ((hi[i] - lo[i]) * 0.5 / Q).max(POSITION_STEP_M)),
         }
     }
 
     pub fn quantize(&self, p: [f64; 3]) -> [i16; 3] {
         [0, 1, 2].map(|i| {
-            ((p[i] - self.centre[i]) / self.half[i] * Q)
+            ((p[i] - self.centre[i]) / self.step[i])
                 .round()
                 .clamp(-Q, Q) as i16
         })
     }
 
+    /// The node's `scale`: a normalized SHORT's 1.0 in metres.
+    pub fn scale(&self) -> [f64; 3] {
+        self.step.map(|s| s * Q)
+    }
+
     /// What a glTF client computes: `translation + scale · max(q / 32767, −1)`.
     pub fn dequantize(&self, q: [i16; 3]) -> [f64; 3] {
-        [0, 1, 2].map(|i| self.centre[i] + self.half[i] * (q[i] as f64 / Q).max(-1.0))
+        let scale = self.scale();
+        [0, 1, 2].map(|i| self.centre[i] + scale[i] * (q[i] as f64 / Q).max(-1.0))
     }
 
     /// The largest dequantization error per axis: half a step.
     pub fn max_error(&self) -> [f64; 3] {
-        self.half.map(|h| 0.5 * h / Q)
+        self.step.map(|s| 0.5 * s)
     }
+}
+
+/// meshoptimizer's vertex codec over elements of `N` bytes, version 0 (the one
+/// EXT_meshopt_compression specifies).
+fn meshopt_encode<const N: usize>(bytes: &[u8]) -> Result<Vec<u8>, TilesError> {
+    let elements: Vec<[u8; N]> = bytes
+        .chunks_exact(N)
+        .map(|c| c.try_into().expect("N bytes"))
+        .collect();
+    meshopt::encode_vertex_buffer_level(&elements, 2, Some(0)).map_err(TilesError::Meshopt)
 }
 
 /// ECEF (z up) to glTF (y up).
@@ -202,10 +229,33 @@ pub fn encode(out: &TileOutput, dataset_wkt: &str) -> Result<Vec<u8>, TilesError
         }
     }
 
+    // The vertex streams meshopt-compressed into the GLB buffer (0); their uncompressed
+    // views live in the fallback buffer (1), which has no bytes (EXT_meshopt_compression).
     let mut bin = Bin::default();
-    let pos_view = bin.view(&pos, Some(8));
-    let col_view = bin.view(&col, Some(8));
-    let fid_view = bin.view(&fid, Some(4));
+    let mut fallback = 0usize;
+    let mut vertex_view =
+        |bin: &mut Bin, bytes: &[u8], stride: usize| -> Result<usize, TilesError> {
+            let encoded = match stride {
+                8 => meshopt_encode::<8>(bytes)?,
+                _ => meshopt_encode::<4>(bytes)?,
+            };
+            let at = bin.view(&encoded, None);
+            let compressed = bin.views[at].clone();
+            bin.views[at] = json!({
+                "buffer": 1, "byteOffset": fallback, "byteLength": bytes.len(),
+                "byteStride": stride, "target": ARRAY_BUFFER,
+                "extensions": {"EXT_meshopt_compression": {
+                    "buffer": 0, "byteOffset": compressed["byteOffset"],
+                    "byteLength": compressed["byteLength"], "byteStride": stride,
+                    "count": bytes.len() / stride, "mode": "ATTRIBUTES",
+                }}
+            });
+            fallback += bytes.len().next_multiple_of(8);
+            Ok(at)
+        };
+    let pos_view = vertex_view(&mut bin, &pos, 8)?;
+    let col_view = vertex_view(&mut bin, &col, 8)?;
+    let fid_view = vertex_view(&mut bin, &fid, 4)?;
     let rows: Vec<&crate::TileTree> = trees.iter().map(|&t| &out.trees[t]).collect();
     let f32s = |f: &dyn Fn(&crate::TileTree) -> f32| -> Vec<u8> {
         rows.iter().flat_map(|t| f(t).to_le_bytes()).collect()
@@ -232,11 +282,11 @@ pub fn encode(out: &TileOutput, dataset_wkt: &str) -> Result<Vec<u8>, TilesError
 
     let gltf = json!({
         "asset": asset(),
-        "extensionsUsed": ["KHR_mesh_quantization", "KHR_materials_unlit", "EXT_mesh_features", "EXT_structural_metadata"],
-        "extensionsRequired": ["KHR_mesh_quantization"],
+        "extensionsUsed": ["KHR_mesh_quantization", "EXT_meshopt_compression", "KHR_materials_unlit", "EXT_mesh_features", "EXT_structural_metadata"],
+        "extensionsRequired": ["KHR_mesh_quantization", "EXT_meshopt_compression"],
         "scene": 0,
         "scenes": [{"nodes": [0]}],
-        "nodes": [{"mesh": 0, "translation": quant.centre, "scale": quant.half}],
+        "nodes": [{"mesh": 0, "translation": quant.centre, "scale": quant.scale()}],
         "meshes": [{"primitives": [{
             "mode": POINTS,
             "material": 0,
@@ -256,7 +306,10 @@ pub fn encode(out: &TileOutput, dataset_wkt: &str) -> Result<Vec<u8>, TilesError
             {"bufferView": fid_view, "componentType": FLOAT, "count": n, "type": "SCALAR"},
         ],
         "bufferViews": bin.views,
-        "buffers": [{"byteLength": bin.data.len().next_multiple_of(4)}],
+        "buffers": [
+            {"byteLength": bin.data.len().next_multiple_of(4)},
+            {"byteLength": fallback, "extensions": {"EXT_meshopt_compression": {"fallback": true}}},
+        ],
         "extensions": {"EXT_structural_metadata": {"schema": schema(), "propertyTables": [table]}},
     });
     Ok(container(&gltf, &bin.data))
@@ -331,10 +384,29 @@ pub(crate) mod tests {
         out
     }
 
-    fn view<'a>(json: &Value, bin: &'a [u8], i: usize) -> &'a [u8] {
+    /// A buffer view's bytes, decoded by meshoptimizer's decoder where it is compressed.
+    pub(crate) fn view(json: &Value, bin: &[u8], i: usize) -> Vec<u8> {
         let v = &json["bufferViews"][i];
-        let o = v["byteOffset"].as_u64().unwrap() as usize;
-        &bin[o..o + v["byteLength"].as_u64().unwrap() as usize]
+        let at = |v: &Value, k: &str| v[k].as_u64().unwrap() as usize;
+        let Some(m) = v["extensions"].get("EXT_meshopt_compression") else {
+            return bin[at(v, "byteOffset")..at(v, "byteOffset") + at(v, "byteLength")].to_vec();
+        };
+        assert_eq!(v["buffer"], 1);
+        assert_eq!(m["buffer"], 0);
+        assert_eq!(m["mode"], "ATTRIBUTES");
+        let data = &bin[at(m, "byteOffset")..at(m, "byteOffset") + at(m, "byteLength")];
+        assert_eq!(meshopt::decode_vertex_version(data), Some(0));
+        let out: Vec<u8> = match at(m, "byteStride") {
+            8 => meshopt::decode_vertex_buffer::<[u8; 8]>(data, at(m, "count"))
+                .unwrap()
+                .concat(),
+            4 => meshopt::decode_vertex_buffer::<[u8; 4]>(data, at(m, "count"))
+                .unwrap()
+                .concat(),
+            s => panic!("stride {s}"),
+        };
+        assert_eq!(out.len(), at(v, "byteLength"));
+        out
     }
 
     #[test]
@@ -361,9 +433,9 @@ pub(crate) mod tests {
             [4_052_990.123, 4_759_222.456, -1_205_870.789],
         ];
         let q = Quantization::of(&pts);
+        // A 125 m wide tile: 1 cm steps (2 mm would fit its ±32767 steps).
+        assert_eq!(q.step, [POSITION_STEP_M; 3]);
         let bound = q.max_error();
-        // A 125 m wide tile: steps of about 2 mm.
-        assert!(bound.iter().all(|b| *b < 0.002), "{bound:?}");
         for p in pts {
             let back = q.dequantize(q.quantize(p));
             for i in 0..3 {
@@ -375,9 +447,15 @@ pub(crate) mod tests {
                 );
             }
         }
-        // The extremes land on ±32767 exactly.
-        assert_eq!(q.quantize(pts[0])[0], -32767);
-        assert_eq!(q.quantize(pts[1])[0], 32767);
+        // 62.7 m each side of the centre: 6270 steps (one either way by rounding).
+        assert!((q.quantize(pts[0])[0] + 6270).abs() <= 1);
+        assert!((q.quantize(pts[1])[0] - 6270).abs() <= 1);
+        // A box wider than 655 m takes coarser steps, the extremes on ±32767.
+        let wide = [[0.0, 0.0, 0.0], [2_000.0, 1.0, 0.0]];
+        let q = Quantization::of(&wide);
+        assert!((q.step[0] - 1_000.0 / Q).abs() < 1e-12 && q.step[1] == POSITION_STEP_M);
+        assert_eq!(q.quantize(wide[1])[0], 32767);
+        assert_eq!(q.quantize(wide[0])[0], -32767);
     }
 
     #[test]
@@ -385,7 +463,14 @@ pub(crate) mod tests {
         let out = output();
         let glb = encode(&out, "EPSG:31287").unwrap();
         let (json, bin) = parse(&glb);
-        assert_eq!(json["extensionsRequired"], json!(["KHR_mesh_quantization"]));
+        assert_eq!(
+            json["extensionsRequired"],
+            json!(["KHR_mesh_quantization", "EXT_meshopt_compression"])
+        );
+        assert_eq!(
+            json["buffers"][1]["extensions"]["EXT_meshopt_compression"]["fallback"],
+            true
+        );
         let n = out.point_count();
         let acc = &json["accessors"];
         assert_eq!(acc[0]["count"], n);
@@ -397,7 +482,7 @@ pub(crate) mod tests {
         let get3 = |v: &Value| [0, 1, 2].map(|i| v[i].as_f64().unwrap());
         let q = Quantization {
             centre: get3(&node["translation"]),
-            half: get3(&node["scale"]),
+            step: get3(&node["scale"]).map(|s| s / Q),
         };
         let want = crs::to_ecef("EPSG:31287", &out.dataset_points()).unwrap();
         let pos = view(&json, &bin, 0);
@@ -474,12 +559,24 @@ pub(crate) mod tests {
             [false, true, true, false, true, false, true, true, false]
         );
         assert!(meta["schema"]["classes"]["tree"]["properties"]["isolated"]["type"] == "BOOLEAN");
-        // Every buffer view is 8-byte aligned and inside the buffer.
+        // Every buffer view (the compressed ones: their data) is 8-byte aligned and inside
+        // the GLB buffer; the fallback views fit the fallback buffer.
+        let fallback = json["buffers"][1]["byteLength"].as_u64().unwrap();
         for v in json["bufferViews"].as_array().unwrap() {
+            let (v, len) = match v["extensions"].get("EXT_meshopt_compression") {
+                Some(m) => {
+                    let end = v["byteOffset"].as_u64().unwrap() + v["byteLength"].as_u64().unwrap();
+                    assert!(end <= fallback);
+                    (m, bin.len())
+                }
+                None => (v, bin.len()),
+            };
             let o = v["byteOffset"].as_u64().unwrap() as usize;
             assert_eq!(o % 8, 0);
-            assert!(o + v["byteLength"].as_u64().unwrap() as usize <= bin.len());
+            assert!(o + v["byteLength"].as_u64().unwrap() as usize <= len);
         }
+        // Compressed: the vertex data takes fewer bytes than its 20 per point.
+        assert!(bin.len() < 20 * n, "{} bytes for {n} points", bin.len());
     }
 
     #[test]

@@ -20,7 +20,9 @@ mod error;
 pub mod eval;
 pub mod geojson;
 pub mod glb;
+pub mod implicit;
 pub mod las;
+pub mod lod;
 pub mod pipeline;
 pub mod raster;
 pub mod segment;
@@ -32,9 +34,10 @@ pub use area::Area;
 pub use dataset::{Dataset, DatasetConfig, TreeSelection};
 pub use error::{TilesError, chain as error_chain};
 pub use pipeline::{
-    StageTimings, TileOutput, TileTree, area_inputs, compute_tile, detect_trees, tile_trees,
+    StageTimings, TileOutput, TileTree, area_inputs, compute_tile, compute_tile_in, detect_trees,
+    tile_trees,
 };
-pub use tile::{Bounds, TileId};
+pub use tile::{Bounds, TileId, Tiling};
 
 /// GDAL set up for a server: its own messages (its `ERROR 1: …` and `Warning 1: …` lines
 /// on stderr) go to the log, in the log's format, under target `gdal` — failures that

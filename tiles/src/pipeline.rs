@@ -7,10 +7,11 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use treeon_model::{HeightPatch, Reconstructor, TreeCloud, TreeInput};
 
-use crate::crs::{self, WEB_MERCATOR};
+use crate::crs::{self, WEB_MERCATOR, WGS84};
 use crate::dataset::{Dataset, Heights, TreeSelection};
 use crate::raster::Grid;
 use crate::segment::{self, Segment};
+use crate::tile::Tiling;
 use crate::{Bounds, TileId, TilesError};
 
 /// One tree of a tile, in the dataset CRS.
@@ -49,6 +50,16 @@ pub struct StageTimings {
     /// The reconstructor's post-processing: top-K, densification, colours, normals (zero
     /// for models that report none, such as the geometric stand-in).
     pub densify: Duration,
+}
+
+impl std::ops::AddAssign for StageTimings {
+    fn add_assign(&mut self, o: StageTimings) {
+        self.read += o.read;
+        self.segment += o.segment;
+        self.prepare += o.prepare;
+        self.infer += o.infer;
+        self.densify += o.densify;
+    }
 }
 
 /// The trees of a tile with their clouds (same order), in the dataset CRS.
@@ -433,17 +444,19 @@ pub fn area_inputs(
 fn owned_trees(
     ds: &Dataset,
     tile: TileId,
+    tiling: Tiling,
     out: &mut TileOutput,
 ) -> Result<Option<(Grid, Vec<Segment>)>, TilesError> {
     // Plain spherical math first: a tile far away may lie outside the dataset CRS's domain,
     // where PROJ cannot transform it at all.
-    if !tile
-        .lonlat_bounds()
-        .intersects(&ds.bounds_lonlat.expand(0.01))
-    {
+    let degrees = tile.bounds_deg(tiling);
+    if !degrees.intersects(&ds.bounds_lonlat.expand(0.01)) {
         return Ok(None);
     }
-    let bounds = crs::transform_bounds(WEB_MERCATOR, &ds.wkt, tile.mercator_bounds())?;
+    let bounds = match tiling {
+        Tiling::Mercator => crs::transform_bounds(WEB_MERCATOR, &ds.wkt, tile.mercator_bounds())?,
+        Tiling::Geographic => crs::transform_bounds(WGS84, &ds.wkt, degrees)?,
+    };
     out.bounds = Some(bounds);
     if !bounds.intersects(&ds.bounds) {
         return Ok(None);
@@ -463,14 +476,23 @@ fn owned_trees(
         return Ok(None);
     };
 
-    // The tile owns the trees whose apex lies in it (in web mercator).
+    // The tile owns the trees whose apex lies in it (in web mercator, or in degrees).
     let t1 = Instant::now();
-    let mut mercator: Vec<(f64, f64)> = found.iter().map(|f| (f.tree.x, f.tree.y)).collect();
-    crs::transform_points(&ds.wkt, WEB_MERCATOR, &mut mercator)?;
+    let mut apexes: Vec<(f64, f64)> = found.iter().map(|f| (f.tree.x, f.tree.y)).collect();
+    let owns: fn(&TileId, f64, f64) -> bool = match tiling {
+        Tiling::Mercator => {
+            crs::transform_points(&ds.wkt, WEB_MERCATOR, &mut apexes)?;
+            TileId::owns
+        }
+        Tiling::Geographic => {
+            crs::transform_points(&ds.wkt, WGS84, &mut apexes)?;
+            TileId::owns_deg
+        }
+    };
     let (segs, trees): (Vec<Segment>, Vec<TileTree>) = found
         .into_iter()
-        .zip(&mercator)
-        .filter(|(_, m)| tile.owns(m.0, m.1))
+        .zip(&apexes)
+        .filter(|(_, m)| owns(&tile, m.0, m.1))
         .map(|(f, _)| (f.seg, f.tree))
         .unzip();
     out.timings.segment += t1.elapsed();
@@ -485,21 +507,31 @@ pub fn tile_trees(ds: &Dataset, tile: TileId) -> Result<TileOutput, TilesError> 
         tile: Some(tile),
         ..Default::default()
     };
-    owned_trees(ds, tile, &mut out)?;
+    owned_trees(ds, tile, Tiling::Mercator, &mut out)?;
     Ok(out)
 }
 
-/// Computes the trees of one tile. A tile outside the dataset gives an empty output.
+/// Computes the trees of one XYZ tile. A tile outside the dataset gives an empty output.
 pub fn compute_tile(
     ds: &Dataset,
     tile: TileId,
+    model: &dyn Reconstructor,
+) -> Result<TileOutput, TilesError> {
+    compute_tile_in(ds, tile, Tiling::Mercator, model)
+}
+
+/// Computes the trees of one tile of `tiling`.
+pub fn compute_tile_in(
+    ds: &Dataset,
+    tile: TileId,
+    tiling: Tiling,
     model: &dyn Reconstructor,
 ) -> Result<TileOutput, TilesError> {
     let mut out = TileOutput {
         tile: Some(tile),
         ..Default::default()
     };
-    let Some((chm, segs)) = owned_trees(ds, tile, &mut out)? else {
+    let Some((chm, segs)) = owned_trees(ds, tile, tiling, &mut out)? else {
         return Ok(out);
     };
     let t2 = Instant::now();

@@ -415,6 +415,15 @@ impl RasterSource {
         GdalDataset::open(&self.path).map_err(self.gdal("cannot be opened any more".into()))
     }
 
+    /// Band 1's minimum and maximum where GDAL holds them already (statistics in the file
+    /// or its `.aux.xml`; nothing is computed); `None` otherwise or on any error.
+    pub fn cached_min_max(&self) -> Option<(f64, f64)> {
+        let ds = self.handle().ok()?;
+        let band = ds.rasterband(1).ok()?;
+        let s = band.get_statistics(false, true).ok()??;
+        (s.min.is_finite() && s.max.is_finite() && s.min <= s.max).then_some((s.min, s.max))
+    }
+
     /// Whole-cell window (col, row, width, height) covering `b`, clipped to the raster.
     fn window(&self, b: Bounds) -> Option<(usize, usize, usize, usize)> {
         let (px, py) = self.pixel_size();

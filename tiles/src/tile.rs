@@ -180,6 +180,50 @@ impl TileId {
     }
 }
 
+/// How a tile's (z, x, y) divide the earth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Tiling {
+    /// XYZ web mercator (`y` from the north): the tile routes, seeding, the explicit
+    /// tileset.
+    #[default]
+    Mercator,
+    /// The quadtree of 3D Tiles implicit tiling over one geographic root (longitude −180 to
+    /// 180°, latitude −90 to 90°; `y` from the south): the implicit tileset's content,
+    /// whose tiles are exactly the regions a client subdivides.
+    Geographic,
+}
+
+impl TileId {
+    /// Bounds in WGS84 longitude/latitude degrees in `tiling`.
+    pub fn bounds_deg(&self, tiling: Tiling) -> Bounds {
+        match tiling {
+            Tiling::Mercator => self.lonlat_bounds(),
+            Tiling::Geographic => {
+                let n = (1u64 << self.z) as f64;
+                let (w, s) = (360.0 / n, 180.0 / n);
+                Bounds::new(
+                    -180.0 + self.x as f64 * w,
+                    -90.0 + self.y as f64 * s,
+                    -180.0 + (self.x + 1) as f64 * w,
+                    -90.0 + (self.y + 1) as f64 * s,
+                )
+            }
+        }
+    }
+
+    /// `true` when this geographic tile owns the point (degrees): west and south edges
+    /// belong to it, so every point has exactly one tile.
+    pub fn owns_deg(&self, lon: f64, lat: f64) -> bool {
+        let b = self.bounds_deg(Tiling::Geographic);
+        let east_end = self.x + 1 == 1 << self.z;
+        let north_end = self.y + 1 == 1 << self.z;
+        lon >= b.min_x
+            && (lon < b.max_x || east_end && lon <= b.max_x)
+            && lat >= b.min_y
+            && (lat < b.max_y || north_end && lat <= b.max_y)
+    }
+}
+
 /// WGS84 degrees to spherical web-mercator metres; latitudes past the mercator square
 /// (±85.0511°) land on its edge.
 pub fn lonlat_to_mercator(lon: f64, lat: f64) -> (f64, f64) {
@@ -200,6 +244,34 @@ pub fn mercator_to_lonlat(mx: f64, my: f64) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn geographic_tiles_halve_in_degrees_and_own_each_point_once() {
+        let root = TileId { z: 0, x: 0, y: 0 };
+        assert_eq!(
+            root.bounds_deg(Tiling::Geographic),
+            Bounds::new(-180.0, -90.0, 180.0, 90.0)
+        );
+        let t = TileId { z: 2, x: 2, y: 3 };
+        assert_eq!(
+            t.bounds_deg(Tiling::Geographic),
+            Bounds::new(0.0, 45.0, 90.0, 90.0)
+        );
+        // Shared edges: the east and north neighbours own them.
+        let (a, b) = (TileId { z: 1, x: 0, y: 0 }, TileId { z: 1, x: 1, y: 0 });
+        assert!(!a.owns_deg(0.0, -10.0) && b.owns_deg(0.0, -10.0));
+        assert!(b.owns_deg(180.0, -10.0) && TileId { z: 1, x: 1, y: 1 }.owns_deg(20.0, 90.0));
+        let all: Vec<TileId> = (0..4)
+            .flat_map(|x| (0..4).map(move |y| TileId { z: 2, x, y }))
+            .collect();
+        for (lon, lat) in [(16.57, 48.57), (0.0, 0.0), (-180.0, -90.0), (179.9, 45.0)] {
+            assert_eq!(
+                all.iter().filter(|t| t.owns_deg(lon, lat)).count(),
+                1,
+                "{lon},{lat}"
+            );
+        }
+    }
 
     #[test]
     fn covering_selects_the_overlapped_tiles() {

@@ -3,31 +3,34 @@
 //! - Leaves are the dataset's tiles at the content zoom ([`Dataset::tileset_zoom`]) that
 //!   hold height data; each has content `trees/{z}/{x}/{y}.glb` (relative to the tileset,
 //!   so `/tileset.json` and `/datasets/{name}/tileset.json` both resolve to their own tile
-//!   routes). A tree belongs to the one tile that holds its apex, so with `refine: "ADD"`
-//!   every tree is drawn once.
+//!   routes). A tree belongs to the one tile that holds its apex.
 //! - Inner nodes are the XYZ ancestors of the leaves, up to the deepest tile that holds
-//!   them all (the root), with children only where some leaf lies below; they have no
-//!   content.
-//! - Bounding volumes are `region`s (radians, metres). A leaf's is its tile's footprint
-//!   widened by the reach of a reconstructed tree past its apex's tile (2 × the dataset's
-//!   `max_crown_radius_m`, the same margin the tile pipeline reads), with the heights of the
+//!   them all (the root), with children only where some leaf lies below. Those within
+//!   [`Dataset::lod_levels`] of the leaves have content too: their leaves' trees thinned
+//!   ([`crate::lod`]); `refine: "REPLACE"` everywhere, so a tree is drawn at one level at a
+//!   time.
+//! - Bounding volumes are `region`s (radians, metres). A leaf's is its tile widened by the
+//!   reach of a reconstructed tree past its apex's tile (2 × the dataset's
+//!   `max_crown_radius_m`, the same margin the tile pipeline reads; [`Region::of_tile`]),
+//!   with the heights of the
 //!   height rasters inside that footprint (DSM maximum, minimum of DSM and DTM; 0 to the CHM
 //!   maximum for CHM datasets), widened by one `max_crown_radius_m` up and down. Heights
 //!   are the rasters' values taken as heights above the WGS84 ellipsoid, as in the glb
 //!   content (no geoid model is applied; see [`crate::crs::to_ecef`]). An inner node's
 //!   region is the union of its children's, so it contains them.
-//! - `geometricError`: 0 at the leaves, which hold every point. A node without content
-//!   stands for its subtree thinned to a 16 × 16 grid of points per tile (the coarsest level
-//!   a point-cloud level-of-detail pyramid would carry), so its error is that grid's point
-//!   spacing: the tile's ground width / 16, which halves from level to level: strictly
-//!   decreasing toward the leaves.
+//! - `geometricError`: a node with content has its point spacing (`point_spacing_m` at the
+//!   leaves, doubling per level up). A node without content stands for its subtree thinned
+//!   to a 16 × 16 grid of points per tile, so its error is that grid's point spacing: the
+//!   tile's ground width / 16, which halves from level to level: strictly decreasing toward
+//!   the leaves.
 
 use std::collections::{BTreeMap, BTreeSet};
 
 use serde_json::{Value, json};
 
-use crate::crs::{self, WEB_MERCATOR, WGS84};
+use crate::crs::{self, WEB_MERCATOR};
 use crate::dataset::Heights;
+use crate::lod::LodSpec;
 use crate::raster::Grid;
 use crate::{Bounds, Dataset, TileId, TilesError};
 
@@ -46,6 +49,32 @@ pub struct Region {
 }
 
 impl Region {
+    /// The region of XYZ tile `t` widened by `reach_m` ground metres on every side (through
+    /// web mercator's scale at the tile's poleward edge, the largest in it), from `min_h` to
+    /// `max_h`: the box of every point within `reach_m` of the tile.
+    pub fn of_tile(t: TileId, reach_m: f64, min_h: f64, max_h: f64) -> Region {
+        let m = t.mercator_bounds();
+        let (_, lat_s) = crate::tile::mercator_to_lonlat(0.0, m.min_y);
+        let (_, lat_n) = crate::tile::mercator_to_lonlat(0.0, m.max_y);
+        let poleward = lat_s.abs().max(lat_n.abs()).min(89.0).to_radians();
+        let b = m.expand(reach_m / poleward.cos());
+        let (w, s) = crate::tile::mercator_to_lonlat(b.min_x, b.min_y);
+        let (e, n) = crate::tile::mercator_to_lonlat(b.max_x, b.max_y);
+        Region::of_degrees(Bounds::new(w, s, e, n), min_h, max_h)
+    }
+
+    /// The region of `ll` (degrees) from `min_h` to `max_h`.
+    pub fn of_degrees(ll: Bounds, min_h: f64, max_h: f64) -> Region {
+        Region {
+            west: ll.min_x.to_radians(),
+            south: ll.min_y.to_radians(),
+            east: ll.max_x.to_radians(),
+            north: ll.max_y.to_radians(),
+            min_h,
+            max_h,
+        }
+    }
+
     fn union(&self, o: &Region) -> Region {
         Region {
             west: self.west.min(o.west),
@@ -76,8 +105,17 @@ pub fn inner_error(z: u8, lat_deg: f64) -> f64 {
     TileId::size_m(z) * lat_deg.to_radians().cos() / INNER_GRID
 }
 
+/// The geometric error of a tile at zoom `z`: its content's point spacing; above the
+/// content, [`inner_error`], never below twice the shallowest content's.
+pub(crate) fn geometric_error(spec: &LodSpec, z: u8, lat_deg: f64) -> f64 {
+    match spec.level(z) {
+        Some(level) => spec.spacing(level),
+        None => inner_error(z, lat_deg).max(2.0 * spec.spacing(spec.levels)),
+    }
+}
+
 /// Smallest and largest finite value of some grids (`None` when all are nodata).
-fn min_max<'a>(grids: impl IntoIterator<Item = &'a Grid>) -> Option<(f64, f64)> {
+pub(crate) fn min_max<'a>(grids: impl IntoIterator<Item = &'a Grid>) -> Option<(f64, f64)> {
     let mut mm: Option<(f64, f64)> = None;
     for v in grids.into_iter().flat_map(|g| &g.data) {
         if v.is_finite() {
@@ -134,17 +172,9 @@ fn leaves(ds: &Dataset, z: u8) -> Result<BTreeMap<TileId, Region>, TilesError> {
             let Some((lo, hi)) = heights_in(ds, footprint)? else {
                 continue;
             };
-            let ll = crs::transform_bounds(&ds.wkt, WGS84, footprint)?;
             out.insert(
                 tile,
-                Region {
-                    west: ll.min_x.to_radians(),
-                    south: ll.min_y.to_radians(),
-                    east: ll.max_x.to_radians(),
-                    north: ll.max_y.to_radians(),
-                    min_h: lo - vertical,
-                    max_h: hi + vertical,
-                },
+                Region::of_tile(tile, reach, lo - vertical, hi + vertical),
             );
         }
     }
@@ -232,25 +262,26 @@ pub fn tileset_where(
             children.entry(parent(t)).or_default().push(t);
         }
     }
+    let spec = LodSpec::of(ds);
     fn node(
         t: TileId,
-        cz: u8,
+        spec: &LodSpec,
         lat: f64,
         regions: &BTreeMap<TileId, Region>,
         children: &BTreeMap<TileId, Vec<TileId>>,
     ) -> Value {
         let mut n = json!({
             "boundingVolume": regions[&t].to_json(),
-            "refine": "ADD",
+            "refine": "REPLACE",
         });
-        if t.z == cz {
-            n["geometricError"] = json!(0.0);
+        n["geometricError"] = json!(geometric_error(spec, t.z, lat));
+        if spec.level(t.z).is_some() {
             n["content"] = json!({"uri": content_uri(t)});
-        } else {
-            n["geometricError"] = json!(inner_error(t.z, lat));
+        }
+        if t.z < spec.leaf_zoom {
             n["children"] = children[&t]
                 .iter()
-                .map(|&c| node(c, cz, lat, regions, children))
+                .map(|&c| node(c, spec, lat, regions, children))
                 .collect();
         }
         n
@@ -259,7 +290,7 @@ pub fn tileset_where(
         "asset": {"version": "1.1", "tilesetVersion": version,
                   "generator": format!("treeon {}", env!("CARGO_PKG_VERSION"))},
         "geometricError": inner_error(root.z.saturating_sub(1), lat),
-        "root": node(root, cz, lat, &regions, &children),
+        "root": node(root, &spec, lat, &regions, &children),
     }))
 }
 

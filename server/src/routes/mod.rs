@@ -1,6 +1,7 @@
 //! The router: every route family's routes, the fallbacks and the layers, in one place.
 //!
-//! Families, one module each: [`trees`] (tree tiles), [`tileset`] (3D Tiles), [`rasters`]
+//! Families, one module each: [`trees`] (tree tiles), [`tileset`] (3D Tiles), [`implicit`]
+//! (the implicit tileset's content and subtrees), [`rasters`]
 //! (the viewer's orthophoto and height tiles), [`ops`] (health, readiness, metrics,
 //! datasets, OpenAPI), [`admin`] (purge) and [`viewer`] (the map page's files).
 
@@ -24,6 +25,7 @@ use crate::state::SharedState;
 pub mod admin;
 mod compute;
 mod extract;
+mod implicit;
 mod ops;
 mod rasters;
 mod represent;
@@ -47,7 +49,7 @@ pub fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
         vec![admin],
     ]
     .into_iter()
-    .chain([viewer::routes(), rasters::routes()])
+    .chain([viewer::routes(), rasters::routes(), implicit::routes()])
     .flatten()
     .collect()
 }

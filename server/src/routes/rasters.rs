@@ -12,10 +12,8 @@
 
 use std::sync::Arc;
 
-use axum::body::Body;
 use axum::extract::State;
-use axum::http::{HeaderName, HeaderValue, header};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use axum::routing::{MethodRouter, get};
 use treeon_cache::{CacheKey, Entry};
 use treeon_tiles::warp::{self, ImageFormat, Surface};
@@ -23,8 +21,8 @@ use treeon_tiles::{Dataset, TileId, TilesError};
 
 use super::compute::{fetch, run_admitted};
 use super::extract::{QueryPairs, TileTarget, check_zoom, pairs, tile_parts};
+use super::represent::fetched_response;
 use crate::error::{ApiError, ErrorCode, chain};
-use crate::http;
 use crate::state::SharedState;
 
 pub(crate) fn routes() -> Vec<(&'static str, MethodRouter<SharedState>)> {
@@ -193,27 +191,7 @@ async fn raster_tile(
         compute(st, ds, tile, raster)
     })
     .await?;
-    let entry = &fetched.entry;
-    let etag = HeaderValue::from_str(&entry.etag()).expect("hex in quotes");
-    Ok((
-        [
-            (
-                header::CONTENT_TYPE,
-                HeaderValue::from_static(raster.content_type()),
-            ),
-            (header::ETAG, etag),
-            (
-                header::CACHE_CONTROL,
-                http::cache_control(state.http.max_age),
-            ),
-            (
-                HeaderName::from_static("x-treeon-cache"),
-                HeaderValue::from_static(fetched.source.name()),
-            ),
-        ],
-        Body::from(entry.bytes.clone()),
-    )
-        .into_response())
+    Ok(fetched_response(&state, raster.content_type(), &fetched))
 }
 
 /// A cold raster tile: a compute slot, then GDAL on a blocking thread.

@@ -2,7 +2,7 @@
 //! variant (made once, then kept), its `ETag` and the configured `Cache-Control`.
 
 use axum::body::Body;
-use axum::http::{HeaderValue, header};
+use axum::http::{HeaderName, HeaderValue, header};
 use axum::response::{IntoResponse, Response};
 
 use crate::hot::{Encoding, Variants};
@@ -61,4 +61,29 @@ pub(crate) fn respond(
         );
     }
     resp
+}
+
+/// A 200 with a fetched entry's bytes as they are (uncompressed, not kept in the hot
+/// cache): its `ETag`, the configured `Cache-Control` and `X-Treeon-Cache` (the raster
+/// tiles and the subtrees).
+pub(crate) fn fetched_response(
+    state: &AppState,
+    content_type: &'static str,
+    fetched: &treeon_cache::Fetched,
+) -> Response {
+    let entry = &fetched.entry;
+    let etag = HeaderValue::from_str(&entry.etag()).expect("hex in quotes");
+    (
+        [
+            (header::CONTENT_TYPE, HeaderValue::from_static(content_type)),
+            (header::ETAG, etag),
+            (header::CACHE_CONTROL, state.cache_control.clone()),
+            (
+                HeaderName::from_static("x-treeon-cache"),
+                HeaderValue::from_static(fetched.source.name()),
+            ),
+        ],
+        Body::from(entry.bytes.clone()),
+    )
+        .into_response()
 }

@@ -2,15 +2,18 @@
 //! LAS, LAZ, glb or the GeoJSON inventory, from the hot cache, the cache or computed.
 
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use axum::extract::State;
 use axum::http::{HeaderMap, HeaderName, HeaderValue, header};
 use axum::response::Response;
 use axum::routing::{MethodRouter, get};
+use futures_util::{StreamExt, TryStreamExt};
 use treeon_cache::{Cache, CacheOp, Entry, Fetched, Source};
 use treeon_tiles::crs::PointCrs;
 use treeon_tiles::geojson::FeatureGeometry;
-use treeon_tiles::{Dataset, TileId};
+use treeon_tiles::lod::LodTile;
+use treeon_tiles::{Dataset, TileId, Tiling};
 
 use super::compute::{fetch, run_admitted};
 use super::extract::{QueryPairs, TileTarget, check_zoom, pairs, tile_parts};
@@ -19,7 +22,7 @@ use crate::error::{ApiError, ErrorCode, chain};
 use crate::hot::{Encoding, Variants};
 use crate::http;
 use crate::state::{AppState, SharedState};
-use crate::tile::{TileFormat, TileOptions, TileRequest};
+use crate::tile::{TileFormat, TileOptions, TileRequest, compute_lod};
 
 /// The two tile routes, also the labels of their metrics (the fast path counts by them).
 pub(crate) const ROUTES: [&str; 2] = [
@@ -117,6 +120,7 @@ pub(crate) fn tile_request(
         tile,
         format,
         options,
+        tiling: Tiling::Mercator,
     })
 }
 
@@ -136,10 +140,20 @@ async fn tree_tile(
 ) -> Result<Response, ApiError> {
     let TileTarget { ds, z, x, file } = target;
     let request = tile_request(ds, &z, &x, &file, query)?;
+    serve_tile(state, request, &headers).await
+}
+
+/// A tile's response: from the hot cache or the cache (or a 304), else fetched through the
+/// single flight (the tile routes and the implicit tileset's content).
+pub(crate) async fn serve_tile(
+    state: SharedState,
+    request: TileRequest,
+    headers: &HeaderMap,
+) -> Result<Response, ApiError> {
     let key = request.cache_key(state.model.info());
     let id = key.id();
-    let wanted = http::if_none_match(&headers);
-    let encoding = tile_encoding(request.format, &headers);
+    let wanted = http::if_none_match(headers);
+    let encoding = tile_encoding(request.format, headers);
     if let Some(cache) = state.flights.cache()
         && let Some(resp) = from_cache(&state, cache, &request, &id, &wanted, encoding).await
     {
@@ -331,8 +345,12 @@ pub(crate) fn tile_response_from(
     resp
 }
 
-/// Computes one tile (a cold cache entry) with a compute slot, timed per stage.
+/// Computes one tile (a cold cache entry) with a compute slot, timed per stage; a glb
+/// from its leaves' level-of-detail tiles.
 async fn compute_entry(state: SharedState, request: TileRequest) -> Result<Entry, ApiError> {
+    if request.uses_lod_tiles() {
+        return compute_glb(state, request).await;
+    }
     let st = state.clone();
     let req = request.clone();
     // The content hash too, while the slot is held and off the async workers.
@@ -343,18 +361,95 @@ async fn compute_entry(state: SharedState, request: TileRequest) -> Result<Entry
         })
     })
     .await?;
+    let (out, entry, encode) = tile_result(&state, &request, request.tile, result)?;
+    count_stages(&state, &request, &out, encode);
     let (ds, tile) = (&request.dataset, request.tile);
-    let (out, entry, encode) = result
+    tracing::info!(%tile, dataset = ds.name(), trees = out.trees.len(), points = out.point_count(), bytes = entry.bytes.len(), "tile computed");
+    Ok(entry)
+}
+
+/// A glb: the level-of-detail tiles of the leaves under it (each from the cache, in flight
+/// or computed; as many at once as there are compute slots, so one tile does not fill the
+/// queue), cut to the tile's level and encoded with a compute slot.
+async fn compute_glb(state: SharedState, request: TileRequest) -> Result<Entry, ApiError> {
+    let at_once = state.load.config().max_concurrent.max(1);
+    let lods: Vec<LodTile> = futures_util::stream::iter(request.lod_leaves())
+        .map(|leaf| lod_tile(&state, &request, leaf))
+        .buffered(at_once)
+        .try_collect()
+        .await?;
+    let req = request.clone();
+    let result = run_admitted(&state, request.tile, move || {
+        let t = Instant::now();
+        req.glb(&lods).map(|(out, bytes)| {
+            let entry = Entry::new(bytes, out.trees.len() as u64);
+            (out, entry, t.elapsed())
+        })
+    })
+    .await?;
+    let (out, entry, encode) = tile_result(&state, &request, request.tile, result)?;
+    let m = &state.metrics;
+    m.stages
+        .with_label_values(&["encode"])
+        .observe(encode.as_secs_f64());
+    m.tiles
+        .with_label_values(&[request.dataset.name(), TileFormat::Glb.name()])
+        .inc();
+    let (ds, tile) = (&request.dataset, request.tile);
+    tracing::info!(%tile, dataset = ds.name(), trees = out.trees.len(), points = out.point_count(), bytes = entry.bytes.len(), "tile computed");
+    Ok(entry)
+}
+
+/// A leaf's level-of-detail tile, through the cache and the single flight (format `lod`):
+/// the leaf is reconstructed once for every glb above it.
+async fn lod_tile(
+    state: &SharedState,
+    request: &TileRequest,
+    leaf: TileId,
+) -> Result<LodTile, ApiError> {
+    let key = request.lod_key(leaf, state.model.info());
+    let (st, req, tiling) = (state.clone(), request.clone(), request.tiling);
+    let fetched = fetch(state, key, "lod", move || async move {
+        let model = st.model.clone();
+        let ds = req.dataset.clone();
+        let result = run_admitted(&st, leaf, move || {
+            compute_lod(&ds, model.as_ref(), leaf, tiling).map(|(out, lod)| {
+                let entry = Entry::new(lod.to_bytes(), out.trees.len() as u64);
+                (out, entry, Duration::ZERO)
+            })
+        })
+        .await?;
+        let (out, entry, _) = tile_result(&st, &req, leaf, result)?;
+        count_stages(&st, &req, &out, None);
+        tracing::info!(tile = %leaf, dataset = req.dataset.name(), trees = out.trees.len(), points = out.point_count(), "leaf reconstructed");
+        Ok(entry)
+    })
+    .await?;
+    LodTile::from_bytes(&fetched.entry.bytes).map_err(|e| {
+        tracing::error!(error = %chain(&e), tile = %leaf, "stored level-of-detail tile unreadable");
+        ApiError::from(e).failed(ErrorCode::TileFailed, format!("tile {}", request.tile))
+    })
+}
+
+/// A computation's result, its failure logged and counted (not a tile too large: the
+/// client asked too much) and answered `tile_failed`.
+fn tile_result<T>(
+    state: &AppState,
+    request: &TileRequest,
+    tile: TileId,
+    result: Result<T, treeon_tiles::TilesError>,
+) -> Result<T, ApiError> {
+    let ds = &request.dataset;
+    result
         .inspect_err(|e| {
             if !matches!(e, treeon_tiles::TilesError::TileTooLarge { .. }) {
                 state.metrics.errors.with_label_values(&["tile"]).inc();
                 tracing::error!(error = %chain(e), %tile, dataset = ds.name(), "tile failed");
             }
         })
-        .map_err(|e| ApiError::from(e).failed(ErrorCode::TileFailed, format!("tile {tile}")))?;
-    count_stages(&state, &request, &out, encode);
-    tracing::info!(%tile, dataset = ds.name(), trees = out.trees.len(), points = out.point_count(), bytes = entry.bytes.len(), "tile computed");
-    Ok(entry)
+        .map_err(|e| {
+            ApiError::from(e).failed(ErrorCode::TileFailed, format!("tile {}", request.tile))
+        })
 }
 
 /// The stage times, tiles, trees and points of a computed tile.
@@ -362,20 +457,22 @@ fn count_stages(
     state: &AppState,
     request: &TileRequest,
     out: &treeon_tiles::TileOutput,
-    encode: std::time::Duration,
+    encode: impl Into<Option<Duration>>,
 ) {
     let (ds, format) = (&request.dataset, request.format);
+    let encode: Option<Duration> = encode.into();
     let m = &state.metrics;
     let t = out.timings;
     let stages = [
-        ("read", t.read),
-        ("segment", t.segment),
-        ("prepare", t.prepare),
-        ("infer", t.infer),
-        ("densify", t.densify),
+        ("read", Some(t.read)),
+        ("segment", Some(t.segment)),
+        ("prepare", Some(t.prepare)),
+        ("infer", Some(t.infer)),
+        ("densify", Some(t.densify)),
         ("encode", encode),
     ];
     for (stage, d) in stages {
+        let Some(d) = d else { continue };
         if format == TileFormat::Json && matches!(stage, "prepare" | "infer" | "densify") {
             continue; // not run for the inventory
         }
@@ -383,7 +480,9 @@ fn count_stages(
             .with_label_values(&[stage])
             .observe(d.as_secs_f64());
     }
-    m.tiles.with_label_values(&[ds.name(), format.name()]).inc();
+    if encode.is_some() {
+        m.tiles.with_label_values(&[ds.name(), format.name()]).inc();
+    }
     if format != TileFormat::Json {
         m.trees
             .with_label_values(&[ds.name()])

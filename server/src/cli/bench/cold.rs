@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use treeon_model::network::load_weights;
 use treeon_model::{GeometricStandIn, NetworkReconstructor, Reconstructor, choose_device};
+use treeon_tiles::Tiling;
 use treeon_tiles::{Dataset, tileset};
 
 use treeon_server::options::Backend;
@@ -124,6 +125,7 @@ pub fn run(args: &BenchColdArgs) -> anyhow::Result<String> {
             tile,
             format,
             options: TileOptions::default(),
+            tiling: Tiling::Mercator,
         };
         let (out, encoded, encode) = request.run(model.as_ref())?;
         t.wall += start.elapsed();
