@@ -218,10 +218,8 @@ impl Seeder {
         }
         let model = self.model.clone();
         let ds = self.dataset.clone();
-        let (out, lod) = tokio::task::spawn_blocking(move || {
-            compute_lod(&ds, model.as_ref(), leaf, Tiling::Mercator)
-        })
-        .await??;
+        let (out, lod) =
+            tokio::task::spawn_blocking(move || compute_lod(&ds, model.as_ref(), leaf)).await??;
         if let Some(c) = &self.cache {
             c.put(&key, &Entry::new(lod.to_bytes(), out.trees.len() as u64))
                 .await?;

@@ -110,22 +110,46 @@ impl TileRequest {
         key
     }
 
-    /// The leaf tiles whose level-of-detail tiles a glb is made of: the 4^ℓ leaves under a
-    /// tile ℓ levels above the leaves, the tile itself at or below them.
+    /// The XYZ leaf tiles whose level-of-detail tiles a glb is made of: the 4^ℓ leaves
+    /// under a tile ℓ levels above the leaves, the tile itself at or below them; for a
+    /// geographic tile, the leaves its square overlaps (each tree is reconstructed once,
+    /// for its XYZ leaf, whichever tiling shows it).
     pub fn lod_leaves(&self) -> Vec<TileId> {
-        LodSpec::of(&self.dataset).leaves_under(self.tile)
+        let spec = LodSpec::of(&self.dataset);
+        match self.tiling {
+            Tiling::Mercator => spec.leaves_under(self.tile),
+            Tiling::Geographic => {
+                let b = self.tile.bounds_deg(Tiling::Geographic);
+                let (w, s) = treeon_tiles::tile::lonlat_to_mercator(b.min_x, b.min_y);
+                let (e, n) = treeon_tiles::tile::lonlat_to_mercator(b.max_x, b.max_y);
+                let merc = treeon_tiles::Bounds::new(w, s, e, n);
+                let Some([x0, x1, y0, y1]) = TileId::covering(spec.leaf_zoom, &merc) else {
+                    return Vec::new();
+                };
+                (x0..=x1)
+                    .flat_map(|x| {
+                        (y0..=y1).map(move |y| TileId {
+                            z: spec.leaf_zoom,
+                            x,
+                            y,
+                        })
+                    })
+                    .collect()
+            }
+        }
     }
 
     /// Whether the bytes are made of level-of-detail tiles kept in the cache: a glb at or
-    /// above the leaves (a deeper one is thinned from its own pipeline run).
+    /// above the leaves (a deeper XYZ one is thinned from its own pipeline run).
     pub fn uses_lod_tiles(&self) -> bool {
-        self.format == TileFormat::Glb && self.tile.z <= self.dataset.tileset_zoom()
+        self.format == TileFormat::Glb
+            && (self.tile.z <= self.dataset.tileset_zoom() || self.tiling == Tiling::Geographic)
     }
 
-    /// The cache key of a leaf's level-of-detail tile (format `lod`, never served).
+    /// The cache key of an XYZ leaf's level-of-detail tile (format `lod`, never served).
     pub fn lod_key(&self, leaf: TileId, model: &ModelInfo) -> CacheKey {
         let mut key = self.key_of(leaf, "lod", model);
-        key.variant = self.lod_variant();
+        key.variant = lod_variant(&self.dataset);
         key
     }
 
@@ -166,11 +190,13 @@ impl TileRequest {
         model: &dyn Reconstructor,
     ) -> Result<(TileOutput, Vec<u8>, Duration), TilesError> {
         let leaves = self.lod_leaves();
-        if self.format == TileFormat::Glb && leaves != [self.tile] {
+        if self.format == TileFormat::Glb
+            && (leaves != [self.tile] || self.tiling == Tiling::Geographic)
+        {
             let mut out = TileOutput::default();
             let mut lods = Vec::with_capacity(leaves.len());
             for leaf in leaves {
-                let (o, lod) = compute_lod(&self.dataset, model, leaf, self.tiling)?;
+                let (o, lod) = compute_lod(&self.dataset, model, leaf)?;
                 out.timings += o.timings;
                 lods.push(lod);
             }
@@ -187,11 +213,28 @@ impl TileRequest {
     }
 
     /// The glb of the tile from the level-of-detail tiles of its leaves
-    /// ([`Self::lod_leaves`], in that order): the trees at the tile's level, and the bytes.
+    /// ([`Self::lod_leaves`], in that order): the trees at the tile's level (of a
+    /// geographic tile, those whose apex it owns), and the bytes.
     pub fn glb(&self, lods: &[LodTile]) -> Result<(TileOutput, Vec<u8>), TilesError> {
         let spec = LodSpec::of(&self.dataset);
         let level = spec.level(self.tile.z).unwrap_or(spec.levels);
-        let out = LodTile::output(lods, level, Some(self.tile));
+        let mut out = LodTile::output(lods, level, Some(self.tile));
+        if self.tiling == Tiling::Geographic {
+            let mut apexes: Vec<(f64, f64)> = out.trees.iter().map(|t| (t.x, t.y)).collect();
+            treeon_tiles::crs::transform_points(
+                &self.dataset.wkt,
+                treeon_tiles::crs::WGS84,
+                &mut apexes,
+            )?;
+            let keep: Vec<bool> = apexes
+                .iter()
+                .map(|&(lon, lat)| self.tile.owns_deg(lon, lat))
+                .collect();
+            let mut k = keep.iter();
+            out.trees.retain(|_| *k.next().expect("one per tree"));
+            let mut k = keep.iter();
+            out.clouds.retain(|_| *k.next().expect("one per tree"));
+        }
         let bytes = treeon_tiles::glb::encode(&out, &self.dataset.wkt)?;
         Ok((out, bytes))
     }
@@ -230,14 +273,14 @@ pub fn compute_output(
     }
 }
 
-/// A leaf's level-of-detail tile (blocking): the pipeline over it, and its trees thinned.
+/// An XYZ leaf's level-of-detail tile (blocking): the pipeline over it, and its trees
+/// thinned.
 pub fn compute_lod(
     dataset: &Dataset,
     model: &dyn Reconstructor,
     leaf: TileId,
-    tiling: Tiling,
 ) -> Result<(TileOutput, LodTile), TilesError> {
-    let out = treeon_tiles::compute_tile_in(dataset, leaf, tiling, model)?;
+    let out = treeon_tiles::compute_tile(dataset, leaf, model)?;
     let lod = LodTile::from_output(&out, &LodSpec::of(dataset));
     Ok((out, lod))
 }

@@ -438,7 +438,7 @@ def test_implicit_tileset(server, tmp_path):
     # Errors: a subtree off the subtree levels or outside the data, a wrong extension,
     # content above the levels of detail.
     assert json.loads(server.get("/subtrees/1/0/0.subtree")[2])["error"] == "zoom_out_of_range"
-    assert json.loads(server.get("/subtrees/3/0/0.subtree")[2])["error"] == "outside_data"
+    assert json.loads(server.get("/subtrees/4/0/0.subtree")[2])["error"] == "outside_data"
     assert json.loads(server.get("/subtrees/0/0/0.glb")[2])["error"] == "unknown_format"
     assert json.loads(server.get("/content/15/0/0.glb")[2])["error"] == "zoom_out_of_range"
     assert json.loads(server.get("/tileset.json?tiling=octree")[2])["error"] == "invalid_query"

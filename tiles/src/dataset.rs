@@ -452,30 +452,27 @@ impl Dataset {
         ((b.width() / px).ceil().max(0.0) as u64) * ((b.height() / py).ceil().max(0.0) as u64)
     }
 
-    /// Checks that every raster can still be opened and read (for readiness probes).
+    /// Checks that every raster can still be opened and read (for readiness probes): fresh
+    /// handles, not the threads' open ones (a file removed under them reads on).
     pub fn check_readable(&self) -> Result<(), TilesError> {
         let c = self.bounds.centre();
         let probe = Bounds::new(c[0] - 1.0, c[1] - 1.0, c[0] + 1.0, c[1] + 1.0);
+        let heights = |r: &RasterSource| r.read_heights_with(&r.handle()?, probe).map(|_| ());
         match &self.heights {
             Heights::SurfaceAndTerrain { dsm, dtm } => {
-                dsm.read_heights(probe)?;
+                heights(dsm)?;
                 if dtm.foreign_crs {
                     dtm.check_has_data()?;
                 } else {
-                    dtm.read_heights(probe)?;
+                    heights(dtm)?;
                 }
             }
-            Heights::Surface { dsm } => {
-                dsm.read_heights(probe)?;
-            }
-            Heights::Canopy { chm } => {
-                chm.read_heights(probe)?;
-            }
+            Heights::Surface { dsm } => heights(dsm)?,
+            Heights::Canopy { chm } => heights(chm)?,
         }
-        if self.orthophoto.foreign_crs {
-            self.orthophoto.handle()?;
-        } else {
-            self.orthophoto.read_rgb(probe, 2)?;
+        let ortho = self.orthophoto.handle()?;
+        if !self.orthophoto.foreign_crs {
+            self.orthophoto.read_rgb_with(&ortho, probe, 2)?;
         }
         Ok(())
     }

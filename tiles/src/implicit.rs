@@ -7,9 +7,9 @@
 //!   ([`Tiling::Geographic`], `y` from the south), not the XYZ web-mercator tiles: a client
 //!   derives every tile's region by halving longitude and latitude, and web-mercator tiles
 //!   do not halve in latitude (CesiumJS culls the roots of subtrees by those derived
-//!   regions). Their content is made as the XYZ tiles' is, for the trees whose apex lies in
-//!   the geographic tile (`content/{level}/{x}/{y}.glb`); the subtrees are
-//!   `subtrees/{level}/{x}/{y}.subtree`.
+//!   regions). Their content (`content/{level}/{x}/{y}.glb`) is the trees whose apex lies
+//!   in the geographic tile, cut from the XYZ leaves' level-of-detail tiles (the server's
+//!   `TileRequest`); the subtrees are `subtrees/{level}/{x}/{y}.subtree`.
 //! - A tree's points reach past its apex's tile, and the heights are the rasters', so every
 //!   tile carries its own region and geometric error as tile metadata
 //!   (`TILE_BOUNDING_REGION`, `TILE_GEOMETRIC_ERROR`), computed as the explicit tileset's
@@ -32,8 +32,11 @@ use crate::tile::Tiling;
 use crate::tileset::{Region, geometric_error};
 use crate::{Bounds, Dataset, TileId, TilesError};
 
-/// Levels per subtree file: 1 + 4 + 16 tiles.
-pub const SUBTREE_LEVELS: u8 = 3;
+/// Levels per subtree file: 1 + 4 tiles. Two, not more: a subtree with content reads the
+/// height rasters over its root's footprint, and a deeper root's is 4× smaller (through a
+/// VRT mosaic, 33–50 ms cold with three levels, within 20 ms with two;
+/// docs/benchmarks.md).
+pub const SUBTREE_LEVELS: u8 = 2;
 
 /// Heights no tile leaves (the Dead Sea's shore to above Everest), metres: the boxes of
 /// the tiles above the content zooms when the rasters have no statistics.
@@ -137,12 +140,10 @@ impl Window {
 
     /// The heights inside `b`, as [`crate::tileset`] takes them; `None` without data.
     fn range(&self, ds: &Dataset, b: Bounds) -> Result<Option<(f64, f64)>, TilesError> {
-        let Some(surface) = self.surface.as_ref().and_then(|g| g.crop(b)) else {
+        let Some((lo, hi)) = self.surface.as_ref().and_then(|g| g.min_max_in(b)) else {
             return Ok(None);
         };
-        let Some((lo, hi)) = crate::tileset::min_max([&surface]) else {
-            return Ok(None);
-        };
+        let (lo, hi) = (lo as f64, hi as f64);
         Ok(Some(match &ds.heights {
             Heights::Canopy { .. } => (0.0, hi.max(0.0)),
             Heights::Surface { .. } => (lo, hi),
@@ -152,9 +153,8 @@ impl Window {
                 } else {
                     b
                 };
-                let ground = self.ground.as_ref().and_then(|g| g.crop(area));
-                let ground_lo = ground.as_ref().and_then(|g| crate::tileset::min_max([g]));
-                (ground_lo.map_or(lo, |g| g.0.min(lo)), hi)
+                let ground_lo = self.ground.as_ref().and_then(|g| g.min_max_in(area));
+                (ground_lo.map_or(lo, |g| (g.0 as f64).min(lo)), hi)
             }
         }))
     }
@@ -168,6 +168,9 @@ struct Context<'a> {
     lat: f64,
     coarse: (f64, f64),
     window: Option<Window>,
+    /// CRS units per ground metre at the subtree's root (it varies by parts per million
+    /// over a subtree's kilometre or two).
+    scale: f64,
 }
 
 impl Context<'_> {
@@ -187,7 +190,7 @@ impl Context<'_> {
             if !b.intersects(&ds.bounds) {
                 return Ok(None);
             }
-            let (footprint, _) = ds.expand_m(b, reach)?;
+            let footprint = b.expand(reach * self.scale);
             let Some((lo, hi)) = window.range(ds, footprint)? else {
                 return Ok(None);
             };
@@ -297,11 +300,13 @@ pub fn subtree(ds: &Dataset, root: TileId) -> Result<Option<Vec<u8>>, TilesError
         lat: ds.bounds_lonlat.centre()[1],
         coarse: coarse_heights(ds),
         window: None,
+        scale: ds.centre_scale,
     };
     if reads {
         let b = crs::transform_bounds(WGS84, &ds.wkt, root.bounds_deg(Tiling::Geographic))?;
         if let Some(b) = b.intersection(&ds.bounds.expand(1.0)).or(Some(b)) {
-            let (footprint, _) = ds.expand_m(b, 2.0 * ds.config.max_crown_radius_m)?;
+            let (footprint, scale) = ds.expand_m(b, 2.0 * ds.config.max_crown_radius_m)?;
+            ctx.scale = scale;
             let cells = (footprint.width() / ds.heights.primary().pixel_size().0)
                 * (footprint.height() / ds.heights.primary().pixel_size().1);
             if cells <= ds.config.max_window_cells as f64 {
@@ -426,7 +431,7 @@ mod tests {
             x: 100,
             y: 200,
         });
-        assert_eq!(tiles.len(), 21);
+        assert_eq!(tiles.len(), 5);
         assert!(tiles.iter().enumerate().all(|(k, (i, _))| k == *i));
         assert_eq!(
             tiles[0].1,
@@ -439,11 +444,6 @@ mod tests {
         // Level 1 in Morton order: (0,0), (1,0), (0,1), (1,1).
         let l1: Vec<_> = tiles[1..5].iter().map(|(_, t)| (t.x, t.y)).collect();
         assert_eq!(l1, [(200, 400), (201, 400), (200, 401), (201, 401)]);
-        assert!(
-            tiles[5..]
-                .iter()
-                .all(|(_, t)| t.z == 17 && t.x / 4 == 100 && t.y / 4 == 200)
-        );
     }
 
     #[test]

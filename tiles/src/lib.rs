@@ -34,8 +34,7 @@ pub use area::Area;
 pub use dataset::{Dataset, DatasetConfig, TreeSelection};
 pub use error::{TilesError, chain as error_chain};
 pub use pipeline::{
-    StageTimings, TileOutput, TileTree, area_inputs, compute_tile, compute_tile_in, detect_trees,
-    tile_trees,
+    StageTimings, TileOutput, TileTree, area_inputs, compute_tile, detect_trees, tile_trees,
 };
 pub use tile::{Bounds, TileId, Tiling};
 

@@ -7,11 +7,10 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use treeon_model::{HeightPatch, Reconstructor, TreeCloud, TreeInput};
 
-use crate::crs::{self, WEB_MERCATOR, WGS84};
+use crate::crs::{self, WEB_MERCATOR};
 use crate::dataset::{Dataset, Heights, TreeSelection};
 use crate::raster::Grid;
 use crate::segment::{self, Segment};
-use crate::tile::Tiling;
 use crate::{Bounds, TileId, TilesError};
 
 /// One tree of a tile, in the dataset CRS.
@@ -427,7 +426,7 @@ pub fn area_inputs(
     let Some((chm, found)) = detect(ds, window, scale, &mut StageTimings::default())? else {
         return Ok(Vec::new());
     };
-    let ortho = ds.orthophoto.handle()?;
+    let ortho = ds.orthophoto.shared()?;
     found
         .into_iter()
         .filter(|f| area.contains(f.tree.x, f.tree.y))
@@ -444,19 +443,17 @@ pub fn area_inputs(
 fn owned_trees(
     ds: &Dataset,
     tile: TileId,
-    tiling: Tiling,
     out: &mut TileOutput,
 ) -> Result<Option<(Grid, Vec<Segment>)>, TilesError> {
     // Plain spherical math first: a tile far away may lie outside the dataset CRS's domain,
     // where PROJ cannot transform it at all.
-    let degrees = tile.bounds_deg(tiling);
-    if !degrees.intersects(&ds.bounds_lonlat.expand(0.01)) {
+    if !tile
+        .lonlat_bounds()
+        .intersects(&ds.bounds_lonlat.expand(0.01))
+    {
         return Ok(None);
     }
-    let bounds = match tiling {
-        Tiling::Mercator => crs::transform_bounds(WEB_MERCATOR, &ds.wkt, tile.mercator_bounds())?,
-        Tiling::Geographic => crs::transform_bounds(WGS84, &ds.wkt, degrees)?,
-    };
+    let bounds = crs::transform_bounds(WEB_MERCATOR, &ds.wkt, tile.mercator_bounds())?;
     out.bounds = Some(bounds);
     if !bounds.intersects(&ds.bounds) {
         return Ok(None);
@@ -476,23 +473,14 @@ fn owned_trees(
         return Ok(None);
     };
 
-    // The tile owns the trees whose apex lies in it (in web mercator, or in degrees).
+    // The tile owns the trees whose apex lies in it (in web mercator).
     let t1 = Instant::now();
-    let mut apexes: Vec<(f64, f64)> = found.iter().map(|f| (f.tree.x, f.tree.y)).collect();
-    let owns: fn(&TileId, f64, f64) -> bool = match tiling {
-        Tiling::Mercator => {
-            crs::transform_points(&ds.wkt, WEB_MERCATOR, &mut apexes)?;
-            TileId::owns
-        }
-        Tiling::Geographic => {
-            crs::transform_points(&ds.wkt, WGS84, &mut apexes)?;
-            TileId::owns_deg
-        }
-    };
+    let mut mercator: Vec<(f64, f64)> = found.iter().map(|f| (f.tree.x, f.tree.y)).collect();
+    crs::transform_points(&ds.wkt, WEB_MERCATOR, &mut mercator)?;
     let (segs, trees): (Vec<Segment>, Vec<TileTree>) = found
         .into_iter()
-        .zip(&apexes)
-        .filter(|(_, m)| owns(&tile, m.0, m.1))
+        .zip(&mercator)
+        .filter(|(_, m)| tile.owns(m.0, m.1))
         .map(|(f, _)| (f.seg, f.tree))
         .unzip();
     out.timings.segment += t1.elapsed();
@@ -507,35 +495,25 @@ pub fn tile_trees(ds: &Dataset, tile: TileId) -> Result<TileOutput, TilesError> 
         tile: Some(tile),
         ..Default::default()
     };
-    owned_trees(ds, tile, Tiling::Mercator, &mut out)?;
+    owned_trees(ds, tile, &mut out)?;
     Ok(out)
 }
 
-/// Computes the trees of one XYZ tile. A tile outside the dataset gives an empty output.
+/// Computes the trees of one tile. A tile outside the dataset gives an empty output.
 pub fn compute_tile(
     ds: &Dataset,
     tile: TileId,
-    model: &dyn Reconstructor,
-) -> Result<TileOutput, TilesError> {
-    compute_tile_in(ds, tile, Tiling::Mercator, model)
-}
-
-/// Computes the trees of one tile of `tiling`.
-pub fn compute_tile_in(
-    ds: &Dataset,
-    tile: TileId,
-    tiling: Tiling,
     model: &dyn Reconstructor,
 ) -> Result<TileOutput, TilesError> {
     let mut out = TileOutput {
         tile: Some(tile),
         ..Default::default()
     };
-    let Some((chm, segs)) = owned_trees(ds, tile, tiling, &mut out)? else {
+    let Some((chm, segs)) = owned_trees(ds, tile, &mut out)? else {
         return Ok(out);
     };
     let t2 = Instant::now();
-    let ortho = ds.orthophoto.handle()?;
+    let ortho = ds.orthophoto.shared()?;
     let mut inputs = Vec::with_capacity(segs.len());
     for (seg, tree) in segs.iter().zip(&out.trees) {
         inputs.push(tree_input(ds, &ortho, &chm, seg, tree, model)?);

@@ -5,12 +5,42 @@
 
 use std::path::{Path, PathBuf};
 
+use std::collections::BTreeMap;
+use std::sync::Mutex;
+
 use gdal::Dataset as GdalDataset;
 use gdal::errors::GdalError;
 use gdal::raster::{GdalDataType, ResampleAlg};
 use image::RgbImage;
 
 use crate::{Bounds, TilesError};
+
+/// Open rasters not in use, by path ([`RasterSource::shared`]).
+static POOL: Mutex<BTreeMap<PathBuf, Vec<GdalDataset>>> = Mutex::new(BTreeMap::new());
+
+/// A handle from the pool, returned to it when dropped.
+pub struct Pooled {
+    ds: Option<GdalDataset>,
+    path: PathBuf,
+}
+
+impl std::ops::Deref for Pooled {
+    type Target = GdalDataset;
+    fn deref(&self) -> &GdalDataset {
+        self.ds.as_ref().expect("held until dropped")
+    }
+}
+
+impl Drop for Pooled {
+    fn drop(&mut self) {
+        if let Some(ds) = self.ds.take() {
+            let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+            pool.entry(std::mem::take(&mut self.path))
+                .or_default()
+                .push(ds);
+        }
+    }
+}
 
 /// What kind of raster a role needs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -81,6 +111,24 @@ impl Grid {
             self.west + (col as f64 + 0.5) * self.res_x,
             self.north - (row as f64 + 0.5) * self.res_y,
         )
+    }
+
+    /// The smallest and largest finite value of the cells [`Grid::crop`] would keep
+    /// (without copying them); `None` when there are none.
+    pub fn min_max_in(&self, b: Bounds) -> Option<(f32, f32)> {
+        let c0 = ((b.min_x - self.west) / self.res_x).floor().max(0.0) as usize;
+        let c1 = (((b.max_x - self.west) / self.res_x).ceil().max(0.0) as usize).min(self.width);
+        let r0 = ((self.north - b.max_y) / self.res_y).floor().max(0.0) as usize;
+        let r1 = (((self.north - b.min_y) / self.res_y).ceil().max(0.0) as usize).min(self.height);
+        let mut mm: Option<(f32, f32)> = None;
+        for r in r0..r1.max(r0) {
+            for &v in &self.data[r * self.width + c0.min(c1)..r * self.width + c1] {
+                if v.is_finite() {
+                    mm = Some(mm.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v))));
+                }
+            }
+        }
+        mm
     }
 
     /// The cells of this grid inside `b` (whole cells), as a grid of its own.
@@ -245,6 +293,12 @@ impl RasterSource {
         }
         let nodata = band.no_data_value();
         let (width, height) = ds.raster_size();
+        // The handle serves the first reads (no second parse of a large VRT).
+        POOL.lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(path.to_owned())
+            .or_default()
+            .push(ds);
         Ok(Self {
             role,
             path: path.to_owned(),
@@ -410,15 +464,35 @@ impl RasterSource {
         }
     }
 
-    /// A fresh GDAL handle on the file, for a series of reads on one thread.
+    /// A fresh GDAL handle on the file (what readiness checks open: the file is still there).
     pub fn handle(&self) -> Result<GdalDataset, TilesError> {
         GdalDataset::open(&self.path).map_err(self.gdal("cannot be opened any more".into()))
+    }
+
+    /// An open handle on the file from the process's pool (opened when none is free),
+    /// back in the pool when dropped: the reads of tiles and subtrees. Opening is most of a
+    /// small read's time for a VRT mosaic (its XML names every source: about 40 ms for
+    /// 4 096 of them); a handle serves one thread at a time.
+    pub fn shared(&self) -> Result<Pooled, TilesError> {
+        let free = POOL
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get_mut(&self.path)
+            .and_then(Vec::pop);
+        let ds = match free {
+            Some(ds) => ds,
+            None => self.handle()?,
+        };
+        Ok(Pooled {
+            ds: Some(ds),
+            path: self.path.clone(),
+        })
     }
 
     /// Band 1's minimum and maximum where GDAL holds them already (statistics in the file
     /// or its `.aux.xml`; nothing is computed); `None` otherwise or on any error.
     pub fn cached_min_max(&self) -> Option<(f64, f64)> {
-        let ds = self.handle().ok()?;
+        let ds = self.shared().ok()?;
         let band = ds.rasterband(1).ok()?;
         let s = band.get_statistics(false, true).ok()??;
         (s.min.is_finite() && s.max.is_finite() && s.min <= s.max).then_some((s.min, s.max))
@@ -444,12 +518,20 @@ impl RasterSource {
     }
 
     /// Reads the heights covering `b` (whole cells, clipped to the raster); `None` when `b`
-    /// misses the raster.
+    /// misses the raster. Through this thread's open handle ([`RasterSource::shared`]).
     pub fn read_heights(&self, b: Bounds) -> Result<Option<Grid>, TilesError> {
+        self.read_heights_with(&*self.shared()?, b)
+    }
+
+    /// [`RasterSource::read_heights`] through a given handle.
+    pub fn read_heights_with(
+        &self,
+        ds: &GdalDataset,
+        b: Bounds,
+    ) -> Result<Option<Grid>, TilesError> {
         let Some((c0, r0, w, h)) = self.window(b) else {
             return Ok(None);
         };
-        let ds = self.handle()?;
         let band = ds.rasterband(1).map_err(self.gdal("band 1".into()))?;
         let buf = band
             .read_as::<f32>((c0 as isize, r0 as isize), (w, h), (w, h), None)
@@ -484,7 +566,7 @@ impl RasterSource {
     /// Reads the RGB image of `b` resampled (bilinear) to `size × size` pixels. Parts of `b`
     /// outside the raster are black.
     pub fn read_rgb(&self, b: Bounds, size: u32) -> Result<RgbImage, TilesError> {
-        self.read_rgb_with(&self.handle()?, b, size)
+        self.read_rgb_with(&*self.shared()?, b, size)
     }
 
     /// [`RasterSource::read_rgb`] through a handle from [`RasterSource::handle`].
@@ -568,6 +650,34 @@ pub(crate) mod tests {
     }
 
     const GEO: [f64; 6] = [1000.0, 1.0, 0.0, 2000.0, 0.0, -1.0];
+
+    #[test]
+    fn min_max_in_is_the_crops_min_max() {
+        let g = Grid {
+            west: 100.0,
+            north: 50.0,
+            res_x: 2.0,
+            res_y: 2.0,
+            width: 6,
+            height: 4,
+            data: (0..24)
+                .map(|i| if i % 5 == 0 { f32::NAN } else { i as f32 })
+                .collect(),
+            col0: 0,
+            row0: 0,
+            scale: 1.0,
+        };
+        for b in [
+            Bounds::new(101.0, 43.0, 105.0, 49.0),
+            Bounds::new(90.0, 30.0, 130.0, 60.0),
+            Bounds::new(110.5, 42.5, 111.0, 43.0),
+            Bounds::new(200.0, 0.0, 210.0, 10.0),
+        ] {
+            let crop = g.crop(b).and_then(|c| crate::tileset::min_max([&c]));
+            let direct = g.min_max_in(b).map(|(lo, hi)| (lo as f64, hi as f64));
+            assert_eq!(direct, crop, "{b:?}");
+        }
+    }
 
     #[test]
     fn windowed_read_with_nodata() {

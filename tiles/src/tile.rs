@@ -188,8 +188,8 @@ pub enum Tiling {
     #[default]
     Mercator,
     /// The quadtree of 3D Tiles implicit tiling over one geographic root (longitude −180 to
-    /// 180°, latitude −90 to 90°; `y` from the south): the implicit tileset's content,
-    /// whose tiles are exactly the regions a client subdivides.
+    /// 180°, latitude −90 to 90°; `y` from the south): the implicit tileset's tiles, exactly
+    /// the regions a client subdivides (their trees come from the XYZ leaves).
     Geographic,
 }
 

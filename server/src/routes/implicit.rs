@@ -96,7 +96,7 @@ async fn subtree(
         return Err(ApiError::not_found(
             ErrorCode::ZoomOutOfRange,
             format!(
-                "dataset {:?} has subtrees at every {SUBTREE_LEVELS}rd zoom from 0 to {leaf}, not at {}",
+                "dataset {:?} has subtrees every {SUBTREE_LEVELS} zooms from 0 to {leaf}, not at {}",
                 ds.name(),
                 root.z
             ),

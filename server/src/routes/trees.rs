@@ -408,12 +408,12 @@ async fn lod_tile(
     leaf: TileId,
 ) -> Result<LodTile, ApiError> {
     let key = request.lod_key(leaf, state.model.info());
-    let (st, req, tiling) = (state.clone(), request.clone(), request.tiling);
+    let (st, req) = (state.clone(), request.clone());
     let fetched = fetch(state, key, "lod", move || async move {
         let model = st.model.clone();
         let ds = req.dataset.clone();
         let result = run_admitted(&st, leaf, move || {
-            compute_lod(&ds, model.as_ref(), leaf, tiling).map(|(out, lod)| {
+            compute_lod(&ds, model.as_ref(), leaf).map(|(out, lod)| {
                 let entry = Entry::new(lod.to_bytes(), out.trees.len() as u64);
                 (out, entry, Duration::ZERO)
             })
