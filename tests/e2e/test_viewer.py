@@ -30,11 +30,12 @@ N = 65  # heightmap samples per edge
 
 @pytest.fixture(scope="module")
 def viewer_server(demo_data, tmp_path_factory):
-    """A server on a copy of the demo region serving the built viewer (viewer/dist)."""
+    """A server on a copy of the demo region serving the built viewer (viewer/dist) and the
+    shipped network's trees, as `make demo` does."""
     assert (VIEWER_DIST / "index.html").is_file(), "viewer not built: run `make viewer`"
     d = tmp_path_factory.mktemp("viewer") / "data"
     shutil.copytree(demo_data, d)
-    s = start_server(d, args=["--viewer-dir", str(VIEWER_DIST)])
+    s = start_server(d, args=["--viewer-dir", str(VIEWER_DIST), "--model", str(ROOT / "model" / "weights" / "local")])
     yield s
     assert s.stop() == 0, s.log()
 
