@@ -1,6 +1,6 @@
-//! The 3D Tiles tileset and content of a synthetic region: the quadtree's invariants, every
-//! tree of the region inside exactly one leaf's content, and each leaf's points inside its
-//! bounding region.
+//! The 3D Tiles tileset (explicit) and content of a synthetic region: the quadtree's
+//! invariants, the levels of detail above the leaves, every tree of the region inside
+//! exactly one leaf's content, and each leaf's points inside its bounding region.
 
 use std::collections::HashSet;
 
@@ -34,20 +34,23 @@ fn region_of(node: &Value) -> [f64; 6] {
 fn walk(node: &Value, z: u8, x: u32, y: u32, leaves: &mut Vec<(TileId, [f64; 6])>) {
     let r = region_of(node);
     assert!(r[0] < r[2] && r[1] < r[3] && r[4] < r[5], "{r:?}");
-    assert_eq!(node["refine"], "ADD");
+    assert_eq!(node["refine"], "REPLACE");
     let err = node["geometricError"].as_f64().unwrap();
+    // Content at the leaves (zoom 19) and the two levels of detail above them, each its own
+    // XYZ tile, with its point spacing as the error.
+    if z >= 17 {
+        assert_eq!(node["content"]["uri"], format!("trees/{z}/{x}/{y}.glb"));
+        assert_eq!(err, 0.4 * f64::from(1u32 << (19 - z)));
+    } else {
+        assert!(node.get("content").is_none());
+        assert!(err > 1.6);
+    }
     match node.get("children") {
         None => {
-            assert_eq!(err, 0.0, "leaves hold every point");
-            assert_eq!(
-                node["content"]["uri"],
-                format!("trees/{z}/{x}/{y}.glb"),
-                "leaf content is its own XYZ tile"
-            );
+            assert_eq!(z, 19, "the leaves are at the tileset zoom");
             leaves.push((TileId { z, x, y }, r));
         }
         Some(children) => {
-            assert!(node.get("content").is_none());
             let children = children.as_array().unwrap();
             assert!((1..=4).contains(&children.len()));
             for c in children {
@@ -77,6 +80,43 @@ fn first_leaf(node: &Value) -> TileId {
 }
 
 #[test]
+fn levels_of_detail_nest_and_keep_every_tree() {
+    use treeon_tiles::lod::{LodSpec, LodTile};
+    let (_tmp, ds) = region(19);
+    let spec = LodSpec::of(&ds);
+    assert_eq!((spec.leaf_zoom, spec.levels, spec.spacing_m), (19, 2, 0.4));
+    let ts = tileset::tileset(&ds, "v1").unwrap();
+    let model = GeometricStandIn::default();
+    let leaves: Vec<TileId> = tileset::content_tiles(&ts)
+        .into_iter()
+        .filter(|t| t.z == 19)
+        .collect();
+    let lods: Vec<LodTile> = leaves
+        .iter()
+        .map(|&t| LodTile::from_output(&compute_tile(&ds, t, &model).unwrap(), &spec))
+        .collect();
+    let trees: usize = lods.iter().map(|l| l.trees.len()).sum();
+    assert!(trees >= 5, "{trees}");
+    // Every level keeps every tree, with fewer points per level up.
+    let mut last = usize::MAX;
+    for level in 0..=2 {
+        let out = LodTile::output(&lods, level, None);
+        assert_eq!(out.trees.len(), trees, "level {level}");
+        assert!(out.point_count() < last);
+        last = out.point_count();
+        let bytes = glb::encode(&out, &ds.wkt).unwrap();
+        assert_eq!(&bytes[0..4], b"glTF");
+    }
+    // The level-of-detail tiles survive the cache's bytes.
+    for l in &lods {
+        assert_eq!(
+            &LodTile::from_bytes(&l.to_bytes()).unwrap().trees.len(),
+            &l.trees.len()
+        );
+    }
+}
+
+#[test]
 fn tileset_quadtree_and_content() {
     let (_tmp, ds) = region(19);
     let ts = tileset::tileset(&ds, "v1").unwrap();
@@ -99,7 +139,10 @@ fn tileset_quadtree_and_content() {
     let rz = top.z - depth;
     walk(root, rz, top.x >> depth, top.y >> depth, &mut leaves);
     assert!(leaves.iter().all(|(t, _)| t.z == 19));
-    let listed: Vec<TileId> = tileset::content_tiles(&ts);
+    let listed: Vec<TileId> = tileset::content_tiles(&ts)
+        .into_iter()
+        .filter(|t| t.z == 19)
+        .collect();
     assert_eq!(listed, leaves.iter().map(|l| l.0).collect::<Vec<_>>());
     let distinct: HashSet<TileId> = leaves.iter().map(|l| l.0).collect();
     assert_eq!(distinct.len(), leaves.len());
