@@ -198,7 +198,13 @@ pub struct Seeder {
     pub model: Arc<dyn Reconstructor>,
     pub cache: Option<Arc<Cache>>,
     pub export: Option<ExportDir>,
+    /// The leaves a glb above them takes its trees from (None: all): an export's tileset
+    /// holds the area's leaves only, and its inner tiles must hold their trees only.
+    pub leaves: Option<LeafFilter>,
 }
+
+/// Which leaves a run's glbs above the leaves are made of.
+pub type LeafFilter = Arc<dyn Fn(TileId) -> bool + Send + Sync>;
 
 impl Seeder {
     /// A leaf's level-of-detail tile: from the cache, or computed (and stored there).
@@ -268,11 +274,16 @@ impl Seeder {
         let is_leaf = tile.z == self.dataset.tileset_zoom();
         let mut trees = 0;
         let mut encoded = Vec::new();
-        if missing.contains(&TileFormat::Glb) && leaves != [tile] {
+        if missing.contains(&TileFormat::Glb)
+            && request(TileFormat::Glb).uses_lod_tiles()
+            && !is_leaf
+        {
             // A glb above the leaves: made of their level-of-detail tiles.
             let mut lods = Vec::with_capacity(leaves.len());
             for leaf in leaves {
-                lods.push(self.lod(leaf).await?);
+                if self.leaves.as_ref().is_none_or(|keep| keep(leaf)) {
+                    lods.push(self.lod(leaf).await?);
+                }
             }
             let req = request(TileFormat::Glb);
             let (out, bytes) = tokio::task::spawn_blocking(move || req.glb(&lods)).await??;

@@ -139,11 +139,14 @@ impl TileRequest {
         }
     }
 
-    /// Whether the bytes are made of level-of-detail tiles kept in the cache: a glb at or
-    /// above the leaves (a deeper XYZ one is thinned from its own pipeline run).
+    /// Whether the bytes are made of level-of-detail tiles kept in the cache: a glb of the
+    /// zooms with levels of detail (an XYZ one deeper or shallower is thinned from its own
+    /// pipeline run, shallower ones to the coarsest level: no fan-out to 4^k leaves, and the
+    /// `max_window_cells` guard holds).
     pub fn uses_lod_tiles(&self) -> bool {
-        self.format == TileFormat::Glb
-            && (self.tile.z <= self.dataset.tileset_zoom() || self.tiling == Tiling::Geographic)
+        let spec = LodSpec::of(&self.dataset);
+        let in_levels = spec.level(self.tile.z).is_some() && self.tile.z <= spec.leaf_zoom;
+        self.format == TileFormat::Glb && (in_levels || self.tiling == Tiling::Geographic)
     }
 
     /// The cache key of an XYZ leaf's level-of-detail tile (format `lod`, never served).
@@ -190,9 +193,7 @@ impl TileRequest {
         model: &dyn Reconstructor,
     ) -> Result<(TileOutput, Vec<u8>, Duration), TilesError> {
         let leaves = self.lod_leaves();
-        if self.format == TileFormat::Glb
-            && (leaves != [self.tile] || self.tiling == Tiling::Geographic)
-        {
+        if self.uses_lod_tiles() && leaves != [self.tile] {
             let mut out = TileOutput::default();
             let mut lods = Vec::with_capacity(leaves.len());
             for leaf in leaves {

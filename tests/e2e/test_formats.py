@@ -466,6 +466,9 @@ def test_tileset(server, demo_region, tmp_path):
         assert re.fullmatch(r"trees/\d+/\d+/\d+\.glb", leaf["content"]["uri"])
     uri = leaves[0]["content"]["uri"]
     assert server.get("/datasets/demo/" + uri)[2] == server.get("/" + uri)[2]
+    # CesiumJS copies the tileset URL's query onto the content URLs: accepted, ignored.
+    status, _, body = server.get("/" + uri + "?tiling=explicit&v=1")
+    assert status == 200 and body == server.get("/" + uri)[2]
     # Every isolated ground-truth tree well inside the region is somewhere in the tileset.
     _, trees = demo_region
     total = sum(1 for t in trees if t["layout"] == "isolated")

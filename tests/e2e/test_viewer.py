@@ -30,12 +30,15 @@ N = 65  # heightmap samples per edge
 
 @pytest.fixture(scope="module")
 def viewer_server(demo_data, tmp_path_factory):
-    """A server on a copy of the demo region serving the built viewer (viewer/dist) and the
-    shipped network's trees, as `make demo` does."""
+    """A server on a copy of the demo region serving the built viewer (viewer/dist). The
+    geometric stand-in makes the trees: with the network, the debug build's cold
+    reconstruction of the whole demo did not draw the first frame within 300 s
+    (docs/viewer.md; tests/e2e/viewer_screenshot.py measures the network's on a release
+    build)."""
     assert (VIEWER_DIST / "index.html").is_file(), "viewer not built: run `make viewer`"
     d = tmp_path_factory.mktemp("viewer") / "data"
     shutil.copytree(demo_data, d)
-    s = start_server(d, args=["--viewer-dir", str(VIEWER_DIST), "--model", str(ROOT / "model" / "weights" / "local")])
+    s = start_server(d, args=["--viewer-dir", str(VIEWER_DIST)])
     yield s
     assert s.stop() == 0, s.log()
 

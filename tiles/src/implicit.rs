@@ -212,6 +212,22 @@ impl Context<'_> {
             content,
         }))
     }
+
+    /// A tile available by the dataset's bounds alone, with the coarse heights.
+    fn coarse_node(&self, t: TileId, content: bool) -> Node {
+        let reach = 2.0 * self.ds.config.max_crown_radius_m;
+        let vertical = self.ds.config.max_crown_radius_m;
+        Node {
+            region: widened(
+                t.bounds_deg(Tiling::Geographic),
+                reach,
+                self.coarse.0 - vertical,
+                self.coarse.1 + vertical,
+            ),
+            error: geometric_error(&self.spec, t.z, self.lat),
+            content,
+        }
+    }
 }
 
 /// The region of `b` (degrees) widened by `reach_m` ground metres on every side (at its
@@ -323,7 +339,19 @@ pub fn subtree(ds: &Dataset, root: TileId) -> Result<Option<Vec<u8>>, TilesError
         if t.z > spec.leaf_zoom {
             continue;
         }
-        let Some(node) = ctx.node(t)? else {
+        // A subtree's root is available wherever the dataset's bounds reach, with or
+        // without data (the parent may have judged it by the bounds alone: its window was
+        // too large to read); without data it has no content.
+        let node = match ctx.node(t)? {
+            None if i == 0
+                && t.bounds_deg(Tiling::Geographic)
+                    .intersects(&ds.bounds_lonlat) =>
+            {
+                Some(ctx.coarse_node(t, false))
+            }
+            n => n,
+        };
+        let Some(node) = node else {
             continue;
         };
         available.set(i);

@@ -18,6 +18,18 @@ use crate::{Bounds, TilesError};
 /// Open rasters not in use, by path ([`RasterSource::shared`]).
 static POOL: Mutex<BTreeMap<PathBuf, Vec<GdalDataset>>> = Mutex::new(BTreeMap::new());
 
+/// Sets `VRT_SHARED_SOURCE=NO` once, before any raster is opened: a VRT shares its
+/// sources' handles with the other VRT handles its thread opened, and pooled handles move
+/// between threads, so each must own its sources.
+fn vrt_sources_unshared() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if let Err(e) = gdal::config::set_config_option("VRT_SHARED_SOURCE", "NO") {
+            tracing::warn!(error = %e, "VRT_SHARED_SOURCE not set");
+        }
+    });
+}
+
 /// A handle from the pool, returned to it when dropped.
 pub struct Pooled {
     ds: Option<GdalDataset>,
@@ -214,6 +226,7 @@ impl RasterSource {
         if !is_virtual(path) && path.is_dir() {
             return Err(bad("is a folder, not a raster file".into()));
         }
+        vrt_sources_unshared();
         let ds = GdalDataset::open(path).map_err(gdal_error(
             role,
             path,
@@ -474,6 +487,7 @@ impl RasterSource {
     /// small read's time for a VRT mosaic (its XML names every source: about 40 ms for
     /// 4 096 of them); a handle serves one thread at a time.
     pub fn shared(&self) -> Result<Pooled, TilesError> {
+        vrt_sources_unshared();
         let free = POOL
             .lock()
             .unwrap_or_else(|e| e.into_inner())
@@ -494,7 +508,8 @@ impl RasterSource {
     pub fn cached_min_max(&self) -> Option<(f64, f64)> {
         let ds = self.shared().ok()?;
         let band = ds.rasterband(1).ok()?;
-        let s = band.get_statistics(false, true).ok()??;
+        // Exact statistics only: an approximate maximum could sit under a child's heights.
+        let s = band.get_statistics(false, false).ok()??;
         (s.min.is_finite() && s.max.is_finite() && s.min <= s.max).then_some((s.min, s.max))
     }
 

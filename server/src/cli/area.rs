@@ -90,6 +90,7 @@ pub async fn prepare(
         model,
         cache,
         export,
+        leaves: None,
     });
     Ok((seeder, shape, zooms))
 }

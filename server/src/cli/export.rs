@@ -1,6 +1,7 @@
 //! `treeon export`: an area's tiles as a static folder for any web server or CDN.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashSet};
+use std::sync::Arc;
 
 use treeon_server::seed::{self, Feed, parse_formats};
 use treeon_server::tile::{TileFormat, tileset_version};
@@ -35,7 +36,7 @@ pub fn run(args: ExportArgs) -> anyhow::Result<()> {
 /// `treeon export`.
 async fn export(args: ExportArgs, config: Config) -> anyhow::Result<()> {
     let formats = parse_formats(&args.formats).map_err(anyhow::Error::msg)?;
-    let (seeder, area, zooms) = prepare(&args.area, &config, Some(&args.out)).await?;
+    let (mut seeder, area, zooms) = prepare(&args.area, &config, Some(&args.out)).await?;
     let ds = seeder.dataset.clone();
     // glb: the tileset's content tiles in the area; the others at the zooms asked.
     let mut work: BTreeMap<TileId, Vec<TileFormat>> = BTreeMap::new();
@@ -52,7 +53,18 @@ async fn export(args: ExportArgs, config: Config) -> anyhow::Result<()> {
             })
         })
         .await??;
-        for t in tileset::content_tiles(&ts) {
+        let content = tileset::content_tiles(&ts);
+        // The tiles above the leaves hold the trees of the tileset's leaves only (their
+        // regions are those leaves').
+        let leaves: HashSet<TileId> = content
+            .iter()
+            .copied()
+            .filter(|t| t.z == ds.tileset_zoom())
+            .collect();
+        Arc::get_mut(&mut seeder)
+            .expect("the seeder is not shared yet")
+            .leaves = Some(Arc::new(move |t| leaves.contains(&t)));
+        for t in content {
             work.entry(t).or_default().push(TileFormat::Glb);
         }
         tileset_json = Some(ts);

@@ -111,7 +111,9 @@ async fn subtree(
         x: root.x,
         y: root.y,
         format: "subtree".to_owned(),
-        variant: lod_variant(&ds),
+        // The window limit decides which subtrees read the rasters (availability by data
+        // or by the bounds).
+        variant: format!("{}&window={}", lod_variant(&ds), ds.config.max_window_cells),
     };
     let st = state.clone();
     let fetched = fetch(&state, key, "subtree", move || compute(st, ds, root)).await?;

@@ -79,8 +79,9 @@ impl TileOptions {
             };
             match k.as_str() {
                 // CesiumJS appends the tileset's `asset.tilesetVersion` to every content
-                // request as `v`: a cache buster for the client, no option for the tile.
-                "v" => takes(&[TileFormat::Glb])?,
+                // request as `v`, and the tileset URL's own query (`tiling`): no options
+                // of the tile.
+                "v" | "tiling" => takes(&[TileFormat::Glb])?,
                 "crs" => {
                     takes(&[TileFormat::Las, TileFormat::Laz])?;
                     opts.crs = PointCrs::parse(v).ok_or_else(|| {
@@ -94,7 +95,7 @@ impl TileOptions {
                 }
                 _ => {
                     return Err(bad(format!(
-                        "unknown query parameter {k:?}; known: crs (las, laz), geometry (json), v (glb)"
+                        "unknown query parameter {k:?}; known: crs (las, laz), geometry (json), v and tiling (glb, ignored)"
                     )));
                 }
             }
