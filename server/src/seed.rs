@@ -298,13 +298,17 @@ impl Seeder {
             let lod_key = request(TileFormat::Glb).lod_key(tile, info);
             let (n, bytes, lod) = tokio::task::spawn_blocking(move || {
                 let out = compute_output(&todo[0].dataset, model.as_ref(), tile, clouds)?;
-                let bytes = todo
-                    .iter()
-                    .map(|r| r.encode(&out))
-                    .collect::<Result<Vec<_>, TilesError>>()?;
-                // The leaf's level-of-detail tile, for the glbs above it.
+                // The leaf's level-of-detail tile, for the glbs above it (and its own glb:
+                // the trees are thinned once).
                 let lod = (clouds && is_leaf)
                     .then(|| LodTile::from_output(&out, &LodSpec::of(&todo[0].dataset)));
+                let bytes = todo
+                    .iter()
+                    .map(|r| match (&lod, r.format) {
+                        (Some(lod), TileFormat::Glb) => Ok(r.glb(std::slice::from_ref(lod))?.1),
+                        _ => r.encode(&out),
+                    })
+                    .collect::<Result<Vec<_>, TilesError>>()?;
                 Ok::<_, TilesError>((out.trees.len() as u64, bytes, lod))
             })
             .await??;

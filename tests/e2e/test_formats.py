@@ -394,19 +394,7 @@ def test_implicit_tileset(server, tmp_path):
     assert server.get("/datasets/demo/content/%d/%d/%d.glb" % contents[-1])[2] == files[-1].read_bytes()
     decoded = {}
     for t, f in zip(contents, validate_content(files)):
-        doc, binary = parse_glb(f.read_bytes())
-        if "meshes" not in doc:
-            decoded[t] = {}
-            continue
-        ecef, _ = glb_points(doc, binary)
-        lon, lat, h = ecef_to_ll.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
-        r = tiles[t][0]
-        lon, lat = np.radians(lon), np.radians(lat)
-        assert lon.min() >= r[0] and lon.max() <= r[2] and lat.min() >= r[1] and lat.max() <= r[3], t
-        assert h.min() >= r[4] - 0.01 and h.max() <= r[5] + 0.01, t
-        _, ids, count, cols = metadata(doc, binary)
-        tree_of = cols["id"][:count][ids.astype(int)]
-        decoded[t] = {int(i): ecef[tree_of == i] for i in cols["id"][:count]}
+        decoded[t] = content_trees(f, tiles[t][0], t)
     # Each tree in one leaf, and the same trees with the same points as the XYZ leaves.
     implicit_trees = {}
     for t in contents:
@@ -416,12 +404,8 @@ def test_implicit_tileset(server, tmp_path):
     explicit = json.loads(server.get("/tileset.json?tiling=explicit")[2])
     xyz_trees = {}
     for leaf_node in walk(explicit["root"]):
-        doc, binary = parse_glb(decode_glbs([write(tmp_path / "x.glb", server.get("/" + leaf_node["content"]["uri"])[2])])[0].read_bytes())
-        if "meshes" in doc:
-            ecef, _ = glb_points(doc, binary)
-            _, ids, count, cols = metadata(doc, binary)
-            tree_of = cols["id"][:count][ids.astype(int)]
-            xyz_trees.update({int(i): ecef[tree_of == i] for i in cols["id"][:count]})
+        [plain] = decode_glbs([write(tmp_path / "x.glb", server.get("/" + leaf_node["content"]["uri"])[2])])
+        xyz_trees.update(content_trees(plain))
     assert set(implicit_trees) == set(xyz_trees) and len(xyz_trees) >= 10
     for i, pts in implicit_trees.items():
         assert len(pts) == len(xyz_trees[i]) and near(pts, xyz_trees[i], 0.021), i
@@ -442,6 +426,26 @@ def test_implicit_tileset(server, tmp_path):
     assert json.loads(server.get("/subtrees/0/0/0.glb")[2])["error"] == "unknown_format"
     assert json.loads(server.get("/content/15/0/0.glb")[2])["error"] == "zoom_out_of_range"
     assert json.loads(server.get("/tileset.json?tiling=octree")[2])["error"] == "invalid_query"
+
+
+def content_trees(plain, region=None, label=None):
+    """{tree id: ECEF points} of a decoded content glb, checking its feature ids and, given
+    a region (radians, metres), that every point lies inside it."""
+    doc, binary = parse_glb(plain.read_bytes())
+    if "meshes" not in doc:
+        return {}
+    ecef, _ = glb_points(doc, binary)
+    if region is not None:
+        w, s, e, n, lo, hi = region
+        lon, lat, h = ecef_to_ll.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
+        lon, lat = np.radians(lon), np.radians(lat)
+        assert lon.min() >= w and lon.max() <= e and lat.min() >= s and lat.max() <= n, label
+        assert h.min() >= lo - 0.01 and h.max() <= hi + 0.01, (label, h.min(), h.max(), lo, hi)
+    fid, ids, count, cols = metadata(doc, binary)
+    assert fid["featureCount"] == count
+    assert sorted(np.unique(ids).astype(int).tolist()) == list(range(count))
+    tree_of = cols["id"][:count][ids.astype(int)]
+    return {int(t): ecef[tree_of == t] for t in cols["id"][:count]}
 
 
 def write(path, data):
@@ -670,21 +674,7 @@ def check_tileset(server, prefix, tmp_path):
         files.append(f)
     plain = validate_content(files)
     for node, uri, f in zip(contents, uris, plain):
-        doc, binary = parse_glb(f.read_bytes())
-        if "meshes" not in doc:
-            decoded[uri] = {}
-            continue
-        ecef, _ = glb_points(doc, binary)
-        lon, lat, h = ecef_to_ll.transform(ecef[:, 0], ecef[:, 1], ecef[:, 2])
-        w, s_, e, n, lo, hi = node["boundingVolume"]["region"]
-        lon, lat = np.radians(lon), np.radians(lat)
-        assert lon.min() >= w and lon.max() <= e and lat.min() >= s_ and lat.max() <= n, uri
-        assert h.min() >= lo - 0.01 and h.max() <= hi + 0.01, (uri, h.min(), h.max(), lo, hi)
-        fid, ids, count, cols = metadata(doc, binary)
-        assert fid["featureCount"] == count
-        assert sorted(np.unique(ids).astype(int).tolist()) == list(range(count))
-        tree_of_point = cols["id"][:count][ids.astype(int)]
-        decoded[uri] = {int(t): ecef[tree_of_point == t] for t in cols["id"][:count]}
+        decoded[uri] = content_trees(f, node["boundingVolume"]["region"], uri)
         if node in leaves:
             tree_ids = set(decoded[uri])
             assert not tree_ids & seen, "a tree in two leaves"

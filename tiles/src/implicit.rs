@@ -27,9 +27,8 @@ use std::f64::consts::{FRAC_PI_2, PI};
 use crate::crs::{self, WGS84};
 use crate::dataset::Heights;
 use crate::lod::LodSpec;
-use crate::raster::Grid;
 use crate::tile::Tiling;
-use crate::tileset::{Region, geometric_error};
+use crate::tileset::{HeightWindow, Region, geometric_error};
 use crate::{Bounds, Dataset, TileId, TilesError};
 
 /// Levels per subtree file: 1 + 4 tiles. Two, not more: a subtree with content reads the
@@ -107,59 +106,6 @@ struct Node {
     content: bool,
 }
 
-/// The height rasters over a subtree's footprint, read once.
-struct Window {
-    surface: Option<Grid>,
-    ground: Option<Grid>,
-}
-
-impl Window {
-    fn read(ds: &Dataset, b: Bounds) -> Result<Window, TilesError> {
-        Ok(match &ds.heights {
-            Heights::SurfaceAndTerrain { dsm, dtm } => {
-                let area = if dtm.foreign_crs {
-                    crs::transform_bounds(&ds.wkt, &dtm.wkt, b)?
-                } else {
-                    b
-                };
-                Window {
-                    surface: dsm.read_heights(b)?,
-                    ground: dtm.read_heights(area)?,
-                }
-            }
-            Heights::Surface { dsm } => Window {
-                surface: dsm.read_heights(b)?,
-                ground: None,
-            },
-            Heights::Canopy { chm } => Window {
-                surface: chm.read_heights(b)?,
-                ground: None,
-            },
-        })
-    }
-
-    /// The heights inside `b`, as [`crate::tileset`] takes them; `None` without data.
-    fn range(&self, ds: &Dataset, b: Bounds) -> Result<Option<(f64, f64)>, TilesError> {
-        let Some((lo, hi)) = self.surface.as_ref().and_then(|g| g.min_max_in(b)) else {
-            return Ok(None);
-        };
-        let (lo, hi) = (lo as f64, hi as f64);
-        Ok(Some(match &ds.heights {
-            Heights::Canopy { .. } => (0.0, hi.max(0.0)),
-            Heights::Surface { .. } => (lo, hi),
-            Heights::SurfaceAndTerrain { dtm, .. } => {
-                let area = if dtm.foreign_crs {
-                    crs::transform_bounds(&ds.wkt, &dtm.wkt, b)?
-                } else {
-                    b
-                };
-                let ground_lo = self.ground.as_ref().and_then(|g| g.min_max_in(area));
-                (ground_lo.map_or(lo, |g| (g.0 as f64).min(lo)), hi)
-            }
-        }))
-    }
-}
-
 /// What a subtree needs of the dataset: the thinning, the reach, the coarse heights and
 /// the raster window (for subtrees with content).
 struct Context<'a> {
@@ -167,7 +113,7 @@ struct Context<'a> {
     spec: LodSpec,
     lat: f64,
     coarse: (f64, f64),
-    window: Option<Window>,
+    window: Option<HeightWindow>,
     /// CRS units per ground metre at the subtree's root (it varies by parts per million
     /// over a subtree's kilometre or two).
     scale: f64,
@@ -320,14 +266,13 @@ pub fn subtree(ds: &Dataset, root: TileId) -> Result<Option<Vec<u8>>, TilesError
     };
     if reads {
         let b = crs::transform_bounds(WGS84, &ds.wkt, root.bounds_deg(Tiling::Geographic))?;
-        if let Some(b) = b.intersection(&ds.bounds.expand(1.0)).or(Some(b)) {
-            let (footprint, scale) = ds.expand_m(b, 2.0 * ds.config.max_crown_radius_m)?;
-            ctx.scale = scale;
-            let cells = (footprint.width() / ds.heights.primary().pixel_size().0)
-                * (footprint.height() / ds.heights.primary().pixel_size().1);
-            if cells <= ds.config.max_window_cells as f64 {
-                ctx.window = Some(Window::read(ds, footprint)?);
-            }
+        let b = b.intersection(&ds.bounds.expand(1.0)).unwrap_or(b);
+        let (footprint, scale) = ds.expand_m(b, 2.0 * ds.config.max_crown_radius_m)?;
+        ctx.scale = scale;
+        let cells = (footprint.width() / ds.heights.primary().pixel_size().0)
+            * (footprint.height() / ds.heights.primary().pixel_size().1);
+        if cells <= ds.config.max_window_cells as f64 {
+            ctx.window = Some(HeightWindow::read(ds, footprint)?);
         }
     }
 

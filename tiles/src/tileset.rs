@@ -115,6 +115,7 @@ pub(crate) fn geometric_error(spec: &LodSpec, z: u8, lat_deg: f64) -> f64 {
 }
 
 /// Smallest and largest finite value of some grids (`None` when all are nodata).
+#[cfg(test)]
 pub(crate) fn min_max<'a>(grids: impl IntoIterator<Item = &'a Grid>) -> Option<(f64, f64)> {
     let mut mm: Option<(f64, f64)> = None;
     for v in grids.into_iter().flat_map(|g| &g.data) {
@@ -128,28 +129,68 @@ pub(crate) fn min_max<'a>(grids: impl IntoIterator<Item = &'a Grid>) -> Option<(
 
 /// The height range of the rasters over `b` (dataset CRS); `None` where they hold no data.
 fn heights_in(ds: &Dataset, b: Bounds) -> Result<Option<(f64, f64)>, TilesError> {
-    match &ds.heights {
-        Heights::SurfaceAndTerrain { dsm, dtm } => {
-            let Some(surface) = dsm.read_heights(b)? else {
-                return Ok(None);
-            };
-            let Some((lo, hi)) = min_max([&surface]) else {
-                return Ok(None);
-            };
-            let area = if dtm.foreign_crs {
-                crs::transform_bounds(&ds.wkt, &dtm.wkt, b)?
-            } else {
-                b
-            };
-            let ground = dtm.read_heights(area)?;
-            let ground_lo = ground.as_ref().and_then(|g| min_max([g])).map(|m| m.0);
-            Ok(Some((ground_lo.map_or(lo, |g| g.min(lo)), hi)))
-        }
-        Heights::Surface { dsm } => Ok(dsm.read_heights(b)?.and_then(|g| min_max([&g]))),
-        Heights::Canopy { chm } => Ok(chm
-            .read_heights(b)?
-            .and_then(|g| min_max([&g]))
-            .map(|(_, hi)| (0.0, hi.max(0.0)))),
+    HeightWindow::read(ds, b)?.range(ds, b)
+}
+
+/// The height rasters over an area, read once: a leaf's here, a subtree's footprint in
+/// [`crate::implicit`], whose tiles take their ranges from parts of it.
+pub(crate) struct HeightWindow {
+    surface: Option<Grid>,
+    ground: Option<Grid>,
+}
+
+impl HeightWindow {
+    /// Reads the surface (DSM or CHM) over `b`, and the DTM only where the surface holds
+    /// data.
+    pub(crate) fn read(ds: &Dataset, b: Bounds) -> Result<HeightWindow, TilesError> {
+        let (surface, dtm) = match &ds.heights {
+            Heights::SurfaceAndTerrain { dsm, dtm } => (dsm.read_heights(b)?, Some(dtm)),
+            Heights::Surface { dsm } => (dsm.read_heights(b)?, None),
+            Heights::Canopy { chm } => (chm.read_heights(b)?, None),
+        };
+        let ground = match dtm {
+            Some(dtm)
+                if surface
+                    .as_ref()
+                    .is_some_and(|g| g.data.iter().any(|v| v.is_finite())) =>
+            {
+                dtm.read_heights(ground_area(ds, dtm, b)?)?
+            }
+            _ => None,
+        };
+        Ok(HeightWindow { surface, ground })
+    }
+
+    /// The heights inside `b` (within the area read): the surface's maximum and the lower
+    /// of the surface's and the terrain's minimum (0 to the maximum for a CHM); `None`
+    /// without data.
+    pub(crate) fn range(&self, ds: &Dataset, b: Bounds) -> Result<Option<(f64, f64)>, TilesError> {
+        let Some((lo, hi)) = self.surface.as_ref().and_then(|g| g.min_max_in(b)) else {
+            return Ok(None);
+        };
+        let (lo, hi) = (lo as f64, hi as f64);
+        Ok(Some(match &ds.heights {
+            Heights::Canopy { .. } => (0.0, hi.max(0.0)),
+            Heights::Surface { .. } => (lo, hi),
+            Heights::SurfaceAndTerrain { dtm, .. } => {
+                let area = ground_area(ds, dtm, b)?;
+                let ground_lo = self.ground.as_ref().and_then(|g| g.min_max_in(area));
+                (ground_lo.map_or(lo, |g| (g.0 as f64).min(lo)), hi)
+            }
+        }))
+    }
+}
+
+/// `b` in the DTM's CRS.
+fn ground_area(
+    ds: &Dataset,
+    dtm: &crate::raster::RasterSource,
+    b: Bounds,
+) -> Result<Bounds, TilesError> {
+    if dtm.foreign_crs {
+        crs::transform_bounds(&ds.wkt, &dtm.wkt, b)
+    } else {
+        Ok(b)
     }
 }
 
