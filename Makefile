@@ -25,7 +25,7 @@ else
 unexport TREEON_REAL_DATA
 endif
 
-.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats bench-serve bench-cold bench-scale
+.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats bench-serve bench-cold bench-scale real-epochs
 
 ## Builds the release binary and the map viewer, and serves the embedded demo region:
 ## open the URL it prints (the map viewer at /).
@@ -136,3 +136,11 @@ MODEL ?= model/weights/local
 bench-cold: deps
 	cargo build --release --locked -p treeon-server
 	TREEON_LOG=warn ./target/release/treeon bench cold --data-dir $(DATA_DIR) --model $(MODEL) --backend cpu
+
+## Each epoch a `treeon-train fit --keep-epochs` run kept, scored on kootenay's real crowns
+## beside its validation loss, to choose an epoch by (docs/evaluation.md):
+## make real-epochs RUN=target/runs/NAME
+real-epochs: deps
+	@test -n "$(RUN)" || { echo "name the run: make real-epochs RUN=target/runs/NAME"; exit 1; }
+	cargo build --release --locked -p treeon-server
+	python3 trainer/scripts/real_epochs.py $(RUN) --bin target/release/treeon

@@ -11,7 +11,7 @@ use sqlx::sqlite::{
 };
 use sqlx::{Row as _, postgres::PgRow, sqlite::SqliteRow};
 
-use crate::{CacheError, CacheKey, Purge};
+use crate::{CacheError, CacheKey, GEOGRAPHIC_VARIANT, Numbering, Purge};
 
 pub(crate) enum Index {
     Sqlite(SqlitePool),
@@ -46,7 +46,8 @@ const INSERT: &str = "INSERT INTO tiles \
 const REMOVE: &str = "DELETE FROM tiles WHERE id = $1";
 const PURGE_ALL: &str = "DELETE FROM tiles WHERE ($1 IS NULL OR dataset = $1) RETURNING id, format";
 const PURGE_RANGE: &str = "DELETE FROM tiles WHERE ($1 IS NULL OR dataset = $1) \
-    AND z = $2 AND x BETWEEN $3 AND $4 AND y BETWEEN $5 AND $6 RETURNING id, format";
+    AND z = $2 AND x BETWEEN $3 AND $4 AND y BETWEEN $5 AND $6 \
+    AND (variant LIKE $7) = $8 RETURNING id, format";
 const COUNT: &str = "SELECT COUNT(*) FROM tiles";
 
 /// Reads a row's columns; SQLite and PostgreSQL rows both go through this.
@@ -202,6 +203,7 @@ impl Index {
     /// Deletes the selected rows in one transaction; returns their ids and formats.
     pub async fn purge(&self, purge: &Purge) -> Result<Vec<(String, String)>, CacheError> {
         let dataset = purge.dataset.as_deref();
+        let geographic_pattern = format!("%{GEOGRAPHIC_VARIANT}%");
         on_pool!(self, pool => {
             let mut tx = pool.begin().await?;
             let mut removed = Vec::new();
@@ -220,6 +222,8 @@ impl Index {
                             .bind(i64::from(t.x_max))
                             .bind(i64::from(t.y_min))
                             .bind(i64::from(t.y_max))
+                            .bind(geographic_pattern.as_str())
+                            .bind(t.numbering == Numbering::Geographic)
                             .fetch_all(&mut *tx)
                             .await?;
                         for r in rows {

@@ -188,7 +188,21 @@ pub(crate) enum Damage {
     Altered,
 }
 
-/// The tiles `x_min..=x_max` × `y_min..=y_max` at zoom `z`.
+/// What a cache key's variant holds for an entry whose z/x/y are the implicit tileset's
+/// geographic quadtree, not XYZ web-mercator tiles ([`Numbering`]).
+pub const GEOGRAPHIC_VARIANT: &str = "tiling=geographic";
+
+/// Which tiles a [`TileRange`]'s z/x/y number.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Numbering {
+    /// XYZ web-mercator tiles: every entry whose variant lacks [`GEOGRAPHIC_VARIANT`].
+    #[default]
+    Xyz,
+    /// The geographic quadtree (`y` from the south): the entries whose variant has it.
+    Geographic,
+}
+
+/// The tiles `x_min..=x_max` × `y_min..=y_max` at zoom `z`, in one numbering.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TileRange {
     pub z: u8,
@@ -196,6 +210,7 @@ pub struct TileRange {
     pub x_max: u32,
     pub y_min: u32,
     pub y_max: u32,
+    pub numbering: Numbering,
 }
 
 /// What to purge: every entry (both `None`), a dataset's (all versions), the entries in

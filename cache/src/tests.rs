@@ -348,6 +348,7 @@ async fn purge_selects_exactly_the_tiles_asked_for() {
             x_max: 102,
             y_min: 200,
             y_max: 201,
+            numbering: Numbering::Xyz,
         },
         TileRange {
             z: 19,
@@ -355,6 +356,7 @@ async fn purge_selects_exactly_the_tiles_asked_for() {
             x_max: 110,
             y_min: 203,
             y_max: 203,
+            numbering: Numbering::Xyz,
         },
     ];
     let n = c
@@ -406,6 +408,50 @@ async fn purge_selects_exactly_the_tiles_asked_for() {
     let n = c.purge(&Purge::default()).await.unwrap();
     assert_eq!(n, 48 - 5);
     assert!(c.is_empty().await.unwrap());
+}
+
+#[tokio::test]
+async fn purge_ranges_keep_to_their_numbering() {
+    let f = Fixture::new();
+    let c = f.open().await;
+    // The same z/x/y as an XYZ tile and as a geographic one (content, subtree).
+    let xyz = key("a", 17, 5, 6, "glb");
+    let content = CacheKey {
+        variant: format!("lod=2&{GEOGRAPHIC_VARIANT}"),
+        ..xyz.clone()
+    };
+    let subtree = CacheKey {
+        format: "subtree".into(),
+        variant: format!("window=9&{GEOGRAPHIC_VARIANT}"),
+        ..xyz.clone()
+    };
+    for k in [&xyz, &content, &subtree] {
+        c.put(k, &Entry::new(b"x".to_vec(), 0)).await.unwrap();
+    }
+    let range = |numbering| Purge {
+        dataset: None,
+        tiles: Some(vec![TileRange {
+            z: 17,
+            x_min: 5,
+            x_max: 5,
+            y_min: 6,
+            y_max: 6,
+            numbering,
+        }]),
+    };
+    assert_eq!(c.purge(&range(Numbering::Geographic)).await.unwrap(), 2);
+    assert_eq!(
+        present(&c, &[xyz.clone(), content.clone(), subtree.clone()]).await,
+        [true, false, false]
+    );
+    for k in [&content, &subtree] {
+        c.put(k, &Entry::new(b"x".to_vec(), 0)).await.unwrap();
+    }
+    assert_eq!(c.purge(&range(Numbering::Xyz)).await.unwrap(), 1);
+    assert_eq!(
+        present(&c, &[xyz, content, subtree]).await,
+        [false, true, true]
+    );
 }
 
 async fn concurrent_cold_requests(cache: Option<Arc<Cache>>) {
@@ -548,6 +594,7 @@ async fn object_store_backends_store_repair_and_purge() {
                     x_max: u32::MAX,
                     y_min: 0,
                     y_max: u32::MAX,
+                    numbering: Numbering::Xyz,
                 }]),
             })
             .await

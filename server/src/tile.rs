@@ -5,7 +5,7 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use treeon_cache::CacheKey;
+use treeon_cache::{CacheKey, GEOGRAPHIC_VARIANT};
 use treeon_model::{ModelInfo, Reconstructor};
 use treeon_tiles::crs::PointCrs;
 use treeon_tiles::geojson::FeatureGeometry;
@@ -161,7 +161,7 @@ impl TileRequest {
     fn lod_variant(&self) -> String {
         match self.tiling {
             Tiling::Mercator => lod_variant(&self.dataset),
-            Tiling::Geographic => format!("{}&tiling=geographic", lod_variant(&self.dataset)),
+            Tiling::Geographic => format!("{}&{GEOGRAPHIC_VARIANT}", lod_variant(&self.dataset)),
         }
     }
 

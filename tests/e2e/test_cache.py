@@ -17,7 +17,7 @@ import pyproj
 import pytest
 
 from conftest import BIN, ROOT, start_server
-from test_tiles import isolated_tile, tile_of, to_merc
+from test_tiles import DEMO_EPSG, isolated_tile, tile_of, to_merc
 
 TOKEN = "e2e-admin-token-0123456789"
 TO_LONLAT = pyproj.Transformer.from_crs(3857, 4326, always_xy=True)
@@ -344,6 +344,55 @@ def test_purge_removes_exactly_what_it_should(fresh, demo_region):
     assert body == {"purged": 5}
     v = metrics(s)
     assert v['treeon_cache_purged_total{origin="http"}'] == 3 + 1 + 5
+
+
+def geographic_tile(lon, lat, z):
+    """The implicit tileset's tile (geographic quadtree, y from the south) holding a point."""
+    n = 2**z
+    return z, int((lon + 180) / 360 * n), int((lat + 90) / 180 * n)
+
+
+def test_purge_reaches_the_implicit_tilesets_tiles(fresh, demo_region):
+    """A bbox purge also removes the implicit tileset's content and subtrees (numbered in the
+    geographic quadtree) over the box and over the leaves purged with it — their content
+    is cut from those leaves — and nothing of either numbering elsewhere."""
+    _, start = fresh
+    s = start("--admin-token", TOKEN)
+    _, trees = demo_region
+    to_lonlat = pyproj.Transformer.from_crs(DEMO_EPSG, 4326, always_xy=True)
+    iso = [t for t in sorted(trees, key=lambda t: -t["height_m"]) if t["layout"] == "isolated"]
+    a = iso[0]
+    b = max(iso, key=lambda t: (t["x"] - a["x"]) ** 2 + (t["y"] - a["y"]) ** 2)
+    assert (b["x"] - a["x"]) ** 2 + (b["y"] - a["y"]) ** 2 > 250**2
+
+    def paths(t):
+        lon, lat = to_lonlat.transform(t["x"], t["y"])
+        xyz = tile_of(*to_merc.transform(t["x"], t["y"]), 18)
+        return {
+            "content18": "/content/%d/%d/%d.glb" % geographic_tile(lon, lat, 18),
+            "content17": "/content/%d/%d/%d.glb" % geographic_tile(lon, lat, 17),
+            "subtree18": "/subtrees/%d/%d/%d.subtree" % geographic_tile(lon, lat, 18),
+            "xyz18": "/trees/%d/%d/%d.las" % xyz,
+        }, (lon, lat)
+
+    pa, (lon, lat) = paths(a)
+    pb, _ = paths(b)
+    assert not set(pa.values()) & set(pb.values())
+    every = {**{"a_" + k: p for k, p in pa.items()}, **{"b_" + k: p for k, p in pb.items()}}
+    for p in every.values():
+        status, h, _ = s.get(p)
+        assert status == 200 and h["x-treeon-cache"] == "miss", (p, status)
+
+    def cached():
+        return {k: s.get(p)[1]["x-treeon-cache"] == "hit" for k, p in every.items()}
+
+    assert all(cached().values())
+    # A box of a metre or two around tree a, zooms 17..18.
+    box = [lon - 1e-5, lat - 1e-5, lon + 1e-5, lat + 1e-5]
+    status, _, body = purge(s, {"bbox": box, "min_zoom": 17, "max_zoom": 18})
+    assert status == 200 and body["purged"] >= len(pa), body
+    after = cached()
+    assert after == {k: k.startswith("b_") for k in every}, after
 
 
 def test_cache_persists_across_restart(fresh, demo_region):

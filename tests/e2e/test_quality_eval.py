@@ -5,10 +5,12 @@ import csv
 import os
 import re
 import subprocess
+import sys
 
 from PIL import Image
 
-from conftest import BIN
+from conftest import BIN, ROOT
+from test_network import TRAIN
 from test_config import real_data
 
 
@@ -53,3 +55,39 @@ def test_kootenay_trees_are_measured_and_drawn(tmp_path):
         capture_output=True, text=True, timeout=300, env=env,
     )
     assert bad.returncode != 0 and "missing.tif" in bad.stderr, bad.stderr
+
+
+def test_real_epochs_scores_each_kept_epoch(tmp_path):
+    """trainer/scripts/real_epochs.py: each epoch of a `fit --keep-epochs` run on kootenay,
+    its medians the same as quality-eval's own summary of that epoch."""
+    root = real_data()
+    run = tmp_path / "run"
+    for epoch, seed in [("001", 1), ("002", 2)]:
+        p = subprocess.run([str(TRAIN), "init-model", "--preset", "tiny-local", "--seed", str(seed),
+                            "--out", str(run / "epochs" / epoch)], capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+    out = tmp_path / "scores"
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "trainer" / "scripts" / "real_epochs.py"), str(run), "--bin", str(BIN),
+         "--real", str(root), "--out", str(out)],
+        capture_output=True, text=True, timeout=1800, env=dict(os.environ, TREEON_LOG="warn"),
+    )
+    assert p.returncode == 0, p.stderr
+    rows = [line for line in (out / "epochs.md").read_text().splitlines() if re.match(r"\| \d+ \|", line)]
+    assert [r.split("|")[1].strip() for r in rows] == ["1", "2"], rows
+    for epoch, row in zip(["001", "002"], rows):
+        cells = [c.strip() for c in row.split("|")[1:-1]]
+        assert cells[1] == "—"  # no log.csv: no validation loss
+        summary = (out / epoch / "summary.md").read_text()
+        m = re.search(r"\| all \| (\d+) \| ([0-9.]+) \|", summary)
+        iso = re.search(r"\| isolated \| (\d+) \| ([0-9.]+) \|", summary)
+        assert m and iso, summary
+        assert cells[2] == f"{m.group(2)} ({m.group(1)})", (cells, summary)
+        assert cells[3] == f"{iso.group(2)} ({iso.group(1)})", (cells, summary)
+    # A second call reads the stored scores instead of running quality-eval again.
+    again = subprocess.run(
+        [sys.executable, str(ROOT / "trainer" / "scripts" / "real_epochs.py"), str(run), "--bin", "/nonexistent",
+         "--real", str(root), "--out", str(out)],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert again.returncode == 0 and again.stdout.splitlines()[-2:] == rows, again.stderr

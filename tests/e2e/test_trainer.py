@@ -13,6 +13,7 @@ from pathlib import Path
 import laspy
 import numpy as np
 import pytest
+from safetensors.numpy import load_file
 
 ROOT = Path(__file__).resolve().parents[2]
 TRAIN = Path(os.environ.get("TREEON_TRAIN_BIN", ROOT / "target" / "debug" / "treeon-train"))
@@ -240,8 +241,13 @@ def test_a_locally_conditioned_network_trains_stays_under_the_surface_and_export
     out = tmp_path / "local"
     args = tiny_fit_args(tiny_dataset, out)
     args[args.index("tiny")] = "tiny-local"
-    p = run("fit", *args, "--augment")
+    p = run("fit", *args, "--augment", "--keep-epochs")
     assert "finished 1 epochs" in p.stdout
+    # --keep-epochs: each epoch's weights beside the best (here the one epoch is the best).
+    kept = out / "epochs" / "001"
+    assert (kept / "config.json").read_bytes() == (out / "best" / "config.json").read_bytes()
+    a, b = load_file(kept / "model.safetensors"), load_file(out / "best" / "model.safetensors")
+    assert sorted(a) == sorted(b) and all(np.array_equal(a[k], b[k]) for k in a)
     config = json.loads((out / "best" / "config.json").read_text())
     assert config["height_features"] and config["pixel_features"]
     # The served pipeline keeps every point under the measured surface (the envelope): no

@@ -19,26 +19,45 @@ import pyproj
 import pytest
 from PIL import Image
 
-from conftest import ROOT, start_server
+from conftest import BIN, ROOT, start_server
 from test_tiles import DEMO_EPSG, tile_bounds_merc, tile_of
 
 VIEWER_DIST = ROOT / "viewer" / "dist"
 BROWSER = Path(__file__).with_name("viewer_browser.mjs")
+SHIPPED_MODEL = ROOT / "model" / "weights" / "local"  # what `make demo` serves
 ll_to_merc = pyproj.Transformer.from_crs(4326, 3857, always_xy=True)
 N = 65  # heightmap samples per edge
 
 
 @pytest.fixture(scope="module")
 def viewer_server(demo_data, tmp_path_factory):
-    """A server on a copy of the demo region serving the built viewer (viewer/dist). The
-    geometric stand-in makes the trees: with the network, the debug build's cold
-    reconstruction of the whole demo did not draw the first frame within 300 s
-    (docs/viewer.md; tests/e2e/viewer_screenshot.py measures the network's on a release
-    build)."""
+    """A server on a copy of the demo region serving the built viewer (viewer/dist), with the
+    geometric stand-in: for the raster tiles and the page's files."""
     assert (VIEWER_DIST / "index.html").is_file(), "viewer not built: run `make viewer`"
     d = tmp_path_factory.mktemp("viewer") / "data"
     shutil.copytree(demo_data, d)
     s = start_server(d, args=["--viewer-dir", str(VIEWER_DIST)])
+    yield s
+    assert s.stop() == 0, s.log()
+
+
+@pytest.fixture(scope="module")
+def network_server(demo_data, tmp_path_factory):
+    """The viewer on the shipped network's trees, as a production service runs: the demo's
+    leaves first seeded by `treeon seed --model` (the levels of detail and content tiles
+    are cut from them), then served."""
+    assert (VIEWER_DIST / "index.html").is_file(), "viewer not built: run `make viewer`"
+    d = tmp_path_factory.mktemp("viewer-network") / "data"
+    shutil.copytree(demo_data, d)
+    model = ["--model", str(SHIPPED_MODEL)]
+    seed = subprocess.run(
+        [str(BIN), "seed", "--data-dir", str(d), *model, "--formats", "glb,json", "--jobs", "2"],
+        capture_output=True, text=True, timeout=1200,
+    )
+    assert seed.returncode == 0, seed.stderr[-4000:]
+    report = json.loads(seed.stdout.strip().splitlines()[-1])
+    assert report["failed"] == 0 and report["trees"] >= 20, report
+    s = start_server(d, args=["--viewer-dir", str(VIEWER_DIST), *model])
     yield s
     assert s.stop() == 0, s.log()
 
@@ -50,10 +69,9 @@ def demo(viewer_server):
     return body["datasets"][0]
 
 
-@pytest.fixture(scope="module")
-def inventory(viewer_server):
+def trees_of(server):
     """Every tree of the tileset's content tiles, from their GeoJSON inventories."""
-    status, ts = viewer_server.get_json("/tileset.json?tiling=explicit")
+    status, ts = server.get_json("/tileset.json?tiling=explicit")
     assert status == 200
     uris = []
 
@@ -66,13 +84,18 @@ def inventory(viewer_server):
     walk(ts["root"])
     trees = []
     for uri in uris:
-        status, fc = viewer_server.get_json("/" + uri.replace(".glb", ".json"))
+        status, fc = server.get_json("/" + uri.replace(".glb", ".json"))
         assert status == 200
         for f in fc["features"]:
             lon, lat, h = f["geometry"]["coordinates"]
             trees.append({"id": f["id"], "lon": lon, "lat": lat, "h": h, **f["properties"]})
     assert len(trees) >= 20
     return trees
+
+
+@pytest.fixture(scope="module")
+def inventory(viewer_server):
+    return trees_of(viewer_server)
 
 
 def centre_tile(demo, z):
@@ -332,7 +355,11 @@ def greenish(p):
     return (p[..., 1] > p[..., 0]) & (p[..., 1] >= p[..., 2])
 
 
-def test_viewer_renders_the_trees_in_chromium(viewer_server, inventory, artifacts, tmp_path):
+def test_viewer_renders_the_networks_trees_in_chromium(network_server, artifacts, tmp_path):
+    """The page on the shipped network's trees; the browser's timings (`trees_ready_s`, the
+    first frame with every tree drawn) are kept in tests/artifacts/viewer/result.json."""
+    viewer_server = network_server
+    inventory = trees_of(network_server)
     assert shutil.which("node"), "node missing: make deps-test"
     chromium = shutil.which("chromium")
     assert chromium, "chromium missing: make deps-test (apt chromium)"
@@ -358,6 +385,9 @@ def test_viewer_renders_the_trees_in_chromium(viewer_server, inventory, artifact
     # levels of detail down to the leaves), found through its subtrees.
     _, body = viewer_server.get_json("/datasets")
     ds = body["datasets"][0]
+    # The network's trees, and the page says so.
+    assert ds["model_is_network"] is True
+    assert r["model_text"] == f"points by {ds['model_version']}", r["model_text"]
     assert r["max_zoom"]["ortho"] <= ds["ortho_native_zoom"] and r["max_zoom"]["heights"] <= ds["heights_native_zoom"]
     assert ds["tileset_zoom"] - 2 <= r["max_zoom"]["trees"] <= ds["tileset_zoom"]
     assert r.get("subtrees", 0) >= 5

@@ -77,6 +77,7 @@ try {
   };
   await ready("trees_ready_s");
   result.errors_in_page = await page.evaluate(() => window.treeonErrors);
+  result.model_text = await page.evaluate(() => document.getElementById("model").textContent);
   await page.screenshot({ path: join(outDir, "trees.png") });
 
   result.projected = await page.evaluate(

@@ -40,6 +40,9 @@ fn default_point_spacing() -> f64 {
     0.4
 }
 
+/// The zoom of `tileset.json`'s leaves where the configuration names none.
+pub const DEFAULT_TILESET_ZOOM: u8 = 18;
+
 /// One `[[datasets]]` entry of the configuration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -94,6 +97,14 @@ pub struct DatasetConfig {
 }
 
 impl DatasetConfig {
+    /// The zoom of the content tiles of `tileset.json`: `tileset_zoom` (default
+    /// [`DEFAULT_TILESET_ZOOM`]) within the served zoom range.
+    pub fn tileset_zoom(&self) -> u8 {
+        self.tileset_zoom
+            .unwrap_or(DEFAULT_TILESET_ZOOM)
+            .clamp(self.min_zoom, self.max_zoom)
+    }
+
     /// A DSM + DTM dataset with default settings.
     pub fn new(name: &str, orthophoto: &Path, dsm: &Path, dtm: &Path) -> Self {
         Self {
@@ -408,13 +419,9 @@ impl Dataset {
         &self.config.name
     }
 
-    /// The zoom of the content tiles of `tileset.json`: `tileset_zoom` (default 18) within
-    /// the served zoom range.
+    /// The zoom of the content tiles of `tileset.json` ([`DatasetConfig::tileset_zoom`]).
     pub fn tileset_zoom(&self) -> u8 {
-        self.config
-            .tileset_zoom
-            .unwrap_or(18)
-            .clamp(self.config.min_zoom, self.config.max_zoom)
+        self.config.tileset_zoom()
     }
 
     /// Levels of detail above the tileset's leaves: `lod_levels`, at most down to `min_zoom`.

@@ -49,6 +49,16 @@ impl Bounds {
             && o.min_y <= self.max_y
     }
 
+    /// The smallest rectangle holding both.
+    pub fn union(&self, o: &Bounds) -> Bounds {
+        Bounds::new(
+            self.min_x.min(o.min_x),
+            self.min_y.min(o.min_y),
+            self.max_x.max(o.max_x),
+            self.max_y.max(o.max_y),
+        )
+    }
+
     /// The common part, if any.
     pub fn intersection(&self, o: &Bounds) -> Option<Bounds> {
         self.intersects(o).then(|| {
@@ -158,10 +168,7 @@ impl TileId {
     /// `[x_min, x_max, y_min, y_max]`, clamped to the world. `None` for a non-finite box or
     /// `z` past [`MAX_ZOOM`].
     pub fn covering(z: u8, b: &Bounds) -> Option<[u32; 4]> {
-        let finite = [b.min_x, b.min_y, b.max_x, b.max_y]
-            .iter()
-            .all(|v| v.is_finite());
-        if !finite || z > MAX_ZOOM || b.min_x > b.max_x || b.min_y > b.max_y {
+        if !coverable(z, b) {
             return None;
         }
         let s = Self::size_m(z);
@@ -178,6 +185,15 @@ impl TileId {
     pub fn owns(&self, mx: f64, my: f64) -> bool {
         Self::containing(self.z, mx, my) == Some(*self)
     }
+}
+
+/// A box [`TileId::covering`] and [`TileId::covering_deg`] answer for: finite, not
+/// inverted, at a zoom that exists.
+fn coverable(z: u8, b: &Bounds) -> bool {
+    let finite = [b.min_x, b.min_y, b.max_x, b.max_y]
+        .iter()
+        .all(|v| v.is_finite());
+    finite && z <= MAX_ZOOM && b.min_x <= b.max_x && b.min_y <= b.max_y
 }
 
 /// How a tile's (z, x, y) divide the earth.
@@ -209,6 +225,23 @@ impl TileId {
                 )
             }
         }
+    }
+
+    /// The tiles of the geographic quadtree at zoom `z` that overlap the WGS84 box (degrees)
+    /// with positive area, as `[x_min, x_max, y_min, y_max]` (`y` from the south), clamped
+    /// to the globe: [`TileId::covering`]'s rule in the implicit tileset's numbering.
+    pub fn covering_deg(z: u8, b: &Bounds) -> Option<[u32; 4]> {
+        if !coverable(z, b) {
+            return None;
+        }
+        let n = (1u64 << z) as f64;
+        let (w, h) = (360.0 / n, 180.0 / n);
+        let index = |v: f64| v.clamp(0.0, n - 1.0) as u32;
+        let x0 = ((b.min_x + 180.0) / w).floor();
+        let x1 = (((b.max_x + 180.0) / w).ceil() - 1.0).max(x0);
+        let y0 = ((b.min_y + 90.0) / h).floor();
+        let y1 = (((b.max_y + 90.0) / h).ceil() - 1.0).max(y0);
+        Some([index(x0), index(x1), index(y0), index(y1)])
     }
 
     /// `true` when this geographic tile owns the point (degrees): west and south edges
@@ -303,6 +336,31 @@ mod tests {
         assert_eq!(TileId::covering(31, &b), None);
         assert_eq!(
             TileId::covering(18, &Bounds::new(f64::NAN, 0.0, 1.0, 1.0)),
+            None
+        );
+    }
+
+    #[test]
+    fn covering_deg_selects_the_overlapped_geographic_tiles() {
+        // z1: four tiles of 180° × 90°, y from the south.
+        let quarter = |w, s, e, n| TileId::covering_deg(1, &Bounds::new(w, s, e, n));
+        assert_eq!(quarter(-10.0, -10.0, 10.0, 10.0), Some([0, 1, 0, 1]));
+        assert_eq!(quarter(10.0, 10.0, 20.0, 20.0), Some([1, 1, 1, 1]));
+        assert_eq!(quarter(-170.0, -80.0, -160.0, -70.0), Some([0, 0, 0, 0]));
+        // Touching a tile's edge is not overlapping it.
+        assert_eq!(quarter(0.0, 0.0, 180.0, 90.0), Some([1, 1, 1, 1]));
+        // Each tile's own box selects that tile; the globe at z2, clamped.
+        let t = TileId::new(17, 71568, 100902).unwrap();
+        let b = t.bounds_deg(Tiling::Geographic);
+        assert_eq!(
+            TileId::covering_deg(17, &b),
+            Some([71568, 71568, 100902, 100902])
+        );
+        let globe = Bounds::new(-400.0, -100.0, 400.0, 100.0);
+        assert_eq!(TileId::covering_deg(2, &globe), Some([0, 3, 0, 3]));
+        assert_eq!(TileId::covering_deg(31, &b), None);
+        assert_eq!(
+            TileId::covering_deg(3, &Bounds::new(1.0, 0.0, 0.0, 1.0)),
             None
         );
     }

@@ -596,7 +596,9 @@ pub fn step(
 }
 
 /// What [`fit`] reports per epoch.
-pub struct EpochReport {
+pub struct EpochReport<'a> {
+    /// The epoch's weights, as validated (what `best/` would hold).
+    pub network: &'a Network,
     pub state: RunState,
     pub train: [f64; 5],
     pub val: [f64; 5],
@@ -612,7 +614,7 @@ pub fn fit(
     resume: bool,
     device: &Device,
     on_step: &mut dyn FnMut(usize, usize, &[f64; 5]),
-    on_epoch: &mut dyn FnMut(&EpochReport),
+    on_epoch: &mut dyn FnMut(&EpochReport) -> Result<(), FitError>,
 ) -> Result<RunState, FitError> {
     std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
     if matches!(o.perceptual, PerceptualChoice::Lpips(_)) {
@@ -680,11 +682,12 @@ pub fn fit(
             tracing::warn!("training curves not drawn: {e}");
         }
         on_epoch(&EpochReport {
+            network: &eval_net,
             state: state.clone(),
             train: train_means,
             val: val_losses,
             samples_per_s,
-        });
+        })?;
     }
     Ok(state)
 }

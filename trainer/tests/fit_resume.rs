@@ -80,7 +80,7 @@ fn fit_logs_checkpoints_and_resumes_exactly() {
         false,
         &device,
         &mut { quiet },
-        &mut |_| {},
+        &mut |_| Ok(()),
     )
     .unwrap();
     assert_eq!(sa.epoch, 3);
@@ -97,7 +97,7 @@ fn fit_logs_checkpoints_and_resumes_exactly() {
         false,
         &device,
         &mut { quiet },
-        &mut |_| {},
+        &mut |_| Ok(()),
     )
     .unwrap();
     // Starting again without --resume is refused; resuming with other options too.
@@ -108,7 +108,7 @@ fn fit_logs_checkpoints_and_resumes_exactly() {
         false,
         &device,
         &mut { quiet },
-        &mut |_| {},
+        &mut |_| Ok(()),
     );
     assert!(again.unwrap_err().to_string().contains("--resume"));
     let other = FitOptions {
@@ -123,7 +123,7 @@ fn fit_logs_checkpoints_and_resumes_exactly() {
             true,
             &device,
             &mut { quiet },
-            &mut |_| {}
+            &mut |_| Ok(())
         )
         .is_err()
     );
@@ -134,7 +134,7 @@ fn fit_logs_checkpoints_and_resumes_exactly() {
         true,
         &device,
         &mut { quiet },
-        &mut |_| {},
+        &mut |_| Ok(()),
     )
     .unwrap();
     assert_eq!(sb.epoch, 3);

@@ -133,6 +133,18 @@ async function baseHeight(ds, centre) {
   return { base: h.length ? h[Math.floor(h.length / 2)] : 0, ground };
 }
 
+/// Whether WebGL draws on the CPU (SwiftShader, llvmpipe, lavapipe: a machine or VM without
+/// a GPU). There every multisample is drawn in software, so the viewer turns MSAA off.
+function softwareWebGl() {
+  const canvas = document.createElement("canvas");
+  const gl = canvas.getContext("webgl2") ?? canvas.getContext("webgl");
+  if (!gl) return false;
+  const info = gl.getExtension("WEBGL_debug_renderer_info");
+  const renderer = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+  gl.getExtension("WEBGL_lose_context")?.loseContext();
+  return /swiftshader|llvmpipe|lavapipe|software/i.test(renderer);
+}
+
 const PROPS = ["id", "height_m", "crown_diameter_m", "isolated", "confidence"];
 
 async function main() {
@@ -186,6 +198,8 @@ async function main() {
     requestRenderMode: true,
     maximumRenderTimeChange: Infinity,
     contextOptions: { webgl: { preserveDrawingBuffer: true } },
+    // Cesium's default is 4 samples per pixel.
+    msaaSamples: softwareWebGl() ? 1 : 4,
   });
   const scene = viewer.scene;
   scene.globe.baseColor = Cesium.Color.fromCssColorString("#8a8f94");

@@ -64,8 +64,10 @@ async fn purge(args: PurgeArgs) -> anyhow::Result<()> {
         request.min_zoom = Some(*zooms.start());
         request.max_zoom = Some(*zooms.end());
     }
-    let purge = request.to_purge().map_err(anyhow::Error::msg)?;
     let config = args.serve.resolve()?;
+    let purge = request
+        .to_purge(request.leaf_zoom(&config.datasets))
+        .map_err(anyhow::Error::msg)?;
     let n = match &args.server {
         Some(url) => {
             let token = config.admin_token.context(

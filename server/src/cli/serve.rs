@@ -7,7 +7,7 @@ use tokio::signal;
 use treeon_cache::Cache;
 use treeon_server::{AppState, Config, Front, ServeOptions};
 
-use super::setup::{configured_cache, init_logging, load_model, open_datasets};
+use super::setup::{configured_cache, init_logging, load_model, open_datasets, runtime};
 
 /// How long a stopping server waits for computations no request waits for.
 const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(5);
@@ -15,9 +15,7 @@ const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(5);
 pub fn run(options: ServeOptions) -> anyhow::Result<()> {
     let config = options.resolve()?;
     init_logging(config.log_format);
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()?;
+    let rt = runtime()?;
     let result = rt.block_on(serve(config));
     // Every request has been answered. A tile computation whose clients have gone (timed
     // out) may still run on a blocking thread: give it a moment to land in the cache,

@@ -27,10 +27,14 @@ pub fn init_logging(format: LogFormat) {
     treeon_tiles::configure_gdal();
 }
 
-/// A multi-threaded runtime with every driver.
+/// A multi-threaded runtime with every driver. Its blocking threads (the tile and subtree
+/// computations) stay alive 10 minutes idle rather than tokio's 10 s: each holds its own
+/// PROJ transformers (not `Send`, so not pooled), which a new thread builds again (tens of
+/// ms on its first request).
 pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
         .enable_all()
+        .thread_keep_alive(std::time::Duration::from_secs(600))
         .build()?)
 }
 

@@ -8,9 +8,10 @@ use axum::http::{HeaderMap, StatusCode, header};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use sha2::{Digest, Sha256};
-use treeon_cache::{Purge, TileRange};
+use treeon_cache::{Numbering, Purge, TileRange};
+use treeon_tiles::dataset::DEFAULT_TILESET_ZOOM;
 use treeon_tiles::tile::{MAX_ZOOM, lonlat_to_mercator};
-use treeon_tiles::{Bounds, TileId};
+use treeon_tiles::{Bounds, DatasetConfig, TileId};
 
 use crate::error::{ApiError, ErrorCode, chain};
 use crate::state::SharedState;
@@ -36,8 +37,22 @@ pub struct PurgeRequest {
 }
 
 impl PurgeRequest {
-    /// The cache's purge: a bbox becomes, per zoom, the range of tiles it overlaps.
-    pub fn to_purge(&self) -> Result<Purge, String> {
+    /// The coarsest tileset zoom of the datasets the request purges (all of them without a
+    /// `dataset`), [`DEFAULT_TILESET_ZOOM`] when none of `datasets` is one.
+    pub fn leaf_zoom<'a>(&self, datasets: impl IntoIterator<Item = &'a DatasetConfig>) -> u8 {
+        datasets
+            .into_iter()
+            .filter(|d| self.dataset.as_ref().is_none_or(|name| *name == d.name))
+            .map(DatasetConfig::tileset_zoom)
+            .min()
+            .unwrap_or(DEFAULT_TILESET_ZOOM)
+    }
+
+    /// The cache's purge. A bbox becomes, per zoom, the range of XYZ tiles it overlaps, and
+    /// the range of the implicit tileset's geographic tiles (content and subtrees) that
+    /// overlap it or the XYZ leaves at `leaf_zoom` (the coarsest tileset zoom of the datasets
+    /// purged) purged with it: the content tiles are cut from those leaves.
+    pub fn to_purge(&self, leaf_zoom: u8) -> Result<Purge, String> {
         let selective = self.dataset.is_some() || self.bbox.is_some();
         if self.all == selective {
             return Err(if self.all {
@@ -77,17 +92,34 @@ impl PurgeRequest {
                 let (x0, y0) = lonlat_to_mercator(w, s);
                 let (x1, y1) = lonlat_to_mercator(e, n);
                 let b = Bounds::new(x0, y0, x1, y1);
-                let ranges = (z0..=z1)
-                    .filter_map(|z| {
-                        TileId::covering(z, &b).map(|[x_min, x_max, y_min, y_max]| TileRange {
-                            z,
-                            x_min,
-                            x_max,
-                            y_min,
-                            y_max,
-                        })
-                    })
-                    .collect();
+                let range = |z, numbering, [x_min, x_max, y_min, y_max]: [u32; 4]| TileRange {
+                    z,
+                    x_min,
+                    x_max,
+                    y_min,
+                    y_max,
+                    numbering,
+                };
+                // The geographic tiles' reach: the bbox, and the leaves purged with it.
+                let mut reach = Bounds::new(w, s, e, n);
+                if (z0..=z1).contains(&leaf_zoom)
+                    && let Some([xa, xb, ya, yb]) = TileId::covering(leaf_zoom, &b)
+                {
+                    for (x, y) in [(xa, ya), (xb, yb)] {
+                        let t = TileId::new(leaf_zoom.into(), x.into(), y.into())
+                            .map_err(|e| e.to_string())?;
+                        reach = reach.union(&t.lonlat_bounds());
+                    }
+                }
+                let mut ranges = Vec::new();
+                for z in z0..=z1 {
+                    if let Some(r) = TileId::covering(z, &b) {
+                        ranges.push(range(z, Numbering::Xyz, r));
+                    }
+                    if let Some(r) = TileId::covering_deg(z, &reach) {
+                        ranges.push(range(z, Numbering::Geographic, r));
+                    }
+                }
                 Some(ranges)
             }
         };
@@ -170,7 +202,7 @@ pub async fn purge(
     authorize(&state, &headers)?;
     let request = purge_request(body)?;
     let purge = request
-        .to_purge()
+        .to_purge(request.leaf_zoom(state.datasets.iter().map(|d| &d.config)))
         .map_err(|m| ApiError::bad_request(ErrorCode::InvalidPurge, m))?;
     let cache = state.flights.cache().ok_or_else(|| {
         ApiError::new(
@@ -205,11 +237,12 @@ pub async fn purge(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use treeon_tiles::Tiling;
 
     fn req(json: &str) -> Result<Purge, String> {
         serde_json::from_str::<PurgeRequest>(json)
             .map_err(|e| e.to_string())?
-            .to_purge()
+            .to_purge(DEFAULT_TILESET_ZOOM)
     }
 
     #[test]
@@ -222,38 +255,85 @@ mod tests {
                 tiles: None
             }
         );
-        // One z18 tile's own box, zooms 17..18: its parent and itself.
+        // A small box inside one z18 tile, zooms 17..18: its parent and itself.
         let t = TileId::new(18, 143137, 90501).unwrap().lonlat_bounds();
-        let inset = 1e-7;
+        let (cx, cy) = ((t.min_x + t.max_x) / 2.0, (t.min_y + t.max_y) / 2.0);
+        let small = Bounds::new(cx - 1e-5, cy - 1e-5, cx + 1e-5, cy + 1e-5);
         let json = format!(
             r#"{{"dataset": "demo", "bbox": [{}, {}, {}, {}], "min_zoom": 17, "max_zoom": 18}}"#,
-            t.min_x + inset,
-            t.min_y + inset,
-            t.max_x - inset,
-            t.max_y - inset
+            small.min_x, small.min_y, small.max_x, small.max_y
         );
         let p = req(&json).unwrap();
+        let (xyz, geographic): (Vec<TileRange>, Vec<TileRange>) = p
+            .tiles
+            .unwrap()
+            .into_iter()
+            .partition(|r| r.numbering == Numbering::Xyz);
         assert_eq!(
-            p.tiles.unwrap(),
+            xyz,
             vec![
                 TileRange {
                     z: 17,
                     x_min: 71568,
                     x_max: 71568,
                     y_min: 45250,
-                    y_max: 45250
+                    y_max: 45250,
+                    numbering: Numbering::Xyz,
                 },
                 TileRange {
                     z: 18,
                     x_min: 143137,
                     x_max: 143137,
                     y_min: 90501,
-                    y_max: 90501
+                    y_max: 90501,
+                    numbering: Numbering::Xyz,
                 },
             ]
         );
+        // The geographic tiles at both zooms that overlap the purged leaf (their content is
+        // cut from it), not only the box, and none beside them.
+        assert_eq!(geographic.iter().map(|r| r.z).collect::<Vec<_>>(), [17, 18]);
+        // (Inset: the leaf's west and east edges are geographic tiles' edges too, which
+        // the two tilings compute with different rounding.)
+        let leaf = Bounds::new(
+            t.min_x + 1e-9,
+            t.min_y + 1e-9,
+            t.max_x - 1e-9,
+            t.max_y - 1e-9,
+        );
+        for r in &geographic {
+            let overlaps = |x: u32, y: u32| {
+                TileId::new(r.z.into(), x.into(), y.into())
+                    .unwrap()
+                    .bounds_deg(Tiling::Geographic)
+                    .intersects(&leaf)
+            };
+            for x in r.x_min - 1..=r.x_max + 1 {
+                for y in r.y_min - 1..=r.y_max + 1 {
+                    let inside =
+                        (r.x_min..=r.x_max).contains(&x) && (r.y_min..=r.y_max).contains(&y);
+                    assert_eq!(overlaps(x, y), inside, "z{} {x} {y}", r.z);
+                }
+            }
+        }
+        // Below the leaves' zoom, the box alone: a z19 purge reaches no further.
+        let deep = req(&json.replace(
+            "\"min_zoom\": 17, \"max_zoom\": 18",
+            "\"min_zoom\": 19, \"max_zoom\": 19",
+        ))
+        .unwrap();
+        let g = deep.tiles.unwrap()[1];
+        assert_eq!((g.z, g.numbering), (19, Numbering::Geographic));
+        assert_eq!(
+            [g.x_min, g.x_max, g.y_min, g.y_max],
+            TileId::covering_deg(19, &small).unwrap()
+        );
+        assert_ne!(
+            [g.x_min, g.x_max, g.y_min, g.y_max],
+            TileId::covering_deg(19, &leaf).unwrap()
+        );
         let all_zooms = req(r#"{"bbox": [16.5, 48.5, 16.6, 48.6]}"#).unwrap();
-        assert_eq!(all_zooms.tiles.unwrap().len(), 31);
+        assert_eq!(all_zooms.tiles.unwrap().len(), 2 * 31);
         for bad in [
             r#"{}"#,
             r#"{"all": false}"#,

@@ -17,7 +17,7 @@ use axum::extract::State;
 use axum::http::HeaderMap;
 use axum::response::Response;
 use axum::routing::{MethodRouter, get};
-use treeon_cache::{CacheKey, Entry};
+use treeon_cache::{CacheKey, Entry, GEOGRAPHIC_VARIANT};
 use treeon_tiles::implicit::{self, SUBTREE_LEVELS};
 use treeon_tiles::lod::LodSpec;
 use treeon_tiles::{Dataset, TileId, Tiling};
@@ -112,8 +112,12 @@ async fn subtree(
         y: root.y,
         format: "subtree".to_owned(),
         // The window limit decides which subtrees read the rasters (availability by data
-        // or by the bounds).
-        variant: format!("{}&window={}", lod_variant(&ds), ds.config.max_window_cells),
+        // or by the bounds); the geographic marker lets a bbox purge find them.
+        variant: format!(
+            "{}&window={}&{GEOGRAPHIC_VARIANT}",
+            lod_variant(&ds),
+            ds.config.max_window_cells
+        ),
     };
     let st = state.clone();
     let fetched = fetch(&state, key, "subtree", move || compute(st, ds, root)).await?;

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::ValueEnum;
 use indicatif::{ProgressBar, ProgressStyle};
+use treeon_model::network::save_weights;
 use treeon_trainer::fit::{FitOptions, PART_NAMES, Terms, fit};
 use treeon_trainer::losses::PerceptualChoice;
 
@@ -126,6 +127,11 @@ pub struct FitArgs {
     /// temperature, saturation, gamma, noise).
     #[arg(long)]
     augment: bool,
+    /// Also keep each epoch's weights, in OUT/epochs/NNN (config.json + model.safetensors),
+    /// to choose an epoch by another measure than the validation loss (real imagery:
+    /// `make real-epochs`).
+    #[arg(long)]
+    keep_epochs: bool,
 }
 
 #[derive(clap::Args)]
@@ -238,7 +244,12 @@ pub fn run_fit(a: FitArgs) -> anyhow::Result<()> {
             bar.suspend(|| println!(
                 "epoch {} lr {:.2e}: train {:.4} val {:.4} (occ {:.4} col {:.4} sh {:.4} sil {:.4}); {:.2} samples/s",
                 r.state.epoch, r.state.lr, r.train[0], r.val[0], r.val[1], r.val[2], r.val[3], r.val[4], r.samples_per_s
-            ))
+            ));
+            if a.keep_epochs {
+                let dir = a.out.join("epochs").join(format!("{:03}", r.state.epoch));
+                save_weights(r.network, &o.config, &dir)?;
+            }
+            Ok(())
         },
     )
     .with_context(|| format!("training into {}", a.out.display()))?;

@@ -1,0 +1,95 @@
+"""Each kept epoch of a training run (`treeon-train fit --keep-epochs`) on real imagery:
+`treeon quality-eval` on kootenay's orthophoto and crown height model, beside the epoch's
+validation loss, to choose an epoch by real crowns rather than by the synthetic loss.
+
+    python3 trainer/scripts/real_epochs.py RUN_DIR [--bin target/release/treeon]
+        [--real $TREEON_REAL_DATA] [--out target/real-epochs/RUN] [--epochs 1,2,5]
+
+Prints one markdown row per epoch (top-view IoU medians over all and the isolated trees,
+the share of points above the surface, the isolated crowns that narrow upwards) and writes
+the table to OUT/epochs.md. An epoch evaluated before (OUT/NNN/trees.csv) is not run again.
+"""
+
+import argparse
+import csv
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+
+def summary(trees_csv):
+    rows = list(csv.DictReader(open(trees_csv)))
+    iso = [r for r in rows if r["isolated"] == "true"]
+
+    def med(rs, k):
+        return statistics.median(float(r[k]) for r in rs) if rs else float("nan")
+
+    return {
+        "n": len(rows),
+        "iou": med(rows, "top_iou"),
+        "n_iso": len(iso),
+        "iou_iso": med(iso, "top_iou"),
+        "above": statistics.mean(float(r["above_share"]) for r in rows) if rows else float("nan"),
+        "narrow_iso": sum(float(r["profile_slope"]) < 0 for r in iso),
+    }
+
+
+def val_losses(run):
+    log = run / "log.csv"
+    if not log.exists():
+        return {}
+    rows = list(csv.DictReader(open(log)))
+    key = next(k for k in rows[0] if k.startswith("val")) if rows else None
+    return {int(r["epoch"]): float(r[key]) for r in rows} if key else {}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--bin", default="target/release/treeon")
+    ap.add_argument("--real", default=os.environ.get("TREEON_REAL_DATA", "../shared/data/real"))
+    ap.add_argument("--out", type=Path)
+    ap.add_argument("--epochs", help="only these epochs (comma-separated)")
+    args = ap.parse_args()
+    out = args.out or Path("target/real-epochs") / args.run.name
+    kootenay = Path(args.real) / "kootenay"
+    if not (kootenay / "kootenayOrtho.tif").exists():
+        sys.exit(f"{kootenay}: no kootenay data (set TREEON_REAL_DATA or --real)")
+    epochs = sorted((args.run / "epochs").glob("[0-9][0-9][0-9]"))
+    if args.epochs:
+        wanted = {int(e) for e in args.epochs.split(",")}
+        epochs = [e for e in epochs if int(e.name) in wanted]
+    if not epochs:
+        sys.exit(f"{args.run}/epochs holds no epoch: train with --keep-epochs")
+    val = val_losses(args.run)
+    lines = [
+        f"Run {args.run}, kootenay (`treeon quality-eval`, all segmented trees):",
+        "",
+        "| epoch | validation loss | top-view IoU, all (n) | isolated (n) | > 0.5 m above | isolated narrowing upwards |",
+        "|---|---|---|---|---|---|",
+    ]
+    print("\n".join(lines), flush=True)
+    for e in epochs:
+        dest = out / e.name
+        if not (dest / "trees.csv").exists():
+            cmd = [args.bin, "quality-eval", "--orthophoto", str(kootenay / "kootenayOrtho.tif"),
+                   "--chm", str(kootenay / "kootenayCHM.tif"), "--max-crown-radius", "6",
+                   "--model", str(e), "--out", str(dest)]
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            if p.returncode != 0:
+                sys.exit(f"{' '.join(cmd)} failed:\n{p.stderr[-3000:]}")
+        s = summary(dest / "trees.csv")
+        v = val.get(int(e.name))
+        row = (f"| {int(e.name)} | {v:.4f} | " if v is not None else f"| {int(e.name)} | — | ") + (
+            f"{s['iou']:.3f} ({s['n']}) | {s['iou_iso']:.3f} ({s['n_iso']}) | {100 * s['above']:.2f} % | "
+            f"{s['narrow_iso']} of {s['n_iso']} |")
+        print(row, flush=True)
+        lines.append(row)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "epochs.md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
