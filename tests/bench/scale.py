@@ -161,7 +161,7 @@ def main():
                 status, body, secs = get(url + "/subtrees/%d/%d/%d.subtree" % key)
                 assert status == 200, (key, body[:300])
                 sizes[key] = len(body)
-                cold_ms.append(secs * 1e3)
+                cold_ms.append((secs * 1e3, len(cold_ms) + 1, key))
             return sizes[key]
 
         views = []
@@ -195,9 +195,12 @@ def main():
             for dx in range(-3, 4):
                 for dy in range(-3, 4):
                     subtree((level, cx + dx, cy + dy))
-        all_ms = sorted(cold_ms)
+        all_ms = sorted(ms for ms, _, _ in cold_ms)
         results["subtrees_cold_ms"] = {"count": len(all_ms), "p50": all_ms[len(all_ms) // 2],
-                                       "p90": all_ms[int(0.9 * len(all_ms))], "max": all_ms[-1]}
+                                       "p90": all_ms[int(0.9 * len(all_ms))], "max": all_ms[-1],
+                                       # The slowest three: ms, which request of the process it was, the subtree.
+                                       "slowest": [[round(ms, 1), nth, "%d/%d/%d" % key]
+                                                   for ms, nth, key in sorted(cold_ms, reverse=True)[:3]]}
         # Warm: the same subtrees again (from the cache).
         warm = sorted(get(url + "/subtrees/%d/%d/%d.subtree" % k)[2] * 1e3 for k in sorted(sizes)[:50])
         results["subtrees_warm_ms"] = {"p50": warm[len(warm) // 2], "max": warm[-1]}
@@ -214,7 +217,8 @@ def main():
     print(f"| RSS after startup / after the views | {r['rss_after_start_mib']:.0f} / {r['rss_after_views_mib']:.0f} MiB |")
     print(f"| tileset.json | {r['tileset']['bytes']} bytes, {r['tileset']['ms']:.1f} ms |")
     s = r["subtrees_cold_ms"]
-    print(f"| subtrees cold ({s['count']}) | p50 {s['p50']:.1f} ms, p90 {s['p90']:.1f} ms, max {s['max']:.1f} ms |")
+    slow = ", ".join(f"{ms} ms (request {nth}, {key})" for ms, nth, key in s["slowest"])
+    print(f"| subtrees cold ({s['count']}) | p50 {s['p50']:.1f} ms, p90 {s['p90']:.1f} ms, max {s['max']:.1f} ms; slowest: {slow} |")
     w = r["subtrees_warm_ms"]
     print(f"| subtrees from the cache | p50 {w['p50']:.1f} ms, max {w['max']:.1f} ms |")
     print("\n| view | content tiles (zoom) | content bytes | subtrees (bytes) | all a viewer downloads | content cold |")

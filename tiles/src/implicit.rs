@@ -253,8 +253,12 @@ pub fn subtree(ds: &Dataset, root: TileId) -> Result<Option<Vec<u8>>, TilesError
     if !root.z.is_multiple_of(SUBTREE_LEVELS) || root.z > spec.leaf_zoom {
         return Ok(None);
     }
-    // Levels with content read the rasters once, over the root's footprint.
-    let deepest = (root.z + SUBTREE_LEVELS).min(spec.leaf_zoom);
+    // A subtree with content levels reads the rasters once, over the root's footprint.
+    // One without (above the levels of detail) reads nothing, and judges its child
+    // subtrees by the bounds alone: reading a coarse root's footprint only for its
+    // children's bits took 30–45 ms (docs/benchmarks.md); a child over nodata answers
+    // with its root and no content.
+    let deepest = (root.z + SUBTREE_LEVELS - 1).min(spec.leaf_zoom);
     let reads = (root.z..=deepest).any(|z| spec.level(z).is_some());
     let mut ctx = Context {
         ds,

@@ -29,8 +29,8 @@ pub fn init_logging(format: LogFormat) {
 
 /// A multi-threaded runtime with every driver. Its blocking threads (the tile and subtree
 /// computations) stay alive 10 minutes idle rather than tokio's 10 s: each holds its own
-/// PROJ transformers (not `Send`, so not pooled), which a new thread builds again (tens of
-/// ms on its first request).
+/// PROJ transformers (not `Send`, so not pooled), which a new thread would build again on
+/// its first request.
 pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
         .enable_all()
