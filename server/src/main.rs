@@ -5,6 +5,11 @@
 mod cli;
 
 use clap::{Parser, Subcommand};
+
+/// mimalloc, not glibc's malloc: the network's activations are allocated and freed on
+/// every forward pass, and glibc maps and unmaps large blocks each time (docs/benchmarks.md).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use treeon_server::ServeOptions;
 
 #[derive(Parser)]
