@@ -7,7 +7,8 @@ mod cli;
 use clap::{Parser, Subcommand};
 
 /// mimalloc, not glibc's malloc: the network's activations are allocated and freed on
-/// every forward pass, and glibc maps and unmaps large blocks each time (docs/benchmarks.md).
+/// every forward pass, and glibc maps and unmaps large blocks each time (docs/benchmarks.md;
+/// `treeon-train` stays on glibc, which trains faster).
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use treeon_server::ServeOptions;

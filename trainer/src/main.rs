@@ -12,11 +12,6 @@ mod cli;
 
 use clap::{Parser, Subcommand};
 
-/// mimalloc, not glibc's malloc: the network's activations are allocated and freed on
-/// every step, and glibc maps and unmaps large blocks each time (docs/benchmarks.md).
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
 #[derive(Parser)]
 #[command(
     name = "treeon-train",
