@@ -73,6 +73,20 @@ fn with_proj<T>(
     f(&proj)
 }
 
+/// Builds this thread's transformers between `crs` and WGS84 and web mercator, both ways
+/// (the ones tiles and subtrees use). Each is cached per thread and costs tens of
+/// milliseconds to build (PROJ's search for the operation): a thread warmed here answers
+/// its first request without that.
+pub fn warm(crs: &str) -> Result<(), TilesError> {
+    for other in [WGS84, WEB_MERCATOR] {
+        if crs != other {
+            with_proj(crs, other, |_| Ok(()))?;
+            with_proj(other, crs, |_| Ok(()))?;
+        }
+    }
+    Ok(())
+}
+
 /// Transforms points in place from `from` to `to` (any CRS definition PROJ accepts: EPSG
 /// codes, WKT, PROJJSON).
 pub fn transform_points(from: &str, to: &str, points: &mut [(f64, f64)]) -> Result<(), TilesError> {
@@ -335,6 +349,20 @@ pub fn epsg_wkt(code: u32) -> Result<String, TilesError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn warm_builds_a_threads_transformers() {
+        std::thread::spawn(|| {
+            warm("EPSG:31287").unwrap();
+            assert_eq!(CACHE.with(|c| c.borrow().len()), 4);
+            // WGS84 itself: only to and from web mercator.
+            warm(WGS84).unwrap();
+            assert_eq!(CACHE.with(|c| c.borrow().len()), 6);
+            assert!(warm("EPSG:999999").is_err());
+        })
+        .join()
+        .unwrap();
+    }
 
     #[test]
     fn identity_and_round_trip() {

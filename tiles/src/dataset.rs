@@ -143,6 +143,15 @@ pub enum Heights {
 }
 
 impl Heights {
+    /// Every height raster.
+    pub fn all(&self) -> Vec<&RasterSource> {
+        match self {
+            Heights::SurfaceAndTerrain { dsm, dtm } => vec![dsm, dtm],
+            Heights::Surface { dsm } => vec![dsm],
+            Heights::Canopy { chm } => vec![chm],
+        }
+    }
+
     /// The raster whose grid the CHM is computed on.
     pub fn primary(&self) -> &RasterSource {
         match self {
@@ -417,6 +426,19 @@ impl Dataset {
 
     pub fn name(&self) -> &str {
         &self.config.name
+    }
+
+    /// Does on this thread what its first tile or subtree would: builds its PROJ
+    /// transformers for the dataset's CRS and reads a cell of each height raster at the
+    /// centre (opening a source parses its CRS through GDAL's per-thread PROJ context).
+    pub fn warm_thread(&self) -> Result<(), TilesError> {
+        crate::crs::warm(&self.wkt)?;
+        let [x, y] = self.bounds.centre();
+        for r in self.heights.all() {
+            let (px, py) = r.pixel_size();
+            r.read_heights(Bounds::new(x, y, x + px, y + py))?;
+        }
+        Ok(())
     }
 
     /// The zoom of the content tiles of `tileset.json` ([`DatasetConfig::tileset_zoom`]).

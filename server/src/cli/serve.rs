@@ -24,6 +24,32 @@ pub fn run(options: ServeOptions) -> anyhow::Result<()> {
     result
 }
 
+/// Starts `n` blocking threads at once, each doing for every dataset what its first tile
+/// or subtree would ([`treeon_tiles::Dataset::warm_thread`]: the thread's PROJ set-up, tens
+/// of milliseconds), and waits for them: tiles and subtrees run on these threads. The
+/// barrier keeps the `n` tasks on `n` distinct threads.
+async fn warm_blocking_threads(datasets: &[Arc<treeon_tiles::Dataset>], n: usize) {
+    let datasets: Arc<Vec<Arc<treeon_tiles::Dataset>>> = Arc::new(datasets.to_vec());
+    let all_there = Arc::new(std::sync::Barrier::new(n));
+    let tasks: Vec<_> = (0..n)
+        .map(|_| {
+            let (datasets, all_there) = (datasets.clone(), all_there.clone());
+            tokio::task::spawn_blocking(move || {
+                for ds in datasets.iter() {
+                    if let Err(e) = ds.warm_thread() {
+                        tracing::warn!(dataset = ds.name(), error = %e, "thread not warmed");
+                    }
+                }
+                all_there.wait();
+            })
+        })
+        .collect();
+    for t in tasks {
+        // A panicked warm-up costs its thread's head start, nothing else.
+        let _ = t.await;
+    }
+}
+
 /// Waits for SIGTERM or SIGINT. The handlers are registered by the caller before the
 /// server announces itself, so a signal right after the URL line is never the default
 /// (killing) action.
@@ -71,6 +97,7 @@ async fn serve(config: Config) -> anyhow::Result<()> {
         .with_viewer(config.viewer_dir.clone())
         .with_cache_damage(cache_damage),
     );
+    warm_blocking_threads(&state.datasets, config.load.max_concurrent + 2).await;
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .with_context(|| format!("binding {}", config.listen))?;

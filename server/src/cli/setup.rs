@@ -28,13 +28,13 @@ pub fn init_logging(format: LogFormat) {
 }
 
 /// A multi-threaded runtime with every driver. Its blocking threads (the tile and subtree
-/// computations) stay alive 10 minutes idle rather than tokio's 10 s: each holds its own
-/// PROJ transformers (not `Send`, so not pooled), which a new thread would build again on
-/// its first request.
+/// computations) stay alive an hour idle rather than tokio's 10 s: each holds its own PROJ
+/// transformers (not `Send`, so not pooled), which a new thread builds again on its first
+/// request (tens of ms; `serve` warms a few threads at startup).
 pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
         .enable_all()
-        .thread_keep_alive(std::time::Duration::from_secs(600))
+        .thread_keep_alive(std::time::Duration::from_secs(3600))
         .build()?)
 }
 
