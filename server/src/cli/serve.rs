@@ -97,7 +97,8 @@ async fn serve(config: Config) -> anyhow::Result<()> {
         .with_viewer(config.viewer_dir.clone())
         .with_cache_damage(cache_damage),
     );
-    warm_blocking_threads(&state.datasets, config.load.max_concurrent + 2).await;
+    // At most 16: the barrier needs that many threads of tokio's blocking pool (512) at once.
+    warm_blocking_threads(&state.datasets, (config.load.max_concurrent + 2).min(16)).await;
     let listener = tokio::net::TcpListener::bind(config.listen)
         .await
         .with_context(|| format!("binding {}", config.listen))?;
