@@ -363,7 +363,8 @@ def test_purge_reaches_the_implicit_tilesets_tiles(fresh, demo_region):
     iso = [t for t in sorted(trees, key=lambda t: -t["height_m"]) if t["layout"] == "isolated"]
     a = iso[0]
     b = max(iso, key=lambda t: (t["x"] - a["x"]) ** 2 + (t["y"] - a["y"]) ** 2)
-    assert (b["x"] - a["x"]) ** 2 + (b["y"] - a["y"]) ** 2 > 250**2
+    # Far enough that no purged reach (a z18 leaf, the z17 tiles over it: ~280 m) gets to b.
+    assert (b["x"] - a["x"]) ** 2 + (b["y"] - a["y"]) ** 2 > 350**2
 
     def paths(t):
         lon, lat = to_lonlat.transform(t["x"], t["y"])

@@ -79,11 +79,19 @@ def test_real_epochs_scores_each_kept_epoch(tmp_path):
         cells = [c.strip() for c in row.split("|")[1:-1]]
         assert cells[1] == "—"  # no log.csv: no validation loss
         summary = (out / epoch / "summary.md").read_text()
-        m = re.search(r"\| all \| (\d+) \| ([0-9.]+) \|", summary)
+        m = re.search(r"\| all \| (\d+) \| ([0-9.]+) \| ([0-9.]+) % \|", summary)
         iso = re.search(r"\| isolated \| (\d+) \| ([0-9.]+) \|", summary)
         assert m and iso, summary
-        assert cells[2] == f"{m.group(2)} ({m.group(1)})", (cells, summary)
-        assert cells[3] == f"{iso.group(2)} ({iso.group(1)})", (cells, summary)
+
+        def value_and_n(cell):
+            v, n = re.fullmatch(r"([0-9.]+) \((\d+)\)", cell).groups()
+            return float(v), n
+
+        # quality-eval's own figures (its summary rounds to 3 decimals, the CSV to 4).
+        for cell, found in [(cells[2], m), (cells[3], iso)]:
+            v, n = value_and_n(cell)
+            assert n == found.group(1) and abs(v - float(found.group(2))) <= 0.0011, (cells, summary)
+        assert abs(float(cells[4].rstrip(" %")) - float(m.group(3))) <= 0.011, (cells, summary)
     # A second call reads the stored scores instead of running quality-eval again.
     again = subprocess.run(
         [sys.executable, str(ROOT / "trainer" / "scripts" / "real_epochs.py"), str(run), "--bin", "/nonexistent",

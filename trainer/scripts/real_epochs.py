@@ -6,12 +6,15 @@ validation loss, to choose an epoch by real crowns rather than by the synthetic 
         [--real $TREEON_REAL_DATA] [--out target/real-epochs/RUN] [--epochs 1,2,5]
 
 Prints one markdown row per epoch (top-view IoU medians over all and the isolated trees,
-the share of points above the surface, the isolated crowns that narrow upwards) and writes
-the table to OUT/epochs.md. An epoch evaluated before (OUT/NNN/trees.csv) is not run again.
+the share of points more than 0.5 m above the surface, the isolated crowns that narrow
+upwards: quality-eval's summary.md figures) and writes the table to OUT/epochs.md. An epoch
+evaluated before with the same weights (OUT/NNN/weights.sha256) is not run again.
 """
 
 import argparse
 import csv
+import hashlib
+import math
 import os
 import statistics
 import subprocess
@@ -20,20 +23,32 @@ from pathlib import Path
 
 
 def summary(trees_csv):
+    """quality-eval's summary of its trees.csv: medians of the finite values, the share of
+    all points above the surface (weighted by each tree's points)."""
     rows = list(csv.DictReader(open(trees_csv)))
     iso = [r for r in rows if r["isolated"] == "true"]
 
     def med(rs, k):
-        return statistics.median(float(r[k]) for r in rs) if rs else float("nan")
+        values = [float(r[k]) for r in rs if math.isfinite(float(r[k]))]
+        return statistics.median(values) if values else float("nan")
 
+    points = sum(int(r["points"]) for r in rows)
+    above = sum(int(r["points"]) * float(r["above_share"]) for r in rows)
     return {
         "n": len(rows),
         "iou": med(rows, "top_iou"),
         "n_iso": len(iso),
         "iou_iso": med(iso, "top_iou"),
-        "above": statistics.mean(float(r["above_share"]) for r in rows) if rows else float("nan"),
+        "above": above / points if points else float("nan"),
         "narrow_iso": sum(float(r["profile_slope"]) < 0 for r in iso),
     }
+
+
+def weights_hash(epoch_dir):
+    h = hashlib.sha256()
+    for name in ["config.json", "model.safetensors"]:
+        h.update((epoch_dir / name).read_bytes())
+    return h.hexdigest()
 
 
 def val_losses(run):
@@ -73,13 +88,16 @@ def main():
     print("\n".join(lines), flush=True)
     for e in epochs:
         dest = out / e.name
-        if not (dest / "trees.csv").exists():
+        digest = weights_hash(e)
+        stamp = dest / "weights.sha256"
+        if not (dest / "trees.csv").exists() or not stamp.exists() or stamp.read_text() != digest:
             cmd = [args.bin, "quality-eval", "--orthophoto", str(kootenay / "kootenayOrtho.tif"),
                    "--chm", str(kootenay / "kootenayCHM.tif"), "--max-crown-radius", "6",
                    "--model", str(e), "--out", str(dest)]
             p = subprocess.run(cmd, capture_output=True, text=True)
             if p.returncode != 0:
                 sys.exit(f"{' '.join(cmd)} failed:\n{p.stderr[-3000:]}")
+            stamp.write_text(digest)
         s = summary(dest / "trees.csv")
         v = val.get(int(e.name))
         row = (f"| {int(e.name)} | {v:.4f} | " if v is not None else f"| {int(e.name)} | — | ") + (

@@ -676,11 +676,8 @@ pub fn fit(
         state.seconds += started.elapsed().as_secs_f64();
         let samples_per_s = train.len() as f64 / secs.max(1e-9);
         log.append(&state, samples_per_s, &train_means, &val_losses)?;
-        save_checkpoint(out, &net, &optim, o, &state)?;
-        // The curves so far; a missing font costs the picture, not the run.
-        if let Err(e) = crate::plot::plot_log(&log.path, &out.join("log.png")) {
-            tracing::warn!("training curves not drawn: {e}");
-        }
+        // Before the checkpoint: an epoch whose report fails (its kept weights not written)
+        // is trained again on resume.
         on_epoch(&EpochReport {
             network: &eval_net,
             state: state.clone(),
@@ -688,6 +685,11 @@ pub fn fit(
             val: val_losses,
             samples_per_s,
         })?;
+        save_checkpoint(out, &net, &optim, o, &state)?;
+        // The curves so far; a missing font costs the picture, not the run.
+        if let Err(e) = crate::plot::plot_log(&log.path, &out.join("log.png")) {
+            tracing::warn!("training curves not drawn: {e}");
+        }
     }
     Ok(state)
 }

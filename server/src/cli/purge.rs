@@ -66,7 +66,7 @@ async fn purge(args: PurgeArgs) -> anyhow::Result<()> {
     }
     let config = args.serve.resolve()?;
     let purge = request
-        .to_purge(request.leaf_zoom(&config.datasets))
+        .to_purge(&request.leaf_zooms(&config.datasets))
         .map_err(anyhow::Error::msg)?;
     let n = match &args.server {
         Some(url) => {

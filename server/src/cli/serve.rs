@@ -26,8 +26,9 @@ pub fn run(options: ServeOptions) -> anyhow::Result<()> {
 
 /// Starts `n` blocking threads at once, each doing for every dataset what its first tile
 /// or subtree would ([`treeon_tiles::Dataset::warm_thread`]: the thread's PROJ set-up, tens
-/// of milliseconds), and waits for them: tiles and subtrees run on these threads. The
-/// barrier keeps the `n` tasks on `n` distinct threads.
+/// of milliseconds), and waits for them, at most [`WARM_UP_LIMIT`]: tiles and subtrees run
+/// on these threads. The barrier keeps the `n` tasks on `n` distinct threads; a panic is
+/// caught so that every task reaches it.
 async fn warm_blocking_threads(datasets: &[Arc<treeon_tiles::Dataset>], n: usize) {
     let datasets: Arc<Vec<Arc<treeon_tiles::Dataset>>> = Arc::new(datasets.to_vec());
     let all_there = Arc::new(std::sync::Barrier::new(n));
@@ -36,19 +37,33 @@ async fn warm_blocking_threads(datasets: &[Arc<treeon_tiles::Dataset>], n: usize
             let (datasets, all_there) = (datasets.clone(), all_there.clone());
             tokio::task::spawn_blocking(move || {
                 for ds in datasets.iter() {
-                    if let Err(e) = ds.warm_thread() {
-                        tracing::warn!(dataset = ds.name(), error = %e, "thread not warmed");
+                    let warmed =
+                        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| ds.warm_thread()));
+                    match warmed {
+                        Ok(Ok(())) => {}
+                        Ok(Err(e)) => {
+                            tracing::warn!(dataset = ds.name(), error = %e, "thread not warmed")
+                        }
+                        Err(_) => tracing::warn!(dataset = ds.name(), "thread warm-up panicked"),
                     }
                 }
                 all_there.wait();
             })
         })
         .collect();
-    for t in tasks {
-        // A panicked warm-up costs its thread's head start, nothing else.
-        let _ = t.await;
+    let all = async {
+        for t in tasks {
+            let _ = t.await;
+        }
+    };
+    // A raster that stalls (a remote one) delays the warm-up, not the service.
+    if tokio::time::timeout(WARM_UP_LIMIT, all).await.is_err() {
+        tracing::warn!("warming the worker threads took over {WARM_UP_LIMIT:?}: serving anyway");
     }
 }
+
+/// How long startup waits for [`warm_blocking_threads`].
+const WARM_UP_LIMIT: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// Waits for SIGTERM or SIGINT. The handlers are registered by the caller before the
 /// server announces itself, so a signal right after the URL line is never the default

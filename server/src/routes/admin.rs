@@ -37,22 +37,27 @@ pub struct PurgeRequest {
 }
 
 impl PurgeRequest {
-    /// The coarsest tileset zoom of the datasets the request purges (all of them without a
-    /// `dataset`), [`DEFAULT_TILESET_ZOOM`] when none of `datasets` is one.
-    pub fn leaf_zoom<'a>(&self, datasets: impl IntoIterator<Item = &'a DatasetConfig>) -> u8 {
-        datasets
+    /// The tileset zooms (the leaves) of the datasets the request purges (all of them
+    /// without a `dataset`), [`DEFAULT_TILESET_ZOOM`] when none of `datasets` is one.
+    pub fn leaf_zooms<'a>(&self, datasets: impl IntoIterator<Item = &'a DatasetConfig>) -> Vec<u8> {
+        let mut zooms: Vec<u8> = datasets
             .into_iter()
             .filter(|d| self.dataset.as_ref().is_none_or(|name| *name == d.name))
             .map(DatasetConfig::tileset_zoom)
-            .min()
-            .unwrap_or(DEFAULT_TILESET_ZOOM)
+            .collect();
+        zooms.sort_unstable();
+        zooms.dedup();
+        if zooms.is_empty() {
+            zooms.push(DEFAULT_TILESET_ZOOM);
+        }
+        zooms
     }
 
     /// The cache's purge. A bbox becomes, per zoom, the range of XYZ tiles it overlaps, and
     /// the range of the implicit tileset's geographic tiles (content and subtrees) that
-    /// overlap it or the XYZ leaves at `leaf_zoom` (the coarsest tileset zoom of the datasets
-    /// purged) purged with it: the content tiles are cut from those leaves.
-    pub fn to_purge(&self, leaf_zoom: u8) -> Result<Purge, String> {
+    /// overlap it or the XYZ leaves purged with it (at each of `leaf_zooms`, the datasets'
+    /// tileset zooms, within the zoom range): the content tiles are cut from those leaves.
+    pub fn to_purge(&self, leaf_zooms: &[u8]) -> Result<Purge, String> {
         let selective = self.dataset.is_some() || self.bbox.is_some();
         if self.all == selective {
             return Err(if self.all {
@@ -102,13 +107,13 @@ impl PurgeRequest {
                 };
                 // The geographic tiles' reach: the bbox, and the leaves purged with it.
                 let mut reach = Bounds::new(w, s, e, n);
-                if (z0..=z1).contains(&leaf_zoom)
-                    && let Some([xa, xb, ya, yb]) = TileId::covering(leaf_zoom, &b)
-                {
-                    for (x, y) in [(xa, ya), (xb, yb)] {
-                        let t = TileId::new(leaf_zoom.into(), x.into(), y.into())
-                            .map_err(|e| e.to_string())?;
-                        reach = reach.union(&t.lonlat_bounds());
+                for &leaf in leaf_zooms.iter().filter(|z| (z0..=z1).contains(*z)) {
+                    if let Some([xa, xb, ya, yb]) = TileId::covering(leaf, &b) {
+                        for (x, y) in [(xa, ya), (xb, yb)] {
+                            let t = TileId::new(leaf.into(), x.into(), y.into())
+                                .map_err(|e| e.to_string())?;
+                            reach = reach.union(&t.lonlat_bounds());
+                        }
                     }
                 }
                 let mut ranges = Vec::new();
@@ -202,7 +207,7 @@ pub async fn purge(
     authorize(&state, &headers)?;
     let request = purge_request(body)?;
     let purge = request
-        .to_purge(request.leaf_zoom(state.datasets.iter().map(|d| &d.config)))
+        .to_purge(&request.leaf_zooms(state.datasets.iter().map(|d| &d.config)))
         .map_err(|m| ApiError::bad_request(ErrorCode::InvalidPurge, m))?;
     let cache = state.flights.cache().ok_or_else(|| {
         ApiError::new(
@@ -242,7 +247,7 @@ mod tests {
     fn req(json: &str) -> Result<Purge, String> {
         serde_json::from_str::<PurgeRequest>(json)
             .map_err(|e| e.to_string())?
-            .to_purge(DEFAULT_TILESET_ZOOM)
+            .to_purge(&[DEFAULT_TILESET_ZOOM])
     }
 
     #[test]
@@ -316,6 +321,25 @@ mod tests {
                 }
             }
         }
+        // Datasets with leaves at z16 and z18: the z18 leaves (in the range) widen it as
+        // before; z16 leaves alone (outside it) leave the box as it is.
+        let parsed: PurgeRequest = serde_json::from_str(&json).unwrap();
+        assert_eq!(
+            parsed.to_purge(&[16, 18]).unwrap(),
+            parsed.to_purge(&[18]).unwrap()
+        );
+        let narrow = parsed.to_purge(&[16]).unwrap().tiles.unwrap();
+        let z18 = |r: &TileRange| [r.x_min, r.x_max, r.y_min, r.y_max];
+        assert_eq!(
+            (narrow[3].z, narrow[3].numbering),
+            (18, Numbering::Geographic)
+        );
+        assert_eq!(z18(&narrow[3]), TileId::covering_deg(18, &small).unwrap());
+        assert_ne!(
+            z18(&narrow[3]),
+            z18(&geographic[1]),
+            "the z18 leaf reaches further"
+        );
         // Below the leaves' zoom, the box alone: a z19 purge reaches no further.
         let deep = req(&json.replace(
             "\"min_zoom\": 17, \"max_zoom\": 18",
