@@ -145,7 +145,7 @@ impl TileRequest {
     /// `max_window_cells` guard holds).
     pub fn uses_lod_tiles(&self) -> bool {
         let spec = LodSpec::of(&self.dataset);
-        let in_levels = spec.level(self.tile.z).is_some() && self.tile.z <= spec.leaf_zoom;
+        let in_levels = spec.has_content(self.tile.z);
         self.format == TileFormat::Glb && (in_levels || self.tiling == Tiling::Geographic)
     }
 

@@ -364,6 +364,37 @@ mod tests {
         .unwrap();
     }
 
+    /// What a thread's first transformations cost (docs/benchmarks.md, "Threads warmed at
+    /// startup"): `cargo test -p treeon-tiles --lib proj_set_up_cost -- --ignored
+    /// --nocapture`. A measurement, not a check: it asserts nothing about time.
+    #[test]
+    #[ignore]
+    fn proj_set_up_cost() {
+        let wkt = epsg_wkt(31287).unwrap();
+        for _ in 0..3 {
+            let wkt = wkt.clone();
+            std::thread::spawn(move || {
+                let b = Bounds::new(16.5, 48.5, 16.6, 48.6);
+                let timed = |f: &dyn Fn()| {
+                    let t = std::time::Instant::now();
+                    f();
+                    t.elapsed()
+                };
+                let bounds = || {
+                    transform_bounds(WGS84, &wkt, b).unwrap();
+                };
+                let scale = || {
+                    scale_factor(&wkt, 600_000.0, 400_000.0).unwrap();
+                };
+                let (b1, b2) = (timed(&bounds), timed(&bounds));
+                let (s1, s2) = (timed(&scale), timed(&scale));
+                eprintln!("fresh thread: transform_bounds {b1:?} then {b2:?}; scale_factor {s1:?} then {s2:?}");
+            })
+            .join()
+            .unwrap();
+        }
+    }
+
     #[test]
     fn identity_and_round_trip() {
         let mut pts = vec![(638_750.0, 523_950.0)];

@@ -126,7 +126,7 @@ impl Context<'_> {
         let reach = 2.0 * ds.config.max_crown_radius_m;
         let vertical = ds.config.max_crown_radius_m;
         let error = geometric_error(&self.spec, t.z, self.lat);
-        let content = self.spec.level(t.z).is_some() && t.z <= self.spec.leaf_zoom;
+        let content = self.spec.has_content(t.z);
         let degrees = t.bounds_deg(Tiling::Geographic);
         if !degrees.intersects(&ds.bounds_lonlat) {
             return Ok(None);
@@ -147,16 +147,7 @@ impl Context<'_> {
             }));
         }
         // Above the content (or a window too large to read): the bounds alone.
-        Ok(Some(Node {
-            region: widened(
-                degrees,
-                reach,
-                self.coarse.0 - vertical,
-                self.coarse.1 + vertical,
-            ),
-            error,
-            content,
-        }))
+        Ok(Some(self.coarse_node(t, content)))
     }
 
     /// A tile available by the dataset's bounds alone, with the coarse heights.

@@ -49,6 +49,11 @@ impl LodSpec {
         (up <= self.levels).then_some(up)
     }
 
+    /// Whether tiles at zoom `z` hold thinned trees: the leaves and the levels above them.
+    pub fn has_content(&self, z: u8) -> bool {
+        self.level(z).is_some() && z <= self.leaf_zoom
+    }
+
     /// The point spacing of `level`, ground metres: its geometric error.
     pub fn spacing(&self, level: u8) -> f64 {
         self.spacing_m * f64::from(1u32 << level)

@@ -487,7 +487,7 @@ impl RasterSource {
     /// small read's time for a VRT mosaic (its XML names every source: about 40 ms for
     /// 4 096 of them); a handle serves one thread at a time.
     pub fn shared(&self) -> Result<Pooled, TilesError> {
-        vrt_sources_unshared();
+        // (VRT_SHARED_SOURCE is set: every RasterSource went through `open`.)
         let free = POOL
             .lock()
             .unwrap_or_else(|e| e.into_inner())

@@ -63,7 +63,7 @@ async fn content(
     let ds = target.ds;
     check_zoom(&ds, tile.z)?;
     let spec = LodSpec::of(&ds);
-    if spec.level(tile.z).is_none() || tile.z > spec.leaf_zoom {
+    if !spec.has_content(tile.z) {
         return Err(ApiError::not_found(
             ErrorCode::ZoomOutOfRange,
             format!(
