@@ -369,3 +369,23 @@ def test_saved_clouds_read_back_and_evaluate_to_the_same_metrics(tiny_dataset, t
     files[0].unlink()
     bad = run("eval", "--data", tiny_dataset, "--clouds", clouds, "--test-trees", 3, ok=False)
     assert bad.returncode != 0 and "00013.las" in bad.stderr, bad.stderr
+
+
+def test_the_label_threshold_bounds_what_a_perfect_network_scores(tiny_dataset, tmp_path):
+    # A perfect occupancy network labels occupied what lies closer than τ to the ground
+    # truth; F1 counts a point as right within ε = 0.02. At τ > ε the shell between them
+    # is wrong by construction (docs/evaluation.md, "The label threshold").
+    script = ROOT / "trainer" / "scripts" / "clouds.py"
+    f1 = {}
+    for tau in ("0.026", "0.016"):
+        out = tmp_path / tau
+        subprocess.run([sys.executable, str(script), "oracle", str(tiny_dataset), str(out), tau, "3"],
+                       check=True, timeout=300)
+        files = sorted(out.glob("*.las"))
+        assert [f.name for f in files] == ["00013.las", "00014.las", "00015.las"]
+        for f in files:
+            las = laspy.read(f)
+            assert 0 < len(las.points) <= 12_000 and np.asarray(las.red).max() > 0
+        f1[tau] = summary(run("eval", "--data", tiny_dataset, "--clouds", out, "--test-trees", 3).stdout)[2]
+    assert f1["0.016"] >= 0.95, f1
+    assert f1["0.026"] < f1["0.016"] - 0.05, f1

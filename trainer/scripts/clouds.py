@@ -6,9 +6,13 @@
     clouds.py thin DIR OUT VOXEL_M      one point per voxel of VOXEL_M metres
     clouds.py sheet DATA OUT.png DIR...  per tree: orthophoto crop | side view of gt.las |
                                         side view of each DIR's cloud (looking north)
+    clouds.py oracle DATA OUT TAU [TEST_TREES [LIMIT]]
+                                        what a perfect occupancy network trained at label
+                                        threshold TAU would output for each test tree
 
-`widen` and `thin` write clouds that `treeon-train eval --clouds OUT` evaluates. Needs numpy
-and laspy (tests/requirements.txt). docs/evaluation.md ("The observed surface") uses them.
+`widen`, `thin` and `oracle` write clouds that `treeon-train eval --clouds OUT` evaluates.
+Needs numpy, laspy and scipy (tests/requirements.txt). docs/evaluation.md ("The observed
+surface", "The label threshold") uses them.
 """
 
 import glob
@@ -67,6 +71,44 @@ def thin(las, voxel):
     key = np.floor(xyz(las) / voxel).astype(np.int64)
     _, first = np.unique(key, axis=0, return_index=True)
     las.points = las.points[np.sort(first)]
+
+
+def oracle(data, out, tau, test_trees=500, limit=None, queries=400_000, cells=48):
+    """Per test tree: the queries a perfect network labels occupied (closer than `tau` to a
+    ground-truth point in the DSM's unit cube, as `fit` labels them), chosen as the engine's
+    spread top-K chooses (one per `cells`^3 cell, then a second per cell, … up to K, K from
+    the DSM's hull volume), in the tree's metres with the nearest ground-truth colour."""
+    import json
+    from scipy.spatial import ConvexHull, cKDTree
+    samples = sorted(glob.glob(os.path.join(data, "samples", "*")))[-test_trees:]
+    os.makedirs(out, exist_ok=True)
+    for d in samples[:limit]:
+        rec = json.load(open(os.path.join(d, "tree.json")))
+        rng = np.random.default_rng(rec["index"])
+        gt = laspy.read(os.path.join(d, "gt.las"))
+        cube = rec["dsm_unit_cube"]
+        centre, scale = np.array(cube["centre"]), cube["scale"]
+        in_cube = lambda m: (m - centre) / scale + 0.5
+        near = cKDTree(in_cube(xyz(gt)))
+        q = rng.random((queries, 3))
+        dist, idx = near.query(q)
+        occ, idx = q[dist < tau], idx[dist < tau]
+        order = rng.permutation(len(occ))
+        key = np.floor(occ[order] * cells).astype(np.int64) @ np.array([cells * cells, cells, 1])
+        # Rank within the cell: 0 for the first query of each cell, 1 for the second, …
+        sort = np.argsort(key, kind="stable")
+        starts = np.r_[0, np.flatnonzero(np.diff(key[sort])) + 1]
+        rank = np.empty(len(key), np.int64)
+        rank[sort] = np.arange(len(key)) - np.repeat(starts, np.diff(np.r_[starts, len(key)]))
+        hull = ConvexHull(in_cube(xyz(laspy.read(os.path.join(d, "dsm_points.las"))))).volume
+        k = int(np.clip(50_000 * hull, 5_000, 12_000))
+        chosen = order[np.argsort(rank, kind="stable")[:k]]
+        las = laspy.LasData(laspy.LasHeader(point_format=2, version="1.2"))
+        las.header.scales = [0.001] * 3
+        m = (occ[chosen] - 0.5) * scale + centre
+        las.x, las.y, las.z = m[:, 0], m[:, 1], m[:, 2]
+        las.red, las.green, las.blue = (np.asarray(getattr(gt, c))[idx[chosen]] for c in ("red", "green", "blue"))
+        las.write(os.path.join(out, os.path.basename(d) + ".las"))
 
 
 PANEL = 200
@@ -131,6 +173,8 @@ def main(argv):
         rewrite(argv[1], argv[2], (lambda l: widen(l, f)) if argv[0] == "widen" else (lambda l: thin(l, f)))
     elif len(argv) >= 4 and argv[0] == "sheet":
         sheet(argv[1], argv[2], argv[3:])
+    elif 4 <= len(argv) <= 6 and argv[0] == "oracle":
+        oracle(argv[1], argv[2], float(argv[3]), *(int(a) for a in argv[4:]))
     else:
         sys.exit(__doc__)
 
