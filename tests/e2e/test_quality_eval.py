@@ -99,3 +99,14 @@ def test_real_epochs_scores_each_kept_epoch(tmp_path):
         capture_output=True, text=True, timeout=60,
     )
     assert again.returncode == 0 and again.stdout.splitlines()[-2:] == rows, again.stderr
+    # Another spread is another setting: scored again, under its own stamp; a bad one is
+    # refused by quality-eval with the form it takes.
+    script = [sys.executable, str(ROOT / "trainer" / "scripts" / "real_epochs.py"), str(run), "--bin", str(BIN),
+              "--real", str(root), "--out", str(out), "--epochs", "1"]
+    plain = subprocess.run(script + ["--spread", "0"], capture_output=True, text=True, timeout=1800,
+                           env=dict(os.environ, TREEON_LOG="warn"))
+    assert plain.returncode == 0, plain.stderr
+    assert (out / "001" / "weights.sha256").read_text().endswith(" spread 0")
+    assert "--spread 0" in (out / "epochs.md").read_text()
+    bad = subprocess.run(script + ["--spread", "48,2"], capture_output=True, text=True, timeout=600)
+    assert bad.returncode != 0 and "--spread takes CELLS,MIN_P" in bad.stderr, bad.stderr

@@ -4,11 +4,14 @@ validation loss, to choose an epoch by real crowns rather than by the synthetic 
 
     python3 trainer/scripts/real_epochs.py RUN_DIR [--bin target/release/treeon]
         [--real $TREEON_REAL_DATA] [--out target/real-epochs/RUN] [--epochs 1,2,5]
+        [--spread CELLS,MIN_P]
 
 Prints one markdown row per epoch (top-view IoU medians over all and the isolated trees,
 the share of points more than 0.5 m above the surface, the isolated crowns that narrow
 upwards: quality-eval's summary.md figures) and writes the table to OUT/epochs.md. An epoch
-evaluated before with the same weights (OUT/NNN/weights.sha256) is not run again.
+evaluated before with the same weights and settings (OUT/NNN/weights.sha256) is not run
+again. `--spread` reconstructs with another top-K spread than the engine's (quality-eval's
+flag); its results go to their own folder (target/real-epochs/RUN-spread-CELLS-MIN_P).
 """
 
 import argparse
@@ -67,8 +70,10 @@ def main():
     ap.add_argument("--real", default=os.environ.get("TREEON_REAL_DATA", "../shared/data/real"))
     ap.add_argument("--out", type=Path)
     ap.add_argument("--epochs", help="only these epochs (comma-separated)")
+    ap.add_argument("--spread", help="quality-eval's --spread CELLS,MIN_P [default: the engine's]")
     args = ap.parse_args()
-    out = args.out or Path("target/real-epochs") / args.run.name
+    suffix = f"-spread-{args.spread.replace(',', '-')}" if args.spread else ""
+    out = args.out or Path("target/real-epochs") / (args.run.name + suffix)
     kootenay = Path(args.real) / "kootenay"
     if not (kootenay / "kootenayOrtho.tif").exists():
         sys.exit(f"{kootenay}: no kootenay data (set TREEON_REAL_DATA or --real)")
@@ -80,7 +85,7 @@ def main():
         sys.exit(f"{args.run}/epochs holds no epoch: train with --keep-epochs")
     val = val_losses(args.run)
     lines = [
-        f"Run {args.run}, kootenay (`treeon quality-eval`, all segmented trees):",
+        f"Run {args.run}, kootenay (`treeon quality-eval`{' --spread ' + args.spread if args.spread else ''}, all segmented trees):",
         "",
         "| epoch | validation loss | top-view IoU, all (n) | isolated (n) | > 0.5 m above | isolated narrowing upwards |",
         "|---|---|---|---|---|---|",
@@ -88,12 +93,14 @@ def main():
     print("\n".join(lines), flush=True)
     for e in epochs:
         dest = out / e.name
-        digest = weights_hash(e)
+        digest = weights_hash(e) + (f" spread {args.spread}" if args.spread else "")
         stamp = dest / "weights.sha256"
         if not (dest / "trees.csv").exists() or not stamp.exists() or stamp.read_text() != digest:
             cmd = [args.bin, "quality-eval", "--orthophoto", str(kootenay / "kootenayOrtho.tif"),
                    "--chm", str(kootenay / "kootenayCHM.tif"), "--max-crown-radius", "6",
                    "--model", str(e), "--out", str(dest)]
+            if args.spread:
+                cmd += ["--spread", args.spread]
             p = subprocess.run(cmd, capture_output=True, text=True)
             if p.returncode != 0:
                 sys.exit(f"{' '.join(cmd)} failed:\n{p.stderr[-3000:]}")

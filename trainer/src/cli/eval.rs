@@ -4,6 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use treeon_model::InferenceParams;
 use treeon_trainer::eval::{
     EvalOptions, Method, QUALITY_HEADER, SUMMARY_HEADER, Summary, TreeRow, evaluate, quality_row,
     rows_csv, species_table, summary_row, surface_profile_table,
@@ -138,9 +139,7 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
     };
     let spread = match args.spread.as_deref() {
         None => None,
-        Some([off]) if *off == 0.0 => Some(None),
-        Some([cells, min_p]) if *cells >= 1.0 => Some(Some((*cells as u32, *min_p))),
-        Some(_) => anyhow::bail!("--spread takes CELLS,MIN_P with CELLS ≥ 1, or 0"),
+        Some(v) => Some(InferenceParams::spread_from(v).context(InferenceParams::SPREAD_FORM)?),
     };
     Ok(EvalOptions {
         test_trees: args.test_trees,

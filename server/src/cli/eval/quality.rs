@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use image::{Rgb, RgbImage};
 use treeon_model::local::ImageFrame;
-use treeon_model::{HeightPatch, Reconstructor, TreeCloud, TreeInput, quality};
+use treeon_model::{HeightPatch, InferenceParams, Reconstructor, TreeCloud, TreeInput, quality};
 use treeon_server::LogFormat;
 use treeon_tiles::{Dataset, DatasetConfig, TileTree, TreeSelection};
 
@@ -30,6 +30,10 @@ pub struct QualityArgs {
     /// The observed surface per selected point [default: the engine's, as served].
     #[arg(long)]
     pub observed_surface: Option<f32>,
+    /// Spread the top-K over CELLS³ cells, among the queries at least MIN_P probable
+    /// (CELLS,MIN_P; 0: the plain top-K) [default: the engine's, as served].
+    #[arg(long, value_delimiter = ',')]
+    pub spread: Option<Vec<f32>>,
     /// Every segmented tree, or only the isolated ones.
     #[arg(long, value_enum, default_value = "all")]
     pub trees: Selection,
@@ -70,12 +74,15 @@ fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
             let weights = treeon_model::network::load_weights(dir, &device)
                 .with_context(|| format!("loading the network from {}", dir.display()))?;
             let mut net = treeon_model::NetworkReconstructor::new(weights, device, label);
+            let mut params = net.params().clone();
             if let Some(f) = args.observed_surface {
-                net.set_params(treeon_model::InferenceParams {
-                    surface_fraction: f,
-                    ..net.params().clone()
-                });
+                params.surface_fraction = f;
             }
+            if let Some(v) = &args.spread {
+                params.spread =
+                    InferenceParams::spread_from(v).context(InferenceParams::SPREAD_FORM)?;
+            }
+            net.set_params(params);
             Box::new(net)
         }
     })
