@@ -191,6 +191,12 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
     # A second start without --resume is refused, naming the way out.
     again = run("fit", *tiny_fit_args(tiny_dataset, out), ok=False)
     assert again.returncode != 0 and "--resume" in again.stderr
+    # The share of queries near the truth is an option of the run: checked, and part of
+    # what a resumed run must match.
+    bad = run("fit", *tiny_fit_args(tiny_dataset, tmp_path / "bad"), "--near-surface-share", "1.5", ok=False)
+    assert bad.returncode != 0 and "--near-surface-share is a share between 0 and 1" in bad.stderr
+    other = run("fit", *tiny_fit_args(tiny_dataset, out), "--resume", "--near-surface-share", "0.5", ok=False)
+    assert other.returncode != 0 and "made with other options" in other.stderr, other.stderr
     # The best weights evaluate; a baseline on the same test trees too.
     p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
             "--csv", tmp_path / "trees.csv")
@@ -389,3 +395,11 @@ def test_the_label_threshold_bounds_what_a_perfect_network_scores(tiny_dataset, 
         f1[tau] = summary(run("eval", "--data", tiny_dataset, "--clouds", out, "--test-trees", 3).stdout)[2]
     assert f1["0.016"] >= 0.95, f1
     assert f1["0.026"] < f1["0.016"] - 0.05, f1
+    # Where the clouds miss: at τ 0.016 no point is further than ε from the truth; at 0.026
+    # some are, all of them within 2ε.
+    for tau, wrong in [("0.016", lambda w: w == 0.0), ("0.026", lambda w: w > 0.0)]:
+        e = subprocess.run([sys.executable, str(script), "errors", str(tiny_dataset), str(tmp_path / tau)],
+                           capture_output=True, text=True, timeout=300)
+        assert e.returncode == 0 and "3 clouds, eps 0.02" in e.stdout, e.stderr
+        m = re.search(r"points wrong ([0-9.]+):.*by more than 2 eps ([0-9.]+)", e.stdout)
+        assert m and wrong(float(m.group(1))) and float(m.group(2)) == 0.0, e.stdout

@@ -2,6 +2,10 @@
 """Saved clouds (`treeon-train eval --save-clouds DIR`) against the dataset's ground truth.
 
     clouds.py stats DATA DIR            per-cloud shape statistics, predicted vs gt.las
+    clouds.py errors DATA DIR [EPS]     where the clouds miss at F1's threshold EPS (0.02, the
+                                        ground truth's unit cube): wrong points inside and
+                                        outside the truth's convex hull, missed ground truth
+                                        by height and radius
     clouds.py widen DIR OUT FACTOR      each cloud scaled about its vertical axis
     clouds.py thin DIR OUT VOXEL_M      one point per voxel of VOXEL_M metres
     clouds.py sheet DATA OUT.png DIR...  per tree: orthophoto crop | side view of gt.las |
@@ -51,6 +55,42 @@ def stats(data, d):
         b = np.array([r[1][k] for r in rows])
         print(f"{k:12} {a.mean():10.3f} {b.mean():10.3f} {a.mean() / b.mean():8.3f} "
               f"{np.corrcoef(a, b)[0, 1]:6.3f}")
+
+
+def errors(data, d, eps=0.02):
+    """Points further than `eps` from the truth (inside / outside its convex hull) and
+    ground-truth points with no cloud point within `eps` (by tenth of the tree's height and
+    of its radius, the 95th percentile about the trunk's axis), in the truth's unit cube."""
+    import json
+    from scipy.spatial import Delaunay, cKDTree
+    n_p = wrong = inside = far_p = n_g = missed = far_g = 0
+    by_h, miss_h, by_r, miss_r = (np.zeros(10) for _ in range(4))
+    for p in clouds(d):
+        sample = os.path.join(data, "samples", os.path.basename(p)[:-4])
+        cube = json.load(open(os.path.join(sample, "tree.json")))["gt_unit_cube"]
+        unit = lambda v: (v - np.array(cube["centre"])) / cube["scale"] + 0.5
+        g, c = unit(xyz(laspy.read(os.path.join(sample, "gt.las")))), unit(xyz(laspy.read(p)))
+        dp, _ = cKDTree(g).query(c)
+        dg, _ = cKDTree(c).query(g)
+        w = dp > eps
+        n_p, wrong, far_p = n_p + len(c), wrong + w.sum(), far_p + (dp > 2 * eps).sum()
+        inside += (w & (Delaunay(g).find_simplex(c) >= 0)).sum()
+        m = dg > eps
+        n_g, missed, far_g = n_g + len(g), missed + m.sum(), far_g + (dg > 2 * eps).sum()
+        z = (g[:, 2] - g[:, 2].min()) / max(np.ptp(g[:, 2]), 1e-9)
+        r = np.hypot(*(g[:, :2] - np.median(g[z < 0.1, :2], 0)).T)
+        r = r / max(np.percentile(r, 95), 1e-9)
+        for v, by, miss in [(z, by_h, miss_h), (r, by_r, miss_r)]:
+            b = np.minimum((v * 10).astype(int), 9)
+            np.add.at(by, b, 1)
+            np.add.at(miss, b, m)
+    print(f"{len(clouds(d))} clouds, eps {eps}")
+    print(f"points wrong {wrong / n_p:.3f}: inside the truth's hull {inside / n_p:.3f}, "
+          f"outside {(wrong - inside) / n_p:.3f}; by more than 2 eps {far_p / n_p:.3f}")
+    print(f"ground truth missed {missed / n_g:.3f}; by more than 2 eps {far_g / n_g:.3f}")
+    for name, by, miss in [("height", by_h, miss_h), ("radius", by_r, miss_r)]:
+        print(f"by tenth of {name}: share of the truth / of it missed")
+        print("  " + " ".join(f"{a / n_g:.2f}/{b / max(a, 1):.2f}" for a, b in zip(by, miss)))
 
 
 def rewrite(d, out, change):
@@ -168,6 +208,8 @@ def sheet(data, out, dirs, gap=6):
 def main(argv):
     if len(argv) == 3 and argv[0] == "stats":
         stats(argv[1], argv[2])
+    elif len(argv) in (3, 4) and argv[0] == "errors":
+        errors(argv[1], argv[2], *(float(a) for a in argv[3:]))
     elif len(argv) == 4 and argv[0] in ("widen", "thin"):
         f = float(argv[3])
         rewrite(argv[1], argv[2], (lambda l: widen(l, f)) if argv[0] == "widen" else (lambda l: thin(l, f)))

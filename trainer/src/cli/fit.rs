@@ -96,6 +96,10 @@ pub struct FitArgs {
     /// Occupancy threshold τ (DSM unit-cube units).
     #[arg(long, default_value_t = 0.026)]
     tau: f64,
+    /// Share of the queries drawn near ground-truth points (σ = 2τ); the rest are spread
+    /// over the cube.
+    #[arg(long, default_value_t = 0.25)]
+    near_surface_share: f64,
     /// Test trees at the end of the dataset (never trained on).
     #[arg(long, default_value_t = 500)]
     test_trees: usize,
@@ -266,6 +270,11 @@ pub fn run_fit(a: FitArgs) -> anyhow::Result<()> {
 
 /// The training options of the flags (`--without` checked against the loss terms).
 fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&a.near_surface_share),
+        "--near-surface-share is a share between 0 and 1, got {}",
+        a.near_surface_share
+    );
     let mut terms = Terms::ALL;
     for w in &a.without {
         match w.as_str() {
@@ -288,6 +297,7 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
         splat_points: a.splat_points,
         image_size: a.image_size,
         tau: a.tau,
+        near_surface_share: a.near_surface_share,
         test_trees: a.test_trees,
         train_limit: a.train_limit,
         val_limit: Some(a.val_limit),
