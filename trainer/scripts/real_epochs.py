@@ -103,7 +103,7 @@ def main():
                 cmd += ["--spread", args.spread]
             p = subprocess.run(cmd, capture_output=True, text=True)
             if p.returncode != 0:
-                sys.exit(f"{' '.join(cmd)} failed:\n{p.stderr[-3000:]}")
+                sys.exit(f"{' '.join(cmd)} failed:\n{p.stderr[:3000]}")
             stamp.write_text(digest)
         s = summary(dest / "trees.csv")
         v = val.get(int(e.name))
