@@ -72,6 +72,9 @@ def main():
     ap.add_argument("--epochs", help="only these epochs (comma-separated)")
     ap.add_argument("--spread", help="quality-eval's --spread CELLS,MIN_P [default: the engine's]")
     args = ap.parse_args()
+    # quality-eval's flags beyond the engine's defaults: passed on, stamped, titled, and
+    # given their own folder.
+    setting = f" --spread {args.spread}" if args.spread else ""
     suffix = f"-spread-{args.spread.replace(',', '-')}" if args.spread else ""
     out = args.out or Path("target/real-epochs") / (args.run.name + suffix)
     kootenay = Path(args.real) / "kootenay"
@@ -85,7 +88,7 @@ def main():
         sys.exit(f"{args.run}/epochs holds no epoch: train with --keep-epochs")
     val = val_losses(args.run)
     lines = [
-        f"Run {args.run}, kootenay (`treeon quality-eval`{' --spread ' + args.spread if args.spread else ''}, all segmented trees):",
+        f"Run {args.run}, kootenay (`treeon quality-eval`{setting}, all segmented trees):",
         "",
         "| epoch | validation loss | top-view IoU, all (n) | isolated (n) | > 0.5 m above | isolated narrowing upwards |",
         "|---|---|---|---|---|---|",
@@ -93,14 +96,13 @@ def main():
     print("\n".join(lines), flush=True)
     for e in epochs:
         dest = out / e.name
-        digest = weights_hash(e) + (f" spread {args.spread}" if args.spread else "")
+        digest = weights_hash(e) + setting.replace("--", "")
         stamp = dest / "weights.sha256"
         if not (dest / "trees.csv").exists() or not stamp.exists() or stamp.read_text() != digest:
             cmd = [args.bin, "quality-eval", "--orthophoto", str(kootenay / "kootenayOrtho.tif"),
                    "--chm", str(kootenay / "kootenayCHM.tif"), "--max-crown-radius", "6",
                    "--model", str(e), "--out", str(dest)]
-            if args.spread:
-                cmd += ["--spread", args.spread]
+            cmd += setting.split()
             p = subprocess.run(cmd, capture_output=True, text=True)
             if p.returncode != 0:
                 sys.exit(f"{' '.join(cmd)} failed:\n{p.stderr[:3000]}")

@@ -94,11 +94,11 @@ pub struct FitArgs {
     #[arg(long, default_value_t = 90)]
     image_size: usize,
     /// Occupancy threshold τ (DSM unit-cube units).
-    #[arg(long, default_value_t = 0.026)]
+    #[arg(long, default_value_t = FitOptions::default().tau)]
     tau: f64,
     /// Share of the queries drawn near ground-truth points (σ = 2τ); the rest are spread
     /// over the cube.
-    #[arg(long, default_value_t = 0.25)]
+    #[arg(long, default_value_t = FitOptions::default().near_surface_share)]
     near_surface_share: f64,
     /// Test trees at the end of the dataset (never trained on).
     #[arg(long, default_value_t = 500)]
