@@ -25,7 +25,7 @@ else
 unexport TREEON_REAL_DATA
 endif
 
-.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats bench-serve bench-cold bench-scale real-epochs
+.PHONY: demo test deps deps-test build-release lint bench-synth bench-segmentation bench-model bench-formats bench-serve bench-cold bench-scale real-epochs real-survey
 
 ## Builds the release binary and the map viewer, and serves the embedded demo region:
 ## open the URL it prints (the map viewer at /).
@@ -144,3 +144,16 @@ real-epochs: deps
 	@test -n "$(RUN)" || { echo "name the run: make real-epochs RUN=target/runs/NAME"; exit 1; }
 	cargo build --release --locked -p treeon-server
 	python3 trainer/scripts/real_epochs.py $(RUN) --bin target/release/treeon
+
+## A held-out real survey: pycrown's coloured LiDAR painted into an orthophoto, its trees
+## reconstructed from that and its CHM, and each cloud compared with the LiDAR points of its
+## crown (docs/evaluation.md, "A held-out real survey"): make real-survey [MODEL=DIR]
+SURVEY_OUT ?= target/real-survey
+real-survey: deps deps-test
+	@test -n "$(TREEON_REAL_DATA)" || { echo "set TREEON_REAL_DATA to the real datasets"; exit 1; }
+	cargo build --release --locked -p treeon-server
+	mkdir -p $(SURVEY_OUT)
+	$(PY) trainer/scripts/lidar_orthophoto.py $(TREEON_REAL_DATA)/pycrown/POINTS.laz $(SURVEY_OUT)/pycrown-ortho.tif
+	./target/release/treeon quality-eval --orthophoto $(SURVEY_OUT)/pycrown-ortho.tif \
+	    --chm $(TREEON_REAL_DATA)/pycrown/CHM.tif --max-crown-radius 8 --model $(MODEL) \
+	    --lidar $(TREEON_REAL_DATA)/pycrown/POINTS.laz --out $(SURVEY_OUT)/pycrown

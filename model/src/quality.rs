@@ -44,6 +44,21 @@ pub fn top_view_iou(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
     both as f64 / union as f64
 }
 
+/// Share of the crown's cells that hold a point seen from above (0 for a crown without
+/// cells).
+pub fn crown_cover(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
+    let covered: FxHashSet<usize> = points
+        .iter()
+        .filter_map(|p| index_in(patch, cell_of(patch, p[0], p[1])))
+        .filter(|&i| patch.crown[i])
+        .collect();
+    let crown = patch.crown.iter().filter(|&&c| c).count();
+    if crown == 0 {
+        return 0.0;
+    }
+    covered.len() as f64 / crown as f64
+}
+
 /// Share of points more than `margin_m` above the measured surface of their cell (the
 /// nearest edge cell for points off the patch).
 pub fn above_surface_share(points: &[[f32; 3]], patch: &HeightPatch, margin_m: f32) -> f64 {
@@ -148,13 +163,26 @@ pub fn delta_e00(a: [u8; 3], b: [u8; 3]) -> f64 {
 /// horizontal distance from the axis through `axis` (x, y), in equal height bins from the
 /// ground to the highest point; 0 for an empty bin.
 pub fn radius_profile(points: &[[f32; 3]], axis: [f32; 2]) -> [f32; PROFILE_BINS] {
-    let top = points.iter().map(|p| p[2]).fold(0.0f32, f32::max);
+    radius_profile_above(points, axis, 0.0)
+}
+
+/// [`radius_profile`] of the points at least `floor_m` high, in equal bins from the floor
+/// to the highest point (all 0 when none is above the floor).
+pub fn radius_profile_above(
+    points: &[[f32; 3]],
+    axis: [f32; 2],
+    floor_m: f32,
+) -> [f32; PROFILE_BINS] {
+    let top = points.iter().map(|p| p[2]).fold(floor_m, f32::max);
     let mut bins: Vec<Vec<f32>> = vec![Vec::new(); PROFILE_BINS];
-    if top <= 0.0 {
+    if top <= floor_m {
         return [0.0; PROFILE_BINS];
     }
     for (p, r) in points.iter().zip(radii(points, axis)) {
-        let b = ((p[2].max(0.0) / top) * PROFILE_BINS as f32) as usize;
+        if floor_m > 0.0 && p[2] < floor_m {
+            continue;
+        }
+        let b = (((p[2] - floor_m).max(0.0) / (top - floor_m)) * PROFILE_BINS as f32) as usize;
         bins[b.min(PROFILE_BINS - 1)].push(r);
     }
     let mut out = [0.0; PROFILE_BINS];
@@ -275,6 +303,72 @@ pub fn upper_profile_slope(profile: &[f32; PROFILE_BINS]) -> f64 {
     (num / den) as f64
 }
 
+/// A cloud against an airborne survey (LiDAR) of its tree, both in the tree's frame and
+/// above `floor_m` — the upper crown, which the survey sees and where no understorey
+/// mixes in ([`against_survey`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurveyMeasures {
+    /// Survey points above the floor.
+    pub points: usize,
+    /// Correlation of the two radius profiles above the floor ([`radius_profile_above`]).
+    pub profile_r: f64,
+    /// Crown radius ([`crown_radius`]) above the floor, cloud over survey, minus 1.
+    pub radius_bias: f64,
+    /// The cloud's highest point minus the survey's, metres.
+    pub top_m: f64,
+    /// Share of the survey's points with a cloud point within the cover distance.
+    pub cover: f64,
+}
+
+/// The cloud against the survey points of its crown ([`SurveyMeasures`]); NaN measures when
+/// either has no point above the floor.
+pub fn against_survey(
+    cloud: &[[f32; 3]],
+    survey: &[[f32; 3]],
+    axis: [f32; 2],
+    floor_m: f32,
+    cover_m: f32,
+) -> SurveyMeasures {
+    let above = |pts: &[[f32; 3]]| -> Vec<[f32; 3]> {
+        pts.iter().copied().filter(|p| p[2] >= floor_m).collect()
+    };
+    let (c, s) = (above(cloud), above(survey));
+    if c.is_empty() || s.is_empty() {
+        return SurveyMeasures {
+            points: s.len(),
+            profile_r: f64::NAN,
+            radius_bias: f64::NAN,
+            top_m: f64::NAN,
+            cover: f64::NAN,
+        };
+    }
+    let top = |pts: &[[f32; 3]]| pts.iter().map(|p| p[2]).fold(f32::MIN, f32::max);
+    let profile_r = correlation(
+        &radius_profile_above(&c, axis, floor_m),
+        &radius_profile_above(&s, axis, floor_m),
+    );
+    let radius_bias = (crown_radius(&c, axis) / crown_radius(&s, axis).max(1e-3) - 1.0) as f64;
+    // Each position once: kiddo's leaves cannot hold more than 32 copies of one point.
+    let mut unique: Vec<[u32; 3]> = c.iter().map(|p| p.map(f32::to_bits)).collect();
+    unique.sort_unstable();
+    unique.dedup();
+    let mut tree: kiddo::KdTree<f32, 3> = kiddo::KdTree::with_capacity(unique.len());
+    for (i, p) in unique.iter().enumerate() {
+        tree.add(&p.map(f32::from_bits), i as u64);
+    }
+    let near = s
+        .iter()
+        .filter(|p| tree.nearest_one::<kiddo::SquaredEuclidean>(p).distance <= cover_m * cover_m)
+        .count();
+    SurveyMeasures {
+        points: s.len(),
+        profile_r,
+        radius_bias,
+        top_m: (top(&c) - top(&s)) as f64,
+        cover: near as f64 / s.len() as f64,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -316,6 +410,20 @@ mod tests {
             [9.0, 9.0, 1.0],
         ];
         assert!((top_view_iou(&mixed, &p) - 2.0 / 6.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn crown_cover_counts_the_crown_cells_seen_from_above() {
+        let p = patch();
+        // Two of the four crown cells (one twice), and one cell outside: 2 / 4.
+        let pts = [
+            [-0.5, 0.5, 4.0],
+            [-0.4, 0.6, 3.0],
+            [0.5, -0.5, 4.0],
+            [1.5, 1.5, 1.0],
+        ];
+        assert!((crown_cover(&pts, &p) - 0.5).abs() < 1e-12);
+        assert_eq!(crown_cover(&[], &p), 0.0);
     }
 
     #[test]
@@ -411,5 +519,53 @@ mod tests {
             surface_profile(&crown_of(&|_| 0.0), [0.0, 0.0]),
             [0.0; PROFILE_BINS]
         );
+    }
+
+    /// Points on a body of revolution: radius `r(z)` at heights 0..h, 40 levels × 36 angles.
+    fn revolved(h: f32, r: &dyn Fn(f32) -> f32) -> Vec<[f32; 3]> {
+        let mut pts = Vec::new();
+        for k in 0..40 {
+            let z = h * k as f32 / 39.0;
+            for a in 0..36 {
+                let t = a as f32 * std::f32::consts::TAU / 36.0;
+                pts.push([r(z) * t.cos(), r(z) * t.sin(), z]);
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn a_cloud_against_its_survey() {
+        let cone = revolved(20.0, &|z| 4.0 * (1.0 - z / 20.0));
+        let same = against_survey(&cone, &cone, [0.0, 0.0], 10.0, 0.5);
+        assert_eq!(same.points, cone.iter().filter(|p| p[2] >= 10.0).count());
+        assert!(same.profile_r > 0.99, "{same:?}");
+        assert!(same.radius_bias.abs() < 1e-6 && same.top_m.abs() < 1e-6);
+        assert_eq!(same.cover, 1.0);
+        // A column where the survey saw a cone: the profiles disagree, the crown is too
+        // wide, and the survey's points near the apex have no cloud point within 0.5 m.
+        let column = revolved(18.0, &|_| 3.0);
+        let off = against_survey(&column, &cone, [0.0, 0.0], 10.0, 0.5);
+        assert!(off.profile_r < 0.5, "{off:?}");
+        assert!(off.radius_bias > 0.2, "{off:?}");
+        assert!((off.top_m + 2.0).abs() < 1e-4, "{off:?}");
+        assert!(off.cover < 0.5, "{off:?}");
+        // Nothing above the floor: NaN, not a number that looks like a result.
+        let low = against_survey(&column, &cone, [0.0, 0.0], 30.0, 0.5);
+        assert!(low.profile_r.is_nan() && low.cover.is_nan() && low.points == 0);
+    }
+
+    #[test]
+    fn the_profile_above_a_floor_spans_the_floor_to_the_top() {
+        let cone = revolved(20.0, &|z| 4.0 * (1.0 - z / 20.0));
+        assert_eq!(
+            radius_profile_above(&cone, [0.0, 0.0], 0.0),
+            radius_profile(&cone, [0.0, 0.0])
+        );
+        let upper = radius_profile_above(&cone, [0.0, 0.0], 10.0);
+        // The upper half of the cone: from radius 2 at the floor to ~0 at the top.
+        assert!((1.6..=2.0).contains(&upper[0]), "{upper:?}");
+        assert!(upper[9] < 0.5, "{upper:?}");
+        assert!(upper.windows(2).all(|w| w[1] <= w[0]), "{upper:?}");
     }
 }

@@ -110,3 +110,73 @@ def test_real_epochs_scores_each_kept_epoch(tmp_path):
     assert "--spread 0" in (out / "epochs.md").read_text()
     bad = subprocess.run(script + ["--spread", "48,2"], capture_output=True, text=True, timeout=600)
     assert bad.returncode != 0 and "--spread takes CELLS,MIN_P" in bad.stderr, bad.stderr
+
+
+def test_a_coloured_survey_is_painted_and_each_crown_checked_against_its_lidar(tmp_path):
+    """trainer/scripts/lidar_orthophoto.py paints pycrown's coloured LiDAR into an
+    orthophoto (read back with GDAL: its grid, its CRS, and each pixel the colour of its
+    highest point, recomputed here from the points with laspy), and `quality-eval --lidar`
+    compares each crown's cloud with the survey's points in it."""
+    import json
+
+    import laspy
+    import numpy as np
+
+    root = real_data() / "pycrown"
+    ortho = tmp_path / "ortho.tif"
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "trainer" / "scripts" / "lidar_orthophoto.py"),
+         str(root / "POINTS.laz"), str(ortho), "--cell", "0.5"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert p.returncode == 0, p.stderr
+    info = json.loads(subprocess.run(["gdalinfo", "-json", str(ortho)], capture_output=True,
+                                     text=True, check=True).stdout)
+    assert "2193" in info["coordinateSystem"]["wkt"].split("ID[")[-1]
+    x0, dx, _, y0, _, dy = info["geoTransform"]
+    assert (dx, dy) == (0.5, -0.5) and x0 % 0.5 == 0 and y0 % 0.5 == 0
+    las = laspy.read(root / "POINTS.laz")
+    x, y, z = np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)
+    cols, rows = info["size"]
+    assert x0 <= x.min() and x.max() <= x0 + cols * dx and y0 + rows * dy <= y.min() and y.max() <= y0
+    png = tmp_path / "ortho.png"
+    subprocess.run(["gdal_translate", "-q", "-of", "PNG", str(ortho), str(png)], check=True)
+    image = np.asarray(Image.open(png).convert("RGB"))
+    # Each pixel's highest point, computed independently: every 97th point's pixel.
+    c = np.clip(((x - x0) / dx).astype(int), 0, cols - 1)
+    r = np.clip(((y0 - y) / -dy).astype(int), 0, rows - 1)
+    rgb = np.stack([np.asarray(las.red), np.asarray(las.green), np.asarray(las.blue)], axis=1)
+    checked = 0
+    for i in range(0, len(x), 97):
+        same = (c == c[i]) & (r == r[i])
+        top = np.flatnonzero(same)[np.argmax(z[same])]
+        if (z[same] == z[top]).sum() > 1:
+            continue  # a tie: either point's colour is right
+        assert tuple(image[r[i], c[i]]) == tuple(np.clip(rgb[top], 1, 255)), (i, image[r[i], c[i]], rgb[top])
+        checked += 1
+    assert checked > 3000, checked
+    # Each crown against its survey points, with the geometric stand-in (it lifts its crown
+    # from the CHM, so it reaches the survey's top and covers most of its points).
+    out = tmp_path / "q"
+    q = subprocess.run(
+        [str(BIN), "quality-eval", "--orthophoto", str(ortho), "--chm", str(root / "CHM.tif"),
+         "--max-crown-radius", "8", "--lidar", str(root / "POINTS.laz"), "--out", str(out), "--sheet", "3"],
+        capture_output=True, text=True, timeout=1800, env=dict(os.environ, TREEON_LOG="warn"),
+    )
+    assert q.returncode == 0, q.stderr
+    assert "Against the airborne survey" in q.stdout, q.stdout
+    trees = list(csv.DictReader((out / "trees.csv").open()))
+    assert len(trees) > 100, len(trees)
+    surveyed = [t for t in trees if int(t["lidar_points"]) > 0]
+    assert len(surveyed) > 0.9 * len(trees)
+    # No point is counted twice: the crowns' survey points are at most the survey's above
+    # the lowest floor (half the lowest tree).
+    floor = 0.5 * min(float(t["height_m"]) for t in trees)
+    assert sum(int(t["lidar_points"]) for t in trees) <= (z >= floor).sum()
+    tops = sorted(abs(float(t["lidar_top_m"])) for t in surveyed)
+    assert tops[len(tops) // 2] < 1.0, tops[len(tops) // 2]
+    covers = sorted(float(t["lidar_cover"]) for t in surveyed)
+    assert covers[len(covers) // 2] > 0.5 and all(0.0 <= v <= 1.0 for v in covers)
+    assert all(-1.0 <= float(t["lidar_profile_r"]) <= 1.0 for t in surveyed)
+    # Four panels now: orthophoto, the cloud's side view, the survey's, the top view.
+    assert Image.open(out / "contact-sheet.png").size == (4 * 200 + 5 * 6, 3 * 206 + 6)

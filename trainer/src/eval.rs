@@ -247,6 +247,9 @@ pub struct EvalOptions {
     /// The engine's [`InferenceParams::spread`] (None: the engine's default; Some(None):
     /// the plain top-K).
     pub spread: Option<Option<(u32, f32)>>,
+    /// The engine's [`InferenceParams::crown_cover`] (None: the engine's default; Some(None):
+    /// off).
+    pub crown_cover: Option<Option<(f32, f32)>>,
     /// Points per cloud in COV's |P| × |Q| Chamfer matrix (0: every point). Fewer points
     /// are cheaper but add sampling noise to every Chamfer distance: at 512 points the
     /// distance between two halves of one ground truth (median 0.73 m² on the test set) is
@@ -284,6 +287,7 @@ impl Default for EvalOptions {
             queries: None,
             top_k: None,
             spread: None,
+            crown_cover: None,
             cov_points: 2048,
             dsm_envelope_margin: None,
             diagnose: false,
@@ -395,6 +399,7 @@ fn engine_for(
                 k_min,
                 k_max,
                 spread: o.spread.unwrap_or(d.spread),
+                crown_cover: o.crown_cover.unwrap_or(d.crown_cover),
                 dsm_envelope_margin: o.dsm_envelope_margin,
                 surface_fraction: fraction,
                 surface_gap_m: o.surface_gap_m.or(d.surface_gap_m),

@@ -398,7 +398,14 @@ fn cloud_of(
             .is_none_or(|env| env.admits(cube.invert(q.map(f64::from)).map(|v| v as f32)))
     };
     let hull = hull_volume(&t.dsm);
-    let pool = select(p, pool, hull, inside);
+    let cover = |chosen: &[Scored]| {
+        let metres: Vec<[f32; 3]> = chosen
+            .iter()
+            .map(|(_, q, _)| cube.invert(q.map(f64::from)).map(|v| v as f32))
+            .collect();
+        crate::quality::crown_cover(&metres, &t.chm)
+    };
+    let pool = select(p, pool, hull, inside, cover);
     let metres: Vec<([f32; 3], [f32; 3])> = pool
         .iter()
         .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
@@ -416,19 +423,42 @@ fn cloud_of(
 }
 
 /// The queries that become the cloud, most probable first: top-K (K from the DSM's hull
-/// volume `hull`, spread or plain) of those `inside` the height envelope.
+/// volume `hull`, spread or plain) of those `inside` the height envelope; with
+/// `crown_cover`, at the highest spread minimum whose choice `cover`s enough of the crown.
 fn select(
+    p: &InferenceParams,
+    pool: Vec<Scored>,
+    hull: f64,
+    inside: impl Fn(&[f32; 3]) -> bool,
+    cover: impl Fn(&[Scored]) -> f64,
+) -> Vec<Scored> {
+    let (Some((cells, mut min_p)), Some((target, lowest))) = (p.spread, p.crown_cover) else {
+        return select_at(p, pool, hull, &inside, p.spread);
+    };
+    loop {
+        let chosen = select_at(p, pool.clone(), hull, &inside, Some((cells, min_p)));
+        // A step below the lowest (with a little room for 0.1's rounding) is not taken.
+        if min_p - 0.1 < lowest - 1e-4 || cover(&chosen) >= f64::from(target) {
+            return chosen;
+        }
+        min_p -= 0.1;
+    }
+}
+
+/// [`select`] at one spread setting.
+fn select_at(
     p: &InferenceParams,
     mut pool: Vec<Scored>,
     hull: f64,
-    inside: impl Fn(&[f32; 3]) -> bool,
+    inside: &impl Fn(&[f32; 3]) -> bool,
+    spread: Option<(u32, f32)>,
 ) -> Vec<Scored> {
     let k_of = |n: usize| {
         ((p.k_per_volume * hull) as usize)
             .clamp(p.k_min, p.k_max)
             .min(n)
     };
-    let top_k = |pool: &mut Vec<Scored>| match p.spread {
+    let top_k = |pool: &mut Vec<Scored>| match spread {
         Some((cells, min_p)) => spread_top_k(pool, k_of(pool.len()), p.k_min, cells, min_p),
         None => {
             let k = k_of(pool.len());
@@ -644,6 +674,40 @@ mod tests {
     }
 
     #[test]
+    fn the_crown_cover_lowers_the_spread_minimum_until_the_crown_is_covered() {
+        // 0.6 probable queries over the west half of the cube, 0.35 over the east; the
+        // "crown" is both halves, covered in halves.
+        let pool: Vec<Scored> = (0..40)
+            .map(|i| {
+                let x = (i as f32 + 0.5) / 40.0;
+                (if x < 0.5 { 0.6 } else { 0.35 }, [x, 0.5, 0.5], [0.0; 3])
+            })
+            .collect();
+        let cover = |chosen: &[Scored]| {
+            let west = chosen.iter().any(|s| s.1[0] < 0.5);
+            let east = chosen.iter().any(|s| s.1[0] >= 0.5);
+            0.5 * (f64::from(u8::from(west)) + f64::from(u8::from(east)))
+        };
+        let east = |chosen: &[Scored]| chosen.iter().filter(|s| s.1[0] >= 0.5).count();
+        let params = |crown_cover| InferenceParams {
+            k_per_volume: 1e6,
+            k_min: 1,
+            k_max: 100,
+            spread: Some((8, 0.5)),
+            crown_cover,
+            ..InferenceParams::default()
+        };
+        let pick = |p: &InferenceParams| select(p, pool.clone(), 1.0, |_| true, cover);
+        // Off, and with a lowest minimum the east never reaches: the west only.
+        assert_eq!(east(&pick(&params(None))), 0);
+        assert_eq!(east(&pick(&params(Some((0.9, 0.4))))), 0);
+        // Down to 0.3: the east half joins (0.5 → 0.4 → 0.3).
+        assert_eq!(east(&pick(&params(Some((0.9, 0.3))))), 20);
+        // A target the west half meets alone: no step down.
+        assert_eq!(east(&pick(&params(Some((0.5, 0.3))))), 0);
+    }
+
+    #[test]
     fn the_version_follows_the_settings_that_change_the_points() {
         let mut e = engine();
         let v = e.info().version.clone();
@@ -670,6 +734,12 @@ mod tests {
             ..e.params().clone()
         });
         assert_ne!(e.info().version, v);
+        let before = e.info().version.clone();
+        e.set_params(InferenceParams {
+            crown_cover: Some((0.8, 0.3)),
+            ..e.params().clone()
+        });
+        assert_ne!(e.info().version, before);
     }
 
     #[test]

@@ -26,6 +26,14 @@ pub struct InferenceParams {
     /// `cells`³ cells of the unit cube first, then the second of each, and so on, up to K
     /// (None: the K most probable, the paper's selection).
     pub spread: Option<(u32, f32)>,
+    /// Spread top-K fitted to the measured crown: `(target, lowest)` lowers the spread's
+    /// minimum probability in steps of 0.1, down to `lowest`, while the cloud seen from
+    /// above covers under `target` of the crown's cells ([`crate::quality::crown_cover`]).
+    /// The network is less sure of a real tree than of a synthetic one; the crown it can
+    /// see in the height model says how much of it the cloud must fill. None: the spread's
+    /// own minimum for every tree. Default (0.9, 0.3), chosen on the tuning set and
+    /// kootenay (docs/evaluation.md, "Fitted to the crown").
+    pub crown_cover: Option<(f32, f32)>,
     /// Points per cubic metre of crown hull after densification (0: no densification).
     pub density_per_m3: f64,
     /// Neighbours for the PCA normals.
@@ -75,6 +83,7 @@ impl Default for InferenceParams {
             k_min: 5_000,
             k_max: 12_000,
             spread: Some((48, 0.5)),
+            crown_cover: Some((0.9, 0.3)),
             density_per_m3: 30.0,
             normal_neighbours: 12,
             decode_rows: 16_384,
@@ -112,6 +121,22 @@ impl InferenceParams {
             [off] if *off == 0.0 => Some(None),
             [cells, min_p] if *cells >= 1.0 && (0.0..=1.0).contains(min_p) => {
                 Some(Some((*cells as u32, *min_p)))
+            }
+            _ => None,
+        }
+    }
+
+    /// The command-line form [`Self::crown_cover_from`] reads.
+    pub const CROWN_COVER_FORM: &'static str =
+        "--crown-cover takes TARGET,LOWEST with both in [0, 1], or 0 (off)";
+
+    /// A `crown_cover` setting from its command-line form: `[0]` off, `[TARGET, LOWEST]`
+    /// in [0, 1]; None for anything else.
+    pub fn crown_cover_from(values: &[f32]) -> Option<Option<(f32, f32)>> {
+        match values {
+            [off] if *off == 0.0 => Some(None),
+            [target, lowest] if (0.0..=1.0).contains(target) && (0.0..=1.0).contains(lowest) => {
+                Some(Some((*target, *lowest)))
             }
             _ => None,
         }

@@ -51,6 +51,11 @@ pub struct EvalArgs {
     /// engine's].
     #[arg(long, value_delimiter = ',')]
     pub spread: Option<Vec<f32>>,
+    /// Lower the spread's MIN_P in steps of 0.1, down to LOWEST, while the cloud covers
+    /// under TARGET of the crown's cells seen from above (TARGET,LOWEST; 0: off)
+    /// [default: the engine's].
+    #[arg(long, value_delimiter = ',')]
+    pub crown_cover: Option<Vec<f32>>,
     /// Points per cloud in COV's Chamfer matrix (0: all). Fewer are faster but noisier.
     #[arg(long, default_value_t = 2048)]
     pub cov_points: usize,
@@ -141,6 +146,12 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
         None => None,
         Some(v) => Some(InferenceParams::spread_from(v).context(InferenceParams::SPREAD_FORM)?),
     };
+    let crown_cover = match args.crown_cover.as_deref() {
+        None => None,
+        Some(v) => {
+            Some(InferenceParams::crown_cover_from(v).context(InferenceParams::CROWN_COVER_FORM)?)
+        }
+    };
     Ok(EvalOptions {
         test_trees: args.test_trees,
         limit: args.limit,
@@ -149,6 +160,7 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
         queries,
         top_k,
         spread,
+        crown_cover,
         cov_points: args.cov_points,
         dsm_envelope_margin: args.dsm_envelope,
         diagnose: args.diagnose,

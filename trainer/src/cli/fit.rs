@@ -26,6 +26,9 @@ pub enum Preset {
     LocalPixel,
     /// `local` without either: the global latent only, on `local`'s 96 px crops (ablation).
     LocalGlobal,
+    /// `local` with a decoder twice as wide (256 … 64) and refinement (64, 32): does the
+    /// decoder's capacity bound how sharp the occupancy is (docs/evaluation.md)?
+    LocalWide,
     /// The smallest network: smoke tests only.
     Tiny,
     /// `tiny` with local conditioning: smoke tests of the local path.
@@ -47,6 +50,11 @@ pub fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
         Preset::LocalGlobal => ModelConfig {
             height_features: false,
             pixel_features: false,
+            ..ModelConfig::local()
+        },
+        Preset::LocalWide => ModelConfig {
+            decoder: vec![256, 256, 192, 192, 128, 64],
+            refine: vec![64, 32],
             ..ModelConfig::local()
         },
         Preset::Tiny => ModelConfig::tiny(),

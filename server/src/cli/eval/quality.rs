@@ -2,7 +2,10 @@
 //! checked against its own inputs with the label-free measures of
 //! [`treeon_model::quality`] (top-view IoU with the segmented crown, points above the
 //! measured surface, top-view colour against the orthophoto, the radius profile's slope),
-//! and a contact sheet (orthophoto crop | side view | top view) to look at them.
+//! and a contact sheet (orthophoto crop | side view | top view) to look at them. With an
+//! airborne survey of the same ground (`--lidar`), each cloud is also compared with the
+//! survey's points of its crown ([`quality::against_survey`]), and the sheet gains the
+//! survey's side view.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -34,6 +37,11 @@ pub struct QualityArgs {
     /// (CELLS,MIN_P; 0: the plain top-K) [default: the engine's, as served].
     #[arg(long, value_delimiter = ',')]
     pub spread: Option<Vec<f32>>,
+    /// Lower the spread's MIN_P in steps of 0.1, down to LOWEST, while the cloud covers
+    /// under TARGET of the crown's cells seen from above (TARGET,LOWEST; 0: off)
+    /// [default: the engine's, as served].
+    #[arg(long, value_delimiter = ',')]
+    pub crown_cover: Option<Vec<f32>>,
     /// Every segmented tree, or only the isolated ones.
     #[arg(long, value_enum, default_value = "all")]
     pub trees: Selection,
@@ -46,6 +54,17 @@ pub struct QualityArgs {
     /// Trees on the contact sheet (the tallest isolated ones first).
     #[arg(long, default_value_t = 12)]
     pub sheet: usize,
+    /// An airborne survey (LAS/LAZ) of the same ground, in the rasters' CRS, z in metres
+    /// above ground as the CHM: each cloud is compared with the survey's points in its crown.
+    #[arg(long)]
+    pub lidar: Option<PathBuf>,
+    /// The survey comparison looks at the crown above this share of the tree's height (the
+    /// part an airborne survey sees, without the understorey).
+    #[arg(long, default_value_t = 0.5)]
+    pub lidar_floor: f64,
+    /// A survey point counts as covered with a cloud point this near, metres.
+    #[arg(long, default_value_t = 1.0)]
+    pub lidar_cover: f32,
 }
 
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -64,6 +83,8 @@ struct Row {
     profile_slope: f64,
     /// The crown's shape in the height model ([`quality::surface_profile`]).
     surface: [f32; quality::PROFILE_BINS],
+    /// Against the survey, with `--lidar`.
+    survey: Option<quality::SurveyMeasures>,
 }
 
 fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
@@ -81,6 +102,10 @@ fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
             if let Some(v) = &args.spread {
                 params.spread =
                     InferenceParams::spread_from(v).context(InferenceParams::SPREAD_FORM)?;
+            }
+            if let Some(v) = &args.crown_cover {
+                params.crown_cover = InferenceParams::crown_cover_from(v)
+                    .context(InferenceParams::CROWN_COVER_FORM)?;
             }
             net.set_params(params);
             Box::new(net)
@@ -116,10 +141,26 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
     );
     let batch: Vec<TreeInput> = inputs.iter().map(|(_, i)| i.clone()).collect();
     let clouds = model.reconstruct(&batch)?;
+    let survey = match &args.lidar {
+        Some(path) => Some(Survey::read(path)?),
+        None => None,
+    };
+    let crowns: Vec<Vec<[f32; 3]>> = match &survey {
+        Some(s) => inputs.iter().map(|(tree, _)| s.crown(tree)).collect(),
+        None => Vec::new(),
+    };
     let rows: Vec<Row> = inputs
         .iter()
         .zip(&clouds)
-        .map(|((tree, input), cloud)| measure(tree, input, cloud))
+        .enumerate()
+        .map(|(k, ((tree, input), cloud))| {
+            let mut row = measure(tree, input, cloud);
+            row.survey = crowns.get(k).map(|pts| {
+                let floor = (args.lidar_floor * tree.height_m) as f32;
+                quality::against_survey(&cloud.positions, pts, [0.0, 0.0], floor, args.lidar_cover)
+            });
+            row
+        })
         .collect();
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
@@ -135,8 +176,13 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
             .then(tb.height_m.total_cmp(&ta.height_m))
     });
     order.truncate(args.sheet);
-    let picked: Vec<(&TreeInput, &TreeCloud)> =
-        order.iter().map(|&i| (&inputs[i].1, &clouds[i])).collect();
+    let picked: Vec<(&TreeInput, &TreeCloud, Option<TreeCloud>)> = order
+        .iter()
+        .map(|&i| {
+            let seen = crowns.get(i).map(|pts| survey_cloud(pts));
+            (&inputs[i].1, &clouds[i], seen)
+        })
+        .collect();
     contact_sheet(&picked)
         .save(args.out.join("contact-sheet.png"))
         .context("writing the contact sheet")?;
@@ -155,15 +201,77 @@ fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
         delta_e_top,
         profile_slope: quality::upper_profile_slope(&quality::radius_profile(p, [0.0, 0.0])),
         surface: quality::surface_profile(&input.chm, [0.0, 0.0]),
+        survey: None,
+    }
+}
+
+/// An airborne survey's points, bucketed by 1-unit cells of the CRS for the crown lookups.
+struct Survey {
+    points: Vec<[f64; 3]>,
+    cells: std::collections::HashMap<(i64, i64), Vec<u32>>,
+}
+
+impl Survey {
+    fn read(path: &std::path::Path) -> anyhow::Result<Self> {
+        let (points, _) = treeon_tiles::eval::read_las(path, None)
+            .with_context(|| format!("reading the survey {}", path.display()))?;
+        anyhow::ensure!(!points.is_empty(), "{}: no points", path.display());
+        let mut cells: std::collections::HashMap<(i64, i64), Vec<u32>> = Default::default();
+        for (i, p) in points.iter().enumerate() {
+            let key = (p[0].floor() as i64, p[1].floor() as i64);
+            cells.entry(key).or_default().push(i as u32);
+        }
+        Ok(Self { points, cells })
+    }
+
+    /// The survey's points inside the tree's crown outline, in its cloud's frame (metres
+    /// from the apex, z above ground).
+    fn crown(&self, tree: &TileTree) -> Vec<[f32; 3]> {
+        use geo::{BoundingRect, Contains};
+        let Some(rect) = tree.crown.bounding_rect() else {
+            return Vec::new();
+        };
+        let (lo, hi) = (rect.min(), rect.max());
+        let mut out = Vec::new();
+        for cx in lo.x.floor() as i64..=hi.x.floor() as i64 {
+            for cy in lo.y.floor() as i64..=hi.y.floor() as i64 {
+                for &i in self.cells.get(&(cx, cy)).into_iter().flatten() {
+                    let p = self.points[i as usize];
+                    if tree.crown.contains(&geo::Point::new(p[0], p[1])) {
+                        out.push([
+                            ((p[0] - tree.x) / tree.scale) as f32,
+                            ((p[1] - tree.y) / tree.scale) as f32,
+                            (p[2] - tree.ground_z) as f32,
+                        ]);
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The survey's crown points as a cloud for the contact sheet, in one slate colour.
+fn survey_cloud(points: &[[f32; 3]]) -> TreeCloud {
+    TreeCloud {
+        id: 0,
+        positions: points.to_vec(),
+        colours: vec![[70, 80, 110]; points.len()],
+        normals: vec![[0.0, 0.0, 1.0]; points.len()],
     }
 }
 
 fn csv(rows: &[Row]) -> String {
     let mut s = String::from(
-        "id,x,y,height_m,crown_diameter_m,isolated,points,top_iou,above_share,delta_e_top,profile_slope\n",
+        "id,x,y,height_m,crown_diameter_m,isolated,points,top_iou,above_share,delta_e_top,profile_slope",
     );
+    let surveyed = rows.iter().any(|r| r.survey.is_some());
+    if surveyed {
+        s.push_str(",lidar_points,lidar_profile_r,lidar_radius_bias,lidar_top_m,lidar_cover");
+    }
+    s.push('\n');
     for r in rows {
-        let _ = writeln!(
+        let _ = write!(
             s,
             "{},{:.2},{:.2},{:.2},{:.2},{},{},{:.4},{:.4},{:.3},{:.4}",
             r.tree.id,
@@ -178,6 +286,14 @@ fn csv(rows: &[Row]) -> String {
             r.delta_e_top,
             r.profile_slope
         );
+        if let Some(m) = r.survey {
+            let _ = write!(
+                s,
+                ",{},{:.4},{:.4},{:.2},{:.4}",
+                m.points, m.profile_r, m.radius_bias, m.top_m, m.cover
+            );
+        }
+        s.push('\n');
     }
     s
 }
@@ -210,6 +326,34 @@ fn summary(rows: &[Row], model: &str) -> String {
             100.0 * narrowing as f64 / of.len() as f64
         );
     }
+    if rows.iter().any(|r| r.survey.is_some()) {
+        s.push_str(
+            "\nAgainst the airborne survey (`quality::against_survey`, medians over the trees with \
+             survey points above the floor): the crown above the floor, cloud against survey.\n\n\
+             | trees | n | radius-profile r | crown-radius bias | top, cloud − survey | survey points covered |\n\
+             |---|---|---|---|---|---|\n",
+        );
+        for (label, keep) in [("all", false), ("isolated", true)] {
+            let of: Vec<quality::SurveyMeasures> = rows
+                .iter()
+                .filter(|r| !keep || r.tree.isolated)
+                .filter_map(|r| r.survey)
+                .filter(|m| m.cover.is_finite())
+                .collect();
+            if of.is_empty() {
+                continue;
+            }
+            let _ = writeln!(
+                s,
+                "| {label} | {} | {:.3} | {:+.1} % | {:+.2} m | {:.1} % |",
+                of.len(),
+                quality::median(of.iter().map(|m| m.profile_r)),
+                100.0 * quality::median(of.iter().map(|m| m.radius_bias)),
+                quality::median(of.iter().map(|m| m.top_m)),
+                100.0 * quality::median(of.iter().map(|m| m.cover)),
+            );
+        }
+    }
     s.push_str(
         "\nThe crowns in the height model (`quality::surface_profile`, medians): the radius of the \
          crown cells at least as high as 5, 15, …, 95 % of the top, over the crown's radius.\n\n\
@@ -233,15 +377,21 @@ fn summary(rows: &[Row], model: &str) -> String {
 const PANEL: u32 = 200;
 
 /// One row per tree: the orthophoto crop, a side view (looking north) with the measured
-/// surface's silhouette in grey, and the top view with the crown's cells outlined.
-fn contact_sheet(trees: &[(&TreeInput, &TreeCloud)]) -> RgbImage {
+/// surface's silhouette in grey, the survey's side view where there is one, and the top view
+/// with the crown's cells outlined.
+fn contact_sheet(trees: &[(&TreeInput, &TreeCloud, Option<TreeCloud>)]) -> RgbImage {
     let gap = 6;
+    let panels = if trees.iter().any(|t| t.2.is_some()) {
+        4
+    } else {
+        3
+    };
     let mut sheet = RgbImage::from_pixel(
-        3 * PANEL + 4 * gap,
+        panels * PANEL + (panels + 1) * gap,
         trees.len().max(1) as u32 * (PANEL + gap) + gap,
         Rgb([255, 255, 255]),
     );
-    for (k, (input, cloud)) in trees.iter().enumerate() {
+    for (k, (input, cloud, seen)) in trees.iter().enumerate() {
         let y0 = gap + k as u32 * (PANEL + gap);
         // The orthophoto around the apex at the views' scale (the crop is centred on it).
         let (w, _) = input.ortho.dimensions();
@@ -252,11 +402,14 @@ fn contact_sheet(trees: &[(&TreeInput, &TreeCloud)]) -> RgbImage {
                 .to_image();
         let crop =
             image::imageops::resize(&zoomed, PANEL, PANEL, image::imageops::FilterType::Triangle);
-        image::imageops::overlay(&mut sheet, &crop, gap as i64, y0 as i64);
-        let side = side_view(input, cloud);
-        image::imageops::overlay(&mut sheet, &side, (2 * gap + PANEL) as i64, y0 as i64);
+        let at = |panel: u32| (gap + panel * (gap + PANEL)) as i64;
+        image::imageops::overlay(&mut sheet, &crop, at(0), y0 as i64);
+        image::imageops::overlay(&mut sheet, &side_view(input, cloud), at(1), y0 as i64);
+        if let Some(seen) = seen {
+            image::imageops::overlay(&mut sheet, &side_view(input, seen), at(2), y0 as i64);
+        }
         let top = top_view(input, cloud);
-        image::imageops::overlay(&mut sheet, &top, (3 * gap + 2 * PANEL) as i64, y0 as i64);
+        image::imageops::overlay(&mut sheet, &top, at(panels - 1), y0 as i64);
     }
     sheet
 }
