@@ -528,6 +528,9 @@ fn fingerprint(config: &DatasetConfig, rasters: &[&RasterSource]) -> String {
         "ground_window_m": config.ground_window_m,
         // Sizes in ground metres through PROJ's scale factors (before: in CRS units).
         "sizes": "ground-metres",
+        // Crops past the orthophoto or into its nodata take the nearest colour (before:
+        // black), which changes the trees of such crops.
+        "ortho_missing": "nearest",
     });
     // (min_zoom and max_window_cells only decide which tiles are served, not their content.)
     h.update(settings.to_string().as_bytes());

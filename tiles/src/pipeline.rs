@@ -299,27 +299,39 @@ fn tree_input(
         apex.0 + e_map,
         apex.1 + e_map,
     );
-    let ortho = if ds.orthophoto.foreign_crs {
-        // Pixel centres of the crop in the dataset CRS, through PROJ into the orthophoto's.
-        let n = spec.image_px as usize;
-        let step = crop.width() / n as f64;
-        let mut pts = Vec::with_capacity(n * n);
-        for r in 0..n {
-            for c in 0..n {
-                pts.push((
-                    crop.min_x + (c as f64 + 0.5) * step,
-                    crop.max_y - (r as f64 + 0.5) * step,
-                ));
-            }
+    // Pixel centres of the crop, in the orthophoto's CRS (through PROJ when it is not the
+    // dataset's): where it has data.
+    let n = spec.image_px as usize;
+    let step = crop.width() / n as f64;
+    let mut centres = Vec::with_capacity(n * n);
+    for r in 0..n {
+        for c in 0..n {
+            centres.push((
+                crop.min_x + (c as f64 + 0.5) * step,
+                crop.max_y - (r as f64 + 0.5) * step,
+            ));
         }
-        crs::transform_points(&ds.wkt, &ds.orthophoto.wkt, &mut pts)?;
-        let colours = ds.orthophoto.sample_rgb_with(ortho, &pts)?;
+    }
+    let mut ortho = if ds.orthophoto.foreign_crs {
+        crs::transform_points(&ds.wkt, &ds.orthophoto.wkt, &mut centres)?;
+        let colours = ds.orthophoto.sample_rgb_with(ortho, &centres)?;
         image::RgbImage::from_fn(spec.image_px, spec.image_px, |c, r| {
             image::Rgb(colours[r as usize * n + c as usize])
         })
     } else {
         ds.orthophoto.read_rgb_with(ortho, crop, spec.image_px)?
     };
+    // A crop past the orthophoto's edge or into its nodata: the nearest colour with data
+    // there, not black (the network never saw black ground, and the colour match would
+    // darken the crown).
+    let missing: Vec<bool> = centres
+        .iter()
+        .zip(ortho.pixels())
+        .map(|(&(x, y), p)| !ds.orthophoto.has_data_at(x, y, p.0))
+        .collect();
+    if missing.contains(&true) {
+        crate::raster::fill_from_nearest(&mut ortho, &missing);
+    }
     Ok(TreeInput {
         id,
         height_m: seg.height_m,

@@ -459,6 +459,17 @@ impl RasterSource {
         )
     }
 
+    /// Whether an orthophoto colour read at (x, y) (this raster's CRS) is data: inside the
+    /// raster, and not its nodata value in every band.
+    pub fn has_data_at(&self, x: f64, y: f64, colour: [u8; 3]) -> bool {
+        let b = self.bounds();
+        let inside = x >= b.min_x && x < b.max_x && y > b.min_y && y <= b.max_y;
+        inside
+            && !self
+                .nodata
+                .is_some_and(|v| colour.iter().all(|&c| f64::from(c) == v))
+    }
+
     /// Cell size (x, y), positive.
     pub fn pixel_size(&self) -> (f64, f64) {
         (self.geo[1], -self.geo[5])
@@ -629,6 +640,43 @@ impl RasterSource {
     }
 }
 
+/// Gives each `missing` pixel of `img` the colour of the nearest pixel with data (4-connected
+/// steps, ties to the first reached), so that a crop reaching past the orthophoto's edge or
+/// into its nodata shows the ground beside it instead of black; unchanged when no pixel
+/// has data.
+pub fn fill_from_nearest(img: &mut RgbImage, missing: &[bool]) {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    debug_assert_eq!(missing.len(), w * h);
+    let mut done: Vec<bool> = missing.iter().map(|m| !m).collect();
+    let mut queue: std::collections::VecDeque<usize> = (0..w * h).filter(|&i| done[i]).collect();
+    if queue.is_empty() {
+        return;
+    }
+    while let Some(i) = queue.pop_front() {
+        let (x, y) = (i % w, i / w);
+        let colour = *img.get_pixel(x as u32, y as u32);
+        let mut visit = |j: usize| {
+            if !done[j] {
+                done[j] = true;
+                img.put_pixel((j % w) as u32, (j / w) as u32, colour);
+                queue.push_back(j);
+            }
+        };
+        if x > 0 {
+            visit(i - 1);
+        }
+        if x + 1 < w {
+            visit(i + 1);
+        }
+        if y > 0 {
+            visit(i - w);
+        }
+        if y + 1 < h {
+            visit(i + w);
+        }
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
@@ -738,6 +786,43 @@ pub(crate) mod tests {
             .unwrap();
         assert_eq!(img.get_pixel(2, 10).0, [0, 0, 0]);
         assert_eq!(img.get_pixel(15, 10).0, [200, 200, 200]);
+    }
+
+    #[test]
+    fn which_colours_are_data() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("o.tif");
+        write_tif(&p, 10, 10, 3, &[200u8; 100], GEO, Some(31287), Some(0.0));
+        let r = RasterSource::open("orthophoto", &p, RasterKind::Rgb).unwrap();
+        let b = r.bounds();
+        let (x, y) = (0.5 * (b.min_x + b.max_x), 0.5 * (b.min_y + b.max_y));
+        assert!(r.has_data_at(x, y, [200, 200, 200]));
+        // Nodata in every band; a band at nodata alone is a colour.
+        assert!(!r.has_data_at(x, y, [0, 0, 0]));
+        assert!(r.has_data_at(x, y, [0, 0, 5]));
+        // Outside the raster, whatever was read.
+        assert!(!r.has_data_at(b.min_x - 0.1, y, [200, 200, 200]));
+        assert!(!r.has_data_at(x, b.max_y + 0.1, [200, 200, 200]));
+    }
+
+    #[test]
+    fn missing_pixels_take_the_nearest_colour_with_data() {
+        // A 5 × 3 image: data in the left column (red on top, blue below), the rest missing.
+        let mut img = RgbImage::new(5, 3);
+        let mut missing = vec![true; 15];
+        for (y, c) in [(0, [255, 0, 0]), (1, [255, 0, 0]), (2, [0, 0, 255])] {
+            img.put_pixel(0, y, image::Rgb(c));
+            missing[y as usize * 5] = false;
+        }
+        fill_from_nearest(&mut img, &missing);
+        for x in 1..5 {
+            assert_eq!(img.get_pixel(x, 0).0, [255, 0, 0]);
+            assert_eq!(img.get_pixel(x, 2).0, [0, 0, 255]);
+        }
+        // Nothing with data: left as it was.
+        let mut black = RgbImage::new(3, 3);
+        fill_from_nearest(&mut black, &[true; 9]);
+        assert!(black.pixels().all(|p| p.0 == [0, 0, 0]));
     }
 
     #[test]

@@ -74,3 +74,38 @@ fn pycrown_and_kootenay_chm_densities() {
         assert!((lo..=hi).contains(&n), "{file}: {n:.0} detections/ha");
     }
 }
+
+#[test]
+fn crops_past_the_orthophoto_take_the_colour_beside_them() {
+    // kootenay's orthophoto has a nodata (0) corner, and trees near its edges: their crops
+    // reach past it. No crop pixel may be nodata black (0, 0, 0) after the fill.
+    let Some(dir) = real() else { return };
+    let chm = dir.join("kootenay/kootenayCHM.tif");
+    let mut config = treeon_tiles::DatasetConfig::new(
+        "kootenay",
+        &dir.join("kootenay/kootenayOrtho.tif"),
+        &chm,
+        &chm,
+    );
+    (config.dsm, config.dtm, config.chm) = (None, None, Some(chm.clone()));
+    config.max_crown_radius_m = 6.0;
+    let ds = treeon_tiles::Dataset::open(config).unwrap();
+    let model = treeon_model::GeometricStandIn::default();
+    let inputs = treeon_tiles::area_inputs(&ds, ds.bounds, &model).unwrap();
+    let edge = ds.orthophoto.bounds();
+    let past = inputs
+        .iter()
+        .filter(|(t, i)| {
+            let e = f64::from(i.ortho_half_extent_m) * t.scale;
+            t.x - e < edge.min_x
+                || t.x + e > edge.max_x
+                || t.y - e < edge.min_y
+                || t.y + e > edge.max_y
+        })
+        .count();
+    assert!(past >= 10, "only {past} crops reach past the orthophoto");
+    for (t, i) in &inputs {
+        let black = i.ortho.pixels().filter(|p| p.0 == [0, 0, 0]).count();
+        assert_eq!(black, 0, "tree {}: {black} nodata pixels in its crop", t.id);
+    }
+}
