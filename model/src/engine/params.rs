@@ -147,8 +147,9 @@ impl InferenceParams {
     }
 
     /// The version of the outputs of weights `weights_version` under these settings:
-    /// `<weights>-<settings>`, 8 hex digits of SHA-256 over every setting that changes the
-    /// points (all but `batch` and `decode_rows`, which only change how the work is cut),
+    /// `<weights>-<settings>`, 8 hex digits of SHA-256 over [`ENGINE_REVISION`] and every
+    /// setting that changes the points (all but `batch` and `decode_rows`, which only change
+    /// how the work is cut),
     /// so that a cache keyed by it never serves a tile made under other settings.
     pub fn version_of(&self, weights_version: &str) -> String {
         use sha2::{Digest, Sha256};
@@ -157,11 +158,16 @@ impl InferenceParams {
             decode_rows: 0,
             ..self.clone()
         };
-        let digest = Sha256::digest(format!("{outputs:?}").as_bytes());
+        let digest = Sha256::digest(format!("{ENGINE_REVISION} {outputs:?}").as_bytes());
         let hex: String = digest.iter().take(4).map(|b| format!("{b:02x}")).collect();
         format!("{weights_version}-{hex}")
     }
 }
+
+/// Part of every output version: raised when the engine's code changes the points or
+/// colours it makes under the same settings (2: the colour match's offset, 2026-12-21), so
+/// that no cache serves what the code before made.
+const ENGINE_REVISION: u32 = 2;
 
 /// The engine's default first pass: a 16³ grid.
 pub(crate) const COARSE_DEFAULT: usize = 4_096;

@@ -208,18 +208,31 @@ fn normals(pts: &[Selected], voxels: &Voxels, tree: &KdTree<f32, 3>, k: usize) -
 /// Brings the cloud's colour seen from above to the orthophoto's over the crown: one gain per
 /// channel (within ½ … 2) so the mean colour of the top view ([`crate::quality::
 /// top_view_colour`]) becomes the mean of the orthophoto's crown pixels, keeping the
-/// network's variation between points (shading, trunk against foliage). The orthophoto is
-/// the crown's colour measured from above; the network's colours come from synthetic
-/// training data whose palette real imagery does not share.
+/// network's variation between points (shading, trunk against foliage); where the gain
+/// alone cannot reach it, an offset makes up the rest (a blue-grey survey against the
+/// network's greens: the gain stops at 2, the mean still arrives). The orthophoto is the
+/// crown's colour measured from above; the network's colours come from synthetic training
+/// data whose palette real imagery does not share.
 pub(crate) fn match_colours(cloud: &mut TreeCloud, patch: &crate::HeightPatch, target: [u8; 3]) {
     let Some(top) = crate::quality::top_view_colour(&cloud.positions, &cloud.colours, patch) else {
         return;
     };
-    let gain: [f32; 3] =
+    let wanted: [f32; 3] =
         [0, 1, 2].map(|k| (f32::from(target[k]) + 1.0) / (f32::from(top[k]) + 1.0));
-    let gain = gain.map(|g| g.clamp(0.5, 2.0));
+    let gain = wanted.map(|g| g.clamp(0.5, 2.0));
+    let offset: [f32; 3] = [0, 1, 2].map(|k| {
+        if gain[k] == wanted[k] {
+            0.0
+        } else {
+            f32::from(target[k]) - gain[k] * f32::from(top[k])
+        }
+    });
     for c in &mut cloud.colours {
-        *c = [0, 1, 2].map(|k| (f32::from(c[k]) * gain[k]).round().clamp(0.0, 255.0) as u8);
+        *c = [0, 1, 2].map(|k| {
+            (f32::from(c[k]) * gain[k] + offset[k])
+                .round()
+                .clamp(0.0, 255.0) as u8
+        });
     }
 }
 
@@ -374,16 +387,28 @@ mod tests {
         cloud.push_point(Vec3::new(0.5, 0.0, 5.0), [40, 80, 40], Vec3::Z);
         cloud.push_point(Vec3::new(1.5, 0.0, 5.0), [60, 120, 60], Vec3::Z);
         cloud.push_point(Vec3::new(1.5, 0.0, 1.0), [30, 30, 30], Vec3::Z);
-        match_colours(&mut cloud, &patch, [100, 100, 50]);
-        let top = crate::quality::top_view_colour(&cloud.positions, &cloud.colours, &patch);
-        let top = top.unwrap();
-        assert!(
-            (0..3).all(|k| (top[k] as i32 - [100, 100, 50][k]).abs() <= 2),
-            "{top:?}"
-        );
+        // Matched: the top view's mean within 2 of the target in every channel.
+        let matched = |cloud: &mut TreeCloud, target: [u8; 3]| {
+            match_colours(cloud, &patch, target);
+            let top =
+                crate::quality::top_view_colour(&cloud.positions, &cloud.colours, &patch).unwrap();
+            (0..3).all(|k| (top[k] as i32 - target[k] as i32).abs() <= 2)
+        };
+        assert!(matched(&mut cloud, [100, 100, 50]), "{:?}", cloud.colours);
         // The brighter point stays brighter; the hidden one is scaled alike.
         assert!(cloud.colours[1][1] > cloud.colours[0][1]);
         assert!(cloud.colours[2][1] < cloud.colours[0][1]);
+        // A target beyond the gains' range (blue 4 × the top view's, red a fifth): the
+        // offset brings the mean there all the same, and the variation stays.
+        let mut cloud = TreeCloud::default();
+        cloud.push_point(Vec3::new(0.5, 0.0, 5.0), [100, 80, 20], Vec3::Z);
+        cloud.push_point(Vec3::new(1.5, 0.0, 5.0), [140, 120, 40], Vec3::Z);
+        assert!(matched(&mut cloud, [24, 100, 120]), "{:?}", cloud.colours);
+        assert!(
+            (0..3).all(|k| cloud.colours[1][k] > cloud.colours[0][k]),
+            "{:?}",
+            cloud.colours
+        );
     }
 
     #[test]
