@@ -44,6 +44,23 @@ pub fn top_view_iou(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
     both as f64 / union as f64
 }
 
+/// How far under the measured surface the cloud's top stays: over the crown cells the
+/// cloud covers, the median of the cell's height minus the cloud's highest point in it,
+/// metres (about 0 where the cloud reaches the surface; NaN when it covers no crown cell).
+pub fn top_depth(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
+    let mut top: Vec<Option<f32>> = vec![None; patch.width * patch.height];
+    for p in points {
+        if let Some(i) = index_in(patch, cell_of(patch, p[0], p[1])).filter(|&i| patch.crown[i]) {
+            top[i] = Some(top[i].map_or(p[2], |z: f32| z.max(p[2])));
+        }
+    }
+    median(
+        top.iter()
+            .enumerate()
+            .filter_map(|(i, z)| z.map(|z| f64::from(patch.heights[i] - z))),
+    )
+}
+
 /// Share of the crown's cells that hold a point seen from above (0 for a crown without
 /// cells).
 pub fn crown_cover(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
@@ -410,6 +427,22 @@ mod tests {
             [9.0, 9.0, 1.0],
         ];
         assert!((top_view_iou(&mixed, &p) - 2.0 / 6.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_top_depth_is_the_median_depth_of_the_clouds_top_under_the_surface() {
+        let p = patch();
+        // Crown cells at 5 m: tops at 5, 4 and 2 m (the lower point under the 5 m top does
+        // not count), one point outside the crown.
+        let pts = [
+            [-0.5, 0.5, 5.0],
+            [-0.5, 0.5, 1.0],
+            [0.5, 0.5, 4.0],
+            [-0.5, -0.5, 2.0],
+            [1.5, 1.5, 0.0],
+        ];
+        assert!((top_depth(&pts, &p) - 1.0).abs() < 1e-9);
+        assert!(top_depth(&[[1.5, 1.5, 0.0]], &p).is_nan());
     }
 
     #[test]

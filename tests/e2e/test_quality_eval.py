@@ -32,9 +32,12 @@ def test_kootenay_trees_are_measured_and_drawn(tmp_path):
         assert 0.0 <= float(r["top_iou"]) <= 1.0
         assert 0.0 <= float(r["above_share"]) <= 1.0
         assert int(r["points"]) > 0 and float(r["height_m"]) > 0
-    # The stand-in lifts its crown from the CHM: it covers the crown from above.
+    # The stand-in lifts its crown from the CHM: it covers the crown from above, and its
+    # top follows the measured surface.
     ious = sorted(float(r["top_iou"]) for r in rows)
     assert ious[len(ious) // 2] > 0.5, ious
+    gaps = sorted(float(r["top_depth_m"]) for r in rows)
+    assert -0.5 < gaps[len(gaps) // 2] < 0.5, gaps
     # The crowns' shape in the height model: full width low down, narrowing to the top
     # (kootenay's trees are conifers).
     summary = (out / "summary.md").read_text()

@@ -79,6 +79,8 @@ struct Row {
     points: usize,
     top_iou: f64,
     above_share: f64,
+    /// The cloud's top under the measured surface ([`quality::top_depth`]), metres.
+    top_depth: f64,
     delta_e_top: f64,
     profile_slope: f64,
     /// The crown's shape in the height model ([`quality::surface_profile`]).
@@ -198,6 +200,7 @@ fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
         points: p.len(),
         top_iou: quality::top_view_iou(p, &input.chm),
         above_share: quality::above_surface_share(p, &input.chm, 0.5),
+        top_depth: quality::top_depth(p, &input.chm),
         delta_e_top,
         profile_slope: quality::upper_profile_slope(&quality::radius_profile(p, [0.0, 0.0])),
         surface: quality::surface_profile(&input.chm, [0.0, 0.0]),
@@ -263,7 +266,7 @@ fn survey_cloud(points: &[[f32; 3]]) -> TreeCloud {
 
 fn csv(rows: &[Row]) -> String {
     let mut s = String::from(
-        "id,x,y,height_m,crown_diameter_m,isolated,points,top_iou,above_share,delta_e_top,profile_slope",
+        "id,x,y,height_m,crown_diameter_m,isolated,points,top_iou,above_share,delta_e_top,profile_slope,top_depth_m",
     );
     let surveyed = rows.iter().any(|r| r.survey.is_some());
     if surveyed {
@@ -273,7 +276,7 @@ fn csv(rows: &[Row]) -> String {
     for r in rows {
         let _ = write!(
             s,
-            "{},{:.2},{:.2},{:.2},{:.2},{},{},{:.4},{:.4},{:.3},{:.4}",
+            "{},{:.2},{:.2},{:.2},{:.2},{},{},{:.4},{:.4},{:.3},{:.4},{:.3}",
             r.tree.id,
             r.tree.x,
             r.tree.y,
@@ -284,7 +287,8 @@ fn csv(rows: &[Row]) -> String {
             r.top_iou,
             r.above_share,
             r.delta_e_top,
-            r.profile_slope
+            r.profile_slope,
+            r.top_depth
         );
         if let Some(m) = r.survey {
             let _ = write!(
@@ -300,7 +304,7 @@ fn csv(rows: &[Row]) -> String {
 
 fn summary(rows: &[Row], model: &str) -> String {
     let mut s = format!(
-        "model {model}\n\n| trees | n | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | profile narrows upwards |\n|---|---|---|---|---|---|\n"
+        "model {model}\n\n| trees | n | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | profile narrows upwards | top under the DSM (median) |\n|---|---|---|---|---|---|---|\n"
     );
     for (label, keep) in [("all", false), ("isolated", true)] {
         let of: Vec<&Row> = rows.iter().filter(|r| !keep || r.tree.isolated).collect();
@@ -316,14 +320,15 @@ fn summary(rows: &[Row], model: &str) -> String {
         let narrowing = of.iter().filter(|r| r.profile_slope < 0.0).count();
         let _ = writeln!(
             s,
-            "| {label} | {} | {:.3} | {:.2} % | {:.2} | {} of {} ({:.0} %) |",
+            "| {label} | {} | {:.3} | {:.2} % | {:.2} | {} of {} ({:.0} %) | {:.2} m |",
             of.len(),
             quality::median(of.iter().map(|r| r.top_iou)),
             100.0 * above,
             quality::median(of.iter().map(|r| r.delta_e_top)),
             narrowing,
             of.len(),
-            100.0 * narrowing as f64 / of.len() as f64
+            100.0 * narrowing as f64 / of.len() as f64,
+            quality::median(of.iter().map(|r| r.top_depth))
         );
     }
     if rows.iter().any(|r| r.survey.is_some()) {
