@@ -30,6 +30,10 @@ pub struct BenchModelArgs {
     /// Crown radius of the benchmark trees (domes 2.5 × as tall), metres.
     #[arg(long, default_value_t = 5.0)]
     pub radius_m: f32,
+    /// The spread's crown fit, TARGET,LOWEST (0: off) [default: the engine's], to time
+    /// what it costs.
+    #[arg(long, value_delimiter = ',')]
+    pub crown_cover: Option<Vec<f32>>,
 }
 
 /// One measured row.
@@ -118,6 +122,12 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
             };
             let flops = loaded.network.flops(config.image_px, config.dsm_points);
             let mut engine = NetworkReconstructor::new(loaded, device.clone(), label.clone());
+            if let Some(v) = &args.crown_cover {
+                let mut params = engine.params().clone();
+                params.crown_cover = treeon_model::InferenceParams::crown_cover_from(v)
+                    .context(treeon_model::InferenceParams::CROWN_COVER_FORM)?;
+                engine.set_params(params);
+            }
             let queries = engine.params().query_count();
             let gflop = flops.per_tree(queries) as f64 / 1e9;
             for &batch in &args.batches {
