@@ -183,3 +183,12 @@ def test_a_coloured_survey_is_painted_and_each_crown_checked_against_its_lidar(t
     assert all(-1.0 <= float(t["lidar_profile_r"]) <= 1.0 for t in surveyed)
     # Four panels now: orthophoto, the cloud's side view, the survey's, the top view.
     assert Image.open(out / "contact-sheet.png").size == (4 * 200 + 5 * 6, 3 * 206 + 6)
+    # A missing survey, or a floor outside [0, 1), is refused before any reconstruction.
+    base = [str(BIN), "quality-eval", "--orthophoto", str(ortho), "--chm", str(root / "CHM.tif"),
+            "--out", str(tmp_path / "bad")]
+    missing = subprocess.run(base + ["--lidar", str(root / "missing.laz")], capture_output=True,
+                             text=True, timeout=120)
+    assert missing.returncode != 0 and "missing.laz" in missing.stderr, missing.stderr
+    floor = subprocess.run(base + ["--lidar", str(root / "POINTS.laz"), "--lidar-floor", "1.5"],
+                           capture_output=True, text=True, timeout=120)
+    assert floor.returncode != 0 and "--lidar-floor" in floor.stderr, floor.stderr

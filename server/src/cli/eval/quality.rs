@@ -124,6 +124,15 @@ pub fn run(args: &QualityArgs) -> anyhow::Result<()> {
 
 /// Runs the evaluation; returns the summary (also written to `OUT/summary.md`).
 fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
+    anyhow::ensure!(
+        (0.0..1.0).contains(&args.lidar_floor) && args.lidar_cover > 0.0,
+        "--lidar-floor must be in [0, 1) and --lidar-cover positive"
+    );
+    // The survey first: a bad file fails before the reconstructions.
+    let survey = match &args.lidar {
+        Some(path) => Some(Survey::read(path)?),
+        None => None,
+    };
     let mut config = DatasetConfig::new("quality", &args.orthophoto, &args.chm, &args.chm);
     config.dsm = None;
     config.dtm = None;
@@ -143,10 +152,6 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
     );
     let batch: Vec<TreeInput> = inputs.iter().map(|(_, i)| i.clone()).collect();
     let clouds = model.reconstruct(&batch)?;
-    let survey = match &args.lidar {
-        Some(path) => Some(Survey::read(path)?),
-        None => None,
-    };
     let crowns: Vec<Vec<[f32; 3]>> = match &survey {
         Some(s) => inputs.iter().map(|(tree, _)| s.crown(tree)).collect(),
         None => Vec::new(),
