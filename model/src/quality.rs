@@ -27,6 +27,25 @@ fn index_in(patch: &HeightPatch, (c, r): (i64, i64)) -> Option<usize> {
         .then(|| r as usize * patch.width + c as usize)
 }
 
+/// The crown cell (patch index) under local (x, y), if it is one.
+fn crown_cell(patch: &HeightPatch, x: f32, y: f32) -> Option<usize> {
+    index_in(patch, cell_of(patch, x, y)).filter(|&i| patch.crown[i])
+}
+
+/// Per patch cell, the highest point over it (z, its index in `points`; the first of equal
+/// ones) where the cell is crown; None elsewhere.
+fn crown_tops(points: &[[f32; 3]], patch: &HeightPatch) -> Vec<Option<(f32, usize)>> {
+    let mut top: Vec<Option<(f32, usize)>> = vec![None; patch.width * patch.height];
+    for (k, p) in points.iter().enumerate() {
+        if let Some(i) = crown_cell(patch, p[0], p[1])
+            && top[i].is_none_or(|(z, _)| p[2] > z)
+        {
+            top[i] = Some((p[2], k));
+        }
+    }
+    top
+}
+
 /// Intersection over union of the cells the cloud covers seen from above and the crown's
 /// cells (cells outside the patch count as outside the crown).
 pub fn top_view_iou(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
@@ -48,16 +67,11 @@ pub fn top_view_iou(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
 /// cloud covers, the median of the cell's height minus the cloud's highest point in it,
 /// metres (about 0 where the cloud reaches the surface; NaN when it covers no crown cell).
 pub fn top_depth(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
-    let mut top: Vec<Option<f32>> = vec![None; patch.width * patch.height];
-    for p in points {
-        if let Some(i) = index_in(patch, cell_of(patch, p[0], p[1])).filter(|&i| patch.crown[i]) {
-            top[i] = Some(top[i].map_or(p[2], |z: f32| z.max(p[2])));
-        }
-    }
     median(
-        top.iter()
+        crown_tops(points, patch)
+            .iter()
             .enumerate()
-            .filter_map(|(i, z)| z.map(|z| f64::from(patch.heights[i] - z))),
+            .filter_map(|(i, top)| top.map(|(z, _)| f64::from(patch.heights[i] - z))),
     )
 }
 
@@ -66,8 +80,7 @@ pub fn top_depth(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
 pub fn crown_cover(points: &[[f32; 3]], patch: &HeightPatch) -> f64 {
     let covered: FxHashSet<usize> = points
         .iter()
-        .filter_map(|p| index_in(patch, cell_of(patch, p[0], p[1])))
-        .filter(|&i| patch.crown[i])
+        .filter_map(|p| crown_cell(patch, p[0], p[1]))
         .collect();
     let crown = patch.crown.iter().filter(|&&c| c).count();
     if crown == 0 {
@@ -101,16 +114,13 @@ pub fn top_view_colour(
     colours: &[[u8; 3]],
     patch: &HeightPatch,
 ) -> Option<[u8; 3]> {
-    let mut top: Vec<Option<(f32, [u8; 3])>> = vec![None; patch.width * patch.height];
-    for (p, c) in points.iter().zip(colours) {
-        let cell = index_in(patch, cell_of(patch, p[0], p[1])).filter(|&i| patch.crown[i]);
-        if let Some(i) = cell
-            && top[i].is_none_or(|(z, _)| p[2] > z)
-        {
-            top[i] = Some((p[2], *c));
-        }
-    }
-    mean_colour(top.into_iter().flatten().map(|(_, c)| c))
+    let points = &points[..points.len().min(colours.len())];
+    mean_colour(
+        crown_tops(points, patch)
+            .into_iter()
+            .flatten()
+            .map(|(_, k)| colours[k]),
+    )
 }
 
 /// The mean colour of the orthophoto's pixels whose centres lie in crown cells.
@@ -124,9 +134,7 @@ pub fn ortho_crown_colour(
     mean_colour(ortho.enumerate_pixels().filter_map(|(x, y, p)| {
         let gx = frame.west + (x as f32 + 0.5) * sx;
         let gy = frame.north - (y as f32 + 0.5) * sy;
-        index_in(patch, cell_of(patch, gx, gy))
-            .filter(|&i| patch.crown[i])
-            .map(|_| p.0)
+        crown_cell(patch, gx, gy).map(|_| p.0)
     }))
 }
 
