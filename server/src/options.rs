@@ -69,8 +69,9 @@ pub struct ServeOptions {
     #[arg(long, env = "TREEON_LOG_FORMAT", value_enum)]
     pub log_format: Option<LogFormat>,
 
-    /// Folder with the trained network (`config.json` + `model.safetensors`); without it
-    /// the geometric stand-in serves.
+    /// Folder with the trained network (`config.json` + `model.safetensors`, and the
+    /// inference settings its training calls for in an optional `inference.json`); without
+    /// it the geometric stand-in serves.
     #[arg(long, env = "TREEON_MODEL", value_name = "DIR")]
     pub model: Option<PathBuf>,
 

@@ -66,6 +66,30 @@ def test_network_serves_tiles(demo_data, demo_region, tmp_path):
         assert s.stop() == 0
 
 
+def test_a_weights_folder_brings_its_inference_settings(demo_data, tmp_path):
+    """`inference.json` beside the weights: its settings serve, under their own version;
+    a bad one stops startup and names itself."""
+    model = tmp_path / "model"
+    weights = init_model(model)
+
+    def served_version():
+        s = start_server(tmp_path / "d", args=["--model", str(model), "--backend", "cpu"])
+        try:
+            status, body = s.get_json("/readyz")
+            assert status == 200
+            return body["model"]["version"]
+        finally:
+            assert s.stop() == 0
+
+    plain = served_version()
+    (model / "inference.json").write_text(json.dumps({"spread": [48, 0.3], "crown_cover": [0]}))
+    own = served_version()
+    assert own.startswith(weights + "-") and own != plain, (plain, own)
+    (model / "inference.json").write_text(json.dumps({"spread": [48]}))
+    code, _, err = start_server(tmp_path / "d", args=["--model", str(model)], expect_start=False)
+    assert code != 0 and "inference.json" in err and "spread takes CELLS,MIN_P" in err, err
+
+
 def test_bad_model_folder_stops_startup(demo_data, tmp_path):
     bad = tmp_path / "bad-model"
     bad.mkdir()

@@ -15,9 +15,10 @@ use std::path::Path;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use treeon_model::network::load_weights;
 use treeon_model::quality::median;
-use treeon_model::{InferenceParams, InferenceTimings, NetworkReconstructor, PreparedTree};
+use treeon_model::{
+    InferenceParams, InferenceSettings, InferenceTimings, NetworkReconstructor, PreparedTree,
+};
 
 use crate::data::{DataError, Part, Tree, load_part};
 use crate::metrics::{compare, coverage_of, diagnose_coverage, hull_volume, nearest_ground_truths};
@@ -31,6 +32,8 @@ pub enum EvalError {
     Weights(#[from] treeon_model::network::WeightsError),
     #[error(transparent)]
     Model(#[from] treeon_model::ModelError),
+    #[error(transparent)]
+    Settings(#[from] treeon_model::SettingsError),
     #[error(transparent)]
     Write(#[from] treeon_synth::SynthError),
     #[error("creating {path}: {source}")]
@@ -240,16 +243,9 @@ pub struct EvalOptions {
     pub eps_unit: f64,
     /// F1 threshold in metres.
     pub eps_m: f64,
-    /// The network's first-pass and refinement queries per tree (None: the engine's).
-    pub queries: Option<(usize, Vec<usize>)>,
-    /// The engine's top-K (per unit volume, min, max; None: the engine's).
-    pub top_k: Option<(f64, usize, usize)>,
-    /// The engine's [`InferenceParams::spread`] (None: the engine's default; Some(None):
-    /// the plain top-K).
-    pub spread: Option<Option<(u32, f32)>>,
-    /// The engine's [`InferenceParams::crown_cover`] (None: the engine's default; Some(None):
-    /// off).
-    pub crown_cover: Option<Option<(f32, f32)>>,
+    /// The network's queries, top-K, spread and crown fit over those of the weights folder
+    /// (its `inference.json`, else the engine's defaults).
+    pub settings: InferenceSettings,
     /// Points per cloud in COV's |P| × |Q| Chamfer matrix (0: every point). Fewer points
     /// are cheaper but add sampling noise to every Chamfer distance: at 512 points the
     /// distance between two halves of one ground truth (median 0.73 m² on the test set) is
@@ -284,10 +280,7 @@ impl Default for EvalOptions {
             limit: None,
             eps_unit: 0.02,
             eps_m: 0.25,
-            queries: None,
-            top_k: None,
-            spread: None,
-            crown_cover: None,
+            settings: InferenceSettings::default(),
             cov_points: 2048,
             dsm_envelope_margin: None,
             diagnose: false,
@@ -379,27 +372,13 @@ fn engine_for(
     Ok(match method {
         Method::Network(w) => {
             let device = burn::prelude::Device::flex();
-            let loaded = load_weights(w, &device)?;
-            let (px, pts) = (loaded.config.image_px, loaded.config.dsm_points);
-            let mut e = NetworkReconstructor::new(loaded, device, "cpu (burn flex)".into());
+            let mut e = NetworkReconstructor::load(w, device, "cpu (burn flex)".into())?;
+            let (px, pts) = (e.config().image_px, e.config().dsm_points);
             // Evaluated as served, without densification (the paper evaluates the top-K).
-            let d = InferenceParams::default();
+            let d = o.settings.apply(e.params())?;
             let fraction = o.fuse_surface.unwrap_or(d.surface_fraction);
-            let (coarse, fine) = o
-                .queries
-                .clone()
-                .unwrap_or((d.coarse_queries, d.fine_queries.clone()));
-            let (k_per_volume, k_min, k_max) =
-                o.top_k.unwrap_or((d.k_per_volume, d.k_min, d.k_max));
             e.set_params(InferenceParams {
                 density_per_m3: 0.0,
-                coarse_queries: coarse,
-                fine_queries: fine,
-                k_per_volume,
-                k_min,
-                k_max,
-                spread: o.spread.unwrap_or(d.spread),
-                crown_cover: o.crown_cover.unwrap_or(d.crown_cover),
                 dsm_envelope_margin: o.dsm_envelope_margin,
                 surface_fraction: fraction,
                 surface_gap_m: o.surface_gap_m.or(d.surface_gap_m),

@@ -8,6 +8,7 @@
 mod params;
 mod post;
 mod queries;
+mod settings;
 
 use std::time::Instant;
 
@@ -22,9 +23,10 @@ pub use post::hull_volume;
 pub use queries::DsmEnvelope;
 pub use queries::HeightEnvelope;
 use queries::{CellLevel, Scored, spread_top_k};
+pub use settings::{InferenceSettings, SETTINGS_FILE, SettingsError};
 
 use crate::local::{ImageFrame, LocalBatch, LocalGeometry, TAPS};
-use crate::network::{Encoded, LoadedWeights, LocalInputs, ModelConfig, Network};
+use crate::network::{Encoded, LoadedWeights, LocalInputs, ModelConfig, Network, WeightsError};
 use crate::{
     HeightPatch, InputSpec, ModelError, ModelInfo, Reconstructor, TreeCloud, TreeInput, UnitCube,
 };
@@ -150,6 +152,27 @@ impl NetworkReconstructor {
             device,
             params,
         }
+    }
+
+    /// The network of the weights folder `dir` (`config.json`, `model.safetensors`), with
+    /// the folder's own inference settings over the engine's defaults where it has them
+    /// (`inference.json`, [`InferenceSettings`]).
+    pub fn load(
+        dir: &std::path::Path,
+        device: Device,
+        backend: String,
+    ) -> Result<Self, WeightsError> {
+        let settings = InferenceSettings::read(dir)?;
+        let weights = crate::network::load_weights(dir, &device)?;
+        let mut network = Self::new(weights, device, backend);
+        let params = settings
+            .apply(network.params())
+            .map_err(|e| WeightsError::Settings {
+                path: dir.join(SETTINGS_FILE),
+                problem: e.to_string(),
+            })?;
+        network.set_params(params);
+        Ok(network)
     }
 
     /// How it samples and keeps points.
@@ -559,6 +582,32 @@ mod tests {
             ..InferenceParams::default()
         });
         e
+    }
+
+    /// A weights folder's own settings are the engine's defaults for it, and its outputs'
+    /// version follows them; a bad settings file fails the load, naming itself.
+    #[test]
+    fn a_weights_folder_brings_its_inference_settings() {
+        let device = Device::flex();
+        let dir = tempfile::tempdir().unwrap();
+        let c = tiny();
+        crate::network::save_weights(&Network::new(&c, &device), &c, dir.path()).unwrap();
+        let plain = NetworkReconstructor::load(dir.path(), device.clone(), "cpu".into()).unwrap();
+        assert_eq!(plain.params(), &InferenceParams::default());
+        std::fs::write(
+            dir.path().join(SETTINGS_FILE),
+            r#"{"spread": [48, 0.3], "crown_cover": [0]}"#,
+        )
+        .unwrap();
+        let own = NetworkReconstructor::load(dir.path(), device.clone(), "cpu".into()).unwrap();
+        assert_eq!(own.params().spread, Some((48, 0.3)));
+        assert_eq!(own.params().crown_cover, None);
+        assert_eq!(own.weights_version, plain.weights_version);
+        assert_ne!(own.info().version, plain.info().version);
+        std::fs::write(dir.path().join(SETTINGS_FILE), r#"{"spread": [48]}"#).unwrap();
+        let e = NetworkReconstructor::load(dir.path(), device, "cpu".into()).unwrap_err();
+        assert!(matches!(e, WeightsError::Settings { .. }), "{e}");
+        assert!(e.to_string().contains("inference.json"), "{e}");
     }
 
     #[test]

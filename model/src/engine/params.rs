@@ -110,38 +110,6 @@ impl InferenceParams {
                 .sum::<usize>()
     }
 
-    /// The command-line form [`Self::spread_from`] reads.
-    pub const SPREAD_FORM: &'static str =
-        "--spread takes CELLS,MIN_P with CELLS ≥ 1 and MIN_P in [0, 1], or 0 (the plain top-K)";
-
-    /// A `spread` setting from its command-line form: `[0]` the plain top-K, `[CELLS,
-    /// MIN_P]` with CELLS ≥ 1 the spread one; None for anything else.
-    pub fn spread_from(values: &[f32]) -> Option<Option<(u32, f32)>> {
-        match values {
-            [off] if *off == 0.0 => Some(None),
-            [cells, min_p] if *cells >= 1.0 && (0.0..=1.0).contains(min_p) => {
-                Some(Some((*cells as u32, *min_p)))
-            }
-            _ => None,
-        }
-    }
-
-    /// The command-line form [`Self::crown_cover_from`] reads.
-    pub const CROWN_COVER_FORM: &'static str =
-        "--crown-cover takes TARGET,LOWEST with both in [0, 1], or 0 (off)";
-
-    /// A `crown_cover` setting from its command-line form: `[0]` off, `[TARGET, LOWEST]`
-    /// in [0, 1]; None for anything else.
-    pub fn crown_cover_from(values: &[f32]) -> Option<Option<(f32, f32)>> {
-        match values {
-            [off] if *off == 0.0 => Some(None),
-            [target, lowest] if (0.0..=1.0).contains(target) && (0.0..=1.0).contains(lowest) => {
-                Some(Some((*target, *lowest)))
-            }
-            _ => None,
-        }
-    }
-
     pub(crate) fn coarse_side(&self) -> usize {
         (self.coarse_queries as f64).cbrt().ceil() as usize
     }
@@ -249,24 +217,6 @@ fn wgpu_device(choice: BackendChoice) -> Result<(Device, String), ModelError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn spread_reads_its_command_line_form() {
-        assert_eq!(InferenceParams::spread_from(&[0.0]), Some(None));
-        assert_eq!(
-            InferenceParams::spread_from(&[48.0, 0.3]),
-            Some(Some((48, 0.3)))
-        );
-        for bad in [
-            &[][..],
-            &[48.0],
-            &[0.0, 0.5],
-            &[48.0, 1.5],
-            &[48.0, 0.5, 1.0],
-        ] {
-            assert_eq!(InferenceParams::spread_from(bad), None, "{bad:?}");
-        }
-    }
 
     /// The adapter is set up once per process: asking again, from any thread, gives the same
     /// answer instead of burn's "Service already initialized".

@@ -31,6 +31,8 @@ pub enum WeightsError {
     },
     #[error("{path}: {problem}")]
     Store { path: PathBuf, problem: String },
+    #[error("{path}: invalid inference settings: {problem}")]
+    Settings { path: PathBuf, problem: String },
 }
 
 /// A network with its configuration and version.

@@ -5,7 +5,6 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use treeon_cache::{Cache, redact};
-use treeon_model::network::load_weights;
 use treeon_model::{
     GeometricStandIn, InferenceParams, NetworkReconstructor, Reconstructor, choose_device,
 };
@@ -79,10 +78,9 @@ pub fn load_model(config: &Config) -> anyhow::Result<Arc<dyn Reconstructor>> {
         Some(dir) => {
             let (device, label) =
                 choose_device(config.backend.into()).context("choosing the compute backend")?;
-            let weights = load_weights(dir, &device)
+            let mut network = NetworkReconstructor::load(dir, device, label.clone())
                 .with_context(|| format!("loading the network from {}", dir.display()))?;
-            tracing::info!(dir = %dir.display(), version = %weights.version, backend = %label, "network loaded");
-            let mut network = NetworkReconstructor::new(weights, device, label);
+            tracing::info!(dir = %dir.display(), version = %network.info().version, backend = %label, "network loaded");
             network.set_params(InferenceParams {
                 surface_fraction: config.observed_surface,
                 ..network.params().clone()

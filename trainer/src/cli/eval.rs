@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use treeon_model::InferenceParams;
+use treeon_model::{InferenceParams, InferenceSettings};
 use treeon_trainer::eval::{
     EvalOptions, Method, QUALITY_HEADER, SUMMARY_HEADER, Summary, TreeRow, evaluate, quality_row,
     rows_csv, species_table, summary_row, surface_profile_table,
@@ -39,21 +39,21 @@ pub struct EvalArgs {
     #[arg(long)]
     pub csv: Option<PathBuf>,
     /// The network's queries per tree: the first pass's grid, then each refinement's
-    /// (COARSE[,FINE...]) [default: the engine's].
+    /// (COARSE[,FINE...]) [default: the weights folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub queries: Option<Vec<usize>>,
     /// Top-K: K = clamp(PER_VOLUME × DSM hull volume in unit-cube units, MIN, MAX)
-    /// [default: the engine's].
+    /// [default: the weights folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub top_k: Option<Vec<f64>>,
     /// Spread the top-K over CELLS³ cells of the unit cube, among the queries at least
     /// MIN_P probable (CELLS,MIN_P; 0: the plain top-K, the paper's) [default: the
-    /// engine's].
+    /// weights folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub spread: Option<Vec<f32>>,
     /// Lower the spread's MIN_P in steps of 0.1, down to LOWEST, while the cloud covers
     /// under TARGET of the crown's cells seen from above (TARGET,LOWEST; 0: off)
-    /// [default: the engine's].
+    /// [default: the weights folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub crown_cover: Option<Vec<f32>>,
     /// Points per cloud in COV's Chamfer matrix (0: all). Fewer are faster but noisier.
@@ -130,37 +130,20 @@ fn method(args: &EvalArgs) -> anyhow::Result<Method> {
 
 /// The evaluation's options, the list-valued flags checked.
 fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
-    let queries = match args.queries.as_deref() {
-        None => None,
-        Some([coarse, fine @ ..]) => Some((*coarse, fine.to_vec())),
-        Some([]) => anyhow::bail!("--queries takes COARSE[,FINE...]"),
+    let settings = InferenceSettings {
+        queries: args.queries.clone(),
+        top_k: args.top_k.clone(),
+        spread: args.spread.clone(),
+        crown_cover: args.crown_cover.clone(),
     };
-    let top_k = match args.top_k.as_deref() {
-        None => None,
-        Some([per_volume, min, max]) if min <= max => {
-            Some((*per_volume, *min as usize, *max as usize))
-        }
-        Some(_) => anyhow::bail!("--top-k takes PER_VOLUME,MIN,MAX with MIN ≤ MAX"),
-    };
-    let spread = match args.spread.as_deref() {
-        None => None,
-        Some(v) => Some(InferenceParams::spread_from(v).context(InferenceParams::SPREAD_FORM)?),
-    };
-    let crown_cover = match args.crown_cover.as_deref() {
-        None => None,
-        Some(v) => {
-            Some(InferenceParams::crown_cover_from(v).context(InferenceParams::CROWN_COVER_FORM)?)
-        }
-    };
+    // Checked here, before any tree is evaluated; applied over the weights' own settings.
+    settings.apply(&InferenceParams::default())?;
     Ok(EvalOptions {
         test_trees: args.test_trees,
         limit: args.limit,
         eps_unit: args.eps_unit,
         eps_m: args.eps_m,
-        queries,
-        top_k,
-        spread,
-        crown_cover,
+        settings,
         cov_points: args.cov_points,
         dsm_envelope_margin: args.dsm_envelope,
         diagnose: args.diagnose,

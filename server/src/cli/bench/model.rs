@@ -7,7 +7,10 @@ use std::time::Instant;
 
 use anyhow::Context;
 use treeon_model::network::{LoadedWeights, ModelConfig, Network, load_weights, matmul_gflops};
-use treeon_model::{BackendChoice, InferenceParams, NetworkReconstructor, choose_device, fixtures};
+use treeon_model::{
+    BackendChoice, InferenceParams, InferenceSettings, NetworkReconstructor, choose_device,
+    fixtures,
+};
 
 /// What to measure.
 #[derive(Debug, Clone, clap::Args)]
@@ -30,7 +33,8 @@ pub struct BenchModelArgs {
     /// Crown radius of the benchmark trees (domes 2.5 × as tall), metres.
     #[arg(long, default_value_t = 5.0)]
     pub radius_m: f32,
-    /// The spread's crown fit, TARGET,LOWEST (0: off) [default: the engine's], to time
+    /// The spread's crown fit, TARGET,LOWEST (0: off) [default: the weights folder's
+    /// inference.json, else the engine's], to time
     /// what it costs.
     #[arg(long, value_delimiter = ',')]
     pub crown_cover: Option<Vec<f32>>,
@@ -112,22 +116,24 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
         )?;
         eprintln!("backend {backend}: {label}; matmul {rate:.1} GFLOP/s");
         for (name, config, weights) in &networks {
-            let loaded = match weights {
-                Some(w) => load_weights(w, &device)?,
-                None => LoadedWeights {
-                    network: Network::new(config, &device),
-                    config: config.clone(),
-                    version: "untrained".into(),
-                },
+            let flops = Network::new(config, &device).flops(config.image_px, config.dsm_points);
+            let mut engine = match weights {
+                Some(w) => NetworkReconstructor::load(w, device.clone(), label.clone())?,
+                None => NetworkReconstructor::new(
+                    LoadedWeights {
+                        network: Network::new(config, &device),
+                        config: config.clone(),
+                        version: "untrained".into(),
+                    },
+                    device.clone(),
+                    label.clone(),
+                ),
             };
-            let flops = loaded.network.flops(config.image_px, config.dsm_points);
-            let mut engine = NetworkReconstructor::new(loaded, device.clone(), label.clone());
-            if let Some(v) = &args.crown_cover {
-                let mut params = engine.params().clone();
-                params.crown_cover = treeon_model::InferenceParams::crown_cover_from(v)
-                    .context(treeon_model::InferenceParams::CROWN_COVER_FORM)?;
-                engine.set_params(params);
-            }
+            let flags = InferenceSettings {
+                crown_cover: args.crown_cover.clone(),
+                ..Default::default()
+            };
+            engine.set_params(flags.apply(engine.params())?);
             let queries = engine.params().query_count();
             let gflop = flops.per_tree(queries) as f64 / 1e9;
             for &batch in &args.batches {

@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use image::{Rgb, RgbImage};
 use treeon_model::local::ImageFrame;
-use treeon_model::{HeightPatch, InferenceParams, Reconstructor, TreeCloud, TreeInput, quality};
+use treeon_model::{HeightPatch, InferenceSettings, Reconstructor, TreeCloud, TreeInput, quality};
 use treeon_server::LogFormat;
 use treeon_tiles::{Dataset, DatasetConfig, TileTree, TreeSelection};
 
@@ -34,12 +34,13 @@ pub struct QualityArgs {
     #[arg(long)]
     pub observed_surface: Option<f32>,
     /// Spread the top-K over CELLS³ cells, among the queries at least MIN_P probable
-    /// (CELLS,MIN_P; 0: the plain top-K) [default: the engine's, as served].
+    /// (CELLS,MIN_P; 0: the plain top-K) [default: as served: the --model folder's
+    /// inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub spread: Option<Vec<f32>>,
     /// Lower the spread's MIN_P in steps of 0.1, down to LOWEST, while the cloud covers
     /// under TARGET of the crown's cells seen from above (TARGET,LOWEST; 0: off)
-    /// [default: the engine's, as served].
+    /// [default: as served: the --model folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub crown_cover: Option<Vec<f32>>,
     /// Every segmented tree, or only the isolated ones.
@@ -94,20 +95,16 @@ fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
         None => Box::new(treeon_model::GeometricStandIn::default()),
         Some(dir) => {
             let (device, label) = treeon_model::choose_device(treeon_model::BackendChoice::Cpu)?;
-            let weights = treeon_model::network::load_weights(dir, &device)
+            let mut net = treeon_model::NetworkReconstructor::load(dir, device, label)
                 .with_context(|| format!("loading the network from {}", dir.display()))?;
-            let mut net = treeon_model::NetworkReconstructor::new(weights, device, label);
-            let mut params = net.params().clone();
+            let flags = InferenceSettings {
+                spread: args.spread.clone(),
+                crown_cover: args.crown_cover.clone(),
+                ..Default::default()
+            };
+            let mut params = flags.apply(net.params())?;
             if let Some(f) = args.observed_surface {
                 params.surface_fraction = f;
-            }
-            if let Some(v) = &args.spread {
-                params.spread =
-                    InferenceParams::spread_from(v).context(InferenceParams::SPREAD_FORM)?;
-            }
-            if let Some(v) = &args.crown_cover {
-                params.crown_cover = InferenceParams::crown_cover_from(v)
-                    .context(InferenceParams::CROWN_COVER_FORM)?;
             }
             net.set_params(params);
             Box::new(net)

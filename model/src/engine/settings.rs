@@ -1,0 +1,253 @@
+//! Inference settings over the engine's defaults, in one form for a weights folder's
+//! `inference.json` (what its training calls for: weights trained on thinner labels want a
+//! lower spread probability) and for the command line's flags (which override the file).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use super::InferenceParams;
+use crate::network::WeightsError;
+
+/// The settings file of a weights folder, beside `config.json`; optional.
+pub const SETTINGS_FILE: &str = "inference.json";
+
+/// Each setting in its command-line form (`--queries 4096,6144,6144` is `"queries": [4096,
+/// 6144, 6144]`); None keeps what it is applied to.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InferenceSettings {
+    /// COARSE[,FINE...]: [`InferenceParams::coarse_queries`], then
+    /// [`InferenceParams::fine_queries`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub queries: Option<Vec<usize>>,
+    /// PER_VOLUME,MIN,MAX: [`InferenceParams::k_per_volume`], `k_min`, `k_max`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub top_k: Option<Vec<f64>>,
+    /// CELLS,MIN_P, or 0 for the plain top-K: [`InferenceParams::spread`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub spread: Option<Vec<f32>>,
+    /// TARGET,LOWEST, or 0 for off: [`InferenceParams::crown_cover`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub crown_cover: Option<Vec<f32>>,
+}
+
+/// A setting that is not in its form.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+#[error("{setting} takes {form}")]
+pub struct SettingsError {
+    pub setting: &'static str,
+    pub form: &'static str,
+}
+
+impl InferenceSettings {
+    /// The settings of the weights folder `dir` (none when it has no settings file),
+    /// checked.
+    pub fn read(dir: &Path) -> Result<Self, WeightsError> {
+        let path = dir.join(SETTINGS_FILE);
+        let json = match std::fs::read(&path) {
+            Ok(json) => json,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Self::default()),
+            Err(source) => return Err(WeightsError::Io { path, source }),
+        };
+        let invalid = |problem: String| WeightsError::Settings {
+            path: path.clone(),
+            problem,
+        };
+        let settings: Self = serde_json::from_slice(&json).map_err(|e| invalid(e.to_string()))?;
+        settings
+            .apply(&InferenceParams::default())
+            .map_err(|e| invalid(e.to_string()))?;
+        Ok(settings)
+    }
+
+    /// Each setting of `self`, else `base`'s (flags over a weights folder's file).
+    pub fn or(self, base: &Self) -> Self {
+        Self {
+            queries: self.queries.or_else(|| base.queries.clone()),
+            top_k: self.top_k.or_else(|| base.top_k.clone()),
+            spread: self.spread.or_else(|| base.spread.clone()),
+            crown_cover: self.crown_cover.or_else(|| base.crown_cover.clone()),
+        }
+    }
+
+    /// `params` with these settings.
+    pub fn apply(&self, params: &InferenceParams) -> Result<InferenceParams, SettingsError> {
+        let mut p = params.clone();
+        if let Some(v) = &self.queries {
+            match v.as_slice() {
+                [coarse, fine @ ..] if *coarse >= 1 && fine.iter().all(|n| *n >= 1) => {
+                    p.coarse_queries = *coarse;
+                    p.fine_queries = fine.to_vec();
+                }
+                _ => return Err(error("queries", QUERIES_FORM)),
+            }
+        }
+        if let Some(v) = &self.top_k {
+            match v.as_slice() {
+                [per_volume, min, max]
+                    if per_volume.is_finite()
+                        && *per_volume >= 0.0
+                        && *min >= 0.0
+                        && min <= max =>
+                {
+                    (p.k_per_volume, p.k_min, p.k_max) =
+                        (*per_volume, *min as usize, *max as usize);
+                }
+                _ => return Err(error("top_k", TOP_K_FORM)),
+            }
+        }
+        if let Some(v) = &self.spread {
+            p.spread = match v.as_slice() {
+                [off] if *off == 0.0 => None,
+                [cells, min_p] if *cells >= 1.0 && (0.0..=1.0).contains(min_p) => {
+                    Some((*cells as u32, *min_p))
+                }
+                _ => return Err(error("spread", SPREAD_FORM)),
+            };
+        }
+        if let Some(v) = &self.crown_cover {
+            p.crown_cover = match v.as_slice() {
+                [off] if *off == 0.0 => None,
+                [target, lowest]
+                    if (0.0..=1.0).contains(target) && (0.0..=1.0).contains(lowest) =>
+                {
+                    Some((*target, *lowest))
+                }
+                _ => return Err(error("crown_cover", CROWN_COVER_FORM)),
+            };
+        }
+        Ok(p)
+    }
+}
+
+fn error(setting: &'static str, form: &'static str) -> SettingsError {
+    SettingsError { setting, form }
+}
+
+const QUERIES_FORM: &str = "COARSE[,FINE...], each at least 1";
+const TOP_K_FORM: &str = "PER_VOLUME,MIN,MAX with PER_VOLUME ≥ 0 and MIN ≤ MAX";
+const SPREAD_FORM: &str = "CELLS,MIN_P with CELLS ≥ 1 and MIN_P in [0, 1], or 0 (the plain top-K)";
+const CROWN_COVER_FORM: &str = "TARGET,LOWEST with both in [0, 1], or 0 (off)";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spread(v: &[f32]) -> Result<Option<(u32, f32)>, SettingsError> {
+        let s = InferenceSettings {
+            spread: Some(v.to_vec()),
+            ..Default::default()
+        };
+        s.apply(&InferenceParams::default()).map(|p| p.spread)
+    }
+
+    #[test]
+    fn spread_reads_its_command_line_form() {
+        assert_eq!(spread(&[0.0]), Ok(None));
+        assert_eq!(spread(&[48.0, 0.3]), Ok(Some((48, 0.3))));
+        for bad in [
+            &[][..],
+            &[48.0],
+            &[0.0, 0.5],
+            &[48.0, 1.5],
+            &[48.0, 0.5, 1.0],
+        ] {
+            assert_eq!(spread(bad), Err(error("spread", SPREAD_FORM)), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn each_setting_changes_only_its_own_parameters() {
+        let d = InferenceParams::default();
+        let s = InferenceSettings {
+            queries: Some(vec![512, 1024]),
+            top_k: Some(vec![1000.0, 10.0, 20.0]),
+            crown_cover: Some(vec![0.0]),
+            ..Default::default()
+        };
+        let p = s.apply(&d).unwrap();
+        assert_eq!(
+            (p.coarse_queries, p.fine_queries.clone()),
+            (512, vec![1024])
+        );
+        assert_eq!((p.k_per_volume, p.k_min, p.k_max), (1000.0, 10, 20));
+        assert_eq!(p.crown_cover, None);
+        let untouched = InferenceParams {
+            coarse_queries: d.coarse_queries,
+            fine_queries: d.fine_queries.clone(),
+            k_per_volume: d.k_per_volume,
+            k_min: d.k_min,
+            k_max: d.k_max,
+            crown_cover: d.crown_cover,
+            ..p
+        };
+        assert_eq!(untouched, d);
+        assert_eq!(InferenceSettings::default().apply(&d).unwrap(), d);
+        for (bad, setting) in [
+            (
+                InferenceSettings {
+                    queries: Some(vec![]),
+                    ..Default::default()
+                },
+                "queries",
+            ),
+            (
+                InferenceSettings {
+                    top_k: Some(vec![1.0, 20.0, 10.0]),
+                    ..Default::default()
+                },
+                "top_k",
+            ),
+            (
+                InferenceSettings {
+                    crown_cover: Some(vec![0.9, 1.3]),
+                    ..Default::default()
+                },
+                "crown_cover",
+            ),
+        ] {
+            assert_eq!(bad.apply(&d).unwrap_err().setting, setting);
+        }
+    }
+
+    #[test]
+    fn flags_override_the_file_setting_by_setting() {
+        let file = InferenceSettings {
+            spread: Some(vec![48.0, 0.3]),
+            crown_cover: Some(vec![0.0]),
+            ..Default::default()
+        };
+        let flags = InferenceSettings {
+            spread: Some(vec![32.0, 0.5]),
+            ..Default::default()
+        };
+        let both = flags.or(&file);
+        assert_eq!(both.spread, Some(vec![32.0, 0.5]));
+        assert_eq!(both.crown_cover, Some(vec![0.0]));
+        assert_eq!(both.queries, None);
+    }
+
+    #[test]
+    fn a_settings_file_is_read_checked_and_optional() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(
+            InferenceSettings::read(dir.path()).unwrap(),
+            InferenceSettings::default()
+        );
+        let path = dir.path().join(SETTINGS_FILE);
+        std::fs::write(&path, r#"{"spread": [48, 0.3]}"#).unwrap();
+        let s = InferenceSettings::read(dir.path()).unwrap();
+        assert_eq!(s.spread, Some(vec![48.0, 0.3]));
+        for (json, says) in [
+            (r#"{"spread": [48, 3]}"#, "spread takes CELLS,MIN_P"),
+            (r#"{"sprad": [48, 0.3]}"#, "unknown field `sprad`"),
+            ("{", "EOF"),
+        ] {
+            std::fs::write(&path, json).unwrap();
+            let e = InferenceSettings::read(dir.path()).unwrap_err().to_string();
+            assert!(e.contains(SETTINGS_FILE) && e.contains(says), "{json}: {e}");
+        }
+    }
+}
