@@ -10,11 +10,19 @@
     clouds.py thin DIR OUT VOXEL_M      one point per voxel of VOXEL_M metres
     clouds.py sheet DATA OUT.png DIR...  per tree: orthophoto crop | side view of gt.las |
                                         side view of each DIR's cloud (looking north)
+    clouds.py slices DATA OUT.png SLAB_M DIR...
+                                        the same, of the points within SLAB_M of the apex's
+                                        north-south position only (a vertical cut: what lies
+                                        inside the crown)
+    clouds.py swap DATA DIR OUT FRACTION upper|lower
+                                        each cloud with its part above (upper) or below
+                                        (lower) FRACTION of the truth's height replaced by
+                                        the truth's own points: which part's errors cost COV
     clouds.py oracle DATA OUT TAU [TEST_TREES [LIMIT]]
                                         what a perfect occupancy network trained at label
                                         threshold TAU would output for each test tree
 
-`widen`, `thin` and `oracle` write clouds that `treeon-train eval --clouds OUT` evaluates.
+`widen`, `thin`, `swap` and `oracle` write clouds that `treeon-train eval --clouds OUT` evaluates.
 Needs numpy, laspy and scipy (tests/requirements.txt). docs/evaluation.md ("The observed
 surface", "The label threshold") uses them.
 """
@@ -175,7 +183,26 @@ def las_points(path):
     return xyz(las), rgb
 
 
-def sheet(data, out, dirs, gap=6):
+def swap(data, d, out, fraction, part):
+    """Each cloud of `d` with its `part` of the truth's height replaced by the truth's points."""
+    os.makedirs(out, exist_ok=True)
+    for p in clouds(d):
+        name = os.path.basename(p)
+        las = laspy.read(p)
+        gt = laspy.read(os.path.join(data, "samples", name[:-4], "gt.las"))
+        cut = fraction * float(np.max(gt.z))
+        keep = np.asarray(las.z) < cut if part == "upper" else np.asarray(las.z) >= cut
+        take = np.asarray(gt.z) >= cut if part == "upper" else np.asarray(gt.z) < cut
+        merged = laspy.LasData(laspy.LasHeader(point_format=las.header.point_format,
+                                               version=las.header.version))
+        merged.header.offsets, merged.header.scales = las.header.offsets, las.header.scales
+        for a in ("x", "y", "z", "red", "green", "blue"):
+            setattr(merged, a, np.concatenate([np.asarray(getattr(las, a))[keep],
+                                               np.asarray(getattr(gt, a))[take]]))
+        merged.write(os.path.join(out, name))
+
+
+def sheet(data, out, dirs, gap=6, slab=None):
     import json
     from PIL import Image
     names = sorted(os.path.basename(p) for p in clouds(dirs[0]))
@@ -197,11 +224,13 @@ def sheet(data, out, dirs, gap=6):
         h = max(2 * half, top) / 2 * px_per_m
         crop = ortho.crop((int(c - h), int(r - h), int(c + h), int(r + h))).resize((PANEL, PANEL))
         y0 = gap + row * (PANEL + gap)
+        cut = (lambda p: np.abs(p[:, 1] - ay) < slab) if slab else (lambda p: np.ones(len(p), bool))
         page.paste(crop, (gap, y0))
-        page.paste(side_view(gt - centre, gt_rgb, half, top), (2 * gap + PANEL, y0))
+        page.paste(side_view(gt[cut(gt)] - centre, gt_rgb[cut(gt)], half, top), (2 * gap + PANEL, y0))
         for k, d in enumerate(dirs):
             pts, rgb = las_points(os.path.join(d, name))
-            page.paste(side_view(pts - centre, rgb, half, top), ((3 + k) * gap + (2 + k) * PANEL, y0))
+            page.paste(side_view(pts[cut(pts)] - centre, rgb[cut(pts)], half, top),
+                       ((3 + k) * gap + (2 + k) * PANEL, y0))
     page.save(out)
 
 
@@ -215,6 +244,10 @@ def main(argv):
         rewrite(argv[1], argv[2], (lambda l: widen(l, f)) if argv[0] == "widen" else (lambda l: thin(l, f)))
     elif len(argv) >= 4 and argv[0] == "sheet":
         sheet(argv[1], argv[2], argv[3:])
+    elif len(argv) >= 5 and argv[0] == "slices":
+        sheet(argv[1], argv[2], argv[4:], slab=float(argv[3]))
+    elif len(argv) == 6 and argv[0] == "swap" and argv[5] in ("upper", "lower"):
+        swap(argv[1], argv[2], argv[3], float(argv[4]), argv[5])
     elif 4 <= len(argv) <= 6 and argv[0] == "oracle":
         oracle(argv[1], argv[2], float(argv[3]), *(int(a) for a in argv[4:]))
     else:

@@ -210,9 +210,12 @@ fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
     }
 }
 
-/// An airborne survey's points, bucketed by 1-unit cells of the CRS for the crown lookups.
+/// An airborne survey's points, bucketed in square cells of the CRS for the crown lookups:
+/// cells sized so that a survey spread evenly holds about 16 points in each, whatever the
+/// CRS's unit (a metre, a foot or a degree).
 struct Survey {
     points: Vec<[f64; 3]>,
+    cell: f64,
     cells: std::collections::HashMap<(i64, i64), Vec<u32>>,
 }
 
@@ -221,12 +224,36 @@ impl Survey {
         let (points, _) = treeon_tiles::eval::read_las(path, None)
             .with_context(|| format!("reading the survey {}", path.display()))?;
         anyhow::ensure!(!points.is_empty(), "{}: no points", path.display());
+        Ok(Self::of(points))
+    }
+
+    fn of(points: Vec<[f64; 3]>) -> Self {
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for p in &points {
+            for a in 0..2 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]);
+        let cell = extent / (points.len() as f64 / 16.0).sqrt().max(1.0);
+        let cell = if cell > 0.0 { cell } else { 1.0 };
         let mut cells: std::collections::HashMap<(i64, i64), Vec<u32>> = Default::default();
         for (i, p) in points.iter().enumerate() {
-            let key = (p[0].floor() as i64, p[1].floor() as i64);
-            cells.entry(key).or_default().push(i as u32);
+            cells
+                .entry(Self::key(p[0], p[1], cell))
+                .or_default()
+                .push(i as u32);
         }
-        Ok(Self { points, cells })
+        Self {
+            points,
+            cell,
+            cells,
+        }
+    }
+
+    fn key(x: f64, y: f64, cell: f64) -> (i64, i64) {
+        ((x / cell).floor() as i64, (y / cell).floor() as i64)
     }
 
     /// The survey's points inside the tree's crown outline, in its cloud's frame (metres
@@ -236,10 +263,13 @@ impl Survey {
         let Some(rect) = tree.crown.bounding_rect() else {
             return Vec::new();
         };
-        let (lo, hi) = (rect.min(), rect.max());
+        let (lo, hi) = (
+            Self::key(rect.min().x, rect.min().y, self.cell),
+            Self::key(rect.max().x, rect.max().y, self.cell),
+        );
         let mut out = Vec::new();
-        for cx in lo.x.floor() as i64..=hi.x.floor() as i64 {
-            for cy in lo.y.floor() as i64..=hi.y.floor() as i64 {
+        for cx in lo.0..=hi.0 {
+            for cy in lo.1..=hi.1 {
                 for &i in self.cells.get(&(cx, cy)).into_iter().flatten() {
                     let p = self.points[i as usize];
                     if tree.crown.contains(&geo::Point::new(p[0], p[1])) {
@@ -534,4 +564,27 @@ fn top_view(input: &TreeInput, cloud: &TreeCloud) -> RgbImage {
         }
     }
     img
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The buckets follow the survey's spacing, not the CRS's unit: a survey in degrees
+    /// (where a 1-unit cell would hold all of it) is cut as finely as one in metres.
+    #[test]
+    fn survey_buckets_hold_a_few_points_in_any_crs_unit() {
+        for spacing in [0.5, 5e-6] {
+            let points: Vec<[f64; 3]> = (0..100)
+                .flat_map(|i| {
+                    (0..100).map(move |j| {
+                        [170.0 + i as f64 * spacing, -43.0 + j as f64 * spacing, 10.0]
+                    })
+                })
+                .collect();
+            let s = Survey::of(points);
+            let per_cell = s.points.len() as f64 / s.cells.len() as f64;
+            assert!((8.0..=32.0).contains(&per_cell), "{spacing}: {per_cell}");
+        }
+    }
 }
