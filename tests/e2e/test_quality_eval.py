@@ -192,3 +192,20 @@ def test_a_coloured_survey_is_painted_and_each_crown_checked_against_its_lidar(t
     floor = subprocess.run(base + ["--lidar", str(root / "POINTS.laz"), "--lidar-floor", "1.5"],
                            capture_output=True, text=True, timeout=120)
     assert floor.returncode != 0 and "--lidar-floor" in floor.stderr, floor.stderr
+    # A survey in another CRS than the rasters is refused, naming the file and both CRSs; the
+    # same points named in the rasters' CRS pass that check and go on to load the network
+    # (here a missing folder, so the run stops right after the check).
+    from pyproj import CRS
+    for epsg, refused in ((4326, True), (2193, False)):
+        las = laspy.LasData(laspy.LasHeader(point_format=6, version="1.4"))
+        las.header.add_crs(CRS.from_epsg(epsg))
+        las.x, las.y, las.z = x[:1000], y[:1000], z[:1000]
+        path = tmp_path / f"survey-{epsg}.las"
+        las.write(path)
+        p = subprocess.run(base + ["--lidar", str(path), "--model", str(tmp_path / "no-model")],
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode != 0
+        if refused:
+            assert path.name in p.stderr and "WGS 84" in p.stderr and "reproject" in p.stderr, p.stderr
+        else:
+            assert "no-model" in p.stderr and "reproject" not in p.stderr, p.stderr

@@ -107,6 +107,74 @@ pub fn read_las(path: &Path, extra: Option<&str>) -> Result<LasPoints, TilesErro
     Ok((pts, values))
 }
 
+/// The CRS a LAS/LAZ file names, for PROJ: its WKT (E)VLR, else the EPSG code of its
+/// GeoTIFF keys (the projected CRS, else the geodetic one) as `EPSG:code`; None when it names
+/// none (or only a user-defined one the keys cannot say).
+pub fn las_crs(path: &Path) -> Result<Option<String>, TilesError> {
+    let bad = |problem: String| TilesError::Raster {
+        role: "point cloud",
+        path: path.to_owned(),
+        problem,
+    };
+    let reader = las::Reader::from_path(path).map_err(|e| bad(e.to_string()))?;
+    let header = reader.header();
+    if let Some(wkt) = header.get_wkt_crs_bytes() {
+        let wkt = String::from_utf8_lossy(wkt)
+            .trim_end_matches('\0')
+            .trim()
+            .to_string();
+        return Ok((!wkt.is_empty()).then_some(wkt));
+    }
+    let keys = header
+        .get_geotiff_crs()
+        .map_err(|e| bad(format!("unreadable GeoTIFF CRS keys: {e}")))?;
+    Ok(keys.and_then(|k| {
+        k.get_projected_crs_geo_key_value()
+            .or_else(|| k.get_geodetic_crs_geo_key_value())
+            .filter(|code| (1024..=32766).contains(code))
+            .map(|code| format!("EPSG:{code}"))
+    }))
+}
+
+/// How a LAS/LAZ file's CRS ([`las_crs`]) stands to a dataset's.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LasCrsMatch {
+    /// The same horizontal frame.
+    Same,
+    /// The file names no CRS.
+    Unnamed,
+    /// Another one; its name.
+    Other(String),
+}
+
+/// Whether the LAS/LAZ file at `path` is in the dataset's horizontal CRS: its CRS counts as
+/// the same when the dataset's centre, taken from it to the dataset's, moves by under a
+/// millimetre (so a compound CRS with the dataset's horizontal part is the same, and two
+/// WKT spellings of one CRS are too).
+pub fn las_crs_match(path: &Path, dataset: &crate::Dataset) -> Result<LasCrsMatch, TilesError> {
+    let Some(crs) = las_crs(path)? else {
+        return Ok(LasCrsMatch::Unnamed);
+    };
+    let b = dataset.bounds;
+    let centre = (0.5 * (b.min_x + b.max_x), 0.5 * (b.min_y + b.max_y));
+    let mut p = [centre];
+    let name = || {
+        gdal::spatial_ref::SpatialRef::from_definition(&crs)
+            .ok()
+            .and_then(|s| s.name())
+            .unwrap_or_else(|| crs.clone())
+    };
+    if crate::crs::transform_points(&crs, &dataset.wkt, &mut p).is_err() {
+        return Ok(LasCrsMatch::Other(name()));
+    }
+    let moved_m = (p[0].0 - centre.0).hypot(p[0].1 - centre.1) * dataset.unit_m;
+    Ok(if moved_m < 1e-3 {
+        LasCrsMatch::Same
+    } else {
+        LasCrsMatch::Other(name())
+    })
+}
+
 /// A canopy height model from points whose z is height above ground: the highest point per
 /// cell of `res` metres (a first-return surface); cells without points are 0 (open ground).
 pub fn chm_from_points(points: &[[f64; 3]], res: f64) -> Grid {
@@ -157,6 +225,41 @@ mod tests {
         assert!(m.iter().any(|p| p.0 == 1 && p.1 == 0));
         assert!(m.iter().any(|p| p.0 == 0 && p.1 == 1));
         assert!(match_nearest(&det, &truth, 0.05).is_empty());
+    }
+
+    /// A file's WKT VLR is its CRS; a file that names none has none.
+    #[test]
+    fn a_las_files_crs_is_its_wkt() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, wkt: Option<&str>| {
+            let mut b = las::Builder::from(las::Version::new(1, 4));
+            b.point_format = las::point::Format::new(6).unwrap();
+            let mut header = b.into_header().unwrap();
+            if let Some(w) = wkt {
+                header.set_wkt_crs(w.as_bytes().to_vec()).unwrap();
+            }
+            let path = dir.path().join(name);
+            let mut w = las::Writer::from_path(&path, header).unwrap();
+            w.write_point(las::Point {
+                x: 1.0,
+                y: 2.0,
+                z: 3.0,
+                gps_time: Some(0.0),
+                ..Default::default()
+            })
+            .unwrap();
+            w.close().unwrap();
+            path
+        };
+        let wkt = crate::crs::epsg_wkt(2193).unwrap();
+        let named = write("named.las", Some(&wkt));
+        assert_eq!(las_crs(&named).unwrap().as_deref(), Some(wkt.as_str()));
+        let plain = write("plain.las", None);
+        assert_eq!(las_crs(&plain).unwrap(), None);
+        let e = las_crs(&dir.path().join("none.las"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("none.las"), "{e}");
     }
 
     #[test]

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use treeon_tiles::eval::{chm_from_points, match_nearest, read_las};
+use treeon_tiles::eval::{chm_from_points, las_crs, match_nearest, read_las};
 use treeon_tiles::raster::{RasterKind, RasterSource};
 use treeon_tiles::segment::{SegmentationParams, segment};
 
@@ -108,4 +108,15 @@ fn crops_past_the_orthophoto_take_the_colour_beside_them() {
         let black = i.ortho.pixels().filter(|p| p.0 == [0, 0, 0]).count();
         assert_eq!(black, 0, "tree {}: {black} nodata pixels in its crop", t.id);
     }
+}
+
+/// pycrown's survey names its CRS by GeoTIFF keys (no WKT): NZGD2000 / New Zealand
+/// Transverse Mercator, the CHM's.
+#[test]
+fn a_surveys_crs_from_its_geotiff_keys() {
+    let Some(dir) = real() else { return };
+    assert_eq!(
+        las_crs(&dir.join("pycrown/POINTS.laz")).unwrap().as_deref(),
+        Some("EPSG:2193")
+    );
 }

@@ -55,7 +55,8 @@ pub struct QualityArgs {
     /// Trees on the contact sheet (the tallest isolated ones first).
     #[arg(long, default_value_t = 12)]
     pub sheet: usize,
-    /// An airborne survey (LAS/LAZ) of the same ground, in the rasters' CRS, z in metres
+    /// An airborne survey (LAS/LAZ) of the same ground, in the rasters' CRS (a file that
+    /// names another one is refused; one that names none is taken to be in it), z in metres
     /// above ground as the CHM: each cloud is compared with the survey's points in its crown.
     #[arg(long)]
     pub lidar: Option<PathBuf>,
@@ -140,6 +141,9 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
         Selection::Isolated => TreeSelection::Isolated,
     };
     let ds = Dataset::open(config).context("opening the rasters")?;
+    if let Some(path) = &args.lidar {
+        check_survey_crs(path, &ds)?;
+    }
     let model = model(args)?;
     let inputs = treeon_tiles::area_inputs(&ds, ds.bounds, model.as_ref())?;
     anyhow::ensure!(
@@ -207,6 +211,24 @@ fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
         profile_slope: quality::upper_profile_slope(&quality::radius_profile(p, [0.0, 0.0])),
         surface: quality::surface_profile(&input.chm, [0.0, 0.0]),
         survey: None,
+    }
+}
+
+/// A survey in another horizontal CRS than the rasters would be compared with the wrong
+/// crowns: refused, naming both. One that names no CRS is taken to be in the rasters'.
+fn check_survey_crs(path: &std::path::Path, ds: &Dataset) -> anyhow::Result<()> {
+    use treeon_tiles::eval::LasCrsMatch;
+    match treeon_tiles::eval::las_crs_match(path, ds)? {
+        LasCrsMatch::Same => Ok(()),
+        LasCrsMatch::Unnamed => {
+            tracing::warn!(survey = %path.display(), crs = %ds.crs_name, "the survey names no CRS: taken to be the rasters'");
+            Ok(())
+        }
+        LasCrsMatch::Other(name) => anyhow::bail!(
+            "{}: the survey is in {name}, the rasters in {}: reproject it to the rasters' CRS",
+            path.display(),
+            ds.crs_name
+        ),
     }
 }
 
