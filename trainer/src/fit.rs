@@ -650,7 +650,7 @@ pub fn fit(
             val.len()
         )));
     }
-    let log = CsvLog::open(out.join("log.csv"))?;
+    let log = CsvLog::open(out.join("log.csv"), state.epoch)?;
     let eval_device = device.clone().without_autodiff();
     while state.epoch < o.epochs {
         let started = Instant::now();
@@ -738,10 +738,29 @@ struct CsvLog {
 impl CsvLog {
     const HEADER: &str = "epoch,lr,seconds,samples_per_s,train_total,train_occupancy,train_colour,train_shadow,train_silhouette,val_total,val_occupancy,val_colour,val_shadow,val_silhouette\n";
 
-    /// The log at `path`, created with its header when absent.
-    fn open(path: PathBuf) -> Result<CsvLog, FitError> {
+    /// The log at `path`, created with its header when absent; on resume after `done`
+    /// checkpointed epochs, without the rows of later epochs (trained, logged, but stopped
+    /// before their checkpoint: they are trained and logged again).
+    fn open(path: PathBuf, done: usize) -> Result<CsvLog, FitError> {
+        let err = |e| file_err(&path, e);
         if !path.exists() {
-            std::fs::write(&path, Self::HEADER).map_err(|e| file_err(&path, e))?;
+            std::fs::write(&path, Self::HEADER).map_err(err)?;
+            return Ok(CsvLog { path });
+        }
+        let text = std::fs::read_to_string(&path).map_err(err)?;
+        let later = |line: &str| {
+            line.split(',')
+                .next()
+                .and_then(|e| e.parse::<usize>().ok())
+                .is_some_and(|epoch| epoch > done)
+        };
+        if text.lines().any(later) {
+            let kept: String = text
+                .lines()
+                .filter(|l| !later(l))
+                .flat_map(|l| [l, "\n"])
+                .collect();
+            std::fs::write(&path, kept).map_err(err)?;
         }
         Ok(CsvLog { path })
     }
@@ -811,14 +830,22 @@ mod tests {
             epochs_without_improvement: 0,
             seconds: 12.34,
         };
-        CsvLog::open(path.clone())
+        CsvLog::open(path.clone(), 0)
             .unwrap()
             .append(&state, 7.5, &[0.1; 5], &[0.2; 5])
             .unwrap();
         // Opened again (a resumed run): the header is not written twice.
-        CsvLog::open(path.clone())
+        CsvLog::open(path.clone(), 3)
             .unwrap()
-            .append(&state, 7.5, &[0.1; 5], &[0.2; 5])
+            .append(
+                &RunState {
+                    epoch: 4,
+                    ..state.clone()
+                },
+                7.5,
+                &[0.1; 5],
+                &[0.2; 5],
+            )
             .unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
         let lines: Vec<&str> = text.lines().collect();
@@ -828,6 +855,14 @@ mod tests {
             lines[1],
             "3,0.0005,12.3,7.50,0.100000,0.100000,0.100000,0.100000,0.100000,0.200000,0.200000,0.200000,0.200000,0.200000"
         );
-        assert_eq!(lines[1], lines[2]);
+        assert!(lines[2].starts_with("4,"));
+        // Resumed from the checkpoint of epoch 3 (epoch 4 was logged, not checkpointed):
+        // epoch 4's row goes, and its retraining logs it once.
+        CsvLog::open(path.clone(), 3)
+            .unwrap()
+            .append(&RunState { epoch: 4, ..state }, 7.5, &[0.1; 5], &[0.2; 5])
+            .unwrap();
+        let again = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(again, text);
     }
 }
