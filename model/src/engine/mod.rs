@@ -604,6 +604,13 @@ mod tests {
         assert_eq!(own.params().crown_cover, None);
         assert_eq!(own.weights_version, plain.weights_version);
         assert_ne!(own.info().version, plain.info().version);
+        // A flag over the folder's settings: its own setting changes, the file's others stay.
+        let flags = InferenceSettings {
+            spread: Some(vec![32.0, 0.5]),
+            ..Default::default()
+        };
+        let both = flags.apply(own.params()).unwrap();
+        assert_eq!((both.spread, both.crown_cover), (Some((32, 0.5)), None));
         std::fs::write(dir.path().join(SETTINGS_FILE), r#"{"spread": [48]}"#).unwrap();
         let e = NetworkReconstructor::load(dir.path(), device, "cpu".into()).unwrap_err();
         assert!(matches!(e, WeightsError::Settings { .. }), "{e}");

@@ -41,6 +41,13 @@ pub struct SettingsError {
     pub form: &'static str,
 }
 
+impl SettingsError {
+    /// The same, named as its command-line flag (`--crown-cover takes …`).
+    pub fn as_flag(&self) -> String {
+        format!("--{} takes {}", self.setting.replace('_', "-"), self.form)
+    }
+}
+
 impl InferenceSettings {
     /// The settings of the weights folder `dir` (none when it has no settings file),
     /// checked.
@@ -60,16 +67,6 @@ impl InferenceSettings {
             .apply(&InferenceParams::default())
             .map_err(|e| invalid(e.to_string()))?;
         Ok(settings)
-    }
-
-    /// Each setting of `self`, else `base`'s (flags over a weights folder's file).
-    pub fn or(self, base: &Self) -> Self {
-        Self {
-            queries: self.queries.or_else(|| base.queries.clone()),
-            top_k: self.top_k.or_else(|| base.top_k.clone()),
-            spread: self.spread.or_else(|| base.spread.clone()),
-            crown_cover: self.crown_cover.or_else(|| base.crown_cover.clone()),
-        }
     }
 
     /// `params` with these settings.
@@ -155,6 +152,12 @@ mod tests {
             &[48.0, 0.5, 1.0],
         ] {
             assert_eq!(spread(bad), Err(error("spread", SPREAD_FORM)), "{bad:?}");
+            assert!(
+                spread(bad)
+                    .unwrap_err()
+                    .as_flag()
+                    .starts_with("--spread takes CELLS")
+            );
         }
     }
 
@@ -210,23 +213,6 @@ mod tests {
         ] {
             assert_eq!(bad.apply(&d).unwrap_err().setting, setting);
         }
-    }
-
-    #[test]
-    fn flags_override_the_file_setting_by_setting() {
-        let file = InferenceSettings {
-            spread: Some(vec![48.0, 0.3]),
-            crown_cover: Some(vec![0.0]),
-            ..Default::default()
-        };
-        let flags = InferenceSettings {
-            spread: Some(vec![32.0, 0.5]),
-            ..Default::default()
-        };
-        let both = flags.or(&file);
-        assert_eq!(both.spread, Some(vec![32.0, 0.5]));
-        assert_eq!(both.crown_cover, Some(vec![0.0]));
-        assert_eq!(both.queries, None);
     }
 
     #[test]

@@ -137,7 +137,9 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
         crown_cover: args.crown_cover.clone(),
     };
     // Checked here, before any tree is evaluated; applied over the weights' own settings.
-    settings.apply(&InferenceParams::default())?;
+    settings
+        .apply(&InferenceParams::default())
+        .map_err(|e| anyhow::anyhow!(e.as_flag()))?;
     Ok(EvalOptions {
         test_trees: args.test_trees,
         limit: args.limit,

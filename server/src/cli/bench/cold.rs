@@ -9,7 +9,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use treeon_model::network::load_weights;
 use treeon_model::{GeometricStandIn, NetworkReconstructor, Reconstructor, choose_device};
 use treeon_tiles::Tiling;
 use treeon_tiles::{Dataset, tileset};
@@ -95,9 +94,10 @@ fn model(args: &BenchColdArgs) -> anyhow::Result<Arc<dyn Reconstructor>> {
     }
     let dir = PathBuf::from(&args.model);
     let (device, label) = choose_device(args.backend.into()).context("choosing the backend")?;
-    let weights =
-        load_weights(&dir, &device).with_context(|| format!("loading {}", dir.display()))?;
-    Ok(Arc::new(NetworkReconstructor::new(weights, device, label)))
+    Ok(Arc::new(
+        NetworkReconstructor::load(&dir, device, label)
+            .with_context(|| format!("loading {}", dir.display()))?,
+    ))
 }
 
 /// Runs the measurement and returns a Markdown report.

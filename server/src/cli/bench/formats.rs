@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use std::collections::BTreeMap;
 
-use treeon_model::network::load_weights;
 use treeon_model::{
     BackendChoice, GeometricStandIn, NetworkReconstructor, Reconstructor, choose_device,
 };
@@ -72,9 +71,10 @@ pub fn run(args: &BenchFormatsArgs) -> anyhow::Result<String> {
     let model: Box<dyn Reconstructor> = match &args.model {
         Some(dir) => {
             let (device, label) = choose_device(BackendChoice::Cpu)?;
-            let weights =
-                load_weights(dir, &device).with_context(|| format!("loading {}", dir.display()))?;
-            Box::new(NetworkReconstructor::new(weights, device, label))
+            Box::new(
+                NetworkReconstructor::load(dir, device, label)
+                    .with_context(|| format!("loading {}", dir.display()))?,
+            )
         }
         None => Box::new(GeometricStandIn::default()),
     };

@@ -133,7 +133,10 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
                 crown_cover: args.crown_cover.clone(),
                 ..Default::default()
             };
-            engine.set_params(flags.apply(engine.params())?);
+            let params = flags
+                .apply(engine.params())
+                .map_err(|e| anyhow::anyhow!(e.as_flag()))?;
+            engine.set_params(params);
             let queries = engine.params().query_count();
             let gflop = flops.per_tree(queries) as f64 / 1e9;
             for &batch in &args.batches {

@@ -103,7 +103,9 @@ fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
                 crown_cover: args.crown_cover.clone(),
                 ..Default::default()
             };
-            let mut params = flags.apply(net.params())?;
+            let mut params = flags
+                .apply(net.params())
+                .map_err(|e| anyhow::anyhow!(e.as_flag()))?;
             if let Some(f) = args.observed_surface {
                 params.surface_fraction = f;
             }
