@@ -403,3 +403,47 @@ def test_the_label_threshold_bounds_what_a_perfect_network_scores(tiny_dataset, 
         assert e.returncode == 0 and "3 clouds, eps 0.02" in e.stdout, e.stderr
         m = re.search(r"points wrong ([0-9.]+):.*by more than 2 eps ([0-9.]+)", e.stdout)
         assert m and wrong(float(m.group(1))) and float(m.group(2)) == 0.0, e.stdout
+
+
+def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
+    """clouds.py swap and slices, and no_shadow.py (docs/evaluation.md, "What keeps COV and
+    F1 under their bars"), on clouds any method made: here the label oracle's."""
+    from PIL import Image
+
+    script = ROOT / "trainer" / "scripts" / "clouds.py"
+    pred = tmp_path / "pred"
+    subprocess.run([sys.executable, str(script), "oracle", str(tiny_dataset), str(pred), "0.03", "3"],
+                   check=True, timeout=300)
+    mm = lambda pts: {tuple(p) for p in np.round(pts, 3)}
+    for part in ("upper", "lower"):
+        out = tmp_path / part
+        subprocess.run([sys.executable, str(script), "swap", str(tiny_dataset), str(pred), str(out), "0.5", part],
+                       check=True, timeout=120)
+        for f in sorted(pred.glob("*.las")):
+            own, mixed = xyz_of(laspy.read(f)), xyz_of(laspy.read(out / f.name))
+            gt = xyz_of(laspy.read(tiny_dataset / "samples" / f.stem / "gt.las"))
+            cut = 0.5 * gt[:, 2].max()
+            above = lambda c: c[c[:, 2] >= cut] if part == "upper" else c[c[:, 2] < cut]
+            below = lambda c: c[c[:, 2] < cut] if part == "upper" else c[c[:, 2] >= cut]
+            # The swapped part is the truth's own, the rest the cloud's.
+            assert mm(above(mixed)) == mm(above(gt)) and mm(below(mixed)) == mm(below(own)), f
+        run("eval", "--data", tiny_dataset, "--clouds", out, "--test-trees", 3)
+    # Vertical cuts: a row per tree, orthophoto | truth | each folder's cloud.
+    sheet = tmp_path / "slices.png"
+    subprocess.run([sys.executable, str(script), "slices", str(tiny_dataset), str(sheet), "0.4", str(pred)],
+                   check=True, timeout=120)
+    assert Image.open(sheet).size == (3 * 200 + 4 * 6, 3 * 206 + 6)
+    # Shadows lifted from the first test tree's ground: its shadowed ground pixels brighten,
+    # its lit ones stay; every other file is the dataset's own.
+    lifted = tmp_path / "no-shadow"
+    subprocess.run([sys.executable, str(ROOT / "trainer" / "scripts" / "no_shadow.py"), str(tiny_dataset),
+                    str(lifted), "13", "1"], check=True, timeout=120)
+    before = np.asarray(Image.open(tiny_dataset / "samples" / "00013" / "ortho_00.png").convert("RGB")).astype(int)
+    after = np.asarray(Image.open(lifted / "samples" / "00013" / "ortho_00.png").convert("RGB")).astype(int)
+    lit = np.asarray(Image.open(tiny_dataset / "samples" / "00013" / "shadow_00.png"))
+    assert not (lifted / "samples" / "00013" / "ortho_00.png").is_symlink()
+    assert (lifted / "samples" / "00014" / "ortho_00.png").is_symlink()
+    assert (after[lit == 255] == before[lit == 255]).all()
+    dark = lit < 64
+    assert dark.any() and after[dark].sum() > 1.2 * before[dark].sum()
+    run("eval", "--data", lifted, "--clouds", pred, "--test-trees", 3)
