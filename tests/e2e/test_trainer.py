@@ -433,6 +433,27 @@ def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
     subprocess.run([sys.executable, str(script), "slices", str(tiny_dataset), str(sheet), "0.4", str(pred)],
                    check=True, timeout=120)
     assert Image.open(sheet).size == (3 * 200 + 4 * 6, 3 * 206 + 6)
+    # The clouds' cast shadows against the rendered ones: the oracle's (the truth dilated by
+    # τ) match about as well as the truth's own; moved 5 m across the sun, far worse.
+    def shadow_iou(d):
+        sh = subprocess.run([sys.executable, str(script), "shadows", str(tiny_dataset), str(d)],
+                            capture_output=True, text=True, timeout=120)
+        assert sh.returncode == 0, sh.stderr
+        m = re.search(r"shadow IoU median ([0-9.]+) \(truth ([0-9.]+)\)", sh.stdout)
+        assert m, sh.stdout
+        return float(m.group(1)), float(m.group(2))
+    cloud, truth = shadow_iou(pred)
+    assert truth > 0.3 and abs(cloud - truth) < 0.15, (cloud, truth)
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    for f in sorted(pred.glob("*.las")):
+        las = laspy.read(f)
+        rec = json.loads((tiny_dataset / "samples" / f.stem / "tree.json").read_text())
+        sx, sy, _ = rec["suns"][0]["vector"]
+        k = 5.0 / max(1e-9, (sx * sx + sy * sy) ** 0.5)
+        las.x, las.y = np.asarray(las.x) - sy * k, np.asarray(las.y) + sx * k
+        las.write(moved / f.name)
+    assert shadow_iou(moved)[0] < cloud - 0.1
     # Shadows lifted from the first test tree's ground: its shadowed ground pixels brighten,
     # its lit ones stay; every other file is the dataset's own.
     lifted = tmp_path / "no-shadow"

@@ -14,6 +14,9 @@
                                         the same, of the points within SLAB_M of the apex's
                                         north-south position only (a vertical cut: what lies
                                         inside the crown)
+    clouds.py shadows DATA DIR          how well each cloud's shadow, cast on flat ground with
+                                        the first sun, matches the sample's rendered one on the
+                                        visible ground (IoU, median), beside the truth's own
     clouds.py swap DATA DIR OUT FRACTION upper|lower
                                         each cloud with its part above (upper) or below
                                         (lower) FRACTION of the truth's height replaced by
@@ -202,6 +205,59 @@ def swap(data, d, out, fraction, part):
         merged.write(os.path.join(out, name))
 
 
+def ground_and_shadow(sample, rec):
+    """The sample's visible ground (DSM under 1 m) and its rendered shadow (lit < 0.5) on the
+    first sun's orthophoto grid."""
+    from PIL import Image
+    lit = np.asarray(Image.open(os.path.join(sample, rec["suns"][0]["shadow"]))).astype(float) / 255.0
+    png = np.asarray(Image.open(os.path.join(sample, "dsm.png"))).astype(float)
+    png = png[..., 0] if png.ndim == 3 else png
+    dsm = png / (65535.0 if png.max() > 255 else 255.0) * rec["dsm_png_max_m"]
+    cells = (np.arange(lit.shape[0]) * dsm.shape[0] / lit.shape[0]).astype(int)
+    ground = dsm[np.ix_(cells, cells)] < 1.0
+    return ground, (lit < 0.5) & ground
+
+
+def cast(points, rec, n, spread=2):
+    """The pixels of the first sun's orthophoto grid where the points' shadows fall on flat
+    ground, grown by `spread` pixels to close the gaps between points."""
+    sx, sy, sz = rec["suns"][0]["vector"]
+    px = rec["ortho_px"] / rec["footprint_m"]
+    west = rec["window_centre"][0] - rec["footprint_m"] / 2
+    north = rec["window_centre"][1] + rec["footprint_m"] / 2
+    gx = points[:, 0] - points[:, 2] * sx / sz
+    gy = points[:, 1] - points[:, 2] * sy / sz
+    col, row = np.floor((gx - west) * px).astype(int), np.floor((north - gy) * px).astype(int)
+    ok = (col >= 0) & (col < n) & (row >= 0) & (row < n)
+    hit = np.zeros((n, n), bool)
+    hit[row[ok], col[ok]] = True
+    grown = hit.copy()
+    for dy in range(-spread, spread + 1):
+        for dx in range(-spread, spread + 1):
+            grown |= np.roll(np.roll(hit, dy, 0), dx, 1)
+    return grown
+
+
+def shadows(data, d):
+    import json
+    ious = []
+    for p in clouds(d):
+        sample = os.path.join(data, "samples", os.path.basename(p)[:-4])
+        rec = json.load(open(os.path.join(sample, "tree.json")))
+        ground, seen = ground_and_shadow(sample, rec)
+        if seen.sum() < 20:
+            continue  # the shadow falls under the crown or out of the crop
+        row = []
+        for pts in (xyz(laspy.read(p)), xyz(laspy.read(os.path.join(sample, "gt.las")))):
+            shade = cast(pts, rec, ground.shape[0]) & ground
+            row.append((shade & seen).sum() / (shade | seen).sum())
+        ious.append(row)
+    r = np.array(ious)
+    print(f"{len(r)} clouds with a shadow on visible ground; shadow IoU median {np.median(r[:, 0]):.3f} "
+          f"(truth {np.median(r[:, 1]):.3f}), 10th percentile {np.percentile(r[:, 0], 10):.3f} "
+          f"(truth {np.percentile(r[:, 1], 10):.3f})")
+
+
 def sheet(data, out, dirs, gap=6, slab=None):
     import json
     from PIL import Image
@@ -244,6 +300,8 @@ def main(argv):
         rewrite(argv[1], argv[2], (lambda l: widen(l, f)) if argv[0] == "widen" else (lambda l: thin(l, f)))
     elif len(argv) >= 4 and argv[0] == "sheet":
         sheet(argv[1], argv[2], argv[3:])
+    elif len(argv) == 3 and argv[0] == "shadows":
+        shadows(argv[1], argv[2])
     elif len(argv) >= 5 and argv[0] == "slices":
         sheet(argv[1], argv[2], argv[4:], slab=float(argv[3]))
     elif len(argv) == 6 and argv[0] == "swap" and argv[5] in ("upper", "lower"):
