@@ -428,6 +428,16 @@ def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
             # The swapped part is the truth's own, the rest the cloud's.
             assert mm(above(mixed)) == mm(above(gt)) and mm(below(mixed)) == mm(below(own)), f
         run("eval", "--data", tiny_dataset, "--clouds", out, "--test-trees", 3)
+    # Another tree's lower half (the same species where the test trees have one): it runs and
+    # keeps the cloud's own upper half.
+    other = tmp_path / "other"
+    subprocess.run([sys.executable, str(script), "swap", str(tiny_dataset), str(pred), str(other), "0.5",
+                    "lower-other"], check=True, timeout=120)
+    for f in sorted(pred.glob("*.las")):
+        gt_top = float(np.max(laspy.read(tiny_dataset / "samples" / f.stem / "gt.las").z))
+        own, mixed = xyz_of(laspy.read(f)), xyz_of(laspy.read(other / f.name))
+        assert mm(mixed[mixed[:, 2] >= 0.5 * gt_top]) == mm(own[own[:, 2] >= 0.5 * gt_top]), f
+    run("eval", "--data", tiny_dataset, "--clouds", other, "--test-trees", 3)
     # Vertical cuts: a row per tree, orthophoto | truth | each folder's cloud.
     sheet = tmp_path / "slices.png"
     subprocess.run([sys.executable, str(script), "slices", str(tiny_dataset), str(sheet), "0.4", str(pred)],

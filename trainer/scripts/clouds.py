@@ -17,10 +17,12 @@
     clouds.py shadows DATA DIR          how well each cloud's shadow, cast on flat ground with
                                         the first sun, matches the sample's rendered one on the
                                         visible ground (IoU, median), beside the truth's own
-    clouds.py swap DATA DIR OUT FRACTION upper|lower
+    clouds.py swap DATA DIR OUT FRACTION upper|lower|lower-other
                                         each cloud with its part above (upper) or below
                                         (lower) FRACTION of the truth's height replaced by
-                                        the truth's own points: which part's errors cost COV
+                                        the truth's own points: which part's errors cost COV;
+                                        lower-other: by another tree's (same species, nearest
+                                        height, scaled), a real structure but not this tree's
     clouds.py oracle DATA OUT TAU [TEST_TREES [LIMIT]]
                                         what a perfect occupancy network trained at label
                                         threshold TAU would output for each test tree
@@ -187,22 +189,37 @@ def las_points(path):
 
 
 def swap(data, d, out, fraction, part):
-    """Each cloud of `d` with its `part` of the truth's height replaced by the truth's points."""
+    """Each cloud of `d` with its `part` of the truth's height replaced by the truth's points;
+    part "lower-other": by the lower part of another tree's truth (the same species, the
+    nearest height among DIR's trees), scaled to this tree's height — a real tree's
+    structure, but not this tree's."""
+    import json
     os.makedirs(out, exist_ok=True)
-    for p in clouds(d):
-        name = os.path.basename(p)
-        las = laspy.read(p)
-        gt = laspy.read(os.path.join(data, "samples", name[:-4], "gt.las"))
-        cut = fraction * float(np.max(gt.z))
-        keep = np.asarray(las.z) < cut if part == "upper" else np.asarray(las.z) >= cut
-        take = np.asarray(gt.z) >= cut if part == "upper" else np.asarray(gt.z) < cut
+    names = [os.path.basename(p)[:-4] for p in clouds(d)]
+    rec = {n: json.load(open(os.path.join(data, "samples", n, "tree.json"))) for n in names}
+    for name in names:
+        las = laspy.read(os.path.join(d, name + ".las"))
+        donor, scale = name, 1.0
+        if part == "lower-other":
+            others = [n for n in names if n != name and rec[n]["species"] == rec[name]["species"]]
+            if others:
+                donor = min(others, key=lambda n: abs(rec[n]["height_m"] - rec[name]["height_m"]))
+        gt = laspy.read(os.path.join(data, "samples", donor, "gt.las"))
+        own_top = float(np.max(laspy.read(os.path.join(data, "samples", name, "gt.las")).z))
+        scale = own_top / float(np.max(gt.z))  # the trunk foot is each frame's origin
+        cut = fraction * own_top
+        z = np.asarray(las.z)
+        keep = z < cut if part == "upper" else z >= cut
+        gz = np.asarray(gt.z) * scale
+        take = gz >= cut if part == "upper" else gz < cut
+        truth = {"x": np.asarray(gt.x) * scale, "y": np.asarray(gt.y) * scale, "z": gz}
         merged = laspy.LasData(laspy.LasHeader(point_format=las.header.point_format,
                                                version=las.header.version))
         merged.header.offsets, merged.header.scales = las.header.offsets, las.header.scales
         for a in ("x", "y", "z", "red", "green", "blue"):
-            setattr(merged, a, np.concatenate([np.asarray(getattr(las, a))[keep],
-                                               np.asarray(getattr(gt, a))[take]]))
-        merged.write(os.path.join(out, name))
+            theirs = truth[a] if a in truth else np.asarray(getattr(gt, a))
+            setattr(merged, a, np.concatenate([np.asarray(getattr(las, a))[keep], theirs[take]]))
+        merged.write(os.path.join(out, name + ".las"))
 
 
 def ground_and_shadow(sample, rec):
@@ -304,7 +321,7 @@ def main(argv):
         shadows(argv[1], argv[2])
     elif len(argv) >= 5 and argv[0] == "slices":
         sheet(argv[1], argv[2], argv[4:], slab=float(argv[3]))
-    elif len(argv) == 6 and argv[0] == "swap" and argv[5] in ("upper", "lower"):
+    elif len(argv) == 6 and argv[0] == "swap" and argv[5] in ("upper", "lower", "lower-other"):
         swap(argv[1], argv[2], argv[3], float(argv[4]), argv[5])
     elif 4 <= len(argv) <= 6 and argv[0] == "oracle":
         oracle(argv[1], argv[2], float(argv[3]), *(int(a) for a in argv[4:]))
