@@ -11,8 +11,9 @@ from pathlib import Path
 import laspy
 import numpy as np
 
-from conftest import ROOT, start_server
+from conftest import BIN, ROOT, start_server
 from test_tiles import isolated_tile
+from test_config import real_data
 
 TRAIN = Path(os.environ.get("TREEON_TRAIN_BIN", ROOT / "target" / "debug" / "treeon-train"))
 
@@ -85,6 +86,22 @@ def test_a_weights_folder_brings_its_inference_settings(demo_data, tmp_path):
     (model / "inference.json").write_text(json.dumps({"spread": [48, 0.3], "crown_cover": [0]}))
     own = served_version()
     assert own.startswith(weights + "-") and own != plain, (plain, own)
+
+    # A command's flag goes over the file's setting of the same name, and the file's others
+    # stay: the file's spread with --crown-cover 0 is the version of a file with both.
+    def evaluated_version(*flags):
+        q = subprocess.run(
+            [str(BIN), "quality-eval", "--orthophoto", str(real_data() / "kootenay" / "kootenayOrtho.tif"),
+             "--chm", str(real_data() / "kootenay" / "kootenayCHM.tif"), "--max-crown-radius", "6",
+             "--trees", "isolated", "--sheet", "1", "--model", str(model), "--out", str(tmp_path / "q"), *flags],
+            capture_output=True, text=True, timeout=900, env=dict(os.environ, TREEON_LOG="warn"))
+        assert q.returncode == 0, q.stderr
+        return re.search(r"model treeon-network/(\S+)", q.stdout).group(1)
+
+    assert evaluated_version() == own
+    (model / "inference.json").write_text(json.dumps({"spread": [48, 0.3]}))
+    assert evaluated_version("--crown-cover", "0") == own
+    assert evaluated_version() != own
     (model / "inference.json").write_text(json.dumps({"spread": [48]}))
     code, _, err = start_server(tmp_path / "d", args=["--model", str(model)], expect_start=False)
     assert code != 0 and "inference.json" in err and "spread takes CELLS,MIN_P" in err, err

@@ -196,7 +196,7 @@ def test_a_coloured_survey_is_painted_and_each_crown_checked_against_its_lidar(t
     # same points named in the rasters' CRS pass that check and go on to load the network
     # (here a missing folder, so the run stops right after the check).
     from pyproj import CRS
-    for epsg, refused in ((4326, True), (2193, False)):
+    for epsg, refused in ((4326, "WGS 84"), (32759, "UTM zone 59S"), (2193, None)):
         las = laspy.LasData(laspy.LasHeader(point_format=6, version="1.4"))
         las.header.add_crs(CRS.from_epsg(epsg))
         las.x, las.y, las.z = x[:1000], y[:1000], z[:1000]
@@ -206,6 +206,7 @@ def test_a_coloured_survey_is_painted_and_each_crown_checked_against_its_lidar(t
                            capture_output=True, text=True, timeout=300)
         assert p.returncode != 0
         if refused:
-            assert path.name in p.stderr and "WGS 84" in p.stderr and "reproject" in p.stderr, p.stderr
+            assert path.name in p.stderr and refused in p.stderr and "reproject" in p.stderr, p.stderr
         else:
             assert "no-model" in p.stderr and "reproject" not in p.stderr, p.stderr
+            assert "names no CRS" not in p.stderr, p.stderr

@@ -431,8 +431,9 @@ def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
     # Another tree's lower half (the same species where the test trees have one): it runs and
     # keeps the cloud's own upper half.
     other = tmp_path / "other"
-    subprocess.run([sys.executable, str(script), "swap", str(tiny_dataset), str(pred), str(other), "0.5",
-                    "lower-other"], check=True, timeout=120)
+    sw = subprocess.run([sys.executable, str(script), "swap", str(tiny_dataset), str(pred), str(other), "0.5",
+                         "lower-other"], capture_output=True, text=True, timeout=120)
+    assert sw.returncode == 0 and re.search(r"\d+ of 3 trees took another tree's lower part", sw.stdout), sw
     for f in sorted(pred.glob("*.las")):
         gt_top = float(np.max(laspy.read(tiny_dataset / "samples" / f.stem / "gt.las").z))
         own, mixed = xyz_of(laspy.read(f)), xyz_of(laspy.read(other / f.name))

@@ -158,12 +158,13 @@ pub fn las_crs_match(path: &Path, dataset: &crate::Dataset) -> Result<LasCrsMatc
     let b = dataset.bounds;
     let centre = (0.5 * (b.min_x + b.max_x), 0.5 * (b.min_y + b.max_y));
     let mut p = [centre];
-    let name = || {
-        gdal::spatial_ref::SpatialRef::from_definition(&crs)
-            .ok()
-            .and_then(|s| s.name())
-            .unwrap_or_else(|| crs.clone())
-    };
+    let srs =
+        gdal::spatial_ref::SpatialRef::from_definition(&crs).map_err(|e| TilesError::Raster {
+            role: "point cloud",
+            path: path.to_owned(),
+            problem: format!("its CRS cannot be read ({e}): {crs}"),
+        })?;
+    let name = || srs.name().unwrap_or_else(|| crs.clone());
     if crate::crs::transform_points(&crs, &dataset.wkt, &mut p).is_err() {
         return Ok(LasCrsMatch::Other(name()));
     }

@@ -197,6 +197,7 @@ def swap(data, d, out, fraction, part):
     os.makedirs(out, exist_ok=True)
     names = [os.path.basename(p)[:-4] for p in clouds(d)]
     rec = {n: json.load(open(os.path.join(data, "samples", n, "tree.json"))) for n in names}
+    donors = 0
     for name in names:
         las = laspy.read(os.path.join(d, name + ".las"))
         donor, scale = name, 1.0
@@ -204,6 +205,7 @@ def swap(data, d, out, fraction, part):
             others = [n for n in names if n != name and rec[n]["species"] == rec[name]["species"]]
             if others:
                 donor = min(others, key=lambda n: abs(rec[n]["height_m"] - rec[name]["height_m"]))
+                donors += 1
         gt = laspy.read(os.path.join(data, "samples", donor, "gt.las"))
         own_top = float(np.max(laspy.read(os.path.join(data, "samples", name, "gt.las")).z))
         scale = own_top / float(np.max(gt.z))  # the trunk foot is each frame's origin
@@ -220,6 +222,9 @@ def swap(data, d, out, fraction, part):
             theirs = truth[a] if a in truth else np.asarray(getattr(gt, a))
             setattr(merged, a, np.concatenate([np.asarray(getattr(las, a))[keep], theirs[take]]))
         merged.write(os.path.join(out, name + ".las"))
+    if part == "lower-other":
+        print(f"{donors} of {len(names)} trees took another tree's lower part "
+              f"(the rest, with no other tree of their species, their own)")
 
 
 def ground_and_shadow(sample, rec):
@@ -248,11 +253,8 @@ def cast(points, rec, n, spread=2):
     ok = (col >= 0) & (col < n) & (row >= 0) & (row < n)
     hit = np.zeros((n, n), bool)
     hit[row[ok], col[ok]] = True
-    grown = hit.copy()
-    for dy in range(-spread, spread + 1):
-        for dx in range(-spread, spread + 1):
-            grown |= np.roll(np.roll(hit, dy, 0), dx, 1)
-    return grown
+    from scipy.ndimage import binary_dilation
+    return binary_dilation(hit, np.ones((2 * spread + 1, 2 * spread + 1), bool))
 
 
 def shadows(data, d):
@@ -269,6 +271,8 @@ def shadows(data, d):
             shade = cast(pts, rec, ground.shape[0]) & ground
             row.append((shade & seen).sum() / (shade | seen).sum())
         ious.append(row)
+    if not ious:
+        sys.exit("no cloud's tree casts a shadow on visible ground")
     r = np.array(ious)
     print(f"{len(r)} clouds with a shadow on visible ground; shadow IoU median {np.median(r[:, 0]):.3f} "
           f"(truth {np.median(r[:, 1]):.3f}), 10th percentile {np.percentile(r[:, 0], 10):.3f} "

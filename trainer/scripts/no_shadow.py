@@ -11,7 +11,8 @@ the trees' own pixels are kept. Every other file is a link to DATA's. Then
 
     treeon-train eval --data OUT --test-trees N --limit COUNT --weights W
 
-against the same command on DATA. docs/evaluation.md ("What keeps COV and F1 under their
+against the same command on DATA (with FIRST the first test sample, so that --limit COUNT
+evaluates exactly the relit trees). docs/evaluation.md ("What keeps COV and F1 under their
 bars") has the result. Needs numpy and Pillow (tests/requirements.txt).
 """
 
@@ -52,11 +53,18 @@ def main(argv):
     if len(argv) != 4:
         sys.exit(__doc__)
     data, out, first, count = argv[0], argv[1], int(argv[2]), int(argv[3])
+    real_data = os.path.realpath(data)
+    if os.path.realpath(out) == real_data or os.path.realpath(out).startswith(real_data + os.sep):
+        sys.exit(f"{out}: inside {data}; the copy must not write into the dataset")
     os.makedirs(os.path.join(out, "samples"), exist_ok=True)
+    if os.path.islink(os.path.join(out, "samples")):
+        sys.exit(f"{out}/samples is a link; the copy must not write through it")
     for f in os.listdir(data):
         if f != "samples":
             link(os.path.join(data, f), os.path.join(out, f))
     for name in sorted(os.listdir(os.path.join(data, "samples"))):
+        if not name.isdigit():
+            continue  # not a finished sample (synth's partial folders)
         src, dst = os.path.join(data, "samples", name), os.path.join(out, "samples", name)
         os.makedirs(dst, exist_ok=True)
         changed = None
@@ -67,8 +75,12 @@ def main(argv):
                 os.remove(path)
             image.save(path)
         for f in os.listdir(src):
-            if f != changed:
-                link(os.path.join(src, f), os.path.join(dst, f))
+            if f == changed:
+                continue
+            path = os.path.join(dst, f)
+            if os.path.exists(path) and not os.path.islink(path):
+                os.remove(path)  # relit by an earlier run with another range
+            link(os.path.join(src, f), path)
 
 
 if __name__ == "__main__":

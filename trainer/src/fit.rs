@@ -738,12 +738,12 @@ struct CsvLog {
 impl CsvLog {
     const HEADER: &str = "epoch,lr,seconds,samples_per_s,train_total,train_occupancy,train_colour,train_shadow,train_silhouette,val_total,val_occupancy,val_colour,val_shadow,val_silhouette\n";
 
-    /// The log at `path`, created with its header when absent; on resume after `done`
-    /// checkpointed epochs, without the rows of later epochs (trained, logged, but stopped
-    /// before their checkpoint: they are trained and logged again).
+    /// The log at `path`: a fresh one (its header alone) before the first epoch; on resume
+    /// after `done` checkpointed epochs, without the rows of later epochs (trained, logged,
+    /// but stopped before their checkpoint: they are trained and logged again).
     fn open(path: PathBuf, done: usize) -> Result<CsvLog, FitError> {
         let err = |e| file_err(&path, e);
-        if !path.exists() {
+        if done == 0 || !path.exists() {
             std::fs::write(&path, Self::HEADER).map_err(err)?;
             return Ok(CsvLog { path });
         }
@@ -864,5 +864,8 @@ mod tests {
             .unwrap();
         let again = std::fs::read_to_string(&path).unwrap();
         assert_eq!(again, text);
+        // A fresh run into the folder (no checkpoint): the header alone.
+        CsvLog::open(path.clone(), 0).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), CsvLog::HEADER);
     }
 }

@@ -80,11 +80,11 @@ pub fn load_model(config: &Config) -> anyhow::Result<Arc<dyn Reconstructor>> {
                 choose_device(config.backend.into()).context("choosing the compute backend")?;
             let mut network = NetworkReconstructor::load(dir, device, label.clone())
                 .with_context(|| format!("loading the network from {}", dir.display()))?;
-            tracing::info!(dir = %dir.display(), version = %network.info().version, backend = %label, "network loaded");
             network.set_params(InferenceParams {
                 surface_fraction: config.observed_surface,
                 ..network.params().clone()
             });
+            tracing::info!(dir = %dir.display(), version = %network.info().version, backend = %label, "network loaded");
             Arc::new(network)
         }
         None => {

@@ -220,7 +220,9 @@ fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
 /// crowns: refused, naming both. One that names no CRS is taken to be in the rasters'.
 fn check_survey_crs(path: &std::path::Path, ds: &Dataset) -> anyhow::Result<()> {
     use treeon_tiles::eval::LasCrsMatch;
-    match treeon_tiles::eval::las_crs_match(path, ds)? {
+    match treeon_tiles::eval::las_crs_match(path, ds)
+        .with_context(|| format!("reading the survey {}", path.display()))?
+    {
         LasCrsMatch::Same => Ok(()),
         LasCrsMatch::Unnamed => {
             tracing::warn!(survey = %path.display(), crs = %ds.crs_name, "the survey names no CRS: taken to be the rasters'");
@@ -252,15 +254,17 @@ impl Survey {
     }
 
     fn of(points: Vec<[f64; 3]>) -> Self {
-        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for p in &points {
-            for a in 0..2 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
-            }
-        }
-        let extent = (hi[0] - lo[0]).max(hi[1] - lo[1]);
-        let cell = extent / (points.len() as f64 / 16.0).sqrt().max(1.0);
+        // The extent between the 1st and 99th percentiles: a few stray points far out do
+        // not make the cells huge.
+        let spread = |axis: usize| {
+            let mut v: Vec<f64> = points.iter().map(|p| p[axis]).collect();
+            let (lo, hi) = (v.len() / 100, (v.len() * 99 / 100).min(v.len() - 1));
+            let a = *v.select_nth_unstable_by(lo, f64::total_cmp).1;
+            let b = *v.select_nth_unstable_by(hi, f64::total_cmp).1;
+            b - a
+        };
+        let extent = spread(0).max(spread(1));
+        let cell = extent / (points.len() as f64 * 0.98 / 16.0).sqrt().max(1.0);
         let cell = if cell > 0.0 { cell } else { 1.0 };
         let mut cells: std::collections::HashMap<(i64, i64), Vec<u32>> = Default::default();
         for (i, p) in points.iter().enumerate() {
@@ -606,6 +610,9 @@ mod tests {
                     })
                 })
                 .collect();
+            let mut points = points;
+            // A stray point far out does not change the cells.
+            points.push([0.0, 0.0, 0.0]);
             let s = Survey::of(points);
             let per_cell = s.points.len() as f64 / s.cells.len() as f64;
             assert!((8.0..=32.0).contains(&per_cell), "{spacing}: {per_cell}");
