@@ -162,17 +162,18 @@ impl NetworkReconstructor {
         device: Device,
         backend: String,
     ) -> Result<Self, WeightsError> {
-        let settings = InferenceSettings::read(dir)?;
+        // The settings first: a bad file fails before the weights are read.
+        let params = InferenceSettings::read_over(dir, &InferenceParams::default())?;
         let weights = crate::network::load_weights(dir, &device)?;
         let mut network = Self::new(weights, device, backend);
-        let params = settings
-            .apply(network.params())
-            .map_err(|e| WeightsError::Settings {
-                path: dir.join(SETTINGS_FILE),
-                problem: e.to_string(),
-            })?;
         network.set_params(params);
         Ok(network)
+    }
+
+    /// The network's FLOPs per tree at its own crop size and DSM point count.
+    pub fn flops(&self) -> crate::network::FlopCount {
+        self.network
+            .flops(self.config.image_px, self.config.dsm_points)
     }
 
     /// How it samples and keeps points.

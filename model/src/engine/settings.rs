@@ -52,21 +52,37 @@ impl InferenceSettings {
     /// The settings of the weights folder `dir` (none when it has no settings file),
     /// checked.
     pub fn read(dir: &Path) -> Result<Self, WeightsError> {
+        let settings = Self::parse(dir)?;
+        settings.over(dir, &InferenceParams::default())?;
+        Ok(settings)
+    }
+
+    /// `base` with the settings of the weights folder `dir` (`base` itself without a
+    /// settings file).
+    pub fn read_over(dir: &Path, base: &InferenceParams) -> Result<InferenceParams, WeightsError> {
+        Self::parse(dir)?.over(dir, base)
+    }
+
+    /// The settings file of `dir`, unchecked.
+    fn parse(dir: &Path) -> Result<Self, WeightsError> {
         let path = dir.join(SETTINGS_FILE);
         let json = match std::fs::read(&path) {
             Ok(json) => json,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Self::default()),
             Err(source) => return Err(WeightsError::Io { path, source }),
         };
-        let invalid = |problem: String| WeightsError::Settings {
-            path: path.clone(),
-            problem,
-        };
-        let settings: Self = serde_json::from_slice(&json).map_err(|e| invalid(e.to_string()))?;
-        settings
-            .apply(&InferenceParams::default())
-            .map_err(|e| invalid(e.to_string()))?;
-        Ok(settings)
+        serde_json::from_slice(&json).map_err(|e| WeightsError::Settings {
+            path,
+            problem: e.to_string(),
+        })
+    }
+
+    /// [`Self::apply`], a setting out of its form named as `dir`'s settings file's.
+    fn over(&self, dir: &Path, base: &InferenceParams) -> Result<InferenceParams, WeightsError> {
+        self.apply(base).map_err(|e| WeightsError::Settings {
+            path: dir.join(SETTINGS_FILE),
+            problem: e.to_string(),
+        })
     }
 
     /// `params` with these settings.

@@ -116,7 +116,6 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
         )?;
         eprintln!("backend {backend}: {label}; matmul {rate:.1} GFLOP/s");
         for (name, config, weights) in &networks {
-            let flops = Network::new(config, &device).flops(config.image_px, config.dsm_points);
             let mut engine = match weights {
                 Some(w) => NetworkReconstructor::load(w, device.clone(), label.clone())?,
                 None => NetworkReconstructor::new(
@@ -137,6 +136,7 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
                 .apply(engine.params())
                 .map_err(|e| anyhow::anyhow!(e.as_flag()))?;
             engine.set_params(params);
+            let flops = engine.flops();
             let queries = engine.params().query_count();
             let gflop = flops.per_tree(queries) as f64 / 1e9;
             for &batch in &args.batches {
