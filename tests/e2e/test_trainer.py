@@ -229,6 +229,19 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
         bad = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
                   "--top-k", top_k, ok=False)
         assert bad.returncode != 0 and "PER_VOLUME,MIN,MAX" in bad.stderr, bad.stderr
+    # Queries under the measured surface: another count and depth, or none, are valid
+    # evaluations; a count that is not whole, or a negative depth, is refused.
+    rows = []
+    for surface in ["0", "64,1.5"]:
+        p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+                "--surface-queries", surface)
+        rows.append(next(line for line in p.stdout.splitlines() if line.startswith("| network")))
+    assert rows[0] != rows[1], "the queries under the surface change the clouds"
+    for surface in ["64.5,0.5", "64,-1", "64"]:
+        bad = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+                  "--surface-queries", surface, ok=False)
+        assert bad.returncode != 0 and "--surface-queries takes N,DEPTH_M" in bad.stderr, \
+            bad.stderr
     p = run("eval", "--data", tiny_dataset, "--baseline", "ellipsoid", "--test-trees", 3)
     assert "| ellipsoid + trunk | 3 |" in p.stdout
     assert "at ≤ 2048 points per cloud" in p.stdout

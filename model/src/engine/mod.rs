@@ -329,6 +329,13 @@ impl NetworkReconstructor {
     /// Every prepared tree has the DSM points and image values the network takes.
     fn check_prepared(&self, trees: &[PreparedTree]) -> Result<(), ModelError> {
         let (px, n) = (self.config.image_px, self.config.dsm_points);
+        // A valid height patch has cells, so every tree gets its queries under the surface
+        // and a tree's cloud never depends on the batch it came in.
+        for t in trees {
+            t.chm
+                .validate()
+                .map_err(|reason| ModelError::InvalidInput { tree: t.id, reason })?;
+        }
         match trees
             .iter()
             .find(|t| t.dsm.len() != n || t.image.len() != 3 * px * px)
@@ -347,8 +354,9 @@ impl NetworkReconstructor {
     }
 
     /// The network's answers for every tree: the encoders once, then the decoder on the
-    /// whole coarse grid and on each refinement, which splits the most probable cells of the
-    /// pass before. Returns every query with its probability and colour, per tree.
+    /// whole coarse grid, on each refinement, which splits the most probable cells of the
+    /// pass before, and under the measured surface. Returns every query with its
+    /// probability and colour, per tree.
     fn query_passes(&self, trees: &[PreparedTree], rngs: &mut [ChaCha8Rng]) -> Vec<Vec<Scored>> {
         let p = &self.params;
         let (px, n) = (self.config.image_px, self.config.dsm_points);
@@ -392,12 +400,33 @@ impl NetworkReconstructor {
                 .zip(rngs.iter_mut())
                 .map(|(c, rng)| level.jittered(c, rng))
                 .collect();
-            let (prob, col) = self.decode(&enc, &queries, &local);
-            for (((pool, q), pr), c) in pools.iter_mut().zip(queries).zip(prob).zip(col) {
-                pool.extend(q.into_iter().zip(pr).zip(c).map(|((q, pr), c)| (pr, q, c)));
-            }
+            self.decode_into(&enc, queries, &local, &mut pools);
+        }
+        if let Some((n, depth_m)) = p.surface_queries.filter(|(n, _)| *n > 0) {
+            let queries: Vec<Vec<[f32; 3]>> = trees
+                .iter()
+                .zip(rngs.iter_mut())
+                .map(|(t, rng)| queries::under_surface(&t.chm, &t.cube, n, depth_m, rng))
+                .collect();
+            // check_prepared let only patches with cells through: n queries each.
+            debug_assert!(queries.iter().all(|q| q.len() == n));
+            self.decode_into(&enc, queries, &local, &mut pools);
         }
         pools
+    }
+
+    /// The network's answers to `queries` (as many per tree), appended to each tree's pool.
+    fn decode_into(
+        &self,
+        enc: &Encoded,
+        queries: Vec<Vec<[f32; 3]>>,
+        local: &[LocalGeometry],
+        pools: &mut [Vec<Scored>],
+    ) {
+        let (prob, col) = self.decode(enc, &queries, local);
+        for (((pool, q), pr), c) in pools.iter_mut().zip(queries).zip(prob).zip(col) {
+            pool.extend(q.into_iter().zip(pr).zip(c).map(|((q, pr), c)| (pr, q, c)));
+        }
     }
 }
 
@@ -825,6 +854,40 @@ mod tests {
         e.params.spread = None;
         e.params.k_max = 150;
         assert_eq!(e.reconstruct(&[tree(4)]).unwrap()[0].len(), 150);
+    }
+
+    /// Besides its passes, the network is asked just under the measured surface of every
+    /// crown cell, as many times as `surface_queries` says.
+    #[test]
+    fn the_network_is_asked_under_the_measured_surface() {
+        let mut e = engine();
+        e.params.surface_queries = Some((300, 0.5));
+        let t = e.prepare(&tree(5)).unwrap();
+        let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
+        let pool = e
+            .query_passes(std::slice::from_ref(&t), &mut rngs)
+            .remove(0);
+        assert_eq!(pool.len(), e.params.query_count());
+        let crown_cells = t.chm.crown.iter().filter(|c| **c).count();
+        assert!(crown_cells > 10, "{crown_cells}");
+        for (_, q, _) in &pool[pool.len() - 300..] {
+            let m = t.cube.invert(q.map(f64::from)).map(|v| v as f32);
+            let col = ((m[0] - t.chm.origin[0]) / t.chm.cell_m).floor() as usize;
+            let row = ((t.chm.origin[1] - m[1]) / t.chm.cell_m).floor() as usize;
+            let i = row * t.chm.width + col;
+            assert!(t.chm.crown[i], "{m:?} outside the crown");
+            let depth = t.chm.heights[i] - m[2];
+            assert!(
+                (-1e-3..=0.5 + 1e-3).contains(&depth),
+                "{m:?}: {depth} m under"
+            );
+        }
+        e.params.surface_queries = None;
+        let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
+        let pool = e
+            .query_passes(std::slice::from_ref(&t), &mut rngs)
+            .remove(0);
+        assert_eq!(pool.len(), e.params.query_count());
     }
 
     #[test]

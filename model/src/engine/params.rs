@@ -17,6 +17,15 @@ pub struct InferenceParams {
     /// cells of the previous pass into 2 × 2 × 2 children, one jittered query per child (so
     /// a pass asks 8 × ⌈n / 8⌉ queries at twice the previous resolution).
     pub fine_queries: Vec<usize>,
+    /// Queries under the measured surface: `(n, depth_m)` asks the network, per tree, `n`
+    /// more queries spread over the crown's cells in turn, each at a random point of its
+    /// cell, up to `depth_m` metres under the cell's measured height. The coarse-to-fine
+    /// passes refine where the network is surest, the crown's core; the crown's top, which
+    /// the height model measures, got only the coarse grid's and the first refinement's
+    /// queries. The network still decides which are occupied. Default (2048, 0.5), taken
+    /// from the first refinement, chosen on the tuning set and kootenay (docs/evaluation.md,
+    /// "Queries under the measured surface"); None: the passes only.
+    pub surface_queries: Option<(usize, f32)>,
     /// K = clamp(k_per_volume × hull volume in unit-cube units, k_min, k_max).
     pub k_per_volume: f64,
     pub k_min: usize,
@@ -79,6 +88,7 @@ impl Default for InferenceParams {
             batch: 8,
             coarse_queries: COARSE_DEFAULT,
             fine_queries: FINE_DEFAULT.to_vec(),
+            surface_queries: Some((2_048, 0.5)),
             k_per_volume: 50_000.0,
             k_min: 5_000,
             k_max: 12_000,
@@ -100,7 +110,7 @@ impl Default for InferenceParams {
 
 impl InferenceParams {
     /// Queries per tree over all passes (the first pass is a full grid of side
-    /// ⌈∛coarse_queries⌉, each refinement a multiple of 8).
+    /// ⌈∛coarse_queries⌉, each refinement a multiple of 8) and under the surface.
     pub fn query_count(&self) -> usize {
         self.coarse_side().pow(3)
             + self
@@ -108,6 +118,7 @@ impl InferenceParams {
                 .iter()
                 .map(|n| 8 * n.div_ceil(8))
                 .sum::<usize>()
+            + self.surface_queries.map_or(0, |(n, _)| n)
     }
 
     pub(crate) fn coarse_side(&self) -> usize {
@@ -139,12 +150,15 @@ const ENGINE_REVISION: u32 = 2;
 
 /// The engine's default first pass: a 16³ grid.
 pub(crate) const COARSE_DEFAULT: usize = 4_096;
-/// The engine's default refinements: the best 768 cells of the 16³ grid split (32³
-/// resolution where the crown is), then the best 768 of those (64³): 16 384 queries per
-/// tree in all. Chosen on the tuning set (`target/tune-data`, seed 3), see
-/// docs/benchmarks.md: a third of the 49 152 queries of the scheme before (a 32³ grid plus
-/// 16 384 around its best points), and better on every metric there.
-pub(crate) const FINE_DEFAULT: [usize; 2] = [6_144, 6_144];
+/// The engine's default refinements: the best 512 cells of the 16³ grid split (32³
+/// resolution where the crown is), then the best 768 of those (64³); with the 2 048
+/// queries under the measured surface, 16 384 queries per tree in all. The two passes
+/// (768 and 768 cells until 2026-12-21, without the surface queries) were chosen on the
+/// tuning set (`target/tune-data`, seed 3), see docs/benchmarks.md: a third of the 49 152
+/// queries of the scheme before them, and better on every metric there; the first pass
+/// gave 2 048 of its queries to the surface (docs/evaluation.md, "Queries under the
+/// measured surface").
+pub(crate) const FINE_DEFAULT: [usize; 2] = [4_096, 6_144];
 
 /// Which compute backend serves the network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]

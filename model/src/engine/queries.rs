@@ -1,10 +1,10 @@
-//! Where the network is asked: the coarse-to-fine query cells over the unit cube, and the
-//! DSM's upper envelope that can restrict them.
+//! Where the network is asked: the coarse-to-fine query cells over the unit cube, the
+//! queries under the measured surface, and the DSM's upper envelope that can restrict them.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::HeightPatch;
+use crate::{HeightPatch, UnitCube};
 
 /// The measured surface as a hard envelope, in metres: a tree lies under its DSM and within
 /// its crown. A point is admitted when its cell is a crown cell or touches one (the crown's
@@ -105,6 +105,42 @@ impl DsmEnvelope {
     pub fn admits(&self, q: &[f32; 3], margin: f32) -> bool {
         q[2] <= self.top[Self::cell(q[1]) * Self::CELLS + Self::cell(q[0])] + margin
     }
+}
+
+/// `n` queries in `cube`'s unit cube under the measured surface of `chm`: the crown's cells
+/// in turn (row by row, then again; spread evenly over them when there are more cells than
+/// queries, as on a fine CHM), each query at a random point of its cell and up to `depth_m`
+/// under the cell's height (under the ground where a cell is lower: the envelope drops
+/// those). Without crown cells, every cell of the patch takes their place.
+pub(crate) fn under_surface(
+    chm: &HeightPatch,
+    cube: &UnitCube,
+    n: usize,
+    depth_m: f32,
+    rng: &mut ChaCha8Rng,
+) -> Vec<[f32; 3]> {
+    let crown: Vec<usize> = (0..chm.width * chm.height)
+        .filter(|i| chm.crown[*i])
+        .collect();
+    let cells = if crown.is_empty() {
+        (0..chm.width * chm.height).collect()
+    } else {
+        crown
+    };
+    if cells.is_empty() {
+        return Vec::new();
+    }
+    let len = cells.len();
+    (0..n)
+        .map(|j| {
+            let i = cells[if len <= n { j % len } else { j * len / n }];
+            let (col, row) = ((i % chm.width) as f32, (i / chm.width) as f32);
+            let x = chm.origin[0] + (col + rng.random::<f32>()) * chm.cell_m;
+            let y = chm.origin[1] - (row + rng.random::<f32>()) * chm.cell_m;
+            let z = chm.heights[i] - rng.random::<f32>() * depth_m;
+            cube.apply([x, y, z].map(f64::from)).map(|v| v as f32)
+        })
+        .collect()
 }
 
 /// A query with its occupancy probability and colour.
@@ -231,6 +267,84 @@ mod tests {
     }
 
     #[test]
+    fn surface_queries_lie_in_the_crown_cells_just_under_their_heights() {
+        // A 4 × 3 patch of 2 m cells; crown cells 5 (8 m) and 6 (4 m).
+        let mut heights = vec![1.0; 12];
+        let mut crown = vec![false; 12];
+        (heights[5], heights[6]) = (8.0, 4.0);
+        (crown[5], crown[6]) = (true, true);
+        let mut chm = HeightPatch {
+            cell_m: 2.0,
+            width: 4,
+            height: 3,
+            origin: [-4.0, 3.0],
+            heights,
+            crown,
+        };
+        let cube = UnitCube {
+            centre: [0.0, 0.0, 4.0],
+            scale: 10.0,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let q = under_surface(&chm, &cube, 100, 0.5, &mut rng);
+        assert_eq!(q.len(), 100);
+        let mut per_cell = [0; 2];
+        for u in &q {
+            let m = cube.invert(u.map(f64::from));
+            // Cell 5 is column 1, row 1: x ∈ [−2, 0), y ∈ (−1, 1]; cell 6 the next column.
+            assert!((-1.0..=1.0).contains(&m[1]), "{m:?}");
+            let (cell, top) = if m[0] < 0.0 { (0, 8.0) } else { (1, 4.0) };
+            assert!((-2.0..2.0).contains(&m[0]), "{m:?}");
+            assert!(m[2] <= top + 1e-5 && m[2] >= top - 0.5 - 1e-5, "{m:?}");
+            per_cell[cell] += 1;
+        }
+        assert_eq!(per_cell, [50, 50], "the crown's cells in turn");
+        // No crown: the whole patch's surface instead; no cell at all: no query.
+        chm.crown = vec![false; 12];
+        let q = under_surface(&chm, &cube, 24, 0.0, &mut rng);
+        let mut per_cell = [0; 12];
+        for u in &q {
+            let m = cube.invert(u.map(f64::from));
+            let (col, row) = (((m[0] + 4.0) / 2.0) as usize, ((3.0 - m[1]) / 2.0) as usize);
+            let i = row * 4 + col;
+            assert!(
+                (m[2] - f64::from(chm.heights[i])).abs() < 1e-4,
+                "{m:?} in cell {i}"
+            );
+            per_cell[i] += 1;
+        }
+        assert_eq!(per_cell, [2; 12], "every cell of the patch, twice");
+        // More crown cells than queries (a fine CHM): spread over all of them, south too.
+        let fine = HeightPatch {
+            cell_m: 0.1,
+            width: 100,
+            height: 100,
+            origin: [-5.0, 5.0],
+            heights: vec![3.0; 10_000],
+            crown: vec![true; 10_000],
+        };
+        let q = under_surface(&fine, &cube, 100, 0.5, &mut rng);
+        let mut rows: Vec<u64> = q
+            .iter()
+            .map(|u| ((5.0 - cube.invert(u.map(f64::from))[1]) / 0.1) as u64)
+            .collect();
+        rows.dedup();
+        assert_eq!(
+            rows,
+            (0..100).collect::<Vec<u64>>(),
+            "one query per row, north to south"
+        );
+        let empty = HeightPatch {
+            width: 0,
+            height: 0,
+            heights: vec![],
+            crown: vec![],
+            ..chm
+        };
+        assert!(under_surface(&empty, &cube, 24, 0.5, &mut rng).is_empty());
+    }
+
+    #[test]
     fn the_dsm_envelope_keeps_the_crown_and_drops_what_floats_or_strays() {
         // A column of DSM points up to 0.5 at x, y ∈ [0.4, 0.6).
         let mut dsm: Vec<[f32; 3]> = vec![];
@@ -300,9 +414,10 @@ mod tests {
         let p = InferenceParams {
             coarse_queries: 4096,
             fine_queries: vec![30, 16],
+            surface_queries: Some((100, 0.5)),
             ..InferenceParams::default()
         };
-        assert_eq!(p.query_count(), 4096 + 32 + 16);
+        assert_eq!(p.query_count(), 4096 + 32 + 16 + 100);
     }
 
     #[test]

@@ -31,6 +31,9 @@ pub struct InferenceSettings {
     /// TARGET,LOWEST, or 0 for off: [`InferenceParams::crown_cover`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub crown_cover: Option<Vec<f32>>,
+    /// N,DEPTH_M, or 0 for none: [`InferenceParams::surface_queries`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surface_queries: Option<Vec<f32>>,
 }
 
 /// A setting that is not in its form.
@@ -131,6 +134,20 @@ impl InferenceSettings {
                 _ => return Err(error("crown_cover", CROWN_COVER_FORM)),
             };
         }
+        if let Some(v) = &self.surface_queries {
+            p.surface_queries = match v.as_slice() {
+                [off] if *off == 0.0 => None,
+                [n, depth_m]
+                    if (1.0..=MAX_SURFACE_QUERIES).contains(n)
+                        && n.fract() == 0.0
+                        && depth_m.is_finite()
+                        && *depth_m >= 0.0 =>
+                {
+                    Some((*n as usize, *depth_m))
+                }
+                _ => return Err(error("surface_queries", SURFACE_QUERIES_FORM)),
+            };
+        }
         Ok(p)
     }
 }
@@ -143,6 +160,10 @@ const QUERIES_FORM: &str = "COARSE[,FINE...], each at least 1";
 const TOP_K_FORM: &str = "PER_VOLUME,MIN,MAX with PER_VOLUME ≥ 0 and MIN ≤ MAX";
 const SPREAD_FORM: &str = "CELLS,MIN_P with CELLS ≥ 1 and MIN_P in [0, 1], or 0 (the plain top-K)";
 const CROWN_COVER_FORM: &str = "TARGET,LOWEST with both in [0, 1], or 0 (off)";
+const SURFACE_QUERIES_FORM: &str =
+    "N,DEPTH_M with N a whole number from 1 to 1000000 and DEPTH_M ≥ 0 metres, or 0 (none)";
+/// At most this many queries under the surface per tree (exact in f32, far past any use).
+const MAX_SURFACE_QUERIES: f32 = 1_000_000.0;
 
 #[cfg(test)]
 mod tests {
@@ -184,9 +205,11 @@ mod tests {
             queries: Some(vec![512, 1024]),
             top_k: Some(vec![1000.0, 10.0, 20.0]),
             crown_cover: Some(vec![0.0]),
+            surface_queries: Some(vec![512.0, 0.75]),
             ..Default::default()
         };
         let p = s.apply(&d).unwrap();
+        assert_eq!(p.surface_queries, Some((512, 0.75)));
         assert_eq!(
             (p.coarse_queries, p.fine_queries.clone()),
             (512, vec![1024])
@@ -200,6 +223,7 @@ mod tests {
             k_min: d.k_min,
             k_max: d.k_max,
             crown_cover: d.crown_cover,
+            surface_queries: d.surface_queries,
             ..p
         };
         assert_eq!(untouched, d);
@@ -225,6 +249,27 @@ mod tests {
                     ..Default::default()
                 },
                 "crown_cover",
+            ),
+            (
+                InferenceSettings {
+                    surface_queries: Some(vec![100.5, 0.5]),
+                    ..Default::default()
+                },
+                "surface_queries",
+            ),
+            (
+                InferenceSettings {
+                    surface_queries: Some(vec![1e30, 0.5]),
+                    ..Default::default()
+                },
+                "surface_queries",
+            ),
+            (
+                InferenceSettings {
+                    surface_queries: Some(vec![100.0, -1.0]),
+                    ..Default::default()
+                },
+                "surface_queries",
             ),
         ] {
             assert_eq!(bad.apply(&d).unwrap_err().setting, setting);

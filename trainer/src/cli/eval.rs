@@ -56,6 +56,11 @@ pub struct EvalArgs {
     /// [default: the weights folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub crown_cover: Option<Vec<f32>>,
+    /// Queries under the measured surface per tree: N spread over the crown's cells, up
+    /// to DEPTH_M metres under each cell's height (N,DEPTH_M; 0: none) [default: the
+    /// weights folder's inference.json, else the engine's].
+    #[arg(long, value_delimiter = ',')]
+    pub surface_queries: Option<Vec<f32>>,
     /// Points per cloud in COV's Chamfer matrix (0: all). Fewer are faster but noisier.
     #[arg(long, default_value_t = 2048)]
     pub cov_points: usize,
@@ -135,6 +140,7 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
         top_k: args.top_k.clone(),
         spread: args.spread.clone(),
         crown_cover: args.crown_cover.clone(),
+        surface_queries: args.surface_queries.clone(),
     };
     // Checked here, before any tree is evaluated; applied over the weights' own settings.
     settings

@@ -38,6 +38,11 @@ pub struct BenchModelArgs {
     /// what it costs.
     #[arg(long, value_delimiter = ',')]
     pub crown_cover: Option<Vec<f32>>,
+    /// Queries under the measured surface per tree: N spread over the crown's cells, up
+    /// to DEPTH_M metres under each cell's height (N,DEPTH_M; 0: none) [default: the weights
+    /// folder's inference.json, else the engine's], to time what they cost.
+    #[arg(long, value_delimiter = ',')]
+    pub surface_queries: Option<Vec<f32>>,
 }
 
 /// One measured row.
@@ -130,6 +135,7 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
             };
             let flags = InferenceSettings {
                 crown_cover: args.crown_cover.clone(),
+                surface_queries: args.surface_queries.clone(),
                 ..Default::default()
             };
             let params = flags

@@ -43,6 +43,11 @@ pub struct QualityArgs {
     /// [default: as served: the --model folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub crown_cover: Option<Vec<f32>>,
+    /// Queries under the measured surface per tree: N spread over the crown's cells, up
+    /// to DEPTH_M metres under each cell's height (N,DEPTH_M; 0: none) [default: as served: the
+    /// --model folder's inference.json, else the engine's].
+    #[arg(long, value_delimiter = ',')]
+    pub surface_queries: Option<Vec<f32>>,
     /// Every segmented tree, or only the isolated ones.
     #[arg(long, value_enum, default_value = "all")]
     pub trees: Selection,
@@ -101,6 +106,7 @@ fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
             let flags = InferenceSettings {
                 spread: args.spread.clone(),
                 crown_cover: args.crown_cover.clone(),
+                surface_queries: args.surface_queries.clone(),
                 ..Default::default()
             };
             let mut params = flags
