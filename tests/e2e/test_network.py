@@ -107,7 +107,7 @@ def test_a_weights_folder_brings_its_inference_settings(demo_data, tmp_path):
         json.dumps({"spread": [48, 0.3], "crown_cover": [0], "surface_queries": [0]}))
     none_under = evaluated_version()
     assert none_under != own
-    assert evaluated_version("--surface-queries", "2048,0.5") == own
+    assert evaluated_version("--surface-queries", "4096,0.5") == own
     (model / "inference.json").write_text(json.dumps({"spread": [48]}))
     code, _, err = start_server(tmp_path / "d", args=["--model", str(model)], expect_start=False)
     assert code != 0 and "inference.json" in err and "spread takes CELLS,MIN_P" in err, err

@@ -242,8 +242,19 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
                   "--surface-queries", surface, ok=False)
         assert bad.returncode != 0 and "--surface-queries takes N,DEPTH_M" in bad.stderr, \
             bad.stderr
+    # The network is asked only in cells the height envelope can admit a point of: fewer
+    # queries answered than with every cell asked.
+    answered = {}
+    for flag in ["true", "false"]:
+        p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,
+                "--envelope-queries", flag)
+        m = re.search(r"the network answered (\d+) queries per tree", p.stdout)
+        assert m, p.stdout
+        answered[flag] = int(m.group(1))
+    assert 0 < answered["true"] < answered["false"], answered
     p = run("eval", "--data", tiny_dataset, "--baseline", "ellipsoid", "--test-trees", 3)
     assert "| ellipsoid + trunk | 3 |" in p.stdout
+    assert "queries per tree" not in p.stdout
     assert "at ≤ 2048 points per cloud" in p.stdout
     # Every point in COV, the DSM envelope filter and the COV diagnosis.
     p = run("eval", "--data", tiny_dataset, "--weights", out / "best", "--test-trees", 3,

@@ -125,6 +125,8 @@ pub struct Summary {
     pub profile_r: f64,
     pub radius_bias: f64,
     pub diagnosis: Option<crate::metrics::CoverageDiagnosis>,
+    /// Mean queries the network answered per tree (0 for clouds made elsewhere).
+    pub queries_per_tree: f64,
 }
 
 const BARK: [u8; 3] = [92, 72, 54];
@@ -271,6 +273,8 @@ pub struct EvalOptions {
     pub colour_match: Option<bool>,
     /// The engine's [`InferenceParams::envelope_after_top_k`] (None: the engine's default).
     pub envelope_after_top_k: Option<bool>,
+    /// The engine's [`InferenceParams::envelope_queries`] (None: the engine's default).
+    pub envelope_queries: Option<bool>,
 }
 
 impl Default for EvalOptions {
@@ -291,6 +295,7 @@ impl Default for EvalOptions {
             surface_interpolated: None,
             colour_match: None,
             envelope_after_top_k: None,
+            envelope_queries: None,
         }
     }
 }
@@ -316,8 +321,9 @@ pub fn evaluate(
         })?;
     }
     let (mut above_points, mut all_points) = (0usize, 0usize);
+    let mut timings = InferenceTimings::default();
     for t in &trees {
-        let (p, c) = cloud_of(method, engine.as_ref(), t)?;
+        let (p, c) = cloud_of(method, engine.as_ref(), t, &mut timings)?;
         if let Some(dir) = &o.save_clouds {
             let points: Vec<_> = p
                 .iter()
@@ -357,6 +363,7 @@ pub fn evaluate(
         diagnosis: o
             .diagnose
             .then(|| diagnose_coverage(&preds, &gts, o.cov_points, &nearest)),
+        queries_per_tree: timings.queries as f64 / n,
     };
     Ok((summary, rows))
 }
@@ -386,6 +393,7 @@ fn engine_for(
                 surface_interpolated: o.surface_interpolated.unwrap_or(d.surface_interpolated),
                 colour_match: o.colour_match.unwrap_or(d.colour_match),
                 envelope_after_top_k: o.envelope_after_top_k.unwrap_or(d.envelope_after_top_k),
+                envelope_queries: o.envelope_queries.unwrap_or(d.envelope_queries),
                 ..d
             });
             (Some(e), px, pts)
@@ -400,6 +408,7 @@ fn cloud_of(
     method: &Method,
     engine: Option<&NetworkReconstructor>,
     t: &Tree,
+    timings: &mut InferenceTimings,
 ) -> Result<Cloud, EvalError> {
     Ok(match (method, engine) {
         (Method::Network(_), Some(e)) => {
@@ -412,9 +421,7 @@ fn cloud_of(
                 chm: t.chm.clone(),
                 image_frame: t.image_frame(),
             };
-            let cloud = e
-                .reconstruct_prepared(&[prepared], &mut InferenceTimings::default())?
-                .remove(0);
+            let cloud = e.reconstruct_prepared(&[prepared], timings)?.remove(0);
             (cloud.positions, cloud.colours)
         }
         (Method::Surface25d, _) => surface_baseline(t, t.gt_m.len())?,

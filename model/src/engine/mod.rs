@@ -114,6 +114,8 @@ pub struct InferenceTimings {
     /// Hull, top-K, back to metres, densification, colours and normals.
     pub post_s: f64,
     pub trees: usize,
+    /// Queries the network answered (padding included), over all trees.
+    pub queries: usize,
 }
 
 /// The trained network as the reconstruction stage.
@@ -310,7 +312,8 @@ impl NetworkReconstructor {
             .iter()
             .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
             .collect();
-        let pools = self.query_passes(trees, &mut rngs);
+        let (pools, asked) = self.query_passes(trees, &mut rngs);
+        timings.queries += asked;
         let network_done = Instant::now();
         timings.network_s += (network_done - start).as_secs_f64();
         // Post-processing, one tree per task.
@@ -356,8 +359,12 @@ impl NetworkReconstructor {
     /// The network's answers for every tree: the encoders once, then the decoder on the
     /// whole coarse grid, on each refinement, which splits the most probable cells of the
     /// pass before, and under the measured surface. Returns every query with its
-    /// probability and colour, per tree.
-    fn query_passes(&self, trees: &[PreparedTree], rngs: &mut [ChaCha8Rng]) -> Vec<Vec<Scored>> {
+    /// probability and colour, per tree, and how many queries the network answered.
+    fn query_passes(
+        &self,
+        trees: &[PreparedTree],
+        rngs: &mut [ChaCha8Rng],
+    ) -> (Vec<Vec<Scored>>, usize) {
         let p = &self.params;
         let (px, n) = (self.config.image_px, self.config.dsm_points);
         let flat: Vec<f32> = trees
@@ -381,9 +388,27 @@ impl NetworkReconstructor {
         } else {
             Vec::new()
         };
+        // Cells the height envelope would empty anyway are not asked.
+        let envelopes: Vec<Option<HeightEnvelope>> = trees
+            .iter()
+            .map(|t| (p.height_envelope && p.envelope_queries).then(|| HeightEnvelope::new(&t.chm)))
+            .collect();
         let mut level = CellLevel::grid(p.coarse_side());
-        let mut cells: Vec<Vec<[u32; 3]>> = vec![level.all_cells(); trees.len()];
+        let all = level.all_cells();
+        let mut cells: Vec<Vec<[u32; 3]>> = trees
+            .iter()
+            .zip(&envelopes)
+            .map(|(t, env)| match env {
+                Some(env) => all
+                    .iter()
+                    .copied()
+                    .filter(|c| level.meets(*c, env, &t.cube))
+                    .collect(),
+                None => all.clone(),
+            })
+            .collect();
         let mut pools: Vec<Vec<Scored>> = vec![Vec::with_capacity(p.query_count()); trees.len()];
+        let mut asked = 0;
         for pass in 0..=p.fine_queries.len() {
             if pass > 0 {
                 let n = p.fine_queries[pass - 1];
@@ -391,7 +416,16 @@ impl NetworkReconstructor {
                 cells = cells
                     .iter()
                     .zip(&pools)
-                    .map(|(c, pool)| level.split_best(c, &pool[pool.len() - c.len()..], n))
+                    .zip(trees.iter().zip(&envelopes))
+                    .map(|((c, pool), (t, env))| {
+                        let keep = env.as_ref().map(|env| {
+                            move |l: CellLevel, cell: [u32; 3]| l.meets(cell, env, &t.cube)
+                        });
+                        let keep = keep
+                            .as_ref()
+                            .map(|k| k as &dyn Fn(CellLevel, [u32; 3]) -> bool);
+                        level.split_best(c, &pool[pool.len() - c.len()..], n, keep)
+                    })
                     .collect();
                 level = level.finer();
             }
@@ -400,7 +434,7 @@ impl NetworkReconstructor {
                 .zip(rngs.iter_mut())
                 .map(|(c, rng)| level.jittered(c, rng))
                 .collect();
-            self.decode_into(&enc, queries, &local, &mut pools);
+            asked += self.decode_into(&enc, queries, &local, &mut pools);
         }
         if let Some((n, depth_m)) = p.surface_queries.filter(|(n, _)| *n > 0) {
             let queries: Vec<Vec<[f32; 3]>> = trees
@@ -410,23 +444,42 @@ impl NetworkReconstructor {
                 .collect();
             // check_prepared let only patches with cells through: n queries each.
             debug_assert!(queries.iter().all(|q| q.len() == n));
-            self.decode_into(&enc, queries, &local, &mut pools);
+            asked += self.decode_into(&enc, queries, &local, &mut pools);
         }
-        pools
+        (pools, asked)
     }
 
-    /// The network's answers to `queries` (as many per tree), appended to each tree's pool.
+    /// The network's answers to `queries`, appended to each tree's pool. Trees with fewer
+    /// queries than the batch's most are padded with copies of their first query (or the
+    /// cube's centre), whose answers are dropped. Returns the queries answered, padding
+    /// included.
     fn decode_into(
         &self,
         enc: &Encoded,
         queries: Vec<Vec<[f32; 3]>>,
         local: &[LocalGeometry],
         pools: &mut [Vec<Scored>],
-    ) {
-        let (prob, col) = self.decode(enc, &queries, local);
+    ) -> usize {
+        let most = queries.iter().map(Vec::len).max().unwrap_or(0);
+        if most == 0 {
+            return 0;
+        }
+        let padded: Vec<Vec<[f32; 3]>> = queries
+            .iter()
+            .map(|q| {
+                let fill = q.first().copied().unwrap_or([0.5; 3]);
+                q.iter()
+                    .copied()
+                    .chain(std::iter::repeat_n(fill, most - q.len()))
+                    .collect()
+            })
+            .collect();
+        let (prob, col) = self.decode(enc, &padded, local);
+        // Each tree's own queries come first: zip stops at them.
         for (((pool, q), pr), c) in pools.iter_mut().zip(queries).zip(prob).zip(col) {
             pool.extend(q.into_iter().zip(pr).zip(c).map(|((q, pr), c)| (pr, q, c)));
         }
+        most * pools.len()
     }
 }
 
@@ -862,10 +915,13 @@ mod tests {
     fn the_network_is_asked_under_the_measured_surface() {
         let mut e = engine();
         e.params.surface_queries = Some((300, 0.5));
+        // Every pass at its nominal count (the count of cells asked is tested below).
+        e.params.envelope_queries = false;
         let t = e.prepare(&tree(5)).unwrap();
         let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
         let pool = e
             .query_passes(std::slice::from_ref(&t), &mut rngs)
+            .0
             .remove(0);
         assert_eq!(pool.len(), e.params.query_count());
         let crown_cells = t.chm.crown.iter().filter(|c| **c).count();
@@ -886,8 +942,50 @@ mod tests {
         let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
         let pool = e
             .query_passes(std::slice::from_ref(&t), &mut rngs)
+            .0
             .remove(0);
         assert_eq!(pool.len(), e.params.query_count());
+    }
+
+    /// The network is asked only in cells the height envelope can admit a point of: far
+    /// fewer queries than the passes' nominal count, each coarse one in such a cell; trees
+    /// of other sizes in one batch (padded to the most queries) come out as alone.
+    #[test]
+    fn queries_stay_in_cells_the_envelope_can_admit() {
+        let mut e = engine();
+        e.params.surface_queries = None;
+        let small = crate::fixtures::crown(9, 1.5, 5.0, crate::fixtures::CrownShape::Dome, [60; 3]);
+        let (t, s) = (e.prepare(&tree(5)).unwrap(), e.prepare(&small).unwrap());
+        let asked = |e: &NetworkReconstructor, trees: &[PreparedTree]| {
+            let mut rngs: Vec<_> = (0..trees.len())
+                .map(|i| ChaCha8Rng::seed_from_u64(i as u64))
+                .collect();
+            e.query_passes(trees, &mut rngs)
+        };
+        let (pools, answered) = asked(&e, std::slice::from_ref(&t));
+        let coarse = CellLevel::grid(e.params.coarse_side());
+        let env = HeightEnvelope::new(&t.chm);
+        let first = pools[0].len() - 2048;
+        assert!(first < 3 * 4096 / 4, "{first} coarse queries of 4096");
+        assert_eq!(answered, pools[0].len());
+        for (_, q, _) in &pools[0][..first] {
+            let cell = q.map(|v| ((v * 16.0) as u32).min(15));
+            assert!(coarse.meets(cell, &env, &t.cube), "{q:?}");
+        }
+        let (both, answered) = asked(&e, &[s.clone(), t.clone()]);
+        assert!(both[0].len() < both[1].len());
+        assert_eq!(answered, 2 * both[1].len(), "the smaller tree padded");
+        e.params.envelope_queries = false;
+        let (all, answered) = asked(&e, std::slice::from_ref(&t));
+        assert_eq!(
+            (all[0].len(), answered),
+            (e.params.query_count(), e.params.query_count())
+        );
+        e.params.envelope_queries = true;
+        let alone = e.reconstruct(std::slice::from_ref(&small)).unwrap();
+        e.params.batch = 2;
+        let batched = e.reconstruct(&[tree(5), small]).unwrap();
+        assert_eq!(alone[0].positions, batched[1].positions);
     }
 
     #[test]

@@ -22,9 +22,11 @@ pub struct InferenceParams {
     /// cell, up to `depth_m` metres under the cell's measured height. The coarse-to-fine
     /// passes refine where the network is surest, the crown's core; the crown's top, which
     /// the height model measures, got only the coarse grid's and the first refinement's
-    /// queries. The network still decides which are occupied. Default (2048, 0.5), taken
-    /// from the first refinement, chosen on the tuning set and kootenay (docs/evaluation.md,
-    /// "Queries under the measured surface"); None: the passes only.
+    /// queries. The network still decides which are occupied. Default (4096, 0.5): 2 048
+    /// taken from the first refinement (chosen on the tuning set and kootenay), 2 048 more
+    /// in place of the coarse queries [`Self::envelope_queries`] no longer asks (chosen on
+    /// the selection set; docs/evaluation.md, "Queries under the measured surface" and
+    /// "Queries where the envelope admits points"); None: the passes only.
     pub surface_queries: Option<(usize, f32)>,
     /// K = clamp(k_per_volume × hull volume in unit-cube units, k_min, k_max).
     pub k_per_volume: f64,
@@ -73,6 +75,13 @@ pub struct InferenceParams {
     /// Keep only points under the measured surface and within one cell of the crown
     /// ([`crate::HeightEnvelope`]): queries before top-K, and every added point.
     pub height_envelope: bool,
+    /// With the height envelope: ask the network only in query cells that can hold a
+    /// point the envelope admits (the coarse grid's cells and each refinement's children;
+    /// the next most probable cells' children take the place of those skipped). On the
+    /// tuning set, 77 % of the coarse grid's queries and 21 % of the first refinement's
+    /// fell outside the envelope (docs/evaluation.md, "Queries where the envelope admits
+    /// points").
+    pub envelope_queries: bool,
     /// Apply the envelope to the top-K points (fewer points where the network strays; the
     /// default, better on every metric of the tuning set) instead of to the queries before
     /// top-K (K points from inside it).
@@ -88,7 +97,7 @@ impl Default for InferenceParams {
             batch: 8,
             coarse_queries: COARSE_DEFAULT,
             fine_queries: FINE_DEFAULT.to_vec(),
-            surface_queries: Some((2_048, 0.5)),
+            surface_queries: Some((4_096, 0.5)),
             k_per_volume: 50_000.0,
             k_min: 5_000,
             k_max: 12_000,
@@ -102,6 +111,7 @@ impl Default for InferenceParams {
             surface_gap_m: Some(5.0),
             surface_interpolated: true,
             height_envelope: true,
+            envelope_queries: true,
             envelope_after_top_k: true,
             colour_match: true,
         }
@@ -110,7 +120,9 @@ impl Default for InferenceParams {
 
 impl InferenceParams {
     /// Queries per tree over all passes (the first pass is a full grid of side
-    /// ⌈∛coarse_queries⌉, each refinement a multiple of 8) and under the surface.
+    /// ⌈∛coarse_queries⌉, each refinement a multiple of 8) and under the surface: the most
+    /// the network is asked (with [`Self::envelope_queries`], the cells outside the
+    /// envelope are not).
     pub fn query_count(&self) -> usize {
         self.coarse_side().pow(3)
             + self
@@ -151,8 +163,9 @@ const ENGINE_REVISION: u32 = 2;
 /// The engine's default first pass: a 16³ grid.
 pub(crate) const COARSE_DEFAULT: usize = 4_096;
 /// The engine's default refinements: the best 512 cells of the 16³ grid split (32³
-/// resolution where the crown is), then the best 768 of those (64³); with the 2 048
-/// queries under the measured surface, 16 384 queries per tree in all. The two passes
+/// resolution where the crown is), then the best 768 of those (64³); with the 4 096
+/// queries under the measured surface, 18 432 queries per tree at most, about 15 000 asked
+/// where the height envelope can admit points (`envelope_queries`). The two passes
 /// (768 and 768 cells until 2026-12-21, without the surface queries) were chosen on the
 /// tuning set (`target/tune-data`, seed 3), see docs/benchmarks.md: a third of the 49 152
 /// queries of the scheme before them, and better on every metric there; the first pass

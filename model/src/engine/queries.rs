@@ -61,6 +61,25 @@ impl HeightEnvelope {
         let top = self.top[row as usize * self.width + col as usize];
         p[2] <= top && p[2] >= -Self::margin(self.cell_m)
     }
+
+    /// Whether the box from `lo` to `hi` (local metres) holds any admitted point: a
+    /// patch cell it overlaps reaches up to its bottom, and its top is not under the ground.
+    pub fn meets(&self, lo: [f32; 3], hi: [f32; 3]) -> bool {
+        if hi[2] < -Self::margin(self.cell_m) {
+            return false;
+        }
+        let (w, h) = (self.width as f32, self.height as f32);
+        let cols = (lo[0] - self.origin[0]) / self.cell_m..=(hi[0] - self.origin[0]) / self.cell_m;
+        let rows = (self.origin[1] - hi[1]) / self.cell_m..=(self.origin[1] - lo[1]) / self.cell_m;
+        if *cols.end() < 0.0 || *cols.start() >= w || *rows.end() < 0.0 || *rows.start() >= h {
+            return false;
+        }
+        let span = |r: &std::ops::RangeInclusive<f32>, n: f32| {
+            r.start().floor().max(0.0) as usize..=r.end().floor().min(n - 1.0) as usize
+        };
+        span(&rows, h)
+            .any(|row| span(&cols, w).any(|col| self.top[row * self.width + col] >= lo[2]))
+    }
 }
 
 /// The DSM's upper envelope in the unit cube: a tree lies under its surface model and
@@ -198,6 +217,17 @@ impl CellLevel {
             .collect()
     }
 
+    /// Whether `cell` of this level can hold a query that `envelope` admits: `cube` maps
+    /// the unit cube to the envelope's metres.
+    pub(crate) fn meets(&self, cell: [u32; 3], envelope: &HeightEnvelope, cube: &UnitCube) -> bool {
+        let s = f64::from(self.res);
+        let corner = |d: u32| {
+            cube.invert(cell.map(|v| f64::from(v + d) / s))
+                .map(|v| v as f32)
+        };
+        envelope.meets(corner(0), corner(1))
+    }
+
     /// One uniformly jittered query in each cell.
     pub(crate) fn jittered(&self, cells: &[[u32; 3]], rng: &mut ChaCha8Rng) -> Vec<[f32; 3]> {
         let s = self.res as f32;
@@ -209,26 +239,46 @@ impl CellLevel {
 
     /// The children (next level) of the ⌈n / 8⌉ cells whose queries `scored` (probability
     /// first, in the order of `cells`) are the most probable; ties keep the lower index.
+    /// With a `keep` test, children it refuses are skipped and the next most probable
+    /// cells' children take their place, up to 8 × ⌈n / 8⌉ children.
     pub(crate) fn split_best(
         &self,
         cells: &[[u32; 3]],
         scored: &[Scored],
         n: usize,
+        keep: Option<&dyn Fn(CellLevel, [u32; 3]) -> bool>,
     ) -> Vec<[u32; 3]> {
-        let keep = n.div_ceil(8).clamp(1, cells.len());
+        let want = 8 * n.div_ceil(8).max(1);
         let mut order: Vec<usize> = (0..cells.len()).collect();
-        order.select_nth_unstable_by(keep - 1, |a, b| {
-            scored[*b].0.total_cmp(&scored[*a].0).then(a.cmp(b))
-        });
-        order.truncate(keep);
-        order.sort_unstable();
-        order
-            .into_iter()
-            .flat_map(|i| {
-                let [x, y, z] = cells[i];
-                (0..8u32).map(move |k| [2 * x + (k & 1), 2 * y + (k >> 1 & 1), 2 * z + (k >> 2)])
-            })
-            .collect()
+        let by_probability =
+            |a: &usize, b: &usize| scored[*b].0.total_cmp(&scored[*a].0).then(a.cmp(b));
+        let children = |i: usize| {
+            let [x, y, z] = cells[i];
+            (0..8u32).map(move |k| [2 * x + (k & 1), 2 * y + (k >> 1 & 1), 2 * z + (k >> 2)])
+        };
+        let Some(keep) = keep else {
+            let parents = (want / 8).min(cells.len());
+            if parents == 0 {
+                return Vec::new();
+            }
+            order.select_nth_unstable_by(parents - 1, by_probability);
+            order.truncate(parents);
+            order.sort_unstable();
+            return order.into_iter().flat_map(children).collect();
+        };
+        order.sort_unstable_by(by_probability);
+        let finer = self.finer();
+        let mut chosen: Vec<(usize, [u32; 3])> = Vec::with_capacity(want);
+        for i in order {
+            chosen.extend(children(i).filter(|c| keep(finer, *c)).map(|c| (i, c)));
+            if chosen.len() >= want {
+                break;
+            }
+        }
+        chosen.truncate(want);
+        // In the order of their parents, as without a test.
+        chosen.sort_by_key(|(i, _)| *i);
+        chosen.into_iter().map(|(_, c)| c).collect()
     }
 }
 
@@ -240,21 +290,7 @@ mod tests {
 
     #[test]
     fn the_height_envelope_admits_the_crown_under_its_surface_and_one_cell_around() {
-        // A 5 × 5 patch of 1 m cells; one crown cell of 6 m in the middle, a 9 m neighbour
-        // in the corner.
-        let mut heights = vec![0.0; 25];
-        let mut crown = vec![false; 25];
-        heights[12] = 6.0;
-        crown[12] = true;
-        heights[0] = 9.0;
-        let e = HeightEnvelope::new(&HeightPatch {
-            cell_m: 1.0,
-            width: 5,
-            height: 5,
-            origin: [-2.5, 2.5],
-            heights,
-            crown,
-        });
+        let e = HeightEnvelope::new(&one_crown_cell());
         assert!(e.admits([0.0, 0.0, 6.4]));
         assert!(!e.admits([0.0, 0.0, 6.6]), "more than half a cell above");
         assert!(!e.admits([0.0, 0.0, -0.6]), "under the ground");
@@ -264,6 +300,115 @@ mod tests {
         // Two cells out (the tall neighbour): outside the footprint; outside the patch too.
         assert!(!e.admits([-2.0, 2.0, 1.0]));
         assert!(!e.admits([10.0, 0.0, 1.0]));
+    }
+
+    /// A 5 × 5 patch of 1 m cells, one 6 m crown cell in the middle, a 9 m neighbour in the
+    /// corner.
+    fn one_crown_cell() -> HeightPatch {
+        let mut heights = vec![0.0; 25];
+        let mut crown = vec![false; 25];
+        heights[12] = 6.0;
+        crown[12] = true;
+        heights[0] = 9.0;
+        HeightPatch {
+            cell_m: 1.0,
+            width: 5,
+            height: 5,
+            origin: [-2.5, 2.5],
+            heights,
+            crown,
+        }
+    }
+
+    #[test]
+    fn a_box_meets_the_envelope_where_it_holds_an_admitted_point() {
+        let e = HeightEnvelope::new(&one_crown_cell());
+        assert!(
+            e.meets([-0.2, -0.2, 5.0], [0.2, 0.2, 7.0]),
+            "across the crown's top"
+        );
+        assert!(!e.meets([-0.2, -0.2, 6.6], [0.2, 0.2, 8.0]), "above it");
+        assert!(
+            !e.meets([-0.2, -0.2, -3.0], [0.2, 0.2, -0.6]),
+            "under the ground"
+        );
+        // Reaching from the ring (0.5 m high) into the crown cell, high up: the crown's.
+        assert!(e.meets([0.3, -0.2, 4.0], [1.2, 0.2, 5.0]));
+        assert!(
+            !e.meets([0.6, -0.2, 4.0], [1.2, 0.2, 5.0]),
+            "the ring only, too high"
+        );
+        // The tall tree outside the footprint, and outside the patch.
+        assert!(!e.meets([-2.4, 1.6, 0.0], [-1.6, 2.4, 8.0]));
+        assert!(!e.meets([3.0, -1.0, 0.0], [4.0, 1.0, 1.0]));
+        // Spanning the whole patch.
+        assert!(e.meets([-9.0, -9.0, -9.0], [9.0, 9.0, 9.0]));
+    }
+
+    #[test]
+    fn no_cell_holding_an_admitted_point_is_skipped() {
+        // Every admitted point of a random sample lies in a cell that meets the envelope, at
+        // every level; and cells are skipped (most of the cube is outside the crown).
+        let patch = one_crown_cell();
+        let e = HeightEnvelope::new(&patch);
+        let cube = UnitCube {
+            centre: [0.0, 0.0, 3.0],
+            scale: 7.0,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for res in [4, 8, 16, 32, 64] {
+            let level = CellLevel { res };
+            let mut admitted = 0;
+            for _ in 0..20_000 {
+                let u: [f32; 3] = [rng.random(), rng.random(), rng.random()];
+                let m = cube.invert(u.map(f64::from)).map(|v| v as f32);
+                if e.admits(m) {
+                    admitted += 1;
+                    let cell = u.map(|v| ((v * res as f32) as u32).min(res - 1));
+                    assert!(level.meets(cell, &e, &cube), "{u:?} in {cell:?} at {res}");
+                }
+            }
+            assert!(admitted > 50, "{admitted} at {res}");
+            let meeting = level
+                .all_cells()
+                .into_iter()
+                .filter(|c| level.meets(*c, &e, &cube));
+            assert!(meeting.count() < (res as usize).pow(3) / 2, "at {res}");
+        }
+    }
+
+    #[test]
+    fn a_refinement_skips_refused_children_for_the_next_cells() {
+        let level = CellLevel::grid(4);
+        let cells = level.all_cells();
+        // The most probable cell first, then by index.
+        let scored: Vec<Scored> = (0..cells.len())
+            .map(|i| {
+                (
+                    if i == 5 { 0.9 } else { 0.5 - 0.001 * i as f32 },
+                    [0.0; 3],
+                    [0.0; 3],
+                )
+            })
+            .collect();
+        // Children with an odd x refused: each parent gives 4, so 16 children take 4 parents.
+        let keep = |_: CellLevel, c: [u32; 3]| c[0].is_multiple_of(2);
+        let children = level.split_best(&cells, &scored, 16, Some(&keep));
+        assert_eq!(children.len(), 16);
+        assert!(children.iter().all(|c| c[0].is_multiple_of(2)));
+        let parents: Vec<[u32; 3]> = children.iter().map(|c| c.map(|v| v / 2)).collect();
+        let mut distinct = parents.clone();
+        distinct.dedup();
+        // In the parents' order: cells 0, 1, 2 and 5.
+        assert_eq!(distinct, [cells[0], cells[1], cells[2], cells[5]]);
+        // Fewer children than asked for where too few are kept; none where none is.
+        let only_one = |_: CellLevel, c: [u32; 3]| c == [6, 6, 6];
+        assert_eq!(
+            level.split_best(&cells, &scored, 16, Some(&only_one)),
+            [[6, 6, 6]]
+        );
+        assert!(level.split_best(&[], &[], 16, Some(&keep)).is_empty());
+        assert!(level.split_best(&[], &[], 16, None).is_empty());
     }
 
     #[test]
@@ -397,7 +542,7 @@ mod tests {
             })
             .collect();
         // 30 queries → the 4 best cells (x = 0, z = 3) → 32 children at resolution 8.
-        let children = level.split_best(&cells, &scored, 30);
+        let children = level.split_best(&cells, &scored, 30, None);
         assert_eq!(children.len(), 32);
         let finer = level.finer();
         assert_eq!(finer.res, 8);
@@ -409,7 +554,10 @@ mod tests {
         uniq.dedup();
         assert_eq!(uniq.len(), 32, "every child once");
         // Asking for more than there are: every cell, each split.
-        assert_eq!(level.split_best(&cells, &scored, 10_000).len(), 64 * 8);
+        assert_eq!(
+            level.split_best(&cells, &scored, 10_000, None).len(),
+            64 * 8
+        );
         // The engine's query count adds the refinements as multiples of 8.
         let p = InferenceParams {
             coarse_queries: 4096,

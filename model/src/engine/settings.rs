@@ -106,7 +106,10 @@ impl InferenceSettings {
                     if per_volume.is_finite()
                         && *per_volume >= 0.0
                         && *min >= 0.0
-                        && min <= max =>
+                        && min <= max
+                        && *max <= MAX_POINTS
+                        && min.fract() == 0.0
+                        && max.fract() == 0.0 =>
                 {
                     (p.k_per_volume, p.k_min, p.k_max) =
                         (*per_volume, *min as usize, *max as usize);
@@ -117,7 +120,11 @@ impl InferenceSettings {
         if let Some(v) = &self.spread {
             p.spread = match v.as_slice() {
                 [off] if *off == 0.0 => None,
-                [cells, min_p] if *cells >= 1.0 && (0.0..=1.0).contains(min_p) => {
+                [cells, min_p]
+                    if (1.0..=MAX_SPREAD_CELLS).contains(cells)
+                        && cells.fract() == 0.0
+                        && (0.0..=1.0).contains(min_p) =>
+                {
                     Some((*cells as u32, *min_p))
                 }
                 _ => return Err(error("spread", SPREAD_FORM)),
@@ -157,8 +164,13 @@ fn error(setting: &'static str, form: &'static str) -> SettingsError {
 }
 
 const QUERIES_FORM: &str = "COARSE[,FINE...], each at least 1";
-const TOP_K_FORM: &str = "PER_VOLUME,MIN,MAX with PER_VOLUME ≥ 0 and MIN ≤ MAX";
-const SPREAD_FORM: &str = "CELLS,MIN_P with CELLS ≥ 1 and MIN_P in [0, 1], or 0 (the plain top-K)";
+const TOP_K_FORM: &str =
+    "PER_VOLUME,MIN,MAX with PER_VOLUME ≥ 0 and MIN ≤ MAX whole numbers up to 1000000000";
+const SPREAD_FORM: &str = "CELLS,MIN_P with CELLS a whole number from 1 to 65536 and MIN_P in [0, 1], or 0 (the plain top-K)";
+/// At most this many points kept per tree (exact in f64).
+const MAX_POINTS: f64 = 1e9;
+/// At most this many spread cells along each axis (exact in f32).
+const MAX_SPREAD_CELLS: f32 = 65_536.0;
 const CROWN_COVER_FORM: &str = "TARGET,LOWEST with both in [0, 1], or 0 (off)";
 const SURFACE_QUERIES_FORM: &str =
     "N,DEPTH_M with N a whole number from 1 to 1000000 and DEPTH_M ≥ 0 metres, or 0 (none)";
@@ -187,6 +199,8 @@ mod tests {
             &[0.0, 0.5],
             &[48.0, 1.5],
             &[48.0, 0.5, 1.0],
+            &[48.5, 0.5],
+            &[1e9, 0.5],
         ] {
             assert_eq!(spread(bad), Err(error("spread", SPREAD_FORM)), "{bad:?}");
             assert!(
@@ -238,13 +252,6 @@ mod tests {
             ),
             (
                 InferenceSettings {
-                    top_k: Some(vec![1.0, 20.0, 10.0]),
-                    ..Default::default()
-                },
-                "top_k",
-            ),
-            (
-                InferenceSettings {
                     crown_cover: Some(vec![0.9, 1.3]),
                     ..Default::default()
                 },
@@ -273,6 +280,14 @@ mod tests {
             ),
         ] {
             assert_eq!(bad.apply(&d).unwrap_err().setting, setting);
+        }
+        // MIN over MAX, and counts of points that are not whole or past any use.
+        for top_k in [[1.0, 20.0, 10.0], [1.0, 10.5, 20.0], [1.0, 10.0, 1e12]] {
+            let bad = InferenceSettings {
+                top_k: Some(top_k.to_vec()),
+                ..Default::default()
+            };
+            assert_eq!(bad.apply(&d).unwrap_err().setting, "top_k", "{top_k:?}");
         }
     }
 

@@ -102,6 +102,10 @@ pub struct EvalArgs {
     /// [default: the engine's, true].
     #[arg(long)]
     pub envelope_after_top_k: Option<bool>,
+    /// Ask the network only in query cells that can hold a point the envelope admits
+    /// (true/false) [default: the engine's, true].
+    #[arg(long)]
+    pub envelope_queries: Option<bool>,
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
@@ -162,6 +166,7 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
         surface_interpolated: args.surface_interpolated,
         colour_match: args.colour_match,
         envelope_after_top_k: args.envelope_after_top_k,
+        envelope_queries: args.envelope_queries,
     })
 }
 
@@ -184,6 +189,12 @@ fn print_report(args: &EvalArgs, summary: &Summary, rows: &[TreeRow]) {
             format!("≤ {cov_points} points per cloud")
         }
     );
+    if summary.queries_per_tree > 0.0 {
+        println!(
+            "the network answered {:.0} queries per tree (mean)",
+            summary.queries_per_tree
+        );
+    }
     if let Some(d) = &summary.diagnosis {
         println!(
             "COV diagnosis: {:.1} % of predictions nearest to their own tree; medians: \

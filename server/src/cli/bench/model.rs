@@ -143,10 +143,11 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
                 .map_err(|e| anyhow::anyhow!(e.as_flag()))?;
             engine.set_params(params);
             let flops = engine.flops();
-            let queries = engine.params().query_count();
-            let gflop = flops.per_tree(queries) as f64 / 1e9;
             for &batch in &args.batches {
                 let (n, secs, timings, points, peak) = measure(&mut engine, batch, args)?;
+                // The queries the network answered (cells outside the envelope are not asked).
+                let queries = (timings.queries as f64 / timings.trees.max(1) as f64).round();
+                let gflop = flops.per_tree(queries as usize) as f64 / 1e9;
                 let row = Row {
                     network: name.clone(),
                     backend: backend.clone(),
@@ -231,7 +232,8 @@ fn table(out: &mut String, rows: &[Row]) -> std::fmt::Result {
     writeln!(
         out,
         "\nms/tree includes the post-processing (top-K, densification, colours, normals); \
-         GFLOP/s and the matmul fraction count the network's time only. Peak RSS is the \
+         GFLOP/tree counts the queries the network answered; GFLOP/s and the matmul \
+         fraction count the network's time only. Peak RSS is the \
          process's peak during the timed runs of that row (it includes the weights and the \
          runtime)."
     )
