@@ -240,7 +240,8 @@ def test_huge_rasters_are_checked_in_bounded_time_and_memory(demo_region, tmp_pa
     DSM is read whole and refused, naming the file; a 1 000 000² one (sparse: no block
     written) cannot be proven empty in bounded time, so it is served with a warning, and
     with the demo's heights written into it its trees are served (before: no log line for
-    90 s and 1.33 GB, or 27 s and 1.3 GB)."""
+    90 s and 1.33 GB, or 27 s and 1.3 GB; then 0.6–1.06 GB while the check's blocks filled
+    GDAL's cache, 363 MB since they are dropped as it goes)."""
     region, trees = demo_region
     info = json.loads(subprocess.run(["gdalinfo", "-json", str(region / "dsm.tif")], capture_output=True, check=True, text=True).stdout)
     centre = [round(v) for v in info["cornerCoordinates"]["center"]]
@@ -269,7 +270,7 @@ def test_huge_rasters_are_checked_in_bounded_time_and_memory(demo_region, tmp_pa
         try:
             took = time.time() - began
             assert took < 30, took
-            assert vm_hwm_mb(s.proc.pid) < 600
+            assert vm_hwm_mb(s.proc.pid) < 480
             # A 500 m patch in a 1000 km raster is beyond any bounded sample: warned either way.
             assert "may hold only nodata" in s.log(), s.log()
             status, h, _ = s.get(f"/trees/{z}/{x}/{y}.json")

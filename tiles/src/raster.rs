@@ -333,43 +333,68 @@ impl RasterSource {
     /// so that is a warning, not a refusal. (GDAL's block-level data coverage would say
     /// for sparse files, but only through `unsafe` FFI, which this workspace forbids.)
     pub fn check_has_data(&self) -> Result<(), TilesError> {
-        let ds = self.handle()?;
-        let band = ds.rasterband(1).map_err(self.gdal("band 1".into()))?;
+        let mut ds = self.handle()?;
         let valid = |v: &f32| {
             v.is_finite()
                 && self
                     .nodata
                     .is_none_or(|nd| *v != nd.clamp(f32::MIN as f64, f32::MAX as f64) as f32)
         };
-        let rows_hold_data = |r0: usize, n: usize| -> Result<bool, TilesError> {
-            let buf = band
-                .read_as::<f32>((0, r0 as isize), (self.width, n), (self.width, n), None)
-                .map_err(self.gdal("read failed".into()))?;
-            Ok(buf.data().iter().any(valid))
-        };
+        let block_w = ds
+            .rasterband(1)
+            .map_err(self.gdal("band 1".into()))?
+            .block_size()
+            .0
+            .max(1);
+        // A window read at `size` cells; with `drop`, the blocks it decoded are dropped from
+        // GDAL's cache after it (GDALFlushCache): a huge raster's check decodes gigabytes of
+        // blocks, and otherwise filled the cache the tiles share (startup held 0.6–1.1 GB).
+        let read =
+            |ds: &mut GdalDataset, at: (usize, usize), window: (usize, usize), size, drop| {
+                let band = ds.rasterband(1).map_err(self.gdal("band 1".into()))?;
+                let buf = band
+                    .read_as::<f32>((at.0 as isize, at.1 as isize), window, size, None)
+                    .map_err(self.gdal("read failed".into()))?;
+                if drop {
+                    ds.flush_cache()
+                        .map_err(self.gdal("cache flush failed".into()))?;
+                }
+                Ok::<bool, TilesError>(buf.data().iter().any(valid))
+            };
+        let cells = self.width.saturating_mul(self.height);
+        let huge = cells > DATA_CHECK_CELLS;
         // 64 × 64 samples touch at most 4096 blocks (a bigger sample of a huge raster reads
-        // a block per sample: seconds of decoding for nothing).
+        // a block per sample: seconds of decoding for nothing); a huge raster's one sample
+        // row at a time (the same ratio, so the same overview).
         let (w, h) = (self.width.min(64), self.height.min(64));
-        let quick = band
-            .read_as::<f32>((0, 0), (self.width, self.height), (w, h), None)
-            .map_err(self.gdal("read failed".into()))?;
-        if quick.data().iter().any(valid) {
-            return Ok(());
+        let parts = if huge { h } else { 1 };
+        for i in 0..parts {
+            let (r0, r1) = (i * self.height / parts, (i + 1) * self.height / parts);
+            if read(
+                &mut ds,
+                (0, r0),
+                (self.width, r1 - r0),
+                (w, h / parts),
+                huge,
+            )? {
+                return Ok(());
+            }
         }
         let started = std::time::Instant::now();
-        let cells = self.width.saturating_mul(self.height);
         tracing::info!(
             raster = %self.path.display(),
             width = self.width,
             height = self.height,
             "no valid cell in a sampled read: looking closer (bounded)"
         );
-        if cells <= DATA_CHECK_CELLS {
+        if !huge {
+            // Strips of 1 M cells; the blocks stay cached for the next strip, within the
+            // cache's bound.
             let strip = ((1 << 20) / self.width.max(1)).max(1);
             let mut row = 0;
             while row < self.height {
                 let n = strip.min(self.height - row);
-                if rows_hold_data(row, n)? {
+                if read(&mut ds, (0, row), (self.width, n), (self.width, n), false)? {
                     return Ok(());
                 }
                 row += n;
@@ -378,10 +403,15 @@ impl RasterSource {
         }
         let rows = (DATA_SAMPLE_CELLS / self.width.max(1)).clamp(1, self.height);
         let step = self.height as f64 / rows as f64;
+        let piece = block_w.saturating_mul(64);
         for i in 0..rows {
             let r = (((i as f64 + 0.5) * step) as usize).min(self.height - 1);
-            if rows_hold_data(r, 1)? {
-                return Ok(());
+            // A row of a huge raster crosses thousands of blocks: 64 of them at a time.
+            for c in (0..self.width).step_by(piece) {
+                let n = piece.min(self.width - c);
+                if read(&mut ds, (c, r), (n, 1), (n, 1), true)? {
+                    return Ok(());
+                }
             }
         }
         tracing::warn!(
