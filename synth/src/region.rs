@@ -23,7 +23,7 @@ use crate::species::SPECIES;
 use crate::trees::{self, TreeTruth};
 
 /// Bumped whenever the generator's output for a given spec changes.
-pub const GENERATOR_VERSION: u32 = 3;
+pub const GENERATOR_VERSION: u32 = 4;
 /// Name of the ground-truth tree list inside a region folder.
 pub const TREES_FILE: &str = "trees.json";
 const MANIFEST_FILE: &str = "region.json";

@@ -305,7 +305,7 @@ pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> 
         height: dsm_n,
         origin: [dgrid.west() as f32, dgrid.north() as f32],
         heights: dsm.clone(),
-        crown: dsm_owner.iter().map(|&o| o == 1).collect(),
+        crown: crown_cells(&dsm, &dsm_owner),
     };
     let dsm_cloud: Vec<DVec3> = patch
         .volume_points(spec.dsm_points, &mut rng)
@@ -490,6 +490,37 @@ fn orthophotos(
 
 /// The DSM: 4 × 4 samples per cell, the highest kept (first return), heights above
 /// ground; and the owner of each cell's highest sample (1: the target).
+/// Cells lower than this are ground, not crown: the tile pipeline's segmentation default
+/// (`treeon_tiles::segment::SegmentationParams::min_height_m`; a tiles test checks both).
+pub const CROWN_MIN_HEIGHT_M: f32 = 2.0;
+/// A cell joins the crown only above this fraction of its apex height (the segmentation's
+/// `crown_height_fraction` default).
+pub const CROWN_HEIGHT_FRACTION: f32 = 0.3;
+
+/// The target tree's crown cells as the served segmentation would take them: its own cells
+/// (owner 1) at least `CROWN_MIN_HEIGHT_M` high and `CROWN_HEIGHT_FRACTION` of its highest.
+/// Its low cells (branch tips over the ground, the trunk's foot) are left out, as served;
+/// a tree with none that high keeps all its cells.
+pub fn crown_cells(dsm: &[f32], owner: &[u16]) -> Vec<bool> {
+    let apex = dsm
+        .iter()
+        .zip(owner)
+        .filter(|&(_, &o)| o == 1)
+        .map(|(&h, _)| h)
+        .fold(0.0f32, f32::max);
+    let floor = CROWN_MIN_HEIGHT_M.max(CROWN_HEIGHT_FRACTION * apex);
+    let crown: Vec<bool> = dsm
+        .iter()
+        .zip(owner)
+        .map(|(&h, &o)| o == 1 && h >= floor)
+        .collect();
+    if crown.contains(&true) {
+        crown
+    } else {
+        owner.iter().map(|&o| o == 1).collect()
+    }
+}
+
 fn dsm_of(
     all: &[crate::scene::Splat],
     terrain: &Terrain,
@@ -655,6 +686,41 @@ impl Sample {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn crown_cells_leave_out_the_low_cells_as_the_segmentation_does() {
+        // Apex 10 m: the floor is 3 m (0.3 × 10 m); a neighbour's cell (owner 2) never joins.
+        let dsm = [10.0, 3.5, 2.9, 0.4, 8.0, 12.0];
+        let owner = [1, 1, 1, 1, 0, 2];
+        assert_eq!(
+            crown_cells(&dsm, &owner),
+            [true, true, false, false, false, false]
+        );
+        // A small tree (apex 4 m): the 2 m floor rules.
+        assert_eq!(
+            crown_cells(&[4.0, 2.1, 1.9], &[1, 1, 1]),
+            [true, true, false]
+        );
+        // None as high as 2 m: all its own cells, so that the tree still has a crown.
+        assert_eq!(
+            crown_cells(&[1.5, 0.5, 1.0], &[1, 1, 0]),
+            [true, true, false]
+        );
+    }
+
+    #[test]
+    fn a_samples_dsm_points_lie_in_its_crown_cells_only() {
+        let s = build_sample(&small(), 2, None);
+        let r = &s.record;
+        let g = r.dsm_grid();
+        for p in &s.dsm_cloud {
+            let c = ((p.x - g.west()) / r.dsm_res_m).floor() as usize;
+            let row = ((g.north() - p.y) / r.dsm_res_m).floor() as usize;
+            let h = s.dsm[row * r.dsm_px + c];
+            // Generated trees are at least 5 m tall, so the floor is at least 2 m.
+            assert!(h >= CROWN_MIN_HEIGHT_M, "a DSM point over a {h} m cell");
+        }
+    }
 
     fn small() -> SampleSpec {
         SampleSpec {

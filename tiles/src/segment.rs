@@ -570,6 +570,18 @@ fn crown_segment(
 mod tests {
     use super::*;
 
+    #[test]
+    fn the_training_data_takes_crowns_as_the_default_segmentation_does() {
+        // synth's crown cells (the network's crown mask and DSM points in training) follow
+        // these defaults; a change here must change them too, and regenerate the data.
+        let p = SegmentationParams::default();
+        assert_eq!(p.min_height_m, treeon_synth::sample::CROWN_MIN_HEIGHT_M);
+        assert_eq!(
+            p.crown_height_fraction,
+            treeon_synth::sample::CROWN_HEIGHT_FRACTION
+        );
+    }
+
     fn grid(w: usize, h: usize, f: impl Fn(f64, f64) -> f32) -> Grid {
         let mut data = Vec::with_capacity(w * h);
         for r in 0..h {

@@ -244,9 +244,11 @@ def cast(points, rec, n, spread=2):
     """The pixels of the first sun's orthophoto grid where the points' shadows fall on flat
     ground, grown by `spread` pixels to close the gaps between points."""
     sx, sy, sz = rec["suns"][0]["vector"]
-    px = rec["ortho_px"] / rec["footprint_m"]
-    west = rec["window_centre"][0] - rec["footprint_m"] / 2
-    north = rec["window_centre"][1] + rec["footprint_m"] / 2
+    # The orthophoto covers whole pixels about the window's centre.
+    px = 1.0 / rec["ortho_res_m"]
+    half = rec["ortho_px"] * rec["ortho_res_m"] / 2
+    west = rec["window_centre"][0] - half
+    north = rec["window_centre"][1] + half
     gx = points[:, 0] - points[:, 2] * sx / sz
     gy = points[:, 1] - points[:, 2] * sy / sz
     col, row = np.floor((gx - west) * px).astype(int), np.floor((north - gy) * px).astype(int)
@@ -295,8 +297,9 @@ def sheet(data, out, dirs, gap=6, slab=None):
         top = 1.05 * gt[:, 2].max()
         # The orthophoto around the apex, the side views' ground width.
         ortho = Image.open(os.path.join(sample, "ortho_00.png")).convert("RGB")
-        px_per_m = rec["ortho_px"] / rec["footprint_m"]
-        west, north = rec["window_centre"][0] - rec["footprint_m"] / 2, rec["window_centre"][1] + rec["footprint_m"] / 2
+        px_per_m = 1.0 / rec["ortho_res_m"]
+        half_m = rec["ortho_px"] * rec["ortho_res_m"] / 2
+        west, north = rec["window_centre"][0] - half_m, rec["window_centre"][1] + half_m
         c, r = (ax - west) * px_per_m, (north - ay) * px_per_m
         h = max(2 * half, top) / 2 * px_per_m
         crop = ortho.crop((int(c - h), int(r - h), int(c + h), int(r + h))).resize((PANEL, PANEL))

@@ -42,20 +42,34 @@ pub struct TreeRecord {
     pub gt_unit_cube: UnitCube,
     pub dsm_unit_cube: UnitCube,
     pub suns: Vec<SunEntry>,
-    /// The orthophoto/DSM window's centre (sample frame) and side.
+    /// The orthophoto/DSM window's centre (sample frame) and side. The rasters cover
+    /// whole cells: `ortho_px × ortho_res_m` and `dsm_px × dsm_res_m` about the centre,
+    /// which differ from the side by up to half a cell.
     pub window_centre: [f64; 2],
     pub footprint_m: f64,
+    pub ortho_res_m: f64,
     pub ortho_px: usize,
+    pub dsm_res_m: f64,
     pub dsm_px: usize,
     /// `dsm.png` value 255 is this height above ground.
     pub dsm_png_max_m: f64,
 }
 
 impl TreeRecord {
-    /// The window's north-west corner (sample frame, metres).
-    pub fn window_north_west(&self) -> (f64, f64) {
-        let half = self.footprint_m / 2.0;
-        (self.window_centre[0] - half, self.window_centre[1] + half)
+    /// The orthophoto's north-west corner (sample frame, metres) and its pixel size.
+    pub fn ortho_window(&self) -> ([f64; 2], f64) {
+        self.raster_window(self.ortho_px, self.ortho_res_m)
+    }
+
+    /// The DSM's north-west corner (sample frame, metres) and its cell size.
+    pub fn dsm_window(&self) -> ([f64; 2], f64) {
+        self.raster_window(self.dsm_px, self.dsm_res_m)
+    }
+
+    fn raster_window(&self, px: usize, res: f64) -> ([f64; 2], f64) {
+        let half = px as f64 * res / 2.0;
+        let [x, y] = self.window_centre;
+        ([x - half, y + half], res)
     }
 }
 
@@ -91,11 +105,11 @@ pub struct Tree {
 impl Tree {
     /// Where the orthophoto lies in the sample's frame.
     pub fn image_frame(&self) -> ImageFrame {
-        let (west, north) = self.record.window_north_west();
+        let ([west, north], res) = self.record.ortho_window();
         ImageFrame {
             west: west as f32,
             north: north as f32,
-            side_m: self.record.footprint_m as f32,
+            side_m: (self.record.ortho_px as f64 * res) as f32,
         }
     }
 }
@@ -110,8 +124,7 @@ pub fn crown_patch(
     let p = dir.join("dsm.png");
     let img = image::open(&p).map_err(|e| file_err(&p, e))?.to_luma8();
     let n = r.dsm_px;
-    let res = r.footprint_m / n as f64;
-    let (west, north) = r.window_north_west();
+    let ([west, north], res) = r.dsm_window();
     let mut crown = vec![false; n * n];
     for q in dsm_m {
         let c = ((q[0] as f64 - west) / res).floor();
@@ -337,5 +350,39 @@ mod tests {
         assert!((330..=420).contains(&val), "{val} of 2500 in validation");
         // Growing the dataset does not move a tree between train and validation.
         assert!((0..2500).all(|i| part_of(i, 6000, 500) == parts[i]));
+    }
+
+    #[test]
+    fn the_crown_patch_and_the_image_frame_lie_where_the_rasters_do() {
+        // The rasters cover whole cells, not the footprint: every DSM point must fall in a
+        // crown cell at least as high as itself (dsm.png rounds heights to max/255).
+        let tmp = tempfile::tempdir().unwrap();
+        let spec = treeon_synth::sample::SampleSpec {
+            points: 800,
+            dsm_points: 800,
+            suns: 1,
+            ..Default::default()
+        };
+        treeon_synth::dataset::generate_dataset(&spec, 3, tmp.path(), &|| {}).unwrap();
+        for i in 0..3 {
+            let t = load_tree(tmp.path(), i, 32, 800, Some(1)).unwrap();
+            let r = &t.record;
+            let frame = t.image_frame();
+            assert!((frame.side_m as f64 - r.ortho_px as f64 * r.ortho_res_m).abs() < 1e-3);
+            let patch = &t.chm;
+            assert!((patch.cell_m as f64 - r.dsm_res_m).abs() < 1e-6);
+            let step = r.dsm_png_max_m as f32 / 255.0;
+            let dsm = read_las(&tmp.path().join(format!("samples/{i:05}/dsm_points.las"))).unwrap();
+            for (q, _) in dsm {
+                let col = ((q[0] - patch.origin[0]) / patch.cell_m).floor() as usize;
+                let row = ((patch.origin[1] - q[1]) / patch.cell_m).floor() as usize;
+                let cell = row * patch.width + col;
+                assert!(patch.crown[cell], "sample {i}: {q:?} outside the crown");
+                assert!(
+                    patch.heights[cell] + step >= q[2],
+                    "sample {i}: {q:?} above its cell"
+                );
+            }
+        }
     }
 }

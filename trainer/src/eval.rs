@@ -144,8 +144,7 @@ fn ortho(t: &Tree) -> Result<image::RgbImage, DataError> {
 /// The orthophoto colour at (x, y) metres in the sample frame.
 fn ortho_colour(img: &image::RgbImage, t: &Tree, x: f64, y: f64) -> [u8; 3] {
     let r = &t.record;
-    let res = r.footprint_m / r.ortho_px as f64;
-    let (west, north) = r.window_north_west();
+    let ([west, north], res) = r.ortho_window();
     let c = (((x - west) / res) as i64).clamp(0, img.width() as i64 - 1) as u32;
     let row = (((north - y) / res) as i64).clamp(0, img.height() as i64 - 1) as u32;
     img.get_pixel(c, row).0
@@ -188,7 +187,7 @@ fn ellipsoid_baseline(t: &Tree, points: usize) -> Result<Cloud, DataError> {
     let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
     let mut heights: Vec<f64> = Vec::with_capacity(cells.len());
     let mut rgb = [0.0f64; 3];
-    let res = t.record.footprint_m / t.record.dsm_px as f64;
+    let res = t.record.dsm_res_m;
     for (x, y, h) in &cells {
         lo = [lo[0].min(*x), lo[1].min(*y)];
         hi = [hi[0].max(*x), hi[1].max(*y)];
@@ -273,8 +272,6 @@ pub struct EvalOptions {
     pub colour_match: Option<bool>,
     /// The engine's [`InferenceParams::envelope_after_top_k`] (None: the engine's default).
     pub envelope_after_top_k: Option<bool>,
-    /// The engine's [`InferenceParams::envelope_queries`] (None: the engine's default).
-    pub envelope_queries: Option<bool>,
 }
 
 impl Default for EvalOptions {
@@ -295,7 +292,6 @@ impl Default for EvalOptions {
             surface_interpolated: None,
             colour_match: None,
             envelope_after_top_k: None,
-            envelope_queries: None,
         }
     }
 }
@@ -393,7 +389,6 @@ fn engine_for(
                 surface_interpolated: o.surface_interpolated.unwrap_or(d.surface_interpolated),
                 colour_match: o.colour_match.unwrap_or(d.colour_match),
                 envelope_after_top_k: o.envelope_after_top_k.unwrap_or(d.envelope_after_top_k),
-                envelope_queries: o.envelope_queries.unwrap_or(d.envelope_queries),
                 ..d
             });
             (Some(e), px, pts)
@@ -413,14 +408,14 @@ fn cloud_of(
     Ok(match (method, engine) {
         (Method::Network(_), Some(e)) => {
             // The crown's DSM, as the server's engine gets it from its CHM.
-            let prepared = PreparedTree {
-                id: t.record.index as u64,
-                image: t.images[0].clone(),
-                dsm: t.dsm.clone(),
-                cube: t.record.dsm_unit_cube,
-                chm: t.chm.clone(),
-                image_frame: t.image_frame(),
-            };
+            let prepared = PreparedTree::new(
+                t.record.index as u64,
+                t.images[0].clone(),
+                t.dsm.clone(),
+                t.record.dsm_unit_cube,
+                t.chm.clone(),
+                t.image_frame(),
+            );
             let cloud = e.reconstruct_prepared(&[prepared], timings)?.remove(0);
             (cloud.positions, cloud.colours)
         }

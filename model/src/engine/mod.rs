@@ -79,6 +79,31 @@ pub struct PreparedTree {
     pub chm: HeightPatch,
     /// Where the orthophoto crop lies in that frame.
     pub image_frame: ImageFrame,
+    /// The height envelope of `chm`, built once: where the network is asked and what the
+    /// cloud keeps (see [`PreparedTree::new`]).
+    envelope: HeightEnvelope,
+}
+
+impl PreparedTree {
+    pub fn new(
+        id: u64,
+        image: Vec<f32>,
+        dsm: Vec<[f32; 3]>,
+        cube: UnitCube,
+        chm: HeightPatch,
+        image_frame: ImageFrame,
+    ) -> Self {
+        let envelope = HeightEnvelope::new(&chm);
+        Self {
+            id,
+            image,
+            dsm,
+            cube,
+            chm,
+            image_frame,
+            envelope,
+        }
+    }
 }
 
 /// The orthophoto crop resized to `px` as `[3, px, px]` in [0, 1] (the network's input; the
@@ -219,14 +244,14 @@ impl NetworkReconstructor {
                 reason: "the crown has no height above ground".into(),
             });
         }
-        Ok(PreparedTree {
-            id: t.id,
-            image: image_data(&t.ortho, self.config.image_px),
+        Ok(PreparedTree::new(
+            t.id,
+            image_data(&t.ortho, self.config.image_px),
             dsm,
             cube,
-            chm: t.chm.clone(),
-            image_frame: ImageFrame::centred(t.ortho_half_extent_m),
-        })
+            t.chm.clone(),
+            ImageFrame::centred(t.ortho_half_extent_m),
+        ))
     }
 
     /// Probabilities and colours of `queries` for trees encoded as `enc`, with their local
@@ -389,9 +414,9 @@ impl NetworkReconstructor {
             Vec::new()
         };
         // Cells the height envelope would empty anyway are not asked.
-        let envelopes: Vec<Option<HeightEnvelope>> = trees
+        let envelopes: Vec<Option<&HeightEnvelope>> = trees
             .iter()
-            .map(|t| (p.height_envelope && p.envelope_queries).then(|| HeightEnvelope::new(&t.chm)))
+            .map(|t| (p.height_envelope && p.envelope_queries).then_some(&t.envelope))
             .collect();
         let mut level = CellLevel::grid(p.coarse_side());
         let all = level.all_cells();
@@ -497,11 +522,9 @@ fn cloud_of(
         pool.retain(|(_, q, _)| envelope.admits(q, margin));
     }
     let cube = t.cube;
-    let envelope = p.height_envelope.then(|| HeightEnvelope::new(&t.chm));
+    let envelope = p.height_envelope.then_some(&t.envelope);
     let inside = |q: &[f32; 3]| {
-        envelope
-            .as_ref()
-            .is_none_or(|env| env.admits(cube.invert(q.map(f64::from)).map(|v| v as f32)))
+        envelope.is_none_or(|env| env.admits(cube.invert(q.map(f64::from)).map(|v| v as f32)))
     };
     let hull = hull_volume(&t.dsm);
     let cover = |chosen: &[Scored]| {
@@ -518,7 +541,7 @@ fn cloud_of(
         .collect();
     let hull_m3 = hull * cube.scale.powi(3);
     let surface = (p.surface_fraction > 0.0).then_some(&t.chm);
-    let mut cloud = finish(t.id, &metres, hull_m3, surface, envelope.as_ref(), p, rng);
+    let mut cloud = finish(t.id, &metres, hull_m3, surface, envelope, p, rng);
     if p.colour_match {
         let crop = image_from_data(&t.image, image_px);
         if let Some(target) = crate::quality::ortho_crown_colour(&crop, t.image_frame, &t.chm) {

@@ -21,7 +21,18 @@ pub struct HeightEnvelope {
 }
 
 impl HeightEnvelope {
+    /// The envelope of `patch`; one that admits nothing when the patch is malformed (its
+    /// sizes disagree), which the engine's input check refuses before it is used.
     pub fn new(patch: &HeightPatch) -> Self {
+        if patch.validate().is_err() {
+            return Self {
+                cell_m: 1.0,
+                width: 0,
+                height: 0,
+                origin: [0.0; 2],
+                top: Vec::new(),
+            };
+        }
         let (w, h) = (patch.width, patch.height);
         let margin = Self::margin(patch.cell_m);
         let near_crown = |col: usize, row: usize| {
@@ -65,7 +76,7 @@ impl HeightEnvelope {
     /// Whether the box from `lo` to `hi` (local metres) holds any admitted point: a
     /// patch cell it overlaps reaches up to its bottom, and its top is not under the ground.
     pub fn meets(&self, lo: [f32; 3], hi: [f32; 3]) -> bool {
-        if hi[2] < -Self::margin(self.cell_m) {
+        if self.top.is_empty() || hi[2] < -Self::margin(self.cell_m) {
             return false;
         }
         let (w, h) = (self.width as f32, self.height as f32);
@@ -287,6 +298,15 @@ mod tests {
     use super::*;
     use crate::InferenceParams;
     use rand::SeedableRng;
+
+    #[test]
+    fn a_malformed_patch_gives_an_envelope_that_admits_nothing() {
+        let mut patch = one_crown_cell();
+        patch.heights.pop();
+        let e = HeightEnvelope::new(&patch);
+        assert!(!e.admits([0.0, 0.0, 0.0]));
+        assert!(!e.meets([-10.0; 3], [10.0; 3]));
+    }
 
     #[test]
     fn the_height_envelope_admits_the_crown_under_its_surface_and_one_cell_around() {

@@ -34,6 +34,9 @@ pub struct InferenceSettings {
     /// N,DEPTH_M, or 0 for none: [`InferenceParams::surface_queries`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub surface_queries: Option<Vec<f32>>,
+    /// true/false: [`InferenceParams::envelope_queries`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub envelope_queries: Option<bool>,
 }
 
 /// A setting that is not in its form.
@@ -155,6 +158,9 @@ impl InferenceSettings {
                 _ => return Err(error("surface_queries", SURFACE_QUERIES_FORM)),
             };
         }
+        if let Some(on) = self.envelope_queries {
+            p.envelope_queries = on;
+        }
         Ok(p)
     }
 }
@@ -220,10 +226,12 @@ mod tests {
             top_k: Some(vec![1000.0, 10.0, 20.0]),
             crown_cover: Some(vec![0.0]),
             surface_queries: Some(vec![512.0, 0.75]),
+            envelope_queries: Some(false),
             ..Default::default()
         };
         let p = s.apply(&d).unwrap();
         assert_eq!(p.surface_queries, Some((512, 0.75)));
+        assert!(d.envelope_queries && !p.envelope_queries);
         assert_eq!(
             (p.coarse_queries, p.fine_queries.clone()),
             (512, vec![1024])
@@ -238,6 +246,7 @@ mod tests {
             k_max: d.k_max,
             crown_cover: d.crown_cover,
             surface_queries: d.surface_queries,
+            envelope_queries: d.envelope_queries,
             ..p
         };
         assert_eq!(untouched, d);

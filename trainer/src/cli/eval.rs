@@ -103,7 +103,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub envelope_after_top_k: Option<bool>,
     /// Ask the network only in query cells that can hold a point the envelope admits
-    /// (true/false) [default: the engine's, true].
+    /// (true/false) [default: the weights folder's inference.json, else the engine's].
     #[arg(long)]
     pub envelope_queries: Option<bool>,
 }
@@ -145,6 +145,7 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
         spread: args.spread.clone(),
         crown_cover: args.crown_cover.clone(),
         surface_queries: args.surface_queries.clone(),
+        envelope_queries: args.envelope_queries,
     };
     // Checked here, before any tree is evaluated; applied over the weights' own settings.
     settings
@@ -166,7 +167,6 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
         surface_interpolated: args.surface_interpolated,
         colour_match: args.colour_match,
         envelope_after_top_k: args.envelope_after_top_k,
-        envelope_queries: args.envelope_queries,
     })
 }
 

@@ -43,6 +43,11 @@ pub struct BenchModelArgs {
     /// folder's inference.json, else the engine's], to time what they cost.
     #[arg(long, value_delimiter = ',')]
     pub surface_queries: Option<Vec<f32>>,
+    /// Ask the network only in query cells that can hold a point the height envelope
+    /// admits (true/false) [default: the weights folder's inference.json, else the
+    /// engine's], to time what it saves.
+    #[arg(long)]
+    pub envelope_queries: Option<bool>,
 }
 
 /// One measured row.
@@ -136,6 +141,7 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
             let flags = InferenceSettings {
                 crown_cover: args.crown_cover.clone(),
                 surface_queries: args.surface_queries.clone(),
+                envelope_queries: args.envelope_queries,
                 ..Default::default()
             };
             let params = flags

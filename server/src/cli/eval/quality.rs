@@ -48,6 +48,11 @@ pub struct QualityArgs {
     /// --model folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub surface_queries: Option<Vec<f32>>,
+    /// Ask the network only in query cells that can hold a point the height envelope
+    /// admits (true/false) [default: as served: the --model folder's inference.json, else
+    /// the engine's].
+    #[arg(long)]
+    pub envelope_queries: Option<bool>,
     /// Every segmented tree, or only the isolated ones.
     #[arg(long, value_enum, default_value = "all")]
     pub trees: Selection,
@@ -107,6 +112,7 @@ fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
                 spread: args.spread.clone(),
                 crown_cover: args.crown_cover.clone(),
                 surface_queries: args.surface_queries.clone(),
+                envelope_queries: args.envelope_queries,
                 ..Default::default()
             };
             let mut params = flags
