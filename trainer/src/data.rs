@@ -114,16 +114,16 @@ impl Tree {
     }
 }
 
-/// The crown's canopy height patch of a sample: `dsm.png`'s heights over the window, the
-/// crown the cells that hold DSM volume points (`dsm_m`, metres).
+/// The crown's canopy height patch of a sample: `dsm.tif`'s heights over the window (float,
+/// as served CHMs are; `dsm.png` rounds them to 1/255 of its top), the crown the cells that
+/// hold DSM volume points (`dsm_m`, metres).
 pub fn crown_patch(
     dir: &Path,
     r: &TreeRecord,
     dsm_m: &[[f32; 3]],
 ) -> Result<HeightPatch, DataError> {
-    let p = dir.join("dsm.png");
-    let img = image::open(&p).map_err(|e| file_err(&p, e))?.to_luma8();
     let n = r.dsm_px;
+    let heights = read_heights(&dir.join("dsm.tif"), n)?;
     let ([west, north], res) = r.dsm_window();
     let mut crown = vec![false; n * n];
     for q in dsm_m {
@@ -133,10 +133,6 @@ pub fn crown_patch(
             crown[row as usize * n + c as usize] = true;
         }
     }
-    let heights = img
-        .pixels()
-        .map(|v| (v.0[0] as f64 / 255.0 * r.dsm_png_max_m) as f32)
-        .collect();
     Ok(HeightPatch {
         cell_m: res as f32,
         width: n,
@@ -145,6 +141,27 @@ pub fn crown_patch(
         heights,
         crown,
     })
+}
+
+/// The `n × n` heights of a sample's `dsm.tif` (band 1, row-major north-up).
+fn read_heights(path: &Path, n: usize) -> Result<Vec<f32>, DataError> {
+    let ds = gdal::Dataset::open(path).map_err(|e| file_err(path, e))?;
+    if ds.raster_size() != (n, n) {
+        let (w, h) = ds.raster_size();
+        return Err(file_err(
+            path,
+            format!("{w}x{h} cells, tree.json says {n}x{n}"),
+        ));
+    }
+    let band = ds.rasterband(1).map_err(|e| file_err(path, e))?;
+    let buf = band
+        .read_as::<f32>((0, 0), (n, n), (n, n), None)
+        .map_err(|e| file_err(path, e))?;
+    let (_, heights) = buf.into_shape_and_vec();
+    if let Some(bad) = heights.iter().find(|h| !h.is_finite()) {
+        return Err(file_err(path, format!("a height of {bad}")));
+    }
+    Ok(heights)
 }
 
 impl Tree {
@@ -355,7 +372,7 @@ mod tests {
     #[test]
     fn the_crown_patch_and_the_image_frame_lie_where_the_rasters_do() {
         // The rasters cover whole cells, not the footprint: every DSM point must fall in a
-        // crown cell at least as high as itself (dsm.png rounds heights to max/255).
+        // crown cell at least as high as itself (dsm.tif's heights are the DSM's own).
         let tmp = tempfile::tempdir().unwrap();
         let spec = treeon_synth::sample::SampleSpec {
             points: 800,
@@ -371,7 +388,7 @@ mod tests {
             assert!((frame.side_m as f64 - r.ortho_px as f64 * r.ortho_res_m).abs() < 1e-3);
             let patch = &t.chm;
             assert!((patch.cell_m as f64 - r.dsm_res_m).abs() < 1e-6);
-            let step = r.dsm_png_max_m as f32 / 255.0;
+            let step = 2e-3; // the LAS coordinates' millimetres
             let dsm = read_las(&tmp.path().join(format!("samples/{i:05}/dsm_points.las"))).unwrap();
             for (q, _) in dsm {
                 let col = ((q[0] - patch.origin[0]) / patch.cell_m).floor() as usize;
