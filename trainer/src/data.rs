@@ -51,8 +51,6 @@ pub struct TreeRecord {
     pub ortho_px: usize,
     pub dsm_res_m: f64,
     pub dsm_px: usize,
-    /// `dsm.png` value 255 is this height above ground.
-    pub dsm_png_max_m: f64,
 }
 
 impl TreeRecord {
