@@ -503,3 +503,18 @@ def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
     dark = lit < 64
     assert dark.any() and after[dark].sum() > 1.2 * before[dark].sum()
     run("eval", "--data", lifted, "--clouds", pred, "--test-trees", 3)
+
+
+def test_clouds_grids_reports_how_far_the_rasters_differ_from_the_footprint(tiny_dataset):
+    """clouds.py grids (docs/evaluation.md, "The training crowns where the rasters lie"): the
+    figures it prints are the samples' own, recomputed here from their tree.json files."""
+    script = ROOT / "trainer" / "scripts" / "clouds.py"
+    p = subprocess.run([sys.executable, str(script), "grids", str(tiny_dataset)],
+                       capture_output=True, text=True, check=True)
+    recs = [json.loads(f.read_text()) for f in sorted(tiny_dataset.glob("samples/*/tree.json"))]
+    worst = max(abs(r["dsm_px"] * r["dsm_res_m"] / r["footprint_m"] - 1) for r in recs)
+    lines = p.stdout.strip().splitlines()
+    assert len(lines) == 3 and all(f"over {len(recs)} samples" in l for l in lines), p.stdout
+    assert f"max {worst:.4f}" in lines[0], (worst, lines[0])
+    # Half a 1 m cell over a footprint of at least 10 m: never more than 5 %.
+    assert 0 <= worst <= 0.05

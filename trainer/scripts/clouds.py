@@ -17,6 +17,8 @@
     clouds.py shadows DATA DIR          how well each cloud's shadow, cast on flat ground with
                                         the first sun, matches the sample's rendered one on the
                                         visible ground (IoU, median), beside the truth's own
+    clouds.py grids DATA                how far the samples' raster grids differ from their
+                                        footprints, and dsm.png's height step
     clouds.py swap DATA DIR OUT FRACTION upper|lower|lower-other
                                         each cloud with its part above (upper) or below
                                         (lower) FRACTION of the truth's height replaced by
@@ -314,6 +316,23 @@ def sheet(data, out, dirs, gap=6, slab=None):
     page.save(out)
 
 
+def grids(data):
+    """How far each sample's rasters (whole cells about the window's centre) differ from its
+    footprint, and the height step of its 8-bit dsm.png: medians, 90th percentiles, maxima."""
+    import json
+    rows = []
+    for f in sorted(glob.glob(os.path.join(data, "samples", "*", "tree.json"))):
+        t = json.load(open(f))
+        rows.append((abs(t["dsm_px"] * t["dsm_res_m"] / t["footprint_m"] - 1),
+                     abs(t["ortho_px"] * t["ortho_res_m"] / t["footprint_m"] - 1),
+                     t["dsm_png_max_m"] / 255))
+    a = np.array(rows)
+    for i, name in enumerate(["DSM grid against footprint (share)", "orthophoto grid against footprint (share)",
+                              "dsm.png height step (m)"]):
+        print(f"{name}: median {np.median(a[:, i]):.4f}, p90 {np.percentile(a[:, i], 90):.4f}, "
+              f"max {a[:, i].max():.4f} over {len(a)} samples")
+
+
 def main(argv):
     if len(argv) == 3 and argv[0] == "stats":
         stats(argv[1], argv[2])
@@ -324,6 +343,8 @@ def main(argv):
         rewrite(argv[1], argv[2], (lambda l: widen(l, f)) if argv[0] == "widen" else (lambda l: thin(l, f)))
     elif len(argv) >= 4 and argv[0] == "sheet":
         sheet(argv[1], argv[2], argv[3:])
+    elif len(argv) == 2 and argv[0] == "grids":
+        grids(argv[1])
     elif len(argv) == 3 and argv[0] == "shadows":
         shadows(argv[1], argv[2])
     elif len(argv) >= 5 and argv[0] == "slices":
