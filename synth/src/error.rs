@@ -13,12 +13,15 @@ pub enum SynthError {
         path: PathBuf,
         source: std::io::Error,
     },
-    /// GDAL refused to write a raster.
+    /// GDAL refused to write or read a raster.
     #[error("{path}: GDAL: {source}")]
     Gdal {
         path: PathBuf,
         source: gdal::errors::GdalError,
     },
+    /// A raster that GDAL reads but that is not what the sample says it is.
+    #[error("{path}: {problem}")]
+    BadRaster { path: PathBuf, problem: String },
     /// A JSON file could not be written or read.
     #[error("{path}: {source}")]
     Json {

@@ -651,6 +651,33 @@ fn write_dsm_tif(path: &Path, grid: Grid, data: &[f32]) -> Result<(), SynthError
     ds.close().map_err(err)
 }
 
+/// The `n × n` heights of a sample's `dsm.tif` (band 1, row-major north-up), as
+/// [`Sample::write`] writes them: the trainer's crown heights.
+pub fn read_dsm_tif(path: &Path, n: usize) -> Result<Vec<f32>, SynthError> {
+    let err = |source| SynthError::Gdal {
+        path: path.to_owned(),
+        source,
+    };
+    let bad = |problem: String| SynthError::BadRaster {
+        path: path.to_owned(),
+        problem,
+    };
+    let ds = gdal::Dataset::open(path).map_err(err)?;
+    let (w, h) = ds.raster_size();
+    if (w, h) != (n, n) {
+        return Err(bad(format!("{w}x{h} cells, tree.json says {n}x{n}")));
+    }
+    let band = ds.rasterband(1).map_err(err)?;
+    let buf = band
+        .read_as::<f32>((0, 0), (n, n), (n, n), None)
+        .map_err(err)?;
+    let (_, heights) = buf.into_shape_and_vec();
+    if let Some(v) = heights.iter().find(|v| !v.is_finite()) {
+        return Err(bad(format!("a height of {v}")));
+    }
+    Ok(heights)
+}
+
 impl Sample {
     /// Writes every file of the sample into `dir` (which must exist); `tree.json` last.
     pub fn write(&self, dir: &Path) -> Result<(), SynthError> {
@@ -706,6 +733,35 @@ mod tests {
             crown_cells(&[1.5, 0.5, 1.0], &[1, 1, 0]),
             [true, true, false]
         );
+    }
+
+    #[test]
+    fn dsm_tif_reads_back_what_was_written_and_names_a_bad_raster() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("dsm.tif");
+        let grid = Grid {
+            cx: 0.5,
+            cy: -0.5,
+            n: 3,
+            res: 1.0,
+        };
+        let heights = [0.0, 1.5, 2.25, 3.0, 12.5, 4.0, 0.125, 7.0, 9.75];
+        write_dsm_tif(&path, grid, &heights).unwrap();
+        assert_eq!(read_dsm_tif(&path, 3).unwrap(), heights);
+        let e = read_dsm_tif(&path, 4).unwrap_err();
+        assert!(matches!(e, SynthError::BadRaster { .. }), "{e}");
+        assert!(
+            e.to_string()
+                .contains("dsm.tif: 3x3 cells, tree.json says 4x4"),
+            "{e}"
+        );
+        let mut holed = heights;
+        holed[4] = f32::NAN;
+        write_dsm_tif(&path, grid, &holed).unwrap();
+        let e = read_dsm_tif(&path, 3).unwrap_err();
+        assert!(e.to_string().contains("a height of NaN"), "{e}");
+        let e = read_dsm_tif(&dir.path().join("missing.tif"), 3).unwrap_err();
+        assert!(matches!(e, SynthError::Gdal { .. }), "{e}");
     }
 
     #[test]

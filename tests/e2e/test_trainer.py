@@ -209,6 +209,18 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
         assert 0 <= pr <= 1 and 0 <= rc <= 1
         assert abs(f1 - (2 * pr * rc / (pr + rc) if pr + rc > 0 else 0)) < 2e-4, row
     assert re.search(r"F1 @ ε unit from precision [0-9.]+, recall [0-9.]+", p.stdout), p.stdout
+    # The test tree COV takes each cloud for: one of the test trees, and COV is the share
+    # of the test trees so taken.
+    rows = list(csv.DictReader(trees))
+    indices = {r["index"] for r in rows}
+    assert all(r["nearest_index"] in indices and float(r["nearest_cd_m2"]) >= 0 for r in rows), rows
+    cov = re.search(r"\| network [^|]+ \| 3 \| (?:[^|]+ \| ){4}([0-9.]+) % \|", p.stdout)
+    assert cov, p.stdout
+    taken = len({r["nearest_index"] for r in rows})
+    assert abs(float(cov.group(1)) - 100 * taken / 3) < 0.06, (cov.group(1), rows)
+    t = subprocess.run([sys.executable, str(ROOT / "trainer" / "scripts" / "clouds.py"), "taken",
+                        str(tmp_path / "trees.csv")], capture_output=True, text=True, check=True, timeout=60)
+    assert f"COV {cov.group(1)} %" in t.stdout, t.stdout
     # The crowns' shape in each sample's height model, per species: ten levels in [0, 1].
     m = re.search(r"\| [A-Za-z ]+ \| \d+ \| ((?:[0-9.]+ ){9}[0-9.]+) \|", p.stdout)
     assert m and all(0 <= float(v) <= 1 for v in m.group(1).split()), p.stdout
@@ -503,6 +515,46 @@ def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
     dark = lit < 64
     assert dark.any() and after[dark].sum() > 1.2 * before[dark].sum()
     run("eval", "--data", lifted, "--clouds", pred, "--test-trees", 3)
+
+
+def test_clouds_heights_and_reshare_follow_the_truths_height_bands(tiny_dataset, tmp_path):
+    """clouds.py heights and reshare (docs/evaluation.md, "Where the points lie in height"): a
+    cloud piled at the crown's top reads as top-heavy, and resampled to the truth's shares it
+    comes nearer to them, on the sample's own crown top (the DSM's highest crown cell)."""
+    script = ROOT / "trainer" / "scripts" / "clouds.py"
+    heavy = tmp_path / "heavy"
+    heavy.mkdir()
+    rng = np.random.default_rng(4)
+    for i in range(13, 16):  # the 3 test trees
+        sample = tiny_dataset / "samples" / f"{i:05d}"
+        gt = laspy.read(sample / "gt.las")
+        keep = rng.random(len(gt.points)) < np.where(gt.z > 0.7 * gt.z.max(), 1.0, 0.3)
+        gt.points = gt.points[keep]
+        gt.write(heavy / f"{i:05d}.las")
+    p = subprocess.run([sys.executable, str(script), "heights", str(tiny_dataset), str(heavy)],
+                       capture_output=True, text=True, check=True, timeout=300)
+    top = [float(v) for v in re.search(r"^all +3 +(.*?)   mean", p.stdout, re.M).group(1).split()]
+    assert len(top) == 10 and top[-1] > 0.3 and min(top[:5]) < -0.3, p.stdout
+    mean_of = lambda text: float(re.search(r"^all .*mean \|\.\| ([0-9.]+)", text, re.M).group(1))
+    before = mean_of(p.stdout)
+    out = tmp_path / "reshared"
+    p = subprocess.run([sys.executable, str(script), "reshare", str(tiny_dataset), str(heavy), str(out), "truth"],
+                       capture_output=True, text=True, check=True, timeout=300)
+    assert "3 clouds resampled; mean |predicted − true share| 0.0000" in p.stdout, p.stdout
+    p = subprocess.run([sys.executable, str(script), "heights", str(tiny_dataset), str(out)],
+                       capture_output=True, text=True, check=True, timeout=300)
+    # Thinning can only take points away: the under-filled bands stay under, the top comes
+    # down to its share.
+    after = [float(v) for v in re.search(r"^all +3 +(.*?)   mean", p.stdout, re.M).group(1).split()]
+    assert mean_of(p.stdout) < 0.7 * before and after[-1] < 0.5 * top[-1], p.stdout
+    for f in sorted(heavy.glob("*.las")):
+        assert len(laspy.read(out / f.name).points) < len(laspy.read(f).points)
+    run("eval", "--data", tiny_dataset, "--clouds", out, "--test-trees", 3)
+    # The predictors that see only the inputs run too (species and neighbours' means).
+    for how in ("species", "knn"):
+        subprocess.run([sys.executable, str(script), "reshare", str(tiny_dataset), str(heavy),
+                        str(tmp_path / how), how], check=True, timeout=300)
+        assert len(list((tmp_path / how).glob("*.las"))) == 3
 
 
 def test_clouds_grids_reports_how_far_the_rasters_differ_from_the_footprint(tiny_dataset):

@@ -25,11 +25,23 @@
                                         the truth's own points: which part's errors cost COV;
                                         lower-other: by another tree's (same species, nearest
                                         height, scaled), a real structure but not this tree's
+    clouds.py taken TREES.CSV           from `eval --csv`: which test trees COV takes the clouds
+                                        for (own tree, same species, height ratio), by species
+    clouds.py heights DATA DIR          how the clouds' points are shared over ten height bands
+                                        of the crown's measured top, against the truth's
+                                        (mean log ratio per band, all trees and per species)
+    clouds.py reshare DATA DIR OUT truth|species|knn
+                                        each cloud thinned where it holds more than a
+                                        predicted share of its points in a height band: the
+                                        truth's own shares (an oracle), its species' mean over
+                                        DATA's trees before the clouds', or the mean of the 15
+                                        training trees nearest in what the inputs show (the
+                                        crown's height profile, top, size, orthophoto colour)
     clouds.py oracle DATA OUT TAU [TEST_TREES [LIMIT]]
                                         what a perfect occupancy network trained at label
                                         threshold TAU would output for each test tree
 
-`widen`, `thin`, `swap` and `oracle` write clouds that `treeon-train eval --clouds OUT` evaluates.
+`widen`, `thin`, `swap`, `reshare` and `oracle` write clouds that `treeon-train eval --clouds OUT` evaluates.
 Needs numpy, laspy and scipy (tests/requirements.txt). docs/evaluation.md ("The observed
 surface", "The label threshold") uses them.
 """
@@ -333,6 +345,110 @@ def grids(data):
               f"max {a[:, i].max():.4f} over {len(a)} samples")
 
 
+BANDS = 10
+
+
+def crown_inputs(data, index):
+    """What the inputs show of sample `index`: (features, the truth's shares by band, species,
+    the crown's top). The crown is the cells holding DSM points, its top their highest
+    dsm.tif height, as `treeon-train` takes them; bands are tenths of that top."""
+    import json
+    from PIL import Image
+    s = os.path.join(data, "samples", f"{index:05d}")
+    r = json.load(open(os.path.join(s, "tree.json")))
+    n, res = r["dsm_px"], r["dsm_res_m"]
+    h = np.array(Image.open(os.path.join(s, "dsm.tif")), np.float32)
+    west, north = r["window_centre"][0] - n * res / 2, r["window_centre"][1] + n * res / 2
+    dp = xyz(laspy.read(os.path.join(s, "dsm_points.las")))
+    c, rr = np.floor((dp[:, 0] - west) / res).astype(int), np.floor((north - dp[:, 1]) / res).astype(int)
+    ok = (c >= 0) & (rr >= 0) & (c < n) & (rr < n)
+    crown = np.zeros((n, n), bool)
+    crown[rr[ok], c[ok]] = True
+    hc = h[crown]
+    top = float(hc.max())
+    profile = [(hc >= level * top).mean() for level in np.arange(0.05, 1.0, 0.1)]
+    img = np.asarray(Image.open(os.path.join(s, "ortho_00.png")).convert("RGB"), np.float32) / 255
+    op, ores = r["ortho_px"], r["ortho_res_m"]
+    ow, on = r["window_centre"][0] - op * ores / 2, r["window_centre"][1] + op * ores / 2
+    ys, xs = np.nonzero(crown)
+    cx, cy = west + (xs + 0.5) * res, north - (ys + 0.5) * res
+    px = img[np.clip(((on - cy) / ores).astype(int), 0, op - 1), np.clip(((cx - ow) / ores).astype(int), 0, op - 1)]
+    features = np.r_[profile, top / 40, np.sqrt(crown.sum()) * res / top, px.mean(0), px.std(0)]
+    gt = xyz(laspy.read(os.path.join(s, "gt.las")))
+    return features, band_shares(gt[:, 2], top), r["species"], top
+
+
+def band_shares(z, top):
+    return np.bincount(np.clip((z / top * BANDS).astype(int), 0, BANDS - 1), minlength=BANDS) / len(z)
+
+
+def heights(data, d):
+    ratios = {}
+    for p in clouds(d):
+        _, truth, species, top = crown_inputs(data, int(os.path.basename(p)[:-4]))
+        ratio = np.log(band_shares(xyz(laspy.read(p))[:, 2], top) + 0.005) - np.log(truth + 0.005)
+        ratios.setdefault("all", []).append(ratio)
+        ratios.setdefault(species, []).append(ratio)
+    print("log(cloud share / truth share) per tenth of the crown's top, bottom to top (mean over trees)")
+    for k in ["all"] + sorted(k for k in ratios if k != "all"):
+        v = np.array(ratios[k])
+        print(f"{k:14s} {len(v):4d}  " + " ".join(f"{x:+.2f}" for x in v.mean(0)) + f"   mean |.| {np.abs(v).mean():.3f}")
+
+
+def reshare(data, d, out, how):
+    names = [os.path.basename(p) for p in clouds(d)]
+    tests = [int(n[:-4]) for n in names]
+    rows = [crown_inputs(data, i) for i in tests]
+    if how == "truth":
+        predicted = [r[1] for r in rows]
+    else:
+        train = [crown_inputs(data, i) for i in range(min(tests))]
+        F, S = np.array([t[0] for t in train]), np.array([t[1] for t in train])
+        if how == "species":
+            mean = {sp: S[[t[2] == sp for t in train]].mean(0) for sp in {t[2] for t in train}}
+            predicted = [mean.get(r[2], S.mean(0)) for r in rows]
+        else:
+            mu, sd = F.mean(0), F.std(0) + 1e-6
+            A = (F - mu) / sd
+            predicted = [S[np.argsort(((A - (r[0] - mu) / sd) ** 2).sum(1))[:15]].mean(0) for r in rows]
+    os.makedirs(out, exist_ok=True)
+    rng = np.random.default_rng(0)
+    errors = []
+    for name, r, pred in zip(names, rows, predicted):
+        las = laspy.read(os.path.join(d, name))
+        band = np.clip((las.z / r[3] * BANDS).astype(int), 0, BANDS - 1)
+        have = np.bincount(band, minlength=BANDS) / len(band)
+        keep = rng.random(len(band)) < np.minimum(1, pred / np.maximum(have, 1e-9))[band]
+        las.points = las.points[keep]
+        las.write(os.path.join(out, name))
+        errors.append(np.abs(pred - r[1]).mean())
+    print(f"{len(names)} clouds resampled; mean |predicted − true share| {np.mean(errors):.4f}")
+
+
+def taken(path):
+    import csv
+    import statistics
+    rows = list(csv.DictReader(open(path)))
+    by = {r["index"]: r for r in rows}
+    n = len(rows)
+    miss = [r for r in rows if r["nearest_index"] != r["index"]]
+    claimed = {r["nearest_index"] for r in rows}
+    print(f"{n} clouds: {n - len(miss)} ({100 * (n - len(miss)) / n:.1f} %) taken for their own tree; "
+          f"COV {100 * len(claimed) / n:.1f} %")
+    if miss:
+        same = sum(by[r["nearest_index"]]["species"] == r["species"] for r in miss)
+        ratio = sorted(float(by[r["nearest_index"]]["height_m"]) / float(r["height_m"]) for r in miss)
+        print(f"the other {len(miss)}: {same} ({100 * same / len(miss):.0f} %) for a tree of their species; "
+              f"height of that tree over their own: median {statistics.median(ratio):.3f}, "
+              f"10th–90th percentile {ratio[len(ratio) // 10]:.3f}–{ratio[9 * len(ratio) // 10]:.3f}")
+    print("species: trees, taken for their own tree, covered")
+    for sp in sorted({r["species"] for r in rows}):
+        g = [r for r in rows if r["species"] == sp]
+        own = sum(r["nearest_index"] == r["index"] for r in g)
+        cov = sum(r["index"] in claimed for r in g)
+        print(f"  {sp:14s} {len(g):4d} {100 * own / len(g):5.1f} % {100 * cov / len(g):5.1f} %")
+
+
 def main(argv):
     if len(argv) == 3 and argv[0] == "stats":
         stats(argv[1], argv[2])
@@ -351,6 +467,12 @@ def main(argv):
         sheet(argv[1], argv[2], argv[4:], slab=float(argv[3]))
     elif len(argv) == 6 and argv[0] == "swap" and argv[5] in ("upper", "lower", "lower-other"):
         swap(argv[1], argv[2], argv[3], float(argv[4]), argv[5])
+    elif len(argv) == 2 and argv[0] == "taken":
+        taken(argv[1])
+    elif len(argv) == 3 and argv[0] == "heights":
+        heights(argv[1], argv[2])
+    elif len(argv) == 5 and argv[0] == "reshare" and argv[4] in ("truth", "species", "knn"):
+        reshare(*argv[1:])
     elif 4 <= len(argv) <= 6 and argv[0] == "oracle":
         oracle(argv[1], argv[2], float(argv[3]), *(int(a) for a in argv[4:]))
     else:

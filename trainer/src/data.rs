@@ -22,6 +22,8 @@ pub enum DataError {
     NotADataset(PathBuf),
     #[error("dataset split: {0}")]
     Split(String),
+    #[error(transparent)]
+    Sample(#[from] treeon_synth::SynthError),
 }
 
 fn file_err(path: &Path, problem: impl ToString) -> DataError {
@@ -121,7 +123,7 @@ pub fn crown_patch(
     dsm_m: &[[f32; 3]],
 ) -> Result<HeightPatch, DataError> {
     let n = r.dsm_px;
-    let heights = read_heights(&dir.join("dsm.tif"), n)?;
+    let heights = treeon_synth::sample::read_dsm_tif(&dir.join("dsm.tif"), n)?;
     let ([west, north], res) = r.dsm_window();
     let mut crown = vec![false; n * n];
     for q in dsm_m {
@@ -139,27 +141,6 @@ pub fn crown_patch(
         heights,
         crown,
     })
-}
-
-/// The `n × n` heights of a sample's `dsm.tif` (band 1, row-major north-up).
-fn read_heights(path: &Path, n: usize) -> Result<Vec<f32>, DataError> {
-    let ds = gdal::Dataset::open(path).map_err(|e| file_err(path, e))?;
-    if ds.raster_size() != (n, n) {
-        let (w, h) = ds.raster_size();
-        return Err(file_err(
-            path,
-            format!("{w}x{h} cells, tree.json says {n}x{n}"),
-        ));
-    }
-    let band = ds.rasterband(1).map_err(|e| file_err(path, e))?;
-    let buf = band
-        .read_as::<f32>((0, 0), (n, n), (n, n), None)
-        .map_err(|e| file_err(path, e))?;
-    let (_, heights) = buf.into_shape_and_vec();
-    if let Some(bad) = heights.iter().find(|h| !h.is_finite()) {
-        return Err(file_err(path, format!("a height of {bad}")));
-    }
-    Ok(heights)
 }
 
 impl Tree {

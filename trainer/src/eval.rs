@@ -99,6 +99,9 @@ pub struct TreeRow {
     /// The crown's shape in the sample's height model
     /// ([`treeon_model::quality::surface_profile`]; the input, whatever the method).
     pub surface_profile: [f32; treeon_model::quality::PROFILE_BINS],
+    /// The test tree COV takes this cloud for (its Chamfer-nearest ground truth at COV's
+    /// points per cloud) and that distance; None for an empty cloud.
+    pub nearest: Option<(usize, f64)>,
 }
 
 /// The summary over the test set.
@@ -336,8 +339,11 @@ pub fn evaluate(
         gts.push(t.gt_m.clone());
     }
     let n = rows.len().max(1) as f64;
-    let mean = |f: &dyn Fn(&TreeRow) -> f64| rows.iter().map(f).sum::<f64>() / n;
     let nearest = nearest_ground_truths(&preds, &gts, o.cov_points, false);
+    for (row, n) in rows.iter_mut().zip(&nearest) {
+        row.nearest = n.map(|(j, cd)| (trees[j].record.index, cd));
+    }
+    let mean = |f: &dyn Fn(&TreeRow) -> f64| rows.iter().map(f).sum::<f64>() / n;
     let summary = Summary {
         method: method.name(),
         trees: rows.len(),
@@ -472,6 +478,7 @@ fn tree_row(
             &t.chm,
             [t.record.apex[0] as f32, t.record.apex[1] as f32],
         ),
+        nearest: None,
     })
 }
 
@@ -580,12 +587,12 @@ fn to_u8(c: [f32; 3]) -> [u8; 3] {
 /// The per-tree CSV.
 pub fn rows_csv(rows: &[TreeRow]) -> String {
     let mut s = String::from(
-        "index,species,height_m,points,cd_m2,ncd,f1_unit,precision_unit,recall_unit,f1_m,delta_e00,top_iou,above_share,delta_e_top,profile_r,radius_bias\n",
+        "index,species,height_m,points,cd_m2,ncd,f1_unit,precision_unit,recall_unit,f1_m,delta_e00,top_iou,above_share,delta_e_top,profile_r,radius_bias,nearest_index,nearest_cd_m2\n",
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{:.2},{},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.3},{:.4},{:.4},{:.3},{:.4},{:.4}",
+            "{},{},{:.2},{},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.3},{:.4},{:.4},{:.3},{:.4},{:.4},{},{}",
             r.index,
             r.species,
             r.height_m,
@@ -601,7 +608,10 @@ pub fn rows_csv(rows: &[TreeRow]) -> String {
             r.above_share,
             r.delta_e_top,
             r.profile_r,
-            r.radius_bias
+            r.radius_bias,
+            r.nearest.map_or(String::new(), |(j, _)| j.to_string()),
+            r.nearest
+                .map_or(String::new(), |(_, cd)| format!("{cd:.5}"))
         );
     }
     s
