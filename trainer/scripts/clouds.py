@@ -62,6 +62,13 @@ def xyz(las):
     return np.stack([las.x, las.y, las.z], 1)
 
 
+def raster_corner(rec, px, res):
+    """The north-west corner of a sample's raster of px × px cells of res metres: whole
+    cells about the window's centre (`TreeRecord::raster_window` in the trainer)."""
+    half = px * res / 2
+    return rec["window_centre"][0] - half, rec["window_centre"][1] + half
+
+
 def features(c):
     z = c[:, 2]
     r = np.hypot(c[:, 0] - c[:, 0].mean(), c[:, 1] - c[:, 1].mean())
@@ -258,11 +265,8 @@ def cast(points, rec, n, spread=2):
     """The pixels of the first sun's orthophoto grid where the points' shadows fall on flat
     ground, grown by `spread` pixels to close the gaps between points."""
     sx, sy, sz = rec["suns"][0]["vector"]
-    # The orthophoto covers whole pixels about the window's centre.
     px = 1.0 / rec["ortho_res_m"]
-    half = rec["ortho_px"] * rec["ortho_res_m"] / 2
-    west = rec["window_centre"][0] - half
-    north = rec["window_centre"][1] + half
+    west, north = raster_corner(rec, rec["ortho_px"], rec["ortho_res_m"])
     gx = points[:, 0] - points[:, 2] * sx / sz
     gy = points[:, 1] - points[:, 2] * sy / sz
     col, row = np.floor((gx - west) * px).astype(int), np.floor((north - gy) * px).astype(int)
@@ -312,8 +316,7 @@ def sheet(data, out, dirs, gap=6, slab=None):
         # The orthophoto around the apex, the side views' ground width.
         ortho = Image.open(os.path.join(sample, "ortho_00.png")).convert("RGB")
         px_per_m = 1.0 / rec["ortho_res_m"]
-        half_m = rec["ortho_px"] * rec["ortho_res_m"] / 2
-        west, north = rec["window_centre"][0] - half_m, rec["window_centre"][1] + half_m
+        west, north = raster_corner(rec, rec["ortho_px"], rec["ortho_res_m"])
         c, r = (ax - west) * px_per_m, (north - ay) * px_per_m
         h = max(2 * half, top) / 2 * px_per_m
         crop = ortho.crop((int(c - h), int(r - h), int(c + h), int(r + h))).resize((PANEL, PANEL))
@@ -358,7 +361,7 @@ def crown_inputs(data, index):
     r = json.load(open(os.path.join(s, "tree.json")))
     n, res = r["dsm_px"], r["dsm_res_m"]
     h = np.array(Image.open(os.path.join(s, "dsm.tif")), np.float32)
-    west, north = r["window_centre"][0] - n * res / 2, r["window_centre"][1] + n * res / 2
+    west, north = raster_corner(r, n, res)
     dp = xyz(laspy.read(os.path.join(s, "dsm_points.las")))
     c, rr = np.floor((dp[:, 0] - west) / res).astype(int), np.floor((north - dp[:, 1]) / res).astype(int)
     ok = (c >= 0) & (rr >= 0) & (c < n) & (rr < n)
@@ -369,7 +372,7 @@ def crown_inputs(data, index):
     profile = [(hc >= level * top).mean() for level in np.arange(0.05, 1.0, 0.1)]
     img = np.asarray(Image.open(os.path.join(s, "ortho_00.png")).convert("RGB"), np.float32) / 255
     op, ores = r["ortho_px"], r["ortho_res_m"]
-    ow, on = r["window_centre"][0] - op * ores / 2, r["window_centre"][1] + op * ores / 2
+    ow, on = raster_corner(r, op, ores)
     ys, xs = np.nonzero(crown)
     cx, cy = west + (xs + 0.5) * res, north - (ys + 0.5) * res
     px = img[np.clip(((on - cy) / ores).astype(int), 0, op - 1), np.clip(((cx - ow) / ores).astype(int), 0, op - 1)]
