@@ -221,6 +221,17 @@ def test_fit_writes_log_checkpoint_and_loadable_weights(tiny_dataset, tmp_path):
     t = subprocess.run([sys.executable, str(ROOT / "trainer" / "scripts" / "clouds.py"), "taken",
                         str(tmp_path / "trees.csv")], capture_output=True, text=True, check=True, timeout=60)
     assert f"COV {cov.group(1)} %" in t.stdout, t.stdout
+    # With the dataset: the trees taken against the clouds' own, and COV counted both ways.
+    t = subprocess.run([sys.executable, str(ROOT / "trainer" / "scripts" / "clouds.py"), "taken",
+                        str(tmp_path / "trees.csv"), str(tiny_dataset)],
+                       capture_output=True, text=True, check=True, timeout=60)
+    own = sum(r["nearest_index"] == r["index"] for r in rows)
+    split = re.search(r"COV = (\d+) own \+ (\d+) = (\d+)", t.stdout)
+    if own < 3:
+        assert split and int(split.group(1)) == own and int(split.group(3)) == taken, t.stdout
+        assert "crown base higher by" in t.stdout, t.stdout
+    else:
+        assert not split, t.stdout
     # The crowns' shape in each sample's height model, per species: ten levels in [0, 1].
     m = re.search(r"\| [A-Za-z ]+ \| \d+ \| ((?:[0-9.]+ ){9}[0-9.]+) \|", p.stdout)
     assert m and all(0 <= float(v) <= 1 for v in m.group(1).split()), p.stdout
@@ -570,3 +581,38 @@ def test_clouds_grids_reports_how_far_the_rasters_differ_from_the_footprint(tiny
     assert f"max {worst:.4f}" in lines[0], (worst, lines[0])
     # Half a 1 m cell over a footprint of at least 10 m: never more than 5 %.
     assert 0 <= worst <= 0.05
+
+
+def test_a_run_at_another_crop_side_and_the_mean_of_its_epochs(tiny_dataset, tmp_path):
+    """fit --crop-px trains on crops of another side, from weights made at the preset's;
+    average_weights.py writes the mean of kept epochs as weights eval loads
+    (docs/evaluation.md, "A finer crop, and longer training")."""
+    first = tmp_path / "first"
+    args = tiny_fit_args(tiny_dataset, first, "--keep-epochs")
+    args[args.index("--epochs") + 1] = "2"
+    run("fit", *args)
+    assert json.loads((first / "epochs" / "002" / "config.json").read_text())["image_px"] == 32
+    wider = tmp_path / "wider"
+    p = run("fit", *tiny_fit_args(tiny_dataset, wider), "--crop-px", "48",
+            "--init", first / "epochs" / "002")
+    assert "finished 1 epochs" in p.stdout
+    assert json.loads((wider / "best" / "config.json").read_text())["image_px"] == 48
+    bad = run("fit", *tiny_fit_args(tiny_dataset, tmp_path / "bad"), "--crop-px", "16", ok=False)
+    assert bad.returncode != 0 and "--crop-px 16" in bad.stderr and "32–1024" in bad.stderr, bad.stderr
+    # The mean of the two epochs, read back with safetensors' own reader.
+    mean = tmp_path / "mean"
+    subprocess.run([sys.executable, str(ROOT / "trainer" / "scripts" / "average_weights.py"), str(mean),
+                    str(first / "epochs" / "001"), str(first / "epochs" / "002")],
+                   check=True, capture_output=True, text=True, timeout=60)
+    a, b, m = (load_file(str(d / "model.safetensors"))
+               for d in [first / "epochs" / "001", first / "epochs" / "002", mean])
+    assert set(m) == set(a) and any(not np.array_equal(a[k], b[k]) for k in a)
+    for k in a:
+        assert np.allclose(m[k], (a[k].astype(np.float64) + b[k]) / 2, atol=1e-6), k
+    p = run("eval", "--data", tiny_dataset, "--weights", mean, "--test-trees", 3)
+    assert "| network" in p.stdout
+    # Weights of another network are refused.
+    other = subprocess.run([sys.executable, str(ROOT / "trainer" / "scripts" / "average_weights.py"),
+                            str(tmp_path / "mixed"), str(first / "epochs" / "001"), str(wider / "best")],
+                           capture_output=True, text=True, timeout=60)
+    assert other.returncode != 0 and "different networks" in other.stderr, other.stderr

@@ -25,8 +25,11 @@
                                         the truth's own points: which part's errors cost COV;
                                         lower-other: by another tree's (same species, nearest
                                         height, scaled), a real structure but not this tree's
-    clouds.py taken TREES.CSV           from `eval --csv`: which test trees COV takes the clouds
-                                        for (own tree, same species, height ratio), by species
+    clouds.py taken TREES.CSV [DATA]    from `eval --csv`: which test trees COV takes the clouds
+                                        for (own tree, same species, height ratio), by species;
+                                        how many of the others land on trees already taken;
+                                        with DATA, the crown base and diameter of the trees
+                                        taken against the clouds' own
     clouds.py heights DATA DIR          how the clouds' points are shared over ten height bands
                                         of the crown's measured top, against the truth's
                                         (mean log ratio per band, all trees and per species)
@@ -248,16 +251,26 @@ def swap(data, d, out, fraction, part):
               f"(the rest, with no other tree of their species, their own)")
 
 
+def visible_ground(sample, rec, n):
+    """The pixels of the sample's n × n orthophoto grid whose dsm.tif cell (heights above the
+    local ground, Float32) is under 1 m: the ground the crown leaves visible. Each pixel's
+    centre is looked up in the height raster, both grids placed as `raster_corner` places them."""
+    from PIL import Image
+    dsm = np.array(Image.open(os.path.join(sample, "dsm.tif")), np.float32)
+    ow, on = raster_corner(rec, rec["ortho_px"], rec["ortho_res_m"])
+    dw, dn = raster_corner(rec, rec["dsm_px"], rec["dsm_res_m"])
+    centre = (np.arange(n) + 0.5) * rec["ortho_px"] * rec["ortho_res_m"] / n
+    cols = np.clip(np.floor((ow + centre - dw) / rec["dsm_res_m"]).astype(int), 0, dsm.shape[1] - 1)
+    rows = np.clip(np.floor((dn - (on - centre)) / rec["dsm_res_m"]).astype(int), 0, dsm.shape[0] - 1)
+    return dsm[np.ix_(rows, cols)] < 1.0
+
+
 def ground_and_shadow(sample, rec):
-    """The sample's visible ground (DSM under 1 m) and its rendered shadow (lit < 0.5) on the
-    first sun's orthophoto grid."""
+    """The sample's visible ground (`visible_ground`) and its rendered shadow (lit < 0.5) on
+    the first sun's orthophoto grid."""
     from PIL import Image
     lit = np.asarray(Image.open(os.path.join(sample, rec["suns"][0]["shadow"]))).astype(float) / 255.0
-    png = np.asarray(Image.open(os.path.join(sample, "dsm.png"))).astype(float)
-    png = png[..., 0] if png.ndim == 3 else png
-    dsm = png / (65535.0 if png.max() > 255 else 255.0) * rec["dsm_png_max_m"]
-    cells = (np.arange(lit.shape[0]) * dsm.shape[0] / lit.shape[0]).astype(int)
-    ground = dsm[np.ix_(cells, cells)] < 1.0
+    ground = visible_ground(sample, rec, lit.shape[0])
     return ground, (lit < 0.5) & ground
 
 
@@ -428,14 +441,18 @@ def reshare(data, d, out, how):
     print(f"{len(names)} clouds resampled; mean |predicted − true share| {np.mean(errors):.4f}")
 
 
-def taken(path):
+def taken(path, data=None):
+    """Which test tree COV takes each cloud for (eval --csv's nearest_index); with DATA, how
+    the trees taken for another differ from it in crown base and diameter (tree.json)."""
     import csv
+    import json
     import statistics
     rows = list(csv.DictReader(open(path)))
     by = {r["index"]: r for r in rows}
     n = len(rows)
     miss = [r for r in rows if r["nearest_index"] != r["index"]]
     claimed = {r["nearest_index"] for r in rows}
+    own = {r["index"] for r in rows if r["nearest_index"] == r["index"]}
     print(f"{n} clouds: {n - len(miss)} ({100 * (n - len(miss)) / n:.1f} %) taken for their own tree; "
           f"COV {100 * len(claimed) / n:.1f} %")
     if miss:
@@ -444,12 +461,29 @@ def taken(path):
         print(f"the other {len(miss)}: {same} ({100 * same / len(miss):.0f} %) for a tree of their species; "
               f"height of that tree over their own: median {statistics.median(ratio):.3f}, "
               f"10th–90th percentile {ratio[len(ratio) // 10]:.3f}–{ratio[9 * len(ratio) // 10]:.3f}")
+        onto_own = sum(r["nearest_index"] in own for r in miss)
+        gained = len({r["nearest_index"] for r in miss} - own)
+        most = max(sum(r["nearest_index"] == t for r in rows) for t in claimed)
+        print(f"of them {onto_own} on trees their own cloud takes too, {len(miss) - onto_own} on "
+              f"{gained} trees their own cloud misses; COV = {len(own)} own + {gained} = {len(own) + gained}; "
+              f"the most clouds on one tree: {most}")
+        if data:
+            def rec(i):
+                return json.load(open(os.path.join(data, "samples", f"{int(i):05d}", "tree.json")))
+            base, diam = [], []
+            for r in miss:
+                a, b = rec(r["index"]), rec(r["nearest_index"])
+                base.append((b["crown_base_m"] - a["crown_base_m"]) / a["height_m"])
+                diam.append(b["crown_diameter_m"] / a["crown_diameter_m"])
+            print(f"the tree taken against the cloud's own: crown base higher by "
+                  f"{statistics.median(base):+.3f} of the height (median), crown diameter × "
+                  f"{statistics.median(diam):.3f}")
     print("species: trees, taken for their own tree, covered")
     for sp in sorted({r["species"] for r in rows}):
         g = [r for r in rows if r["species"] == sp]
-        own = sum(r["nearest_index"] == r["index"] for r in g)
+        own_sp = sum(r["nearest_index"] == r["index"] for r in g)
         cov = sum(r["index"] in claimed for r in g)
-        print(f"  {sp:14s} {len(g):4d} {100 * own / len(g):5.1f} % {100 * cov / len(g):5.1f} %")
+        print(f"  {sp:14s} {len(g):4d} {100 * own_sp / len(g):5.1f} % {100 * cov / len(g):5.1f} %")
 
 
 def main(argv):
@@ -470,8 +504,8 @@ def main(argv):
         sheet(argv[1], argv[2], argv[4:], slab=float(argv[3]))
     elif len(argv) == 6 and argv[0] == "swap" and argv[5] in ("upper", "lower", "lower-other"):
         swap(argv[1], argv[2], argv[3], float(argv[4]), argv[5])
-    elif len(argv) == 2 and argv[0] == "taken":
-        taken(argv[1])
+    elif len(argv) in (2, 3) and argv[0] == "taken":
+        taken(*argv[1:])
     elif len(argv) == 3 and argv[0] == "heights":
         heights(argv[1], argv[2])
     elif len(argv) == 5 and argv[0] == "reshare" and argv[4] in ("truth", "species", "knn"):

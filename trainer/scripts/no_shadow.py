@@ -4,7 +4,7 @@ ground: what the network reads from the shadow, measured by evaluating it on bot
 
     no_shadow.py DATA OUT FIRST COUNT
 
-Samples FIRST .. FIRST + COUNT − 1 get a new `ortho_00.png`: each ground pixel (the DSM
+Samples FIRST .. FIRST + COUNT − 1 get a new `ortho_00.png`: each ground pixel (dsm.tif
 under 1 m) relit by the generator's own shading (synth/src/scene.rs `shade`: albedo ×
 (SKY + 0.78 cos_sun × lit), with lit from the sample's `shadow_00.png`) as if lit were 1;
 the trees' own pixels are kept. Every other file is a link to DATA's. Then
@@ -23,6 +23,9 @@ import sys
 import numpy as np
 from PIL import Image
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from clouds import visible_ground  # noqa: E402
+
 # synth/src/scene.rs: shade().
 SKY = np.array([0.34, 0.37, 0.44])
 DIRECT = 0.78
@@ -37,12 +40,7 @@ def relit(sample):
     t = json.load(open(os.path.join(sample, "tree.json")))
     ortho = np.asarray(Image.open(os.path.join(sample, t["suns"][0]["ortho"])).convert("RGB")).astype(float)
     lit = np.asarray(Image.open(os.path.join(sample, t["suns"][0]["shadow"]))).astype(float) / 255.0
-    png = np.asarray(Image.open(os.path.join(sample, "dsm.png"))).astype(float)
-    png = png[..., 0] if png.ndim == 3 else png
-    dsm = png / (65535.0 if png.max() > 255 else 255.0) * t["dsm_png_max_m"]
-    n = ortho.shape[0]
-    cells = (np.arange(n) * dsm.shape[0] / n).astype(int)
-    ground = dsm[np.ix_(cells, cells)] < 1.0
+    ground = visible_ground(sample, t, ortho.shape[0])
     cos_sun = t["suns"][0]["vector"][2]  # the ground's normal is close to vertical
     gain = (SKY + DIRECT * cos_sun) / (SKY + DIRECT * cos_sun * lit[..., None])
     out = np.where(ground[..., None], ortho * gain, ortho)

@@ -554,7 +554,12 @@ pub fn start_or_resume(
         None => Network::new_seeded(&o.config, device, o.seed),
         Some(dir) => {
             let loaded = treeon_model::network::load_weights(dir, device)?;
-            if loaded.config != o.config {
+            // The crop's side shapes no weight: only the rest must match.
+            let same_shapes = treeon_model::network::ModelConfig {
+                image_px: o.config.image_px,
+                ..loaded.config.clone()
+            };
+            if same_shapes != o.config {
                 return Err(FitError::Options(format!(
                     "--init {}: its config.json is not the --preset's configuration",
                     dir.display()

@@ -233,6 +233,18 @@ fn init_starts_from_the_given_weights_and_refuses_another_config() {
     let other = tmp.path().join("other");
     treeon_model::network::save_weights(&seeded.valid(), &c, &other).unwrap();
     assert_ne!(outputs(&other), outputs(&weights));
+    // Another crop side shapes no weight: the same parameters start a run at 64 px.
+    let wider = FitOptions {
+        config: ModelConfig {
+            image_px: 64,
+            ..c.clone()
+        },
+        ..o.clone()
+    };
+    let (at_64, _, _) = start_or_resume(&tmp.path().join("run64"), &wider, false, &device).unwrap();
+    let copy64 = tmp.path().join("copy64");
+    treeon_model::network::save_weights(&at_64.valid(), &c, &copy64).unwrap();
+    assert_eq!(outputs(&copy64), outputs(&weights));
     let wrong = FitOptions {
         config: ModelConfig {
             dropout: 0.0,

@@ -77,6 +77,11 @@ pub struct FitArgs {
     out: PathBuf,
     #[arg(long, value_enum, default_value_t = Preset::Small)]
     preset: Preset,
+    /// Side of the orthophoto crop the network sees, pixels, in place of the preset's (a
+    /// multiple of 8 with pixel features); the weights' shapes do not depend on it, so
+    /// --init can start from weights trained at another side.
+    #[arg(long)]
+    crop_px: Option<usize>,
     #[arg(long, default_value_t = 700)]
     epochs: usize,
     #[arg(long, default_value_t = 16)]
@@ -293,8 +298,15 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
             other => anyhow::bail!("--without {other}: one of {}", PART_NAMES.join(", ")),
         }
     }
+    let mut config = preset_config(a.preset);
+    if let Some(px) = a.crop_px {
+        config.image_px = px;
+    }
+    config
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--crop-px {}: {e}", config.image_px))?;
     Ok(FitOptions {
-        config: preset_config(a.preset),
+        config,
         epochs: a.epochs,
         batch: a.batch,
         lr: a.lr,
