@@ -6,53 +6,20 @@ averaging over a run's plateau, written as a weights folder that `treeon-train e
 
     average_weights.py OUT IN [IN ...]
 
-Every tensor of the folders must have the same name, shape and dtype (F32, as burn writes
-them); the BatchNorm running statistics are averaged like the weights. OUT gets the first
-folder's config.json. docs/evaluation.md ("A finer crop, and longer training") has the
-result. Needs numpy (tests/requirements.txt).
+Every tensor of the folders must have the same name and shape (burn writes F32); the
+BatchNorm running statistics are averaged like the weights. OUT gets the first folder's
+config.json and safetensors metadata. docs/evaluation.md ("A finer crop, and longer
+training") has the result. Needs numpy and safetensors (tests/requirements.txt).
 """
 
 import json
 import os
 import shutil
-import struct
 import sys
 
 import numpy as np
-
-
-def read(path):
-    """A safetensors file: (header, {name: array})."""
-    with open(path, "rb") as f:
-        n = struct.unpack("<Q", f.read(8))[0]
-        header = json.loads(f.read(n))
-        data = f.read()
-    tensors = {}
-    for name, t in header.items():
-        if name == "__metadata__":
-            continue
-        if t["dtype"] != "F32":
-            sys.exit(f"{path}: {name} is {t['dtype']}, only F32 tensors are averaged")
-        start, end = t["data_offsets"]
-        tensors[name] = np.frombuffer(data[start:end], np.float32).reshape(t["shape"])
-    return header, tensors
-
-
-def write(path, metadata, tensors):
-    header = {"__metadata__": metadata} if metadata else {}
-    offset, blobs = 0, []
-    for name, t in tensors.items():
-        b = np.ascontiguousarray(t, np.float32).tobytes()
-        header[name] = {"dtype": "F32", "shape": list(t.shape), "data_offsets": [offset, offset + len(b)]}
-        offset += len(b)
-        blobs.append(b)
-    j = json.dumps(header, separators=(",", ":")).encode()
-    j += b" " * (-len(j) % 8)  # the data starts 8-byte aligned
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(j)))
-        f.write(j)
-        for b in blobs:
-            f.write(b)
+from safetensors import safe_open
+from safetensors.numpy import load_file, save_file
 
 
 def main(argv):
@@ -62,16 +29,19 @@ def main(argv):
     configs = [json.load(open(os.path.join(d, "config.json"))) for d in ins]
     if any(c != configs[0] for c in configs):
         sys.exit("the folders hold different networks (config.json differs)")
-    read_all = [read(os.path.join(d, "model.safetensors")) for d in ins]
-    header, first = read_all[0]
-    for d, (_, t) in zip(ins, read_all):
+    files = [os.path.join(d, "model.safetensors") for d in ins]
+    read_all = [load_file(f) for f in files]
+    first = read_all[0]
+    for d, t in zip(ins, read_all):
         if {k: v.shape for k, v in t.items()} != {k: v.shape for k, v in first.items()}:
             sys.exit(f"{d}: its tensors differ in name or shape from {ins[0]}'s")
-    mean = {k: np.mean([t[k] for _, t in read_all], axis=0, dtype=np.float64).astype(np.float32)
+    mean = {k: np.mean([t[k] for t in read_all], axis=0, dtype=np.float64).astype(np.float32)
             for k in first}
+    with safe_open(files[0], "np") as f:
+        metadata = f.metadata()
     os.makedirs(out, exist_ok=True)
     shutil.copy(os.path.join(ins[0], "config.json"), os.path.join(out, "config.json"))
-    write(os.path.join(out, "model.safetensors"), header.get("__metadata__"), mean)
+    save_file(mean, os.path.join(out, "model.safetensors"), metadata=metadata)
     print(f"{out}: the mean of {len(ins)} weights folders ({len(mean)} tensors)")
 
 

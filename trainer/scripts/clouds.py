@@ -444,6 +444,7 @@ def reshare(data, d, out, how):
 def taken(path, data=None):
     """Which test tree COV takes each cloud for (eval --csv's nearest_index); with DATA, how
     the trees taken for another differ from it in crown base and diameter (tree.json)."""
+    import collections
     import csv
     import json
     import statistics
@@ -463,7 +464,7 @@ def taken(path, data=None):
               f"10th–90th percentile {ratio[len(ratio) // 10]:.3f}–{ratio[9 * len(ratio) // 10]:.3f}")
         onto_own = sum(r["nearest_index"] in own for r in miss)
         gained = len({r["nearest_index"] for r in miss} - own)
-        most = max(sum(r["nearest_index"] == t for r in rows) for t in claimed)
+        most = max(collections.Counter(r["nearest_index"] for r in rows).values())
         print(f"of them {onto_own} on trees their own cloud takes too, {len(miss) - onto_own} on "
               f"{gained} trees their own cloud misses; COV = {len(own)} own + {gained} = {len(own) + gained}; "
               f"the most clouds on one tree: {most}")

@@ -301,10 +301,10 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
     let mut config = preset_config(a.preset);
     if let Some(px) = a.crop_px {
         config.image_px = px;
+        config
+            .validate()
+            .map_err(|e| anyhow::anyhow!("--crop-px {px}: {e}"))?;
     }
-    config
-        .validate()
-        .map_err(|e| anyhow::anyhow!("--crop-px {}: {e}", config.image_px))?;
     Ok(FitOptions {
         config,
         epochs: a.epochs,
