@@ -421,7 +421,7 @@ fn cloud_of(
                 t.record.dsm_unit_cube,
                 t.chm.clone(),
                 t.image_frame(),
-            );
+            )?;
             let cloud = e.reconstruct_prepared(&[prepared], timings)?.remove(0);
             (cloud.positions, cloud.colours)
         }

@@ -74,17 +74,20 @@ pub struct PreparedTree {
     pub dsm: Vec<[f32; 3]>,
     /// The DSM points' cube: outputs go back to metres through it.
     pub cube: UnitCube,
-    /// The crown's canopy heights in metres, in the frame the cube maps back to: the local
-    /// features, the height envelope and the observed surface come from it.
-    pub chm: HeightPatch,
-    /// Where the orthophoto crop lies in that frame.
+    /// Where the orthophoto crop lies in the frame the cube maps back to.
     pub image_frame: ImageFrame,
-    /// The height envelope of `chm`, built once: where the network is asked and what the
-    /// cloud keeps (see [`PreparedTree::new`]).
+    /// The crown's canopy heights in metres, in that frame: the local features, the height
+    /// envelope and the observed surface come from it. Private, so the envelope built from
+    /// it cannot go stale.
+    chm: HeightPatch,
+    /// The height envelope of `chm`: where the network is asked and what the cloud keeps.
+    /// Built here whatever the settings: one pass over the patch's cells.
     envelope: HeightEnvelope,
 }
 
 impl PreparedTree {
+    /// The inputs of tree `id`; a malformed height patch (see [`HeightPatch::validate`]) is
+    /// refused here, once, so every tree the engine holds has cells to ask under.
     pub fn new(
         id: u64,
         image: Vec<f32>,
@@ -92,17 +95,24 @@ impl PreparedTree {
         cube: UnitCube,
         chm: HeightPatch,
         image_frame: ImageFrame,
-    ) -> Self {
+    ) -> Result<Self, ModelError> {
+        chm.validate()
+            .map_err(|reason| ModelError::InvalidInput { tree: id, reason })?;
         let envelope = HeightEnvelope::new(&chm);
-        Self {
+        Ok(Self {
             id,
             image,
             dsm,
             cube,
-            chm,
             image_frame,
+            chm,
             envelope,
-        }
+        })
+    }
+
+    /// The crown's canopy heights the tree was prepared with.
+    pub fn chm(&self) -> &HeightPatch {
+        &self.chm
     }
 }
 
@@ -244,14 +254,14 @@ impl NetworkReconstructor {
                 reason: "the crown has no height above ground".into(),
             });
         }
-        Ok(PreparedTree::new(
+        PreparedTree::new(
             t.id,
             image_data(&t.ortho, self.config.image_px),
             dsm,
             cube,
             t.chm.clone(),
             ImageFrame::centred(t.ortho_half_extent_m),
-        ))
+        )
     }
 
     /// Probabilities and colours of `queries` for trees encoded as `enc`, with their local
@@ -357,13 +367,9 @@ impl NetworkReconstructor {
     /// Every prepared tree has the DSM points and image values the network takes.
     fn check_prepared(&self, trees: &[PreparedTree]) -> Result<(), ModelError> {
         let (px, n) = (self.config.image_px, self.config.dsm_points);
-        // A valid height patch has cells, so every tree gets its queries under the surface
-        // and a tree's cloud never depends on the batch it came in.
-        for t in trees {
-            t.chm
-                .validate()
-                .map_err(|reason| ModelError::InvalidInput { tree: t.id, reason })?;
-        }
+        // Their height patches were checked by `PreparedTree::new`: each has cells, so every
+        // tree gets its queries under the surface and a tree's cloud never depends on the
+        // batch it came in.
         match trees
             .iter()
             .find(|t| t.dsm.len() != n || t.image.len() != 3 * px * px)
@@ -688,6 +694,28 @@ mod tests {
             ..InferenceParams::default()
         });
         e
+    }
+
+    #[test]
+    fn a_malformed_height_patch_is_refused_when_the_tree_is_prepared() {
+        let e = engine();
+        let good = e.prepare(&tree(7)).unwrap();
+        let mut chm = good.chm().clone();
+        chm.heights.pop();
+        let bad = PreparedTree::new(
+            7,
+            good.image.clone(),
+            good.dsm.clone(),
+            good.cube,
+            chm,
+            good.image_frame,
+        );
+        match bad {
+            Err(ModelError::InvalidInput { tree: 7, reason }) => {
+                assert!(reason.contains("holds"), "{reason}")
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     /// A weights folder's own settings are the engine's defaults for it, and its outputs'

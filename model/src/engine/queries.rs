@@ -21,18 +21,9 @@ pub struct HeightEnvelope {
 }
 
 impl HeightEnvelope {
-    /// The envelope of `patch`; one that admits nothing when the patch is malformed (its
-    /// sizes disagree), which the engine's input check refuses before it is used.
+    /// The envelope of `patch`, a valid one ([`crate::PreparedTree::new`] refuses others).
     pub fn new(patch: &HeightPatch) -> Self {
-        if patch.validate().is_err() {
-            return Self {
-                cell_m: 1.0,
-                width: 0,
-                height: 0,
-                origin: [0.0; 2],
-                top: Vec::new(),
-            };
-        }
+        debug_assert!(patch.validate().is_ok(), "{:?}", patch.validate());
         let (w, h) = (patch.width, patch.height);
         let margin = Self::margin(patch.cell_m);
         let near_crown = |col: usize, row: usize| {
@@ -298,15 +289,6 @@ mod tests {
     use super::*;
     use crate::InferenceParams;
     use rand::SeedableRng;
-
-    #[test]
-    fn a_malformed_patch_gives_an_envelope_that_admits_nothing() {
-        let mut patch = one_crown_cell();
-        patch.heights.pop();
-        let e = HeightEnvelope::new(&patch);
-        assert!(!e.admits([0.0, 0.0, 0.0]));
-        assert!(!e.meets([-10.0; 3], [10.0; 3]));
-    }
 
     #[test]
     fn the_height_envelope_admits_the_crown_under_its_surface_and_one_cell_around() {
