@@ -452,6 +452,62 @@ def test_the_label_threshold_bounds_what_a_perfect_network_scores(tiny_dataset, 
         assert m and wrong(float(m.group(1))) and float(m.group(2)) == 0.0, e.stdout
 
 
+def test_the_offsets_analysis_moves_clouds_back_towards_their_trees(tmp_path):
+    """clouds.py offsets (docs/evaluation.md, "Where the mass lies at crown scale"): on
+    lattices of truth points, clouds moved east and up come back by their own trees'
+    smoothed offsets and by their species' mean field (trees of other sizes, scaled), a tree
+    with no other of its species is not moved by the species' field, and each part option
+    moves only its part."""
+    script = ROOT / "trainer" / "scripts" / "clouds.py"
+    data, moved = tmp_path / "data", tmp_path / "moved"
+    moved.mkdir()
+    g = np.arange(-4.0, 4.01, 2.0)
+    lattice = np.stack(np.meshgrid(g, g, g + 5.0), -1).reshape(-1, 3)
+    rng = np.random.default_rng(3)
+    move = np.array([0.4, 0.0, 0.3])
+    sizes = {"00000": ("Lattice", 1.0), "00001": ("Lattice", 1.5), "00002": ("Lattice", 2.0),
+             "00003": ("Alone", 1.0)}
+
+    def write(path, pts):
+        las = laspy.LasData(laspy.LasHeader(point_format=2, version="1.2"))
+        las.header.scales, las.header.offsets = [0.001] * 3, [0.0] * 3
+        las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
+        las.write(path)
+
+    for name, (species, k) in sizes.items():
+        sample = data / "samples" / name
+        sample.mkdir(parents=True)
+        (sample / "tree.json").write_text(json.dumps({"species": species}))
+        write(sample / "gt.las", k * lattice)
+        cloud = np.repeat(k * lattice, 20, 0) + rng.normal(0, 0.03, (20 * len(lattice), 3))
+        write(moved / f"{name}.las", cloud + k * move)
+
+    def offsets(how, part="all"):
+        out = tmp_path / f"{how}-{part}"
+        r = subprocess.run([sys.executable, str(script), "offsets", str(data), str(moved), str(out), "3.0", how,
+                            part], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and re.search(r"4 clouds moved, median shift [0-9.]+ m", r.stdout), r
+        if how == "species":
+            assert "1 with no other cloud of their species" in r.stdout, r.stdout
+        return lambda name: xyz_of(laspy.read(out / f"{name}.las"))
+
+    own, species = offsets("own"), offsets("species")
+    parts = {p: offsets("own", p) for p in ("z", "xy", "upper", "lower")}
+    for name, (kind, k) in sizes.items():
+        before = xyz_of(laspy.read(moved / f"{name}.las"))
+        shift = lambda after: (after - before).mean(0)
+        assert np.abs(shift(own(name)) + k * move).max() < 0.05, (name, shift(own(name)))
+        want = np.zeros(3) if kind == "Alone" else -k * move
+        assert np.abs(shift(species(name)) - want).max() < 0.05, (name, shift(species(name)))
+        assert np.abs(shift(parts["z"](name)) - [0, 0, -k * move[2]]).max() < 0.05, name
+        assert np.abs(shift(parts["xy"](name)) - [-k * move[0], 0, 0]).max() < 0.05, name
+        low = before[:, 2] < 0.5 * (k * lattice[:, 2].max())
+        for part, still in (("upper", low), ("lower", ~low)):
+            after = parts[part](name)
+            assert np.allclose(after[still], before[still], atol=2e-3), (part, name)
+            assert np.abs(after[~still] - before[~still] + k * move).mean() < 0.05, (part, name)
+
+
 def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
     """clouds.py swap and slices, and no_shadow.py (docs/evaluation.md, "What keeps COV and
     F1 under their bars"), on clouds any method made: here the label oracle's."""

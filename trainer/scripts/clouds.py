@@ -40,13 +40,24 @@
                                         DATA's trees before the clouds', or the mean of the 15
                                         training trees nearest in what the inputs show (the
                                         crown's height profile, top, size, orthophoto colour)
+    clouds.py offsets DATA DIR OUT RADIUS_M own|species [all|z|xy|upper|lower]
+                                        each cloud moved by the offsets from its points to
+                                        their nearest truth points, smoothed over RADIUS_M
+                                        (a Gaussian over 800 anchor points): how much a
+                                        crown-scale correction of where the mass lies is
+                                        worth. own: the tree's own offsets (an oracle);
+                                        species: the mean field of the 5 other clouds of its
+                                        species nearest in height, scaled to it (the part a
+                                        species shares). z / xy: only that component; upper
+                                        / lower: only the points above / below half the
+                                        truth's height
     clouds.py oracle DATA OUT TAU [TEST_TREES [LIMIT]]
                                         what a perfect occupancy network trained at label
                                         threshold TAU would output for each test tree
 
-`widen`, `thin`, `swap`, `reshare` and `oracle` write clouds that `treeon-train eval --clouds OUT` evaluates.
+`widen`, `thin`, `swap`, `reshare`, `offsets` and `oracle` write clouds that `treeon-train eval --clouds OUT` evaluates.
 Needs numpy, laspy and scipy (tests/requirements.txt). docs/evaluation.md ("The observed
-surface", "The label threshold") uses them.
+surface", "The label threshold", "Where the mass lies at crown scale") uses them.
 """
 
 import glob
@@ -441,6 +452,65 @@ def reshare(data, d, out, how):
     print(f"{len(names)} clouds resampled; mean |predicted − true share| {np.mean(errors):.4f}")
 
 
+def smoothed(anchors, values, at, radius):
+    """`values` at `anchors` averaged at the points `at` with a Gaussian of σ = radius / 2,
+    cut at `radius`, and which points had an anchor within it (the others get zero)."""
+    import scipy.sparse as sp
+    from scipy.spatial import cKDTree
+    m = cKDTree(at).sparse_distance_matrix(cKDTree(anchors), radius, output_type="coo_matrix")
+    sigma = radius / 2
+    w = sp.coo_matrix((np.exp(-m.data ** 2 / (2 * sigma * sigma)), (m.row, m.col)),
+                      shape=(len(at), len(anchors))).tocsr()
+    total = np.asarray(w.sum(1))
+    return (w @ values) / np.maximum(total, 1e-12), total[:, 0] > 0
+
+
+def offsets(data, d, out, radius, donor, part="all"):
+    """Each cloud of `d` moved by its nearest-truth offsets smoothed over `radius` metres:
+    its own tree's, or the mean field of its species' five nearest in height (`donor`)."""
+    import json
+    from scipy.spatial import cKDTree
+    os.makedirs(out, exist_ok=True)
+    rng = np.random.default_rng(0)
+    field = {}
+    for p in clouds(d):
+        name = os.path.basename(p)[:-4]
+        las = laspy.read(p)
+        pts = xyz(las)
+        gt = xyz(laspy.read(os.path.join(data, "samples", name, "gt.las")))
+        near = gt[cKDTree(gt).query(pts)[1]] - pts
+        a = rng.choice(len(pts), min(len(pts), 800), replace=False)
+        species = json.load(open(os.path.join(data, "samples", name, "tree.json")))["species"]
+        field[name] = (pts[a], near[a], float(gt[:, 2].max()), species, las, pts)
+    moved, lonely = [], 0
+    for name, (anchors, values, top, species, las, pts) in field.items():
+        if donor == "own":
+            shift = smoothed(anchors, values, pts, radius)[0]
+        else:
+            others = sorted((m for m in field if m != name and field[m][3] == species),
+                            key=lambda m: abs(field[m][2] - top))[:5]
+            lonely += not others
+            shift, covered = np.zeros_like(pts), np.zeros(len(pts))
+            for m in others:  # the donor's field at this cloud's points in the donor's metres
+                f = field[m][2] / top
+                donated, hit = smoothed(field[m][0], field[m][1], pts * f, radius * f)
+                shift += donated / f
+                covered += hit
+            shift /= np.maximum(covered, 1)[:, None]
+        if part == "z":
+            shift[:, :2] = 0
+        elif part == "xy":
+            shift[:, 2] = 0
+        elif part in ("upper", "lower"):
+            shift[(pts[:, 2] < 0.5 * top) == (part == "upper")] = 0
+        moved.append(np.median(np.linalg.norm(shift, axis=1)))
+        q = pts + shift
+        las.x, las.y, las.z = q[:, 0], q[:, 1], q[:, 2]
+        las.write(os.path.join(out, name + ".las"))
+    print(f"{len(field)} clouds moved, median shift {np.median(moved):.3f} m"
+          + (f"; {lonely} with no other cloud of their species, not moved" if donor == "species" else ""))
+
+
 def taken(path, data=None):
     """Which test tree COV takes each cloud for (eval --csv's nearest_index); with DATA, how
     the trees taken for another differ from it in crown base and diameter (tree.json)."""
@@ -511,6 +581,10 @@ def main(argv):
         heights(argv[1], argv[2])
     elif len(argv) == 5 and argv[0] == "reshare" and argv[4] in ("truth", "species", "knn"):
         reshare(*argv[1:])
+    elif (len(argv) in (6, 7) and argv[0] == "offsets" and float(argv[4]) > 0
+          and argv[5] in ("own", "species")
+          and (argv[6:] or ["all"])[0] in ("all", "z", "xy", "upper", "lower")):
+        offsets(argv[1], argv[2], argv[3], float(argv[4]), *argv[5:])
     elif 4 <= len(argv) <= 6 and argv[0] == "oracle":
         oracle(argv[1], argv[2], float(argv[3]), *(int(a) for a in argv[4:]))
     else:

@@ -87,7 +87,7 @@ pub struct PreparedTree {
 
 impl PreparedTree {
     /// The inputs of tree `id`; a malformed height patch (see [`HeightPatch::validate`]) is
-    /// refused here, once, so every tree the engine holds has cells to ask under.
+    /// refused here, so every tree the engine holds has cells to ask under.
     pub fn new(
         id: u64,
         image: Vec<f32>,
@@ -246,7 +246,9 @@ impl NetworkReconstructor {
 
     /// The network's inputs for one tree: the crop resized to `image_px` as `[3, px, px]`
     /// in [0, 1], and `dsm_points` DSM points in their unit cube.
-    pub fn prepare(&self, t: &TreeInput) -> Result<PreparedTree, ModelError> {
+    /// `t` must have passed [`TreeInput::validate`] (the DSM points are drawn from its
+    /// height patch), as every tree of `reconstruct_timed` has.
+    fn prepare(&self, t: &TreeInput) -> Result<PreparedTree, ModelError> {
         let (dsm, cube) = t.dsm_points(self.config.dsm_points);
         if dsm.is_empty() {
             return Err(ModelError::InvalidInput {

@@ -22,6 +22,9 @@ pub struct HeightEnvelope {
 
 impl HeightEnvelope {
     /// The envelope of `patch`, a valid one ([`crate::PreparedTree::new`] refuses others).
+    ///
+    /// # Panics
+    /// On a patch whose sizes disagree ([`HeightPatch::validate`]).
     pub fn new(patch: &HeightPatch) -> Self {
         debug_assert!(patch.validate().is_ok(), "{:?}", patch.validate());
         let (w, h) = (patch.width, patch.height);
@@ -67,7 +70,7 @@ impl HeightEnvelope {
     /// Whether the box from `lo` to `hi` (local metres) holds any admitted point: a
     /// patch cell it overlaps reaches up to its bottom, and its top is not under the ground.
     pub fn meets(&self, lo: [f32; 3], hi: [f32; 3]) -> bool {
-        if self.top.is_empty() || hi[2] < -Self::margin(self.cell_m) {
+        if hi[2] < -Self::margin(self.cell_m) {
             return false;
         }
         let (w, h) = (self.width as f32, self.height as f32);
