@@ -21,7 +21,7 @@ pub use params::{BackendChoice, InferenceParams, choose_device};
 use post::finish;
 pub use post::hull_volume;
 pub use queries::DsmEnvelope;
-pub use queries::HeightEnvelope;
+use queries::HeightEnvelope;
 use queries::{CellLevel, Scored, spread_top_k};
 pub use settings::{InferenceSettings, SETTINGS_FILE, SettingsError};
 
