@@ -77,8 +77,8 @@ pub struct PreparedTree {
     /// Where the orthophoto crop lies in the frame the cube maps back to.
     pub image_frame: ImageFrame,
     /// The crown's canopy heights in metres, in that frame: the local features, the height
-    /// envelope and the observed surface come from it. Private, so the envelope built from
-    /// it cannot go stale.
+    /// envelope and the observed surface come from it. Private (nothing outside the engine
+    /// reads it), so the envelope built from it cannot go stale.
     chm: HeightPatch,
     /// The height envelope of `chm`: where the network is asked and what the cloud keeps.
     /// Built here whatever the settings: one pass over the patch's cells.
@@ -108,11 +108,6 @@ impl PreparedTree {
             chm,
             envelope,
         })
-    }
-
-    /// The crown's canopy heights the tree was prepared with.
-    pub fn chm(&self) -> &HeightPatch {
-        &self.chm
     }
 }
 
@@ -702,7 +697,7 @@ mod tests {
     fn a_malformed_height_patch_is_refused_when_the_tree_is_prepared() {
         let e = engine();
         let good = e.prepare(&tree(7)).unwrap();
-        let mut chm = good.chm().clone();
+        let mut chm = good.chm.clone();
         chm.heights.pop();
         let bad = PreparedTree::new(
             7,
