@@ -457,7 +457,7 @@ def test_the_offsets_analysis_moves_clouds_back_towards_their_trees(tmp_path):
     lattices of truth points, clouds moved east and up come back by their own trees'
     smoothed offsets and by their species' mean field (trees of other sizes, scaled), a tree
     with no other of its species is not moved by the species' field, and each part option
-    moves only its part."""
+    moves only its part (skin: what a height model sees)."""
     script = ROOT / "trainer" / "scripts" / "clouds.py"
     data, moved = tmp_path / "data", tmp_path / "moved"
     moved.mkdir()
@@ -474,12 +474,14 @@ def test_the_offsets_analysis_moves_clouds_back_towards_their_trees(tmp_path):
         las.x, las.y, las.z = pts[:, 0], pts[:, 1], pts[:, 2]
         las.write(path)
 
+    noise = {}
     for name, (species, k) in sizes.items():
         sample = data / "samples" / name
         sample.mkdir(parents=True)
         (sample / "tree.json").write_text(json.dumps({"species": species}))
         write(sample / "gt.las", k * lattice)
-        cloud = np.repeat(k * lattice, 20, 0) + rng.normal(0, 0.03, (20 * len(lattice), 3))
+        noise[name] = rng.normal(0, 0.03, (20 * len(lattice), 3))
+        cloud = np.repeat(k * lattice, 20, 0) + noise[name]
         write(moved / f"{name}.las", cloud + k * move)
 
     def offsets(how, part="all"):
@@ -492,7 +494,7 @@ def test_the_offsets_analysis_moves_clouds_back_towards_their_trees(tmp_path):
         return lambda name: xyz_of(laspy.read(out / f"{name}.las"))
 
     own, species = offsets("own"), offsets("species")
-    parts = {p: offsets("own", p) for p in ("z", "xy", "upper", "lower")}
+    parts = {p: offsets("own", p) for p in ("z", "xy", "upper", "lower", "skin", "inner")}
     for name, (kind, k) in sizes.items():
         before = xyz_of(laspy.read(moved / f"{name}.las"))
         shift = lambda after: (after - before).mean(0)
@@ -506,6 +508,16 @@ def test_the_offsets_analysis_moves_clouds_back_towards_their_trees(tmp_path):
             after = parts[part](name)
             assert np.allclose(after[still], before[still], atol=2e-3), (part, name)
             assert np.abs(after[~still] - before[~still] + k * move).mean() < 0.05, (part, name)
+        # skin: within 1 m under the truth's top in its 1 m column (the lattice's top layer,
+        # 0.3 k above it); the layers under it lie 1.7 k m deeper. Only points whose column
+        # is their lattice point's (north of it: the move is east) are checked.
+        top = np.repeat(k * lattice[:, 2], 20) == k * lattice[:, 2].max()
+        clear = noise[name][:, 1] > 1e-3
+        for part, still in (("skin", clear & ~top), ("inner", top)):
+            after = parts[part](name)
+            assert np.allclose(after[still], before[still], atol=2e-3), (part, name)
+            gone = clear & ~still
+            assert np.abs(after[gone] - before[gone] + k * move).mean() < 0.05, (part, name)
 
 
 def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):

@@ -40,7 +40,7 @@
                                         DATA's trees before the clouds', or the mean of the 15
                                         training trees nearest in what the inputs show (the
                                         crown's height profile, top, size, orthophoto colour)
-    clouds.py offsets DATA DIR OUT RADIUS_M own|species [all|z|xy|upper|lower]
+    clouds.py offsets DATA DIR OUT RADIUS_M own|species [all|z|xy|upper|lower|skin|inner]
                                         each cloud moved by the offsets from its points to
                                         their nearest truth points, smoothed over RADIUS_M
                                         (a Gaussian over 800 anchor points): how much a
@@ -50,7 +50,9 @@
                                         species nearest in height, scaled to it (the part a
                                         species shares). z / xy: only that component; upper
                                         / lower: only the points above / below half the
-                                        truth's height
+                                        truth's height; skin / inner: only the points
+                                        within / deeper than 1 m under the truth's top in
+                                        their 1 m column (the part a height model sees)
     clouds.py oracle DATA OUT TAU [TEST_TREES [LIMIT]]
                                         what a perfect occupancy network trained at label
                                         threshold TAU would output for each test tree
@@ -465,6 +467,17 @@ def smoothed(anchors, values, at, radius):
     return (w @ values) / np.maximum(total, 1e-12), total[:, 0] > 0
 
 
+def skin(gt, pts, cell=1.0, depth=1.0):
+    """Which of `pts` lie within `depth` metres under the highest truth point of their
+    `cell`-metre column, or in a column the truth leaves empty: what a height model of the
+    truth would see."""
+    key = lambda p: [tuple(c) for c in np.floor(p[:, :2] / cell).astype(np.int64)]
+    top = {}
+    for k, z in zip(key(gt), gt[:, 2]):
+        top[k] = max(top.get(k, -np.inf), z)
+    return np.array([z >= top.get(k, -np.inf) - depth for k, z in zip(key(pts), pts[:, 2])])
+
+
 def offsets(data, d, out, radius, donor, part="all"):
     """Each cloud of `d` moved by its nearest-truth offsets smoothed over `radius` metres:
     its own tree's, or the mean field of its species' five nearest in height (`donor`)."""
@@ -481,9 +494,9 @@ def offsets(data, d, out, radius, donor, part="all"):
         near = gt[cKDTree(gt).query(pts)[1]] - pts
         a = rng.choice(len(pts), min(len(pts), 800), replace=False)
         species = json.load(open(os.path.join(data, "samples", name, "tree.json")))["species"]
-        field[name] = (pts[a], near[a], float(gt[:, 2].max()), species, las, pts)
-    moved, lonely = [], 0
-    for name, (anchors, values, top, species, las, pts) in field.items():
+        field[name] = (pts[a], near[a], float(gt[:, 2].max()), species, las, pts, skin(gt, pts))
+    moved, lonely, shares = [], 0, []
+    for name, (anchors, values, top, species, las, pts, in_skin) in field.items():
         if donor == "own":
             shift = smoothed(anchors, values, pts, radius)[0]
         else:
@@ -502,13 +515,20 @@ def offsets(data, d, out, radius, donor, part="all"):
         elif part == "xy":
             shift[:, 2] = 0
         elif part in ("upper", "lower"):
-            shift[(pts[:, 2] < 0.5 * top) == (part == "upper")] = 0
+            outside = (pts[:, 2] < 0.5 * top) == (part == "upper")
+            shift[outside] = 0
+            shares.append(1 - outside.mean())
+        elif part in ("skin", "inner"):
+            outside = in_skin != (part == "skin")
+            shift[outside] = 0
+            shares.append(1 - outside.mean())
         moved.append(np.median(np.linalg.norm(shift, axis=1)))
         q = pts + shift
         las.x, las.y, las.z = q[:, 0], q[:, 1], q[:, 2]
         las.write(os.path.join(out, name + ".las"))
     print(f"{len(field)} clouds moved, median shift {np.median(moved):.3f} m"
-          + (f"; {lonely} with no other cloud of their species, not moved" if donor == "species" else ""))
+          + (f"; {lonely} with no other cloud of their species, not moved" if donor == "species" else "")
+          + (f"; {100 * np.median(shares):.1f} % of a cloud's points in the part (median)" if shares else ""))
 
 
 def taken(path, data=None):
@@ -583,7 +603,7 @@ def main(argv):
         reshare(*argv[1:])
     elif (len(argv) in (6, 7) and argv[0] == "offsets" and float(argv[4]) > 0
           and argv[5] in ("own", "species")
-          and (argv[6:] or ["all"])[0] in ("all", "z", "xy", "upper", "lower")):
+          and (argv[6:] or ["all"])[0] in ("all", "z", "xy", "upper", "lower", "skin", "inner")):
         offsets(argv[1], argv[2], argv[3], float(argv[4]), *argv[5:])
     elif 4 <= len(argv) <= 6 and argv[0] == "oracle":
         oracle(argv[1], argv[2], float(argv[3]), *(int(a) for a in argv[4:]))
