@@ -9,6 +9,7 @@ mod params;
 mod post;
 mod queries;
 mod settings;
+mod symmetry;
 
 use std::time::Instant;
 
@@ -24,6 +25,7 @@ pub use queries::DsmEnvelope;
 use queries::HeightEnvelope;
 use queries::{CellLevel, Scored, spread_top_k};
 pub use settings::{InferenceSettings, SETTINGS_FILE, SettingsError};
+use symmetry::{SYMMETRIES, Symmetry};
 
 use crate::local::{ImageFrame, LocalBatch, LocalGeometry, TAPS};
 use crate::network::{Encoded, LoadedWeights, LocalInputs, ModelConfig, Network, WeightsError};
@@ -344,7 +346,7 @@ impl NetworkReconstructor {
             .iter()
             .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
             .collect();
-        let (pools, asked) = self.query_passes(trees, &mut rngs);
+        let (pools, asked) = self.query_passes(trees, &mut rngs)?;
         timings.queries += asked;
         let network_done = Instant::now();
         timings.network_s += (network_done - start).as_secs_f64();
@@ -392,30 +394,14 @@ impl NetworkReconstructor {
         &self,
         trees: &[PreparedTree],
         rngs: &mut [ChaCha8Rng],
-    ) -> (Vec<Vec<Scored>>, usize) {
+    ) -> Result<(Vec<Vec<Scored>>, usize), ModelError> {
         let p = &self.params;
-        let (px, n) = (self.config.image_px, self.config.dsm_points);
-        let flat: Vec<f32> = trees
+        // One view per symmetry averaged over: the encoders run once per tree and view;
+        // every decoder pass shares the latents.
+        let views: Vec<View> = SYMMETRIES[..p.symmetries.clamp(1, SYMMETRIES.len())]
             .iter()
-            .flat_map(|d| d.dsm.iter().flatten().copied())
-            .collect();
-        let dsm_t =
-            Tensor::<3>::from_data(TensorData::new(flat, [trees.len(), n, 3]), &self.device);
-        let data: Vec<f32> = trees.iter().flat_map(|t| t.image.iter().copied()).collect();
-        let image = Tensor::<4>::from_data(
-            TensorData::new(data, [trees.len(), 3, px, px]),
-            &self.device,
-        );
-        // The encoders run once per tree; every decoder pass shares the latent.
-        let enc = self.network.encode_all(image, dsm_t);
-        let local: Vec<LocalGeometry> = if self.network.is_local() {
-            trees
-                .iter()
-                .map(|t| LocalGeometry::new(&t.chm, t.cube, t.image_frame))
-                .collect()
-        } else {
-            Vec::new()
-        };
+            .map(|s| self.view(trees, *s))
+            .collect::<Result<_, _>>()?;
         // Cells the height envelope would empty anyway are not asked.
         let envelopes: Vec<Option<&HeightEnvelope>> = trees
             .iter()
@@ -462,7 +448,7 @@ impl NetworkReconstructor {
                 .zip(rngs.iter_mut())
                 .map(|(c, rng)| level.jittered(c, rng))
                 .collect();
-            asked += self.decode_into(&enc, queries, &local, &mut pools);
+            asked += self.decode_into(&views, queries, &mut pools);
         }
         if let Some((n, depth_m)) = p.surface_queries.filter(|(n, _)| *n > 0) {
             let queries: Vec<Vec<[f32; 3]>> = trees
@@ -472,9 +458,9 @@ impl NetworkReconstructor {
                 .collect();
             // check_prepared let only patches with cells through: n queries each.
             debug_assert!(queries.iter().all(|q| q.len() == n));
-            asked += self.decode_into(&enc, queries, &local, &mut pools);
+            asked += self.decode_into(&views, queries, &mut pools);
         }
-        (pools, asked)
+        Ok((pools, asked))
     }
 
     /// The network's answers to `queries`, appended to each tree's pool. Trees with fewer
@@ -483,9 +469,8 @@ impl NetworkReconstructor {
     /// included.
     fn decode_into(
         &self,
-        enc: &Encoded,
+        views: &[View],
         queries: Vec<Vec<[f32; 3]>>,
-        local: &[LocalGeometry],
         pools: &mut [Vec<Scored>],
     ) -> usize {
         let most = queries.iter().map(Vec::len).max().unwrap_or(0);
@@ -502,13 +487,89 @@ impl NetworkReconstructor {
                     .collect()
             })
             .collect();
-        let (prob, col) = self.decode(enc, &padded, local);
+        let (mut prob, mut col) = (Vec::new(), Vec::new());
+        for view in views {
+            let turned: Vec<Vec<[f32; 3]>> = if view.symmetry.is_identity() {
+                padded.clone()
+            } else {
+                padded
+                    .iter()
+                    .map(|q| q.iter().map(|q| view.symmetry.unit(*q)).collect())
+                    .collect()
+            };
+            let (pr, c) = self.decode(&view.encoded, &turned, &view.local);
+            if prob.is_empty() {
+                (prob, col) = (pr, c);
+                continue;
+            }
+            for (acc, v) in prob.iter_mut().zip(pr) {
+                acc.iter_mut().zip(v).for_each(|(a, v)| *a += v);
+            }
+            for (acc, v) in col.iter_mut().zip(c) {
+                acc.iter_mut()
+                    .zip(v)
+                    .for_each(|(a, v)| (0..3).for_each(|i| a[i] += v[i]));
+            }
+        }
+        let k = views.len() as f32;
+        if k > 1.0 {
+            prob.iter_mut().flatten().for_each(|p| *p /= k);
+            col.iter_mut().flatten().flatten().for_each(|c| *c /= k);
+        }
+        let asked = most * pools.len() * views.len();
         // Each tree's own queries come first: zip stops at them.
         for (((pool, q), pr), c) in pools.iter_mut().zip(queries).zip(prob).zip(col) {
             pool.extend(q.into_iter().zip(pr).zip(c).map(|((q, pr), c)| (pr, q, c)));
         }
-        most * pools.len()
+        asked
     }
+
+    /// The trees turned by `symmetry`, encoded, with their local geometry.
+    fn view(&self, trees: &[PreparedTree], symmetry: Symmetry) -> Result<View, ModelError> {
+        let (px, n) = (self.config.image_px, self.config.dsm_points);
+        let turned: Vec<PreparedTree>;
+        let trees = if symmetry.is_identity() {
+            trees
+        } else {
+            turned = trees
+                .iter()
+                .map(|t| symmetry.view(t, px))
+                .collect::<Result<_, _>>()?;
+            &turned
+        };
+        let flat: Vec<f32> = trees
+            .iter()
+            .flat_map(|d| d.dsm.iter().flatten().copied())
+            .collect();
+        let dsm_t =
+            Tensor::<3>::from_data(TensorData::new(flat, [trees.len(), n, 3]), &self.device);
+        let data: Vec<f32> = trees.iter().flat_map(|t| t.image.iter().copied()).collect();
+        let image = Tensor::<4>::from_data(
+            TensorData::new(data, [trees.len(), 3, px, px]),
+            &self.device,
+        );
+        let local = if self.network.is_local() {
+            trees
+                .iter()
+                .map(|t| LocalGeometry::new(&t.chm, t.cube, t.image_frame))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        Ok(View {
+            symmetry,
+            encoded: self.network.encode_all(image, dsm_t),
+            local,
+        })
+    }
+}
+
+/// The trees under one symmetry: the encoders' output and the local geometry the decoder
+/// reads, queries turned by `symmetry` before they are asked.
+struct View {
+    symmetry: Symmetry,
+    encoded: Encoded,
+    local: Vec<LocalGeometry>,
 }
 
 /// One tree's cloud from its scored queries (`image_px`: the crop's side): the envelopes,
@@ -969,6 +1030,7 @@ mod tests {
         let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
         let pool = e
             .query_passes(std::slice::from_ref(&t), &mut rngs)
+            .unwrap()
             .0
             .remove(0);
         assert_eq!(pool.len(), e.params.query_count());
@@ -990,6 +1052,7 @@ mod tests {
         let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
         let pool = e
             .query_passes(std::slice::from_ref(&t), &mut rngs)
+            .unwrap()
             .0
             .remove(0);
         assert_eq!(pool.len(), e.params.query_count());
@@ -1008,7 +1071,7 @@ mod tests {
             let mut rngs: Vec<_> = (0..trees.len())
                 .map(|i| ChaCha8Rng::seed_from_u64(i as u64))
                 .collect();
-            e.query_passes(trees, &mut rngs)
+            e.query_passes(trees, &mut rngs).unwrap()
         };
         let (pools, answered) = asked(&e, std::slice::from_ref(&t));
         let coarse = CellLevel::grid(e.params.coarse_side());
@@ -1043,5 +1106,35 @@ mod tests {
         e.params.batch = 2;
         let b = e.reconstruct(&[tree(8), tree(7)]).unwrap();
         assert_eq!(a[0].positions, b[1].positions);
+    }
+
+    /// Averaged over views, the network answers every query once per view, and the cloud
+    /// is as valid and as deterministic as with one view.
+    #[test]
+    fn views_turned_and_mirrored_are_averaged() {
+        let mut e = engine();
+        // Every pass at its nominal count: the coarse grid's queries come first.
+        e.params.envelope_queries = false;
+        let coarse = e.params.coarse_side().pow(3);
+        let t = e.prepare(&tree(3)).unwrap();
+        let answered = |e: &NetworkReconstructor| {
+            let mut rngs = vec![ChaCha8Rng::seed_from_u64(3)];
+            e.query_passes(std::slice::from_ref(&t), &mut rngs).unwrap()
+        };
+        let (one, asked_one) = answered(&e);
+        e.params.symmetries = 4;
+        let (four, asked_four) = answered(&e);
+        assert_eq!(asked_four, 4 * asked_one);
+        // The same coarse queries (the same cells and jitter), other answers; the
+        // refinements follow the averaged answers.
+        assert_eq!(one[0].len(), four[0].len());
+        let (a, b) = (&one[0][..coarse], &four[0][..coarse]);
+        assert!(a.iter().zip(b).all(|(a, b)| a.1 == b.1));
+        assert!(a.iter().zip(b).any(|(a, b)| a.0 != b.0));
+        assert!(four[0].iter().all(|(p, _, _)| (0.0..=1.0).contains(p)));
+        let a = e.reconstruct(&[tree(3)]).unwrap();
+        let b = e.reconstruct(&[tree(3)]).unwrap();
+        assert_eq!(a[0].positions, b[0].positions);
+        assert!(!a[0].positions.is_empty());
     }
 }

@@ -86,6 +86,11 @@ pub struct InferenceParams {
     /// default, better on every metric of the tuning set) instead of to the queries before
     /// top-K (K points from inside it).
     pub envelope_after_top_k: bool,
+    /// Views of each tree the network's answers are averaged over (1–8): the tree as it
+    /// is, then turned half and quarter turns and mirrored about the vertical through its
+    /// crop's centre (test-time augmentation). Each view costs one more pass of the
+    /// encoders and of every decoder query.
+    pub symmetries: usize,
     /// Match the cloud's top-view colour to the orthophoto's crown pixels (per-channel
     /// gains, see `post::match_colours`).
     pub colour_match: bool,
@@ -113,6 +118,7 @@ impl Default for InferenceParams {
             height_envelope: true,
             envelope_queries: true,
             envelope_after_top_k: true,
+            symmetries: 1,
             colour_match: true,
         }
     }

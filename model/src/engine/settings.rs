@@ -37,6 +37,9 @@ pub struct InferenceSettings {
     /// true/false: [`InferenceParams::envelope_queries`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub envelope_queries: Option<bool>,
+    /// 1 to 8: [`InferenceParams::symmetries`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub symmetries: Option<usize>,
 }
 
 /// A setting that is not in its form.
@@ -161,6 +164,12 @@ impl InferenceSettings {
         if let Some(on) = self.envelope_queries {
             p.envelope_queries = on;
         }
+        if let Some(n) = self.symmetries {
+            if !(1..=MAX_SYMMETRIES).contains(&n) {
+                return Err(error("symmetries", SYMMETRIES_FORM));
+            }
+            p.symmetries = n;
+        }
         Ok(p)
     }
 }
@@ -180,6 +189,9 @@ const MAX_SPREAD_CELLS: f32 = 65_536.0;
 const CROWN_COVER_FORM: &str = "TARGET,LOWEST with both in [0, 1], or 0 (off)";
 const SURFACE_QUERIES_FORM: &str =
     "N,DEPTH_M with N a whole number from 1 to 1000000 and DEPTH_M ≥ 0 metres, or 0 (none)";
+const SYMMETRIES_FORM: &str = "a whole number from 1 to 8";
+/// The symmetries of the square.
+const MAX_SYMMETRIES: usize = 8;
 /// At most this many queries under the surface per tree (exact in f32, far past any use).
 const MAX_SURFACE_QUERIES: f32 = 1_000_000.0;
 
@@ -286,6 +298,20 @@ mod tests {
                     ..Default::default()
                 },
                 "surface_queries",
+            ),
+            (
+                InferenceSettings {
+                    symmetries: Some(0),
+                    ..Default::default()
+                },
+                "symmetries",
+            ),
+            (
+                InferenceSettings {
+                    symmetries: Some(9),
+                    ..Default::default()
+                },
+                "symmetries",
             ),
         ] {
             assert_eq!(bad.apply(&d).unwrap_err().setting, setting);

@@ -106,6 +106,11 @@ pub struct EvalArgs {
     /// (true/false) [default: the weights folder's inference.json, else the engine's].
     #[arg(long)]
     pub envelope_queries: Option<bool>,
+    /// Average the network's answers over this many views of each tree, turned and
+    /// mirrored about the vertical (1–8; 1: the tree as it is) [default: the weights
+    /// folder's inference.json, else the engine's].
+    #[arg(long)]
+    pub symmetries: Option<usize>,
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
@@ -146,6 +151,7 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
         crown_cover: args.crown_cover.clone(),
         surface_queries: args.surface_queries.clone(),
         envelope_queries: args.envelope_queries,
+        symmetries: args.symmetries,
     };
     // Checked here, before any tree is evaluated; applied over the weights' own settings.
     settings

@@ -48,6 +48,11 @@ pub struct BenchModelArgs {
     /// engine's], to time what it saves.
     #[arg(long)]
     pub envelope_queries: Option<bool>,
+    /// Average the network's answers over this many views of each tree, turned and
+    /// mirrored about the vertical (1–8; 1: the tree as it is) [default: the weights
+    /// folder's inference.json, else the engine's].
+    #[arg(long)]
+    pub symmetries: Option<usize>,
 }
 
 /// One measured row.
@@ -142,6 +147,7 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
                 crown_cover: args.crown_cover.clone(),
                 surface_queries: args.surface_queries.clone(),
                 envelope_queries: args.envelope_queries,
+                symmetries: args.symmetries,
                 ..Default::default()
             };
             let params = flags

@@ -53,6 +53,11 @@ pub struct QualityArgs {
     /// the engine's].
     #[arg(long)]
     pub envelope_queries: Option<bool>,
+    /// Average the network's answers over this many views of each tree, turned and
+    /// mirrored about the vertical (1–8; 1: the tree as it is) [default: the weights
+    /// folder's inference.json, else the engine's].
+    #[arg(long)]
+    pub symmetries: Option<usize>,
     /// Every segmented tree, or only the isolated ones.
     #[arg(long, value_enum, default_value = "all")]
     pub trees: Selection,
@@ -113,6 +118,7 @@ fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
                 crown_cover: args.crown_cover.clone(),
                 surface_queries: args.surface_queries.clone(),
                 envelope_queries: args.envelope_queries,
+                symmetries: args.symmetries,
                 ..Default::default()
             };
             let mut params = flags
