@@ -122,6 +122,11 @@ pub struct FitOptions {
     /// before this option read as off.
     #[serde(default)]
     pub augment: bool,
+    /// Soft occupancy labels 2^−(d/τ)² of the distance d to the nearest ground-truth point
+    /// (1 on it, ½ at τ) in place of 1 within τ, so that the probabilities rank queries by
+    /// how near the truth they lie. Checkpoints from before this option read as off.
+    #[serde(default)]
+    pub soft_labels: bool,
 }
 
 impl Default for FitOptions {
@@ -151,6 +156,7 @@ impl Default for FitOptions {
             init: None,
             perceptual: PerceptualChoice::Substitute,
             augment: false,
+            soft_labels: false,
         }
     }
 }
@@ -257,7 +263,13 @@ pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) 
             };
             let (d2, i) = t.nearest(&pt);
             queries.extend(pt);
-            labels.push(if d2 < tau2 { 1.0f32 } else { 0.0 });
+            labels.push(if o.soft_labels {
+                (-(d2 / tau2) * std::f32::consts::LN_2).exp()
+            } else if d2 < tau2 {
+                1.0
+            } else {
+                0.0
+            });
             colours.extend(t.gt_rgb[i]);
         }
         let cube = r.dsm_unit_cube;

@@ -144,6 +144,10 @@ pub struct FitArgs {
     /// temperature, saturation, gamma, noise).
     #[arg(long)]
     augment: bool,
+    /// Soft occupancy labels: 2^−(d/τ)² of the distance to the nearest ground-truth point
+    /// (½ at τ) in place of 1 within τ.
+    #[arg(long)]
+    soft_labels: bool,
     /// Also keep each epoch's weights, in OUT/epochs/NNN (config.json + model.safetensors),
     /// to choose an epoch by another measure than the validation loss (real imagery:
     /// `make real-epochs`).
@@ -325,6 +329,7 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
         terms,
         seed: a.seed,
         augment: a.augment,
+        soft_labels: a.soft_labels,
         perceptual: match &a.lpips {
             None => PerceptualChoice::Substitute,
             Some(p) => PerceptualChoice::Lpips(treeon_trainer::lpips::LpipsFile::new(p)?),
