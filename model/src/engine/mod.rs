@@ -465,8 +465,8 @@ impl NetworkReconstructor {
 
     /// The network's answers to `queries`, appended to each tree's pool. Trees with fewer
     /// queries than the batch's most are padded with copies of their first query (or the
-    /// cube's centre), whose answers are dropped. Returns the queries answered, padding
-    /// included.
+    /// cube's centre), whose answers are dropped. Each query is asked in every view and
+    /// its answers averaged. Returns the queries answered, padding included, once per view.
     fn decode_into(
         &self,
         views: &[View],
@@ -489,15 +489,17 @@ impl NetworkReconstructor {
             .collect();
         let (mut prob, mut col) = (Vec::new(), Vec::new());
         for view in views {
-            let turned: Vec<Vec<[f32; 3]>> = if view.symmetry.is_identity() {
-                padded.clone()
+            let turned: Vec<Vec<[f32; 3]>>;
+            let in_view: &[Vec<[f32; 3]>] = if view.symmetry.is_identity() {
+                &padded
             } else {
-                padded
+                turned = padded
                     .iter()
                     .map(|q| q.iter().map(|q| view.symmetry.unit(*q)).collect())
-                    .collect()
+                    .collect();
+                &turned
             };
-            let (pr, c) = self.decode(&view.encoded, &turned, &view.local);
+            let (pr, c) = self.decode(&view.encoded, in_view, &view.local);
             if prob.is_empty() {
                 (prob, col) = (pr, c);
                 continue;
