@@ -52,7 +52,9 @@
                                         / lower: only the points above / below half the
                                         truth's height; skin / inner: only the points
                                         within / deeper than 1 m under the truth's top in
-                                        their 1 m column (the part a height model sees)
+                                        their 1 m column (the part a height model sees;
+                                        points above the top or in a column without truth
+                                        count as skin)
     clouds.py oracle DATA OUT TAU [TEST_TREES [LIMIT]]
                                         what a perfect occupancy network trained at label
                                         threshold TAU would output for each test tree
@@ -494,7 +496,8 @@ def offsets(data, d, out, radius, donor, part="all"):
         near = gt[cKDTree(gt).query(pts)[1]] - pts
         a = rng.choice(len(pts), min(len(pts), 800), replace=False)
         species = json.load(open(os.path.join(data, "samples", name, "tree.json")))["species"]
-        field[name] = (pts[a], near[a], float(gt[:, 2].max()), species, las, pts, skin(gt, pts))
+        in_skin = skin(gt, pts) if part in ("skin", "inner") else None
+        field[name] = (pts[a], near[a], float(gt[:, 2].max()), species, las, pts, in_skin)
     moved, lonely, shares = [], 0, []
     for name, (anchors, values, top, species, las, pts, in_skin) in field.items():
         if donor == "own":

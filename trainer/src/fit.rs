@@ -124,7 +124,9 @@ pub struct FitOptions {
     pub augment: bool,
     /// Soft occupancy labels 2^−(d/τ)² of the distance d to the nearest ground-truth point
     /// (1 on it, ½ at τ) in place of 1 within τ, so that the probabilities rank queries by
-    /// how near the truth they lie. Checkpoints from before this option read as off.
+    /// how near the truth they lie. The colour loss, masked by the labels, then weights each
+    /// query by its label; validation losses are not comparable with binary labels' (BCE
+    /// against soft targets cannot reach 0). Checkpoints from before this option read as off.
     #[serde(default)]
     pub soft_labels: bool,
 }

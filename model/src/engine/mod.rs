@@ -146,7 +146,7 @@ pub struct InferenceTimings {
     /// Hull, top-K, back to metres, densification, colours and normals.
     pub post_s: f64,
     pub trees: usize,
-    /// Queries the network answered (padding included), over all trees.
+    /// Queries the network answered (padding included), over all trees, once per view.
     pub queries: usize,
 }
 
@@ -386,7 +386,7 @@ impl NetworkReconstructor {
         }
     }
 
-    /// The network's answers for every tree: the encoders once, then the decoder on the
+    /// The network's answers for every tree: the encoders once per view, then the decoder on the
     /// whole coarse grid, on each refinement, which splits the most probable cells of the
     /// pass before, and under the measured surface. Returns every query with its
     /// probability and colour, per tree, and how many queries the network answered.

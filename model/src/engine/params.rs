@@ -86,10 +86,11 @@ pub struct InferenceParams {
     /// default, better on every metric of the tuning set) instead of to the queries before
     /// top-K (K points from inside it).
     pub envelope_after_top_k: bool,
-    /// Views of each tree the network's answers are averaged over (1–8): the tree as it
-    /// is, then turned half and quarter turns and mirrored about the vertical through its
-    /// crop's centre (test-time augmentation). Each view costs one more pass of the
-    /// encoders and of every decoder query.
+    /// Views of each tree the network's answers are averaged over (1, 2, 4 or 8: groups
+    /// of views, so that the average does not depend on how the tree is turned): the tree
+    /// as it is, then turned a half and a quarter turn each way, then mirrored about the
+    /// vertical through its crop's centre (test-time augmentation). Each view costs one
+    /// more pass of the encoders and of every decoder query. Default 1 (docs/model.md).
     pub symmetries: usize,
     /// Match the cloud's top-view colour to the orthophoto's crown pixels (per-channel
     /// gains, see `post::match_colours`).

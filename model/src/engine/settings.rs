@@ -37,7 +37,7 @@ pub struct InferenceSettings {
     /// true/false: [`InferenceParams::envelope_queries`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub envelope_queries: Option<bool>,
-    /// 1 to 8: [`InferenceParams::symmetries`].
+    /// 1, 2, 4 or 8: [`InferenceParams::symmetries`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub symmetries: Option<usize>,
 }
@@ -165,7 +165,7 @@ impl InferenceSettings {
             p.envelope_queries = on;
         }
         if let Some(n) = self.symmetries {
-            if !(1..=MAX_SYMMETRIES).contains(&n) {
+            if !VIEW_COUNTS.contains(&n) {
                 return Err(error("symmetries", SYMMETRIES_FORM));
             }
             p.symmetries = n;
@@ -189,9 +189,11 @@ const MAX_SPREAD_CELLS: f32 = 65_536.0;
 const CROWN_COVER_FORM: &str = "TARGET,LOWEST with both in [0, 1], or 0 (off)";
 const SURFACE_QUERIES_FORM: &str =
     "N,DEPTH_M with N a whole number from 1 to 1000000 and DEPTH_M ≥ 0 metres, or 0 (none)";
-const SYMMETRIES_FORM: &str = "a whole number from 1 to 8";
-/// The symmetries of the square.
-const MAX_SYMMETRIES: usize = 8;
+const SYMMETRIES_FORM: &str = "1, 2, 4 or 8";
+/// The view counts whose views form a group (the identity; with the half turn; with the
+/// quarter turns; with the mirrors too), so that the average does not depend on how the
+/// tree itself is turned.
+const VIEW_COUNTS: [usize; 4] = [1, 2, 4, 8];
 /// At most this many queries under the surface per tree (exact in f32, far past any use).
 const MAX_SURFACE_QUERIES: f32 = 1_000_000.0;
 
@@ -262,6 +264,11 @@ mod tests {
             ..p
         };
         assert_eq!(untouched, d);
+        let four = InferenceSettings {
+            symmetries: Some(4),
+            ..Default::default()
+        };
+        assert_eq!(four.apply(&d).unwrap().symmetries, 4);
         assert_eq!(InferenceSettings::default().apply(&d).unwrap(), d);
         for (bad, setting) in [
             (
@@ -308,7 +315,7 @@ mod tests {
             ),
             (
                 InferenceSettings {
-                    symmetries: Some(9),
+                    symmetries: Some(3),
                     ..Default::default()
                 },
                 "symmetries",

@@ -1,8 +1,9 @@
 //! Views of a tree under the symmetries of the square: quarter turns and mirrors about the
-//! vertical through the crop's centre. The generator's trees and suns have no preferred
-//! direction, so the network's answer at a point should not depend on how the tree is
-//! turned; averaging its answers over several turned views of the same inputs
-//! (test-time augmentation) removes the part that does.
+//! vertical through the crop's centre. The generator's trees, and the suns of its training
+//! samples, have no preferred direction, so the network's answer at a point should not
+//! depend on how the tree is turned; averaging its answers over several turned views of the
+//! same inputs (test-time augmentation) removes the part that does. (A region's or a real
+//! survey's sun has one direction: weights trained on those would see its shadows turned.)
 
 use crate::local::ImageFrame;
 use crate::{HeightPatch, ModelError, UnitCube};
@@ -98,15 +99,17 @@ impl Symmetry {
             heights: vec![0.0; width * height],
             crown: vec![false; width * height],
         };
+        // Cell centres map onto cell centres: in doubled cell units about the patch's
+        // centre the map is exact in integers, whatever the pivot (it only moves the origin).
         let back = self.inverse();
-        for row in 0..height {
-            for col in 0..width {
-                let c = out.cell_centre(col, row);
-                let [x, y] = back.apply(c[0] - pivot[0], c[1] - pivot[1]);
-                let (x, y) = (x + pivot[0], y + pivot[1]);
-                let oc = ((x - p.origin[0]) / p.cell_m - 0.5).round() as usize;
-                let or = ((p.origin[1] - y) / p.cell_m - 0.5).round() as usize;
-                let (from, to) = (or * p.width + oc, row * width + col);
+        let (w0, h0) = (p.width as i64, p.height as i64);
+        let (w1, h1) = (width as i64, height as i64);
+        for row in 0..h1 {
+            for col in 0..w1 {
+                let [u, v] = back.apply(2 * col + 1 - w1, h1 - 2 * row - 1);
+                let (oc, or) = ((u + w0 - 1) / 2, (h0 - 1 - v) / 2);
+                let from = (or * w0 + oc) as usize;
+                let to = (row * w1 + col) as usize;
                 out.heights[to] = p.heights[from];
                 out.crown[to] = p.crown[from];
             }
@@ -202,8 +205,13 @@ mod tests {
             centre: [0.3, -0.4, 2.0],
             scale: 6.0,
         };
-        let frame = ImageFrame::centred(4.0);
-        let px = 8;
+        // A crop not centred on the patch's frame: the pivot is (1, 1).
+        let frame = ImageFrame {
+            west: -3.0,
+            north: 5.0,
+            side_m: 8.0,
+        };
+        let px = 7;
         let image: Vec<f32> = (0..3 * px * px).map(|i| i as f32).collect();
         let tree = PreparedTree::new(7, image, vec![[0.1, 0.9, 0.3]], cube, p, frame).unwrap();
         let g = LocalGeometry::new(&tree.chm, tree.cube, tree.image_frame);
@@ -218,7 +226,7 @@ mod tests {
                         "{s:?} {q:?}: {a:?} against {b:?}"
                     );
                 }
-                // Nearest-pixel value of the image under the query, in both views.
+                // The bilinear value of the image under the query, in both views.
                 let (ia, wa) = g.taps(q, px);
                 let (ib, wb) = gv.taps(s.unit(q), px);
                 let val = |img: &[f32], i: [i64; 4], w: [f32; 4]| -> f32 {

@@ -54,7 +54,7 @@ pub struct QualityArgs {
     #[arg(long)]
     pub envelope_queries: Option<bool>,
     /// Average the network's answers over this many views of each tree, turned and
-    /// mirrored about the vertical (1–8; 1: the tree as it is) [default: the weights
+    /// mirrored about the vertical (1, 2, 4 or 8; 1: the tree as it is) [default: the weights
     /// folder's inference.json, else the engine's].
     #[arg(long)]
     pub symmetries: Option<usize>,
