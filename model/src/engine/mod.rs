@@ -25,7 +25,7 @@ pub use queries::DsmEnvelope;
 use queries::HeightEnvelope;
 use queries::{CellLevel, Scored, spread_top_k};
 pub use settings::{InferenceSettings, SETTINGS_FILE, SettingsError};
-use symmetry::{SYMMETRIES, Symmetry};
+use symmetry::{SYMMETRIES, Symmetry, Turned};
 
 use crate::local::{ImageFrame, LocalBatch, LocalGeometry, TAPS};
 use crate::network::{Encoded, LoadedWeights, LocalInputs, ModelConfig, Network, WeightsError};
@@ -346,7 +346,7 @@ impl NetworkReconstructor {
             .iter()
             .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
             .collect();
-        let (pools, asked) = self.query_passes(trees, &mut rngs)?;
+        let (pools, asked) = self.query_passes(trees, &mut rngs);
         timings.queries += asked;
         let network_done = Instant::now();
         timings.network_s += (network_done - start).as_secs_f64();
@@ -394,14 +394,14 @@ impl NetworkReconstructor {
         &self,
         trees: &[PreparedTree],
         rngs: &mut [ChaCha8Rng],
-    ) -> Result<(Vec<Vec<Scored>>, usize), ModelError> {
+    ) -> (Vec<Vec<Scored>>, usize) {
         let p = &self.params;
         // One view per symmetry averaged over: the encoders run once per tree and view;
         // every decoder pass shares the latents.
         let views: Vec<View> = SYMMETRIES[..p.symmetries.clamp(1, SYMMETRIES.len())]
             .iter()
             .map(|s| self.view(trees, *s))
-            .collect::<Result<_, _>>()?;
+            .collect();
         // Cells the height envelope would empty anyway are not asked.
         let envelopes: Vec<Option<&HeightEnvelope>> = trees
             .iter()
@@ -460,7 +460,7 @@ impl NetworkReconstructor {
             debug_assert!(queries.iter().all(|q| q.len() == n));
             asked += self.decode_into(&views, queries, &mut pools);
         }
-        Ok((pools, asked))
+        (pools, asked)
     }
 
     /// The network's answers to `queries`, appended to each tree's pool. Trees with fewer
@@ -527,42 +527,37 @@ impl NetworkReconstructor {
     }
 
     /// The trees turned by `symmetry`, encoded, with their local geometry.
-    fn view(&self, trees: &[PreparedTree], symmetry: Symmetry) -> Result<View, ModelError> {
+    fn view(&self, trees: &[PreparedTree], symmetry: Symmetry) -> View {
         let (px, n) = (self.config.image_px, self.config.dsm_points);
-        let turned: Vec<PreparedTree>;
-        let trees = if symmetry.is_identity() {
-            trees
-        } else {
-            turned = trees
-                .iter()
-                .map(|t| symmetry.view(t, px))
-                .collect::<Result<_, _>>()?;
-            &turned
-        };
-        let flat: Vec<f32> = trees
+        let inputs: Vec<Turned> = trees.iter().map(|t| symmetry.turn(t, px)).collect();
+        let flat: Vec<f32> = inputs
             .iter()
-            .flat_map(|d| d.dsm.iter().flatten().copied())
+            .flat_map(|v| v.dsm.iter().flatten().copied())
             .collect();
         let dsm_t =
             Tensor::<3>::from_data(TensorData::new(flat, [trees.len(), n, 3]), &self.device);
-        let data: Vec<f32> = trees.iter().flat_map(|t| t.image.iter().copied()).collect();
+        let data: Vec<f32> = inputs
+            .iter()
+            .flat_map(|v| v.image.iter().copied())
+            .collect();
         let image = Tensor::<4>::from_data(
             TensorData::new(data, [trees.len(), 3, px, px]),
             &self.device,
         );
         let local = if self.network.is_local() {
-            trees
+            inputs
                 .iter()
-                .map(|t| LocalGeometry::new(&t.chm, t.cube, t.image_frame))
+                .zip(trees)
+                .map(|(v, t)| LocalGeometry::new(&v.chm, v.cube, t.image_frame))
                 .collect()
         } else {
             Vec::new()
         };
-        Ok(View {
+        View {
             symmetry,
             encoded: self.network.encode_all(image, dsm_t),
             local,
-        })
+        }
     }
 }
 
@@ -1032,7 +1027,6 @@ mod tests {
         let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
         let pool = e
             .query_passes(std::slice::from_ref(&t), &mut rngs)
-            .unwrap()
             .0
             .remove(0);
         assert_eq!(pool.len(), e.params.query_count());
@@ -1054,7 +1048,6 @@ mod tests {
         let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
         let pool = e
             .query_passes(std::slice::from_ref(&t), &mut rngs)
-            .unwrap()
             .0
             .remove(0);
         assert_eq!(pool.len(), e.params.query_count());
@@ -1073,7 +1066,7 @@ mod tests {
             let mut rngs: Vec<_> = (0..trees.len())
                 .map(|i| ChaCha8Rng::seed_from_u64(i as u64))
                 .collect();
-            e.query_passes(trees, &mut rngs).unwrap()
+            e.query_passes(trees, &mut rngs)
         };
         let (pools, answered) = asked(&e, std::slice::from_ref(&t));
         let coarse = CellLevel::grid(e.params.coarse_side());
@@ -1121,7 +1114,7 @@ mod tests {
         let t = e.prepare(&tree(3)).unwrap();
         let answered = |e: &NetworkReconstructor| {
             let mut rngs = vec![ChaCha8Rng::seed_from_u64(3)];
-            e.query_passes(std::slice::from_ref(&t), &mut rngs).unwrap()
+            e.query_passes(std::slice::from_ref(&t), &mut rngs)
         };
         let (one, asked_one) = answered(&e);
         e.params.symmetries = 4;

@@ -5,8 +5,10 @@
 //! same inputs (test-time augmentation) removes the part that does. (A region's or a real
 //! survey's sun has one direction: weights trained on those would see its shadows turned.)
 
+use std::borrow::Cow;
+
 use crate::local::ImageFrame;
-use crate::{HeightPatch, ModelError, UnitCube};
+use crate::{HeightPatch, UnitCube};
 
 use super::PreparedTree;
 
@@ -127,24 +129,40 @@ impl Symmetry {
         }
     }
 
-    /// The tree turned about its crop's centre: image, DSM points, cube and height patch,
-    /// so that the turned view's unit point `self.unit(q)` is the tree's point `q` turned.
-    pub fn view(self, t: &PreparedTree, px: usize) -> Result<PreparedTree, ModelError> {
+    /// The network's inputs of tree `t` turned about its crop's centre: image, DSM points,
+    /// cube and height patch, so that the turned view's unit point `self.unit(q)` is the
+    /// tree's point `q` turned (the identity borrows them). The crop's frame maps onto
+    /// itself.
+    pub fn turn(self, t: &PreparedTree, px: usize) -> Turned<'_> {
+        if self.is_identity() {
+            return Turned {
+                image: Cow::Borrowed(&t.image),
+                dsm: Cow::Borrowed(&t.dsm),
+                cube: t.cube,
+                chm: Cow::Borrowed(&t.chm),
+            };
+        }
         let ImageFrame {
             west,
             north,
             side_m,
         } = t.image_frame;
         let pivot = [west + side_m / 2.0, north - side_m / 2.0];
-        PreparedTree::new(
-            t.id,
-            self.image(&t.image, px),
-            t.dsm.iter().map(|q| self.unit(*q)).collect(),
-            self.cube(&t.cube, pivot),
-            self.patch(&t.chm, pivot),
-            t.image_frame,
-        )
+        Turned {
+            image: Cow::Owned(self.image(&t.image, px)),
+            dsm: Cow::Owned(t.dsm.iter().map(|q| self.unit(*q)).collect()),
+            cube: self.cube(&t.cube, pivot),
+            chm: Cow::Owned(self.patch(&t.chm, pivot)),
+        }
     }
+}
+
+/// A tree's network inputs under a symmetry (see [`Symmetry::turn`]).
+pub struct Turned<'a> {
+    pub image: Cow<'a, [f32]>,
+    pub dsm: Cow<'a, [[f32; 3]]>,
+    pub cube: UnitCube,
+    pub chm: Cow<'a, HeightPatch>,
 }
 
 #[cfg(test)]
@@ -216,8 +234,8 @@ mod tests {
         let tree = PreparedTree::new(7, image, vec![[0.1, 0.9, 0.3]], cube, p, frame).unwrap();
         let g = LocalGeometry::new(&tree.chm, tree.cube, tree.image_frame);
         for s in SYMMETRIES {
-            let v = s.view(&tree, px).unwrap();
-            let gv = LocalGeometry::new(&v.chm, v.cube, v.image_frame);
+            let v = s.turn(&tree, px);
+            let gv = LocalGeometry::new(&v.chm, v.cube, tree.image_frame);
             for q in [[0.5, 0.5, 0.5], [0.41, 0.63, 0.2], [0.7, 0.3, 0.9]] {
                 let (a, b) = (g.height_features(q), gv.height_features(s.unit(q)));
                 for i in 0..a.len() {
@@ -235,7 +253,13 @@ mod tests {
                 let (va, vb) = (val(&tree.image, ia, wa), val(&v.image, ib, wb));
                 assert!((va - vb).abs() < 1e-3, "{s:?} {q:?}: {va} against {vb}");
             }
-            assert_eq!(v.dsm, vec![s.unit([0.1, 0.9, 0.3])]);
+            // The identity borrows the points; the others turn them.
+            let want = s.unit([0.1, 0.9, 0.3]);
+            assert_eq!(v.dsm.len(), 1);
+            assert!(
+                (0..3).all(|i| (v.dsm[0][i] - want[i]).abs() < 1e-6),
+                "{s:?}"
+            );
         }
     }
 }
