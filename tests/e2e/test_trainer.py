@@ -504,19 +504,17 @@ def test_the_offsets_analysis_moves_clouds_back_towards_their_trees(tmp_path):
         assert np.abs(shift(parts["z"](name)) - [0, 0, -k * move[2]]).max() < 0.05, name
         assert np.abs(shift(parts["xy"](name)) - [-k * move[0], 0, 0]).max() < 0.05, name
         low = before[:, 2] < 0.5 * (k * lattice[:, 2].max())
-        for part, still in (("upper", low), ("lower", ~low)):
-            after = parts[part](name)
-            assert np.allclose(after[still], before[still], atol=2e-3), (part, name)
-            assert np.abs(after[~still] - before[~still] + k * move).mean() < 0.05, (part, name)
         # skin: within 1 m under the truth's top in its 1 m column (the lattice's top layer,
         # 0.3 k above it); the layers under it lie 1.7 k m deeper. Only points whose column
-        # is their lattice point's (north of it: the move is east) are checked.
+        # is their lattice point's (north of it: the move is east) are checked there.
         top = np.repeat(k * lattice[:, 2], 20) == k * lattice[:, 2].max()
         clear = noise[name][:, 1] > 1e-3
-        for part, still in (("skin", clear & ~top), ("inner", top)):
+        every = np.ones(len(before), bool)
+        for part, still, checked in (("upper", low, every), ("lower", ~low, every),
+                                     ("skin", clear & ~top, clear), ("inner", top, clear)):
             after = parts[part](name)
             assert np.allclose(after[still], before[still], atol=2e-3), (part, name)
-            gone = clear & ~still
+            gone = checked & ~still
             assert np.abs(after[gone] - before[gone] + k * move).mean() < 0.05, (part, name)
 
 

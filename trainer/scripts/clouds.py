@@ -517,14 +517,13 @@ def offsets(data, d, out, radius, donor, part="all"):
             shift[:, :2] = 0
         elif part == "xy":
             shift[:, 2] = 0
-        elif part in ("upper", "lower"):
-            outside = (pts[:, 2] < 0.5 * top) == (part == "upper")
-            shift[outside] = 0
-            shares.append(1 - outside.mean())
-        elif part in ("skin", "inner"):
-            outside = in_skin != (part == "skin")
-            shift[outside] = 0
-            shares.append(1 - outside.mean())
+        elif part != "all":
+            if part in ("upper", "lower"):
+                inside = (pts[:, 2] >= 0.5 * top) == (part == "upper")
+            else:
+                inside = in_skin == (part == "skin")
+            shift[~inside] = 0
+            shares.append(inside.mean())
         moved.append(np.median(np.linalg.norm(shift, axis=1)))
         q = pts + shift
         las.x, las.y, las.z = q[:, 0], q[:, 1], q[:, 2]
