@@ -10,6 +10,26 @@ use crate::{HeightPatch, UnitCube};
 /// the crown outline (cube units, positive inside).
 pub const HEIGHT_FEATURES: usize = 4;
 
+/// The crown surface's shape around a query (a network's `height_context`): for rings of
+/// [`CONTEXT_RINGS_M`] the mean of the surface at the four points north, east, south and
+/// west minus the surface under the query, and half their range (max − min), both over the
+/// ring's radius (slopes, metres per metre: O(1) whatever the tree's size, as the zero
+/// weights a grown network starts from need), and the horizontal distance to the apex in
+/// cube units; all unchanged by the eight turns of the square.
+pub const CONTEXT_FEATURES: usize = 2 * CONTEXT_RINGS_M.len() + 1;
+
+/// Radii of the context rings, ground metres: a 1 m height model's neighbours and the
+/// scale of branch layers and whorls.
+pub const CONTEXT_RINGS_M: [f32; 3] = [1.0, 2.0, 4.0];
+
+/// The context's slopes are clamped to ±this (76°).
+const SLOPE_MAX: f32 = 4.0;
+
+/// Height features per query: [`HEIGHT_FEATURES`], plus [`CONTEXT_FEATURES`] with context.
+pub fn height_dims(context: bool) -> usize {
+    HEIGHT_FEATURES + usize::from(context) * CONTEXT_FEATURES
+}
+
 /// Bilinear taps per query into a feature map.
 pub const TAPS: usize = 4;
 
@@ -45,6 +65,8 @@ pub struct LocalGeometry {
     mask: Vec<f32>,
     /// Signed distance from each cell centre to the crown outline, metres (+ inside).
     sdf: Vec<f32>,
+    /// Local (x, y) of the apex: the centroid of the highest crown cells.
+    apex: [f32; 2],
     cube: UnitCube,
     image: ImageFrame,
 }
@@ -74,6 +96,7 @@ impl LocalGeometry {
             surface,
             mask,
             sdf: signed_distance(patch),
+            apex: apex(patch),
             cube,
             image,
         }
@@ -119,6 +142,28 @@ impl LocalGeometry {
         ]
     }
 
+    /// The [`CONTEXT_FEATURES`] of a query in the unit cube.
+    pub fn context_features(&self, q: [f32; 3]) -> [f32; CONTEXT_FEATURES] {
+        let [x, y] = self.ground(q);
+        let centre = self.bilinear(&self.surface, x, y);
+        let mut f = [0.0; CONTEXT_FEATURES];
+        for (k, &r) in CONTEXT_RINGS_M.iter().enumerate() {
+            let ring = [[r, 0.0], [0.0, r], [-r, 0.0], [0.0, -r]]
+                .map(|[dx, dy]| self.bilinear(&self.surface, x + dx, y + dy));
+            let (lo, hi) = ring
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+                    (lo.min(v), hi.max(v))
+                });
+            // Clamped: the surface drops to 0 at the outline, tens of metres in one ring.
+            f[2 * k] = ((ring.iter().sum::<f32>() / 4.0 - centre) / r).clamp(-SLOPE_MAX, SLOPE_MAX);
+            f[2 * k + 1] = (0.5 * (hi - lo) / r).min(SLOPE_MAX);
+        }
+        let apex_m = (x - self.apex[0]).hypot(y - self.apex[1]);
+        f[CONTEXT_FEATURES - 1] = (f64::from(apex_m) / self.cube.scale) as f32;
+        f
+    }
+
     /// Bilinear taps of a query's ground position into a `side` × `side` map over the crop
     /// (pixel centres at (i + 0.5) / side, clamped at the edge): flat indices and weights.
     pub fn taps(&self, q: [f32; 3], side: usize) -> ([i64; TAPS], [f32; TAPS]) {
@@ -147,7 +192,7 @@ impl LocalGeometry {
 /// The local inputs of a batch of trees × queries, flat in the network's tensor order.
 #[derive(Debug, Clone, Default)]
 pub struct LocalBatch {
-    /// `[B, N, HEIGHT_FEATURES]`.
+    /// `[B, N, height_dims(context)]`.
     pub heights: Vec<f32>,
     /// `[B, N · TAPS]` flat indices into the `side²` feature map.
     pub taps: Vec<i64>,
@@ -156,16 +201,41 @@ pub struct LocalBatch {
 }
 
 impl LocalBatch {
-    /// Appends one tree's queries; `side` is the feature map's side (0: no pixel taps).
-    pub fn push(&mut self, g: &LocalGeometry, queries: &[[f32; 3]], side: usize) {
+    /// Appends one tree's queries; `side` is the feature map's side (0: no pixel taps);
+    /// `context` adds the [`CONTEXT_FEATURES`] after each query's height features.
+    pub fn push(&mut self, g: &LocalGeometry, queries: &[[f32; 3]], side: usize, context: bool) {
         for q in queries {
             self.heights.extend(g.height_features(*q));
+            if context {
+                self.heights.extend(g.context_features(*q));
+            }
             if side > 0 {
                 let (i, w) = g.taps(*q, side);
                 self.taps.extend(i);
                 self.weights.extend(w);
             }
         }
+    }
+}
+
+/// The centroid of the crown cells within a millimetre of the highest (the patch's centre
+/// without crown cells): the same point however the patch is turned.
+fn apex(p: &HeightPatch) -> [f32; 2] {
+    let top = (0..p.heights.len())
+        .filter(|&i| p.crown[i])
+        .map(|i| p.heights[i])
+        .fold(f32::NEG_INFINITY, f32::max);
+    let (mut sum, mut n) = ([0.0f32; 2], 0.0f32);
+    for i in (0..p.heights.len()).filter(|&i| p.crown[i] && p.heights[i] >= top - 1e-3) {
+        let c = p.cell_centre(i % p.width, i / p.width);
+        sum = [sum[0] + c[0], sum[1] + c[1]];
+        n += 1.0;
+    }
+    if n > 0.0 {
+        sum.map(|v| v / n)
+    } else {
+        let half = [p.width, p.height].map(|k| 0.5 * k as f32 * p.cell_m);
+        [p.origin[0] + half[0], p.origin[1] - half[1]]
     }
 }
 
@@ -271,6 +341,30 @@ mod tests {
     }
 
     #[test]
+    fn context_features_see_the_apex_and_the_slope_around_it() {
+        let g = LocalGeometry::new(&patch(), cube(), ImageFrame::centred(2.5));
+        // Over the apex: every 1 m neighbour is 3 m lower (a slope of −3), all alike.
+        let f = g.context_features(cube().apply([0.0, 0.0, 2.0]).map(|v| v as f32));
+        assert!((f[0] + 3.0).abs() < 1e-5 && f[1].abs() < 1e-6, "{f:?}");
+        assert!(f[CONTEXT_FEATURES - 1].abs() < 1e-6, "{f:?}");
+        // 1 m east of the apex: west is the apex (6 m), east is outside (0 m), half the
+        // range over 1 m is 3; the apex lies 1 m = 0.1 of the cube away.
+        let f = g.context_features(cube().apply([1.0, 0.0, 2.0]).map(|v| v as f32));
+        assert!((f[1] - 3.0).abs() < 1e-5, "{f:?}");
+        assert!((f[CONTEXT_FEATURES - 1] - 0.1).abs() < 1e-6, "{f:?}");
+        // The depth under the surface does not enter: the same at another height.
+        let g2 = g.context_features(cube().apply([1.0, 0.0, 7.0]).map(|v| v as f32));
+        assert_eq!(f, g2);
+        // Ten times taller: the 60 m drop to the outline in one ring clamps at the bound.
+        let mut tall = patch();
+        tall.heights.iter_mut().for_each(|h| *h *= 10.0);
+        let g = LocalGeometry::new(&tall, cube(), ImageFrame::centred(2.5));
+        let f = g.context_features(cube().apply([1.0, 0.0, 2.0]).map(|v| v as f32));
+        assert_eq!(f[1], SLOPE_MAX, "{f:?}");
+        assert!(f.iter().all(|v| v.abs() <= SLOPE_MAX), "{f:?}");
+    }
+
+    #[test]
     fn taps_are_bilinear_and_stay_on_the_map() {
         let g = LocalGeometry::new(&patch(), cube(), ImageFrame::centred(2.5));
         // A 5 × 5 map over the 5 m crop: the origin is the centre of pixel (2, 2).
@@ -292,8 +386,11 @@ mod tests {
         assert_eq!(i[0], 0);
         assert!((w[0] - 1.0).abs() < 1e-6 && (w.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         let mut b = LocalBatch::default();
-        b.push(&g, &[q, q], 5);
+        b.push(&g, &[q, q], 5, false);
         assert_eq!((b.heights.len(), b.taps.len(), b.weights.len()), (8, 8, 8));
+        let mut b = LocalBatch::default();
+        b.push(&g, &[q, q], 0, true);
+        assert_eq!((b.heights.len(), b.taps.len()), (2 * height_dims(true), 0));
     }
 
     #[test]

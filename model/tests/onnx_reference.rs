@@ -64,7 +64,7 @@ impl Inputs {
         let dsm = [BATCH, c.dsm_points, 3];
         let q = [BATCH, QUERIES, 3];
         let heights = c.height_features.then(|| {
-            let s = [BATCH, QUERIES, 4];
+            let s = [BATCH, QUERIES, c.height_dims()];
             (uniform(&mut rng, s.iter().product()), s)
         });
         let taps = c.pixel_features.then(|| {
@@ -260,6 +260,12 @@ fn onnxruntime_matches_the_local_network() {
         },
         true,
     );
+}
+
+/// The network with the height context (wider height features) on the CPU.
+#[test]
+fn onnxruntime_matches_the_local_context_network() {
+    check(&ModelConfig::local_context(), false);
 }
 
 /// The paper's network (224 px ResNet-18, 1024-d latents, 25 Fourier bands) on the CPU.

@@ -314,26 +314,59 @@ impl Grower<'_> {
     }
 }
 
+/// What a tree draws before its branches: its size, crown base, tints and leaf-cluster
+/// size. A twin ([`grow_with`] from another stream) shares them and nothing else.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TreeGlobals {
+    pub height: f64,
+    pub radius: f64,
+    pub base: f64,
+    tint: f64,
+    cluster: f64,
+    bark_tint: f64,
+}
+
+impl TreeGlobals {
+    /// Draws the globals of a tree of species `species` (index into [`SPECIES`]).
+    pub fn draw(species: usize, rng: &mut ChaCha8Rng) -> Self {
+        let sp = &SPECIES[species];
+        let height: f64 = rng.random_range(sp.height_m.0..sp.height_m.1);
+        let radius = height * rng.random_range(sp.crown_ratio.0..sp.crown_ratio.1);
+        let base = height * rng.random_range(sp.crown_base.0..sp.crown_base.1);
+        let tint = rng.random_range(0.9..1.1);
+        let cluster =
+            rng.random_range(sp.cluster_m.0..sp.cluster_m.1) * (height / 20.0).clamp(0.7, 1.4);
+        let bark_tint = rng.random_range(0.9..1.1);
+        Self {
+            height,
+            radius,
+            base,
+            tint,
+            cluster,
+            bark_tint,
+        }
+    }
+}
+
 /// Grows a tree of species `species` (index into [`SPECIES`]).
 pub fn grow(species: usize, rng: &mut ChaCha8Rng) -> TreeModel {
+    let globals = TreeGlobals::draw(species, rng);
+    grow_with(species, globals, rng)
+}
+
+/// Grows the branches and foliage of a tree with `globals` from `rng`.
+pub fn grow_with(species: usize, globals: TreeGlobals, rng: &mut ChaCha8Rng) -> TreeModel {
     let sp = &SPECIES[species];
-    let height: f64 = rng.random_range(sp.height_m.0..sp.height_m.1);
-    let radius = height * rng.random_range(sp.crown_ratio.0..sp.crown_ratio.1);
-    let base = height * rng.random_range(sp.crown_base.0..sp.crown_base.1);
-    let tint = rng.random_range(0.9..1.1);
-    let foliage_colour = sp.foliage.map(|c| c as f64 * tint);
-    let cluster =
-        rng.random_range(sp.cluster_m.0..sp.cluster_m.1) * (height / 20.0).clamp(0.7, 1.4);
+    let (height, radius, base) = (globals.height, globals.radius, globals.base);
     let trunk_r = 0.08 + 0.009 * height;
-    let bark_tint = rng.random_range(0.9..1.1);
     let mut g = Grower {
         sp,
         rng,
         height,
         radius,
         base,
-        foliage_colour,
-        cluster,
+        foliage_colour: sp.foliage.map(|c| c as f64 * globals.tint),
+        cluster: globals.cluster,
         wood: Vec::new(),
         foliage: Vec::new(),
     };
@@ -351,7 +384,7 @@ pub fn grow(species: usize, rng: &mut ChaCha8Rng) -> TreeModel {
         foliage: g.foliage,
         bark: sp
             .bark
-            .map(|c| (c as f64 * bark_tint).clamp(0.0, 255.0) as u8),
+            .map(|c| (c as f64 * globals.bark_tint).clamp(0.0, 255.0) as u8),
     }
 }
 

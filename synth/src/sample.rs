@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::SynthError;
-use crate::growth::{TreeModel, grow};
+use crate::growth::{TreeGlobals, TreeModel, grow, grow_with};
 use crate::sampling::{ColouredPoint, poisson_cloud};
 use crate::scene::{Grid, ShadowMap, Sun, Terrain, TerrainKind, shade, spin, splats, top_down};
 use crate::species::SPECIES;
@@ -228,6 +228,29 @@ impl PixelNoise {
         let u = ((v & 0x1F_FFFF) + ((v >> 21) & 0x1F_FFFF) + ((v >> 42) & 0x1F_FFFF)) as f64 / m;
         (u - 1.5) * 2.0
     }
+}
+
+/// The ground-truth cloud of a twin of sample `index`: the same species, size, crown base,
+/// tints and leaf-cluster size (drawn from the sample's own stream, as [`build_sample`]
+/// does), its branches and foliage grown from stream `twin` instead. How far a tree lies
+/// from its twins is what its global parameters leave open (docs/evaluation.md).
+pub fn twin_truth(spec: &SampleSpec, index: usize, twin: u64) -> Vec<ColouredPoint> {
+    let seed = spec.sample_seed(index);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let sp = pick_species(&mut rng, spec.conifer_share);
+    let globals = TreeGlobals::draw(sp, &mut rng);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ twin.wrapping_mul(0xD6E8_FEB8_6659_FD93));
+    let tree = grow_with(sp, globals, &mut rng);
+    poisson_cloud(&tree, spec.points, &mut rng)
+}
+
+/// Writes ground-truth points as `gt.las` holds them.
+pub fn write_truth_las(path: &Path, points: &[ColouredPoint]) -> Result<(), SynthError> {
+    let pts: Vec<_> = points
+        .iter()
+        .map(|p| (p.p, Some(p.colour), p.wood))
+        .collect();
+    write_las(path, &pts)
 }
 
 /// Builds sample `index` of `spec` (species drawn from the seed unless `species` is given).
@@ -681,12 +704,7 @@ pub fn read_dsm_tif(path: &Path, n: usize) -> Result<Vec<f32>, SynthError> {
 impl Sample {
     /// Writes every file of the sample into `dir` (which must exist); `tree.json` last.
     pub fn write(&self, dir: &Path) -> Result<(), SynthError> {
-        let gt: Vec<_> = self
-            .gt
-            .iter()
-            .map(|p| (p.p, Some(p.colour), p.wood))
-            .collect();
-        write_las(&dir.join("gt.las"), &gt)?;
+        write_truth_las(&dir.join("gt.las"), &self.gt)?;
         let dsm_pts: Vec<_> = self.dsm_cloud.iter().map(|p| (*p, None, false)).collect();
         write_las(&dir.join("dsm_points.las"), &dsm_pts)?;
         for (img, rec) in self.orthos.iter().zip(&self.record.suns) {
@@ -842,6 +860,28 @@ mod tests {
         assert_eq!(a.dsm, b.dsm);
         let c = build_sample(&small(), 6, None);
         assert_ne!(a.dsm, c.dsm);
+    }
+
+    /// A twin shares the sample's species and size but not its branches; twins differ.
+    #[test]
+    fn a_twin_is_another_tree_of_the_same_size() {
+        let spec = small();
+        let s = build_sample(&spec, 5, None);
+        let top = |pts: &[ColouredPoint]| pts.iter().map(|p| p.p.z).fold(0.0, f64::max);
+        let (a, b) = (twin_truth(&spec, 5, 1), twin_truth(&spec, 5, 2));
+        assert_eq!(a.len(), s.gt.len());
+        for t in [&a, &b] {
+            // The same target height: the tops agree within a leaf cluster.
+            assert!(
+                (top(t) - top(&s.gt)).abs() < 0.1 * top(&s.gt),
+                "{} {}",
+                top(t),
+                top(&s.gt)
+            );
+            assert_ne!(t[0].p, s.gt[0].p);
+        }
+        assert_ne!(a[0].p, b[0].p);
+        assert_eq!(twin_truth(&spec, 5, 1)[7].p, a[7].p);
     }
 
     /// The height-model profile of a lone crown of `species` (median of a few trees).

@@ -342,6 +342,67 @@ def test_a_locally_conditioned_network_trains_stays_under_the_surface_and_export
     assert logits.shape == (b, n) and np.isfinite(logits).all()
 
 
+def test_a_network_grows_the_height_context_from_local_weights(tiny_dataset, tmp_path):
+    """fit --init grows a plain height-feature network into `*-context` (docs/model.md): the
+    new inputs start at zero weight; the grown run evaluates and exports with 11 height
+    features per query; a network without height features does not grow."""
+    local, grown = tmp_path / "local", tmp_path / "grown"
+    args = tiny_fit_args(tiny_dataset, local)
+    args[args.index("tiny")] = "tiny-local"
+    run("fit", *args)
+    args = tiny_fit_args(tiny_dataset, grown, "--init", local / "best")
+    args[args.index("tiny")] = "tiny-context"
+    p = run("fit", *args)
+    assert "finished 1 epochs" in p.stdout
+    config = json.loads((grown / "best" / "config.json").read_text())
+    assert config["height_context"] and config["height_features"], config
+    p = run("eval", "--data", tiny_dataset, "--weights", grown / "best", "--test-trees", 3)
+    assert "| network" in p.stdout
+    onnx_file = tmp_path / "grown.onnx"
+    run("export-onnx", "--weights", grown / "best", "--out", onnx_file)
+    import onnxruntime as ort
+    s = ort.InferenceSession(str(onnx_file))
+    heights = next(i for i in s.get_inputs() if i.name == "heights")
+    assert heights.shape[2] == 11, heights.shape
+    # A network without height features has nothing to grow from.
+    plain = tmp_path / "plain"
+    run("fit", *tiny_fit_args(tiny_dataset, plain))
+    args = tiny_fit_args(tiny_dataset, tmp_path / "refused", "--init", plain / "best")
+    args[args.index("tiny")] = "tiny-context"
+    p = run("fit", *args, ok=False)
+    assert p.returncode != 0 and "not the --preset's configuration" in p.stderr, p.stderr
+
+
+def test_twins_share_their_trees_size_not_their_branches(tiny_dataset, tmp_path):
+    """treeon-train twins (docs/evaluation.md, "A tree's twin"): per test tree a cloud of the
+    same species and size grown from other branches, which eval --clouds scores; another
+    generator version's dataset is refused."""
+    out = tmp_path / "twins"
+    p = run("twins", "--data", tiny_dataset, "--out", out, "--test-trees", 3, "--twin", 1)
+    files = sorted(out.glob("*.las"))
+    assert [f.name for f in files] == ["00013.las", "00014.las", "00015.las"], files
+    for f in files:
+        twin = laspy.read(f)
+        gt = laspy.read(tiny_dataset / "samples" / f.stem / "gt.las")
+        assert len(twin.points) == len(gt.points)
+        top, gt_top = float(np.max(twin.z)), float(np.max(gt.z))
+        assert abs(top - gt_top) < 0.1 * gt_top, (top, gt_top)
+        # Other branches: the clouds are not the same points.
+        assert not np.allclose(np.sort(np.asarray(twin.x)), np.sort(np.asarray(gt.x)))
+    again = tmp_path / "again"
+    run("twins", "--data", tiny_dataset, "--out", again, "--test-trees", 3, "--twin", 1)
+    assert all(f.read_bytes() == (again / f.name).read_bytes() for f in files)
+    p = run("eval", "--data", tiny_dataset, "--clouds", out, "--test-trees", 3)
+    assert "| clouds" in p.stdout
+    old = tmp_path / "old"
+    old.mkdir()
+    manifest = json.loads((tiny_dataset / "manifest.json").read_text())
+    manifest["generator_version"] -= 1
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    p = run("twins", "--data", old, "--out", tmp_path / "x", ok=False)
+    assert p.returncode != 0 and "generator version" in p.stderr, p.stderr
+
+
 def test_ablations_train_and_evaluate_twelve_runs(tiny_dataset, tmp_path):
     out = tmp_path / "abl"
     run("ablations", *tiny_fit_args(tiny_dataset, out))

@@ -568,18 +568,32 @@ pub fn start_or_resume(
         None => Network::new_seeded(&o.config, device, o.seed),
         Some(dir) => {
             let loaded = treeon_model::network::load_weights(dir, device)?;
-            // The crop's side shapes no weight: only the rest must match.
+            // The crop's side shapes no weight: only the rest must match. Weights without
+            // the height context grow it (its inputs start at zero weight).
             let same_shapes = treeon_model::network::ModelConfig {
                 image_px: o.config.image_px,
+                height_context: o.config.height_context,
                 ..loaded.config.clone()
             };
-            if same_shapes != o.config {
-                return Err(FitError::Options(format!(
+            let mismatch = || {
+                FitError::Options(format!(
                     "--init {}: its config.json is not the --preset's configuration",
                     dir.display()
-                )));
+                ))
+            };
+            if same_shapes != o.config {
+                return Err(mismatch());
             }
-            loaded.network
+            if o.config.height_context && !loaded.config.height_context {
+                loaded
+                    .network
+                    .grow_height_context(&o.config)
+                    .map_err(|_| mismatch())?
+            } else if loaded.config.height_context != o.config.height_context {
+                return Err(mismatch());
+            } else {
+                loaded.network
+            }
         }
     };
     Ok((

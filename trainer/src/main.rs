@@ -49,6 +49,9 @@ enum Command {
     InitModel(cli::network::InitModelArgs),
     /// Renders one tree per species (orthophoto, DSM, side view) into one PNG.
     ContactSheet(cli::synth::ContactSheetArgs),
+    /// Writes the ground truth of a twin of every test tree (the same species, size, crown
+    /// base, tints and leaf clusters' size; other branches) as clouds for `eval --clouds`.
+    Twins(cli::synth::TwinsArgs),
     /// Writes a synthetic landscape as GeoTIFF orthophoto, DSM and DTM with its ground-truth trees.
     Region(cli::synth::RegionArgs),
     /// Prints the LPIPS distance (AlexNet, v0.1) between two images of one size, from a
@@ -74,6 +77,7 @@ fn main() -> anyhow::Result<()> {
         Command::ExportOnnx(args) => cli::network::export_onnx(args),
         Command::ContactSheet(args) => cli::synth::contact_sheet_png(args),
         Command::Region(args) => cli::synth::region(args),
+        Command::Twins(args) => cli::synth::twins(args),
         Command::Lpips(args) => cli::network::lpips(args),
     }
 }

@@ -49,11 +49,11 @@ pub fn local_inputs(
     };
     let mut batch = LocalBatch::default();
     for (g, q) in geometry.iter().zip(queries) {
-        batch.push(g, q, side);
+        batch.push(g, q, side, config.height_context);
     }
     let heights = config.height_features.then(|| {
         Tensor::<3>::from_data(
-            TensorData::new(batch.heights, [b, n, crate::local::HEIGHT_FEATURES]),
+            TensorData::new(batch.heights, [b, n, config.height_dims()]),
             device,
         )
     });

@@ -215,7 +215,7 @@ mod tests {
     }
 
     /// The turned view's local features at the turned query are the tree's at the query:
-    /// the height features equal, the taps those of the turned image.
+    /// the height and context features equal, the taps those of the turned image.
     #[test]
     fn the_turned_view_sees_the_turned_tree() {
         let p = patch();
@@ -237,7 +237,12 @@ mod tests {
             let v = s.turn(&tree, px);
             let gv = LocalGeometry::new(&v.chm, v.cube, tree.image_frame);
             for q in [[0.5, 0.5, 0.5], [0.41, 0.63, 0.2], [0.7, 0.3, 0.9]] {
-                let (a, b) = (g.height_features(q), gv.height_features(s.unit(q)));
+                let (mut a, mut b) = (
+                    g.height_features(q).to_vec(),
+                    gv.height_features(s.unit(q)).to_vec(),
+                );
+                a.extend(g.context_features(q));
+                b.extend(gv.context_features(s.unit(q)));
                 for i in 0..a.len() {
                     assert!(
                         (a[i] - b[i]).abs() < 1e-4,

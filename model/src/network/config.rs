@@ -36,6 +36,10 @@ pub struct ModelConfig {
     /// paper's network.
     #[serde(default)]
     pub pixel_features: bool,
+    /// With the height features, the crown surface's shape around each query: rings of
+    /// neighbours' heights and the distance to the apex ([`crate::local::CONTEXT_FEATURES`]).
+    #[serde(default)]
+    pub height_context: bool,
 }
 
 impl ModelConfig {
@@ -54,6 +58,7 @@ impl ModelConfig {
             leaky_slope: 0.01,
             height_features: false,
             pixel_features: false,
+            height_context: false,
         }
     }
 
@@ -82,6 +87,7 @@ impl ModelConfig {
             leaky_slope: 0.01,
             height_features: false,
             pixel_features: false,
+            height_context: false,
         }
     }
 
@@ -106,6 +112,15 @@ impl ModelConfig {
         }
     }
 
+    /// `local` with the crown surface's shape around each query added to its height
+    /// features; `--init` grows it from `local` weights (the new inputs start at zero).
+    pub fn local_context() -> Self {
+        Self {
+            height_context: true,
+            ..Self::local()
+        }
+    }
+
     /// The smallest sensible network: for tests and smoke checks, not for trees.
     pub fn tiny() -> Self {
         Self {
@@ -121,16 +136,18 @@ impl ModelConfig {
             leaky_slope: 0.01,
             height_features: false,
             pixel_features: false,
+            height_context: false,
         }
     }
 
     /// The named configurations, for command lines.
-    pub const PRESETS: [&'static str; 6] = [
+    pub const PRESETS: [&'static str; 7] = [
         "paper",
         "reference",
         "small",
         "local",
         "local-height",
+        "local-context",
         "tiny",
     ];
 
@@ -142,6 +159,7 @@ impl ModelConfig {
             "small" => Some(Self::small()),
             "local" => Some(Self::local()),
             "local-height" => Some(Self::local_height()),
+            "local-context" => Some(Self::local_context()),
             "tiny" => Some(Self::tiny()),
             _ => None,
         }
@@ -157,14 +175,21 @@ impl ModelConfig {
         self.image_px / 4
     }
 
-    /// Width of the per-query local inputs: 4 height features, and the first stage's
+    /// Width of the per-query height features (0 without them).
+    pub fn height_dims(&self) -> usize {
+        usize::from(self.height_features) * crate::local::height_dims(self.height_context)
+    }
+
+    /// Width of the per-query local inputs: the height features, and the first stage's
     /// channels plus RGB for the pixel features.
     pub fn local_dims(&self) -> usize {
-        usize::from(self.height_features) * crate::local::HEIGHT_FEATURES
-            + usize::from(self.pixel_features) * (self.resnet_width + 3)
+        self.height_dims() + usize::from(self.pixel_features) * (self.resnet_width + 3)
     }
 
     pub fn validate(&self) -> Result<(), String> {
+        if self.height_context && !self.height_features {
+            return Err("height_context needs height_features".into());
+        }
         if self.pixel_features && !self.image_px.is_multiple_of(8) {
             return Err(format!(
                 "image_px {} must be a multiple of 8 for pixel features",

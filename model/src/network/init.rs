@@ -71,6 +71,52 @@ impl Network {
     }
 }
 
+/// `w` (`[in, out]`) with `n` zero rows inserted before row `at`: `n` more inputs that
+/// do not change the layer's output until training moves them.
+fn insert_zero_rows(p: Param<Tensor<2>>, at: usize, n: usize) -> Param<Tensor<2>> {
+    p.map(|w| {
+        let [rows, cols] = w.dims();
+        let trainable = w.is_require_grad();
+        let zeros = Tensor::<2>::zeros([n, cols], &w.device());
+        let grown = Tensor::cat(
+            vec![
+                w.clone().slice([0..at, 0..cols]),
+                zeros,
+                w.slice([at..rows, 0..cols]),
+            ],
+            0,
+        )
+        .detach();
+        if trainable {
+            grown.require_grad()
+        } else {
+            grown
+        }
+    })
+}
+
+impl Network {
+    /// This network (height features without the context) grown to `c`, its shape with
+    /// the height context: the context's inputs enter the first decoder layer and the
+    /// colour head at zero weight, so the grown network answers as this one until trained.
+    pub fn grow_height_context(mut self, c: &ModelConfig) -> Result<Self, String> {
+        let base = crate::local::HEIGHT_FEATURES;
+        if !c.height_context || !self.height_features || self.height_dims != base {
+            return Err("only a network with the plain height features grows the context".into());
+        }
+        let n = crate::local::CONTEXT_FEATURES;
+        // Both inputs hold [Fourier, heights, (context), pixels]; the colour head's starts
+        // with the last decoder layer's features.
+        let at = c.query_dims() + base;
+        let first = &mut self.layers[0].features;
+        first.weight = insert_zero_rows(first.weight.clone(), at, n);
+        let last = self.occupancy.weight.dims()[0];
+        self.colour.weight = insert_zero_rows(self.colour.weight.clone(), last + at, n);
+        self.height_dims = c.height_dims();
+        Ok(self)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -124,6 +170,80 @@ mod tests {
             a.1, b.1,
             "trainable tensors: burn's init {}, seeded {}",
             a.1, b.1
+        );
+    }
+
+    /// The grown network answers as the one it grew from, whatever its context inputs hold.
+    #[test]
+    fn a_network_grown_to_the_height_context_answers_as_before() {
+        use crate::network::LocalInputs;
+        let d = Device::flex();
+        let old = ModelConfig {
+            height_features: true,
+            pixel_features: true,
+            ..ModelConfig::tiny()
+        };
+        let new = ModelConfig {
+            height_context: true,
+            ..old.clone()
+        };
+        let net = Network::new_seeded(&old, &d, 2);
+        let grown = net.clone().grow_height_context(&new).unwrap();
+        let (n, px, side) = (20, old.image_px, old.pixel_map_side());
+        let v = |n: usize, k: usize| {
+            (0..n)
+                .map(|i| (i % k) as f32 / k as f32)
+                .collect::<Vec<f32>>()
+        };
+        let run = |net: &Network, dims: usize, context: f32| {
+            let mut h = v(n * dims, 7);
+            for q in 0..n {
+                for f in crate::local::HEIGHT_FEATURES..dims {
+                    h[q * dims + f] = context;
+                }
+            }
+            let local = LocalInputs {
+                heights: Some(Tensor::from_data(TensorData::new(h, [1, n, dims]), &d)),
+                taps: Some((
+                    Tensor::from_data(
+                        TensorData::new(
+                            (0..4 * n as i64)
+                                .map(|i| i % (side * side) as i64)
+                                .collect::<Vec<i64>>(),
+                            [1, 4 * n],
+                        ),
+                        &d,
+                    ),
+                    Tensor::from_data(TensorData::new(vec![0.25f32; 4 * n], [1, n, 4]), &d),
+                )),
+            };
+            let out = net.forward_local(
+                Tensor::from_data(TensorData::new(v(3 * px * px, 13), [1, 3, px, px]), &d),
+                Tensor::from_data(
+                    TensorData::new(v(3 * old.dsm_points, 11), [1, old.dsm_points, 3]),
+                    &d,
+                ),
+                Tensor::from_data(TensorData::new(v(3 * n, 5), [1, n, 3]), &d),
+                Some(&local),
+            );
+            let mut all = out.logits.into_data().try_to_vec::<f32>().unwrap();
+            all.extend(out.colours.into_data().try_to_vec::<f32>().unwrap());
+            all
+        };
+        let before = run(&net, old.height_dims(), 0.0);
+        for context in [0.0, 0.7, -3.0] {
+            let after = run(&grown, new.height_dims(), context);
+            assert_eq!(before.len(), after.len());
+            for (a, b) in before.iter().zip(&after) {
+                assert!((a - b).abs() < 1e-5, "context {context}: {a} against {b}");
+            }
+        }
+        // Only a plain height-feature network grows; the grown one does not grow again.
+        assert!(grown.grow_height_context(&new).is_err());
+        assert!(
+            Network::new(&ModelConfig::tiny(), &d)
+                .grow_height_context(&new)
+                .is_err()
         );
     }
 

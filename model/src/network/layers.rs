@@ -291,6 +291,8 @@ pub struct Network {
     pub(super) bands: usize,
     pub(super) slope: f64,
     pub(super) height_features: bool,
+    /// Width of the height features (with the context, if any).
+    pub(super) height_dims: usize,
     pub(super) pixel_features: bool,
 }
 
@@ -334,6 +336,7 @@ impl Network {
             bands: c.fourier_bands,
             slope: c.leaky_slope,
             height_features: c.height_features,
+            height_dims: c.height_dims(),
             pixel_features: c.pixel_features,
         }
     }

@@ -9,7 +9,7 @@
 //! and `queries` `[batch, queries, 3]` in the unit cube. Outputs: `coarse` and `logits`
 //! `[batch, queries]`, `colours` `[batch, queries, 3]` — the fields of `NetworkOutput`.
 //! A locally conditioned network also takes `heights` `[batch, queries, 4]` (height-aligned
-//! features) and `taps` `[batch, queries · 4]` (int64) with `tap_weights`
+//! features; 11 with the height context) and `taps` `[batch, queries · 4]` (int64) with `tap_weights`
 //! `[batch, queries, 4]` (pixel-aligned features), computed outside the graph as
 //! `crate::local` does. Dropout is the identity at inference and has no node.
 
@@ -81,10 +81,16 @@ pub fn onnx_model(net: &Network, config: &ModelConfig) -> Result<ModelProto, Onn
             value_info("queries", &[Dim::P("batch"), Dim::P("queries"), Dim::V(3)]),
         ]
         .into_iter()
-        .chain(
-            net.height_features
-                .then(|| value_info("heights", &[Dim::P("batch"), Dim::P("queries"), Dim::V(4)])),
-        )
+        .chain(net.height_features.then(|| {
+            value_info(
+                "heights",
+                &[
+                    Dim::P("batch"),
+                    Dim::P("queries"),
+                    Dim::V(net.height_dims as i64),
+                ],
+            )
+        }))
         .chain(
             net.pixel_features
                 .then(|| {

@@ -29,10 +29,15 @@ pub enum Preset {
     /// `local` with a decoder twice as wide (256 … 64) and refinement (64, 32): does the
     /// decoder's capacity bound how sharp the occupancy is (docs/evaluation.md)?
     LocalWide,
+    /// `local` with the crown surface's shape around each query (rings of neighbours'
+    /// heights, the distance to the apex); `--init` grows it from `local` weights.
+    LocalContext,
     /// The smallest network: smoke tests only.
     Tiny,
     /// `tiny` with local conditioning: smoke tests of the local path.
     TinyLocal,
+    /// `tiny-local` with the height context: smoke tests of growing a network's inputs.
+    TinyContext,
 }
 
 pub fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
@@ -57,11 +62,16 @@ pub fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
             refine: vec![64, 32],
             ..ModelConfig::local()
         },
+        Preset::LocalContext => ModelConfig::local_context(),
         Preset::Tiny => ModelConfig::tiny(),
         Preset::TinyLocal => ModelConfig {
             height_features: true,
             pixel_features: true,
             ..ModelConfig::tiny()
+        },
+        Preset::TinyContext => ModelConfig {
+            height_context: true,
+            ..preset_config(Preset::TinyLocal)
         },
     }
 }

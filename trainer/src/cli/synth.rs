@@ -203,3 +203,55 @@ fn parse_pair(s: &str) -> Result<[f64; 2], String> {
     let p = |v: &str| v.trim().parse::<f64>().map_err(|e| format!("{v}: {e}"));
     Ok([p(a)?, p(b)?])
 }
+
+#[derive(clap::Args)]
+pub struct TwinsArgs {
+    /// The dataset (from `treeon-train synth`, this generator version).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output folder: one `<sample>.las` per test tree, what `eval --clouds` reads.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The dataset's last this many trees (`eval`'s test trees).
+    #[arg(long, default_value_t = 500)]
+    pub test_trees: usize,
+    /// Which twin (another stream for the branches per number).
+    #[arg(long, default_value_t = 1)]
+    pub twin: u64,
+}
+
+/// `treeon-train twins`: the ground truth of a twin of every test tree — the same species,
+/// size, crown base, tints and leaf-cluster size, other branches and foliage.
+pub fn twins(args: TwinsArgs) -> anyhow::Result<()> {
+    use rayon::prelude::*;
+    use treeon_synth::dataset::DatasetManifest;
+    use treeon_synth::sample::{twin_truth, write_truth_las};
+    let path = args.data.join("manifest.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let manifest: DatasetManifest =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    anyhow::ensure!(
+        manifest.generator_version == treeon_synth::GENERATOR_VERSION,
+        "{}: generator version {}, this binary makes version {}: its twins would be of other trees",
+        path.display(),
+        manifest.generator_version,
+        treeon_synth::GENERATOR_VERSION
+    );
+    let n = manifest.trees;
+    let first = n.saturating_sub(args.test_trees);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    (first..n).into_par_iter().try_for_each(|i| {
+        let file = args.out.join(format!("{i:05}.las"));
+        write_truth_las(&file, &twin_truth(&manifest.spec, i, args.twin))
+            .with_context(|| format!("writing {}", file.display()))
+    })?;
+    println!(
+        "{} twins (twin {}) in {}",
+        n - first,
+        args.twin,
+        args.out.display()
+    );
+    Ok(())
+}
