@@ -454,6 +454,27 @@ impl TreeModel {
 }
 
 #[cfg(test)]
+mod twin_tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// A tree's globals drawn again from its stream grow, from another stream, a tree of
+    /// exactly its size and crown base with other foliage.
+    #[test]
+    fn a_tree_grown_with_its_globals_from_another_stream_keeps_its_size() {
+        let (sp, seed) = (4, 11);
+        let tree = grow(sp, &mut ChaCha8Rng::seed_from_u64(seed));
+        let globals = TreeGlobals::draw(sp, &mut ChaCha8Rng::seed_from_u64(seed));
+        let twin = grow_with(sp, globals, &mut ChaCha8Rng::seed_from_u64(seed + 1));
+        assert_eq!(
+            (twin.height, twin.crown_radius, twin.crown_base, twin.bark),
+            (tree.height, tree.crown_radius, tree.crown_base, tree.bark)
+        );
+        assert_ne!(twin.foliage[0].c, tree.foliage[0].c);
+    }
+}
+
+#[cfg(test)]
 mod tests {
     use super::*;
     use rand::SeedableRng;

@@ -345,7 +345,8 @@ def test_a_locally_conditioned_network_trains_stays_under_the_surface_and_export
 def test_a_network_grows_the_height_context_from_local_weights(tiny_dataset, tmp_path):
     """fit --init grows a plain height-feature network into `*-context` (docs/model.md): the
     new inputs start at zero weight; the grown run evaluates and exports with 11 height
-    features per query; a network without height features does not grow."""
+    features per query; weights of another shape (here without height features) are
+    refused (the refusals of the growth itself: model/src/network/init.rs's unit test)."""
     local, grown = tmp_path / "local", tmp_path / "grown"
     args = tiny_fit_args(tiny_dataset, local)
     args[args.index("tiny")] = "tiny-local"

@@ -588,7 +588,7 @@ pub fn start_or_resume(
                 loaded
                     .network
                     .grow_height_context(&o.config)
-                    .map_err(|_| mismatch())?
+                    .map_err(|e| FitError::Options(format!("--init {}: {e}", dir.display())))?
             } else if loaded.config.height_context != o.config.height_context {
                 return Err(mismatch());
             } else {

@@ -13,6 +13,21 @@ use rand_chacha::ChaCha8Rng;
 
 use super::{ModelConfig, Network};
 
+/// Why a network cannot grow the height context.
+#[derive(Debug, thiserror::Error)]
+pub enum GrowError {
+    #[error("the target configuration has no height context")]
+    NoContext,
+    #[error("only a network with the plain height features (4 per query) grows the context")]
+    NotPlainHeights,
+    #[error(
+        "the first decoder layer takes {found} inputs, the configuration before the context {expected}"
+    )]
+    Shape { found: usize, expected: usize },
+    #[error("the first decoder layer is residual: its width would no longer match its input")]
+    Residual,
+}
+
 struct Reinit {
     rng: ChaCha8Rng,
     path: Vec<String>,
@@ -99,12 +114,25 @@ impl Network {
     /// This network (height features without the context) grown to `c`, its shape with
     /// the height context: the context's inputs enter the first decoder layer and the
     /// colour head at zero weight, so the grown network answers as this one until trained.
-    pub fn grow_height_context(mut self, c: &ModelConfig) -> Result<Self, String> {
+    pub fn grow_height_context(mut self, c: &ModelConfig) -> Result<Self, GrowError> {
         let base = crate::local::HEIGHT_FEATURES;
-        if !c.height_context || !self.height_features || self.height_dims != base {
-            return Err("only a network with the plain height features grows the context".into());
-        }
         let n = crate::local::CONTEXT_FEATURES;
+        if !c.height_context {
+            return Err(GrowError::NoContext);
+        }
+        if !self.height_features || self.height_dims != base {
+            return Err(GrowError::NotPlainHeights);
+        }
+        let (found, expected) = (
+            self.layers[0].features.weight.dims()[0],
+            c.query_dims() + c.local_dims() - n,
+        );
+        if found != expected {
+            return Err(GrowError::Shape { found, expected });
+        }
+        if self.layers[0].residual {
+            return Err(GrowError::Residual);
+        }
         // Both inputs hold [Fourier, heights, (context), pixels]; the colour head's starts
         // with the last decoder layer's features.
         let at = c.query_dims() + base;
@@ -195,13 +223,18 @@ mod tests {
                 .map(|i| (i % k) as f32 / k as f32)
                 .collect::<Vec<f32>>()
         };
+        let base = crate::local::HEIGHT_FEATURES;
+        let plain = v(n * base, 7);
         let run = |net: &Network, dims: usize, context: f32| {
-            let mut h = v(n * dims, 7);
-            for q in 0..n {
-                for f in crate::local::HEIGHT_FEATURES..dims {
-                    h[q * dims + f] = context;
-                }
-            }
+            // Each query's plain height features, then `context` in every context input.
+            let h: Vec<f32> = plain
+                .chunks(base)
+                .flat_map(|q| {
+                    q.iter()
+                        .copied()
+                        .chain(std::iter::repeat_n(context, dims - base))
+                })
+                .collect();
             let local = LocalInputs {
                 heights: Some(Tensor::from_data(TensorData::new(h, [1, n, dims]), &d)),
                 taps: Some((
@@ -239,12 +272,27 @@ mod tests {
             }
         }
         // Only a plain height-feature network grows; the grown one does not grow again.
-        assert!(grown.grow_height_context(&new).is_err());
-        assert!(
-            Network::new(&ModelConfig::tiny(), &d)
-                .grow_height_context(&new)
-                .is_err()
-        );
+        assert!(matches!(
+            grown.grow_height_context(&new),
+            Err(GrowError::NotPlainHeights)
+        ));
+        assert!(matches!(
+            Network::new(&ModelConfig::tiny(), &d).grow_height_context(&new),
+            Err(GrowError::NotPlainHeights)
+        ));
+        // Weights of another shape than the configuration says: refused, not grown.
+        let wide = ModelConfig {
+            fourier_bands: 3,
+            ..new.clone()
+        };
+        assert!(matches!(
+            net.clone().grow_height_context(&wide),
+            Err(GrowError::Shape { .. })
+        ));
+        assert!(matches!(
+            net.grow_height_context(&old),
+            Err(GrowError::NoContext)
+        ));
     }
 
     #[test]

@@ -17,6 +17,7 @@ mod weights;
 
 pub use config::ModelConfig;
 pub use flops::{FlopCount, matmul_gflops};
+pub use init::GrowError;
 pub use layers::{Encoded, LocalInputs, Network, NetworkOutput, fourier_encode, sample_taps};
 pub use onnx::{OnnxError, export_onnx};
 pub use weights::{LoadedWeights, WeightsError, load_weights, save_weights};

@@ -215,8 +215,8 @@ pub struct TwinsArgs {
     /// The dataset's last this many trees (`eval`'s test trees).
     #[arg(long, default_value_t = 500)]
     pub test_trees: usize,
-    /// Which twin (another stream for the branches per number).
-    #[arg(long, default_value_t = 1)]
+    /// Which twin (another stream for the branches per number, from 1).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub twin: u64,
 }
 
