@@ -127,10 +127,25 @@ impl LocalGeometry {
         [m[0] as f32, m[1] as f32]
     }
 
+    /// The query's column: its local (x, y) in metres and the crown surface's height there,
+    /// which every feature of the query starts from.
+    fn column(&self, q: [f32; 3]) -> Column {
+        let [x, y] = self.ground(q);
+        Column {
+            x,
+            y,
+            surface: self.bilinear(&self.surface, x, y),
+        }
+    }
+
     /// The [`HEIGHT_FEATURES`] of a query in the unit cube.
     pub fn height_features(&self, q: [f32; 3]) -> [f32; HEIGHT_FEATURES] {
-        let [x, y] = self.ground(q);
-        let s = self.bilinear(&self.surface, x, y) as f64;
+        self.height_features_in(q, &self.column(q))
+    }
+
+    fn height_features_in(&self, q: [f32; 3], c: &Column) -> [f32; HEIGHT_FEATURES] {
+        let (x, y) = (c.x, c.y);
+        let s = c.surface as f64;
         let scale = self.cube.scale;
         let s_unit = ((s - self.cube.centre[2]) / scale + 0.5) as f32;
         let sdf = (self.bilinear(&self.sdf, x, y) as f64 / scale) as f32;
@@ -144,8 +159,11 @@ impl LocalGeometry {
 
     /// The [`CONTEXT_FEATURES`] of a query in the unit cube.
     pub fn context_features(&self, q: [f32; 3]) -> [f32; CONTEXT_FEATURES] {
-        let [x, y] = self.ground(q);
-        let centre = self.bilinear(&self.surface, x, y);
+        self.context_features_in(&self.column(q))
+    }
+
+    fn context_features_in(&self, c: &Column) -> [f32; CONTEXT_FEATURES] {
+        let (x, y, centre) = (c.x, c.y, c.surface);
         let mut f = [0.0; CONTEXT_FEATURES];
         for (k, &r) in CONTEXT_RINGS_M.iter().enumerate() {
             let ring = [[r, 0.0], [0.0, r], [-r, 0.0], [0.0, -r]]
@@ -168,6 +186,10 @@ impl LocalGeometry {
     /// (pixel centres at (i + 0.5) / side, clamped at the edge): flat indices and weights.
     pub fn taps(&self, q: [f32; 3], side: usize) -> ([i64; TAPS], [f32; TAPS]) {
         let [x, y] = self.ground(q);
+        self.taps_at(x, y, side)
+    }
+
+    fn taps_at(&self, x: f32, y: f32, side: usize) -> ([i64; TAPS], [f32; TAPS]) {
         let f = self.image;
         let s = side as f32;
         let max = (side - 1) as f32;
@@ -189,6 +211,13 @@ impl LocalGeometry {
     }
 }
 
+/// A query's ground position (local metres) and the crown surface's height over it.
+struct Column {
+    x: f32,
+    y: f32,
+    surface: f32,
+}
+
 /// The local inputs of a batch of trees × queries, flat in the network's tensor order.
 #[derive(Debug, Clone, Default)]
 pub struct LocalBatch {
@@ -204,13 +233,15 @@ impl LocalBatch {
     /// Appends one tree's queries; `side` is the feature map's side (0: no pixel taps);
     /// `context` adds the [`CONTEXT_FEATURES`] after each query's height features.
     pub fn push(&mut self, g: &LocalGeometry, queries: &[[f32; 3]], side: usize, context: bool) {
-        for q in queries {
-            self.heights.extend(g.height_features(*q));
+        for &q in queries {
+            // One column per query: its ground position and surface, shared by every feature.
+            let c = g.column(q);
+            self.heights.extend(g.height_features_in(q, &c));
             if context {
-                self.heights.extend(g.context_features(*q));
+                self.heights.extend(g.context_features_in(&c));
             }
             if side > 0 {
-                let (i, w) = g.taps(*q, side);
+                let (i, w) = g.taps_at(c.x, c.y, side);
                 self.taps.extend(i);
                 self.weights.extend(w);
             }

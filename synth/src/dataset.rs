@@ -22,6 +22,16 @@ pub struct DatasetManifest {
     pub spec: SampleSpec,
 }
 
+impl DatasetManifest {
+    /// The manifest of the dataset in `dir`: `None` when there is no readable
+    /// `manifest.json`, an error when it does not parse.
+    pub fn read(dir: &Path) -> Option<Result<Self, SynthError>> {
+        let path = dir.join("manifest.json");
+        let text = fs::read_to_string(&path).ok()?;
+        Some(serde_json::from_str(&text).map_err(|source| SynthError::Json { path, source }))
+    }
+}
+
 /// What a run did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DatasetRun {
@@ -61,12 +71,8 @@ pub fn generate_dataset(
         spec: spec.clone(),
     };
     let manifest_path = out.join("manifest.json");
-    if let Ok(text) = fs::read_to_string(&manifest_path) {
-        let old: DatasetManifest =
-            serde_json::from_str(&text).map_err(|source| SynthError::Json {
-                path: manifest_path.clone(),
-                source,
-            })?;
+    if let Some(old) = DatasetManifest::read(out) {
+        let old = old?;
         // More trees with the same spec extend a dataset; anything else would mix datasets.
         if old.spec != manifest.spec || old.generator_version != GENERATOR_VERSION {
             return Err(SynthError::InvalidSpec(format!(

@@ -235,9 +235,7 @@ impl PixelNoise {
 /// does), its branches and foliage grown from stream `twin` instead. How far a tree lies
 /// from its twins is what its global parameters leave open (docs/evaluation.md).
 pub fn twin_truth(spec: &SampleSpec, index: usize, twin: u64) -> Vec<ColouredPoint> {
-    let seed = spec.sample_seed(index);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let sp = pick_species(&mut rng, spec.conifer_share);
+    let (seed, mut rng, sp) = sample_stream(spec, index, None);
     let globals = TreeGlobals::draw(sp, &mut rng);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ twin.wrapping_mul(0xD6E8_FEB8_6659_FD93));
     let tree = grow_with(sp, globals, &mut rng);
@@ -253,11 +251,22 @@ pub fn write_truth_las(path: &Path, points: &[ColouredPoint]) -> Result<(), Synt
     write_las(path, &pts)
 }
 
-/// Builds sample `index` of `spec` (species drawn from the seed unless `species` is given).
-pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> Sample {
+/// Sample `index`'s seed, its stream and its species (drawn from the stream unless
+/// `species` is given): what [`build_sample`] and [`twin_truth`] both start from.
+fn sample_stream(
+    spec: &SampleSpec,
+    index: usize,
+    species: Option<usize>,
+) -> (u64, ChaCha8Rng, usize) {
     let seed = spec.sample_seed(index);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let sp = species.unwrap_or_else(|| pick_species(&mut rng, spec.conifer_share));
+    (seed, rng, sp)
+}
+
+/// Builds sample `index` of `spec` (species drawn from the seed unless `species` is given).
+pub fn build_sample(spec: &SampleSpec, index: usize, species: Option<usize>) -> Sample {
+    let (seed, mut rng, sp) = sample_stream(spec, index, species);
     let tree = grow(sp, &mut rng);
     let gt = poisson_cloud(&tree, spec.points, &mut rng);
     let apex = gt

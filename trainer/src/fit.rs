@@ -569,28 +569,24 @@ pub fn start_or_resume(
         Some(dir) => {
             let loaded = treeon_model::network::load_weights(dir, device)?;
             // The crop's side shapes no weight: only the rest must match. Weights without
-            // the height context grow it (its inputs start at zero weight).
+            // the height context grow it (its inputs start at zero weight); weights with it
+            // do not shed it.
             let same_shapes = treeon_model::network::ModelConfig {
                 image_px: o.config.image_px,
-                height_context: o.config.height_context,
+                height_context: loaded.config.height_context || o.config.height_context,
                 ..loaded.config.clone()
             };
-            let mismatch = || {
-                FitError::Options(format!(
+            if same_shapes != o.config {
+                return Err(FitError::Options(format!(
                     "--init {}: its config.json is not the --preset's configuration",
                     dir.display()
-                ))
-            };
-            if same_shapes != o.config {
-                return Err(mismatch());
+                )));
             }
             if o.config.height_context && !loaded.config.height_context {
                 loaded
                     .network
                     .grow_height_context(&o.config)
                     .map_err(|e| FitError::Options(format!("--init {}: {e}", dir.display())))?
-            } else if loaded.config.height_context != o.config.height_context {
-                return Err(mismatch());
             } else {
                 loaded.network
             }

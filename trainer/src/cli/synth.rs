@@ -227,10 +227,8 @@ pub fn twins(args: TwinsArgs) -> anyhow::Result<()> {
     use treeon_synth::dataset::DatasetManifest;
     use treeon_synth::sample::{twin_truth, write_truth_las};
     let path = args.data.join("manifest.json");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let manifest: DatasetManifest =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let manifest = DatasetManifest::read(&args.data)
+        .with_context(|| format!("{}: no readable manifest", path.display()))??;
     anyhow::ensure!(
         manifest.generator_version == treeon_synth::GENERATOR_VERSION,
         "{}: generator version {}, this binary makes version {}: its twins would be of other trees",
