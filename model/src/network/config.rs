@@ -140,6 +140,15 @@ impl ModelConfig {
         }
     }
 
+    /// `tiny` with the height- and pixel-aligned features: smoke tests of the local path.
+    pub fn tiny_local() -> Self {
+        Self {
+            height_features: true,
+            pixel_features: true,
+            ..Self::tiny()
+        }
+    }
+
     /// The named configurations, for command lines.
     pub const PRESETS: [&'static str; 7] = [
         "paper",

@@ -206,11 +206,7 @@ mod tests {
     fn a_network_grown_to_the_height_context_answers_as_before() {
         use crate::network::LocalInputs;
         let d = Device::flex();
-        let old = ModelConfig {
-            height_features: true,
-            pixel_features: true,
-            ..ModelConfig::tiny()
-        };
+        let old = ModelConfig::tiny_local();
         let new = ModelConfig {
             height_context: true,
             ..old.clone()

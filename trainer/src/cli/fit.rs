@@ -64,14 +64,10 @@ pub fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
         },
         Preset::LocalContext => ModelConfig::local_context(),
         Preset::Tiny => ModelConfig::tiny(),
-        Preset::TinyLocal => ModelConfig {
-            height_features: true,
-            pixel_features: true,
-            ..ModelConfig::tiny()
-        },
+        Preset::TinyLocal => ModelConfig::tiny_local(),
         Preset::TinyContext => ModelConfig {
             height_context: true,
-            ..preset_config(Preset::TinyLocal)
+            ..ModelConfig::tiny_local()
         },
     }
 }
