@@ -3,6 +3,7 @@ damaged cache index, idle and slow connections, links out of the viewer folder, 
 headers and paths, a raster too small to hold a tree, GDAL's own messages. Each case is
 listed with what the server did in docs/operations.md, "Fault injection"."""
 
+import concurrent.futures
 import hashlib
 import json
 import os
@@ -241,7 +242,8 @@ def test_huge_rasters_are_checked_in_bounded_time_and_memory(demo_region, tmp_pa
     written) cannot be proven empty in bounded time, so it is served with a warning, and
     with the demo's heights written into it its trees are served (before: no log line for
     90 s and 1.33 GB, or 27 s and 1.3 GB; then 0.6–1.06 GB while the check's blocks filled
-    GDAL's cache, 363 MB since they are dropped as it goes)."""
+    GDAL's cache, 363 MB since they are dropped as it goes), and tiles and readiness probes at
+    once stay within the bound."""
     region, trees = demo_region
     info = json.loads(subprocess.run(["gdalinfo", "-json", str(region / "dsm.tif")], capture_output=True, check=True, text=True).stdout)
     centre = [round(v) for v in info["cornerCoordinates"]["center"]]
@@ -273,9 +275,18 @@ def test_huge_rasters_are_checked_in_bounded_time_and_memory(demo_region, tmp_pa
             assert vm_hwm_mb(s.proc.pid) < 480
             # A 500 m patch in a 1000 km raster is beyond any bounded sample: warned either way.
             assert "may hold only nodata" in s.log(), s.log()
+            assert "block index is large" in s.log(), s.log()
             status, h, _ = s.get(f"/trees/{z}/{x}/{y}.json")
             assert status == 200
             assert (int(h["x-treeon-trees"]) > 0) == written, h
+            # Reads at once, from tiles and readiness probes, share the file's one handle (each
+            # handle reading this far in held 244 MB of block index: 0.63 GB after nine tiles,
+            # 1.0 GB after four probes; a loaded start, whose warm-up reads overlapped, 1.07 GB).
+            near = [f"/trees/{z}/{x + dx}/{y + dy}.json" for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
+            with concurrent.futures.ThreadPoolExecutor(len(near) + 4) as pool:
+                got = list(pool.map(lambda p: s.get(p)[0], near + ["/readyz"] * 4))
+            assert got == [200] * len(got), got
+            assert vm_hwm_mb(s.proc.pid) < 480
         finally:
             assert s.stop() == 0
 

@@ -486,7 +486,10 @@ impl Dataset {
     pub fn check_readable(&self) -> Result<(), TilesError> {
         let c = self.bounds.centre();
         let probe = Bounds::new(c[0] - 1.0, c[1] - 1.0, c[0] + 1.0, c[1] + 1.0);
-        let heights = |r: &RasterSource| r.read_heights_with(&r.handle()?, probe).map(|_| ());
+        let heights = |r: &RasterSource| {
+            r.read_heights_with(&r.handle()?, r.probe_window(probe))
+                .map(|_| ())
+        };
         match &self.heights {
             Heights::SurfaceAndTerrain { dsm, dtm } => {
                 heights(dsm)?;
@@ -501,7 +504,8 @@ impl Dataset {
         }
         let ortho = self.orthophoto.handle()?;
         if !self.orthophoto.foreign_crs {
-            self.orthophoto.read_rgb_with(&ortho, probe, 2)?;
+            let at = self.orthophoto.probe_window(probe);
+            self.orthophoto.read_rgb_with(&ortho, at, 2)?;
         }
         Ok(())
     }

@@ -24,6 +24,7 @@ pub mod implicit;
 pub mod las;
 pub mod lod;
 pub mod pipeline;
+mod pool;
 pub mod raster;
 pub mod segment;
 pub mod tile;

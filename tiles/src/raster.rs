@@ -1,12 +1,9 @@
 //! Raster sources read through GDAL: validated at open, read in windows.
 //!
-//! A [`RasterSource`] holds what was learnt when the file was opened; every read opens its
-//! own GDAL handle, so reads on different threads never share one.
+//! A [`RasterSource`] holds what was learnt when the file was opened; reads take an open
+//! GDAL handle from a pool (`pool`), one thread at a time on each handle.
 
 use std::path::{Path, PathBuf};
-
-use std::collections::BTreeMap;
-use std::sync::Mutex;
 
 use gdal::Dataset as GdalDataset;
 use gdal::errors::GdalError;
@@ -14,9 +11,6 @@ use gdal::raster::{GdalDataType, ResampleAlg};
 use image::RgbImage;
 
 use crate::{Bounds, TilesError};
-
-/// Open rasters not in use, by path ([`RasterSource::shared`]).
-static POOL: Mutex<BTreeMap<PathBuf, Vec<GdalDataset>>> = Mutex::new(BTreeMap::new());
 
 /// Sets `VRT_SHARED_SOURCE=NO` once, before any raster is opened: a VRT shares its
 /// sources' handles with the other VRT handles its thread opened, and pooled handles move
@@ -30,29 +24,7 @@ fn vrt_sources_unshared() {
     });
 }
 
-/// A handle from the pool, returned to it when dropped.
-pub struct Pooled {
-    ds: Option<GdalDataset>,
-    path: PathBuf,
-}
-
-impl std::ops::Deref for Pooled {
-    type Target = GdalDataset;
-    fn deref(&self) -> &GdalDataset {
-        self.ds.as_ref().expect("held until dropped")
-    }
-}
-
-impl Drop for Pooled {
-    fn drop(&mut self) {
-        if let Some(ds) = self.ds.take() {
-            let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
-            pool.entry(std::mem::take(&mut self.path))
-                .or_default()
-                .push(ds);
-        }
-    }
-}
+pub use crate::pool::Pooled;
 
 /// What kind of raster a role needs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -79,6 +51,8 @@ pub struct RasterSource {
     pub kind: RasterKind,
     /// `true` when its CRS is not the dataset's: reads go through PROJ. Set by the dataset.
     pub foreign_crs: bool,
+    /// How many handles on the file its reads may hold at once (`pool::handle_cap`).
+    handle_cap: usize,
 }
 
 /// Cells a height raster may have for its data check to read all of it when a sample finds
@@ -306,12 +280,16 @@ impl RasterSource {
         }
         let nodata = band.no_data_value();
         let (width, height) = ds.raster_size();
+        let cap = crate::pool::handle_cap(&ds);
+        if cap < 64 {
+            tracing::info!(
+                raster = %path.display(),
+                handles = cap,
+                "this raster's block index is large: its reads share at most this many handles"
+            );
+        }
         // The handle serves the first reads (no second parse of a large VRT).
-        POOL.lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .entry(path.to_owned())
-            .or_default()
-            .push(ds);
+        crate::pool::add(path, ds, cap);
         Ok(Self {
             role,
             path: path.to_owned(),
@@ -322,6 +300,7 @@ impl RasterSource {
             nodata,
             kind,
             foreign_crs: false,
+            handle_cap: cap,
         })
     }
 
@@ -523,25 +502,25 @@ impl RasterSource {
         GdalDataset::open(&self.path).map_err(self.gdal("cannot be opened any more".into()))
     }
 
+    /// Where a readiness probe reads with a fresh handle: `centre` (the dataset's middle,
+    /// which also proves a mosaic's sources there), but the first cell of a TIFF whose block
+    /// index is huge: a read far into it costs a fresh handle hundreds of MB of index.
+    pub fn probe_window(&self, centre: Bounds) -> Bounds {
+        if self.handle_cap == usize::MAX {
+            return centre;
+        }
+        let (px, py) = self.pixel_size();
+        Bounds::new(self.geo[0], self.geo[3] - py, self.geo[0] + px, self.geo[3])
+    }
+
     /// An open handle on the file from the process's pool (opened when none is free),
     /// back in the pool when dropped: the reads of tiles and subtrees. Opening is most of a
     /// small read's time for a VRT mosaic (its XML names every source: about 40 ms for
-    /// 4 096 of them); a handle serves one thread at a time.
+    /// 4 096 of them); a handle serves one thread at a time. A huge TIFF's reads wait for one
+    /// of its few handles (`pool::handle_cap`); a thread holds one handle per file at most.
     pub fn shared(&self) -> Result<Pooled, TilesError> {
         // (VRT_SHARED_SOURCE is set: every RasterSource went through `open`.)
-        let free = POOL
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .get_mut(&self.path)
-            .and_then(Vec::pop);
-        let ds = match free {
-            Some(ds) => ds,
-            None => self.handle()?,
-        };
-        Ok(Pooled {
-            ds: Some(ds),
-            path: self.path.clone(),
-        })
+        crate::pool::take(&self.path, || self.handle())
     }
 
     /// Band 1's minimum and maximum where GDAL holds them already (statistics in the file

@@ -1,0 +1,219 @@
+//! Open GDAL handles kept for reuse, by file, with a cap per file on how many are out at
+//! once: a handle serves one thread at a time, and a huge TIFF's handle holds its block
+//! index in memory (see [`handle_cap`]).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Condvar, Mutex, MutexGuard};
+
+use gdal::{Dataset as GdalDataset, Metadata};
+
+use crate::TilesError;
+
+/// Bytes libtiff keeps per open handle for each block of a TIFF up to the furthest one read
+/// (its offset and byte count, 8 bytes each, in arrays it grows and fills on demand).
+const INDEX_BYTES_PER_BLOCK: u64 = 16;
+
+/// What the block indexes of one file's open handles may hold together. A 1 000 000²
+/// Float32 BigTIFF of 256² tiles has 15.3 M blocks: 244 MB per handle that reads its far
+/// end, so its tiles share one handle rather than each reading thread holding a copy.
+pub const INDEX_BUDGET_BYTES: u64 = 256 << 20;
+
+struct Slot {
+    free: Vec<GdalDataset>,
+    out: usize,
+    cap: usize,
+}
+
+impl Default for Slot {
+    fn default() -> Self {
+        Self {
+            free: Vec::new(),
+            out: 0,
+            cap: usize::MAX,
+        }
+    }
+}
+
+static POOL: Mutex<BTreeMap<PathBuf, Slot>> = Mutex::new(BTreeMap::new());
+/// Signalled whenever a handle comes back (or a reserved open fails).
+static RETURNED: Condvar = Condvar::new();
+
+fn locked() -> MutexGuard<'static, BTreeMap<PathBuf, Slot>> {
+    POOL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// How many handles on `ds`'s file may be out at once: unbounded but for a TIFF whose block
+/// index would take more than [`INDEX_BUDGET_BYTES`] over that many handles (at least one).
+pub(crate) fn handle_cap(ds: &GdalDataset) -> usize {
+    if ds.driver().short_name() != "GTiff" {
+        return usize::MAX;
+    }
+    let Ok(band) = ds.rasterband(1) else {
+        return usize::MAX;
+    };
+    let (w, h) = ds.raster_size();
+    let (bw, bh) = band.block_size();
+    let planes = match ds.metadata_item("INTERLEAVE", "IMAGE_STRUCTURE").as_deref() {
+        Some("BAND") => ds.raster_count(),
+        _ => 1,
+    };
+    let blocks = (w.div_ceil(bw.max(1)) as u64)
+        .saturating_mul(h.div_ceil(bh.max(1)) as u64)
+        .saturating_mul(planes as u64);
+    index_cap(blocks)
+}
+
+/// [`handle_cap`] for a file of `blocks` blocks.
+fn index_cap(blocks: u64) -> usize {
+    let per_handle = blocks.saturating_mul(INDEX_BYTES_PER_BLOCK).max(1);
+    usize::try_from(INDEX_BUDGET_BYTES / per_handle)
+        .unwrap_or(usize::MAX)
+        .max(1)
+}
+
+/// Puts the freshly opened `ds` in `path`'s pool and sets how many handles on the file may
+/// be out at once.
+pub(crate) fn add(path: &Path, ds: GdalDataset, cap: usize) {
+    let mut pool = locked();
+    let slot = pool.entry(path.to_owned()).or_default();
+    slot.cap = cap.max(1);
+    slot.free.push(ds);
+    RETURNED.notify_all();
+}
+
+/// A handle on `path`: a free one from the pool, else a new one from `open` while the file
+/// is under its cap, else the next one given back (waiting for it). A thread must not take
+/// a second handle on a file while it holds one: under a cap of one it would wait forever.
+pub(crate) fn take(
+    path: &Path,
+    open: impl FnOnce() -> Result<GdalDataset, TilesError>,
+) -> Result<Pooled, TilesError> {
+    let mut pool = locked();
+    loop {
+        let slot = pool.entry(path.to_owned()).or_default();
+        if let Some(ds) = slot.free.pop() {
+            slot.out += 1;
+            return Ok(Pooled::new(ds, path));
+        }
+        if slot.out < slot.cap {
+            slot.out += 1;
+            break;
+        }
+        pool = RETURNED.wait(pool).unwrap_or_else(|e| e.into_inner());
+    }
+    drop(pool);
+    match open() {
+        Ok(ds) => Ok(Pooled::new(ds, path)),
+        Err(e) => {
+            let mut pool = locked();
+            if let Some(slot) = pool.get_mut(path) {
+                slot.out = slot.out.saturating_sub(1);
+            }
+            RETURNED.notify_all();
+            Err(e)
+        }
+    }
+}
+
+/// A handle from the pool, returned to it when dropped.
+pub struct Pooled {
+    ds: Option<GdalDataset>,
+    path: PathBuf,
+}
+
+impl Pooled {
+    fn new(ds: GdalDataset, path: &Path) -> Self {
+        Self {
+            ds: Some(ds),
+            path: path.to_owned(),
+        }
+    }
+}
+
+impl std::ops::Deref for Pooled {
+    type Target = GdalDataset;
+    fn deref(&self) -> &GdalDataset {
+        self.ds.as_ref().expect("held until dropped")
+    }
+}
+
+impl Drop for Pooled {
+    fn drop(&mut self) {
+        if let Some(ds) = self.ds.take() {
+            let mut pool = locked();
+            let slot = pool.entry(std::mem::take(&mut self.path)).or_default();
+            slot.out = slot.out.saturating_sub(1);
+            slot.free.push(ds);
+            RETURNED.notify_all();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_huge_tiffs_handles_are_capped_by_their_block_index() {
+        // 1 000 000² cells in 256² tiles: 244 MB of index per handle, one handle.
+        assert_eq!(index_cap(3907 * 3907), 1);
+        // A 100 000² national grid in 512² tiles: 0.6 MB per handle, hundreds.
+        assert!(index_cap(196 * 196) > 400);
+    }
+
+    fn mem_raster(w: usize, h: usize) -> GdalDataset {
+        let driver = gdal::DriverManager::get_driver_by_name("MEM").unwrap();
+        driver.create_with_band_type::<f32, _>("", w, h, 1).unwrap()
+    }
+
+    #[test]
+    fn under_a_cap_of_one_a_second_taker_waits_for_the_handle() {
+        let path = Path::new("/pool-test/capped");
+        add(path, mem_raster(4, 4), 1);
+        let first = take(path, || panic!("a free handle is there")).unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let waiter = std::thread::spawn(move || {
+            let second = take(path, || panic!("the cap allows no second handle")).unwrap();
+            tx.send(second.raster_size()).unwrap();
+        });
+        // The second taker is still waiting while the first holds the handle.
+        assert!(
+            rx.recv_timeout(std::time::Duration::from_millis(200))
+                .is_err()
+        );
+        drop(first);
+        assert_eq!(
+            rx.recv_timeout(std::time::Duration::from_secs(10)).unwrap(),
+            (4, 4)
+        );
+        waiter.join().unwrap();
+        let pool = locked();
+        let slot = &pool[path];
+        assert_eq!((slot.out, slot.free.len()), (0, 1));
+    }
+
+    #[test]
+    fn takers_under_the_cap_open_their_own_and_a_failed_open_frees_its_place() {
+        let path = Path::new("/pool-test/uncapped");
+        add(path, mem_raster(2, 2), 3);
+        let a = take(path, || panic!("a free handle is there")).unwrap();
+        let b = take(path, || Ok(mem_raster(3, 3))).unwrap();
+        assert_eq!((a.raster_size(), b.raster_size()), ((2, 2), (3, 3)));
+        drop(b);
+        let gone = || {
+            Err(TilesError::Raster {
+                role: "DSM",
+                path: path.to_owned(),
+                problem: "gone".into(),
+            })
+        };
+        // The free handle is taken first: nothing is opened.
+        let c = take(path, gone).unwrap();
+        // Under the cap a new one is opened, and its failure gives its place back.
+        assert!(take(path, gone).is_err());
+        assert_eq!(locked()[path].out, 2);
+        drop((a, c));
+        assert_eq!(locked()[path].out, 0);
+    }
+}
