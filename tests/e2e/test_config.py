@@ -2,6 +2,7 @@
 and bad rasters — each with its own server process."""
 
 import shutil
+import subprocess
 
 from conftest import start_server
 
@@ -45,6 +46,33 @@ trees = "all"
         status, body = s.get_json("/readyz")
         assert status == 503
         assert body["error"] == "not_ready" and "dsm.tif" in body["message"]
+    finally:
+        assert s.stop() == 0
+
+
+def test_readiness_reads_rasters_in_another_crs_and_misses_none_removed(demo_region, tmp_path):
+    """A DTM and orthophoto in web mercator beside a DSM in the national grid: each readiness
+    probe reads one cell of each through a fresh handle (the DTM's was a whole data check
+    per probe), and a removed one is named."""
+    rasters = copy_rasters(demo_region, tmp_path / "mine")
+    for f in ["ortho", "dtm"]:
+        subprocess.run(["gdalwarp", "-q", "-t_srs", "EPSG:3857", str(rasters / f"{f}.tif"), str(rasters / f"{f}-3857.tif")], check=True)
+    cfg = tmp_path / "treeon.toml"
+    cfg.write_text(
+        f'[[datasets]]\nname = "mixed"\northophoto = "{rasters / "ortho-3857.tif"}"\n'
+        f'dsm = "{rasters / "dsm.tif"}"\ndtm = "{rasters / "dtm-3857.tif"}"\n'
+    )
+    s = start_server(tmp_path / "state", args=["--config", str(cfg)])
+    try:
+        status, body = s.get_json("/readyz")
+        assert status == 200, body
+        for f in ["dtm-3857.tif", "ortho-3857.tif"]:
+            moved = rasters / f"{f}.away"
+            (rasters / f).rename(moved)
+            status, body = s.get_json("/readyz")
+            assert status == 503 and f in body["message"], body
+            moved.rename(rasters / f)
+            assert s.get_json("/readyz")[0] == 200
     finally:
         assert s.stop() == 0
 

@@ -493,20 +493,14 @@ impl Dataset {
         match &self.heights {
             Heights::SurfaceAndTerrain { dsm, dtm } => {
                 heights(dsm)?;
-                if dtm.foreign_crs {
-                    dtm.check_has_data()?;
-                } else {
-                    heights(dtm)?;
-                }
+                heights(dtm)?;
             }
             Heights::Surface { dsm } => heights(dsm)?,
             Heights::Canopy { chm } => heights(chm)?,
         }
         let ortho = self.orthophoto.handle()?;
-        if !self.orthophoto.foreign_crs {
-            let at = self.orthophoto.probe_window(probe);
-            self.orthophoto.read_rgb_with(&ortho, at, 2)?;
-        }
+        let at = self.orthophoto.probe_window(probe);
+        self.orthophoto.read_rgb_with(&ortho, at, 2)?;
         Ok(())
     }
 }

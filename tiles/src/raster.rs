@@ -502,15 +502,23 @@ impl RasterSource {
         GdalDataset::open(&self.path).map_err(self.gdal("cannot be opened any more".into()))
     }
 
-    /// Where a readiness probe reads with a fresh handle: `centre` (the dataset's middle,
-    /// which also proves a mosaic's sources there), but the first cell of a TIFF whose block
-    /// index is huge: a read far into it costs a fresh handle hundreds of MB of index.
+    /// Where a readiness probe reads with a fresh handle: `centre` (a small window at the
+    /// dataset's middle, which also proves a mosaic's sources there), or the raster's own
+    /// middle cell when it is in another CRS; but the first cell of a TIFF whose block index
+    /// is huge, as a read far into it costs a fresh handle hundreds of MB of index.
     pub fn probe_window(&self, centre: Bounds) -> Bounds {
-        if self.handle_cap == usize::MAX {
-            return centre;
-        }
         let (px, py) = self.pixel_size();
-        Bounds::new(self.geo[0], self.geo[3] - py, self.geo[0] + px, self.geo[3])
+        let cell = |col: usize, row: usize| {
+            let (x, y) = (self.geo[0] + col as f64 * px, self.geo[3] - row as f64 * py);
+            Bounds::new(x, y - py, x + px, y)
+        };
+        if self.handle_cap != usize::MAX {
+            cell(0, 0)
+        } else if self.foreign_crs {
+            cell(self.width / 2, self.height / 2)
+        } else {
+            centre
+        }
     }
 
     /// An open handle on the file from the process's pool (opened when none is free),
