@@ -38,6 +38,17 @@ def test_kootenay_trees_are_measured_and_drawn(tmp_path):
     assert ious[len(ious) // 2] > 0.5, ious
     gaps = sorted(float(r["top_depth_m"]) for r in rows)
     assert -0.5 < gaps[len(gaps) // 2] < 0.5, gaps
+    # Each cloud's lowest point: none far under the ground; the summary counts the trees
+    # that stand on it (lowest point ≤ 0.5 m) as the CSV does.
+    bases = [float(r["base_m"]) for r in rows]
+    assert min(bases) > -1.0, bases
+    last = re.search(r"^\| all \|.* \| (\d+) of (\d+) \(\d+ %\) \| (-?[0-9.]+) m \|$",
+                     (out / "summary.md").read_text(), re.M)
+    assert last, (out / "summary.md").read_text()
+    assert (int(last.group(1)), int(last.group(2))) == (sum(b <= 0.5 for b in bases), len(rows))
+    bases.sort()
+    middle = bases[len(bases) // 2] if len(bases) % 2 else (bases[len(bases) // 2 - 1] + bases[len(bases) // 2]) / 2
+    assert abs(float(last.group(3)) - middle) <= 0.011, (last.group(0), middle)
     # The crowns' shape in the height model: full width low down, narrowing to the top
     # (kootenay's trees are conifers).
     summary = (out / "summary.md").read_text()

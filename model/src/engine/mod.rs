@@ -346,7 +346,7 @@ impl NetworkReconstructor {
             .iter()
             .map(|t| ChaCha8Rng::seed_from_u64(t.id ^ 0x0071_7565_7279))
             .collect();
-        let (pools, asked) = self.query_passes(trees, &mut rngs);
+        let (pools, stems, asked) = self.query_passes(trees, &mut rngs);
         timings.queries += asked;
         let network_done = Instant::now();
         timings.network_s += (network_done - start).as_secs_f64();
@@ -355,8 +355,8 @@ impl NetworkReconstructor {
         let out: Vec<TreeCloud> = trees
             .par_iter()
             .zip(rngs)
-            .zip(pools)
-            .map(|((t, mut rng), pool)| cloud_of(p, px, t, pool, &mut rng))
+            .zip(pools.into_par_iter().zip(stems))
+            .map(|((t, mut rng), (pool, stems))| cloud_of(p, px, t, pool, &stems, &mut rng))
             .collect();
         timings.post_s += network_done.elapsed().as_secs_f64();
         timings.trees += trees.len();
@@ -388,13 +388,14 @@ impl NetworkReconstructor {
 
     /// The network's answers for every tree: the encoders once per view, then the decoder on the
     /// whole coarse grid, on each refinement, which splits the most probable cells of the
-    /// pass before, and under the measured surface. Returns every query with its
-    /// probability and colour, per tree, and how many queries the network answered.
+    /// pass before, under the measured surface and along the stem. Returns every query
+    /// with its probability and colour, per tree, the stem's queries again on their own,
+    /// and how many queries the network answered.
     fn query_passes(
         &self,
         trees: &[PreparedTree],
         rngs: &mut [ChaCha8Rng],
-    ) -> (Vec<Vec<Scored>>, usize) {
+    ) -> (Vec<Vec<Scored>>, Vec<Vec<Scored>>, usize) {
         let p = &self.params;
         // One view per symmetry averaged over: the encoders run once per tree and view;
         // every decoder pass shares the latents.
@@ -460,7 +461,19 @@ impl NetworkReconstructor {
             debug_assert!(queries.iter().all(|q| q.len() == n));
             asked += self.decode_into(&views, queries, &mut pools);
         }
-        (pools, asked)
+        let mut stems: Vec<Vec<Scored>> = vec![Vec::new(); trees.len()];
+        if let Some((n, radius_m)) = p.stem_queries {
+            let queries: Vec<Vec<[f32; 3]>> = trees
+                .iter()
+                .zip(rngs.iter_mut())
+                .map(|(t, rng)| queries::along_stem(&t.chm, &t.cube, n, radius_m, rng))
+                .collect();
+            asked += self.decode_into(&views, queries, &mut stems);
+            for (pool, stem) in pools.iter_mut().zip(&stems) {
+                pool.extend_from_slice(stem);
+            }
+        }
+        (pools, stems, asked)
     }
 
     /// The network's answers to `queries`, appended to each tree's pool. Trees with fewer
@@ -570,12 +583,14 @@ struct View {
 }
 
 /// One tree's cloud from its scored queries (`image_px`: the crop's side): the envelopes,
-/// top-K, back to metres, densification ([`finish`]) and the colour match to the orthophoto.
+/// top-K, grounded on its `stems` ([`queries::ground_stem`]), back to metres, densification
+/// ([`finish`]) and the colour match to the orthophoto.
 fn cloud_of(
     p: &InferenceParams,
     image_px: usize,
     t: &PreparedTree,
     mut pool: Vec<Scored>,
+    stems: &[Scored],
     rng: &mut ChaCha8Rng,
 ) -> TreeCloud {
     if let Some(margin) = p.dsm_envelope_margin {
@@ -595,7 +610,8 @@ fn cloud_of(
             .collect();
         crate::quality::crown_cover(&metres, &t.chm)
     };
-    let pool = select(p, pool, hull, inside, cover);
+    let mut pool = select(p, pool, hull, inside, cover);
+    queries::ground_stem(&mut pool, stems, &cube, inside);
     let metres: Vec<([f32; 3], [f32; 3])> = pool
         .iter()
         .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
@@ -673,10 +689,7 @@ fn select_at(
         pool.retain(|(_, q, _)| inside(q));
         top_k(&mut pool);
     }
-    pool.sort_by(|a, b| {
-        b.0.total_cmp(&a.0)
-            .then(a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
-    });
+    pool.sort_by(queries::most_probable_first);
     pool
 }
 
@@ -989,12 +1002,14 @@ mod tests {
 
     #[test]
     fn top_k_follows_the_hull_volume() {
-        // Without densification a tree keeps exactly K = clamp(k_per_volume × hull, k_min,
-        // k_max) points, K growing with the DSM hull's volume (unit-cube units); the spread
-        // selection keeps at most K and at least k_min.
+        // Without densification (nor the stem's points under the lowest) a tree keeps
+        // exactly K = clamp(k_per_volume × hull, k_min, k_max) points, K growing with the
+        // DSM hull's volume (unit-cube units); the spread selection keeps at most K and at
+        // least k_min.
         let mut e = engine();
         e.params.spread = None;
         e.params.density_per_m3 = 0.0;
+        e.params.stem_queries = None;
         // The envelope would drop the untrained network's stray top-K points.
         e.params.height_envelope = false;
         e.params.k_per_volume = 5_000.0;
@@ -1021,6 +1036,8 @@ mod tests {
     fn the_network_is_asked_under_the_measured_surface() {
         let mut e = engine();
         e.params.surface_queries = Some((300, 0.5));
+        // The surface's queries last (the stem's are added below).
+        e.params.stem_queries = None;
         // Every pass at its nominal count (the count of cells asked is tested below).
         e.params.envelope_queries = false;
         let t = e.prepare(&tree(5)).unwrap();
@@ -1051,6 +1068,48 @@ mod tests {
             .0
             .remove(0);
         assert_eq!(pool.len(), e.params.query_count());
+        // The stem's queries: at the pool's end and on their own.
+        e.params.stem_queries = Some((200, 0.5));
+        let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
+        let (mut pools, stems, _) = e.query_passes(std::slice::from_ref(&t), &mut rngs);
+        let pool = pools.remove(0);
+        assert_eq!((pool.len(), stems[0].len()), (e.params.query_count(), 200));
+        assert_eq!(&pool[pool.len() - 200..], &stems[0][..]);
+    }
+
+    /// A cloud whose chosen queries all lie over 2 m up (a network unsure of the trunk's
+    /// foot) reaches down to the ground on the stem's queries, and only with them.
+    #[test]
+    fn a_cloud_floating_over_the_ground_stands_on_its_stem_queries() {
+        let mut e = engine();
+        e.params.stem_queries = Some((256, 0.5));
+        e.params.density_per_m3 = 0.0;
+        let t = e.prepare(&tree(5)).unwrap();
+        let mut rngs = vec![ChaCha8Rng::seed_from_u64(5)];
+        let (mut pools, stems, _) = e.query_passes(std::slice::from_ref(&t), &mut rngs);
+        let metres = |q: &[f32; 3]| t.cube.invert(q.map(f64::from));
+        let high: Vec<Scored> = pools
+            .remove(0)
+            .into_iter()
+            .filter(|s| metres(&s.1)[2] > 2.0)
+            .collect();
+        let lowest = |stems: &[Scored]| {
+            let mut rng = ChaCha8Rng::seed_from_u64(1);
+            let c = cloud_of(
+                &e.params,
+                e.config.image_px,
+                &t,
+                high.clone(),
+                stems,
+                &mut rng,
+            );
+            c.positions
+                .iter()
+                .map(|p| p[2])
+                .fold(f32::INFINITY, f32::min)
+        };
+        assert!(lowest(&[]) > 2.0);
+        assert!(lowest(&stems[0]) <= queries::STEM_SLICE_M);
     }
 
     /// The network is asked only in cells the height envelope can admit a point of: far
@@ -1068,7 +1127,7 @@ mod tests {
                 .collect();
             e.query_passes(trees, &mut rngs)
         };
-        let (pools, answered) = asked(&e, std::slice::from_ref(&t));
+        let (pools, _, answered) = asked(&e, std::slice::from_ref(&t));
         let coarse = CellLevel::grid(e.params.coarse_side());
         let env = HeightEnvelope::new(&t.chm);
         let first = pools[0].len() - 2048;
@@ -1078,11 +1137,11 @@ mod tests {
             let cell = q.map(|v| ((v * 16.0) as u32).min(15));
             assert!(coarse.meets(cell, &env, &t.cube), "{q:?}");
         }
-        let (both, answered) = asked(&e, &[s.clone(), t.clone()]);
+        let (both, _, answered) = asked(&e, &[s.clone(), t.clone()]);
         assert!(both[0].len() < both[1].len());
         assert_eq!(answered, 2 * both[1].len(), "the smaller tree padded");
         e.params.envelope_queries = false;
-        let (all, answered) = asked(&e, std::slice::from_ref(&t));
+        let (all, _, answered) = asked(&e, std::slice::from_ref(&t));
         assert_eq!(
             (all[0].len(), answered),
             (e.params.query_count(), e.params.query_count())
@@ -1116,9 +1175,9 @@ mod tests {
             let mut rngs = vec![ChaCha8Rng::seed_from_u64(3)];
             e.query_passes(std::slice::from_ref(&t), &mut rngs)
         };
-        let (one, asked_one) = answered(&e);
+        let (one, _, asked_one) = answered(&e);
         e.params.symmetries = 4;
-        let (four, asked_four) = answered(&e);
+        let (four, _, asked_four) = answered(&e);
         assert_eq!(asked_four, 4 * asked_one);
         // The same coarse queries (the same cells and jitter), other answers; the
         // refinements follow the averaged answers.

@@ -3,6 +3,8 @@
 
 use burn::prelude::*;
 
+#[cfg(doc)]
+use super::queries;
 use crate::ModelError;
 
 /// How inference samples and keeps points.
@@ -28,6 +30,17 @@ pub struct InferenceParams {
     /// the selection set; docs/evaluation.md, "Queries under the measured surface" and
     /// "Queries where the envelope admits points"); None: the passes only.
     pub surface_queries: Option<(usize, f32)>,
+    /// Queries along the stem, and a tree that stands on the ground: `(n, radius_m)` asks
+    /// the network, per tree, `n` more queries in a vertical cylinder of `radius_m` about
+    /// the apex's column, from the ground to the crown's top. They compete for the top-K
+    /// like the rest; under the cloud's lowest point, each slice of
+    /// [`queries::STEM_SLICE_M`] keeps its [`queries::STEM_PER_SLICE`] most probable ones
+    /// inside the envelope. The coarse grid's cells are wider than a trunk, and the
+    /// network is less sure of a trunk's foot than of its crown: without them 41 of the
+    /// tuning set's 150 clouds ended over 0.5 m above the truth's lowest point, 31 over
+    /// 1 m, and 141 of the test set's 500 (docs/evaluation.md, "Trees that stand on the
+    /// ground"). Default (512, 0.6), chosen on the tuning set and kootenay. None: neither.
+    pub stem_queries: Option<(usize, f32)>,
     /// K = clamp(k_per_volume × hull volume in unit-cube units, k_min, k_max).
     pub k_per_volume: f64,
     pub k_min: usize,
@@ -104,6 +117,7 @@ impl Default for InferenceParams {
             coarse_queries: COARSE_DEFAULT,
             fine_queries: FINE_DEFAULT.to_vec(),
             surface_queries: Some((4_096, 0.5)),
+            stem_queries: Some((512, 0.6)),
             k_per_volume: 50_000.0,
             k_min: 5_000,
             k_max: 12_000,
@@ -138,6 +152,7 @@ impl InferenceParams {
                 .map(|n| 8 * n.div_ceil(8))
                 .sum::<usize>()
             + self.surface_queries.map_or(0, |(n, _)| n)
+            + self.stem_queries.map_or(0, |(n, _)| n)
     }
 
     pub(crate) fn coarse_side(&self) -> usize {
@@ -171,8 +186,8 @@ const ENGINE_REVISION: u32 = 2;
 pub(crate) const COARSE_DEFAULT: usize = 4_096;
 /// The engine's default refinements: the best 512 cells of the 16³ grid split (32³
 /// resolution where the crown is), then the best 768 of those (64³); with the 4 096
-/// queries under the measured surface, 18 432 queries per tree at most, about 15 000 asked
-/// where the height envelope can admit points (`envelope_queries`). The two passes
+/// queries under the measured surface, 18 432 queries per tree at most (and the stem's 512),
+/// about 15 000 asked where the height envelope can admit points (`envelope_queries`). The two passes
 /// (768 and 768 cells until 2026-12-21, without the surface queries) were chosen on the
 /// tuning set (`target/tune-data`, seed 3), see docs/benchmarks.md: a third of the 49 152
 /// queries of the scheme before them, and better on every metric there; the first pass

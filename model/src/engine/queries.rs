@@ -167,6 +167,83 @@ pub(crate) fn under_surface(
         .collect()
 }
 
+/// `n` queries in `cube`'s unit cube along the stem: uniform in a vertical cylinder of
+/// `radius_m` about the apex's column (the local origin), from the ground to the crown's
+/// highest cell. The coarse grid's cells are wider than a trunk, so the passes seldom ask
+/// where it stands; the network still decides which of these are occupied.
+pub(crate) fn along_stem(
+    chm: &HeightPatch,
+    cube: &UnitCube,
+    n: usize,
+    radius_m: f32,
+    rng: &mut ChaCha8Rng,
+) -> Vec<[f32; 3]> {
+    let top = chm
+        .heights
+        .iter()
+        .zip(&chm.crown)
+        .filter(|(_, c)| **c)
+        .map(|(h, _)| *h)
+        .fold(0.0f32, f32::max);
+    (0..n)
+        .map(|_| {
+            // Uniform over the disc: the radius goes as the square root.
+            let (r, a) = (
+                radius_m * rng.random::<f32>().sqrt(),
+                std::f32::consts::TAU * rng.random::<f32>(),
+            );
+            let z = top * rng.random::<f32>();
+            cube.apply([r * a.cos(), r * a.sin(), z].map(f64::from))
+                .map(|v| v as f32)
+        })
+        .collect()
+}
+
+/// The height of the slices [`ground_stem`] keeps stem queries in, metres.
+pub(crate) const STEM_SLICE_M: f32 = 0.5;
+/// Stem queries kept per slice under a cloud's lowest point: about the served clouds'
+/// density on a trunk (twice the ground truth's 6 000 points per tree).
+pub(crate) const STEM_PER_SLICE: usize = 4;
+
+/// Grounds a cloud on its stem: under the lowest of the `chosen` queries, each slice of
+/// [`STEM_SLICE_M`] from the ground up takes its [`STEM_PER_SLICE`] most probable `stems`
+/// that are `inside` the envelope, whatever their probability: where the network is
+/// least unsure a trunk stands. `cube` maps the unit cube to metres above the ground.
+/// `chosen` stays most probable first.
+pub(crate) fn ground_stem(
+    chosen: &mut Vec<Scored>,
+    stems: &[Scored],
+    cube: &UnitCube,
+    inside: impl Fn(&[f32; 3]) -> bool,
+) {
+    let z = |q: &[f32; 3]| cube.invert(q.map(f64::from))[2] as f32;
+    let Some(low) = chosen.iter().map(|s| z(&s.1)).reduce(f32::min) else {
+        return;
+    };
+    if low <= STEM_SLICE_M {
+        return;
+    }
+    let slices = (low / STEM_SLICE_M).ceil() as usize;
+    let mut by_slice: Vec<Vec<Scored>> = vec![Vec::new(); slices];
+    for s in stems {
+        let h = z(&s.1);
+        if (0.0..low).contains(&h) && inside(&s.1) {
+            by_slice[((h / STEM_SLICE_M) as usize).min(slices - 1)].push(*s);
+        }
+    }
+    for mut slice in by_slice {
+        slice.sort_by(|a, b| b.0.total_cmp(&a.0));
+        chosen.extend(slice.into_iter().take(STEM_PER_SLICE));
+    }
+    chosen.sort_by(most_probable_first);
+}
+
+/// Most probable first; ties by position, so that the order never depends on the input's.
+pub(crate) fn most_probable_first(a: &Scored, b: &Scored) -> std::cmp::Ordering {
+    b.0.total_cmp(&a.0)
+        .then(a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
+}
+
 /// A query with its occupancy probability and colour.
 pub(crate) type Scored = (f32, [f32; 3], [f32; 3]);
 
@@ -568,9 +645,10 @@ mod tests {
             coarse_queries: 4096,
             fine_queries: vec![30, 16],
             surface_queries: Some((100, 0.5)),
+            stem_queries: Some((7, 0.6)),
             ..InferenceParams::default()
         };
-        assert_eq!(p.query_count(), 4096 + 32 + 16 + 100);
+        assert_eq!(p.query_count(), 4096 + 32 + 16 + 100 + 7);
     }
 
     #[test]
@@ -603,5 +681,100 @@ mod tests {
         let mut top = pool.clone();
         spread_top_k(&mut top, 100, 11, 2, 0.5);
         assert_eq!(top.len(), 11);
+    }
+
+    #[test]
+    fn stem_queries_stand_in_the_apex_column_from_the_ground_to_the_top() {
+        let chm = HeightPatch {
+            cell_m: 1.0,
+            width: 3,
+            height: 3,
+            origin: [-1.5, 1.5],
+            heights: vec![2.0, 3.0, 2.0, 3.0, 9.0, 3.0, 2.0, 3.0, 12.0],
+            // The 12 m corner is another tree's: the crown's top is 9 m.
+            crown: vec![true, true, true, true, true, true, true, true, false],
+        };
+        let cube = UnitCube {
+            centre: [0.0, 0.0, 5.0],
+            scale: 12.0,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let q = along_stem(&chm, &cube, 2_000, 0.4, &mut rng);
+        assert_eq!(q.len(), 2_000);
+        let m: Vec<[f64; 3]> = q.iter().map(|u| cube.invert(u.map(f64::from))).collect();
+        assert!(
+            m.iter().all(|m| m[0].hypot(m[1]) <= 0.4 + 1e-5),
+            "in the cylinder"
+        );
+        assert!(
+            m.iter().all(|m| (-1e-5..=9.0 + 1e-5).contains(&m[2])),
+            "ground to top"
+        );
+        // Even over the height and over the disc (half the queries within r / √2).
+        let low = m.iter().filter(|m| m[2] < 4.5).count();
+        let inner = m
+            .iter()
+            .filter(|m| m[0].hypot(m[1]) < 0.4 / 2f64.sqrt())
+            .count();
+        assert!(
+            (900..1_100).contains(&low) && (900..1_100).contains(&inner),
+            "{low} {inner}"
+        );
+    }
+
+    #[test]
+    fn a_cloud_is_grounded_on_its_most_probable_stem_queries() {
+        let cube = UnitCube {
+            centre: [0.0, 0.0, 4.0],
+            scale: 10.0,
+        };
+        let at = |z: f32| cube.apply([0.0, 0.0, f64::from(z)]).map(|v| v as f32);
+        let crown: Vec<Scored> = (0..20)
+            .map(|i| (0.9, at(3.0 + 0.1 * i as f32), [0.0; 3]))
+            .collect();
+        // Stem queries from 0 to 4 m: slice k (0.5 m each) holds 6 of them at p 0.1–0.6; one in
+        // slice 2 is outside the envelope, and those above the crown's lowest point (3 m) or
+        // under the ground are not taken.
+        let mut stems: Vec<Scored> = Vec::new();
+        for k in 0..8 {
+            for j in 0..6 {
+                let z = 0.5 * k as f32 + 0.05 + 0.07 * j as f32;
+                stems.push((0.1 * (j + 1) as f32, at(z), [k as f32, j as f32, 0.0]));
+            }
+        }
+        stems.push((0.99, at(-0.2), [0.0; 3]));
+        let outside = stems[2 * 6 + 5].1;
+        let mut chosen = crown.clone();
+        ground_stem(&mut chosen, &stems, &cube, |q| *q != outside);
+        let added: Vec<&Scored> = chosen.iter().filter(|s| s.0 < 0.9).collect();
+        // Six slices under 3 m, four each, the most probable: j 5, 4, 3, 2 (in slice 2, 4 to 1).
+        assert_eq!(added.len(), 6 * STEM_PER_SLICE);
+        for k in 0..6 {
+            let mut js: Vec<u32> = added
+                .iter()
+                .filter(|s| s.2[0] == k as f32)
+                .map(|s| s.2[1] as u32)
+                .collect();
+            js.sort();
+            assert_eq!(
+                js,
+                if k == 2 {
+                    vec![1, 2, 3, 4]
+                } else {
+                    vec![2, 3, 4, 5]
+                },
+                "slice {k}"
+            );
+        }
+        assert!(
+            chosen.windows(2).all(|w| w[0].0 >= w[1].0),
+            "most probable first"
+        );
+        // A cloud already on the ground takes none.
+        let mut grounded = crown.clone();
+        grounded.push((0.8, at(0.3), [0.0; 3]));
+        let before = grounded.len();
+        ground_stem(&mut grounded, &stems, &cube, |_| true);
+        assert_eq!(grounded.len(), before);
     }
 }

@@ -34,6 +34,9 @@ pub struct InferenceSettings {
     /// N,DEPTH_M, or 0 for none: [`InferenceParams::surface_queries`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub surface_queries: Option<Vec<f32>>,
+    /// N,RADIUS_M, or 0 for none: [`InferenceParams::stem_queries`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stem_queries: Option<Vec<f32>>,
     /// true/false: [`InferenceParams::envelope_queries`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub envelope_queries: Option<bool>,
@@ -148,18 +151,12 @@ impl InferenceSettings {
             };
         }
         if let Some(v) = &self.surface_queries {
-            p.surface_queries = match v.as_slice() {
-                [off] if *off == 0.0 => None,
-                [n, depth_m]
-                    if (1.0..=MAX_SURFACE_QUERIES).contains(n)
-                        && n.fract() == 0.0
-                        && depth_m.is_finite()
-                        && *depth_m >= 0.0 =>
-                {
-                    Some((*n as usize, *depth_m))
-                }
-                _ => return Err(error("surface_queries", SURFACE_QUERIES_FORM)),
-            };
+            p.surface_queries = queries_and_metres(v, 0.0)
+                .ok_or_else(|| error("surface_queries", SURFACE_QUERIES_FORM))?;
+        }
+        if let Some(v) = &self.stem_queries {
+            p.stem_queries = queries_and_metres(v, f32::MIN_POSITIVE)
+                .ok_or_else(|| error("stem_queries", STEM_QUERIES_FORM))?;
         }
         if let Some(on) = self.envelope_queries {
             p.envelope_queries = on;
@@ -171,6 +168,23 @@ impl InferenceSettings {
             p.symmetries = n;
         }
         Ok(p)
+    }
+}
+
+/// `N,METRES` (N whole, from 1 to [`MAX_SURFACE_QUERIES`]; METRES finite, at least
+/// `least`) as `Some(Some(..))`, `0` as `Some(None)` (none); `None` for any other form.
+fn queries_and_metres(v: &[f32], least: f32) -> Option<Option<(usize, f32)>> {
+    match v {
+        [off] if *off == 0.0 => Some(None),
+        [n, m]
+            if (1.0..=MAX_SURFACE_QUERIES).contains(n)
+                && n.fract() == 0.0
+                && m.is_finite()
+                && *m >= least =>
+        {
+            Some(Some((*n as usize, *m)))
+        }
+        _ => None,
     }
 }
 
@@ -189,12 +203,15 @@ const MAX_SPREAD_CELLS: f32 = 65_536.0;
 const CROWN_COVER_FORM: &str = "TARGET,LOWEST with both in [0, 1], or 0 (off)";
 const SURFACE_QUERIES_FORM: &str =
     "N,DEPTH_M with N a whole number from 1 to 1000000 and DEPTH_M ≥ 0 metres, or 0 (none)";
+const STEM_QUERIES_FORM: &str =
+    "N,RADIUS_M with N a whole number from 1 to 1000000 and RADIUS_M > 0 metres, or 0 (none)";
 const SYMMETRIES_FORM: &str = "1, 2, 4 or 8";
 /// The view counts whose views form a group (the identity; with the half turn; with the
 /// quarter turns; with the mirrors too), so that the average does not depend on how the
 /// tree itself is turned.
 const VIEW_COUNTS: [usize; 4] = [1, 2, 4, 8];
-/// At most this many queries under the surface per tree (exact in f32, far past any use).
+/// At most this many queries under the surface or along the stem per tree (exact in f32,
+/// far past any use).
 const MAX_SURFACE_QUERIES: f32 = 1_000_000.0;
 
 #[cfg(test)]
@@ -240,11 +257,13 @@ mod tests {
             top_k: Some(vec![1000.0, 10.0, 20.0]),
             crown_cover: Some(vec![0.0]),
             surface_queries: Some(vec![512.0, 0.75]),
+            stem_queries: Some(vec![256.0, 0.5]),
             envelope_queries: Some(false),
             ..Default::default()
         };
         let p = s.apply(&d).unwrap();
         assert_eq!(p.surface_queries, Some((512, 0.75)));
+        assert_eq!(p.stem_queries, Some((256, 0.5)));
         assert!(d.envelope_queries && !p.envelope_queries);
         assert_eq!(
             (p.coarse_queries, p.fine_queries.clone()),
@@ -260,6 +279,7 @@ mod tests {
             k_max: d.k_max,
             crown_cover: d.crown_cover,
             surface_queries: d.surface_queries,
+            stem_queries: d.stem_queries,
             envelope_queries: d.envelope_queries,
             ..p
         };
@@ -305,6 +325,20 @@ mod tests {
                     ..Default::default()
                 },
                 "surface_queries",
+            ),
+            (
+                InferenceSettings {
+                    stem_queries: Some(vec![100.0, 0.0]),
+                    ..Default::default()
+                },
+                "stem_queries",
+            ),
+            (
+                InferenceSettings {
+                    stem_queries: Some(vec![100.0]),
+                    ..Default::default()
+                },
+                "stem_queries",
             ),
             (
                 InferenceSettings {

@@ -61,6 +61,12 @@ pub struct EvalArgs {
     /// weights folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub surface_queries: Option<Vec<f32>>,
+    /// Queries along the stem per tree: N in a cylinder of RADIUS_M about the apex's
+    /// column, and each 0.5 m under the cloud's lowest point keeps its most probable ones
+    /// (N,RADIUS_M; 0: none) [default: the
+    /// weights folder's inference.json, else the engine's].
+    #[arg(long, value_delimiter = ',')]
+    pub stem_queries: Option<Vec<f32>>,
     /// Points per cloud in COV's Chamfer matrix (0: all). Fewer are faster but noisier.
     #[arg(long, default_value_t = 2048)]
     pub cov_points: usize,
@@ -150,6 +156,7 @@ fn options(args: &EvalArgs) -> anyhow::Result<EvalOptions> {
         spread: args.spread.clone(),
         crown_cover: args.crown_cover.clone(),
         surface_queries: args.surface_queries.clone(),
+        stem_queries: args.stem_queries.clone(),
         envelope_queries: args.envelope_queries,
         symmetries: args.symmetries,
     };

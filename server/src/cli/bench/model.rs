@@ -44,6 +44,12 @@ pub struct BenchModelArgs {
     /// folder's inference.json, else the engine's], to time what they cost.
     #[arg(long, value_delimiter = ',')]
     pub surface_queries: Option<Vec<f32>>,
+    /// Queries along the stem per tree: N in a cylinder of RADIUS_M about the apex's
+    /// column, and each 0.5 m under the cloud's lowest point keeps its most probable ones
+    /// (N,RADIUS_M; 0: none) [default: the weights
+    /// folder's inference.json, else the engine's], to time what they cost.
+    #[arg(long, value_delimiter = ',')]
+    pub stem_queries: Option<Vec<f32>>,
     /// Ask the network only in query cells that can hold a point the height envelope
     /// admits (true/false) [default: the weights folder's inference.json, else the
     /// engine's], to time what it saves.
@@ -147,6 +153,7 @@ pub fn run(args: &BenchModelArgs) -> anyhow::Result<String> {
             let flags = InferenceSettings {
                 crown_cover: args.crown_cover.clone(),
                 surface_queries: args.surface_queries.clone(),
+                stem_queries: args.stem_queries.clone(),
                 envelope_queries: args.envelope_queries,
                 symmetries: args.symmetries,
                 ..Default::default()

@@ -48,6 +48,12 @@ pub struct QualityArgs {
     /// --model folder's inference.json, else the engine's].
     #[arg(long, value_delimiter = ',')]
     pub surface_queries: Option<Vec<f32>>,
+    /// Queries along the stem per tree: N in a cylinder of RADIUS_M about the apex's
+    /// column, and each 0.5 m under the cloud's lowest point keeps its most probable ones
+    /// (N,RADIUS_M; 0: none) [default: as served: the
+    /// --model folder's inference.json, else the engine's].
+    #[arg(long, value_delimiter = ',')]
+    pub stem_queries: Option<Vec<f32>>,
     /// Ask the network only in query cells that can hold a point the height envelope
     /// admits (true/false) [default: as served: the --model folder's inference.json, else
     /// the engine's].
@@ -98,6 +104,8 @@ struct Row {
     above_share: f64,
     /// The cloud's top under the measured surface ([`quality::top_depth`]), metres.
     top_depth: f64,
+    /// The cloud's lowest point above the ground, metres: a tree stands on the ground.
+    base: f64,
     delta_e_top: f64,
     profile_slope: f64,
     /// The crown's shape in the height model ([`quality::surface_profile`]).
@@ -117,6 +125,7 @@ fn model(args: &QualityArgs) -> anyhow::Result<Box<dyn Reconstructor>> {
                 spread: args.spread.clone(),
                 crown_cover: args.crown_cover.clone(),
                 surface_queries: args.surface_queries.clone(),
+                stem_queries: args.stem_queries.clone(),
                 envelope_queries: args.envelope_queries,
                 symmetries: args.symmetries,
                 ..Default::default()
@@ -227,6 +236,7 @@ fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
         top_iou: quality::top_view_iou(p, &input.chm),
         above_share: quality::above_surface_share(p, &input.chm, 0.5),
         top_depth: quality::top_depth(p, &input.chm),
+        base: p.iter().map(|q| f64::from(q[2])).fold(f64::NAN, f64::min),
         delta_e_top,
         profile_slope: quality::upper_profile_slope(&quality::radius_profile(p, [0.0, 0.0])),
         surface: quality::surface_profile(&input.chm, [0.0, 0.0]),
@@ -344,7 +354,7 @@ fn survey_cloud(points: &[[f32; 3]]) -> TreeCloud {
 
 fn csv(rows: &[Row]) -> String {
     let mut s = String::from(
-        "id,x,y,height_m,crown_diameter_m,isolated,points,top_iou,above_share,delta_e_top,profile_slope,top_depth_m",
+        "id,x,y,height_m,crown_diameter_m,isolated,points,top_iou,above_share,delta_e_top,profile_slope,top_depth_m,base_m",
     );
     let surveyed = rows.iter().any(|r| r.survey.is_some());
     if surveyed {
@@ -354,7 +364,7 @@ fn csv(rows: &[Row]) -> String {
     for r in rows {
         let _ = write!(
             s,
-            "{},{:.2},{:.2},{:.2},{:.2},{},{},{:.4},{:.4},{:.3},{:.4},{:.3}",
+            "{},{:.2},{:.2},{:.2},{:.2},{},{},{:.4},{:.4},{:.3},{:.4},{:.3},{:.2}",
             r.tree.id,
             r.tree.x,
             r.tree.y,
@@ -366,7 +376,8 @@ fn csv(rows: &[Row]) -> String {
             r.above_share,
             r.delta_e_top,
             r.profile_slope,
-            r.top_depth
+            r.top_depth,
+            r.base
         );
         if let Some(m) = r.survey {
             let _ = write!(
@@ -382,7 +393,7 @@ fn csv(rows: &[Row]) -> String {
 
 fn summary(rows: &[Row], model: &str) -> String {
     let mut s = format!(
-        "model {model}\n\n| trees | n | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | profile narrows upwards | top under the DSM (median) |\n|---|---|---|---|---|---|---|\n"
+        "model {model}\n\n| trees | n | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | profile narrows upwards | top under the DSM (median) | stands on the ground (lowest point ≤ 0.5 m) | lowest point (median) |\n|---|---|---|---|---|---|---|---|---|\n"
     );
     for (label, keep) in [("all", false), ("isolated", true)] {
         let of: Vec<&Row> = rows.iter().filter(|r| !keep || r.tree.isolated).collect();
@@ -396,9 +407,10 @@ fn summary(rows: &[Row], model: &str) -> String {
             .sum::<f64>()
             / points.max(1) as f64;
         let narrowing = of.iter().filter(|r| r.profile_slope < 0.0).count();
+        let standing = of.iter().filter(|r| r.base <= 0.5).count();
         let _ = writeln!(
             s,
-            "| {label} | {} | {:.3} | {:.2} % | {:.2} | {} of {} ({:.0} %) | {:.2} m |",
+            "| {label} | {} | {:.3} | {:.2} % | {:.2} | {} of {} ({:.0} %) | {:.2} m | {} of {} ({:.0} %) | {:.2} m |",
             of.len(),
             quality::median(of.iter().map(|r| r.top_iou)),
             100.0 * above,
@@ -406,7 +418,11 @@ fn summary(rows: &[Row], model: &str) -> String {
             narrowing,
             of.len(),
             100.0 * narrowing as f64 / of.len() as f64,
-            quality::median(of.iter().map(|r| r.top_depth))
+            quality::median(of.iter().map(|r| r.top_depth)),
+            standing,
+            of.len(),
+            100.0 * standing as f64 / of.len() as f64,
+            quality::median(of.iter().map(|r| r.base))
         );
     }
     if rows.iter().any(|r| r.survey.is_some()) {
