@@ -51,27 +51,30 @@ trees = "all"
 
 
 def test_readiness_reads_rasters_in_another_crs_and_misses_none_removed(demo_region, tmp_path):
-    """A DTM and orthophoto in web mercator beside a DSM in the national grid: each readiness
-    probe reads one cell of each through a fresh handle (the DTM's was a whole data check
-    per probe), and a removed one is named."""
+    """A DTM (a VRT) and orthophoto in web mercator beside a DSM in the national grid: each
+    readiness probe reads a cell of each through a fresh handle (the DTM's was a whole data
+    check per probe), so a removed file is named, and so is a VRT that still opens but whose
+    source is gone."""
     rasters = copy_rasters(demo_region, tmp_path / "mine")
     for f in ["ortho", "dtm"]:
         subprocess.run(["gdalwarp", "-q", "-t_srs", "EPSG:3857", str(rasters / f"{f}.tif"), str(rasters / f"{f}-3857.tif")], check=True)
+    subprocess.run(["gdalbuildvrt", "-q", str(rasters / "dtm-3857.vrt"), str(rasters / "dtm-3857.tif")], check=True)
     cfg = tmp_path / "treeon.toml"
     cfg.write_text(
         f'[[datasets]]\nname = "mixed"\northophoto = "{rasters / "ortho-3857.tif"}"\n'
-        f'dsm = "{rasters / "dsm.tif"}"\ndtm = "{rasters / "dtm-3857.tif"}"\n'
+        f'dsm = "{rasters / "dsm.tif"}"\ndtm = "{rasters / "dtm-3857.vrt"}"\n'
     )
     s = start_server(tmp_path / "state", args=["--config", str(cfg)])
     try:
         status, body = s.get_json("/readyz")
         assert status == 200, body
-        for f in ["dtm-3857.tif", "ortho-3857.tif"]:
-            moved = rasters / f"{f}.away"
-            (rasters / f).rename(moved)
+        for gone, named in [("dtm-3857.tif", "dtm-3857.vrt"), ("dtm-3857.vrt", "dtm-3857.vrt"),
+                            ("ortho-3857.tif", "ortho-3857.tif")]:
+            moved = rasters / f"{gone}.away"
+            (rasters / gone).rename(moved)
             status, body = s.get_json("/readyz")
-            assert status == 503 and f in body["message"], body
-            moved.rename(rasters / f)
+            assert status == 503 and named in body["message"], (gone, body)
+            moved.rename(rasters / gone)
             assert s.get_json("/readyz")[0] == 200
     finally:
         assert s.stop() == 0

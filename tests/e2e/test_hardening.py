@@ -279,9 +279,10 @@ def test_huge_rasters_are_checked_in_bounded_time_and_memory(demo_region, tmp_pa
             status, h, _ = s.get(f"/trees/{z}/{x}/{y}.json")
             assert status == 200
             assert (int(h["x-treeon-trees"]) > 0) == written, h
-            # Reads at once, from tiles and readiness probes, share the file's one handle (each
-            # handle reading this far in held 244 MB of block index: 0.63 GB after nine tiles,
-            # 1.0 GB after four probes; a loaded start, whose warm-up reads overlapped, 1.07 GB).
+            # Tiles at once share the file's one handle, and readiness probes read its first
+            # cell (each handle reading this far in held 244 MB of block index: 0.63 GB after
+            # nine tiles, 1.0 GB after four probes; a loaded start, whose warm-up reads
+            # overlapped, 1.07 GB).
             near = [f"/trees/{z}/{x + dx}/{y + dy}.json" for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
             with concurrent.futures.ThreadPoolExecutor(len(near) + 4) as pool:
                 got = list(pool.map(lambda p: s.get(p)[0], near + ["/readyz"] * 4))

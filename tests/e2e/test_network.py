@@ -113,6 +113,31 @@ def test_a_weights_folder_brings_its_inference_settings(demo_data, tmp_path):
     assert code != 0 and "inference.json" in err and "spread takes CELLS,MIN_P" in err, err
 
 
+def test_the_networks_trees_stand_on_the_ground(tmp_path):
+    """Every cloud of the shipped weights reaches down to the ground on its stem's queries:
+    kootenay's isolated crowns, each one's lowest point from quality-eval's CSV. Without them
+    (`--stem-queries 0`, another model version) a third of the crowns hang over 0.5 m up."""
+    import csv
+
+    def evaluated(*flags):
+        out = tmp_path / ("q" + "".join(flags))
+        q = subprocess.run(
+            [str(BIN), "quality-eval", "--orthophoto", str(real_data() / "kootenay" / "kootenayOrtho.tif"),
+             "--chm", str(real_data() / "kootenay" / "kootenayCHM.tif"), "--max-crown-radius", "6",
+             "--trees", "isolated", "--sheet", "1", "--model", str(ROOT / "model" / "weights" / "local"),
+             "--out", str(out), *flags],
+            capture_output=True, text=True, timeout=900, env=dict(os.environ, TREEON_LOG="warn"))
+        assert q.returncode == 0, q.stderr
+        bases = [float(r["base_m"]) for r in csv.DictReader((out / "trees.csv").open())]
+        return re.search(r"model treeon-network/(\S+)", q.stdout).group(1), bases
+
+    version, bases = evaluated()
+    assert len(bases) >= 20 and max(bases) <= 0.5, bases
+    without, floating = evaluated("--stem-queries", "0")
+    assert without != version and len(floating) == len(bases)
+    assert sum(b > 0.5 for b in floating) >= len(floating) // 5, floating
+
+
 def test_bad_model_folder_stops_startup(demo_data, tmp_path):
     bad = tmp_path / "bad-model"
     bad.mkdir()

@@ -45,7 +45,9 @@ def test_kootenay_trees_are_measured_and_drawn(tmp_path):
     last = re.search(r"^\| all \|.* \| (\d+) of (\d+) \(\d+ %\) \| (-?[0-9.]+) m \|$",
                      (out / "summary.md").read_text(), re.M)
     assert last, (out / "summary.md").read_text()
-    assert (int(last.group(1)), int(last.group(2))) == (sum(b <= 0.5 for b in bases), len(rows))
+    # (The CSV rounds to centimetres: a base within 5 mm of 0.5 m may count either way.)
+    standing, n = int(last.group(1)), int(last.group(2))
+    assert n == len(rows) and sum(b < 0.495 for b in bases) <= standing <= sum(b <= 0.505 for b in bases)
     bases.sort()
     middle = bases[len(bases) // 2] if len(bases) % 2 else (bases[len(bases) // 2 - 1] + bases[len(bases) // 2]) / 2
     assert abs(float(last.group(3)) - middle) <= 0.011, (last.group(0), middle)

@@ -530,6 +530,9 @@ pub fn compute_tile(
     for (seg, tree) in segs.iter().zip(&out.trees) {
         inputs.push(tree_input(ds, &ortho, &chm, seg, tree, model)?);
     }
+    // Back in the pool before the network runs: a huge orthophoto's few handles serve
+    // the other tiles' crops meanwhile.
+    drop(ortho);
     out.timings.prepare = t2.elapsed();
 
     let t3 = Instant::now();

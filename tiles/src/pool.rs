@@ -55,13 +55,20 @@ pub(crate) fn handle_cap(ds: &GdalDataset) -> usize {
     let (w, h) = ds.raster_size();
     let (bw, bh) = band.block_size();
     let planes = match ds.metadata_item("INTERLEAVE", "IMAGE_STRUCTURE").as_deref() {
-        Some("BAND") => ds.raster_count(),
+        // Separate planes: a block index per band (GDAL 3.11 names one variant TILE).
+        Some("BAND" | "TILE") => ds.raster_count(),
         _ => 1,
     };
     let blocks = (w.div_ceil(bw.max(1)) as u64)
         .saturating_mul(h.div_ceil(bh.max(1)) as u64)
         .saturating_mul(planes as u64);
     index_cap(blocks)
+}
+
+/// Whether a file's handles are capped at under 64 (its index over 4 MiB a handle): what
+/// the start log names, and where readiness probes read the first cell only.
+pub(crate) fn index_is_large(cap: usize) -> bool {
+    cap < 64
 }
 
 /// [`handle_cap`] for a file of `blocks` blocks.
@@ -73,13 +80,38 @@ fn index_cap(blocks: u64) -> usize {
 }
 
 /// Puts the freshly opened `ds` in `path`'s pool and sets how many handles on the file may
-/// be out at once.
+/// be out at once. A file opened again (two datasets share it) keeps the handles it has:
+/// `ds` joins them only while the file is under its cap.
 pub(crate) fn add(path: &Path, ds: GdalDataset, cap: usize) {
     let mut pool = locked();
     let slot = pool.entry(path.to_owned()).or_default();
     slot.cap = cap.max(1);
-    slot.free.push(ds);
-    RETURNED.notify_all();
+    if slot.free.len() + slot.out < slot.cap {
+        slot.free.push(ds);
+        RETURNED.notify_all();
+    }
+}
+
+/// A place under a file's cap taken for a handle being opened: given back when dropped
+/// (the open failed or panicked) unless [`Reserved::keep`] says the handle is out.
+struct Reserved<'a>(Option<&'a Path>);
+
+impl Reserved<'_> {
+    fn keep(mut self) {
+        self.0 = None;
+    }
+}
+
+impl Drop for Reserved<'_> {
+    fn drop(&mut self) {
+        if let Some(path) = self.0 {
+            let mut pool = locked();
+            if let Some(slot) = pool.get_mut(path) {
+                slot.out = slot.out.saturating_sub(1);
+            }
+            RETURNED.notify_all();
+        }
+    }
 }
 
 /// A handle on `path`: a free one from the pool, else a new one from `open` while the file
@@ -103,17 +135,10 @@ pub(crate) fn take(
         pool = RETURNED.wait(pool).unwrap_or_else(|e| e.into_inner());
     }
     drop(pool);
-    match open() {
-        Ok(ds) => Ok(Pooled::new(ds, path)),
-        Err(e) => {
-            let mut pool = locked();
-            if let Some(slot) = pool.get_mut(path) {
-                slot.out = slot.out.saturating_sub(1);
-            }
-            RETURNED.notify_all();
-            Err(e)
-        }
-    }
+    let place = Reserved(Some(path));
+    let ds = open()?;
+    place.keep();
+    Ok(Pooled::new(ds, path))
 }
 
 /// A handle from the pool, returned to it when dropped.
@@ -191,6 +216,27 @@ mod tests {
         let pool = locked();
         let slot = &pool[path];
         assert_eq!((slot.out, slot.free.len()), (0, 1));
+    }
+
+    #[test]
+    fn a_file_opened_again_keeps_to_its_cap_and_a_panicking_open_frees_its_place() {
+        let path = Path::new("/pool-test/again");
+        add(path, mem_raster(2, 2), 1);
+        add(path, mem_raster(3, 3), 1);
+        assert_eq!(locked()[path].free.len(), 1, "the second handle is dropped");
+        let held = take(path, || panic!("a free handle is there")).unwrap();
+        drop(held);
+        let path2 = Path::new("/pool-test/panics");
+        add(path2, mem_raster(2, 2), 2);
+        let a = take(path2, || panic!("a free handle is there")).unwrap();
+        let panicked = std::panic::catch_unwind(|| take(path2, || panic!("the open fails")));
+        assert!(panicked.is_err());
+        assert_eq!(
+            locked()[path2].out,
+            1,
+            "the panicking open gave its place back"
+        );
+        drop(a);
     }
 
     #[test]

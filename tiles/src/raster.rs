@@ -281,7 +281,7 @@ impl RasterSource {
         let nodata = band.no_data_value();
         let (width, height) = ds.raster_size();
         let cap = crate::pool::handle_cap(&ds);
-        if cap < 64 {
+        if crate::pool::index_is_large(cap) {
             tracing::info!(
                 raster = %path.display(),
                 handles = cap,
@@ -512,7 +512,7 @@ impl RasterSource {
             let (x, y) = (self.geo[0] + col as f64 * px, self.geo[3] - row as f64 * py);
             Bounds::new(x, y - py, x + px, y)
         };
-        if self.handle_cap != usize::MAX {
+        if crate::pool::index_is_large(self.handle_cap) {
             cell(0, 0)
         } else if self.foreign_crs {
             cell(self.width / 2, self.height / 2)

@@ -593,9 +593,11 @@ fn cloud_of(
     stems: &[Scored],
     rng: &mut ChaCha8Rng,
 ) -> TreeCloud {
+    let mut stems = stems.to_vec();
     if let Some(margin) = p.dsm_envelope_margin {
         let envelope = DsmEnvelope::of(&t.dsm);
         pool.retain(|(_, q, _)| envelope.admits(q, margin));
+        stems.retain(|(_, q, _)| envelope.admits(q, margin));
     }
     let cube = t.cube;
     let envelope = p.height_envelope.then_some(&t.envelope);
@@ -611,7 +613,7 @@ fn cloud_of(
         crate::quality::crown_cover(&metres, &t.chm)
     };
     let mut pool = select(p, pool, hull, inside, cover);
-    queries::ground_stem(&mut pool, stems, &cube, inside);
+    queries::ground_stem(&mut pool, &stems, &cube, inside);
     let metres: Vec<([f32; 3], [f32; 3])> = pool
         .iter()
         .map(|(_, q, c)| (cube.invert(q.map(|v| v as f64)).map(|v| v as f32), *c))
