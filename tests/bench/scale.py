@@ -15,7 +15,9 @@ What it does, in order:
    tileset's content tiles covering a square of the mosaic's centre, at zoom 16 (1.6 km
    view: the coarsest level of detail), 17 (800 m) and 18 (400 m: the leaves), cold (first
    request) — each subtree's latency, and the bytes of tileset.json + subtrees + content;
-4. reads VmRSS again, prints a Markdown report and writes WORK/results.json.
+4. fetches the 2.5D surface's raster tiles at the centre, cold: 4 × 4 orthophoto tiles at
+   zoom 18 and 19 and 4 × 4 heightmaps at 17 (each kind's first opens its handles);
+5. reads VmRSS again, prints a Markdown report and writes WORK/results.json.
 
 The content is the geometric stand-in's unless --model names the network's weights (a
 cold tile then reconstructs every tree of the leaves under it). Only the Python standard
@@ -204,6 +206,22 @@ def main():
         # Warm: the same subtrees again (from the cache).
         warm = sorted(get(url + "/subtrees/%d/%d/%d.subtree" % k)[2] * 1e3 for k in sorted(sizes)[:50])
         results["subtrees_warm_ms"] = {"p50": warm[len(warm) // 2], "max": warm[-1]}
+        # The 2.5D surface's raster tiles at the centre, cold: 4 × 4 of each kind (the
+        # first of each opens its handles).
+        rasters = {}
+        for kind, ext, z in [("ortho", "png", 18), ("ortho", "png", 19), ("heights", "f32", 17)]:
+            n_tiles = 2**z
+            x0 = int((lon + 180) / 360 * n_tiles)
+            y0 = int((1 - math.asinh(math.tan(math.radians(lat))) / math.pi) / 2 * n_tiles)
+            ms = []
+            for dx in range(4):
+                for dy in range(4):
+                    status, body, secs = get(url + f"/datasets/mosaic/{kind}/{z}/{x0 + dx}/{y0 + dy}.{ext}")
+                    assert status == 200, ((kind, z), body[:300])
+                    ms.append(secs * 1e3)
+            first, rest = ms[0], sorted(ms[1:])
+            rasters[f"{kind} z{z}"] = {"first": first, "p50": rest[len(rest) // 2], "max": rest[-1]}
+        results["raster_tiles_cold_ms"] = rasters
         results["rss_after_views_mib"] = rss_mib(proc.pid)
     finally:
         proc.terminate()
@@ -221,6 +239,8 @@ def main():
     print(f"| subtrees cold ({s['count']}) | p50 {s['p50']:.1f} ms, p90 {s['p90']:.1f} ms, max {s['max']:.1f} ms; slowest: {slow} |")
     w = r["subtrees_warm_ms"]
     print(f"| subtrees from the cache | p50 {w['p50']:.1f} ms, max {w['max']:.1f} ms |")
+    for name, t in r["raster_tiles_cold_ms"].items():
+        print(f"| {name} raster tiles cold (16) | first {t['first']:.1f} ms; the other 15: p50 {t['p50']:.1f} ms, max {t['max']:.1f} ms |")
     print("\n| view | content tiles (zoom) | content bytes | subtrees (bytes) | all a viewer downloads | content cold |")
     print("|---|---|---|---|---|---|")
     for v in r["views"]:

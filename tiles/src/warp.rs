@@ -34,7 +34,7 @@ use gdal::{Dataset as GdalDataset, DatasetOptions, DriverManager};
 
 use crate::crs::{self, WEB_MERCATOR};
 use crate::dataset::Heights;
-use crate::raster::RasterSource;
+use crate::raster::{Pooled, RasterSource};
 use crate::{Bounds, Dataset, TileId, TilesError};
 
 /// Pixels per edge of an image tile (the XYZ convention).
@@ -185,15 +185,28 @@ fn overview_level(
     Ok(level)
 }
 
+/// What [`open_for_tile`] gives: the source itself, or a VRT of it as RGBA.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TileSource {
+    Raster,
+    /// RGB + an alpha band derived from the source's mask (nodata, alpha or mask band); a
+    /// 4-band source already has its alpha.
+    Rgba,
+}
+
 /// The source opened for a tile, at the overview level closest to the tile's resolution
-/// without being coarser ([`overview_level`]), or `None` when the tile misses the raster.
-/// Refuses reads of more than `limit` source pixels.
+/// without being coarser ([`overview_level`]), as `made`; `None` when the tile misses the
+/// raster. Refuses reads of more than `limit` source pixels. Handles come from the pool
+/// (the full-resolution raster's are the tree reads'), each level and kind under its own
+/// key: opening a large VRT mosaic, its XML, was most of a raster tile's time, and the
+/// RGBA VRT opened its source once more.
 fn open_for_tile(
     source: &RasterSource,
     tile: TileId,
     layout: Layout,
     limit: u64,
-) -> Result<Option<GdalDataset>, TilesError> {
+    made: TileSource,
+) -> Result<Option<Pooled>, TilesError> {
     let area = crs::transform_bounds(
         WEB_MERCATOR,
         &source.wkt,
@@ -204,7 +217,7 @@ fn open_for_tile(
     };
     // The tile's cell size in the source CRS (the larger axis: the coarser estimate).
     let target = area.width().max(area.height()) / layout.size() as f64;
-    let ds = source.handle()?;
+    let ds = source.shared()?;
     let level = overview_level(source, &ds, target)?;
     let (px, py) = source.pixel_size();
     let cell = level.map_or(px.max(py), |(_, c)| c);
@@ -216,21 +229,41 @@ fn open_for_tile(
             limit,
         });
     }
-    let Some((i, _)) = level else {
+    let level = level.map(|(i, _)| i);
+    if level.is_none() && made == TileSource::Raster {
         return Ok(Some(ds));
-    };
+    }
     drop(ds);
-    let opt = format!("OVERVIEW_LEVEL={i}");
-    let opts = [opt.as_str()];
-    GdalDataset::open_ex(
-        &source.path,
-        DatasetOptions {
-            open_options: Some(&opts),
-            ..Default::default()
-        },
-    )
+    let key = format!("{}\0{level:?}\0{made:?}", source.path.display());
+    crate::pool::take(Path::new(&key), || {
+        let src = match level {
+            None => source.handle()?,
+            Some(i) => {
+                let opt = format!("OVERVIEW_LEVEL={i}");
+                let opts = [opt.as_str()];
+                GdalDataset::open_ex(
+                    &source.path,
+                    DatasetOptions {
+                        open_options: Some(&opts),
+                        ..Default::default()
+                    },
+                )
+                .map_err(|e| gdal_err(source, &format!("opening overview {i}"), e))?
+            }
+        };
+        match made {
+            TileSource::Raster => Ok(src),
+            TileSource::Rgba if src.raster_count() == 3 => {
+                let opts = BuildVRTOptions::new(["-addalpha"])
+                    .map_err(|e| gdal_err(source, "VRT options", e))?;
+                build_vrt(Some(Path::new("")), &[&src], Some(opts))
+                    .map_err(|e| gdal_err(source, "alpha VRT", e))
+            }
+            TileSource::Rgba => build_vrt(Some(Path::new("")), &[&src], None)
+                .map_err(|e| gdal_err(source, "VRT", e)),
+        }
+    })
     .map(Some)
-    .map_err(|e| gdal_err(source, &format!("opening overview {i}"), e))
 }
 
 /// A MEM raster with the tile's georeferencing.
@@ -274,18 +307,8 @@ pub fn ortho_tile(
         let planes = vec![vec![0u8; n * n]; 4];
         encode_image(&planes, format).map(Some)
     };
-    let Some(src) = open_for_tile(source, tile, layout, MAX_READ_PIXELS)? else {
+    let Some(rgba) = open_for_tile(source, tile, layout, MAX_READ_PIXELS, TileSource::Rgba)? else {
         return empty();
-    };
-    // RGB + an alpha band derived from the source's mask (nodata, alpha or mask band);
-    // a 4-band source already has its alpha.
-    let rgba = if src.raster_count() == 3 {
-        let opts =
-            BuildVRTOptions::new(["-addalpha"]).map_err(|e| gdal_err(source, "VRT options", e))?;
-        build_vrt(Some(Path::new("")), &[&src], Some(opts))
-            .map_err(|e| gdal_err(source, "alpha VRT", e))?
-    } else {
-        build_vrt(Some(Path::new("")), &[&src], None).map_err(|e| gdal_err(source, "VRT", e))?
     };
     let dst = mem_raster::<u8>(source, tile, layout, 4)?;
     for (i, ci) in [
@@ -394,7 +417,8 @@ pub fn height_tile(
     let n = HEIGHTMAP_SIZE;
     let in_bounds = tile.lonlat_bounds().intersects(&ds.bounds_lonlat);
     let empty = || in_bounds.then(|| vec![f32::NAN; n * n]);
-    let Some(src) = open_for_tile(source, tile, layout, MAX_READ_PIXELS)? else {
+    let Some(src) = open_for_tile(source, tile, layout, MAX_READ_PIXELS, TileSource::Raster)?
+    else {
         return Ok(empty());
     };
     let dst = mem_raster::<f32>(source, tile, layout, 1)?;
@@ -513,6 +537,12 @@ mod tests {
     }
 
     fn dataset(dir: &Path) -> Dataset {
+        Dataset::open(rasters(dir)).unwrap()
+    }
+
+    /// The test rasters written into `dir`: a 400 m square, orthophoto at 0.5 m, DSM 10 m
+    /// over a DTM sloping west to east.
+    fn rasters(dir: &Path) -> DatasetConfig {
         let (o, s, t) = (dir.join("o.tif"), dir.join("dsm.tif"), dir.join("dtm.tif"));
         let n = 800;
         let mut rgb = vec![0u8; n * n * 3];
@@ -543,7 +573,7 @@ mod tests {
         let dsm: Vec<f32> = dtm.iter().map(|h| h + 10.0).collect();
         write_tif(&s, m, m, 1, &dsm, geo, Some(31287), Some(-9999.0));
         write_tif(&t, m, m, 1, &dtm, geo, Some(31287), Some(-9999.0));
-        Dataset::open(DatasetConfig::new("w", &o, &s, &t)).unwrap()
+        DatasetConfig::new("w", &o, &s, &t)
     }
 
     fn tile_at(ds: &Dataset, z: u8, x: f64, y: f64) -> TileId {
@@ -651,11 +681,13 @@ mod tests {
     #[test]
     fn overviews_are_chosen_and_large_reads_refused() {
         let tmp = tempfile::tempdir().unwrap();
-        let ds = dataset(tmp.path());
+        let config = rasters(tmp.path());
+        // Before the dataset opens it: its pooled handles keep the file as it was.
         {
-            let mut o = GdalDataset::open(&ds.config.orthophoto).unwrap();
+            let mut o = GdalDataset::open(&config.orthophoto).unwrap();
             o.build_overviews("AVERAGE", &[2, 4], &[]).unwrap();
         }
+        let ds = Dataset::open(config).unwrap();
         let src = &ds.orthophoto;
         let h = src.handle().unwrap();
         assert_eq!(
@@ -674,9 +706,13 @@ mod tests {
             .find(|&t| t == tile_at(&ds, t.z, WEST + 399.9, NORTH - 399.9))
             .unwrap();
         let layout = Layout::Pixels(IMAGE_TILE_PX);
-        assert!(open_for_tile(src, t, layout, 201 * 201).unwrap().is_some());
+        assert!(
+            open_for_tile(src, t, layout, 201 * 201, TileSource::Raster)
+                .unwrap()
+                .is_some()
+        );
         assert!(matches!(
-            open_for_tile(src, t, layout, 199 * 199),
+            open_for_tile(src, t, layout, 199 * 199, TileSource::Raster),
             Err(TilesError::TileTooLarge { .. })
         ));
         let img = decode_png(&ortho_tile(&ds, t, ImageFormat::Png).unwrap().unwrap());
