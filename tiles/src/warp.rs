@@ -251,6 +251,8 @@ fn open_for_tile(
                 .map_err(|e| gdal_err(source, &format!("opening overview {i}"), e))?
             }
         };
+        // GDALBuildVRT refers to a source opened from a file by its name (a proxy that
+        // opens its own), not to `src`: `src` may close when the VRT is built.
         match made {
             TileSource::Raster => Ok(src),
             TileSource::Rgba if src.raster_count() == 3 => {
