@@ -15,8 +15,9 @@ What it does, in order:
    tileset's content tiles covering a square of the mosaic's centre, at zoom 16 (1.6 km
    view: the coarsest level of detail), 17 (800 m) and 18 (400 m: the leaves), cold (first
    request) — each subtree's latency, and the bytes of tileset.json + subtrees + content;
-4. fetches the 2.5D surface's raster tiles at the centre, cold: 4 × 4 orthophoto tiles at
-   zoom 18 and 19 and 4 × 4 heightmaps at 17 (each kind's first opens its handles);
+4. fetches the 2.5D surface's raster tiles from the centre, cold, one at a time: 4 × 4
+   orthophoto tiles at zoom 18 and 19 and 4 × 4 DSM heightmaps at 17 (each kind's first
+   reported apart from the other 15's median and maximum);
 5. reads VmRSS again, prints a Markdown report and writes WORK/results.json.
 
 The content is the geometric stand-in's unless --model names the network's weights (a
@@ -206,8 +207,7 @@ def main():
         # Warm: the same subtrees again (from the cache).
         warm = sorted(get(url + "/subtrees/%d/%d/%d.subtree" % k)[2] * 1e3 for k in sorted(sizes)[:50])
         results["subtrees_warm_ms"] = {"p50": warm[len(warm) // 2], "max": warm[-1]}
-        # The 2.5D surface's raster tiles at the centre, cold: 4 × 4 of each kind (the
-        # first of each opens its handles).
+        # The 2.5D surface's raster tiles from the centre, cold: 4 × 4 of each kind.
         rasters = {}
         for kind, ext, z in [("ortho", "png", 18), ("ortho", "png", 19), ("heights", "f32", 17)]:
             n_tiles = 2**z

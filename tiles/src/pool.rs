@@ -114,6 +114,19 @@ impl Drop for Reserved<'_> {
     }
 }
 
+/// [`take`] under `cap` for a key no [`add`] set up (an overview level's handles).
+pub(crate) fn take_capped(
+    path: &Path,
+    cap: usize,
+    open: impl FnOnce() -> Result<GdalDataset, TilesError>,
+) -> Result<Pooled, TilesError> {
+    locked().entry(path.to_owned()).or_insert_with(|| Slot {
+        cap: cap.max(1),
+        ..Slot::default()
+    });
+    take(path, open)
+}
+
 /// A handle on `path`: a free one from the pool, else a new one from `open` while the file
 /// is under its cap, else the next one given back (waiting for it). A thread must not take
 /// a second handle on a file while it holds one: under a cap of one it would wait forever.
@@ -160,6 +173,12 @@ impl std::ops::Deref for Pooled {
     type Target = GdalDataset;
     fn deref(&self) -> &GdalDataset {
         self.ds.as_ref().expect("held until dropped")
+    }
+}
+
+impl std::ops::DerefMut for Pooled {
+    fn deref_mut(&mut self) -> &mut GdalDataset {
+        self.ds.as_mut().expect("held until dropped")
     }
 }
 

@@ -521,6 +521,11 @@ impl RasterSource {
         }
     }
 
+    /// How many handles on the file its reads may hold at once (`pool::handle_cap`).
+    pub(crate) fn handle_cap(&self) -> usize {
+        self.handle_cap
+    }
+
     /// An open handle on the file from the process's pool (opened when none is free),
     /// back in the pool when dropped: the reads of tiles and subtrees. Opening is most of a
     /// small read's time for a VRT mosaic (its XML names every source: about 40 ms for

@@ -30,7 +30,7 @@ use gdal::cpl::CslStringList;
 use gdal::programs::raster::{BuildVRTOptions, build_vrt};
 use gdal::raster::{Buffer, ColorInterpretation};
 use gdal::spatial_ref::SpatialRef;
-use gdal::{Dataset as GdalDataset, DatasetOptions, DriverManager};
+use gdal::{Dataset as GdalDataset, DatasetOptions, DriverManager, Metadata};
 
 use crate::crs::{self, WEB_MERCATOR};
 use crate::dataset::Heights;
@@ -185,27 +185,17 @@ fn overview_level(
     Ok(level)
 }
 
-/// What [`open_for_tile`] gives: the source itself, or a VRT of it as RGBA.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum TileSource {
-    Raster,
-    /// RGB + an alpha band derived from the source's mask (nodata, alpha or mask band); a
-    /// 4-band source already has its alpha.
-    Rgba,
-}
-
 /// The source opened for a tile, at the overview level closest to the tile's resolution
-/// without being coarser ([`overview_level`]), as `made`; `None` when the tile misses the
-/// raster. Refuses reads of more than `limit` source pixels. Handles come from the pool
-/// (the full-resolution raster's are the tree reads'), each level and kind under its own
-/// key: opening a large VRT mosaic, its XML, was most of a raster tile's time, and the
-/// RGBA VRT opened its source once more.
+/// without being coarser ([`overview_level`]), or `None` when the tile misses the raster.
+/// Refuses reads of more than `limit` source pixels. Handles come from the pool (the
+/// full-resolution raster's are the tree reads'; an overview level's under its own key,
+/// with the file's cap): opening a large VRT mosaic, its XML, was most of a raster tile's
+/// time.
 fn open_for_tile(
     source: &RasterSource,
     tile: TileId,
     layout: Layout,
     limit: u64,
-    made: TileSource,
 ) -> Result<Option<Pooled>, TilesError> {
     let area = crs::transform_bounds(
         WEB_MERCATOR,
@@ -229,43 +219,46 @@ fn open_for_tile(
             limit,
         });
     }
-    let level = level.map(|(i, _)| i);
-    if level.is_none() && made == TileSource::Raster {
+    let Some((i, _)) = level else {
         return Ok(Some(ds));
-    }
+    };
     drop(ds);
-    let key = format!("{}\0{level:?}\0{made:?}", source.path.display());
-    crate::pool::take(Path::new(&key), || {
-        let src = match level {
-            None => source.handle()?,
-            Some(i) => {
-                let opt = format!("OVERVIEW_LEVEL={i}");
-                let opts = [opt.as_str()];
-                GdalDataset::open_ex(
-                    &source.path,
-                    DatasetOptions {
-                        open_options: Some(&opts),
-                        ..Default::default()
-                    },
-                )
-                .map_err(|e| gdal_err(source, &format!("opening overview {i}"), e))?
-            }
-        };
-        // GDALBuildVRT refers to a source opened from a file by its name (a proxy that
-        // opens its own), not to `src`: `src` may close when the VRT is built.
-        match made {
-            TileSource::Raster => Ok(src),
-            TileSource::Rgba if src.raster_count() == 3 => {
-                let opts = BuildVRTOptions::new(["-addalpha"])
-                    .map_err(|e| gdal_err(source, "VRT options", e))?;
-                build_vrt(Some(Path::new("")), &[&src], Some(opts))
-                    .map_err(|e| gdal_err(source, "alpha VRT", e))
-            }
-            TileSource::Rgba => build_vrt(Some(Path::new("")), &[&src], None)
-                .map_err(|e| gdal_err(source, "VRT", e)),
-        }
+    let opt = format!("OVERVIEW_LEVEL={i}");
+    // A NUL never occurs in a path: the key is the file's own, lossless, and no file's.
+    let mut key = source.path.as_os_str().to_owned();
+    key.push(format!("\0{opt}"));
+    crate::pool::take_capped(Path::new(&key), source.handle_cap(), || {
+        let opts = [opt.as_str()];
+        GdalDataset::open_ex(
+            &source.path,
+            DatasetOptions {
+                open_options: Some(&opts),
+                ..Default::default()
+            },
+        )
+        .map_err(|e| gdal_err(source, &format!("opening overview {i}"), e))
     })
     .map(Some)
+}
+
+/// `src` (held by this thread) as RGBA: RGB + an alpha band derived from its mask (nodata,
+/// alpha or mask band); a 4-band source already has its alpha. GDALBuildVRT reopens a
+/// source by its name (through GDAL's proxy pool, whose datasets threads may share, and
+/// without an overview level's open option: it read the full raster's pixels); with the
+/// name cleared it takes `src` itself, which must outlive the VRT.
+fn rgba_vrt(source: &RasterSource, src: &mut Pooled) -> Result<GdalDataset, TilesError> {
+    let name = src.description().unwrap_or_default();
+    src.set_description("")
+        .map_err(|e| gdal_err(source, "VRT source", e))?;
+    let built = if src.raster_count() == 3 {
+        BuildVRTOptions::new(["-addalpha"])
+            .and_then(|opts| build_vrt(Some(Path::new("")), &[&**src], Some(opts)))
+    } else {
+        build_vrt(Some(Path::new("")), &[&**src], None)
+    };
+    src.set_description(&name)
+        .map_err(|e| gdal_err(source, "VRT source", e))?;
+    built.map_err(|e| gdal_err(source, "alpha VRT", e))
 }
 
 /// A MEM raster with the tile's georeferencing.
@@ -309,9 +302,11 @@ pub fn ortho_tile(
         let planes = vec![vec![0u8; n * n]; 4];
         encode_image(&planes, format).map(Some)
     };
-    let Some(rgba) = open_for_tile(source, tile, layout, MAX_READ_PIXELS, TileSource::Rgba)? else {
+    let Some(mut src) = open_for_tile(source, tile, layout, MAX_READ_PIXELS)? else {
         return empty();
     };
+    // Declared after `src`, so dropped before it.
+    let rgba = rgba_vrt(source, &mut src)?;
     let dst = mem_raster::<u8>(source, tile, layout, 4)?;
     for (i, ci) in [
         ColorInterpretation::RedBand,
@@ -419,8 +414,7 @@ pub fn height_tile(
     let n = HEIGHTMAP_SIZE;
     let in_bounds = tile.lonlat_bounds().intersects(&ds.bounds_lonlat);
     let empty = || in_bounds.then(|| vec![f32::NAN; n * n]);
-    let Some(src) = open_for_tile(source, tile, layout, MAX_READ_PIXELS, TileSource::Raster)?
-    else {
+    let Some(src) = open_for_tile(source, tile, layout, MAX_READ_PIXELS)? else {
         return Ok(empty());
     };
     let dst = mem_raster::<f32>(source, tile, layout, 1)?;
@@ -708,17 +702,28 @@ mod tests {
             .find(|&t| t == tile_at(&ds, t.z, WEST + 399.9, NORTH - 399.9))
             .unwrap();
         let layout = Layout::Pixels(IMAGE_TILE_PX);
-        assert!(
-            open_for_tile(src, t, layout, 201 * 201, TileSource::Raster)
-                .unwrap()
-                .is_some()
-        );
+        assert!(open_for_tile(src, t, layout, 201 * 201).unwrap().is_some());
         assert!(matches!(
-            open_for_tile(src, t, layout, 199 * 199, TileSource::Raster),
+            open_for_tile(src, t, layout, 199 * 199),
             Err(TilesError::TileTooLarge { .. })
         ));
         let img = decode_png(&ortho_tile(&ds, t, ImageFormat::Png).unwrap().unwrap());
         assert!(img.pixels().any(|p| p[3] == 255) && img.pixels().any(|p| p[3] == 0));
+        // The overview's own pixels: red runs 0 → 255 west to east over the whole
+        // orthophoto (read through a VRT that reopened the file by name, the full raster's
+        // north-west sixteenth was stretched over it: red at most 63).
+        let red = img.pixels().filter(|p| p[3] == 255).map(|p| p[0]);
+        assert!(red.clone().max().unwrap() > 240 && red.min().unwrap() < 15);
+        // Two threads at once, each with its own overview handle from the pool.
+        std::thread::scope(|scope| {
+            let tiles: Vec<_> = (0..2)
+                .map(|_| scope.spawn(|| ortho_tile(&ds, t, ImageFormat::Png).unwrap().unwrap()))
+                .collect();
+            let first = ortho_tile(&ds, t, ImageFormat::Png).unwrap().unwrap();
+            for h in tiles {
+                assert_eq!(h.join().unwrap(), first);
+            }
+        });
     }
 
     #[test]
