@@ -593,11 +593,14 @@ fn cloud_of(
     stems: &[Scored],
     rng: &mut ChaCha8Rng,
 ) -> TreeCloud {
-    let mut stems = stems.to_vec();
+    // The stem's queries copied only when the DSM envelope filters them (off by default).
+    let mut stems = std::borrow::Cow::Borrowed(stems);
     if let Some(margin) = p.dsm_envelope_margin {
         let envelope = DsmEnvelope::of(&t.dsm);
         pool.retain(|(_, q, _)| envelope.admits(q, margin));
-        stems.retain(|(_, q, _)| envelope.admits(q, margin));
+        stems
+            .to_mut()
+            .retain(|(_, q, _)| envelope.admits(q, margin));
     }
     let cube = t.cube;
     let envelope = p.height_envelope.then_some(&t.envelope);
