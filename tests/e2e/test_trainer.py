@@ -640,6 +640,28 @@ def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
         las.x, las.y = np.asarray(las.x) - sy * k, np.asarray(las.y) + sx * k
         las.write(moved / f.name)
     assert shadow_iou(moved)[0] < cloud - 0.1
+    # Where the clouds end below: lifted 2 m, every one hangs; the truth's own lower half
+    # (the `lower` swap) stands on the truth's foot, also for the trees the lifted ones left
+    # hanging.
+    hanging = tmp_path / "hanging"
+    hanging.mkdir()
+    for f in sorted(pred.glob("*.las")):
+        las = laspy.read(f)
+        las.z = np.asarray(las.z) + 2.0
+        las.write(hanging / f.name)
+
+    def feet(d, *before):
+        out = subprocess.run([sys.executable, str(script), "feet", str(tiny_dataset), str(d), *map(str, before)],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        return out.stdout
+
+    # (The oracle's clouds, the truth dilated by τ, reach a little under the truth's foot.)
+    assert re.search(r"^3 clouds: lowest point over the truth's, median 1\.[6-9]\d m; over 0\.5 m 3, over 1 m 3$",
+                     feet(hanging), re.M), feet(hanging)
+    stood = feet(tmp_path / "lower", hanging)
+    assert "median 0.00 m; over 0.5 m 0, over 1 m 0" in stood, stood
+    assert "3 trees that ended over 0.5 m up" in stood and "truth's, median 0.00 m" in stood, stood
     # Shadows lifted from the first test tree's ground: its shadowed ground pixels brighten,
     # its lit ones stay; every other file is the dataset's own.
     lifted = tmp_path / "no-shadow"

@@ -55,6 +55,11 @@
                                         their 1 m column (the part a height model sees;
                                         points above the top or in a column without truth
                                         count as skin)
+    clouds.py feet DATA DIR [BEFORE]    where the clouds end below: lowest point over the
+                                        truth's, the share of points low down, the trunk's
+                                        colour; with BEFORE (another run's clouds of the same
+                                        trees), how near the truth's trunk foot the clouds
+                                        end that BEFORE left hanging
     clouds.py oracle DATA OUT TAU [TEST_TREES [LIMIT]]
                                         what a perfect occupancy network trained at label
                                         threshold TAU would output for each test tree
@@ -579,6 +584,46 @@ def taken(path, data=None):
         print(f"  {sp:14s} {len(g):4d} {100 * own_sp / len(g):5.1f} % {100 * cov / len(g):5.1f} %")
 
 
+def feet(data, d, before=None):
+    """Where each cloud ends below: its lowest point over its truth's, the clouds ending more
+    than 0.5 / 1 m over it, the points in the lowest fifth of the truth's height (cloud and
+    truth), and the colour of the trunk (the points within 0.6 m of the apex's vertical in
+    the lowest 15 %: cloud, truth). With BEFORE (the same trees' clouds of another run): for
+    the trees whose BEFORE cloud ended more than 0.5 m up, how far the mean of this cloud's
+    lowest half metre lies from the truth's (median, 90th percentile)."""
+    import json
+    gaps, low, trunk, foot = [], [], [], []
+    for path in clouds(d):
+        name = os.path.basename(path)
+        sample = os.path.join(data, "samples", name[:-4])
+        gt, gt_rgb = las_points(os.path.join(sample, "gt.las"))
+        pts, rgb = las_points(path)
+        apex = np.array(json.load(open(os.path.join(sample, "tree.json")))["apex"][:2])
+        ground, top = gt[:, 2].min(), gt[:, 2].max()
+        gaps.append(pts[:, 2].min() - ground)
+        low.append(((pts[:, 2] < ground + 0.2 * (top - ground)).mean(), (gt[:, 2] < ground + 0.2 * (top - ground)).mean()))
+        for p, c, acc in [(pts, rgb, 0), (gt, gt_rgb, 1)]:
+            m = (p[:, 2] < ground + 0.15 * (top - ground)) & (np.hypot(*(p[:, :2] - apex).T) < 0.6)
+            if m.any():
+                trunk.append((acc, c[m].mean(0)))
+        if before:
+            prior = las_points(os.path.join(before, name))[0]
+            if prior[:, 2].min() - ground > 0.5:
+                g, c = gt[gt[:, 2] < ground + 0.5], pts[pts[:, 2] < pts[:, 2].min() + 0.5]
+                foot.append(np.hypot(*(c[:, :2].mean(0) - g[:, :2].mean(0))))
+    gaps, low = np.array(gaps), np.array(low)
+    print(f"{len(gaps)} clouds: lowest point over the truth's, median {np.median(gaps):.2f} m; "
+          f"over 0.5 m {int((gaps > 0.5).sum())}, over 1 m {int((gaps > 1).sum())}")
+    print(f"points in the lowest fifth of the height: cloud {100 * low[:, 0].mean():.1f} %, truth {100 * low[:, 1].mean():.1f} %")
+    for who, k in [("cloud", 0), ("truth", 1)]:
+        c = [v for a, v in trunk if a == k]
+        if c:
+            print(f"trunk colour ({who}, mean RGB of {len(c)} trees): {tuple(int(round(v)) for v in np.mean(c, 0))}")
+    if foot:
+        print(f"{len(foot)} trees that ended over 0.5 m up in {before}: this cloud's foot from the truth's, "
+              f"median {np.median(foot):.2f} m, 90th percentile {np.quantile(foot, 0.9):.2f} m")
+
+
 def main(argv):
     if len(argv) == 3 and argv[0] == "stats":
         stats(argv[1], argv[2])
@@ -607,6 +652,8 @@ def main(argv):
           and argv[5] in ("own", "species")
           and (argv[6:] or ["all"])[0] in ("all", "z", "xy", "upper", "lower", "skin", "inner")):
         offsets(argv[1], argv[2], argv[3], float(argv[4]), *argv[5:])
+    elif len(argv) in (3, 4) and argv[0] == "feet":
+        feet(*argv[1:])
     elif 4 <= len(argv) <= 6 and argv[0] == "oracle":
         oracle(argv[1], argv[2], float(argv[3]), *(int(a) for a in argv[4:]))
     else:
