@@ -285,3 +285,9 @@ fn a_wrong_export_is_caught() {
     let (lb, _) = onnxruntime(&export_onnx(&b, &c).unwrap(), &x);
     assert!(max_abs_diff(&la, &lb) > 1e-2);
 }
+
+/// The network with a hidden colour layer beside the colour head's linear map.
+#[test]
+fn onnxruntime_matches_the_local_colour_network() {
+    check(&ModelConfig::local_colour(), false);
+}

@@ -374,6 +374,43 @@ def test_a_network_grows_the_height_context_from_local_weights(tiny_dataset, tmp
     assert p.returncode != 0 and "not the --preset's configuration" in p.stderr, p.stderr
 
 
+def test_a_colour_layer_grows_and_trains_alone_with_bark_weighted(tiny_dataset, tmp_path):
+    """fit --init grows `*-colour`'s hidden colour layer from plain weights, and
+    --colour-only --bark-colour-weight trains the colour head alone (docs/model.md): every
+    other weight stays bit for bit, the colour head's move; eval reports the bark's and the
+    foliage's ΔE00 per tree; the grown network exports and runs in onnxruntime."""
+    local, grown = tmp_path / "local", tmp_path / "grown"
+    args = tiny_fit_args(tiny_dataset, local)
+    args[args.index("tiny")] = "tiny-local"
+    run("fit", *args)
+    args = tiny_fit_args(tiny_dataset, grown, "--init", local / "best", "--colour-only",
+                         "--bark-colour-weight", "4", "--lr", "0.01")
+    args[args.index("tiny")] = "tiny-colour"
+    p = run("fit", *args)
+    assert "finished 1 epochs" in p.stdout
+    assert json.loads((grown / "best" / "config.json").read_text())["colour_hidden"] == 8
+    before = load_file(local / "best" / "model.safetensors")
+    after = load_file(grown / "best" / "model.safetensors")
+    colour = [k for k in after if k.startswith("colour")]
+    assert any(k.startswith("colour_mlp") for k in colour), sorted(after)
+    assert sorted(set(after) - set(colour)) == sorted(set(before) - set(colour))
+    for k in set(after) - set(colour):
+        assert np.array_equal(before[k], after[k]), f"{k} moved"
+    assert not np.array_equal(before["colour.weight"], after["colour.weight"])
+    assert np.abs(after["colour_mlp.out.weight"]).max() > 0  # grown at zero, then trained
+    p = run("eval", "--data", tiny_dataset, "--weights", grown / "best", "--test-trees", 3,
+            "--csv", tmp_path / "grown.csv")
+    assert "ΔE00 of the ground truth's points" in p.stdout and "bark" in p.stdout
+    rows = list(csv.DictReader((tmp_path / "grown.csv").open()))
+    assert all(float(r["delta_e00_foliage"]) >= 0 for r in rows), rows
+    assert any(float(r["delta_e00_bark"]) > 0 for r in rows), rows
+    onnx_file = tmp_path / "grown.onnx"
+    run("export-onnx", "--weights", grown / "best", "--out", onnx_file)
+    import onnxruntime as ort
+    s = ort.InferenceSession(str(onnx_file))
+    assert [o.name for o in s.get_outputs()] == ["coarse", "logits", "colours"]
+
+
 def test_twins_share_their_trees_size_not_their_branches(tiny_dataset, tmp_path):
     """treeon-train twins (docs/evaluation.md, "A tree's twin"): per test tree a cloud of the
     same species and size grown from other branches, which eval --clouds scores; another

@@ -10,6 +10,9 @@
     clouds.py thin DIR OUT VOXEL_M      one point per voxel of VOXEL_M metres
     clouds.py sheet DATA OUT.png DIR...  per tree: orthophoto crop | side view of gt.las |
                                         side view of each DIR's cloud (looking north)
+    clouds.py trunks DATA OUT.png DIR...  per tree: the lowest half of the truth's height within
+                                        2 m of the trunk's foot's vertical, seen from the south with
+                                        3-pixel dots: truth | each DIR's cloud (trunk colours)
     clouds.py slices DATA OUT.png SLAB_M DIR...
                                         the same, of the points within SLAB_M of the apex's
                                         north-south position only (a vertical cut: what lies
@@ -211,16 +214,20 @@ def oracle(data, out, tau, test_trees=500, limit=None, queries=400_000, cells=48
 PANEL = 200
 
 
-def side_view(points, colours, half, top):
-    """A side view looking north (x across, z up), far points first, in [-half, half] x [0, top]."""
+def side_view(points, colours, half, top, dot=1):
+    """A side view looking north (x across, z up), far points first, in [-half, half] x [0, top],
+    each point a square of dot pixels."""
     from PIL import Image
     img = np.full((PANEL, PANEL, 3), 235, np.uint8)
     scale = (PANEL - 1) / max(2 * half, top)
     order = np.argsort(-points[:, 1])  # the nearest (southmost) points drawn last
     u = np.round((points[order, 0] + half) * scale).astype(int)
     v = np.round(PANEL - 1 - points[order, 2] * scale).astype(int)
-    ok = (u >= 0) & (u < PANEL) & (v >= 0) & (v < PANEL)
-    img[v[ok], u[ok]] = colours[order][ok]
+    for dv in range(dot):
+        for du in range(dot):
+            uu, vv = u + du - dot // 2, v + dv - dot // 2
+            ok = (uu >= 0) & (uu < PANEL) & (vv >= 0) & (vv < PANEL)
+            img[vv[ok], uu[ok]] = colours[order][ok]
     img[PANEL - 1, :] = (120, 100, 80)  # the ground
     return Image.fromarray(img)
 
@@ -361,6 +368,27 @@ def sheet(data, out, dirs, gap=6, slab=None):
             pts, rgb = las_points(os.path.join(d, name))
             page.paste(side_view(pts[cut(pts)] - centre, rgb[cut(pts)], half, top),
                        ((3 + k) * gap + (2 + k) * PANEL, y0))
+    page.save(out)
+
+
+def trunks(data, out, dirs, gap=6, reach=2.0):
+    """Per tree: what lies within REACH metres of the trunk's foot's vertical (the frame's
+    origin) in the lowest half of the truth's height, seen from the south with 3-pixel dots:
+    truth | each DIR's cloud (the trunk's colour, which full side views draw too small to
+    see)."""
+    from PIL import Image
+    names = sorted(os.path.basename(p) for p in clouds(dirs[0]))
+    cols = 1 + len(dirs)
+    page = Image.new("RGB", (cols * PANEL + (cols + 1) * gap, len(names) * (PANEL + gap) + gap), "white")
+    for row, name in enumerate(names):
+        gt, gt_rgb = las_points(os.path.join(data, "samples", name[:-4], "gt.las"))
+        top = 0.5 * gt[:, 2].max()
+        half = max(reach, top / 2)
+        y0 = gap + row * (PANEL + gap)
+        for k, (pts, rgb) in enumerate([(gt, gt_rgb)] + [las_points(os.path.join(d, name)) for d in dirs]):
+            p = pts
+            m = (np.abs(p[:, 0]) < reach) & (np.abs(p[:, 1]) < reach) & (p[:, 2] < top)
+            page.paste(side_view(p[m], rgb[m], half, top, dot=3), ((1 + k) * gap + k * PANEL, y0))
     page.save(out)
 
 
@@ -634,6 +662,8 @@ def main(argv):
         rewrite(argv[1], argv[2], (lambda l: widen(l, f)) if argv[0] == "widen" else (lambda l: thin(l, f)))
     elif len(argv) >= 4 and argv[0] == "sheet":
         sheet(argv[1], argv[2], argv[3:])
+    elif len(argv) >= 4 and argv[0] == "trunks":
+        trunks(argv[1], argv[2], argv[3:])
     elif len(argv) == 2 and argv[0] == "grids":
         grids(argv[1])
     elif len(argv) == 3 and argv[0] == "shadows":

@@ -95,6 +95,13 @@ pub struct Tree {
     pub gt_dsm: Vec<[f32; 3]>,
     /// Ground-truth colours in [0, 1].
     pub gt_rgb: Vec<[f32; 3]>,
+    /// Per ground-truth point: bark (`true`) or foliage, the generator's flag in `gt.las`'s
+    /// user data (1 for bark).
+    pub gt_wood: Vec<bool>,
+    /// Per ground-truth point: bark under the crown with bark all around, its
+    /// [`BARE_NEIGHBOURS`] nearest points bark too — the bare trunk a side view shows, not
+    /// the wood among the leaves.
+    pub gt_bare_wood: Vec<bool>,
     /// Nearest-neighbour index over `gt_dsm`.
     pub kd: KdTree<f32, 3>,
     /// The crown's canopy heights as the server's engine gets them from its CHM
@@ -151,6 +158,32 @@ impl Tree {
     }
 }
 
+/// How many nearest ground-truth points must be bark for a bark point to count as bare
+/// ([`Tree::gt_bare_wood`]).
+pub const BARE_NEIGHBOURS: usize = 8;
+
+/// Per point of `points` (indexed by `kd`): bark under the lowest foliage whose
+/// [`BARE_NEIGHBOURS`] nearest other points are bark too.
+fn bare_wood(kd: &KdTree<f32, 3>, points: &[[f32; 3]], wood: &[bool]) -> Vec<bool> {
+    let crown_base = points
+        .iter()
+        .zip(wood)
+        .filter(|(_, w)| !**w)
+        .map(|(p, _)| p[2])
+        .fold(f32::INFINITY, f32::min);
+    points
+        .iter()
+        .zip(wood)
+        .map(|(p, &w)| {
+            w && p[2] < crown_base
+                && kd
+                    .nearest_n::<SquaredEuclidean>(p, BARE_NEIGHBOURS + 1)
+                    .iter()
+                    .all(|n| wood[n.item as usize])
+        })
+        .collect()
+}
+
 /// SplitMix64's output mix: a well-mixed 64-bit hash (the split; seeds per tree and epoch).
 pub fn mix64(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -203,7 +236,8 @@ pub fn dataset_dsm_points(dir: &Path) -> Result<usize, DataError> {
 }
 
 /// Points with their colours in [0, 1], if the file has colours.
-type LasPoints = Vec<([f32; 3], Option<[f32; 3]>)>;
+/// Points, their colours in [0, 1] where the file has colour, and their user data byte.
+type LasPoints = Vec<([f32; 3], Option<[f32; 3]>, u8)>;
 
 pub(crate) fn read_las(path: &Path) -> Result<LasPoints, DataError> {
     use las::Reader;
@@ -221,6 +255,7 @@ pub(crate) fn read_las(path: &Path) -> Result<LasPoints, DataError> {
                     c.blue as f32 / 65535.0,
                 ]
             }),
+            p.user_data,
         ));
     }
     Ok(out)
@@ -261,7 +296,7 @@ pub fn load_tree(
     // are normalised by their own cube, as the inference engine normalises its input.
     let dsm_sub: Vec<[f64; 3]> = dsm_m[..dsm_points]
         .iter()
-        .map(|(p, _)| p.map(|v| v as f64))
+        .map(|(p, _, _)| p.map(|v| v as f64))
         .collect();
     let cube = UnitCube::of(dsm_sub.iter().copied());
     let dsm = dsm_sub
@@ -273,8 +308,9 @@ pub fn load_tree(
     if gt.is_empty() {
         return Err(file_err(&gt_path, "no ground-truth points"));
     }
-    let gt_m: Vec<[f32; 3]> = gt.iter().map(|(p, _)| *p).collect();
-    let gt_rgb: Vec<[f32; 3]> = gt.iter().map(|(_, c)| c.unwrap_or([0.5; 3])).collect();
+    let gt_m: Vec<[f32; 3]> = gt.iter().map(|(p, _, _)| *p).collect();
+    let gt_rgb: Vec<[f32; 3]> = gt.iter().map(|(_, c, _)| c.unwrap_or([0.5; 3])).collect();
+    let gt_wood: Vec<bool> = gt.iter().map(|(_, _, u)| *u == 1).collect();
     let gt_dsm: Vec<[f32; 3]> = gt_m
         .iter()
         .map(|p| cube.apply(p.map(|v| v as f64)).map(|v| v as f32))
@@ -283,7 +319,8 @@ pub fn load_tree(
     for (i, p) in gt_dsm.iter().enumerate() {
         kd.add(p, i as u64);
     }
-    let all_dsm: Vec<[f32; 3]> = dsm_m.iter().map(|(p, _)| *p).collect();
+    let gt_bare_wood = bare_wood(&kd, &gt_dsm, &gt_wood);
+    let all_dsm: Vec<[f32; 3]> = dsm_m.iter().map(|(p, _, _)| *p).collect();
     let chm = crown_patch(&sdir, &record, &all_dsm)?;
     let record = TreeRecord {
         dsm_unit_cube: cube,
@@ -297,6 +334,8 @@ pub fn load_tree(
         gt_m,
         gt_dsm,
         gt_rgb,
+        gt_wood,
+        gt_bare_wood,
         kd,
         chm,
     })
@@ -362,6 +401,16 @@ mod tests {
         treeon_synth::dataset::generate_dataset(&spec, 3, tmp.path(), &|| {}).unwrap();
         for i in 0..3 {
             let t = load_tree(tmp.path(), i, 32, 800, Some(1)).unwrap();
+            // The generator's bark flag is read: bark is a small part, the trunk's foot bark.
+            let bark = t.gt_wood.iter().filter(|w| **w).count();
+            assert!(bark > 0 && bark < t.gt_wood.len() / 2, "{bark} bark points");
+            let lowest = (0..t.gt_m.len())
+                .min_by(|&a, &b| t.gt_m[a][2].total_cmp(&t.gt_m[b][2]))
+                .unwrap();
+            assert!(
+                t.gt_wood[lowest],
+                "sample {i}: the lowest point is not bark"
+            );
             let r = &t.record;
             let frame = t.image_frame();
             assert!((frame.side_m as f64 - r.ortho_px as f64 * r.ortho_res_m).abs() < 1e-3);
@@ -369,7 +418,7 @@ mod tests {
             assert!((patch.cell_m as f64 - r.dsm_res_m).abs() < 1e-6);
             let step = 2e-3; // the LAS coordinates' millimetres
             let dsm = read_las(&tmp.path().join(format!("samples/{i:05}/dsm_points.las"))).unwrap();
-            for (q, _) in dsm {
+            for (q, _, _) in dsm {
                 let col = ((q[0] - patch.origin[0]) / patch.cell_m).floor() as usize;
                 let row = ((patch.origin[1] - q[1]) / patch.cell_m).floor() as usize;
                 let cell = row * patch.width + col;

@@ -21,7 +21,9 @@ use treeon_model::{
 };
 
 use crate::data::{DataError, Part, Tree, load_part};
-use crate::metrics::{compare, coverage_of, diagnose_coverage, hull_volume, nearest_ground_truths};
+use crate::metrics::{
+    compare, coverage_of, delta_e00_at, diagnose_coverage, hull_volume, nearest_ground_truths,
+};
 
 /// Why an evaluation failed.
 #[derive(Debug, thiserror::Error)]
@@ -82,6 +84,13 @@ pub struct TreeRow {
     pub recall_unit: f64,
     pub f1_m: f64,
     pub delta_e00: f64,
+    /// ΔE00 of the ground truth's bark points against their nearest cloud points' colour
+    /// ([`crate::metrics::delta_e00_at`]; NaN for a tree without bark points), and the same
+    /// of its bare trunk under the crown ([`Tree::gt_bare_wood`]) and of its foliage
+    /// points: whether trunks come out the colour of bark.
+    pub delta_e00_bark: f64,
+    pub delta_e00_bare: f64,
+    pub delta_e00_foliage: f64,
     /// Top-view footprint against the crown cells ([`treeon_model::quality`]).
     pub top_iou: f64,
     /// Share of points more than 0.5 m above the measured surface.
@@ -118,6 +127,11 @@ pub struct Summary {
     pub f1_m: f64,
     pub cov: f64,
     pub delta_e00: f64,
+    /// Means of [`TreeRow::delta_e00_bark`], [`TreeRow::delta_e00_bare`] (over the trees
+    /// with such points) and of [`TreeRow::delta_e00_foliage`].
+    pub delta_e00_bark: f64,
+    pub delta_e00_bare: f64,
+    pub delta_e00_foliage: f64,
     pub eps_unit: f64,
     pub eps_m: f64,
     /// Medians over the trees of the [`TreeRow`] fields of the same names (the share above
@@ -355,6 +369,9 @@ pub fn evaluate(
         f1_m: mean(&|r| r.f1_m),
         cov: coverage_of(&nearest, gts.len()),
         delta_e00: mean(&|r| r.delta_e00),
+        delta_e00_bark: mean_of(rows.iter().map(|r| r.delta_e00_bark)),
+        delta_e00_bare: mean_of(rows.iter().map(|r| r.delta_e00_bare)),
+        delta_e00_foliage: mean_of(rows.iter().map(|r| r.delta_e00_foliage)),
         eps_unit: o.eps_unit,
         eps_m: o.eps_m,
         top_iou: median(rows.iter().map(|r| r.top_iou)),
@@ -430,7 +447,7 @@ fn cloud_of(
             let points = crate::data::read_las(&cloud_file(dir, t))?;
             points
                 .into_iter()
-                .map(|(q, c)| (q, c.map_or([128; 3], to_u8)))
+                .map(|(q, c, _)| (q, c.map_or([128; 3], to_u8)))
                 .unzip()
         }
         _ => ellipsoid_baseline(t, t.gt_m.len())?,
@@ -453,6 +470,13 @@ fn tree_row(
             .collect()
     };
     let mu = compare(&unit(p), None, &unit(&t.gt_m), None, o.eps_unit);
+    let part = |which: &dyn Fn(usize) -> bool| {
+        let (pts, rgb): (Vec<[f32; 3]>, Vec<[u8; 3]>) = (0..t.gt_m.len())
+            .filter(|&i| which(i))
+            .map(|i| (t.gt_m[i], gt_rgb[i]))
+            .unzip();
+        delta_e00_at(&pts, &rgb, p, c)
+    };
     let v = hull_volume(&t.gt_m).max(1e-9);
     let q = tree_quality(t, p, c)?;
     Ok(TreeRow {
@@ -467,6 +491,9 @@ fn tree_row(
         recall_unit: mu.recall,
         f1_m: m.f1,
         delta_e00: m.delta_e00,
+        delta_e00_bark: part(&|i| t.gt_wood[i]),
+        delta_e00_bare: part(&|i| t.gt_bare_wood[i]),
+        delta_e00_foliage: part(&|i| !t.gt_wood[i]),
         top_iou: q.0,
         above_share: q.1,
         delta_e_top: q.2,
@@ -579,6 +606,12 @@ fn cloud_file(dir: &Path, t: &Tree) -> std::path::PathBuf {
     dir.join(format!("{:05}.las", t.record.index))
 }
 
+/// The mean of the finite values (NaN when there is none).
+fn mean_of(values: impl IntoIterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = values.into_iter().filter(|x| x.is_finite()).collect();
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
 /// A colour in [0, 1] as 8 bits.
 fn to_u8(c: [f32; 3]) -> [u8; 3] {
     c.map(|v| (v * 255.0).round() as u8)
@@ -587,12 +620,12 @@ fn to_u8(c: [f32; 3]) -> [u8; 3] {
 /// The per-tree CSV.
 pub fn rows_csv(rows: &[TreeRow]) -> String {
     let mut s = String::from(
-        "index,species,height_m,points,cd_m2,ncd,f1_unit,precision_unit,recall_unit,f1_m,delta_e00,top_iou,above_share,delta_e_top,profile_r,radius_bias,nearest_index,nearest_cd_m2\n",
+        "index,species,height_m,points,cd_m2,ncd,f1_unit,precision_unit,recall_unit,f1_m,delta_e00,delta_e00_bark,delta_e00_bare,delta_e00_foliage,top_iou,above_share,delta_e_top,profile_r,radius_bias,nearest_index,nearest_cd_m2\n",
     );
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{:.2},{},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.3},{:.4},{:.4},{:.3},{:.4},{:.4},{},{}",
+            "{},{},{:.2},{},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.3},{:.4},{:.4},{},{}",
             r.index,
             r.species,
             r.height_m,
@@ -604,6 +637,9 @@ pub fn rows_csv(rows: &[TreeRow]) -> String {
             r.recall_unit,
             r.f1_m,
             r.delta_e00,
+            r.delta_e00_bark,
+            r.delta_e00_bare,
+            r.delta_e00_foliage,
             r.top_iou,
             r.above_share,
             r.delta_e_top,

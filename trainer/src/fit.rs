@@ -25,8 +25,8 @@ use treeon_model::network::{LocalInputs, ModelConfig, Network, save_weights};
 
 use crate::data::{DataError, Part, Tree, load_part};
 use crate::losses::{
-    LossWeights, Perceptual, PerceptualChoice, bce_with_logits, masked_colour_l2, shadow_loss,
-    silhouette_loss, top_k,
+    LossWeights, Perceptual, PerceptualChoice, bce_with_logits, shadow_loss, silhouette_loss,
+    top_k, weighted_colour_l2,
 };
 use crate::lpips::LpipsError;
 
@@ -129,6 +129,40 @@ pub struct FitOptions {
     /// against soft targets cannot reach 0). Checkpoints from before this option read as off.
     #[serde(default)]
     pub soft_labels: bool,
+    /// The colour loss's weight on queries whose nearest ground-truth point is the bare
+    /// trunk under the crown ([`Tree::gt_bare_wood`]; 1: every occupied query alike). Bark
+    /// is a twentieth of the truth's points, the bare trunk a few hundredths of that, and
+    /// the network coloured it as foliage (docs/evaluation.md, "Trunks the colour of
+    /// bark"). The wood among the leaves keeps weight 1: weighted too, it made the crowns
+    /// browner. The loss keeps its normaliser, the occupied queries' count, so foliage
+    /// keeps its weight. Checkpoints from before this option read as 1.
+    #[serde(default = "one")]
+    pub bark_colour_weight: f64,
+    /// Train the colour head alone, on the colour loss alone: the rest of the network is
+    /// frozen (its occupancy stays bit for bit). Checkpoints from before this option read
+    /// as off.
+    #[serde(default)]
+    pub colour_only: bool,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+impl FitOptions {
+    /// The loss terms a run optimises: the colour alone with [`Self::colour_only`].
+    pub fn active_terms(&self) -> Terms {
+        if self.colour_only {
+            Terms {
+                occupancy: false,
+                colour: true,
+                shadow: false,
+                silhouette: false,
+            }
+        } else {
+            self.terms
+        }
+    }
 }
 
 impl Default for FitOptions {
@@ -159,6 +193,8 @@ impl Default for FitOptions {
             perceptual: PerceptualChoice::Substitute,
             augment: false,
             soft_labels: false,
+            bark_colour_weight: 1.0,
+            colour_only: false,
         }
     }
 }
@@ -200,6 +236,9 @@ pub struct Batch {
     pub queries: Tensor<3>,
     pub labels: Tensor<2>,
     pub colours: Tensor<3>,
+    /// Per query: the colour loss's weight (its label, times
+    /// [`FitOptions::bark_colour_weight`] where its nearest truth point is bare bark).
+    pub colour_weights: Tensor<2>,
     /// Per tree: DSM cube → metres (scale `[B, 1, 1]`, centre `[B, 1, 3]`).
     pub dsm_scale: Tensor<3>,
     pub dsm_centre: Tensor<3>,
@@ -234,6 +273,7 @@ pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) 
     let mut queries = Vec::with_capacity(b * q * 3);
     let mut labels = Vec::with_capacity(b * q);
     let mut colours = Vec::with_capacity(b * q * 3);
+    let mut colour_weights = Vec::with_capacity(b * q);
     let (mut ds, mut dc, mut gs, mut gc) = (vec![], vec![], vec![], vec![]);
     let mut gt_m = Vec::with_capacity(b * m * 3);
     let (mut sun, mut extent) = (vec![], vec![]);
@@ -265,13 +305,20 @@ pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) 
             };
             let (d2, i) = t.nearest(&pt);
             queries.extend(pt);
-            labels.push(if o.soft_labels {
+            let label = if o.soft_labels {
                 (-(d2 / tau2) * std::f32::consts::LN_2).exp()
             } else if d2 < tau2 {
                 1.0
             } else {
                 0.0
-            });
+            };
+            labels.push(label);
+            let bark = if t.gt_bare_wood[i] {
+                o.bark_colour_weight as f32
+            } else {
+                1.0
+            };
+            colour_weights.push(label * bark);
             colours.extend(t.gt_rgb[i]);
         }
         let cube = r.dsm_unit_cube;
@@ -300,6 +347,7 @@ pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) 
         queries: t3(queries, [b, q, 3]),
         labels: Tensor::from_data(TensorData::new(labels, [b, q]), device),
         colours: t3(colours, [b, q, 3]),
+        colour_weights: Tensor::from_data(TensorData::new(colour_weights, [b, q]), device),
         dsm_scale: t3(ds, [b, 1, 1]),
         dsm_centre: t3(dc, [b, 1, 3]),
         gt_scale: t3(gs, [b, 1, 1]),
@@ -342,29 +390,31 @@ pub fn losses(net: &Network, batch: &Batch, o: &FitOptions, perceptual: &Percept
         batch.queries.clone(),
         batch.local.as_ref(),
     );
+    let terms = o.active_terms();
     let device = batch.labels.device();
     let zero = || Tensor::<1>::zeros([1], &device);
-    let occ = if o.terms.occupancy {
+    let occ = if terms.occupancy {
         (bce_with_logits(out.logits.clone(), batch.labels.clone())
             + bce_with_logits(out.coarse.clone(), batch.labels.clone()))
             * (0.5 * o.weights.occupancy)
     } else {
         zero()
     };
-    let col = if o.terms.colour {
-        masked_colour_l2(
+    let col = if terms.colour {
+        weighted_colour_l2(
             out.colours.clone(),
             batch.colours.clone(),
+            batch.colour_weights.clone(),
             batch.labels.clone(),
         ) * o.weights.colour
     } else {
         zero()
     };
-    let (sh, sil) = if o.terms.shadow || o.terms.silhouette {
+    let (sh, sil) = if terms.shadow || terms.silhouette {
         let k = o.splat_points.min(o.queries);
         let (pts, w) = top_k(&batch.queries, &out.logits, k);
         let metres = (pts - 0.5) * batch.dsm_scale.clone() + batch.dsm_centre.clone();
-        let sh = if o.terms.shadow {
+        let sh = if terms.shadow {
             shadow_loss(
                 &metres,
                 &w,
@@ -378,7 +428,7 @@ pub fn losses(net: &Network, batch: &Batch, o: &FitOptions, perceptual: &Percept
         } else {
             zero()
         };
-        let sil = if o.terms.silhouette {
+        let sil = if terms.silhouette {
             let to_gt = |m: Tensor<3>| (m - batch.gt_centre.clone()) / batch.gt_scale.clone() + 0.5;
             silhouette_loss(
                 &to_gt(metres),
@@ -571,9 +621,14 @@ pub fn start_or_resume(
             // The crop's side shapes no weight: only the rest must match. Weights without
             // the height context grow it (its inputs start at zero weight); weights with it
             // do not shed it.
+            // Likewise a hidden colour layer (its output starts at zero).
             let same_shapes = treeon_model::network::ModelConfig {
                 image_px: o.config.image_px,
                 height_context: loaded.config.height_context || o.config.height_context,
+                colour_hidden: match loaded.config.colour_hidden {
+                    0 => o.config.colour_hidden,
+                    n => n,
+                },
                 ..loaded.config.clone()
             };
             if same_shapes != o.config {
@@ -582,14 +637,17 @@ pub fn start_or_resume(
                     dir.display()
                 )));
             }
+            let grown = |e: treeon_model::network::GrowError| {
+                FitError::Options(format!("--init {}: {e}", dir.display()))
+            };
+            let mut net = loaded.network;
             if o.config.height_context && !loaded.config.height_context {
-                loaded
-                    .network
-                    .grow_height_context(&o.config)
-                    .map_err(|e| FitError::Options(format!("--init {}: {e}", dir.display())))?
-            } else {
-                loaded.network
+                net = net.grow_height_context(&o.config).map_err(grown)?;
             }
+            if o.config.colour_hidden > 0 && loaded.config.colour_hidden == 0 {
+                net = net.grow_colour_mlp(&o.config, o.seed).map_err(grown)?;
+            }
+            net
         }
     };
     Ok((
@@ -650,6 +708,9 @@ pub fn fit(
         crate::lpips::check_size(o.image_size, o.image_size)?;
     }
     let (mut net, mut optim, mut state) = start_or_resume(out, o, resume, device)?;
+    if o.colour_only {
+        net = net.colour_head_only();
+    }
     // Constants on the device's non-autodiff side: used by the training and the validation
     // passes alike, never optimised, never in a checkpoint.
     let perceptual = o.perceptual.load(&device.clone().without_autodiff())?;
@@ -846,6 +907,57 @@ mod tests {
         assert_eq!(s.best_val, 0.3);
         assert_eq!(s.lr, 1e-3 * o.lr_factor, "halved once, after 0.45 and 0.41");
         assert_eq!(s.epochs_without_improvement, 0);
+    }
+
+    #[test]
+    fn bark_queries_weigh_more_in_the_colour_loss_and_nothing_else_changes() {
+        let tmp = tempfile::tempdir().unwrap();
+        let spec = treeon_synth::sample::SampleSpec {
+            points: 800,
+            dsm_points: 256,
+            suns: 1,
+            ..Default::default()
+        };
+        treeon_synth::dataset::generate_dataset(&spec, 2, tmp.path(), &|| {}).unwrap();
+        let trees: Vec<Tree> = (0..2)
+            .map(|i| crate::data::load_tree(tmp.path(), i, 32, 256, Some(1)).unwrap())
+            .collect();
+        let refs: Vec<&Tree> = trees.iter().collect();
+        let device = Device::flex();
+        let q = 4096;
+        let batch = |w: f64| {
+            let o = FitOptions {
+                config: ModelConfig {
+                    image_px: 32,
+                    dsm_points: 256,
+                    ..ModelConfig::small()
+                },
+                queries: q,
+                near_surface_share: 1.0,
+                bark_colour_weight: w,
+                ..FitOptions::default()
+            };
+            make_batch(&refs, &o, 0, &device)
+        };
+        let v2 = |t: &Tensor<2>| t.to_data().try_to_vec::<f32>().unwrap();
+        let (plain, heavy) = (batch(1.0), batch(10.0));
+        assert_eq!(v2(&plain.labels), v2(&heavy.labels));
+        assert_eq!(v2(&plain.colour_weights), v2(&plain.labels));
+        let (labels, weights) = (v2(&heavy.labels), v2(&heavy.colour_weights));
+        let queries = heavy.queries.to_data().try_to_vec::<f32>().unwrap();
+        let mut bare = 0;
+        for (k, p) in queries.chunks_exact(3).enumerate() {
+            let (_, i) = trees[k / q].nearest(&[p[0], p[1], p[2]]);
+            let is_bare = trees[k / q].gt_bare_wood[i];
+            let want = labels[k] * if is_bare { 10.0 } else { 1.0 };
+            assert_eq!(weights[k], want, "query {k}");
+            bare += usize::from(is_bare && labels[k] > 0.0);
+        }
+        let occupied = labels.iter().filter(|l| **l > 0.0).count();
+        assert!(
+            bare > 0 && bare < occupied / 10,
+            "{bare} bare bark of {occupied}"
+        );
     }
 
     #[test]

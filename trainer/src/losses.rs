@@ -86,14 +86,21 @@ pub fn bce_with_logits<const D: usize>(logits: Tensor<D>, labels: Tensor<D>) -> 
     (pos - logits * labels + soft).mean()
 }
 
-/// Mean squared colour error over the points where `mask` is 1 (`[B, N, 3]`, `[B, N]`).
-pub fn masked_colour_l2(pred: Tensor<3>, target: Tensor<3>, mask: Tensor<2>) -> Tensor<1> {
+/// Squared colour error (`[B, N, 3]`) summed with per-point `weights` (`[B, N]`) over
+/// 3 × the sum of `mask`: with `weights` = `mask` (0/1), the mean over the masked points;
+/// heavier weights make some of them count more without changing the others' weight.
+pub fn weighted_colour_l2(
+    pred: Tensor<3>,
+    target: Tensor<3>,
+    weights: Tensor<2>,
+    mask: Tensor<2>,
+) -> Tensor<1> {
     let d = (pred - target)
         .powf_scalar(2.0)
         .sum_dim(2)
         .squeeze_dim::<2>(2);
-    let n = mask.clone().sum().clamp_min(1.0);
-    (d * mask).sum() / (n * 3.0)
+    let n = mask.sum().clamp_min(1.0);
+    (d * weights).sum() / (n * 3.0)
 }
 
 /// Soft splats of points at image coordinates `u`, `v` ∈ [0, 1] (`[B, K]`; v up) with
@@ -298,6 +305,28 @@ mod tests {
         assert!((got - want).abs() < 1e-5, "{got} vs {want}");
     }
 
+    #[test]
+    fn weighted_colour_l2_counts_heavier_points_more_over_the_masked_count() {
+        let d = Device::flex();
+        let t3 = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [1, 3, 3]), &d);
+        // Squared errors per point, summed over channels: 0.03, 0.12, 0.27 (the last masked out).
+        let pred = t3(vec![0.1; 9]);
+        let target = t3(vec![0.2, 0.2, 0.2, 0.3, 0.3, 0.3, 0.4, 0.4, 0.4]);
+        let mask = t2(vec![1.0, 1.0, 0.0], [1, 3], &d);
+        let l = |w: Vec<f32>| -> f32 {
+            weighted_colour_l2(
+                pred.clone(),
+                target.clone(),
+                t2(w, [1, 3], &d),
+                mask.clone(),
+            )
+            .into_scalar()
+        };
+        let mean = (0.03 + 0.12) / 6.0;
+        assert!((l(vec![1.0, 1.0, 0.0]) - mean).abs() < 1e-6);
+        // The second point at weight 4: its error counts four times, the first's once.
+        assert!((l(vec![1.0, 4.0, 0.0]) - (0.03 + 4.0 * 0.12) / 6.0).abs() < 1e-6);
+    }
     #[test]
     fn splat_puts_mass_where_the_point_is() {
         let d = Device::flex();

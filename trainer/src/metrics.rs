@@ -104,6 +104,26 @@ pub fn compare(
     }
 }
 
+/// Mean ΔE00 of each of `points` (coloured `rgb`) against the colour of its nearest point
+/// in `pred` (coloured `pred_rgb`): how a part of the ground truth, such as its bark, is
+/// coloured in a cloud. NaN when either is empty.
+pub fn delta_e00_at(
+    points: &[[f32; 3]],
+    rgb: &[[u8; 3]],
+    pred: &[[f32; 3]],
+    pred_rgb: &[[u8; 3]],
+) -> f64 {
+    if points.is_empty() || pred.is_empty() {
+        return f64::NAN;
+    }
+    let near = nearest_sq(points, &tree_of(pred));
+    near.iter()
+        .zip(rgb)
+        .map(|((_, j), c)| lab(*c).difference(lab(pred_rgb[*j])) as f64)
+        .sum::<f64>()
+        / points.len() as f64
+}
+
 /// Chamfer distance alone.
 pub fn chamfer(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
     compare(a, None, b, None, 0.0).cd
@@ -317,6 +337,19 @@ mod tests {
         // Black against white: ΔE00 = 100.
         let bw = compare(&p, Some(&[[0, 0, 0]]), &p, Some(&[[255, 255, 255]]), 1.0);
         assert!((bw.delta_e00 - 100.0).abs() < 0.5, "{}", bw.delta_e00);
+    }
+
+    #[test]
+    fn delta_e00_at_takes_each_points_nearest_cloud_colour() {
+        // A white point near the cloud's white end, a black one near its black end: 0; the
+        // other way round: 100 each.
+        let cloud = [[0.0f32, 0.0, 0.0], [10.0, 0.0, 0.0]];
+        let rgb = [[255u8; 3], [0; 3]];
+        let pts = [[1.0f32, 0.0, 0.0], [9.0, 0.0, 0.0]];
+        assert!(delta_e00_at(&pts, &rgb, &cloud, &rgb).abs() < 1e-6);
+        let swapped = delta_e00_at(&pts, &[[0; 3], [255; 3]], &cloud, &rgb);
+        assert!((swapped - 100.0).abs() < 0.5, "{swapped}");
+        assert!(delta_e00_at(&[], &[], &cloud, &rgb).is_nan());
     }
 
     #[test]

@@ -40,6 +40,12 @@ pub struct ModelConfig {
     /// neighbours' heights and the distance to the apex ([`crate::local::CONTEXT_FEATURES`]).
     #[serde(default)]
     pub height_context: bool,
+    /// Width of a hidden layer in the colour head, added to its linear map (0: the linear
+    /// map alone, the paper's head). The linear head coloured bark as foliage: it cannot
+    /// tell a trunk from the leaves around it in the decoder's features
+    /// (docs/evaluation.md, "Trunks the colour of bark").
+    #[serde(default)]
+    pub colour_hidden: usize,
 }
 
 impl ModelConfig {
@@ -59,6 +65,7 @@ impl ModelConfig {
             height_features: false,
             pixel_features: false,
             height_context: false,
+            colour_hidden: 0,
         }
     }
 
@@ -88,6 +95,7 @@ impl ModelConfig {
             height_features: false,
             pixel_features: false,
             height_context: false,
+            colour_hidden: 0,
         }
     }
 
@@ -121,6 +129,19 @@ impl ModelConfig {
         }
     }
 
+    /// `local-context` with a hidden layer of 32 in the colour head; `--init` grows it from
+    /// `local` weights (the new inputs and the new layer's output start at zero), `fit
+    /// --colour-only` trains the colour head alone. The context gives the colour head the
+    /// query's distance to the apex's column, where a trunk stands: from the Fourier
+    /// features alone, which are separable in x and y, the head drew bark along a cross
+    /// through the crown (docs/evaluation.md, "Trunks the colour of bark").
+    pub fn local_colour() -> Self {
+        Self {
+            colour_hidden: 32,
+            ..Self::local_context()
+        }
+    }
+
     /// The smallest sensible network: for tests and smoke checks, not for trees.
     pub fn tiny() -> Self {
         Self {
@@ -137,6 +158,7 @@ impl ModelConfig {
             height_features: false,
             pixel_features: false,
             height_context: false,
+            colour_hidden: 0,
         }
     }
 
@@ -150,13 +172,14 @@ impl ModelConfig {
     }
 
     /// The named configurations, for command lines.
-    pub const PRESETS: [&'static str; 7] = [
+    pub const PRESETS: [&'static str; 8] = [
         "paper",
         "reference",
         "small",
         "local",
         "local-height",
         "local-context",
+        "local-colour",
         "tiny",
     ];
 
@@ -169,6 +192,7 @@ impl ModelConfig {
             "local" => Some(Self::local()),
             "local-height" => Some(Self::local_height()),
             "local-context" => Some(Self::local_context()),
+            "local-colour" => Some(Self::local_colour()),
             "tiny" => Some(Self::tiny()),
             _ => None,
         }

@@ -91,6 +91,10 @@ impl Network {
             + linear_flops(&self.occupancy)
             + linear_flops(&self.colour)
             + self
+                .colour_mlp
+                .as_ref()
+                .map_or(0, |m| linear_flops(&m.hidden) + linear_flops(&m.out))
+            + self
                 .refine
                 .iter()
                 .map(|(l, _)| linear_flops(l))

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::{ModelConfig, Network};
 
-/// Why a network cannot grow the height context.
+/// Why a network cannot grow the height context or a hidden colour layer.
 #[derive(Debug, thiserror::Error)]
 pub enum GrowError {
     #[error("the target configuration has no height context")]
@@ -26,6 +26,10 @@ pub enum GrowError {
     Shape { found: usize, expected: usize },
     #[error("the first decoder layer is residual: its width would no longer match its input")]
     Residual,
+    #[error("the target configuration has no hidden colour layer")]
+    NoColourLayer,
+    #[error("the network has a hidden colour layer already")]
+    HasColourLayer,
 }
 
 struct Reinit {
@@ -141,6 +145,43 @@ impl Network {
         let last = self.occupancy.weight.dims()[0];
         self.colour.weight = insert_zero_rows(self.colour.weight.clone(), last + at, n);
         self.height_dims = c.height_dims();
+        Ok(self)
+    }
+}
+
+/// Zeros of `t`'s shape, trainable where `t` is.
+fn zeros_keeping_grad<const D: usize>(t: Tensor<D>) -> Tensor<D> {
+    let zeros = t.zeros_like().detach();
+    if t.is_require_grad() {
+        zeros.require_grad()
+    } else {
+        zeros
+    }
+}
+
+impl Network {
+    /// This network (the colour head's linear map alone) grown to `c`, its shape with a
+    /// hidden colour layer of `c.colour_hidden`: the hidden layer drawn from `seed`, its
+    /// output layer at zero, so the grown network answers as this one until trained.
+    pub fn grow_colour_mlp(mut self, c: &ModelConfig, seed: u64) -> Result<Self, GrowError> {
+        if c.colour_hidden == 0 {
+            return Err(GrowError::NoColourLayer);
+        }
+        if self.colour_mlp.is_some() {
+            return Err(GrowError::HasColourLayer);
+        }
+        let device = self.colour.weight.val().device();
+        // The linear map reads [features, Fourier, local]; the hidden layer [features, local].
+        let inputs = self.colour.weight.dims()[0] - (3 + 6 * self.bands);
+        let mut mlp =
+            super::layers::ColourMlp::new(inputs, c.colour_hidden, &device).map(&mut Reinit {
+                rng: ChaCha8Rng::seed_from_u64(seed ^ 0x636f_6c6f_7572),
+                path: Vec::new(),
+                fan_in: 1,
+            });
+        mlp.out.weight = mlp.out.weight.map(zeros_keeping_grad);
+        mlp.out.bias = mlp.out.bias.map(|b| b.map(zeros_keeping_grad));
+        self.colour_mlp = Some(mlp);
         Ok(self)
     }
 }
@@ -289,6 +330,65 @@ mod tests {
             net.grow_height_context(&old),
             Err(GrowError::NoContext)
         ));
+    }
+
+    /// The grown colour layer starts silent; trained alone, it moves the colours and
+    /// nothing else.
+    #[test]
+    fn a_grown_colour_layer_answers_as_before_and_trains_alone() {
+        // On the training device, as `fit` grows and trains it.
+        let d = Device::flex().autodiff();
+        let old = ModelConfig::tiny();
+        let new = ModelConfig {
+            colour_hidden: 6,
+            ..old.clone()
+        };
+        let net = Network::new_seeded(&old, &d, 2);
+        let grown = net.clone().grow_colour_mlp(&new, 9).unwrap();
+        let px = old.image_px;
+        let v = |n: usize, k: usize| {
+            (0..n)
+                .map(|i| (i % k) as f32 / k as f32)
+                .collect::<Vec<f32>>()
+        };
+        let run = |net: &Network, d: &Device| {
+            let out = net.forward(
+                Tensor::from_data(TensorData::new(v(3 * px * px, 13), [1, 3, px, px]), d),
+                Tensor::from_data(
+                    TensorData::new(v(3 * old.dsm_points, 11), [1, old.dsm_points, 3]),
+                    d,
+                ),
+                Tensor::from_data(TensorData::new(v(60, 5), [1, 20, 3]), d),
+            );
+            (out.logits, out.colours)
+        };
+        let flat = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
+        let flat3 = |t: Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap();
+        let (l0, c0) = run(&net, &d);
+        let (l1, c1) = run(&grown, &d);
+        assert_eq!(flat(l0), flat(l1));
+        assert_eq!(flat3(c0), flat3(c1));
+        assert!(matches!(
+            grown.clone().grow_colour_mlp(&new, 9),
+            Err(GrowError::HasColourLayer)
+        ));
+        assert!(matches!(
+            net.grow_colour_mlp(&old, 9),
+            Err(GrowError::NoColourLayer)
+        ));
+        // One gradient step on every output, the colour head alone trainable.
+        let trainable = grown.colour_head_only();
+        let (l, c) = run(&trainable, &d);
+        let (l_frozen, c_frozen) = (flat(l.clone()), flat3(c.clone()));
+        let loss = l.mean() + c.mean();
+        let grads = burn::optim::GradientsParams::from_grads(loss.backward(), &trainable);
+        let mut sgd = burn::optim::SgdConfig::new().init();
+        let stepped = sgd.step(0.5, trainable, grads);
+        let (l2, c2) = run(&stepped, &d);
+        // (Frozen, its BatchNorm uses the running statistics: compare with it frozen.)
+        assert_eq!(l_frozen, flat(l2), "the occupancy moved");
+        assert_ne!(c_frozen, flat3(c2), "the colours did not move");
+        assert!(stepped.colour_mlp.is_some());
     }
 
     #[test]

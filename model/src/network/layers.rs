@@ -278,6 +278,25 @@ pub struct Encoded {
     pub pixels: Option<Tensor<3>>,
 }
 
+/// A hidden layer beside the colour head's linear map ([`ModelConfig::colour_hidden`]):
+/// its output is added to the linear map's before the sigmoid. It reads the last decoder
+/// features and the local inputs, not the Fourier encoding: the encoding is separable in x
+/// and y, and a head that learnt bark from it drew bark along a cross through the crown.
+#[derive(Module, Debug)]
+pub struct ColourMlp {
+    pub(super) hidden: Linear,
+    pub(super) out: Linear,
+}
+
+impl ColourMlp {
+    pub(super) fn new(inputs: usize, hidden: usize, device: &Device) -> Self {
+        Self {
+            hidden: LinearConfig::new(inputs, hidden).init(device),
+            out: LinearConfig::new(hidden, 3).init(device),
+        }
+    }
+}
+
 /// The whole network.
 #[derive(Module, Debug)]
 pub struct Network {
@@ -286,6 +305,7 @@ pub struct Network {
     pub(super) layers: Vec<DecoderLayer>,
     pub(super) occupancy: Linear,
     pub(super) colour: Linear,
+    pub(super) colour_mlp: Option<ColourMlp>,
     pub(super) refine: Vec<(Linear, LayerNorm)>,
     pub(super) refine_out: Linear,
     pub(super) bands: usize,
@@ -331,6 +351,8 @@ impl Network {
             layers,
             occupancy: LinearConfig::new(cin, 1).init(device),
             colour: LinearConfig::new(cin + c.query_dims() + c.local_dims(), 3).init(device),
+            colour_mlp: (c.colour_hidden > 0)
+                .then(|| ColourMlp::new(cin + c.local_dims(), c.colour_hidden, device)),
             refine,
             refine_out: LinearConfig::new(rin, 1).init(device),
             bands: c.fourier_bands,
@@ -339,6 +361,40 @@ impl Network {
             height_dims: c.height_dims(),
             pixel_features: c.pixel_features,
         }
+    }
+
+    /// This network with only its colour head trainable (`treeon-train fit --colour-only`):
+    /// the rest frozen, its dropout off, so that the occupancy, and the shapes drawn from
+    /// it, stay exactly as they are. With a hidden colour layer, that layer alone: the
+    /// linear map, which reads the Fourier encoding, stays as it is.
+    pub fn colour_head_only(self) -> Self {
+        let mut n = self.freeze();
+        match n.colour_mlp.take() {
+            Some(m) => n.colour_mlp = Some(m.unfreeze()),
+            None => n.colour = n.colour.unfreeze(),
+        }
+        n
+    }
+
+    /// The colour head before its sigmoid, on the last decoder features `x` and the query
+    /// input `pe` (the Fourier encoding, then the local inputs).
+    fn colour_logits(&self, x: Tensor<3>, pe: Tensor<3>) -> Tensor<3> {
+        let linear = self
+            .colour
+            .forward(Tensor::cat(vec![x.clone(), pe.clone()], 2));
+        let Some(m) = &self.colour_mlp else {
+            return linear;
+        };
+        let [_, _, width] = pe.dims();
+        let fourier = 3 + 6 * self.bands;
+        let input = if width > fourier {
+            Tensor::cat(vec![x, pe.narrow(2, fourier, width - fourier)], 2)
+        } else {
+            x
+        };
+        linear
+            + m.out
+                .forward(leaky_relu(m.hidden.forward(input), self.slope))
     }
 
     /// Whether the decoder takes per-query local inputs.
@@ -411,7 +467,7 @@ impl Network {
             x = if l.residual { h + x } else { h };
         }
         let coarse: Tensor<2> = self.occupancy.forward(x.clone()).squeeze_dim(2);
-        let colours = sigmoid(self.colour.forward(Tensor::cat(vec![x.clone(), pe], 2)));
+        let colours = sigmoid(self.colour_logits(x.clone(), pe));
         let mut r = x;
         for (lin, norm) in &self.refine {
             r = leaky_relu(norm.forward(lin.forward(r)), self.slope);

@@ -596,7 +596,22 @@ impl Builder {
         let occ = self.linear(&net.occupancy, &x)?;
         let coarse = self.node("Squeeze", &[&occ, &axes], vec![]);
         let xc = self.node("Concat", &[&x, &pe], vec![int("axis", 2)]);
-        let rgb = self.linear(&net.colour, &xc)?;
+        let mut rgb = self.linear(&net.colour, &xc)?;
+        if let Some(m) = &net.colour_mlp {
+            // The hidden layer reads the features and the local inputs, not the Fourier part.
+            let local: Vec<&str> = std::iter::once(x.as_str())
+                .chain(parts.iter().skip(1).map(String::as_str))
+                .collect();
+            let input = if local.len() == 1 {
+                x.clone()
+            } else {
+                self.node("Concat", &local, vec![int("axis", 2)])
+            };
+            let h = self.linear(&m.hidden, &input)?;
+            let h = self.leaky(&h, net.slope);
+            let extra = self.linear(&m.out, &h)?;
+            rgb = self.node("Add", &[&rgb, &extra], vec![]);
+        }
         let colours = self.node("Sigmoid", &[&rgb], vec![]);
         let mut r = x;
         for (lin, norm) in &net.refine {

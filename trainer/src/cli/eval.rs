@@ -202,6 +202,11 @@ fn print_report(args: &EvalArgs, summary: &Summary, rows: &[TreeRow]) {
             format!("≤ {cov_points} points per cloud")
         }
     );
+    println!(
+        "ΔE00 of the ground truth's points against their nearest cloud point's colour: \
+         bark {:.2} (the bare trunk under the crown {:.2}), foliage {:.2} (means over the trees)",
+        summary.delta_e00_bark, summary.delta_e00_bare, summary.delta_e00_foliage
+    );
     if summary.queries_per_tree > 0.0 {
         println!(
             "the network answered {:.0} queries per tree (mean)",

@@ -32,12 +32,17 @@ pub enum Preset {
     /// `local` with the crown surface's shape around each query (rings of neighbours'
     /// heights, the distance to the apex); `--init` grows it from `local` weights.
     LocalContext,
+    /// `local` with a hidden layer of 32 in the colour head; `--init` grows it from
+    /// `local` weights, `--colour-only` trains it alone.
+    LocalColour,
     /// The smallest network: smoke tests only.
     Tiny,
     /// `tiny` with local conditioning: smoke tests of the local path.
     TinyLocal,
     /// `tiny-local` with the height context: smoke tests of growing a network's inputs.
     TinyContext,
+    /// `tiny-local` with a hidden colour layer (8): smoke tests of growing and training it.
+    TinyColour,
 }
 
 pub fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
@@ -63,10 +68,15 @@ pub fn preset_config(preset: Preset) -> treeon_model::network::ModelConfig {
             ..ModelConfig::local()
         },
         Preset::LocalContext => ModelConfig::local_context(),
+        Preset::LocalColour => ModelConfig::local_colour(),
         Preset::Tiny => ModelConfig::tiny(),
         Preset::TinyLocal => ModelConfig::tiny_local(),
         Preset::TinyContext => ModelConfig {
             height_context: true,
+            ..ModelConfig::tiny_local()
+        },
+        Preset::TinyColour => ModelConfig {
+            colour_hidden: 8,
             ..ModelConfig::tiny_local()
         },
     }
@@ -154,6 +164,18 @@ pub struct FitArgs {
     /// (½ at τ) in place of 1 within τ.
     #[arg(long)]
     soft_labels: bool,
+    /// The colour loss's weight on queries nearest to the ground truth's bare trunk (bark
+    /// under the lowest foliage whose 8 nearest points are bark; 1: all occupied queries
+    /// alike).
+    #[arg(long, default_value_t = 1.0, value_name = "W")]
+    bark_colour_weight: f64,
+    /// The colour head's hidden layer width instead of the preset's (0: none).
+    #[arg(long, value_name = "N")]
+    colour_hidden: Option<usize>,
+    /// Train the colour head alone, on the colour loss alone (the rest frozen: the
+    /// occupancy stays as `--init` gives it).
+    #[arg(long)]
+    colour_only: bool,
     /// Also keep each epoch's weights, in OUT/epochs/NNN (config.json + model.safetensors),
     /// to choose an epoch by another measure than the validation loss (real imagery:
     /// `make real-epochs`).
@@ -309,6 +331,9 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
         }
     }
     let mut config = preset_config(a.preset);
+    if let Some(n) = a.colour_hidden {
+        config.colour_hidden = n;
+    }
     if let Some(px) = a.crop_px {
         config.image_px = px;
         config
@@ -336,6 +361,8 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
         seed: a.seed,
         augment: a.augment,
         soft_labels: a.soft_labels,
+        bark_colour_weight: a.bark_colour_weight,
+        colour_only: a.colour_only,
         perceptual: match &a.lpips {
             None => PerceptualChoice::Substitute,
             Some(p) => PerceptualChoice::Lpips(treeon_trainer::lpips::LpipsFile::new(p)?),

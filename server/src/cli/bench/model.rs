@@ -16,7 +16,7 @@ use treeon_model::{
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchModelArgs {
     /// Network configurations by preset name (paper, reference, small, local, local-height,
-    /// local-context, tiny).
+    /// local-context, local-colour, tiny).
     #[arg(long, value_delimiter = ',', default_value = "small,paper")]
     pub presets: Vec<String>,
     /// Trained weights to measure as well (a folder with config.json + model.safetensors).
