@@ -376,9 +376,9 @@ def test_a_network_grows_the_height_context_from_local_weights(tiny_dataset, tmp
 
 def test_a_colour_layer_grows_and_trains_alone_with_bark_weighted(tiny_dataset, tmp_path):
     """fit --init grows `*-colour`'s hidden colour layer from plain weights, and
-    --colour-only --bark-colour-weight trains the colour head alone (docs/model.md): every
-    other weight stays bit for bit, the colour head's move; eval reports the bark's and the
-    foliage's ΔE00 per tree; the grown network exports and runs in onnxruntime."""
+    --colour-only --bark-colour-weight trains that layer alone (docs/model.md): every other
+    weight stays bit for bit; eval reports the bark's and the foliage's ΔE00 per tree; the
+    grown network exports and runs in onnxruntime."""
     local, grown = tmp_path / "local", tmp_path / "grown"
     args = tiny_fit_args(tiny_dataset, local)
     args[args.index("tiny")] = "tiny-local"
@@ -391,13 +391,13 @@ def test_a_colour_layer_grows_and_trains_alone_with_bark_weighted(tiny_dataset, 
     assert json.loads((grown / "best" / "config.json").read_text())["colour_hidden"] == 8
     before = load_file(local / "best" / "model.safetensors")
     after = load_file(grown / "best" / "model.safetensors")
-    colour = [k for k in after if k.startswith("colour")]
-    assert any(k.startswith("colour_mlp") for k in colour), sorted(after)
-    assert sorted(set(after) - set(colour)) == sorted(set(before) - set(colour))
-    for k in set(after) - set(colour):
+    # The colour layer is new; everything else, the colour head's linear map too, is the
+    # plain run's bit for bit; the layer's output grew at zero and was trained.
+    layer = {k for k in after if k.startswith("colour_mlp.")}
+    assert layer and sorted(set(after) - layer) == sorted(before), sorted(after)
+    for k in before:
         assert np.array_equal(before[k], after[k]), f"{k} moved"
-    assert not np.array_equal(before["colour.weight"], after["colour.weight"])
-    assert np.abs(after["colour_mlp.out.weight"]).max() > 0  # grown at zero, then trained
+    assert np.abs(after["colour_mlp.out.weight"]).max() > 0
     p = run("eval", "--data", tiny_dataset, "--weights", grown / "best", "--test-trees", 3,
             "--csv", tmp_path / "grown.csv")
     assert "ΔE00 of the ground truth's points" in p.stdout and "bark" in p.stdout
@@ -656,6 +656,17 @@ def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
     subprocess.run([sys.executable, str(script), "slices", str(tiny_dataset), str(sheet), "0.4", str(pred)],
                    check=True, timeout=120)
     assert Image.open(sheet).size == (3 * 200 + 4 * 6, 3 * 206 + 6)
+    # Trunks: truth | each folder's cloud, the lowest half of the height; the `lower` swap
+    # holds the truth's own points there, so its panel is the truth's, pixel for pixel.
+    trunks = tmp_path / "trunks.png"
+    subprocess.run([sys.executable, str(script), "trunks", str(tiny_dataset), str(trunks), str(pred),
+                    str(tmp_path / "lower")], check=True, timeout=120)
+    page = np.asarray(Image.open(trunks).convert("RGB"))
+    assert page.shape == (3 * 206 + 6, 3 * 200 + 4 * 6, 3)
+    panel = lambda row, col: page[6 + row * 206:6 + row * 206 + 200, (col + 1) * 6 + col * 200:(col + 1) * 206]
+    for row in range(3):
+        assert (panel(row, 0) != 235).any(), row  # the truth's trunk is drawn
+        assert np.array_equal(panel(row, 0), panel(row, 2)), row
     # The clouds' cast shadows against the rendered ones: the oracle's (the truth dilated by
     # τ) match about as well as the truth's own; moved 5 m across the sun, far worse.
     def shadow_iou(d):
