@@ -378,7 +378,8 @@ def test_a_colour_layer_grows_and_trains_alone_with_bark_weighted(tiny_dataset, 
     """fit --init grows `*-colour`'s hidden colour layer from plain weights, and
     --colour-only --bark-colour-weight trains that layer alone (docs/model.md): every other
     weight stays bit for bit; eval reports the bark's and the foliage's ΔE00 per tree; the
-    grown network exports and runs in onnxruntime."""
+    grown network exports and runs in onnxruntime; a weight of 0, or --colour-only without
+    --init, is refused."""
     local, grown = tmp_path / "local", tmp_path / "grown"
     args = tiny_fit_args(tiny_dataset, local)
     args[args.index("tiny")] = "tiny-local"
@@ -408,7 +409,24 @@ def test_a_colour_layer_grows_and_trains_alone_with_bark_weighted(tiny_dataset, 
     run("export-onnx", "--weights", grown / "best", "--out", onnx_file)
     import onnxruntime as ort
     s = ort.InferenceSession(str(onnx_file))
-    assert [o.name for o in s.get_outputs()] == ["coarse", "logits", "colours"]
+    config = json.loads((grown / "best" / "config.json").read_text())
+    b, n, px, side = 2, 50, config["image_px"], config["image_px"] // 4
+    rng = np.random.default_rng(2)
+    w = rng.random((b, n, 4), dtype=np.float32)
+    colours, = s.run(["colours"], {
+        "image": rng.random((b, 3, px, px), dtype=np.float32),
+        "dsm": rng.random((b, config["dsm_points"], 3), dtype=np.float32),
+        "queries": rng.random((b, n, 3), dtype=np.float32),
+        "heights": rng.random((b, n, 4), dtype=np.float32),
+        "taps": rng.integers(0, side * side, (b, n * 4)).astype(np.int64),
+        "tap_weights": w / w.sum(2, keepdims=True),
+    })
+    assert colours.shape == (b, n, 3) and ((colours >= 0) & (colours <= 1)).all()
+    # The flags' misuse is refused before any work.
+    for bad in (["--bark-colour-weight", "0"], ["--colour-only"]):
+        args = tiny_fit_args(tiny_dataset, tmp_path / "bad", *bad)
+        p = run("fit", *args, ok=False)
+        assert p.returncode != 0 and ("--bark-colour-weight" in p.stderr or "--init" in p.stderr), p.stderr
 
 
 def test_twins_share_their_trees_size_not_their_branches(tiny_dataset, tmp_path):
@@ -665,7 +683,7 @@ def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
     assert page.shape == (3 * 206 + 6, 3 * 200 + 4 * 6, 3)
     panel = lambda row, col: page[6 + row * 206:6 + row * 206 + 200, (col + 1) * 6 + col * 200:(col + 1) * 206]
     for row in range(3):
-        assert (panel(row, 0) != 235).any(), row  # the truth's trunk is drawn
+        assert (panel(row, 0)[:-1] != 235).any(), row  # the truth's trunk (above the ground line)
         assert np.array_equal(panel(row, 0), panel(row, 2)), row
     # The clouds' cast shadows against the rendered ones: the oracle's (the truth dilated by
     # τ) match about as well as the truth's own; moved 5 m across the sun, far worse.

@@ -10,8 +10,8 @@
     clouds.py thin DIR OUT VOXEL_M      one point per voxel of VOXEL_M metres
     clouds.py sheet DATA OUT.png DIR...  per tree: orthophoto crop | side view of gt.las |
                                         side view of each DIR's cloud (looking north)
-    clouds.py trunks DATA OUT.png DIR...  per tree: the lowest half of the truth's height within
-                                        2 m of the trunk's foot's vertical, seen from the south with
+    clouds.py trunks DATA OUT.png DIR...  per tree: the lowest half of the truth's height in a
+                                        4 m square about the trunk's foot, seen from the south with
                                         3-pixel dots: truth | each DIR's cloud (trunk colours)
     clouds.py slices DATA OUT.png SLAB_M DIR...
                                         the same, of the points within SLAB_M of the apex's
@@ -372,8 +372,8 @@ def sheet(data, out, dirs, gap=6, slab=None):
 
 
 def trunks(data, out, dirs, gap=6, reach=2.0):
-    """Per tree: what lies within REACH metres of the trunk's foot's vertical (the frame's
-    origin) in the lowest half of the truth's height, seen from the south with 3-pixel dots:
+    """Per tree: what lies within REACH metres of the trunk's foot (the frame's origin) east-west
+    and north-south in the lowest half of the truth's height, seen from the south with 3-pixel dots:
     truth | each DIR's cloud (the trunk's colour, which full side views draw too small to
     see)."""
     from PIL import Image

@@ -171,8 +171,16 @@ impl Network {
             return Err(GrowError::HasColourLayer);
         }
         let device = self.colour.weight.val().device();
-        // The linear map reads [features, Fourier, local]; the hidden layer [features, local].
+        // The linear map reads [features, Fourier, local]; the hidden layer [features, local],
+        // as wide as the configuration's (so the height context must have grown first).
         let inputs = self.colour.weight.dims()[0] - (3 + 6 * self.bands);
+        let expected = self.occupancy.weight.dims()[0] + c.local_dims();
+        if inputs != expected {
+            return Err(GrowError::Shape {
+                found: inputs,
+                expected,
+            });
+        }
         let mut mlp =
             super::layers::ColourMlp::new(inputs, c.colour_hidden, &device).map(&mut Reinit {
                 rng: ChaCha8Rng::seed_from_u64(seed ^ 0x636f_6c6f_7572),
@@ -373,8 +381,17 @@ mod tests {
             Err(GrowError::HasColourLayer)
         ));
         assert!(matches!(
-            net.grow_colour_mlp(&old, 9),
+            net.clone().grow_colour_mlp(&old, 9),
             Err(GrowError::NoColourLayer)
+        ));
+        // Local inputs the network does not have: refused, not grown short.
+        let local = ModelConfig {
+            height_features: true,
+            ..new.clone()
+        };
+        assert!(matches!(
+            net.grow_colour_mlp(&local, 9),
+            Err(GrowError::Shape { .. })
         ));
         // One gradient step on every output, the colour head alone trainable.
         let trainable = grown.colour_head_only();

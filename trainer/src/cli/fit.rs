@@ -32,8 +32,8 @@ pub enum Preset {
     /// `local` with the crown surface's shape around each query (rings of neighbours'
     /// heights, the distance to the apex); `--init` grows it from `local` weights.
     LocalContext,
-    /// `local` with a hidden layer of 32 in the colour head; `--init` grows it from
-    /// `local` weights, `--colour-only` trains it alone.
+    /// `local-context` with a hidden layer of 32 in the colour head; `--init` grows it
+    /// from `local` weights, `--colour-only` trains it alone.
     LocalColour,
     /// The smallest network: smoke tests only.
     Tiny,
@@ -319,6 +319,19 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
         (0.0..=1.0).contains(&a.near_surface_share),
         "--near-surface-share is a share between 0 and 1, got {}",
         a.near_surface_share
+    );
+    anyhow::ensure!(
+        a.bark_colour_weight.is_finite() && a.bark_colour_weight > 0.0,
+        "--bark-colour-weight is a positive weight, got {}",
+        a.bark_colour_weight
+    );
+    anyhow::ensure!(
+        !a.colour_only || a.init.is_some(),
+        "--colour-only trains the colour head of trained weights: name them with --init"
+    );
+    anyhow::ensure!(
+        !a.colour_only || a.without.is_empty(),
+        "--colour-only optimises the colour term alone: it takes no --without"
     );
     let mut terms = Terms::ALL;
     for w in &a.without {
