@@ -328,18 +328,25 @@ def test_a_locally_conditioned_network_trains_stays_under_the_surface_and_export
     s = ort.InferenceSession(str(onnx_file))
     names = [i.name for i in s.get_inputs()]
     assert names == ["image", "dsm", "queries", "heights", "taps", "tap_weights"], names
-    b, n, px, side = 2, 50, config["image_px"], config["image_px"] // 4
-    rng = np.random.default_rng(1)
+    b, n = 2, 50
+    logits, = s.run(["logits"], local_onnx_feeds(config, b, n, 1))
+    assert logits.shape == (b, n) and np.isfinite(logits).all()
+
+
+def local_onnx_feeds(config, b, n, seed):
+    """Random inputs for a locally conditioned graph of `config` (plain height features): b
+    trees of n queries, the taps' weights summing to 1."""
+    px, side = config["image_px"], config["image_px"] // 4
+    rng = np.random.default_rng(seed)
     w = rng.random((b, n, 4), dtype=np.float32)
-    logits, = s.run(["logits"], {
+    return {
         "image": rng.random((b, 3, px, px), dtype=np.float32),
         "dsm": rng.random((b, config["dsm_points"], 3), dtype=np.float32),
         "queries": rng.random((b, n, 3), dtype=np.float32),
         "heights": rng.random((b, n, 4), dtype=np.float32),
         "taps": rng.integers(0, side * side, (b, n * 4)).astype(np.int64),
         "tap_weights": w / w.sum(2, keepdims=True),
-    })
-    assert logits.shape == (b, n) and np.isfinite(logits).all()
+    }
 
 
 def test_a_network_grows_the_height_context_from_local_weights(tiny_dataset, tmp_path):
@@ -410,17 +417,8 @@ def test_a_colour_layer_grows_and_trains_alone_with_bark_weighted(tiny_dataset, 
     import onnxruntime as ort
     s = ort.InferenceSession(str(onnx_file))
     config = json.loads((grown / "best" / "config.json").read_text())
-    b, n, px, side = 2, 50, config["image_px"], config["image_px"] // 4
-    rng = np.random.default_rng(2)
-    w = rng.random((b, n, 4), dtype=np.float32)
-    colours, = s.run(["colours"], {
-        "image": rng.random((b, 3, px, px), dtype=np.float32),
-        "dsm": rng.random((b, config["dsm_points"], 3), dtype=np.float32),
-        "queries": rng.random((b, n, 3), dtype=np.float32),
-        "heights": rng.random((b, n, 4), dtype=np.float32),
-        "taps": rng.integers(0, side * side, (b, n * 4)).astype(np.int64),
-        "tap_weights": w / w.sum(2, keepdims=True),
-    })
+    b, n = 2, 50
+    colours, = s.run(["colours"], local_onnx_feeds(config, b, n, 2))
     assert colours.shape == (b, n, 3) and ((colours >= 0) & (colours <= 1)).all()
     # The flags' misuse is refused before any work.
     for bad in (["--bark-colour-weight", "0"], ["--colour-only"]):
