@@ -386,9 +386,8 @@ def trunks(data, out, dirs, gap=6, reach=2.0):
         half = max(reach, top / 2)
         y0 = gap + row * (PANEL + gap)
         for k, (pts, rgb) in enumerate([(gt, gt_rgb)] + [las_points(os.path.join(d, name)) for d in dirs]):
-            p = pts
-            m = (np.abs(p[:, 0]) < reach) & (np.abs(p[:, 1]) < reach) & (p[:, 2] < top)
-            page.paste(side_view(p[m], rgb[m], half, top, dot=3), ((1 + k) * gap + k * PANEL, y0))
+            m = (np.abs(pts[:, 0]) < reach) & (np.abs(pts[:, 1]) < reach) & (pts[:, 2] < top)
+            page.paste(side_view(pts[m], rgb[m], half, top, dot=3), ((1 + k) * gap + k * PANEL, y0))
     page.save(out)
 
 

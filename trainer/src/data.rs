@@ -371,6 +371,24 @@ pub fn load_part(
         .collect()
 }
 
+/// `n` generated samples of 800 truth points and `dsm_points` DSM points, one sun, in a
+/// temporary dataset, loaded for 32 px crops: for tests.
+#[cfg(test)]
+pub(crate) fn generated_trees(n: usize, dsm_points: usize) -> (tempfile::TempDir, Vec<Tree>) {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = treeon_synth::sample::SampleSpec {
+        points: 800,
+        dsm_points,
+        suns: 1,
+        ..Default::default()
+    };
+    treeon_synth::dataset::generate_dataset(&spec, n, tmp.path(), &|| {}).unwrap();
+    let trees = (0..n)
+        .map(|i| load_tree(tmp.path(), i, 32, dsm_points, Some(1)).unwrap())
+        .collect();
+    (tmp, trees)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -391,16 +409,8 @@ mod tests {
     fn the_crown_patch_and_the_image_frame_lie_where_the_rasters_do() {
         // The rasters cover whole cells, not the footprint: every DSM point must fall in a
         // crown cell at least as high as itself (dsm.tif's heights are the DSM's own).
-        let tmp = tempfile::tempdir().unwrap();
-        let spec = treeon_synth::sample::SampleSpec {
-            points: 800,
-            dsm_points: 800,
-            suns: 1,
-            ..Default::default()
-        };
-        treeon_synth::dataset::generate_dataset(&spec, 3, tmp.path(), &|| {}).unwrap();
-        for i in 0..3 {
-            let t = load_tree(tmp.path(), i, 32, 800, Some(1)).unwrap();
+        let (tmp, trees) = generated_trees(3, 800);
+        for (i, t) in trees.iter().enumerate() {
             // The generator's bark flag is read: bark is a small part, the trunk's foot bark.
             let bark = t.gt_wood.iter().filter(|w| **w).count();
             assert!(bark > 0 && bark < t.gt_wood.len() / 2, "{bark} bark points");

@@ -22,7 +22,7 @@ use treeon_model::{
 
 use crate::data::{DataError, Part, Tree, load_part};
 use crate::metrics::{
-    compare, coverage_of, delta_e00_at, diagnose_coverage, hull_volume, nearest_ground_truths,
+    compare, coverage_of, delta_e00_each, diagnose_coverage, hull_volume, nearest_ground_truths,
 };
 
 /// Why an evaluation failed.
@@ -85,7 +85,7 @@ pub struct TreeRow {
     pub f1_m: f64,
     pub delta_e00: f64,
     /// ΔE00 of the ground truth's bark points against their nearest cloud points' colour
-    /// ([`crate::metrics::delta_e00_at`]; NaN for a tree without bark points), and the same
+    /// ([`crate::metrics::delta_e00_each`], averaged; NaN for a tree without bark points), and the same
     /// of its bare trunk under the crown ([`Tree::gt_bare_wood`]) and of its foliage
     /// points: whether trunks come out the colour of bark.
     pub delta_e00_bark: f64,
@@ -470,12 +470,15 @@ fn tree_row(
             .collect()
     };
     let mu = compare(&unit(p), None, &unit(&t.gt_m), None, o.eps_unit);
+    // Every truth point's ΔE00 once, averaged over each part.
+    let each = delta_e00_each(&t.gt_m, &gt_rgb, p, c);
     let part = |which: &dyn Fn(usize) -> bool| {
-        let (pts, rgb): (Vec<[f32; 3]>, Vec<[u8; 3]>) = (0..t.gt_m.len())
-            .filter(|&i| which(i))
-            .map(|i| (t.gt_m[i], gt_rgb[i]))
-            .unzip();
-        delta_e00_at(&pts, &rgb, p, c)
+        mean_of(
+            each.iter()
+                .enumerate()
+                .filter(|(i, _)| which(*i))
+                .map(|(_, d)| *d),
+        )
     };
     let v = hull_volume(&t.gt_m).max(1e-9);
     let q = tree_quality(t, p, c)?;

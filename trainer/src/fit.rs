@@ -911,17 +911,7 @@ mod tests {
 
     #[test]
     fn bark_queries_weigh_more_in_the_colour_loss_and_nothing_else_changes() {
-        let tmp = tempfile::tempdir().unwrap();
-        let spec = treeon_synth::sample::SampleSpec {
-            points: 800,
-            dsm_points: 256,
-            suns: 1,
-            ..Default::default()
-        };
-        treeon_synth::dataset::generate_dataset(&spec, 2, tmp.path(), &|| {}).unwrap();
-        let trees: Vec<Tree> = (0..2)
-            .map(|i| crate::data::load_tree(tmp.path(), i, 32, 256, Some(1)).unwrap())
-            .collect();
+        let (_tmp, trees) = crate::data::generated_trees(2, 256);
         let refs: Vec<&Tree> = trees.iter().collect();
         let device = Device::flex();
         let q = 4096;

@@ -85,11 +85,7 @@ pub fn compare(
     let delta_e00 = match (pred_rgb, gt_rgb) {
         (Some(pc), Some(gc)) => {
             let one = |n: &[(f32, usize)], from: &[[u8; 3]], to: &[[u8; 3]]| {
-                n.iter()
-                    .zip(from)
-                    .map(|((_, j), c)| lab(*c).difference(lab(to[*j])) as f64)
-                    .sum::<f64>()
-                    / n.len() as f64
+                differences(n, from, to).sum::<f64>() / n.len() as f64
             };
             0.5 * (one(&p2g, pc, gc) + one(&g2p, gc, pc))
         }
@@ -104,24 +100,31 @@ pub fn compare(
     }
 }
 
-/// Mean ΔE00 of each of `points` (coloured `rgb`) against the colour of its nearest point
-/// in `pred` (coloured `pred_rgb`): how a part of the ground truth, such as its bark, is
-/// coloured in a cloud. NaN when either is empty.
-pub fn delta_e00_at(
+/// ΔE00 between each point (coloured `from`) and the colour of its neighbour in `near`
+/// (indices into `to`).
+fn differences<'a>(
+    near: &'a [(f32, usize)],
+    from: &'a [[u8; 3]],
+    to: &'a [[u8; 3]],
+) -> impl Iterator<Item = f64> + 'a {
+    near.iter()
+        .zip(from)
+        .map(|((_, j), c)| lab(*c).difference(lab(to[*j])) as f64)
+}
+
+/// ΔE00 of each of `points` (coloured `rgb`) against the colour of its nearest point in
+/// `pred` (coloured `pred_rgb`), NaN each when `pred` is empty: averaged over a part of the
+/// ground truth, such as its bark, how that part is coloured in a cloud.
+pub fn delta_e00_each(
     points: &[[f32; 3]],
     rgb: &[[u8; 3]],
     pred: &[[f32; 3]],
     pred_rgb: &[[u8; 3]],
-) -> f64 {
-    if points.is_empty() || pred.is_empty() {
-        return f64::NAN;
+) -> Vec<f64> {
+    if pred.is_empty() {
+        return vec![f64::NAN; points.len()];
     }
-    let near = nearest_sq(points, &tree_of(pred));
-    near.iter()
-        .zip(rgb)
-        .map(|((_, j), c)| lab(*c).difference(lab(pred_rgb[*j])) as f64)
-        .sum::<f64>()
-        / points.len() as f64
+    differences(&nearest_sq(points, &tree_of(pred)), rgb, pred_rgb).collect()
 }
 
 /// Chamfer distance alone.
@@ -340,16 +343,22 @@ mod tests {
     }
 
     #[test]
-    fn delta_e00_at_takes_each_points_nearest_cloud_colour() {
+    fn delta_e00_each_takes_each_points_nearest_cloud_colour() {
         // A white point near the cloud's white end, a black one near its black end: 0; the
         // other way round: 100 each.
         let cloud = [[0.0f32, 0.0, 0.0], [10.0, 0.0, 0.0]];
         let rgb = [[255u8; 3], [0; 3]];
         let pts = [[1.0f32, 0.0, 0.0], [9.0, 0.0, 0.0]];
-        assert!(delta_e00_at(&pts, &rgb, &cloud, &rgb).abs() < 1e-6);
-        let swapped = delta_e00_at(&pts, &[[0; 3], [255; 3]], &cloud, &rgb);
+        let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len() as f64;
+        assert!(mean(delta_e00_each(&pts, &rgb, &cloud, &rgb)).abs() < 1e-6);
+        let swapped = mean(delta_e00_each(&pts, &[[0; 3], [255; 3]], &cloud, &rgb));
         assert!((swapped - 100.0).abs() < 0.5, "{swapped}");
-        assert!(delta_e00_at(&[], &[], &cloud, &rgb).is_nan());
+        assert!(mean(delta_e00_each(&[], &[], &cloud, &rgb)).is_nan());
+        assert!(
+            delta_e00_each(&pts, &rgb, &[], &[])
+                .iter()
+                .all(|d| d.is_nan())
+        );
     }
 
     #[test]
