@@ -111,7 +111,7 @@ pub trait Reconstructor: Send + Sync {
     fn reconstruct(&self, batch: &[TreeInput]) -> Result<Vec<TreeCloud>, ModelError>;
 
     /// [`Reconstructor::reconstruct`], also saying how much of its time went to the
-    /// post-processing (densification, colours, normals) rather than the model itself.
+    /// post-processing (densification, trunk, colours) rather than the model itself.
     /// Models without a separate post-processing step report zero.
     fn reconstruct_split(
         &self,

@@ -7,7 +7,8 @@ pub struct TreeCloud {
     pub positions: Vec<[f32; 3]>,
     /// sRGB colours, one per point.
     pub colours: Vec<[u8; 3]>,
-    /// Unit normals, one per point.
+    /// Unit normals, one per point, or none where they were not estimated (the network's
+    /// engine estimates them only when asked: `InferenceParams::normal_neighbours`).
     pub normals: Vec<[f32; 3]>,
 }
 
@@ -30,5 +31,11 @@ impl TreeCloud {
 
     pub(crate) fn push_point(&mut self, p: glam::Vec3, c: [u8; 3], n: glam::Vec3) {
         self.push(p.to_array(), c, n.normalize_or(glam::Vec3::Z).to_array());
+    }
+
+    /// A point without a normal (a cloud whose normals are not estimated).
+    pub(crate) fn push_unoriented(&mut self, p: [f32; 3], c: [u8; 3]) {
+        self.positions.push(p);
+        self.colours.push(c);
     }
 }

@@ -14,7 +14,7 @@
 //!   inner tiles is built from (the union of the leaves below, each tree cut to the level's
 //!   prefix), stored in the cache in the compact binary layout of [`LodTile::to_bytes`].
 
-use std::collections::HashMap;
+use rayon::prelude::*;
 
 use crate::{Dataset, TileId, TileOutput, TileTree, TilesError};
 use treeon_model::TreeCloud;
@@ -119,11 +119,18 @@ fn morton(v: [i64; 3]) -> u64 {
     spread(v[0]) | (spread(v[1]) << 1) | (spread(v[2]) << 2)
 }
 
-/// The level of every point of one tree (−1: in no level), thinned as the module says.
-fn point_levels(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> (Vec<i8>, Vec<[i64; 3]>) {
+/// The level of every point of one tree (−1: in no level), thinned as the module says, and
+/// the points in the Morton order of their level-0 voxels.
+///
+/// Without a map per level: the voxel of level ℓ is the level-0 voxel shifted right by ℓ
+/// (exact: the spacings are powers of two apart), so in the Morton order of the level-0
+/// voxels (relative to a corner aligned to the coarsest level) every voxel of every level
+/// is one run. One sort by (code, priority), then per level one pass over the survivors
+/// of the level below keeps the least priority of each run.
+fn point_levels(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> (Vec<i8>, Vec<usize>) {
     let n = cloud.len();
     // Ground metres on the dataset-wide grid: CRS units over the dataset's scale.
-    let metres: Vec<[f64; 3]> = cloud
+    let base: Vec<[i64; 3]> = cloud
         .positions
         .iter()
         .map(|p| {
@@ -132,41 +139,55 @@ fn point_levels(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> (Vec<i8>,
                 (tree.y + p[1] as f64 * tree.scale) / spec.map_per_metre,
                 tree.ground_z + p[2] as f64,
             ]
+            .map(|v| (v / spec.spacing_m).floor() as i64)
         })
         .collect();
-    let voxel = |i: usize, s: f64| metres[i].map(|v| (v / s).floor() as i64);
-    let base: Vec<[i64; 3]> = (0..n).map(|i| voxel(i, spec.spacing_m)).collect();
     let priority = |i: usize| mix(tree.id.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ i as u64);
     let mut level = vec![-1i8; n];
-    let mut survivors: Vec<usize> = (0..n).collect();
+    let top = u32::from(spec.levels);
+    let corner = [0, 1, 2].map(|a| {
+        let least = base.iter().map(|b| b[a]).min().unwrap_or(0);
+        (least >> top) << top
+    });
+    // A tree spans far fewer than 2²¹ voxels; the clamp only keeps a corrupt cloud in range.
+    let code = |b: &[i64; 3]| morton([0, 1, 2].map(|a| (b[a] - corner[a]).clamp(0, (1 << 21) - 1)));
+    let mut order: Vec<(u64, u64, usize)> =
+        (0..n).map(|i| (code(&base[i]), priority(i), i)).collect();
+    order.sort_unstable();
+    let in_order: Vec<usize> = order.iter().map(|&(_, _, i)| i).collect();
+    let mut survivors = order;
     for l in 0..=spec.levels {
-        let s = spec.spacing(l);
-        let mut best: HashMap<[i64; 3], (u64, usize)> = HashMap::with_capacity(survivors.len());
-        for &i in &survivors {
-            let p = priority(i);
-            best.entry(voxel(i, s))
-                .and_modify(|b| {
-                    if p < b.0 {
-                        *b = (p, i)
+        let shift = 3 * u32::from(l);
+        let mut kept: Vec<(u64, u64, usize)> = Vec::with_capacity(survivors.len());
+        for s in survivors {
+            match kept.last_mut() {
+                Some(k) if k.0 >> shift == s.0 >> shift => {
+                    if s.1 < k.1 {
+                        *k = s;
                     }
-                })
-                .or_insert((p, i));
+                }
+                _ => kept.push(s),
+            }
         }
-        survivors = best.into_values().map(|(_, i)| i).collect();
-        for &i in &survivors {
+        for &(_, _, i) in &kept {
             level[i] = l as i8;
         }
+        survivors = kept;
     }
-    (level, base)
+    (level, in_order)
 }
 
 impl LodTree {
     /// The points of `cloud` in level 0, sorted by level (coarsest first), each level in
     /// Morton order of its voxels.
     pub fn new(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> LodTree {
-        let (level, base) = point_levels(tree, cloud, spec);
-        let mut kept: Vec<usize> = (0..cloud.len()).filter(|&i| level[i] >= 0).collect();
-        kept.sort_by_key(|&i| (std::cmp::Reverse(level[i]), morton(base[i])));
+        let (level, order) = point_levels(tree, cloud, spec);
+        let (level, order) = (&level, &order);
+        // Coarsest level first, each in Morton order (one level-0 voxel holds one point).
+        let kept: Vec<usize> = (0..=spec.levels as i8)
+            .rev()
+            .flat_map(|l| order.iter().copied().filter(move |&i| level[i] == l))
+            .collect();
         let at_least = (0..=spec.levels)
             .map(|l| kept.iter().filter(|&&i| level[i] >= l as i8).count() as u32)
             .collect();
@@ -183,13 +204,13 @@ impl LodTree {
 const MAGIC: &[u8; 8] = b"TREELOD1";
 
 impl LodTile {
-    /// Every tree of a computed tile, thinned.
+    /// Every tree of a computed tile, thinned (the trees in parallel).
     pub fn from_output(out: &TileOutput, spec: &LodSpec) -> LodTile {
         LodTile {
             levels: spec.levels,
             trees: out
                 .trees
-                .iter()
+                .par_iter()
                 .zip(&out.clouds)
                 .map(|(t, c)| LodTree::new(t, c, spec))
                 .collect(),

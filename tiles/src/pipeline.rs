@@ -46,7 +46,7 @@ pub struct StageTimings {
     pub prepare: Duration,
     /// The reconstructor itself (for the network: its forward passes), without `densify`.
     pub infer: Duration,
-    /// The reconstructor's post-processing: top-K, densification, colours, normals (zero
+    /// The reconstructor's post-processing: top-K, densification, trunk, colours (zero
     /// for models that report none, such as the geometric stand-in).
     pub densify: Duration,
 }

@@ -840,13 +840,22 @@ mod tests {
     }
 
     #[test]
-    fn clouds_stay_in_the_dsm_cube_with_unit_normals() {
-        let e = engine();
+    fn clouds_stay_in_the_dsm_cube_with_unit_normals_when_asked() {
+        let mut e = engine();
+        let plain = e.reconstruct(&[tree(1), tree(2), tree(3)]).unwrap();
+        e.params.normal_neighbours = 12;
         let out = e.reconstruct(&[tree(1), tree(2), tree(3)]).unwrap();
         assert_eq!(out.len(), 3);
-        for c in &out {
+        for (c, plain) in out.iter().zip(&plain) {
             assert!(c.len() >= 500, "{}", c.len());
             assert_eq!(c.colours.len(), c.len());
+            assert_eq!(c.normals.len(), c.len());
+            // The normals change nothing else; without them there are none.
+            assert_eq!(
+                (&c.positions, &c.colours),
+                (&plain.positions, &plain.colours)
+            );
+            assert!(plain.normals.is_empty());
             for (p, n) in c.positions.iter().zip(&c.normals) {
                 // The DSM cube: x, y within the crown (3.5 m) plus a voxel, z within 0–9 m.
                 assert!(

@@ -60,7 +60,10 @@ pub struct InferenceParams {
     pub crown_cover: Option<(f32, f32)>,
     /// Points per cubic metre of crown hull after densification (0: no densification).
     pub density_per_m3: f64,
-    /// Neighbours for the PCA normals.
+    /// Neighbours for the PCA normals (at least 3); 0: no normals, the default. No served
+    /// format carries them (the glb content is unlit, the LAS tiles have no normal field),
+    /// and they were over a third of the post-processing's time (docs/benchmarks.md, "Cold
+    /// tiles").
     pub normal_neighbours: usize,
     /// Rows (trees × queries) per decoder pass.
     pub decode_rows: usize,
@@ -131,7 +134,7 @@ impl Default for InferenceParams {
             spread: Some((48, 0.5)),
             crown_cover: Some((0.9, 0.3)),
             density_per_m3: 30.0,
-            normal_neighbours: 12,
+            normal_neighbours: 0,
             decode_rows: 16_384,
             dsm_envelope_margin: None,
             surface_fraction: 0.0,

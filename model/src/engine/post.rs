@@ -4,7 +4,7 @@
 
 use rustc_hash::FxHashMap;
 
-use glam::{DMat3, DVec3, Vec3};
+use glam::{DMat3, DVec3, Vec3, Vec4};
 use kiddo::{KdTree, SquaredEuclidean};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -14,14 +14,86 @@ use crate::{InferenceParams, TreeCloud};
 
 /// Volume of the convex hull of the points (in their units cubed); 0 when degenerate.
 pub fn hull_volume(pts: &[[f32; 3]]) -> f64 {
-    let v: Vec<Vec<f64>> = pts
+    let all: Vec<Vec<f64>> = pts
         .iter()
         .map(|p| p.iter().map(|c| *c as f64).collect())
         .collect();
-    chull::ConvexHull::try_new(&v, 1e-9, None)
-        .map(|h| h.volume())
-        .unwrap_or(0.0)
-        .abs()
+    let volume = |v: &[Vec<f64>]| {
+        chull::ConvexHull::try_new(v, 1e-9, None)
+            .map(|h| h.volume())
+            .unwrap_or(0.0)
+            .abs()
+    };
+    match hull_candidates(&all) {
+        Some(kept) => volume(&kept),
+        None => volume(&all),
+    }
+}
+
+/// The points that may be vertices of the hull (Akl and Toussaint's heuristic): the hull of
+/// the extreme points in 26 directions, and every point not strictly inside it. The hull
+/// of these is the hull of all, at a fraction of chull's cost: a crown's DSM volume points
+/// mostly lie inside (1 024 points, ~4 ms a tree through chull alone). None where the
+/// extreme points span no volume.
+fn hull_candidates(all: &[Vec<f64>]) -> Option<Vec<Vec<f64>>> {
+    let dot = |p: &[f64], d: [f64; 3]| p[0] * d[0] + p[1] * d[1] + p[2] * d[2];
+    let mut extreme: Vec<usize> = Vec::with_capacity(26);
+    for dz in -1..=1 {
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                if (dx, dy, dz) == (0, 0, 0) {
+                    continue;
+                }
+                let d = [dx as f64, dy as f64, dz as f64];
+                let best =
+                    (0..all.len()).max_by(|&a, &b| dot(&all[a], d).total_cmp(&dot(&all[b], d)))?;
+                if !extreme.contains(&best) {
+                    extreme.push(best);
+                }
+            }
+        }
+    }
+    let corners: Vec<Vec<f64>> = extreme.iter().map(|&i| all[i].clone()).collect();
+    let (vertices, triangles) = chull::ConvexHull::try_new(&corners, 1e-9, None)
+        .ok()?
+        .vertices_indices();
+    let v = |i: usize| DVec3::new(vertices[i][0], vertices[i][1], vertices[i][2]);
+    let centre = vertices
+        .iter()
+        .fold(DVec3::ZERO, |s, p| s + DVec3::new(p[0], p[1], p[2]))
+        / vertices.len().max(1) as f64;
+    // Each facet's plane, facing out: n · (p − a) < 0 strictly inside.
+    let planes: Vec<(DVec3, DVec3)> = triangles
+        .chunks_exact(3)
+        .filter_map(|t| {
+            let (a, b, c) = (v(t[0]), v(t[1]), v(t[2]));
+            let n = (b - a).cross(c - a);
+            let len = n.length();
+            (len > 1e-12).then(|| {
+                let n = n / len;
+                (if n.dot(centre - a) > 0.0 { -n } else { n }, a)
+            })
+        })
+        .collect();
+    if planes.len() < 4 {
+        return None;
+    }
+    let size = all
+        .iter()
+        .fold(0.0f64, |m, p| {
+            m.max(p[0].abs()).max(p[1].abs()).max(p[2].abs())
+        })
+        .max(1e-12);
+    let margin = 1e-7 * size;
+    let kept: Vec<Vec<f64>> = all
+        .iter()
+        .filter(|p| {
+            let p = DVec3::new(p[0], p[1], p[2]);
+            planes.iter().any(|(n, a)| n.dot(p - *a) > -margin)
+        })
+        .cloned()
+        .collect();
+    Some(kept)
 }
 
 /// A selected point: position (metres) and colour in [0, 1].
@@ -32,8 +104,8 @@ type Added = ([f32; 3], usize);
 
 /// Densifies the selected points to `density_per_m3` over the hull (voxel resampling),
 /// adds the observed surface ([`InferenceParams::surface_fraction`]), drops added points
-/// outside the envelope, and gives every point the colour and PCA normal of its nearest
-/// selected point.
+/// outside the envelope, and gives every point the colour and (when asked for) the PCA
+/// normal of its nearest selected point.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn finish(
     id: u64,
@@ -56,7 +128,8 @@ pub(crate) fn finish(
     if let Some(env) = envelope {
         added.retain(|(q, _)| env.admits(*q));
     }
-    let normals = normals(pts, &voxels, &tree, p.normal_neighbours.max(3));
+    let normals =
+        (p.normal_neighbours > 0).then(|| normals(pts, &voxels, &tree, p.normal_neighbours.max(3)));
     let mut cloud = TreeCloud {
         id,
         ..Default::default()
@@ -66,16 +139,32 @@ pub(crate) fn finish(
         let colour = pts[src]
             .1
             .map(|c| (c * 255.0 + 0.5).clamp(0.0, 255.0) as u8);
-        cloud.push_point(Vec3::from_array(q), colour, normals[src]);
+        match &normals {
+            Some(n) => cloud.push_point(Vec3::from_array(q), colour, n[src]),
+            None => cloud.push_unoriented(q, colour),
+        }
     }
     cloud
 }
 
-/// Voxels of the size that holds one selected point per voxel over the hull, and the
-/// selected points in each.
+/// Voxels of the size that holds one selected point per voxel over the hull: the occupied
+/// ones in key order, the selected points in each, and the candidates around each
+/// ([`VoxelCandidates`]), gathered once for densification and normals alike.
 struct Voxels {
     side: f32,
-    occupied: FxHashMap<[i32; 3], Vec<u32>>,
+    cells: Vec<[i32; 3]>,
+    /// The selected points sorted by voxel (then index), by axis, and their indices.
+    sorted: Sorted,
+    /// Per occupied voxel (as `cells`), its points' range in `sorted`.
+    members: Vec<(u32, u32)>,
+    near: Vec<VoxelCandidates>,
+}
+
+/// The selected points in voxel order, by axis, with their indices: each voxel's points
+/// one run, so that gathering a voxel's neighbours copies runs.
+struct Sorted {
+    axes: [Vec<f32>; 3],
+    index: Vec<u32>,
 }
 
 /// The side of the voxels that hold one of `n` selected points each over a hull of
@@ -87,15 +176,46 @@ pub(crate) fn voxel_side(hull_m3: f64, n: usize) -> f32 {
 impl Voxels {
     fn of(pts: &[Selected], hull_m3: f64) -> Self {
         let side = voxel_side(hull_m3, pts.len());
-        let mut occupied: FxHashMap<[i32; 3], Vec<u32>> = FxHashMap::default();
-        for (i, (q, _)) in pts.iter().enumerate() {
-            occupied
-                .entry(q.map(|v| (v / side).floor() as i32))
-                .or_default()
-                .push(i as u32);
+        let (cells, members, sorted) = sorted_voxels(pts, side);
+        let runs: FxHashMap<[i32; 3], (u32, u32)> =
+            cells.iter().copied().zip(members.iter().copied()).collect();
+        let near = cells
+            .par_iter()
+            .map(|c| VoxelCandidates::around(*c, &runs, &sorted))
+            .collect();
+        Self {
+            side,
+            cells,
+            sorted,
+            members,
+            near,
         }
-        Self { side, occupied }
     }
+}
+
+/// The selected points by the voxel of side `side` they lie in: the occupied voxels in key
+/// order, each one's run in the points sorted by voxel and then index, and those points.
+fn sorted_voxels(pts: &[Selected], side: f32) -> (Vec<[i32; 3]>, Vec<(u32, u32)>, Sorted) {
+    let mut order: Vec<([i32; 3], u32)> = pts
+        .iter()
+        .enumerate()
+        .map(|(i, (q, _))| (q.map(|v| (v / side).floor() as i32), i as u32))
+        .collect();
+    order.sort_unstable();
+    let (mut cells, mut members) = (Vec::new(), Vec::new());
+    let mut start = 0;
+    for j in 1..=order.len() {
+        if j == order.len() || order[j].0 != order[start].0 {
+            cells.push(order[start].0);
+            members.push((start as u32, j as u32));
+            start = j;
+        }
+    }
+    let sorted = Sorted {
+        axes: [0, 1, 2].map(|a| order.iter().map(|&(_, i)| pts[i as usize].0[a]).collect()),
+        index: order.iter().map(|&(_, i)| i).collect(),
+    };
+    (cells, members, sorted)
 }
 
 /// Densification to `density_per_m3` over the hull: each occupied voxel gets extra points
@@ -114,15 +234,14 @@ fn densify(
         return Vec::new();
     }
     let voxel = voxels.side;
-    let mut keys: Vec<[i32; 3]> = voxels.occupied.keys().copied().collect();
-    keys.sort_unstable();
+    let keys = &voxels.cells;
     let extra = target - pts.len();
     let (each, rest) = (extra / keys.len(), extra % keys.len());
     let mut positions: Vec<[f32; 3]> = Vec::with_capacity(extra);
     let mut spans = Vec::with_capacity(keys.len());
     for (j, cell) in keys.iter().enumerate() {
         let n = each + usize::from(j < rest);
-        spans.push((*cell, positions.len(), n));
+        spans.push((j, positions.len(), n));
         for _ in 0..n {
             positions.push([0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel));
         }
@@ -130,12 +249,12 @@ fn densify(
     let positions = &positions;
     let sources: Vec<Vec<usize>> = spans
         .par_iter()
-        .map(|&(cell, start, n)| {
-            let near = VoxelCandidates::around(cell, &voxels.occupied);
+        .map(|&(j, start, n)| {
+            let near = &voxels.near[j];
             positions[start..start + n]
                 .iter()
                 .map(|q| {
-                    near.nearest(q, pts, voxel)
+                    near.nearest(q, voxel)
                         .unwrap_or_else(|| tree.nearest_one::<SquaredEuclidean>(q).item as usize)
                 })
                 .collect()
@@ -182,15 +301,15 @@ fn observed_surface(
 fn normals(pts: &[Selected], voxels: &Voxels, tree: &KdTree<f32, 3>, k: usize) -> Vec<Vec3> {
     let voxel = voxels.side;
     let per_voxel: Vec<Vec<(u32, Vec3)>> = voxels
-        .occupied
+        .members
         .par_iter()
-        .map(|(cell, members)| {
-            let near = VoxelCandidates::around(*cell, &voxels.occupied);
-            members
+        .zip(&voxels.near)
+        .map(|(&(start, end), near)| {
+            voxels.sorted.index[start as usize..end as usize]
                 .iter()
                 .map(|&i| {
                     let q = pts[i as usize].0;
-                    let close = near.within(&q, pts, voxel).map(|j| pts[j].0);
+                    let close = near.within(&q, voxel);
                     let n = pca_normal_of_at_least(close, Vec3::from_array(q), k / 2)
                         .unwrap_or_else(|| {
                             let nn = tree.nearest_n::<SquaredEuclidean>(&q, k);
@@ -245,52 +364,103 @@ pub(crate) fn match_colours(cloud: &mut TreeCloud, patch: &crate::HeightPatch, t
 /// The selected points of the 27 voxels around one voxel: for a query inside that voxel,
 /// one of them within a voxel's side is the nearest of all selected points (any point
 /// outside those voxels is farther than that along some axis). Gathered once per voxel,
-/// for the ~10–20 points densification adds to it: a few dozen distance tests each instead
-/// of a k-d tree query from the root (kiddo: ~320 ns each, 80 000 per tree; measured 2.5×
-/// slower than this on the cold tiles of `make bench-cold`).
-struct VoxelCandidates(Vec<u32>);
+/// for the ~10–20 points densification adds to it and the normals of its own points: a few
+/// dozen distance tests each instead of a k-d tree query from the root (kiddo: ~320 ns
+/// each, 80 000 per tree; measured 2.5× slower than this on the cold tiles of `make
+/// bench-cold`). Kept by axis four at a time (glam's `Vec4`, SIMD lanes on x86 and ARM),
+/// padded far away, so that [`Self::nearest`] tests four candidates at once.
+struct VoxelCandidates {
+    /// The candidates' coordinates by axis and their indices among the selected points as
+    /// floats (exact below 2²⁴), four at a time.
+    lanes: Vec<[Vec4; 4]>,
+}
+
+/// Four candidates' x, y, z and index before any is filled in: the padding lies infinitely
+/// far, never nearer than a point, never within a radius.
+const EMPTY_LANE: [[f32; 4]; 4] = [
+    [f32::INFINITY; 4],
+    [f32::INFINITY; 4],
+    [f32::INFINITY; 4],
+    [f32::MAX; 4],
+];
 
 impl VoxelCandidates {
-    fn around(cell: [i32; 3], occupied: &FxHashMap<[i32; 3], Vec<u32>>) -> Self {
-        let mut out = Vec::new();
+    fn around(cell: [i32; 3], runs: &FxHashMap<[i32; 3], (u32, u32)>, sorted: &Sorted) -> Self {
+        let mut lanes: Vec<[Vec4; 4]> = Vec::new();
+        let mut lane = EMPTY_LANE;
+        let mut filled = 0;
         for dz in -1..=1 {
             for dy in -1..=1 {
                 for dx in -1..=1 {
-                    if let Some(list) = occupied.get(&[cell[0] + dx, cell[1] + dy, cell[2] + dz]) {
-                        out.extend_from_slice(list);
+                    let Some(&(start, end)) = runs.get(&[cell[0] + dx, cell[1] + dy, cell[2] + dz])
+                    else {
+                        continue;
+                    };
+                    for j in start as usize..end as usize {
+                        for (axis, values) in lane.iter_mut().zip(&sorted.axes) {
+                            axis[filled] = values[j];
+                        }
+                        lane[3][filled] = sorted.index[j] as f32;
+                        filled += 1;
+                        if filled == 4 {
+                            lanes.push(lane.map(Vec4::from_array));
+                            lane = EMPTY_LANE;
+                            filled = 0;
+                        }
                     }
                 }
             }
         }
-        Self(out)
+        if filled > 0 {
+            lanes.push(lane.map(Vec4::from_array));
+        }
+        Self { lanes }
     }
 
-    /// The candidates within `radius` (at most a voxel's side) of `q`: all selected points
-    /// that close.
+    /// The squared distances from `q` to four candidates.
+    fn distances(lane: &[Vec4; 4], q: &[f32; 3]) -> Vec4 {
+        let (a, b, c) = (
+            lane[0] - Vec4::splat(q[0]),
+            lane[1] - Vec4::splat(q[1]),
+            lane[2] - Vec4::splat(q[2]),
+        );
+        a * a + b * b + c * c
+    }
+
+    /// The candidates' positions within `radius` (at most a voxel's side) of `q`, in the
+    /// candidates' order: all selected points that close.
     fn within<'a>(
         &'a self,
         q: &'a [f32; 3],
-        pts: &'a [([f32; 3], [f32; 3])],
         radius: f32,
-    ) -> impl Iterator<Item = usize> + Clone + 'a {
-        self.0.iter().map(|&i| i as usize).filter(move |&i| {
-            let p = pts[i].0;
-            (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2) <= radius * radius
+    ) -> impl Iterator<Item = [f32; 3]> + Clone + 'a {
+        let r2 = radius * radius;
+        self.lanes.iter().flat_map(move |lane| {
+            let d = Self::distances(lane, q).to_array();
+            (0..4)
+                .filter(move |&k| d[k] <= r2)
+                .map(move |k| [lane[0][k], lane[1][k], lane[2][k]])
         })
     }
 
     /// The nearest candidate to `q` (the lower index on a tie) if it lies within `voxel`;
-    /// None: the answer may lie farther out.
-    fn nearest(&self, q: &[f32; 3], pts: &[([f32; 3], [f32; 3])], voxel: f32) -> Option<usize> {
-        let mut best = (f32::INFINITY, usize::MAX);
-        for &i in &self.0 {
-            let p = pts[i as usize].0;
-            let d = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
-            if d < best.0 || (d == best.0 && (i as usize) < best.1) {
-                best = (d, i as usize);
-            }
+    /// None: the answer may lie farther out. The least distance, then the lowest index at
+    /// it: two passes without branches.
+    fn nearest(&self, q: &[f32; 3], voxel: f32) -> Option<usize> {
+        let mut least = Vec4::INFINITY;
+        for lane in &self.lanes {
+            least = least.min(Self::distances(lane, q));
         }
-        (best.0 <= voxel * voxel).then_some(best.1)
+        let best = least.min_element();
+        if best > voxel * voxel {
+            return None;
+        }
+        let mut pick = Vec4::splat(f32::MAX);
+        for lane in &self.lanes {
+            let at = Self::distances(lane, q).cmpeq(Vec4::splat(best));
+            pick = pick.min(Vec4::select(at, lane[3], Vec4::splat(f32::MAX)));
+        }
+        Some(pick.min_element() as usize)
     }
 }
 
@@ -452,7 +622,7 @@ mod tests {
     #[test]
     fn voxel_candidates_give_the_nearest_selected_point() {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let pts: Vec<([f32; 3], [f32; 3])> = (0..600)
+        let mut pts: Vec<([f32; 3], [f32; 3])> = (0..600)
             .map(|_| {
                 (
                     [rng.random(), rng.random(), rng.random::<f32>() * 0.5],
@@ -460,14 +630,20 @@ mod tests {
                 )
             })
             .collect();
+        // Duplicates at higher indices: a tie goes to the lower index.
+        pts.extend(pts[..100].to_vec());
         let voxel = 0.08f32;
-        let mut occupied: FxHashMap<[i32; 3], Vec<u32>> = FxHashMap::default();
-        for (i, (q, _)) in pts.iter().enumerate() {
-            occupied
-                .entry(q.map(|v| (v / voxel).floor() as i32))
-                .or_default()
-                .push(i as u32);
+        let (cells, members, sorted) = sorted_voxels(&pts, voxel);
+        let runs: FxHashMap<[i32; 3], (u32, u32)> =
+            cells.iter().copied().zip(members.iter().copied()).collect();
+        // Each voxel's run holds exactly its points, in index order.
+        for (cell, &(start, end)) in cells.iter().zip(&members) {
+            let want: Vec<u32> = (0..pts.len() as u32)
+                .filter(|&i| pts[i as usize].0.map(|v| (v / voxel).floor() as i32) == *cell)
+                .collect();
+            assert_eq!(sorted.index[start as usize..end as usize], want[..]);
         }
+        assert!(cells.windows(2).all(|w| w[0] < w[1]));
         let brute = |q: &[f32; 3]| {
             let d = |i: usize| {
                 let p = pts[i].0;
@@ -478,31 +654,66 @@ mod tests {
                 .unwrap()
         };
         let (mut answered, mut tested) = (0, 0);
-        for (cell, _) in occupied.iter() {
-            let near = VoxelCandidates::around(*cell, &occupied);
+        for cell in &cells {
+            let near = VoxelCandidates::around(*cell, &runs, &sorted);
             for _ in 0..5 {
                 let q = [0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel);
                 tested += 1;
-                if let Some(i) = near.nearest(&q, &pts, voxel) {
+                if let Some(i) = near.nearest(&q, voxel) {
                     answered += 1;
                     assert_eq!(i, brute(&q), "{q:?}");
                 }
                 // Within: exactly the points that close.
                 let r = voxel * 0.9;
-                let mut got: Vec<usize> = near.within(&q, &pts, r).collect();
-                got.sort_unstable();
-                let want: Vec<usize> = (0..pts.len())
-                    .filter(|&i| {
-                        let p = pts[i].0;
+                let mut got: Vec<[f32; 3]> = near.within(&q, r).collect();
+                got.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+                let mut want: Vec<[f32; 3]> = pts
+                    .iter()
+                    .map(|p| p.0)
+                    .filter(|p| {
                         (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)
                             <= r * r
                     })
                     .collect();
+                want.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
                 assert_eq!(got, want);
             }
         }
         // Most queries are answered without the k-d tree.
         assert!(answered * 10 > tested * 7, "{answered} of {tested}");
+    }
+
+    #[test]
+    fn the_hull_of_the_candidates_is_the_hull_of_all() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let chull_all = |pts: &[[f32; 3]]| {
+            let v: Vec<Vec<f64>> = pts.iter().map(|p| p.map(f64::from).to_vec()).collect();
+            chull::ConvexHull::try_new(&v, 1e-9, None).map(|h| h.volume().abs())
+        };
+        for n in [30, 300, 1024] {
+            // A crown's DSM volume: columns from the ground up to a dome.
+            let pts: Vec<[f32; 3]> = (0..n)
+                .map(|_| {
+                    let (x, y) = (
+                        rng.random::<f32>() * 2.0 - 1.0,
+                        rng.random::<f32>() * 2.0 - 1.0,
+                    );
+                    let top = (1.5 - x * x - y * y).max(0.1);
+                    [x, y, top * rng.random::<f32>()]
+                })
+                .collect();
+            let all: Vec<Vec<f64>> = pts.iter().map(|p| p.map(f64::from).to_vec()).collect();
+            let kept = hull_candidates(&all).expect("a volume");
+            assert!(kept.len() < n, "{} of {n}", kept.len());
+            let want = chull_all(&pts).unwrap();
+            let got = hull_volume(&pts);
+            assert!((got - want).abs() <= 1e-9 * want, "{got} against {want}");
+        }
+        // Flat: no volume, the same answer as chull's own.
+        let flat: Vec<[f32; 3]> = (0..50)
+            .map(|i| [i as f32, (i * 7 % 5) as f32, 0.0])
+            .collect();
+        assert_eq!(hull_volume(&flat), chull_all(&flat).unwrap_or(0.0));
     }
 
     #[test]

@@ -119,7 +119,9 @@ pub(crate) fn shape(
         let p = [centre[0] + r * a.cos(), centre[1] + r * a.sin(), z];
         if envelope.is_none_or(|env| env.admits(p)) {
             cloud.positions[i] = p;
-            cloud.normals[i] = [a.cos(), a.sin(), 0.0];
+            if let Some(n) = cloud.normals.get_mut(i) {
+                *n = [a.cos(), a.sin(), 0.0];
+            }
         }
     }
 }

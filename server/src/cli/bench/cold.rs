@@ -78,7 +78,7 @@ impl Totals {
             ("prepare (crops, height patches)", self.prepare),
             ("infer", self.infer),
             (
-                "densify (top-K, densification, colours, normals)",
+                "densify (top-K, densification, trunk, colours)",
                 self.densify,
             ),
             ("encode", self.encode),

@@ -256,7 +256,7 @@ fn table(out: &mut String, rows: &[Row]) -> std::fmt::Result {
     }
     writeln!(
         out,
-        "\nms/tree includes the post-processing (top-K, densification, colours, normals); \
+        "\nms/tree includes the post-processing (top-K, densification, trunk, colours); \
          GFLOP/tree counts the queries the network answered; GFLOP/s and the matmul \
          fraction count the network's time only. Peak RSS is the \
          process's peak during the timed runs of that row (it includes the weights and the \
