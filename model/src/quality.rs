@@ -328,6 +328,49 @@ pub fn upper_profile_slope(profile: &[f32; PROFILE_BINS]) -> f64 {
     (num / den) as f64
 }
 
+/// Where the crown starts above its bare trunk, metres above the ground: from the ground
+/// up, each [`BARE_SLICE_M`] slice whose points lie, three in four, within
+/// [`BARE_TRUNK_M`] of their median (a trunk's width; an empty slice too) is bare trunk;
+/// the crown starts at the first slice that is not. 0 for a crown that reaches the ground.
+pub fn crown_base(points: &[[f32; 3]]) -> f32 {
+    let top = points.iter().map(|p| p[2]).fold(0.0f32, f32::max);
+    let slices = (top / BARE_SLICE_M).ceil() as usize;
+    let last = slices.saturating_sub(1);
+    let mut by_slice: Vec<Vec<[f32; 2]>> = vec![Vec::new(); last + 1];
+    for p in points {
+        let s = (p[2].max(0.0) / BARE_SLICE_M) as usize;
+        by_slice[s.min(last)].push([p[0], p[1]]);
+    }
+    for (s, slice) in by_slice.iter().enumerate() {
+        if slice.is_empty() {
+            continue;
+        }
+        let centre = [0, 1].map(|a| median(slice.iter().map(|p| f64::from(p[a]))) as f32);
+        let mut d: Vec<f32> = slice
+            .iter()
+            .map(|p| (p[0] - centre[0]).hypot(p[1] - centre[1]))
+            .collect();
+        let at = (d.len() * 3).div_ceil(4).saturating_sub(1);
+        if *d.select_nth_unstable_by(at, f32::total_cmp).1 > BARE_TRUNK_M {
+            return s as f32 * BARE_SLICE_M;
+        }
+    }
+    top
+}
+
+/// [`crown_base`]'s slices, metres.
+pub const BARE_SLICE_M: f32 = 0.5;
+/// [`crown_base`]'s widest trunk: a trunk's radius (the served trunks' and the generator's
+/// are at most ~0.3 m at the foot) with room for the scatter of points about it, metres.
+pub const BARE_TRUNK_M: f32 = 0.5;
+
+/// [`upper_profile_slope`] of the crown alone: the radius profile above [`crown_base`].
+/// The whole cloud's slope counts a long bare trunk, thin under a wide crown, as a crown
+/// that widens upwards.
+pub fn crown_profile_slope(points: &[[f32; 3]], axis: [f32; 2]) -> f64 {
+    upper_profile_slope(&radius_profile_above(points, axis, crown_base(points)))
+}
+
 /// A cloud against an airborne survey (LiDAR) of its tree, both in the tree's frame and
 /// above `floor_m` — the upper crown, which the survey sees and where no understorey
 /// mixes in ([`against_survey`]).
@@ -501,6 +544,39 @@ mod tests {
         assert_eq!(ortho_crown_colour(&ortho, frame, &p), Some([10, 200, 10]));
         assert!(delta_e00([10, 200, 10], [10, 200, 10]).abs() < 1e-9);
         assert!(delta_e00([0, 0, 0], [255, 255, 255]) > 99.0);
+    }
+
+    #[test]
+    fn the_crown_starts_above_its_bare_trunk() {
+        use rand::{Rng, SeedableRng};
+        use rand_chacha::ChaCha8Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // A cone from 6 m to 16 m (radius 3 m at its base) on a trunk 0.2 m wide.
+        let cone = |rng: &mut ChaCha8Rng| {
+            let z = 6.0 + 10.0 * rng.random::<f32>();
+            let r = 3.0 * (16.0 - z) / 10.0 * rng.random::<f32>().sqrt();
+            let a = std::f32::consts::TAU * rng.random::<f32>();
+            [r * a.cos(), r * a.sin(), z]
+        };
+        let trunk = |rng: &mut ChaCha8Rng| {
+            let a = std::f32::consts::TAU * rng.random::<f32>();
+            [0.2 * a.cos(), 0.2 * a.sin(), 6.0 * rng.random::<f32>()]
+        };
+        let mut pts: Vec<[f32; 3]> = (0..4000).map(|_| cone(&mut rng)).collect();
+        pts.extend((0..300).map(|_| trunk(&mut rng)));
+        let base = crown_base(&pts);
+        assert!((5.5..=6.5).contains(&base), "{base}");
+        // The crown alone narrows upwards.
+        assert!(crown_profile_slope(&pts, [0.0, 0.0]) < 0.0);
+        // A crown down to the ground has no bare trunk.
+        let bush: Vec<[f32; 3]> = (0..2000)
+            .map(|_| {
+                let p = cone(&mut rng);
+                [p[0], p[1], p[2] - 6.0]
+            })
+            .collect();
+        assert_eq!(crown_base(&bush), 0.0);
+        assert!(crown_base(&[]) == 0.0);
     }
 
     #[test]

@@ -54,6 +54,14 @@ def test_kootenay_trees_are_measured_and_drawn(tmp_path):
     # The crowns' shape in the height model: full width low down, narrowing to the top
     # (kootenay's trees are conifers).
     summary = (out / "summary.md").read_text()
+    # The crown alone, above its bare trunk: the summary counts the CSV's narrowing crowns
+    # (the CSV rounds the slopes to 4 decimals).
+    line = next(l for l in summary.splitlines() if l.startswith("| all | ") and " of " in l)
+    cells = [c.strip() for c in line.split("|")[1:-1]]
+    k, n = re.fullmatch(r"(\d+) of (\d+) \(\d+ %\)", cells[6]).groups()
+    slopes = [float(r["crown_slope"]) for r in rows]
+    assert int(n) == len(rows)
+    assert sum(s < -5e-5 for s in slopes) <= int(k) <= sum(s <= 5e-5 for s in slopes), (cells, slopes)
     m = re.search(r"\| all \| ((?:[0-9.]+ ){9}[0-9.]+) \|", summary)
     assert m, summary
     profile = [float(v) for v in m.group(1).split()]

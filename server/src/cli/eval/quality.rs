@@ -113,6 +113,8 @@ struct Row {
     base: f64,
     delta_e_top: f64,
     profile_slope: f64,
+    /// The slope of the crown alone, above its bare trunk ([`quality::crown_profile_slope`]).
+    crown_slope: f64,
     /// The crown's shape in the height model ([`quality::surface_profile`]).
     surface: [f32; quality::PROFILE_BINS],
     /// Against the survey, with `--lidar`.
@@ -245,6 +247,7 @@ fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
         base: p.iter().map(|q| f64::from(q[2])).fold(f64::NAN, f64::min),
         delta_e_top,
         profile_slope: quality::upper_profile_slope(&quality::radius_profile(p, [0.0, 0.0])),
+        crown_slope: quality::crown_profile_slope(p, [0.0, 0.0]),
         surface: quality::surface_profile(&input.chm, [0.0, 0.0]),
         survey: None,
     }
@@ -360,7 +363,7 @@ fn survey_cloud(points: &[[f32; 3]]) -> TreeCloud {
 
 fn csv(rows: &[Row]) -> String {
     let mut s = String::from(
-        "id,x,y,height_m,crown_diameter_m,isolated,points,top_iou,above_share,delta_e_top,profile_slope,top_depth_m,base_m",
+        "id,x,y,height_m,crown_diameter_m,isolated,points,top_iou,above_share,delta_e_top,profile_slope,top_depth_m,base_m,crown_slope",
     );
     let surveyed = rows.iter().any(|r| r.survey.is_some());
     if surveyed {
@@ -370,7 +373,7 @@ fn csv(rows: &[Row]) -> String {
     for r in rows {
         let _ = write!(
             s,
-            "{},{:.2},{:.2},{:.2},{:.2},{},{},{:.4},{:.4},{:.3},{:.4},{:.3},{:.2}",
+            "{},{:.2},{:.2},{:.2},{:.2},{},{},{:.4},{:.4},{:.3},{:.4},{:.3},{:.2},{:.4}",
             r.tree.id,
             r.tree.x,
             r.tree.y,
@@ -383,7 +386,8 @@ fn csv(rows: &[Row]) -> String {
             r.delta_e_top,
             r.profile_slope,
             r.top_depth,
-            r.base
+            r.base,
+            r.crown_slope
         );
         if let Some(m) = r.survey {
             let _ = write!(
@@ -399,7 +403,7 @@ fn csv(rows: &[Row]) -> String {
 
 fn summary(rows: &[Row], model: &str) -> String {
     let mut s = format!(
-        "model {model}\n\n| trees | n | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | profile narrows upwards | top under the DSM (median) | stands on the ground (lowest point ≤ 0.5 m) | lowest point (median) |\n|---|---|---|---|---|---|---|---|---|\n"
+        "model {model}\n\n| trees | n | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | profile narrows upwards | crown above its bare trunk narrows upwards | top under the DSM (median) | stands on the ground (lowest point ≤ 0.5 m) | lowest point (median) |\n|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for (label, keep) in [("all", false), ("isolated", true)] {
         let of: Vec<&Row> = rows.iter().filter(|r| !keep || r.tree.isolated).collect();
@@ -413,10 +417,11 @@ fn summary(rows: &[Row], model: &str) -> String {
             .sum::<f64>()
             / points.max(1) as f64;
         let narrowing = of.iter().filter(|r| r.profile_slope < 0.0).count();
+        let crown_narrowing = of.iter().filter(|r| r.crown_slope < 0.0).count();
         let standing = of.iter().filter(|r| r.base <= 0.5).count();
         let _ = writeln!(
             s,
-            "| {label} | {} | {:.3} | {:.2} % | {:.2} | {} of {} ({:.0} %) | {:.2} m | {} of {} ({:.0} %) | {:.2} m |",
+            "| {label} | {} | {:.3} | {:.2} % | {:.2} | {} of {} ({:.0} %) | {} of {} ({:.0} %) | {:.2} m | {} of {} ({:.0} %) | {:.2} m |",
             of.len(),
             quality::median(of.iter().map(|r| r.top_iou)),
             100.0 * above,
@@ -424,6 +429,9 @@ fn summary(rows: &[Row], model: &str) -> String {
             narrowing,
             of.len(),
             100.0 * narrowing as f64 / of.len() as f64,
+            crown_narrowing,
+            of.len(),
+            100.0 * crown_narrowing as f64 / of.len() as f64,
             quality::median(of.iter().map(|r| r.top_depth)),
             standing,
             of.len(),
