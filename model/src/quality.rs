@@ -330,8 +330,10 @@ pub fn upper_profile_slope(profile: &[f32; PROFILE_BINS]) -> f64 {
 
 /// Where the crown starts above its bare trunk, metres above the ground: from the ground
 /// up, each [`BARE_SLICE_M`] slice whose points lie, three in four, within
-/// [`BARE_TRUNK_M`] of their median (a trunk's width; an empty slice too) is bare trunk;
-/// the crown starts at the first slice that is not. 0 for a crown that reaches the ground.
+/// [`BARE_TRUNK_M`] of their median (a trunk's diameter) and that holds at most
+/// [`BARE_SHARE`] of the points (a slim crown is narrow too, but dense), or that is empty,
+/// is bare trunk; the crown starts at the first slice that is not. 0 for a crown that
+/// reaches the ground.
 pub fn crown_base(points: &[[f32; 3]]) -> f32 {
     let top = points.iter().map(|p| p[2]).fold(0.0f32, f32::max);
     let slices = (top / BARE_SLICE_M).ceil() as usize;
@@ -351,7 +353,8 @@ pub fn crown_base(points: &[[f32; 3]]) -> f32 {
             .map(|p| (p[0] - centre[0]).hypot(p[1] - centre[1]))
             .collect();
         let at = (d.len() * 3).div_ceil(4).saturating_sub(1);
-        if *d.select_nth_unstable_by(at, f32::total_cmp).1 > BARE_TRUNK_M {
+        let dense = slice.len() as f32 > BARE_SHARE * points.len() as f32;
+        if dense || *d.select_nth_unstable_by(at, f32::total_cmp).1 > BARE_TRUNK_M {
             return s as f32 * BARE_SLICE_M;
         }
     }
@@ -360,9 +363,14 @@ pub fn crown_base(points: &[[f32; 3]]) -> f32 {
 
 /// [`crown_base`]'s slices, metres.
 pub const BARE_SLICE_M: f32 = 0.5;
-/// [`crown_base`]'s widest trunk: a trunk's radius (the served trunks' and the generator's
-/// are at most ~0.3 m at the foot) with room for the scatter of points about it, metres.
-pub const BARE_TRUNK_M: f32 = 0.5;
+/// [`crown_base`]'s widest trunk, metres: a trunk's diameter (the served trunks' and the
+/// generator's are at most ~0.8 m across at the foot), for a slice that holds a few points
+/// of a trunk's surface has them up to a diameter from their median (a served beech of
+/// 34 m: 3–12 points a slice, three in four within 0.4–0.7 m).
+pub const BARE_TRUNK_M: f32 = 1.0;
+/// [`crown_base`]'s densest trunk slice, a share of the cloud's points (as the served
+/// trunk step's, `engine::trunk`).
+pub const BARE_SHARE: f32 = 0.01;
 
 /// [`upper_profile_slope`] of the crown alone: the radius profile above [`crown_base`].
 /// The whole cloud's slope counts a long bare trunk, thin under a wide crown, as a crown
@@ -558,13 +566,18 @@ mod tests {
             let a = std::f32::consts::TAU * rng.random::<f32>();
             [r * a.cos(), r * a.sin(), z]
         };
-        let trunk = |rng: &mut ChaCha8Rng| {
+        let trunk = |rng: &mut ChaCha8Rng, r: f32| {
             let a = std::f32::consts::TAU * rng.random::<f32>();
-            [0.2 * a.cos(), 0.2 * a.sin(), 6.0 * rng.random::<f32>()]
+            [r * a.cos(), r * a.sin(), 6.0 * rng.random::<f32>()]
         };
         let mut pts: Vec<[f32; 3]> = (0..4000).map(|_| cone(&mut rng)).collect();
-        pts.extend((0..300).map(|_| trunk(&mut rng)));
+        pts.extend((0..300).map(|_| trunk(&mut rng, 0.2)));
         let base = crown_base(&pts);
+        assert!((5.5..=6.5).contains(&base), "{base}");
+        // A thick trunk seen through a few points a slice (its median is no centre).
+        let mut sparse: Vec<[f32; 3]> = (0..4000).map(|_| cone(&mut rng)).collect();
+        sparse.extend((0..50).map(|_| trunk(&mut rng, 0.4)));
+        let base = crown_base(&sparse);
         assert!((5.5..=6.5).contains(&base), "{base}");
         // The crown alone narrows upwards.
         assert!(crown_profile_slope(&pts, [0.0, 0.0]) < 0.0);

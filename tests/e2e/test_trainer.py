@@ -744,6 +744,19 @@ def test_the_analysis_scripts_swap_cut_and_lift_shadows(tiny_dataset, tmp_path):
 
     assert "cloud / truth 1.00" in trunk(own_truth) and "from the truth's: 0.000 m" in trunk(own_truth)
     assert "cloud / truth 2.00" in trunk(tmp_path / "wide"), trunk(tmp_path / "wide")
+
+    # Where the crown starts (`quality::crown_base`'s rule): the truth's own points start
+    # where the truth does; the clouds lifted 2 m, 2 m higher than the clouds.
+    def bases(d):
+        out = subprocess.run([sys.executable, str(script), "bases", str(tiny_dataset), str(d)],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0 and out.stdout.startswith("3 clouds; where the crown starts"), out
+        return re.search(r"^  all +3 +([0-9.]+) +([0-9.]+) +([0-9.]+) +([-+][0-9.]+)$", out.stdout, re.M)
+
+    own, clouds, lifted_2m = bases(own_truth), bases(pred), bases(hanging)
+    assert own and own.group(2) == own.group(3) and own.group(4) == "+0.00", own
+    assert clouds and lifted_2m, (clouds, lifted_2m)
+    assert abs(float(lifted_2m.group(3)) - float(clouds.group(3)) - 2.0) < 1e-9, (clouds, lifted_2m)
     # Where the truth's trunk foot lies from the apex and from the crown's centre.
     ft = subprocess.run([sys.executable, str(script), "foot", str(tiny_dataset)],
                         capture_output=True, text=True, timeout=120)

@@ -75,13 +75,18 @@
                                         centre (the mean of the DSM cloud, dsm_points.las),
                                         over the samples from FIRST on (all) that have a bare
                                         trunk of 1 m or more, and per species
+    clouds.py bases DATA DIR            where the crown starts above its bare trunk, by species:
+                                        the truth's lowest foliage, the same rule as
+                                        `quality::crown_base` on the truth and on the cloud,
+                                        and the cloud's base less the truth's (medians)
     clouds.py oracle DATA OUT TAU [TEST_TREES [LIMIT]]
                                         what a perfect occupancy network trained at label
                                         threshold TAU would output for each test tree
 
 `widen`, `thin`, `swap`, `reshare`, `offsets` and `oracle` write clouds that `treeon-train eval --clouds OUT` evaluates.
 Needs numpy, laspy and scipy (tests/requirements.txt). docs/evaluation.md ("The observed
-surface", "The label threshold", "Where the mass lies at crown scale") uses them.
+surface", "The label threshold", "Where the mass lies at crown scale", "The crown's own
+slope") uses them.
 """
 
 import glob
@@ -764,6 +769,54 @@ def foot(data, first=0):
         print(f"  {sp:14} {len(v):4}  median {np.median(v[:, 0]):.2f} / {np.median(v[:, 1]):.2f}")
 
 
+def crown_base(pts, slice_m=0.5, trunk_m=1.0, share=0.01):
+    """`quality::crown_base`: from the ground up, each SLICE_M slice whose points lie, three
+    in four, within TRUNK_M of their median and that holds at most SHARE of the points (or
+    that is empty) is bare trunk; the crown starts at the first that is not (0 for a crown
+    down to the ground)."""
+    top = max(float(pts[:, 2].max()), 0.0) if len(pts) else 0.0
+    last = max(int(np.ceil(top / slice_m)) - 1, 0)
+    which = np.minimum((np.maximum(pts[:, 2], 0.0) / slice_m).astype(int), last)
+    for s in range(last + 1):
+        sl = pts[which == s, :2]
+        if not len(sl):
+            continue
+        d = np.sort(np.hypot(*(sl - np.median(sl, 0)).T))
+        # The rule's "three in four": the ⌈3n/4⌉-th smallest distance.
+        if len(d) > share * len(pts) or d[max(-(-3 * len(d) // 4) - 1, 0)] > trunk_m:
+            return s * slice_m
+    return top
+
+
+def bases(data, d):
+    import json
+    by = {}
+    for path in clouds(d):
+        name = os.path.basename(path)[:-4]
+        sample = os.path.join(data, "samples", name)
+        gt_path = os.path.join(sample, "gt.las")
+        gt = xyz(laspy.read(gt_path))
+        foliage = np.asarray(laspy.read(gt_path).user_data) != 1
+        if not foliage.any():
+            continue
+        with open(os.path.join(sample, "tree.json")) as f:
+            species = json.load(f)["species"]
+        truth, rule = float(gt[foliage, 2].min()), crown_base(gt)
+        cloud = crown_base(xyz(laspy.read(path)))
+        by.setdefault(species, []).append((truth, rule, cloud))
+    every = np.array([r for v in by.values() for r in v])
+    if not len(every):
+        print("no clouds")
+        return
+    print(f"{len(every)} clouds; where the crown starts, metres above the ground (medians): "
+          "the truth's lowest foliage / the rule on the truth / the rule on the cloud / cloud − truth's rule")
+    row = lambda v: (f"{np.median(v[:, 0]):6.2f} {np.median(v[:, 1]):6.2f} {np.median(v[:, 2]):6.2f} "
+                     f"{np.median(v[:, 2] - v[:, 1]):+6.2f}")
+    print(f"  {'all':14} {len(every):4}  {row(every)}")
+    for sp, v in sorted(by.items()):
+        print(f"  {sp:14} {len(v):4}  {row(np.array(v))}")
+
+
 def main(argv):
     if len(argv) == 3 and argv[0] == "stats":
         stats(argv[1], argv[2])
@@ -798,6 +851,8 @@ def main(argv):
         foot(argv[1], *(int(a) for a in argv[2:]))
     elif len(argv) == 3 and argv[0] == "trunk":
         trunk(argv[1], argv[2])
+    elif len(argv) == 3 and argv[0] == "bases":
+        bases(argv[1], argv[2])
     elif len(argv) in (3, 4) and argv[0] == "feet":
         feet(*argv[1:])
     elif 4 <= len(argv) <= 6 and argv[0] == "oracle":
