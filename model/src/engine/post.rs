@@ -120,16 +120,26 @@ pub(crate) fn finish(
     for (i, (q, _)) in pts.iter().enumerate() {
         tree.add(q, i as u64);
     }
-    let voxels = Voxels::of(pts, hull_m3);
-    let mut added = densify(pts, &voxels, &tree, hull_m3, p, rng);
+    // The voxels' candidates only for what uses them (the evaluation neither densifies nor
+    // asks for normals).
+    let densifying = !pts.is_empty()
+        && p.density_per_m3 > 0.0
+        && (p.density_per_m3 * hull_m3) as usize > pts.len();
+    let voxels = (densifying || p.normal_neighbours > 0).then(|| Voxels::of(pts, hull_m3));
+    let mut added = match voxels.as_ref().filter(|_| densifying) {
+        Some(v) => densify(pts, v, &tree, hull_m3, p, rng),
+        None => Vec::new(),
+    };
     if let Some(patch) = surface.filter(|_| p.surface_fraction > 0.0 && !pts.is_empty()) {
         added.extend(observed_surface(pts.len(), patch, &tree, p, rng));
     }
     if let Some(env) = envelope {
         added.retain(|(q, _)| env.admits(*q));
     }
-    let normals =
-        (p.normal_neighbours > 0).then(|| normals(pts, &voxels, &tree, p.normal_neighbours.max(3)));
+    let normals = voxels
+        .as_ref()
+        .filter(|_| p.normal_neighbours > 0)
+        .map(|v| normals(pts, v, &tree, p.normal_neighbours.max(3)));
     let mut cloud = TreeCloud {
         id,
         ..Default::default()
