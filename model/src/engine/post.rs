@@ -122,9 +122,7 @@ pub(crate) fn finish(
     }
     // The voxels' candidates only for what uses them (the evaluation neither densifies nor
     // asks for normals).
-    let densifying = !pts.is_empty()
-        && p.density_per_m3 > 0.0
-        && (p.density_per_m3 * hull_m3) as usize > pts.len();
+    let densifying = extra_points(pts.len(), hull_m3, p) > 0;
     let voxels = (densifying || p.normal_neighbours > 0).then(|| Voxels::of(pts, hull_m3));
     let mut added = match voxels.as_ref().filter(|_| densifying) {
         Some(v) => densify(pts, v, &tree, hull_m3, p, rng),
@@ -228,6 +226,16 @@ fn sorted_voxels(pts: &[Selected], side: f32) -> (Vec<[i32; 3]>, Vec<(u32, u32)>
     (cells, members, sorted)
 }
 
+/// The points densification adds to `selected` ones over a hull of `hull_m3`: up to
+/// `density_per_m3` over the hull, none when the selection is that dense already or empty.
+fn extra_points(selected: usize, hull_m3: f64, p: &InferenceParams) -> usize {
+    let target = (p.density_per_m3 * hull_m3) as usize;
+    if p.density_per_m3 <= 0.0 || selected == 0 {
+        return 0;
+    }
+    target.saturating_sub(selected)
+}
+
 /// Densification to `density_per_m3` over the hull: each occupied voxel gets extra points
 /// uniformly inside it (as many each, the first voxels in key order one more), each with its
 /// nearest selected point.
@@ -239,13 +247,12 @@ fn densify(
     p: &InferenceParams,
     rng: &mut ChaCha8Rng,
 ) -> Vec<Added> {
-    let target = (p.density_per_m3 * hull_m3) as usize;
-    if p.density_per_m3 <= 0.0 || target <= pts.len() || pts.is_empty() {
+    let extra = extra_points(pts.len(), hull_m3, p);
+    if extra == 0 {
         return Vec::new();
     }
     let voxel = voxels.side;
     let keys = &voxels.cells;
-    let extra = target - pts.len();
     let (each, rest) = (extra / keys.len(), extra % keys.len());
     let mut positions: Vec<[f32; 3]> = Vec::with_capacity(extra);
     let mut spans = Vec::with_capacity(keys.len());

@@ -154,6 +154,16 @@ mod tests {
         }
     }
 
+    /// [`shape`] about the crown's centre, without an envelope.
+    fn shape_about_centre(
+        cloud: &mut TreeCloud,
+        chm: &HeightPatch,
+        widest_m: f32,
+        rng: &mut ChaCha8Rng,
+    ) {
+        shape(cloud, chm, crown_centre(chm), None, widest_m, rng);
+    }
+
     #[test]
     fn the_stem_diameter_follows_the_pooled_allometry() {
         // H × CD = 100: 0.557 · 100^0.809 = 23.1 cm.
@@ -233,7 +243,7 @@ mod tests {
         let mut chm = patch(6, 10.0);
         chm.origin[0] += 1.0;
         assert_eq!(crown_centre(&chm), [1.0, 0.0]);
-        shape(&mut cloud, &chm, crown_centre(&chm), None, 1.0, &mut rng);
+        shape_about_centre(&mut cloud, &chm, 1.0, &mut rng);
         let r = stem_diameter_m(10.0, 2.0 * (36.0 / std::f32::consts::PI).sqrt()) / 2.0;
         let mut east = 0;
         for ((p, n), z) in cloud.positions[..trunk]
@@ -270,14 +280,7 @@ mod tests {
         // A spruce's skirt: wide from the ground up.
         let skirt = crown(2_000, 2.5, 0.0, 8.0, &mut rng);
         let mut cloud = cloud_of(skirt.clone());
-        shape(
-            &mut cloud,
-            &patch(5, 8.0),
-            crown_centre(&patch(5, 8.0)),
-            None,
-            1.0,
-            &mut rng,
-        );
+        shape_about_centre(&mut cloud, &patch(5, 8.0), 1.0, &mut rng);
         assert_eq!(cloud.positions, skirt);
         // A slim crown from 3 m up, no wider than a trunk but dense, on 40 trunk points: only
         // those go onto the trunk.
@@ -294,14 +297,7 @@ mod tests {
         pts.push([0.9, 0.0, 0.3]);
         pts.extend(crown(4_000, 3.0, 2.0, 8.0, &mut rng));
         let mut cloud = cloud_of(pts);
-        shape(
-            &mut cloud,
-            &patch(5, 8.0),
-            crown_centre(&patch(5, 8.0)),
-            None,
-            0.8,
-            &mut rng,
-        );
+        shape_about_centre(&mut cloud, &patch(5, 8.0), 0.8, &mut rng);
         assert_eq!(cloud.positions[40], [0.9, 0.0, 0.3]);
         let r = stem_diameter_m(8.0, 2.0 * (25.0 / std::f32::consts::PI).sqrt()) / 2.0;
         for p in &cloud.positions[..40] {
@@ -313,15 +309,8 @@ mod tests {
         let mut flat = patch(5, 8.0);
         flat.crown.fill(false);
         let before = cloud.positions.clone();
-        shape(&mut cloud, &flat, crown_centre(&flat), None, 0.8, &mut rng);
-        shape(
-            &mut cloud,
-            &patch(5, 1.0),
-            crown_centre(&patch(5, 1.0)),
-            None,
-            0.8,
-            &mut rng,
-        );
+        shape_about_centre(&mut cloud, &flat, 0.8, &mut rng);
+        shape_about_centre(&mut cloud, &patch(5, 1.0), 0.8, &mut rng);
         assert_eq!(cloud.positions, before);
     }
 
