@@ -72,6 +72,31 @@ def test_kootenay_trees_are_measured_and_drawn(tmp_path):
     # Not blank: the panels hold the orthophoto and coloured points.
     colours = sheet.convert("RGB").getcolors(maxcolors=1 << 20)
     assert colours is not None and len(colours) > 500
+    # --sheet-trees draws the trees it names, in its order: the default sheet's first tree
+    # (the tallest isolated one) as the second row, pixel for pixel.
+    first = max((r for r in rows if r["isolated"] == "true"), key=lambda r: float(r["height_m"]))
+    other = next(r for r in rows if r["id"] != first["id"])
+    picked = tmp_path / "picked"
+    p = subprocess.run(
+        [str(BIN), "quality-eval", "--orthophoto", str(root / "kootenayOrtho.tif"),
+         "--chm", str(root / "kootenayCHM.tif"), "--max-crown-radius", "6",
+         "--out", str(picked), "--sheet-trees", f"{other['id']},{first['id']}"],
+        capture_output=True, text=True, timeout=900, env=env,
+    )
+    assert p.returncode == 0, p.stderr
+    two = Image.open(picked / "contact-sheet.png").convert("RGB")
+    assert two.size == (3 * 200 + 4 * 6, 2 * 206 + 6), two.size
+    row = lambda img, k: img.crop((0, 6 + k * 206, img.size[0], 6 + k * 206 + 200)).tobytes()
+    assert row(two, 1) == row(sheet.convert("RGB"), 0)
+    assert row(two, 0) != row(two, 1)
+    # An id that is no tree's is refused, naming it.
+    p = subprocess.run(
+        [str(BIN), "quality-eval", "--orthophoto", str(root / "kootenayOrtho.tif"),
+         "--chm", str(root / "kootenayCHM.tif"), "--max-crown-radius", "6",
+         "--out", str(tmp_path / "none"), "--sheet-trees", "999999999"],
+        capture_output=True, text=True, timeout=900, env=env,
+    )
+    assert p.returncode != 0 and "999999999" in p.stderr, p.stderr
     # A dataset with no tree is refused clearly.
     bad = subprocess.run(
         [str(BIN), "quality-eval", "--orthophoto", str(root / "kootenayOrtho.tif"),

@@ -996,6 +996,15 @@ mod tests {
         assert_eq!(east(&pick(&params(Some((0.9, 0.3))))), 20);
         // A target the west half meets alone: no step down.
         assert_eq!(east(&pick(&params(Some((0.5, 0.3))))), 0);
+        // The default goes down to 0.1: an east half at 0.15 joins (0.5 → … → 0.1).
+        let faint: Vec<Scored> = pool
+            .iter()
+            .map(|s| (if s.1[0] < 0.5 { s.0 } else { 0.15 }, s.1, s.2))
+            .collect();
+        let pick_faint = |p: &InferenceParams| select(p, faint.clone(), 1.0, |_| true, cover);
+        assert_eq!(east(&pick_faint(&params(Some((0.9, 0.3))))), 0);
+        let default = InferenceParams::default().crown_cover;
+        assert_eq!(east(&pick_faint(&params(default))), 20);
     }
 
     #[test]

@@ -55,8 +55,8 @@ pub struct InferenceParams {
     /// above covers under `target` of the crown's cells ([`crate::quality::crown_cover`]).
     /// The network is less sure of a real tree than of a synthetic one; the crown it can
     /// see in the height model says how much of it the cloud must fill. None: the spread's
-    /// own minimum for every tree. Default (0.9, 0.3), chosen on the tuning set and
-    /// kootenay (docs/evaluation.md, "Fitted to the crown").
+    /// own minimum for every tree. Default (0.95, 0.1), chosen on the tuning set and
+    /// kootenay (docs/evaluation.md, "Fitted to the crown" and "The crown fit's floor").
     pub crown_cover: Option<(f32, f32)>,
     /// Points per cubic metre of crown hull after densification (0: no densification).
     pub density_per_m3: f64,
@@ -132,7 +132,7 @@ impl Default for InferenceParams {
             k_min: 5_000,
             k_max: 12_000,
             spread: Some((48, 0.5)),
-            crown_cover: Some((0.9, 0.3)),
+            crown_cover: Some((0.95, 0.1)),
             density_per_m3: 30.0,
             normal_neighbours: 0,
             decode_rows: 16_384,

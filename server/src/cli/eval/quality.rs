@@ -81,6 +81,10 @@ pub struct QualityArgs {
     /// Trees on the contact sheet (the tallest isolated ones first).
     #[arg(long, default_value_t = 12)]
     pub sheet: usize,
+    /// The trees on the contact sheet instead, by their id in trees.csv, in this order
+    /// (to look at the trees a setting changes).
+    #[arg(long, value_delimiter = ',')]
+    pub sheet_trees: Vec<u64>,
     /// An airborne survey (LAS/LAZ) of the same ground, in the rasters' CRS (a file that
     /// names another one is refused; one that names none is taken to be in it), z in metres
     /// above ground as the CHM: each cloud is compared with the survey's points in its crown.
@@ -212,15 +216,7 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
     std::fs::write(args.out.join("trees.csv"), csv(&rows))?;
     let summary = summary(&rows, &model.info().key());
     std::fs::write(args.out.join("summary.md"), &summary)?;
-    // The sheet: the tallest isolated trees first, then the tallest others.
-    let mut order: Vec<usize> = (0..rows.len()).collect();
-    order.sort_by(|&a, &b| {
-        let (ta, tb) = (&rows[a].tree, &rows[b].tree);
-        tb.isolated
-            .cmp(&ta.isolated)
-            .then(tb.height_m.total_cmp(&ta.height_m))
-    });
-    order.truncate(args.sheet);
+    let order = sheet_order(&rows, args)?;
     let picked: Vec<(&TreeInput, &TreeCloud, Option<TreeCloud>)> = order
         .iter()
         .map(|&i| {
@@ -232,6 +228,31 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
         .save(args.out.join("contact-sheet.png"))
         .context("writing the contact sheet")?;
     Ok(summary)
+}
+
+/// The sheet's trees: those `--sheet-trees` names, else the tallest isolated trees first,
+/// then the tallest others.
+fn sheet_order(rows: &[Row], args: &QualityArgs) -> anyhow::Result<Vec<usize>> {
+    if !args.sheet_trees.is_empty() {
+        return args
+            .sheet_trees
+            .iter()
+            .map(|id| {
+                rows.iter()
+                    .position(|r| r.tree.id == *id)
+                    .ok_or_else(|| anyhow::anyhow!("--sheet-trees: no tree {id} in trees.csv"))
+            })
+            .collect();
+    }
+    let mut order: Vec<usize> = (0..rows.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (ta, tb) = (&rows[a].tree, &rows[b].tree);
+        tb.isolated
+            .cmp(&ta.isolated)
+            .then(tb.height_m.total_cmp(&ta.height_m))
+    });
+    order.truncate(args.sheet);
+    Ok(order)
 }
 
 fn measure(tree: &TileTree, input: &TreeInput, cloud: &TreeCloud) -> Row {
