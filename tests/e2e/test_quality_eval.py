@@ -7,6 +7,8 @@ import re
 import subprocess
 import sys
 
+import laspy
+import numpy as np
 from PIL import Image
 
 from conftest import BIN, ROOT
@@ -80,7 +82,8 @@ def test_kootenay_trees_are_measured_and_drawn(tmp_path):
     p = subprocess.run(
         [str(BIN), "quality-eval", "--orthophoto", str(root / "kootenayOrtho.tif"),
          "--chm", str(root / "kootenayCHM.tif"), "--max-crown-radius", "6",
-         "--out", str(picked), "--sheet-trees", f"{other['id']},{first['id']}"],
+         "--out", str(picked), "--sheet-trees", f"{other['id']},{first['id']}",
+         "--save-clouds", str(tmp_path / "clouds")],
         capture_output=True, text=True, timeout=900, env=env,
     )
     assert p.returncode == 0, p.stderr
@@ -89,6 +92,17 @@ def test_kootenay_trees_are_measured_and_drawn(tmp_path):
     row = lambda img, k: img.crop((0, 6 + k * 206, img.size[0], 6 + k * 206 + 200)).tobytes()
     assert row(two, 1) == row(sheet.convert("RGB"), 0)
     assert row(two, 0) != row(two, 1)
+    # --save-clouds: every tree's cloud as <id>.las, read back with laspy: the CSV's point
+    # count, coloured, in the tree's own frame (the crown about the origin, z from the ground).
+    saved = sorted(p.stem for p in (tmp_path / "clouds").glob("*.las"))
+    assert saved == sorted(r["id"] for r in rows), (len(saved), len(rows))
+    las = laspy.read(tmp_path / "clouds" / f"{first['id']}.las")
+    assert len(las.points) == int(first["points"])
+    assert int(las.red.max()) > 0 and int(las.green.max()) > 0
+    x, y, z = (np.asarray(v) for v in (las.x, las.y, las.z))
+    d = float(first["crown_diameter_m"])
+    assert abs(x.mean()) < d and abs(y.mean()) < d, (x.mean(), y.mean(), d)
+    assert -0.6 < z.min() and z.max() <= float(first["height_m"]) + 1.0, (z.min(), z.max())
     # An id that is no tree's is refused, naming it.
     p = subprocess.run(
         [str(BIN), "quality-eval", "--orthophoto", str(root / "kootenayOrtho.tif"),

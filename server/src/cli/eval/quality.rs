@@ -85,6 +85,10 @@ pub struct QualityArgs {
     /// (to look at the trees a setting changes).
     #[arg(long, value_delimiter = ',')]
     pub sheet_trees: Vec<u64>,
+    /// Also write each tree's cloud as `DIR/<id>.las` (the id of trees.csv): ground metres
+    /// about the tree's position (trees.csv's x, y), z above the ground, with colours.
+    #[arg(long)]
+    pub save_clouds: Option<PathBuf>,
     /// An airborne survey (LAS/LAZ) of the same ground, in the rasters' CRS (a file that
     /// names another one is refused; one that names none is taken to be in it), z in metres
     /// above ground as the CHM: each cloud is compared with the survey's points in its crown.
@@ -213,6 +217,9 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
         .collect();
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
+    if let Some(dir) = &args.save_clouds {
+        save_clouds(dir, &rows, &clouds)?;
+    }
     std::fs::write(args.out.join("trees.csv"), csv(&rows))?;
     let summary = summary(&rows, &model.info().key());
     std::fs::write(args.out.join("summary.md"), &summary)?;
@@ -228,6 +235,21 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
         .save(args.out.join("contact-sheet.png"))
         .context("writing the contact sheet")?;
     Ok(summary)
+}
+
+/// `--save-clouds`: one LAS file per tree, in the tree's own frame.
+fn save_clouds(dir: &std::path::Path, rows: &[Row], clouds: &[TreeCloud]) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for (row, cloud) in rows.iter().zip(clouds) {
+        let points: Vec<_> = cloud
+            .positions
+            .iter()
+            .zip(&cloud.colours)
+            .map(|(p, c)| (glam::DVec3::from(p.map(f64::from)), Some(*c), false))
+            .collect();
+        treeon_synth::sample::write_las(&dir.join(format!("{}.las", row.tree.id)), &points)?;
+    }
+    Ok(())
 }
 
 /// The sheet's trees: those `--sheet-trees` names, else the tallest isolated trees first,
