@@ -6,6 +6,7 @@ import re
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import laspy
@@ -118,28 +119,44 @@ def test_a_weights_folder_brings_its_inference_settings(demo_data, tmp_path):
 
 
 def test_the_networks_trees_stand_on_the_ground(tmp_path):
-    """Every cloud of the shipped weights reaches down to the ground on its stem's queries:
-    kootenay's isolated crowns, each one's lowest point from quality-eval's CSV. Without them
-    (`--stem-queries 0`, another model version) a third of the crowns hang over 0.5 m up."""
+    """Every cloud of the shipped weights reaches down to the ground on its stem's queries,
+    each one's lowest point from quality-eval's CSV: kootenay's isolated crowns (young
+    conifers, crowns down to the ground) and pycrown's closed forest, whose crowns start
+    high on the stem. Without the stem's queries (`--stem-queries 0`, another model version)
+    over a fifth of pycrown's crowns hang more than 0.5 m up."""
     import csv
 
-    def evaluated(*flags):
-        out = tmp_path / ("q" + "".join(flags))
+    ortho = tmp_path / "pycrown-ortho.tif"
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "trainer" / "scripts" / "lidar_orthophoto.py"),
+         str(real_data() / "pycrown" / "POINTS.laz"), str(ortho), "--cell", "0.5"],
+        capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    surveys = {
+        "kootenay": [real_data() / "kootenay" / "kootenayOrtho.tif",
+                     real_data() / "kootenay" / "kootenayCHM.tif", "6", "isolated"],
+        "pycrown": [ortho, real_data() / "pycrown" / "CHM.tif", "8", "all"],
+    }
+
+    def evaluated(survey, *flags):
+        image, chm, radius, trees = surveys[survey]
+        out = tmp_path / (survey + "".join(flags))
         q = subprocess.run(
-            [str(BIN), "quality-eval", "--orthophoto", str(real_data() / "kootenay" / "kootenayOrtho.tif"),
-             "--chm", str(real_data() / "kootenay" / "kootenayCHM.tif"), "--max-crown-radius", "6",
-             "--trees", "isolated", "--sheet", "1", "--model", str(ROOT / "model" / "weights" / "local"),
-             "--out", str(out), *flags],
+            [str(BIN), "quality-eval", "--orthophoto", str(image), "--chm", str(chm),
+             "--max-crown-radius", radius, "--trees", trees, "--sheet", "1",
+             "--model", str(ROOT / "model" / "weights" / "local"), "--out", str(out), *flags],
             capture_output=True, text=True, timeout=900, env=dict(os.environ, TREEON_LOG="warn"))
         assert q.returncode == 0, q.stderr
         bases = [float(r["base_m"]) for r in csv.DictReader((out / "trees.csv").open())]
         return re.search(r"model treeon-network/(\S+)", q.stdout).group(1), bases
 
-    version, bases = evaluated()
+    version, bases = evaluated("kootenay")
     assert len(bases) >= 20 and max(bases) <= 0.5, bases
-    without, floating = evaluated("--stem-queries", "0")
-    assert without != version and len(floating) == len(bases)
-    assert sum(b > 0.5 for b in floating) >= len(floating) // 5, floating
+    served, standing = evaluated("pycrown")
+    assert served == version and len(standing) > 100 and max(standing) <= 0.5, max(standing)
+    without, floating = evaluated("pycrown", "--stem-queries", "0")
+    assert without != version and len(floating) == len(standing)
+    assert sum(b > 0.5 for b in floating) >= len(floating) // 5, sorted(floating)[-10:]
 
 
 def test_bad_model_folder_stops_startup(demo_data, tmp_path):
