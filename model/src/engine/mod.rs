@@ -653,7 +653,7 @@ fn cloud_of(
 /// `crown_cover`, at the highest spread minimum whose choice `cover`s enough of the crown.
 fn select(
     p: &InferenceParams,
-    pool: Vec<Scored>,
+    mut pool: Vec<Scored>,
     hull: f64,
     inside: impl Fn(&[f32; 3]) -> bool,
     cover: impl Fn(&[Scored]) -> f64,
@@ -661,6 +661,9 @@ fn select(
     let (Some((cells, mut min_p)), Some((target, lowest))) = (p.spread, p.crown_cover) else {
         return select_at(p, pool, hull, &inside, p.spread);
     };
+    // Each step sorts by probability (stably): sorted once here, those sorts find it sorted
+    // and keep the same order.
+    pool.sort_by(|a, b| b.0.total_cmp(&a.0));
     loop {
         let chosen = select_at(p, pool.clone(), hull, &inside, Some((cells, min_p)));
         // A step below the lowest (with a little room for 0.1's rounding) is not taken.

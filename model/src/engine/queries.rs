@@ -277,7 +277,7 @@ pub(crate) fn spread_top_k(pool: &mut Vec<Scored>, k: usize, floor: usize, cells
     pool.truncate(probable.max(floor));
     let side = cells.max(1) as f32;
     let mut seen: rustc_hash::FxHashMap<[u32; 3], u32> = Default::default();
-    let mut ranked: Vec<(u32, Scored)> = pool
+    let ranked: Vec<(u32, Scored)> = pool
         .drain(..)
         .map(|s| {
             let cell =
@@ -288,8 +288,31 @@ pub(crate) fn spread_top_k(pool: &mut Vec<Scored>, k: usize, floor: usize, cells
         })
         .collect();
     // Stable: within a rank, still the most probable first.
-    ranked.sort_by_key(|(rank, _)| *rank);
-    pool.extend(ranked.into_iter().take(k).map(|(_, s)| s));
+    pool.extend(first_by_rank(ranked, k));
+}
+
+/// The first `k` of `ranked` by rank, in their order within a rank: what a stable sort by
+/// rank and `take(k)` give, by counting (ranks run from 1 to at most the queries' number).
+fn first_by_rank(ranked: Vec<(u32, Scored)>, k: usize) -> Vec<Scored> {
+    let top = ranked.iter().map(|(r, _)| *r as usize).max().unwrap_or(0);
+    // start[r]: where rank r's first query goes, the count of lower ranks.
+    let mut start = vec![0usize; top + 2];
+    for (r, _) in &ranked {
+        start[*r as usize + 1] += 1;
+    }
+    for r in 1..start.len() {
+        start[r] += start[r - 1];
+    }
+    let take = k.min(ranked.len());
+    let mut out = vec![(0.0, [0.0; 3], [0.0; 3]); take];
+    for (r, s) in ranked {
+        let at = &mut start[r as usize];
+        if *at < take {
+            out[*at] = s;
+        }
+        *at += 1;
+    }
+    out
 }
 
 /// One resolution of the coarse-to-fine query scheme: cells of side 1 / `res` of the unit
@@ -668,6 +691,25 @@ mod tests {
             ..InferenceParams::default()
         };
         assert_eq!(p.query_count(), 4096 + 32 + 16 + 100 + 7);
+    }
+
+    #[test]
+    fn ranks_are_taken_as_a_stable_sort_by_rank_takes_them() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for n in [0usize, 1, 7, 300] {
+            let ranked: Vec<(u32, Scored)> = (0..n)
+                .map(|i| {
+                    let r = rng.random_range(1..6u32);
+                    (r, (i as f32, [r as f32, 0.0, 0.0], [0.0; 3]))
+                })
+                .collect();
+            for k in [0, 1, n / 2, n, n + 3] {
+                let mut sorted = ranked.clone();
+                sorted.sort_by_key(|(r, _)| *r);
+                let want: Vec<Scored> = sorted.into_iter().take(k).map(|(_, s)| s).collect();
+                assert_eq!(first_by_rank(ranked.clone(), k), want, "n {n}, k {k}");
+            }
+        }
     }
 
     #[test]
