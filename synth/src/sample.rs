@@ -623,6 +623,21 @@ where
         })
 }
 
+/// Writes a coloured cloud (`positions[i]` in metres with `colours[i]`) as [`write_las`]
+/// does: a reconstruction's output, for any LAS reader.
+pub fn write_coloured_las(
+    path: &Path,
+    positions: &[[f32; 3]],
+    colours: &[[u8; 3]],
+) -> Result<(), SynthError> {
+    let points: Vec<_> = positions
+        .iter()
+        .zip(colours)
+        .map(|(p, c)| (DVec3::from(p.map(f64::from)), Some(*c), false))
+        .collect();
+    write_las(path, &points)
+}
+
 /// Writes a LAS 1.4 cloud (point format 7 with RGB where colours are given, else 6).
 pub fn write_las(path: &Path, points: &[(DVec3, Option<[u8; 3]>, bool)]) -> Result<(), SynthError> {
     use las::point::{Classification, Format};

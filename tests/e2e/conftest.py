@@ -60,6 +60,18 @@ class Server:
         return self.proc.returncode
 
 
+def paint_lidar_orthophoto(laz, out):
+    """An orthophoto painted from a LiDAR survey's colours at 0.5 m
+    (trainer/scripts/lidar_orthophoto.py), for the surveys that have none (pycrown)."""
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "trainer" / "scripts" / "lidar_orthophoto.py"),
+         str(laz), str(out), "--cell", "0.5"],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert p.returncode == 0, p.stderr
+    return out
+
+
 def start_server(data_dir, args=(), env=None, expect_start=True, timeout=180, pass_data_dir=True):
     """Starts `treeon serve` on an ephemeral port and waits for its URL line."""
     assert BIN.exists(), f"{BIN} missing: build it first (make test does)"

@@ -6,13 +6,12 @@ import re
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import laspy
 import numpy as np
 
-from conftest import BIN, ROOT, start_server
+from conftest import BIN, ROOT, paint_lidar_orthophoto, start_server
 from test_tiles import isolated_tile
 from test_config import real_data
 
@@ -126,12 +125,7 @@ def test_the_networks_trees_stand_on_the_ground(tmp_path):
     over a fifth of pycrown's crowns hang more than 0.5 m up."""
     import csv
 
-    ortho = tmp_path / "pycrown-ortho.tif"
-    p = subprocess.run(
-        [sys.executable, str(ROOT / "trainer" / "scripts" / "lidar_orthophoto.py"),
-         str(real_data() / "pycrown" / "POINTS.laz"), str(ortho), "--cell", "0.5"],
-        capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
+    ortho = paint_lidar_orthophoto(real_data() / "pycrown" / "POINTS.laz", tmp_path / "pycrown-ortho.tif")
     surveys = {
         "kootenay": [real_data() / "kootenay" / "kootenayOrtho.tif",
                      real_data() / "kootenay" / "kootenayCHM.tif", "6", "isolated"],

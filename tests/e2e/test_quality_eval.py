@@ -11,7 +11,7 @@ import laspy
 import numpy as np
 from PIL import Image
 
-from conftest import BIN, ROOT
+from conftest import BIN, ROOT, paint_lidar_orthophoto
 from test_network import TRAIN
 from test_config import real_data
 
@@ -186,13 +186,7 @@ def test_a_coloured_survey_is_painted_and_each_crown_checked_against_its_lidar(t
     import numpy as np
 
     root = real_data() / "pycrown"
-    ortho = tmp_path / "ortho.tif"
-    p = subprocess.run(
-        [sys.executable, str(ROOT / "trainer" / "scripts" / "lidar_orthophoto.py"),
-         str(root / "POINTS.laz"), str(ortho), "--cell", "0.5"],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert p.returncode == 0, p.stderr
+    ortho = paint_lidar_orthophoto(root / "POINTS.laz", tmp_path / "ortho.tif")
     info = json.loads(subprocess.run(["gdalinfo", "-json", str(ortho)], capture_output=True,
                                      text=True, check=True).stdout)
     assert "2193" in info["coordinateSystem"]["wkt"].split("ID[")[-1]

@@ -338,12 +338,7 @@ pub fn evaluate(
     for t in &trees {
         let (p, c) = cloud_of(method, engine.as_ref(), t, &mut timings)?;
         if let Some(dir) = &o.save_clouds {
-            let points: Vec<_> = p
-                .iter()
-                .zip(&c)
-                .map(|(q, rgb)| (glam::DVec3::from(q.map(f64::from)), Some(*rgb), false))
-                .collect();
-            treeon_synth::sample::write_las(&cloud_file(dir, t), &points)?;
+            treeon_synth::sample::write_coloured_las(&cloud_file(dir, t), &p, &c)?;
         }
         let row = tree_row(t, &p, &c, o)?;
         above_points += (row.above_share * p.len() as f64).round() as usize;

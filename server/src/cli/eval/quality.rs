@@ -196,6 +196,9 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
         "no trees found in {}",
         args.chm.display()
     );
+    // The sheet's trees first: an id that is no tree's fails before the reconstructions.
+    let trees: Vec<&TileTree> = inputs.iter().map(|(tree, _)| tree).collect();
+    let order = sheet_order(&trees, args)?;
     let batch: Vec<TreeInput> = inputs.iter().map(|(_, i)| i.clone()).collect();
     let clouds = model.reconstruct(&batch)?;
     let crowns: Vec<Vec<[f32; 3]>> = match &survey {
@@ -223,7 +226,6 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
     std::fs::write(args.out.join("trees.csv"), csv(&rows))?;
     let summary = summary(&rows, &model.info().key());
     std::fs::write(args.out.join("summary.md"), &summary)?;
-    let order = sheet_order(&rows, args)?;
     let picked: Vec<(&TreeInput, &TreeCloud, Option<TreeCloud>)> = order
         .iter()
         .map(|&i| {
@@ -241,34 +243,31 @@ fn evaluate(args: &QualityArgs) -> anyhow::Result<String> {
 fn save_clouds(dir: &std::path::Path, rows: &[Row], clouds: &[TreeCloud]) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     for (row, cloud) in rows.iter().zip(clouds) {
-        let points: Vec<_> = cloud
-            .positions
-            .iter()
-            .zip(&cloud.colours)
-            .map(|(p, c)| (glam::DVec3::from(p.map(f64::from)), Some(*c), false))
-            .collect();
-        treeon_synth::sample::write_las(&dir.join(format!("{}.las", row.tree.id)), &points)?;
+        let path = dir.join(format!("{}.las", row.tree.id));
+        treeon_synth::sample::write_coloured_las(&path, &cloud.positions, &cloud.colours)?;
     }
     Ok(())
 }
 
 /// The sheet's trees: those `--sheet-trees` names, else the tallest isolated trees first,
 /// then the tallest others.
-fn sheet_order(rows: &[Row], args: &QualityArgs) -> anyhow::Result<Vec<usize>> {
+fn sheet_order(trees: &[&TileTree], args: &QualityArgs) -> anyhow::Result<Vec<usize>> {
     if !args.sheet_trees.is_empty() {
         return args
             .sheet_trees
             .iter()
             .map(|id| {
-                rows.iter()
-                    .position(|r| r.tree.id == *id)
-                    .ok_or_else(|| anyhow::anyhow!("--sheet-trees: no tree {id} in trees.csv"))
+                trees.iter().position(|t| t.id == *id).ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "--sheet-trees: no segmented tree has id {id} (the ids of trees.csv)"
+                    )
+                })
             })
             .collect();
     }
-    let mut order: Vec<usize> = (0..rows.len()).collect();
+    let mut order: Vec<usize> = (0..trees.len()).collect();
     order.sort_by(|&a, &b| {
-        let (ta, tb) = (&rows[a].tree, &rows[b].tree);
+        let (ta, tb) = (trees[a], trees[b]);
         tb.isolated
             .cmp(&ta.isolated)
             .then(tb.height_m.total_cmp(&ta.height_m))
