@@ -119,14 +119,14 @@ fn morton(v: [i64; 3]) -> u64 {
     spread(v[0]) | (spread(v[1]) << 1) | (spread(v[2]) << 2)
 }
 
-/// The level of every point of one tree (−1: in no level), thinned as the module says, and
-/// the points in the Morton order of their level-0 voxels.
+/// The level-0 survivors of one tree, in the Morton order of their level-0 voxels, and
+/// the level of each of its points (−1: in no level), thinned as the module says.
 ///
 /// Without a map per level: the voxel of level ℓ is the level-0 voxel shifted right by ℓ
 /// (exact: the spacings are powers of two apart), so in the Morton order of the level-0
 /// voxels (relative to a corner aligned to the coarsest level) every voxel of every level
-/// is one run. One sort by (code, priority), then per level one pass over the survivors
-/// of the level below keeps the least priority of each run.
+/// is one run. One sort by code, the least priority of each run kept, then per level one
+/// pass over the survivors of the level below keeps the least priority of each run.
 fn point_levels(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> (Vec<i8>, Vec<usize>) {
     let n = cloud.len();
     // Ground metres on the dataset-wide grid: CRS units over the dataset's scale.
@@ -143,7 +143,6 @@ fn point_levels(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> (Vec<i8>,
         })
         .collect();
     let priority = |i: usize| mix(tree.id.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ i as u64);
-    let mut level = vec![-1i8; n];
     let top = u32::from(spec.levels);
     let corner = [0, 1, 2].map(|a| {
         let least = base.iter().map(|b| b[a]).min().unwrap_or(0);
@@ -151,12 +150,14 @@ fn point_levels(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> (Vec<i8>,
     });
     // A tree spans far fewer than 2²¹ voxels; the clamp only keeps a corrupt cloud in range.
     let code = |b: &[i64; 3]| morton([0, 1, 2].map(|a| (b[a] - corner[a]).clamp(0, (1 << 21) - 1)));
-    let mut order: Vec<(u64, u64, usize)> =
-        (0..n).map(|i| (code(&base[i]), priority(i), i)).collect();
-    order.sort_unstable();
-    let in_order: Vec<usize> = order.iter().map(|&(_, _, i)| i).collect();
-    let mut survivors = order;
-    for l in 0..=spec.levels {
+    let codes: Vec<u64> = base.iter().map(code).collect();
+    let mut survivors = level_zero(&codes, priority);
+    let mut level = vec![-1i8; n];
+    for &(_, _, i) in &survivors {
+        level[i] = 0;
+    }
+    let in_order: Vec<usize> = survivors.iter().map(|&(_, _, i)| i).collect();
+    for l in 1..=spec.levels {
         let shift = 3 * u32::from(l);
         let mut kept: Vec<(u64, u64, usize)> = Vec::with_capacity(survivors.len());
         for s in survivors {
@@ -177,20 +178,73 @@ fn point_levels(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> (Vec<i8>,
     (level, in_order)
 }
 
+/// Bits of a point's index beside its code in one sort key ([`level_zero`]).
+const INDEX_BITS: u32 = 24;
+
+/// One point of each level-0 voxel, the one of least `priority` (then least index), as
+/// (code, priority, index) in code order. A tree's codes span a few dozen bits, so code and
+/// index share one `u64` sort key (a third of the bytes the triples would move); a cloud
+/// beyond that sorts the triples.
+fn level_zero(codes: &[u64], priority: impl Fn(usize) -> u64) -> Vec<(u64, u64, usize)> {
+    let fits = codes.len() < 1 << INDEX_BITS && codes.iter().all(|&c| c < 1 << (64 - INDEX_BITS));
+    let order: Vec<usize> = if fits {
+        let mut keys: Vec<u64> = codes
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| (c << INDEX_BITS) | i as u64)
+            .collect();
+        keys.sort_unstable();
+        keys.iter()
+            .map(|k| (k & ((1 << INDEX_BITS) - 1)) as usize)
+            .collect()
+    } else {
+        let mut keys: Vec<(u64, usize)> = codes.iter().copied().zip(0..).collect();
+        keys.sort_unstable();
+        keys.into_iter().map(|(_, i)| i).collect()
+    };
+    let mut kept: Vec<(u64, u64, usize)> = Vec::with_capacity(order.len());
+    for i in order {
+        let s = (codes[i], priority(i), i);
+        match kept.last_mut() {
+            // Within a run the indices rise: a tie in priority keeps the lower index.
+            Some(k) if k.0 == s.0 => {
+                if s.1 < k.1 {
+                    *k = s;
+                }
+            }
+            _ => kept.push(s),
+        }
+    }
+    kept
+}
+
 impl LodTree {
     /// The points of `cloud` in level 0, sorted by level (coarsest first), each level in
     /// Morton order of its voxels.
     pub fn new(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> LodTree {
         let (level, order) = point_levels(tree, cloud, spec);
-        let (level, order) = (&level, &order);
-        // Coarsest level first, each in Morton order (one level-0 voxel holds one point).
-        let kept: Vec<usize> = (0..=spec.levels as i8)
-            .rev()
-            .flat_map(|l| order.iter().copied().filter(move |&i| level[i] == l))
+        let levels = usize::from(spec.levels);
+        // Coarsest level first, each in Morton order: counted by level, then placed.
+        let mut count = vec![0u32; levels + 1];
+        for &i in &order {
+            count[level[i] as usize] += 1;
+        }
+        let mut at_least = vec![0u32; levels + 1];
+        let mut above = 0;
+        for l in (0..=levels).rev() {
+            above += count[l];
+            at_least[l] = above;
+        }
+        // Level l's first slot: the points of the levels above it.
+        let mut next: Vec<usize> = (0..=levels)
+            .map(|l| (at_least[l] - count[l]) as usize)
             .collect();
-        let at_least = (0..=spec.levels)
-            .map(|l| kept.iter().filter(|&&i| level[i] >= l as i8).count() as u32)
-            .collect();
+        let mut kept = vec![0usize; order.len()];
+        for &i in &order {
+            let at = &mut next[level[i] as usize];
+            kept[*at] = i;
+            *at += 1;
+        }
         LodTree {
             tree: tree.clone(),
             positions: kept.iter().map(|&i| cloud.positions[i]).collect(),
@@ -474,6 +528,30 @@ mod tests {
             let i = cloud.positions.iter().position(|q| q == p).unwrap();
             assert_eq!(cloud.colours[i], *c);
         }
+    }
+
+    #[test]
+    fn level_zero_keeps_each_codes_least_priority_by_either_key() {
+        // The triples sorted and the first of each code kept: what level 0 is.
+        let reference = |codes: &[u64], priority: &dyn Fn(usize) -> u64| {
+            let mut all: Vec<(u64, u64, usize)> = codes
+                .iter()
+                .enumerate()
+                .map(|(i, &c)| (c, priority(i), i))
+                .collect();
+            all.sort_unstable();
+            all.dedup_by_key(|t| t.0);
+            all
+        };
+        // Few distinct priorities, so that ties fall to the lower index.
+        let priority = |i: usize| mix(i as u64) % 5;
+        let small: Vec<u64> = (0..5_000u64).map(|i| mix(i) % 700).collect();
+        // Codes past the packed key's 40 bits take the triples' sort.
+        let large: Vec<u64> = small.iter().map(|c| c << 45 | 3).collect();
+        for codes in [&small, &large] {
+            assert_eq!(level_zero(codes, priority), reference(codes, &priority));
+        }
+        assert!(level_zero(&[], priority).is_empty());
     }
 
     #[test]

@@ -32,15 +32,38 @@ fn l2_normalize(x: Tensor<2>) -> Tensor<2> {
 
 /// `[x', sin(2^k π x'), cos(2^k π x')]` for k < bands, with x' = 2(x − 0.5): queries in the
 /// unit cube `[B, N, 3]` → `[B, N, 3 + 6 · bands]`.
+///
+/// The sine and cosine are evaluated every [`FOURIER_ANCHOR`] bands; the bands between
+/// double the angle (sin 2a = 2 sin a cos a, cos 2a = 1 − 2 sin² a) with elementwise
+/// products, which cost far less than a sine and a cosine per band did. The f32 angle of
+/// band k + 1 is exactly twice band k's (powers of two scale exactly), so the doubled values
+/// stay within a few 1e-7 of the direct sines of the same angles, whatever the band.
 pub fn fourier_encode(q: Tensor<3>, bands: usize) -> Tensor<3> {
     let x = (q - 0.5) * 2.0;
     let mut parts = vec![x.clone()];
+    let (mut sin, mut cos) = (x.clone(), x.clone());
     for k in 0..bands {
-        let f = (1u64 << k) as f64 * std::f64::consts::PI;
-        parts.push((x.clone() * f).sin());
-        parts.push((x.clone() * f).cos());
+        if k % FOURIER_ANCHOR == 0 {
+            let a = x.clone() * fourier_factor(k);
+            (sin, cos) = (a.clone().sin(), a.cos());
+        } else {
+            let doubled_sin = sin.clone() * cos * 2.0;
+            cos = (sin.clone() * sin) * -2.0 + 1.0;
+            sin = doubled_sin;
+        }
+        parts.push(sin.clone());
+        parts.push(cos.clone());
     }
     Tensor::cat(parts, 2)
+}
+
+/// Every how many Fourier bands the sine and cosine are evaluated ([`fourier_encode`]); the
+/// doubling's rounding grows twofold per band, so 4 keeps it within 8 roundings.
+pub(super) const FOURIER_ANCHOR: usize = 4;
+
+/// The f32 factor 2^k π of Fourier band k (what the angle is multiplied by).
+pub(super) fn fourier_factor(k: usize) -> f64 {
+    f64::from(((1u64 << k) as f64 * std::f64::consts::PI) as f32)
 }
 
 /// ResNet basic block: two 3 × 3 convolutions with BatchNorm, a shortcut (1 × 1 when the
@@ -544,6 +567,39 @@ mod tests {
         let rgb = out.colours.into_data().try_to_vec::<f32>().unwrap();
         assert!(rgb.iter().all(|v| (0.0..=1.0).contains(v)));
         assert_eq!(fourier_encode(q, 2).dims(), [2, 70, 3 + 12]);
+    }
+
+    #[test]
+    fn the_fourier_features_are_each_bands_sine_and_cosine_in_order() {
+        let device = Device::flex();
+        // The served networks' 8 bands and the paper's 25.
+        for bands in [8, 25] {
+            let (b, n) = (2, 50);
+            let q: Vec<f32> = (0..b * n * 3).map(|i| (i as f32 * 0.0137) % 1.0).collect();
+            let t = Tensor::<3>::from_data(TensorData::new(q.clone(), [b, n, 3]), &device);
+            let got = fourier_encode(t, bands)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            let width = 3 + 6 * bands;
+            assert_eq!(got.len(), b * n * width);
+            let mut worst = 0.0f32;
+            for (row, p) in q.chunks(3).enumerate() {
+                // The direct sines of each band's f32 angle.
+                let x: Vec<f32> = p.iter().map(|v| (v - 0.5) * 2.0).collect();
+                let mut want = x.clone();
+                for k in 0..bands {
+                    let f = ((1u64 << k) as f64 * std::f64::consts::PI) as f32;
+                    want.extend(x.iter().map(|v| (v * f).sin()));
+                    want.extend(x.iter().map(|v| (v * f).cos()));
+                }
+                let have = &got[row * width..(row + 1) * width];
+                for (h, w) in have.iter().zip(&want) {
+                    worst = worst.max((h - w).abs());
+                }
+            }
+            assert!(worst < 2e-6, "{bands} bands: {worst}");
+        }
     }
 
     #[test]

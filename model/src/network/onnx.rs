@@ -21,7 +21,8 @@ use thiserror::Error;
 
 use super::ModelConfig;
 use super::layers::{
-    BasicBlock, DecoderLayer, DsmEncoder, ImageEncoder, L2_FLOOR, LAYER_NORM_EPSILON, Network,
+    BasicBlock, DecoderLayer, DsmEncoder, FOURIER_ANCHOR, ImageEncoder, L2_FLOOR,
+    LAYER_NORM_EPSILON, Network, fourier_factor,
 };
 
 /// The generated ONNX protobuf types (`model/proto/onnx.proto`, see `build.rs`).
@@ -527,19 +528,35 @@ impl Builder {
         Ok(self.l2_normalize(&x))
     }
 
-    /// `[x', sin(2^k π x'), cos(2^k π x')]`, x' = 2(q − 0.5), as `layers::fourier_encode`.
+    /// `[x', sin(2^k π x'), cos(2^k π x')]`, x' = 2(q − 0.5), as `layers::fourier_encode`:
+    /// the sine and cosine every `FOURIER_ANCHOR` bands, the angle doubled in between.
     fn fourier(&mut self, q: &str, bands: usize) -> String {
         let half = self.scalar(0.5);
         let two = self.scalar(2.0);
+        let minus_two = self.scalar(-2.0);
+        let one = self.scalar(1.0);
         let centred = self.node("Sub", &[q, &half], vec![]);
         let x = self.node("Mul", &[&centred, &two], vec![]);
         let mut parts = vec![x.clone()];
+        let (mut sin, mut cos) = (x.clone(), x.clone());
         for k in 0..bands {
-            // The same f32 factor burn multiplies by.
-            let f = self.scalar(((1u64 << k) as f64 * std::f64::consts::PI) as f32);
-            let xf = self.node("Mul", &[&x, &f], vec![]);
-            parts.push(self.node("Sin", &[&xf], vec![]));
-            parts.push(self.node("Cos", &[&xf], vec![]));
+            if k % FOURIER_ANCHOR == 0 {
+                // The same f32 factor burn multiplies by.
+                let f = self.scalar(fourier_factor(k) as f32);
+                let a = self.node("Mul", &[&x, &f], vec![]);
+                sin = self.node("Sin", &[&a], vec![]);
+                cos = self.node("Cos", &[&a], vec![]);
+            } else {
+                // sin 2a = (sin a · cos a) · 2, cos 2a = (sin a · sin a) · −2 + 1.
+                let sc = self.node("Mul", &[&sin, &cos], vec![]);
+                let doubled_sin = self.node("Mul", &[&sc, &two], vec![]);
+                let ss = self.node("Mul", &[&sin, &sin], vec![]);
+                let scaled = self.node("Mul", &[&ss, &minus_two], vec![]);
+                cos = self.node("Add", &[&scaled, &one], vec![]);
+                sin = doubled_sin;
+            }
+            parts.push(sin.clone());
+            parts.push(cos.clone());
         }
         let refs: Vec<&str> = parts.iter().map(String::as_str).collect();
         self.node("Concat", &refs, vec![int("axis", 2)])
