@@ -185,8 +185,7 @@ impl Voxels {
     fn of(pts: &[Selected], hull_m3: f64) -> Self {
         let side = voxel_side(hull_m3, pts.len());
         let (cells, members, sorted) = sorted_voxels(pts, side);
-        let runs: FxHashMap<[i32; 3], (u32, u32)> =
-            cells.iter().copied().zip(members.iter().copied()).collect();
+        let runs = Runs::of(&cells, &members);
         let near = cells
             .par_iter()
             .map(|c| VoxelCandidates::around(*c, &runs, &sorted))
@@ -197,6 +196,65 @@ impl Voxels {
             sorted,
             members,
             near,
+        }
+    }
+}
+
+/// Each occupied voxel's run in the sorted points, looked up by voxel: a dense grid over
+/// the occupied voxels' box (27 array reads per voxel's candidates instead of 27 hash
+/// lookups), or a map where that box would be too large (a cloud strewn far apart).
+enum Runs {
+    Grid {
+        least: [i32; 3],
+        dims: [usize; 3],
+        /// Per grid cell, x fastest: the run, or (0, 0) for an empty voxel.
+        runs: Vec<(u32, u32)>,
+    },
+    Map(FxHashMap<[i32; 3], (u32, u32)>),
+}
+
+/// The most cells [`Runs::Grid`] allocates, 8 bytes each: 64 MiB.
+const MAX_GRID_CELLS: usize = 1 << 23;
+
+impl Runs {
+    fn of(cells: &[[i32; 3]], members: &[(u32, u32)]) -> Self {
+        let span = |a: usize| {
+            let lo = cells.iter().map(|c| c[a]).min().unwrap_or(0);
+            let hi = cells.iter().map(|c| c[a]).max().unwrap_or(0);
+            (lo, (i64::from(hi) - i64::from(lo) + 1) as usize)
+        };
+        let (x, y, z) = (span(0), span(1), span(2));
+        let size = x.1.checked_mul(y.1).and_then(|n| n.checked_mul(z.1));
+        match size {
+            Some(n) if n <= MAX_GRID_CELLS => {
+                let (least, dims) = ([x.0, y.0, z.0], [x.1, y.1, z.1]);
+                let mut runs = vec![(0, 0); n];
+                for (c, m) in cells.iter().zip(members) {
+                    let at = [0, 1, 2].map(|a| (c[a] - least[a]) as usize);
+                    runs[at[0] + dims[0] * (at[1] + dims[1] * at[2])] = *m;
+                }
+                Runs::Grid { least, dims, runs }
+            }
+            _ => Runs::Map(cells.iter().copied().zip(members.iter().copied()).collect()),
+        }
+    }
+
+    /// The run of the selected points in `cell`, if any lie there.
+    fn get(&self, cell: [i32; 3]) -> Option<(u32, u32)> {
+        match self {
+            Runs::Grid { least, dims, runs } => {
+                let mut at = [0usize; 3];
+                for a in 0..3 {
+                    let d = i64::from(cell[a]) - i64::from(least[a]);
+                    if d < 0 || d >= dims[a] as i64 {
+                        return None;
+                    }
+                    at[a] = d as usize;
+                }
+                let run = runs[at[0] + dims[0] * (at[1] + dims[1] * at[2])];
+                (run.1 > run.0).then_some(run)
+            }
+            Runs::Map(map) => map.get(&cell).copied(),
         }
     }
 }
@@ -402,14 +460,14 @@ const EMPTY_LANE: [[f32; 4]; 4] = [
 ];
 
 impl VoxelCandidates {
-    fn around(cell: [i32; 3], runs: &FxHashMap<[i32; 3], (u32, u32)>, sorted: &Sorted) -> Self {
+    fn around(cell: [i32; 3], runs: &Runs, sorted: &Sorted) -> Self {
         let mut lanes: Vec<[Vec4; 4]> = Vec::new();
         let mut lane = EMPTY_LANE;
         let mut filled = 0;
         for dz in -1..=1 {
             for dy in -1..=1 {
                 for dx in -1..=1 {
-                    let Some(&(start, end)) = runs.get(&[cell[0] + dx, cell[1] + dy, cell[2] + dz])
+                    let Some((start, end)) = runs.get([cell[0] + dx, cell[1] + dy, cell[2] + dz])
                     else {
                         continue;
                     };
@@ -637,6 +695,24 @@ mod tests {
     }
 
     #[test]
+    fn runs_are_looked_up_alike_on_the_grid_and_in_the_map() {
+        let cells = [[-3, 0, 2], [-3, 1, 2], [4, -2, 0]];
+        let members = [(0, 2), (2, 3), (3, 7)];
+        // Far apart: the box would be too large for a grid.
+        let far = [[0, 0, 0], [1 << 20, 1 << 20, 1 << 20]];
+        for (cells, members) in [(&cells[..], &members[..]), (&far[..], &members[..2])] {
+            let runs = Runs::of(cells, members);
+            assert_eq!(matches!(runs, Runs::Grid { .. }), cells.len() == 3);
+            for (c, m) in cells.iter().zip(members) {
+                assert_eq!(runs.get(*c), Some(*m));
+            }
+            for empty in [[-3, 0, 1], [4, -2, 1], [-4, 0, 2], [5, 1, 2], [1, 1, 1]] {
+                assert_eq!(runs.get(empty), None, "{empty:?}");
+            }
+        }
+    }
+
+    #[test]
     fn voxel_candidates_give_the_nearest_selected_point() {
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let mut pts: Vec<([f32; 3], [f32; 3])> = (0..600)
@@ -651,8 +727,9 @@ mod tests {
         pts.extend(pts[..100].to_vec());
         let voxel = 0.08f32;
         let (cells, members, sorted) = sorted_voxels(&pts, voxel);
-        let runs: FxHashMap<[i32; 3], (u32, u32)> =
-            cells.iter().copied().zip(members.iter().copied()).collect();
+        let runs = Runs::of(&cells, &members);
+        assert!(matches!(runs, Runs::Grid { .. }));
+        let map = Runs::Map(cells.iter().copied().zip(members.iter().copied()).collect());
         // Each voxel's run holds exactly its points, in index order.
         for (cell, &(start, end)) in cells.iter().zip(&members) {
             let want: Vec<u32> = (0..pts.len() as u32)
@@ -673,6 +750,11 @@ mod tests {
         let (mut answered, mut tested) = (0, 0);
         for cell in &cells {
             let near = VoxelCandidates::around(*cell, &runs, &sorted);
+            // The grid gathers what the map does, in the same order (the box's edges too).
+            assert_eq!(
+                near.lanes,
+                VoxelCandidates::around(*cell, &map, &sorted).lanes
+            );
             for _ in 0..5 {
                 let q = [0, 1, 2].map(|a| (cell[a] as f32 + rng.random::<f32>()) * voxel);
                 tested += 1;
