@@ -39,6 +39,12 @@ fn l2_normalize(x: Tensor<2>) -> Tensor<2> {
 /// band k + 1 is exactly twice band k's (powers of two scale exactly), so the doubled values
 /// stay within a few 1e-7 of the direct sines of the same angles, whatever the band.
 pub fn fourier_encode(q: Tensor<3>, bands: usize) -> Tensor<3> {
+    Tensor::cat(fourier_parts(q, bands), 2)
+}
+
+/// [`fourier_encode`]'s parts before they are joined: x′, then each band's sine and cosine
+/// (so that the decoder's input is joined with the local features in one copy).
+fn fourier_parts(q: Tensor<3>, bands: usize) -> Vec<Tensor<3>> {
     let x = (q - 0.5) * 2.0;
     let mut parts = vec![x.clone()];
     let (mut sin, mut cos) = (x.clone(), x.clone());
@@ -54,7 +60,7 @@ pub fn fourier_encode(q: Tensor<3>, bands: usize) -> Tensor<3> {
         parts.push(sin.clone());
         parts.push(cos.clone());
     }
-    Tensor::cat(parts, 2)
+    parts
 }
 
 /// Every how many Fourier bands the sine and cosine are evaluated ([`fourier_encode`]); the
@@ -456,7 +462,7 @@ impl Network {
         queries: Tensor<3>,
         local: Option<&LocalInputs>,
     ) -> Tensor<3> {
-        let mut parts = vec![fourier_encode(queries, self.bands)];
+        let mut parts = fourier_parts(queries, self.bands);
         if self.height_features {
             let h = local.and_then(|l| l.heights.clone());
             parts.push(h.expect("a height-conditioned network needs height features"));
