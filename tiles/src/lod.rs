@@ -119,8 +119,8 @@ fn morton(v: [i64; 3]) -> u64 {
     spread(v[0]) | (spread(v[1]) << 1) | (spread(v[2]) << 2)
 }
 
-/// The level-0 survivors of one tree, in the Morton order of their level-0 voxels, and
-/// the level of each of its points (−1: in no level), thinned as the module says.
+/// The level of every point of one tree (−1: in no level), thinned as the module says, and
+/// the level-0 survivors in the Morton order of their level-0 voxels.
 ///
 /// Without a map per level: the voxel of level ℓ is the level-0 voxel shifted right by ℓ
 /// (exact: the spacings are powers of two apart), so in the Morton order of the level-0
@@ -151,41 +151,45 @@ fn point_levels(tree: &TileTree, cloud: &TreeCloud, spec: &LodSpec) -> (Vec<i8>,
     // A tree spans far fewer than 2²¹ voxels; the clamp only keeps a corrupt cloud in range.
     let code = |b: &[i64; 3]| morton([0, 1, 2].map(|a| (b[a] - corner[a]).clamp(0, (1 << 21) - 1)));
     let codes: Vec<u64> = base.iter().map(code).collect();
-    let mut survivors = level_zero(&codes, priority);
+    let mut survivors = thinned(by_code(&codes, priority), 0);
     let mut level = vec![-1i8; n];
     for &(_, _, i) in &survivors {
         level[i] = 0;
     }
     let in_order: Vec<usize> = survivors.iter().map(|&(_, _, i)| i).collect();
     for l in 1..=spec.levels {
-        let shift = 3 * u32::from(l);
-        let mut kept: Vec<(u64, u64, usize)> = Vec::with_capacity(survivors.len());
-        for s in survivors {
-            match kept.last_mut() {
-                Some(k) if k.0 >> shift == s.0 >> shift => {
-                    if s.1 < k.1 {
-                        *k = s;
-                    }
-                }
-                _ => kept.push(s),
-            }
-        }
-        for &(_, _, i) in &kept {
+        survivors = thinned(survivors, 3 * u32::from(l));
+        for &(_, _, i) in &survivors {
             level[i] = l as i8;
         }
-        survivors = kept;
     }
     (level, in_order)
 }
 
-/// Bits of a point's index beside its code in one sort key ([`level_zero`]).
+/// The least priority of each run of codes equal after a right `shift`; on a tie the first
+/// (the points come in index order within a run, so the lower index).
+fn thinned(points: Vec<(u64, u64, usize)>, shift: u32) -> Vec<(u64, u64, usize)> {
+    let mut kept: Vec<(u64, u64, usize)> = Vec::with_capacity(points.len());
+    for s in points {
+        match kept.last_mut() {
+            Some(k) if k.0 >> shift == s.0 >> shift => {
+                if s.1 < k.1 {
+                    *k = s;
+                }
+            }
+            _ => kept.push(s),
+        }
+    }
+    kept
+}
+
+/// Bits of a point's index beside its code in one sort key ([`by_code`]).
 const INDEX_BITS: u32 = 24;
 
-/// One point of each level-0 voxel, the one of least `priority` (then least index), as
-/// (code, priority, index) in code order. A tree's codes span a few dozen bits, so code and
-/// index share one `u64` sort key (a third of the bytes the triples would move); a cloud
-/// beyond that sorts the triples.
-fn level_zero(codes: &[u64], priority: impl Fn(usize) -> u64) -> Vec<(u64, u64, usize)> {
+/// Every point as (code, priority, index), sorted by code, then index. A tree's codes span
+/// a few dozen bits, so code and index share one `u64` sort key (a third of the bytes
+/// triples would move); a cloud beyond that sorts (code, index) pairs.
+fn by_code(codes: &[u64], priority: impl Fn(usize) -> u64) -> Vec<(u64, u64, usize)> {
     let fits = codes.len() < 1 << INDEX_BITS && codes.iter().all(|&c| c < 1 << (64 - INDEX_BITS));
     let order: Vec<usize> = if fits {
         let mut keys: Vec<u64> = codes
@@ -202,20 +206,10 @@ fn level_zero(codes: &[u64], priority: impl Fn(usize) -> u64) -> Vec<(u64, u64, 
         keys.sort_unstable();
         keys.into_iter().map(|(_, i)| i).collect()
     };
-    let mut kept: Vec<(u64, u64, usize)> = Vec::with_capacity(order.len());
-    for i in order {
-        let s = (codes[i], priority(i), i);
-        match kept.last_mut() {
-            // Within a run the indices rise: a tie in priority keeps the lower index.
-            Some(k) if k.0 == s.0 => {
-                if s.1 < k.1 {
-                    *k = s;
-                }
-            }
-            _ => kept.push(s),
-        }
-    }
-    kept
+    order
+        .into_iter()
+        .map(|i| (codes[i], priority(i), i))
+        .collect()
 }
 
 impl LodTree {
@@ -532,6 +526,7 @@ mod tests {
 
     #[test]
     fn level_zero_keeps_each_codes_least_priority_by_either_key() {
+        let level_zero = |codes: &[u64], priority| thinned(by_code(codes, priority), 0);
         // The triples sorted and the first of each code kept: what level 0 is.
         let reference = |codes: &[u64], priority: &dyn Fn(usize) -> u64| {
             let mut all: Vec<(u64, u64, usize)> = codes

@@ -47,18 +47,18 @@ pub fn fourier_encode(q: Tensor<3>, bands: usize) -> Tensor<3> {
 fn fourier_parts(q: Tensor<3>, bands: usize) -> Vec<Tensor<3>> {
     let x = (q - 0.5) * 2.0;
     let mut parts = vec![x.clone()];
-    let (mut sin, mut cos) = (x.clone(), x.clone());
+    let mut wave: Option<(Tensor<3>, Tensor<3>)> = None;
     for k in 0..bands {
-        if k % FOURIER_ANCHOR == 0 {
-            let a = x.clone() * fourier_factor(k);
-            (sin, cos) = (a.clone().sin(), a.cos());
-        } else {
-            let doubled_sin = sin.clone() * cos * 2.0;
-            cos = (sin.clone() * sin) * -2.0 + 1.0;
-            sin = doubled_sin;
-        }
+        let (sin, cos) = match wave.filter(|_| k % FOURIER_ANCHOR != 0) {
+            Some((sin, cos)) => (sin.clone() * cos * 2.0, (sin.clone() * sin) * -2.0 + 1.0),
+            None => {
+                let a = x.clone() * fourier_factor(k);
+                (a.clone().sin(), a.cos())
+            }
+        };
         parts.push(sin.clone());
         parts.push(cos.clone());
+        wave = Some((sin, cos));
     }
     parts
 }

@@ -538,25 +538,32 @@ impl Builder {
         let centred = self.node("Sub", &[q, &half], vec![]);
         let x = self.node("Mul", &[&centred, &two], vec![]);
         let mut parts = vec![x.clone()];
-        let (mut sin, mut cos) = (x.clone(), x.clone());
+        let mut wave: Option<(String, String)> = None;
         for k in 0..bands {
-            if k % FOURIER_ANCHOR == 0 {
-                // The same f32 factor burn multiplies by.
-                let f = self.scalar(fourier_factor(k) as f32);
-                let a = self.node("Mul", &[&x, &f], vec![]);
-                sin = self.node("Sin", &[&a], vec![]);
-                cos = self.node("Cos", &[&a], vec![]);
-            } else {
-                // sin 2a = (sin a · cos a) · 2, cos 2a = (sin a · sin a) · −2 + 1.
-                let sc = self.node("Mul", &[&sin, &cos], vec![]);
-                let doubled_sin = self.node("Mul", &[&sc, &two], vec![]);
-                let ss = self.node("Mul", &[&sin, &sin], vec![]);
-                let scaled = self.node("Mul", &[&ss, &minus_two], vec![]);
-                cos = self.node("Add", &[&scaled, &one], vec![]);
-                sin = doubled_sin;
-            }
+            let (sin, cos) = match wave.filter(|_| k % FOURIER_ANCHOR != 0) {
+                Some((sin, cos)) => {
+                    // sin 2a = (sin a · cos a) · 2, cos 2a = (sin a · sin a) · −2 + 1.
+                    let sc = self.node("Mul", &[&sin, &cos], vec![]);
+                    let ss = self.node("Mul", &[&sin, &sin], vec![]);
+                    let scaled = self.node("Mul", &[&ss, &minus_two], vec![]);
+                    (
+                        self.node("Mul", &[&sc, &two], vec![]),
+                        self.node("Add", &[&scaled, &one], vec![]),
+                    )
+                }
+                None => {
+                    // The same f32 factor burn multiplies by.
+                    let f = self.scalar(fourier_factor(k) as f32);
+                    let a = self.node("Mul", &[&x, &f], vec![]);
+                    (
+                        self.node("Sin", &[&a], vec![]),
+                        self.node("Cos", &[&a], vec![]),
+                    )
+                }
+            };
             parts.push(sin.clone());
             parts.push(cos.clone());
+            wave = Some((sin, cos));
         }
         let refs: Vec<&str> = parts.iter().map(String::as_str).collect();
         self.node("Concat", &refs, vec![int("axis", 2)])
