@@ -25,9 +25,9 @@ mod standin;
 mod unit;
 
 pub use engine::{
-    BackendChoice, DsmEnvelope, InferenceParams, InferenceSettings, InferenceTimings,
-    NetworkReconstructor, PreparedTree, SETTINGS_FILE, SettingsError, choose_device, hull_volume,
-    image_data, image_from_data, local_inputs,
+    BackendChoice, DsmEnvelope, HeightEnvelope, InferenceParams, InferenceSettings,
+    InferenceTimings, NetworkReconstructor, PreparedTree, SETTINGS_FILE, SettingsError,
+    choose_device, hull_volume, image_data, image_from_data, local_inputs,
 };
 pub use error::ModelError;
 pub use input::{HeightPatch, TreeInput};

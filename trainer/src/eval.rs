@@ -101,6 +101,9 @@ pub struct TreeRow {
     pub profile_r: f64,
     /// Crown radius of the cloud over the ground truth's, minus 1.
     pub radius_bias: f64,
+    /// How far under the measured surface the cloud's top stays over the crown cells it
+    /// covers, metres ([`treeon_model::quality::top_depth`]; `quality-eval`'s on real crowns).
+    pub top_depth: f64,
     /// Slopes of the cloud's and the ground truth's radius profiles in the crown's upper
     /// two thirds (m per tenth of the height; negative: narrowing upwards).
     pub profile_slope: f64,
@@ -141,6 +144,7 @@ pub struct Summary {
     pub delta_e_top: f64,
     pub profile_r: f64,
     pub radius_bias: f64,
+    pub top_depth: f64,
     pub diagnosis: Option<crate::metrics::CoverageDiagnosis>,
     /// Mean queries the network answered per tree (0 for clouds made elsewhere).
     pub queries_per_tree: f64,
@@ -374,6 +378,7 @@ pub fn evaluate(
         delta_e_top: median(rows.iter().map(|r| r.delta_e_top)),
         profile_r: median(rows.iter().map(|r| r.profile_r)),
         radius_bias: median(rows.iter().map(|r| r.radius_bias)),
+        top_depth: median(rows.iter().map(|r| r.top_depth)),
         diagnosis: o
             .diagnose
             .then(|| diagnose_coverage(&preds, &gts, o.cov_points, &nearest)),
@@ -499,6 +504,7 @@ fn tree_row(
         radius_bias: q.4,
         profile_slope: q.5,
         gt_profile_slope: q.6,
+        top_depth: q.7,
         surface_profile: treeon_model::quality::surface_profile(
             &t.chm,
             [t.record.apex[0] as f32, t.record.apex[1] as f32],
@@ -509,8 +515,9 @@ fn tree_row(
 
 /// A tree's label-free measures and its shape against the ground truth: (top-view IoU,
 /// share more than 0.5 m above the surface, ΔE00 of the top view against the orthophoto,
-/// radius-profile correlation, radius bias, the two profiles' upper slopes).
-type TreeQuality = (f64, f64, f64, f64, f64, f64, f64);
+/// radius-profile correlation, radius bias, the two profiles' upper slopes, the top's depth
+/// under the surface).
+type TreeQuality = (f64, f64, f64, f64, f64, f64, f64, f64);
 
 fn tree_quality(t: &Tree, p: &[[f32; 3]], c: &[[u8; 3]]) -> Result<TreeQuality, DataError> {
     use treeon_model::quality;
@@ -531,23 +538,25 @@ fn tree_quality(t: &Tree, p: &[[f32; 3]], c: &[[u8; 3]]) -> Result<TreeQuality, 
         (quality::crown_radius(p, axis) / gt_r - 1.0) as f64,
         quality::upper_profile_slope(&prof),
         quality::upper_profile_slope(&gt_prof),
+        quality::top_depth(p, &t.chm),
     ))
 }
 
 /// The quality measures of a summary as one Markdown table row ([`QUALITY_HEADER`]).
 pub fn quality_row(s: &Summary) -> String {
     format!(
-        "| {} | {:.3} | {:.2} % | {:.2} | {:.3} | {:+.1} % |",
+        "| {} | {:.3} | {:.2} % | {:.2} | {:.3} | {:+.1} % | {:+.2} m |",
         s.method,
         s.top_iou,
         100.0 * s.above_share,
         s.delta_e_top,
         s.profile_r,
-        100.0 * s.radius_bias
+        100.0 * s.radius_bias,
+        s.top_depth
     )
 }
 
-pub const QUALITY_HEADER: &str = "| method | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | radius-profile r (median) | crown-radius bias (median) |\n|---|---|---|---|---|---|";
+pub const QUALITY_HEADER: &str = "| method | top-view IoU (median) | points > 0.5 m above the DSM | ΔE00 top view vs orthophoto (median) | radius-profile r (median) | crown-radius bias (median) | top under the DSM (median) |\n|---|---|---|---|---|---|---|";
 
 /// The rows of each species, species in alphabetical order.
 fn by_species(rows: &[TreeRow]) -> Vec<(&str, Vec<&TreeRow>)> {

@@ -20,8 +20,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use treeon_model::local::LocalGeometry;
-use treeon_model::local_inputs;
 use treeon_model::network::{LocalInputs, ModelConfig, Network, save_weights};
+use treeon_model::{HeightEnvelope, local_inputs};
 
 use crate::data::{DataError, Part, Tree, load_part};
 use crate::losses::{
@@ -92,6 +92,11 @@ pub struct FitOptions {
     pub queries: usize,
     /// Share of the queries drawn near ground-truth points (the rest: scrambled Sobol).
     pub near_surface_share: f64,
+    /// Share of the queries drawn uniformly from the height envelope (the crown's volume
+    /// under its measured surface, where the engine asks and keeps points), in place of as
+    /// many Sobol points. Checkpoints from before this option read as 0.
+    #[serde(default)]
+    pub envelope_share: f64,
     /// Occupancy threshold τ on the distance to the nearest ground-truth point (DSM cube).
     pub tau: f64,
     /// Points splatted per tree in the projection losses (top-K predicted; as many
@@ -177,6 +182,7 @@ impl Default for FitOptions {
             lr_factor: 0.5,
             queries: 4096,
             near_surface_share: 0.25,
+            envelope_share: 0.0,
             tau: 0.026,
             splat_points: 1024,
             image_size: 90,
@@ -293,14 +299,28 @@ pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) 
             _ => dsm.extend(t.dsm.iter().flatten()),
         }
         let near = ((q as f64) * o.near_surface_share) as usize;
+        let cube = r.dsm_unit_cube;
+        let inside: Vec<[f32; 3]> = match ((q as f64) * o.envelope_share) as usize {
+            0 => Vec::new(),
+            n => HeightEnvelope::new(&t.chm)
+                .uniform_points(n, &mut ChaCha8Rng::seed_from_u64(mix(key, 0xe4e1)))
+                .into_iter()
+                .map(|m| {
+                    cube.apply(m.map(f64::from))
+                        .map(|v| (v as f32).clamp(0.0, 1.0))
+                })
+                .collect(),
+        };
         let sobol_seed = key as u32;
         for k in 0..q {
             let pt: [f32; 3] = if k < near {
                 let g = t.gt_dsm[rng.random_range(0..t.gt_dsm.len())];
                 let sd = 2.0 * o.tau as f32;
                 g.map(|v| (v + sd * normal(&mut rng)).clamp(0.0, 1.0))
+            } else if k - near < inside.len() {
+                inside[k - near]
             } else {
-                let i = (k - near) as u32;
+                let i = (k - near - inside.len()) as u32;
                 [0, 1, 2].map(|d| sobol_burley::sample(i, d, sobol_seed))
             };
             let (d2, i) = t.nearest(&pt);
@@ -321,7 +341,6 @@ pub fn make_batch(trees: &[&Tree], o: &FitOptions, epoch: u64, device: &Device) 
             colour_weights.push(label * bark);
             colours.extend(t.gt_rgb[i]);
         }
-        let cube = r.dsm_unit_cube;
         ds.push(cube.scale as f32);
         dc.extend(cube.centre.map(|v| v as f32));
         gs.push(r.gt_unit_cube.scale as f32);
@@ -948,6 +967,54 @@ mod tests {
             bare > 0 && bare < occupied / 10,
             "{bare} bare bark of {occupied}"
         );
+    }
+
+    #[test]
+    fn envelope_queries_lie_in_the_crown_under_its_surface_and_the_rest_stay_as_they_were() {
+        let (_tmp, trees) = crate::data::generated_trees(2, 256);
+        let refs: Vec<&Tree> = trees.iter().collect();
+        let device = Device::flex();
+        let q = 1024;
+        let batch = |share: f64| {
+            let o = FitOptions {
+                config: ModelConfig {
+                    image_px: 32,
+                    dsm_points: 256,
+                    ..ModelConfig::small()
+                },
+                queries: q,
+                envelope_share: share,
+                ..FitOptions::default()
+            };
+            let b = make_batch(&refs, &o, 0, &device);
+            b.queries.to_data().try_to_vec::<f32>().unwrap()
+        };
+        let (plain, inside) = (batch(0.0), batch(0.5));
+        let (near, n) = (q / 4, q / 2);
+        let admitted = |k: usize, qs: &[f32]| {
+            let t = &trees[k / q];
+            let p = t
+                .record
+                .dsm_unit_cube
+                .invert([0, 1, 2].map(|d| f64::from(qs[3 * k + d])));
+            HeightEnvelope::new(&t.chm).admits(p.map(|v| v as f32))
+        };
+        for tree in 0..2 {
+            let at = |k: usize| tree * q + k;
+            // The queries near the truth are drawn first from the same stream: the same.
+            assert_eq!(
+                plain[3 * at(0)..3 * at(near)],
+                inside[3 * at(0)..3 * at(near)]
+            );
+            let share = |qs: &[f32], ks: std::ops::Range<usize>| {
+                let len = ks.len() as f64;
+                ks.filter(|&k| admitted(at(k), qs)).count() as f64 / len
+            };
+            // Clamped into the cube, a few envelope points can leave it; the Sobol points
+            // fall in the envelope as its share of the cube.
+            assert!(share(&inside, near..near + n) > 0.97, "tree {tree}");
+            assert!(share(&plain, near..near + n) < 0.6, "tree {tree}");
+        }
     }
 
     #[test]

@@ -23,7 +23,7 @@ pub use params::{BackendChoice, InferenceParams, choose_device};
 use post::finish;
 pub use post::hull_volume;
 pub use queries::DsmEnvelope;
-use queries::HeightEnvelope;
+pub use queries::HeightEnvelope;
 use queries::{CellLevel, Scored, spread_top_k};
 pub use settings::{InferenceSettings, SETTINGS_FILE, SettingsError};
 use symmetry::{SYMMETRIES, Symmetry, Turned};

@@ -85,6 +85,37 @@ impl HeightEnvelope {
         span(&rows, h)
             .any(|row| span(&cols, w).any(|col| self.top[row * self.width + col] >= lo[2]))
     }
+
+    /// `n` points drawn uniformly from the admitted volume (local metres): a column by its
+    /// admitted height, then a point of it. Training asks the network where the engine
+    /// does. Empty when nothing is admitted.
+    pub fn uniform_points(&self, n: usize, rng: &mut impl Rng) -> Vec<[f32; 3]> {
+        let floor = -Self::margin(self.cell_m);
+        let mut total = 0.0;
+        let columns: Vec<(usize, f32)> = (self.top.iter().enumerate())
+            .filter(|(_, top)| **top > floor)
+            .map(|(i, top)| {
+                total += top - floor;
+                (i, total)
+            })
+            .collect();
+        if columns.is_empty() {
+            return Vec::new();
+        }
+        (0..n)
+            .map(|_| {
+                let at = rng.random::<f32>() * total;
+                let k = columns.partition_point(|(_, upto)| *upto <= at);
+                let i = columns[k.min(columns.len() - 1)].0;
+                let (col, row) = ((i % self.width) as f32, (i / self.width) as f32);
+                [
+                    self.origin[0] + (col + rng.random::<f32>()) * self.cell_m,
+                    self.origin[1] - (row + rng.random::<f32>()) * self.cell_m,
+                    floor + rng.random::<f32>() * (self.top[i] - floor),
+                ]
+            })
+            .collect()
+    }
 }
 
 /// The DSM's upper envelope in the unit cube: a tree lies under its surface model and
@@ -442,6 +473,30 @@ mod tests {
             heights,
             crown,
         }
+    }
+
+    #[test]
+    fn points_drawn_from_the_envelope_fill_it_by_volume() {
+        let e = HeightEnvelope::new(&one_crown_cell());
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let pts = e.uniform_points(20_000, &mut rng);
+        assert_eq!(pts.len(), 20_000);
+        assert!(pts.iter().all(|p| e.admits(*p)));
+        // The crown column holds 7 m of the 7 + 8 × 1 m admitted: 7 / 15 of the points.
+        let crown = pts
+            .iter()
+            .filter(|p| p[0].abs() < 0.5 && p[1].abs() < 0.5)
+            .count();
+        let share = crown as f64 / pts.len() as f64;
+        assert!((share - 7.0 / 15.0).abs() < 0.02, "{share}");
+        // Nothing admitted, nothing drawn.
+        let mut bare = one_crown_cell();
+        bare.crown[12] = false;
+        assert!(
+            HeightEnvelope::new(&bare)
+                .uniform_points(10, &mut rng)
+                .is_empty()
+        );
     }
 
     #[test]

@@ -129,6 +129,11 @@ pub struct FitArgs {
     /// over the cube.
     #[arg(long, default_value_t = FitOptions::default().near_surface_share)]
     near_surface_share: f64,
+    /// Share of the queries drawn uniformly from the crown's volume under its measured
+    /// surface (the height envelope, where the engine asks), in place of as many spread
+    /// over the cube.
+    #[arg(long, default_value_t = FitOptions::default().envelope_share)]
+    envelope_share: f64,
     /// Test trees at the end of the dataset (never trained on).
     #[arg(long, default_value_t = 500)]
     test_trees: usize,
@@ -321,6 +326,11 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
         a.near_surface_share
     );
     anyhow::ensure!(
+        a.envelope_share >= 0.0 && a.near_surface_share + a.envelope_share <= 1.0,
+        "--envelope-share is a share between 0 and 1 − --near-surface-share, got {}",
+        a.envelope_share
+    );
+    anyhow::ensure!(
         a.bark_colour_weight.is_finite() && a.bark_colour_weight > 0.0,
         "--bark-colour-weight is a positive weight, got {}",
         a.bark_colour_weight
@@ -366,6 +376,7 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
         image_size: a.image_size,
         tau: a.tau,
         near_surface_share: a.near_surface_share,
+        envelope_share: a.envelope_share,
         test_trees: a.test_trees,
         train_limit: a.train_limit,
         val_limit: Some(a.val_limit),
