@@ -928,6 +928,19 @@ mod tests {
         assert_eq!(s.epochs_without_improvement, 0);
     }
 
+    /// Options for a batch of the small generated trees: `q` queries, small inputs.
+    fn small_batch_options(q: usize) -> FitOptions {
+        FitOptions {
+            config: ModelConfig {
+                image_px: 32,
+                dsm_points: 256,
+                ..ModelConfig::small()
+            },
+            queries: q,
+            ..FitOptions::default()
+        }
+    }
+
     #[test]
     fn bark_queries_weigh_more_in_the_colour_loss_and_nothing_else_changes() {
         let (_tmp, trees) = crate::data::generated_trees(2, 256);
@@ -936,15 +949,9 @@ mod tests {
         let q = 4096;
         let batch = |w: f64| {
             let o = FitOptions {
-                config: ModelConfig {
-                    image_px: 32,
-                    dsm_points: 256,
-                    ..ModelConfig::small()
-                },
-                queries: q,
                 near_surface_share: 1.0,
                 bark_colour_weight: w,
-                ..FitOptions::default()
+                ..small_batch_options(q)
             };
             make_batch(&refs, &o, 0, &device)
         };
@@ -977,27 +984,20 @@ mod tests {
         let q = 1024;
         let batch = |share: f64| {
             let o = FitOptions {
-                config: ModelConfig {
-                    image_px: 32,
-                    dsm_points: 256,
-                    ..ModelConfig::small()
-                },
-                queries: q,
                 envelope_share: share,
-                ..FitOptions::default()
+                ..small_batch_options(q)
             };
             let b = make_batch(&refs, &o, 0, &device);
             b.queries.to_data().try_to_vec::<f32>().unwrap()
         };
         let (plain, inside) = (batch(0.0), batch(0.5));
         let (near, n) = (q / 4, q / 2);
+        let envelopes: Vec<HeightEnvelope> =
+            trees.iter().map(|t| HeightEnvelope::new(&t.chm)).collect();
         let admitted = |k: usize, qs: &[f32]| {
-            let t = &trees[k / q];
-            let p = t
-                .record
-                .dsm_unit_cube
-                .invert([0, 1, 2].map(|d| f64::from(qs[3 * k + d])));
-            HeightEnvelope::new(&t.chm).admits(p.map(|v| v as f32))
+            let cube = trees[k / q].record.dsm_unit_cube;
+            let p = cube.invert([0, 1, 2].map(|d| f64::from(qs[3 * k + d])));
+            envelopes[k / q].admits(p.map(|v| v as f32))
         };
         for tree in 0..2 {
             let at = |k: usize| tree * q + k;
