@@ -497,14 +497,14 @@ fn tree_row(
         delta_e00_bark: part(&|i| t.gt_wood[i]),
         delta_e00_bare: part(&|i| t.gt_bare_wood[i]),
         delta_e00_foliage: part(&|i| !t.gt_wood[i]),
-        top_iou: q.0,
-        above_share: q.1,
-        delta_e_top: q.2,
-        profile_r: q.3,
-        radius_bias: q.4,
-        profile_slope: q.5,
-        gt_profile_slope: q.6,
-        top_depth: q.7,
+        top_iou: q.top_iou,
+        above_share: q.above_share,
+        delta_e_top: q.delta_e_top,
+        profile_r: q.profile_r,
+        radius_bias: q.radius_bias,
+        profile_slope: q.profile_slope,
+        gt_profile_slope: q.gt_profile_slope,
+        top_depth: q.top_depth,
         surface_profile: treeon_model::quality::surface_profile(
             &t.chm,
             [t.record.apex[0] as f32, t.record.apex[1] as f32],
@@ -513,11 +513,18 @@ fn tree_row(
     })
 }
 
-/// A tree's label-free measures and its shape against the ground truth: (top-view IoU,
-/// share more than 0.5 m above the surface, ΔE00 of the top view against the orthophoto,
-/// radius-profile correlation, radius bias, the two profiles' upper slopes, the top's depth
-/// under the surface).
-type TreeQuality = (f64, f64, f64, f64, f64, f64, f64, f64);
+/// A tree's label-free measures and its shape against the ground truth (the [`TreeRow`]
+/// fields of the same names).
+struct TreeQuality {
+    top_iou: f64,
+    above_share: f64,
+    delta_e_top: f64,
+    profile_r: f64,
+    radius_bias: f64,
+    profile_slope: f64,
+    gt_profile_slope: f64,
+    top_depth: f64,
+}
 
 fn tree_quality(t: &Tree, p: &[[f32; 3]], c: &[[u8; 3]]) -> Result<TreeQuality, DataError> {
     use treeon_model::quality;
@@ -528,18 +535,17 @@ fn tree_quality(t: &Tree, p: &[[f32; 3]], c: &[[u8; 3]]) -> Result<TreeQuality, 
         quality::radius_profile(p, axis),
         quality::radius_profile(&t.gt_m, axis),
     );
-    let profile_r = quality::correlation(&prof, &gt_prof);
     let gt_r = quality::crown_radius(&t.gt_m, axis).max(1e-3);
-    Ok((
-        quality::top_view_iou(p, &t.chm),
-        quality::above_surface_share(p, &t.chm, 0.5),
+    Ok(TreeQuality {
+        top_iou: quality::top_view_iou(p, &t.chm),
+        above_share: quality::above_surface_share(p, &t.chm, 0.5),
         delta_e_top,
-        profile_r,
-        (quality::crown_radius(p, axis) / gt_r - 1.0) as f64,
-        quality::upper_profile_slope(&prof),
-        quality::upper_profile_slope(&gt_prof),
-        quality::top_depth(p, &t.chm),
-    ))
+        profile_r: quality::correlation(&prof, &gt_prof),
+        radius_bias: (quality::crown_radius(p, axis) / gt_r - 1.0) as f64,
+        profile_slope: quality::upper_profile_slope(&prof),
+        gt_profile_slope: quality::upper_profile_slope(&gt_prof),
+        top_depth: quality::top_depth(p, &t.chm),
+    })
 }
 
 /// The quality measures of a summary as one Markdown table row ([`QUALITY_HEADER`]).
