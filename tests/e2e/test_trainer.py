@@ -833,6 +833,24 @@ def test_clouds_grids_reports_how_far_the_rasters_differ_from_the_footprint(tiny
     assert 0 <= worst <= 0.05
 
 
+def test_fit_sets_the_dropout_on_trained_weights(tiny_dataset, tmp_path):
+    """fit --dropout trains at another rate than the preset's, from weights trained at the
+    preset's (no weight depends on it), and writes the rate into the weights' config;
+    a rate outside [0, 1) is refused (docs/evaluation.md, "The regularisers off")."""
+    first = tmp_path / "first"
+    run("fit", *tiny_fit_args(tiny_dataset, first))
+    assert json.loads((first / "best" / "config.json").read_text())["dropout"] == 0.0
+    again = tmp_path / "again"
+    p = run("fit", *tiny_fit_args(tiny_dataset, again), "--dropout", "0.2", "--weight-decay", "0",
+            "--init", first / "best")
+    assert "finished 1 epochs" in p.stdout
+    assert json.loads((again / "best" / "config.json").read_text())["dropout"] == 0.2
+    p = run("eval", "--data", tiny_dataset, "--weights", again / "best", "--test-trees", 3)
+    assert "| network" in p.stdout
+    bad = run("fit", *tiny_fit_args(tiny_dataset, tmp_path / "bad"), "--dropout", "1", ok=False)
+    assert bad.returncode != 0 and "--dropout 1" in bad.stderr, bad.stderr
+
+
 def test_a_run_at_another_crop_side_and_the_mean_of_its_epochs(tiny_dataset, tmp_path):
     """fit --crop-px trains on crops of another side, from weights made at the preset's;
     average_weights.py writes the mean of kept epochs as weights eval loads

@@ -641,8 +641,10 @@ pub fn start_or_resume(
             // the height context grow it (its inputs start at zero weight); weights with it
             // do not shed it.
             // Likewise a hidden colour layer (its output starts at zero).
+            // So does the dropout rate (`--dropout` sets it on the loaded layers).
             let same_shapes = treeon_model::network::ModelConfig {
                 image_px: o.config.image_px,
+                dropout: o.config.dropout,
                 height_context: loaded.config.height_context || o.config.height_context,
                 colour_hidden: match loaded.config.colour_hidden {
                     0 => o.config.colour_hidden,
@@ -659,7 +661,7 @@ pub fn start_or_resume(
             let grown = |e: treeon_model::network::GrowError| {
                 FitError::Options(format!("--init {}: {e}", dir.display()))
             };
-            let mut net = loaded.network;
+            let mut net = loaded.network.with_dropout(o.config.dropout);
             if o.config.height_context && !loaded.config.height_context {
                 net = net.grow_height_context(&o.config).map_err(grown)?;
             }

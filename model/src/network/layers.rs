@@ -392,6 +392,15 @@ impl Network {
         }
     }
 
+    /// This network with its decoder's dropout at `prob` (in [0, 1)): no weight depends on
+    /// it, so trained weights can be fine-tuned at another rate (`treeon-train fit --dropout`).
+    pub fn with_dropout(mut self, prob: f64) -> Self {
+        for l in &mut self.layers {
+            l.drop.prob = prob;
+        }
+        self
+    }
+
     /// This network with only its colour head trainable (`treeon-train fit --colour-only`):
     /// the rest frozen, its dropout off, so that the occupancy, and the shapes drawn from
     /// it, stay exactly as they are. With a hidden colour layer, that layer alone: the
@@ -535,26 +544,31 @@ mod tests {
         ModelConfig::tiny()
     }
 
+    /// Uniform random inputs for `trees` trees of `tiny()`: a 32 px image, `dsm` DSM points
+    /// and `queries` queries each.
+    fn random_inputs(
+        trees: usize,
+        dsm: usize,
+        queries: usize,
+        device: &Device,
+    ) -> (Tensor<4>, Tensor<3>, Tensor<3>) {
+        let u = |shape: [usize; 3]| {
+            Tensor::<3>::random(shape, burn::tensor::Distribution::Uniform(0.0, 1.0), device)
+        };
+        let img = Tensor::<4>::random(
+            [trees, 3, 32, 32],
+            burn::tensor::Distribution::Uniform(0.0, 1.0),
+            device,
+        );
+        (img, u([trees, dsm, 3]), u([trees, queries, 3]))
+    }
+
     #[test]
     fn shapes_and_ranges() {
         let device = Device::flex();
         let c = tiny();
         let net = Network::new(&c, &device);
-        let img = Tensor::<4>::random(
-            [2, 3, 32, 32],
-            burn::tensor::Distribution::Uniform(0.0, 1.0),
-            &device,
-        );
-        let dsm = Tensor::<3>::random(
-            [2, 50, 3],
-            burn::tensor::Distribution::Uniform(0.0, 1.0),
-            &device,
-        );
-        let q = Tensor::<3>::random(
-            [2, 70, 3],
-            burn::tensor::Distribution::Uniform(0.0, 1.0),
-            &device,
-        );
+        let (img, dsm, q) = random_inputs(2, 50, 70, &device);
         let latent = net.encode(img.clone(), dsm.clone());
         assert_eq!(latent.dims(), [2, 32]);
         // Each half of the latent has unit norm.
@@ -646,19 +660,8 @@ mod tests {
         let device = Device::flex().autodiff();
         let c = tiny();
         let net = Network::new(&c, &device);
-        let u = |shape: [usize; 3]| {
-            Tensor::<3>::random(
-                shape,
-                burn::tensor::Distribution::Uniform(0.0, 1.0),
-                &device,
-            )
-        };
-        let img = Tensor::<4>::random(
-            [2, 3, 32, 32],
-            burn::tensor::Distribution::Uniform(0.0, 1.0),
-            &device,
-        );
-        let out = net.forward(img, u([2, 50, 3]), u([2, 20, 3]));
+        let (img, dsm, q) = random_inputs(2, 50, 20, &device);
+        let out = net.forward(img, dsm, q);
         let loss = out.logits.powf_scalar(2.0).mean() + out.colours.mean();
         let grads = loss.backward();
         let has = |p: &burn::module::Param<Tensor<4>>| p.grad(&grads).is_some();
@@ -672,6 +675,29 @@ mod tests {
             "latent projection"
         );
         assert!(net.refine_out.weight.grad(&grads).is_some(), "refinement");
+    }
+
+    #[test]
+    fn dropout_can_be_set_on_a_built_network() {
+        // In training (an autodiff device) dropout draws a fresh mask per pass; at 0 the
+        // passes agree, as they do for the network built with dropout 0.
+        let device = Device::flex().autodiff();
+        let c = ModelConfig {
+            dropout: 0.5,
+            ..tiny()
+        };
+        let (img, dsm, q) = random_inputs(1, 50, 40, &device);
+        let pass = |net: &Network| {
+            net.forward(img.clone(), dsm.clone(), q.clone())
+                .logits
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+        };
+        let net = Network::new(&c, &device);
+        assert_ne!(pass(&net), pass(&net), "dropout 0.5 draws no mask");
+        let net = net.with_dropout(0.0);
+        assert_eq!(pass(&net), pass(&net), "dropout 0 still draws masks");
     }
 
     #[test]
@@ -700,19 +726,7 @@ mod tests {
         // running statistics on a device without autodiff).
         let device = Device::flex();
         let net = Network::new(&tiny(), &device);
-        let u = |shape: [usize; 3]| {
-            Tensor::<3>::random(
-                shape,
-                burn::tensor::Distribution::Uniform(0.0, 1.0),
-                &device,
-            )
-        };
-        let img = Tensor::<4>::random(
-            [2, 3, 32, 32],
-            burn::tensor::Distribution::Uniform(0.0, 1.0),
-            &device,
-        );
-        let (dsm, q) = (u([2, 50, 3]), u([2, 20, 3]));
+        let (img, dsm, q) = random_inputs(2, 50, 20, &device);
         let a = net
             .forward(img.clone(), dsm.clone(), q.clone())
             .logits

@@ -177,6 +177,10 @@ pub struct FitArgs {
     /// The colour head's hidden layer width instead of the preset's (0: none).
     #[arg(long, value_name = "N")]
     colour_hidden: Option<usize>,
+    /// The decoder's dropout rate instead of the preset's (no weight depends on it, so
+    /// --init may start from weights trained at another rate).
+    #[arg(long, value_name = "P")]
+    dropout: Option<f64>,
     /// Train the colour head alone, on the colour loss alone (the rest frozen: the
     /// occupancy stays as `--init` gives it).
     #[arg(long)]
@@ -356,6 +360,12 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
     let mut config = preset_config(a.preset);
     if let Some(n) = a.colour_hidden {
         config.colour_hidden = n;
+    }
+    if let Some(p) = a.dropout {
+        config.dropout = p;
+        config
+            .validate()
+            .map_err(|e| anyhow::anyhow!("--dropout {p}: {e}"))?;
     }
     if let Some(px) = a.crop_px {
         config.image_px = px;
