@@ -357,22 +357,23 @@ fn fit_options(a: &FitArgs) -> anyhow::Result<FitOptions> {
             other => anyhow::bail!("--without {other}: one of {}", PART_NAMES.join(", ")),
         }
     }
+    // The preset with the flags that override it, checked once; an error names those flags.
     let mut config = preset_config(a.preset);
+    let mut overrides = Vec::new();
     if let Some(n) = a.colour_hidden {
         config.colour_hidden = n;
     }
     if let Some(p) = a.dropout {
         config.dropout = p;
-        config
-            .validate()
-            .map_err(|e| anyhow::anyhow!("--dropout {p}: {e}"))?;
+        overrides.push(format!("--dropout {p}"));
     }
     if let Some(px) = a.crop_px {
         config.image_px = px;
-        config
-            .validate()
-            .map_err(|e| anyhow::anyhow!("--crop-px {px}: {e}"))?;
+        overrides.push(format!("--crop-px {px}"));
     }
+    config
+        .validate()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", overrides.join(", ")))?;
     Ok(FitOptions {
         config,
         epochs: a.epochs,
