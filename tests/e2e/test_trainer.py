@@ -851,6 +851,31 @@ def test_fit_sets_the_dropout_on_trained_weights(tiny_dataset, tmp_path):
     assert bad.returncode != 0 and "--dropout 1" in bad.stderr, bad.stderr
 
 
+def test_resume_continues_a_run_with_its_own_options(tiny_dataset, tmp_path):
+    """resume reads the options a run was started with from its checkpoint: more epochs
+    without retyping a flag, the options otherwise unchanged, the epochs' weights still
+    kept; a folder without a checkpoint is refused, naming it."""
+    out = tmp_path / "run"
+    run("fit", *tiny_fit_args(tiny_dataset, out), "--weight-decay", "0", "--tau", "0.03",
+        "--dropout", "0", "--lr", "3e-4", "--keep-epochs")
+    saved = json.loads((out / "checkpoint" / "options.json").read_text())
+    p = run("resume", "--data", tiny_dataset, "--out", out, "--epochs", 2)
+    assert "finished 2 epochs" in p.stdout, p.stdout
+    assert len((out / "log.csv").read_text().splitlines()) == 3
+    after = json.loads((out / "checkpoint" / "options.json").read_text())
+    assert after["epochs"] == 2 and after["tau"] == 0.03 and after["weight_decay"] == 0.0
+    assert {**after, "epochs": saved["epochs"]} == saved
+    assert (out / "epochs" / "002" / "model.safetensors").exists()
+    # fit --resume with the same flags goes on from there, as before.
+    args = tiny_fit_args(tiny_dataset, out, "--weight-decay", "0", "--tau", "0.03", "--dropout", "0",
+                         "--lr", "3e-4", "--resume")
+    args[args.index("--epochs") + 1] = "3"
+    assert "finished 3 epochs" in run("fit", *args).stdout
+    none = run("resume", "--data", tiny_dataset, "--out", tmp_path / "nothing", ok=False)
+    assert none.returncode != 0 and "no checkpoint to continue" in none.stderr, none.stderr
+    assert str(tmp_path / "nothing") in none.stderr
+
+
 def test_a_run_at_another_crop_side_and_the_mean_of_its_epochs(tiny_dataset, tmp_path):
     """fit --crop-px trains on crops of another side, from weights made at the preset's;
     average_weights.py writes the mean of kept epochs as weights eval loads

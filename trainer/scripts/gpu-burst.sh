@@ -7,14 +7,15 @@
 # make 3000 samples in well under a minute), so nothing large travels.
 #
 #   device run, carry: target/release/treeon-train, target/runs/<run>, .gl
-#   command: trainer/scripts/gpu-burst.sh target/runs/<run> <preset> <minutes>
+#   command: trainer/scripts/gpu-burst.sh target/runs/<run> <minutes>
 #
-# The updated run folder (checkpoint/, best/, log.csv) comes back under $OUT; copy it over
-# the local one and `treeon-train fit --resume` goes on on the CPU.
+# The run goes on with its own options (`treeon-train resume` reads them from its checkpoint,
+# whatever flags started it). The updated run folder (checkpoint/, best/, log.csv, epochs/
+# when the run keeps them) comes back under $OUT; copy it over the local one and
+# `treeon-train resume` goes on on the CPU.
 set -euo pipefail
 run=${1:?run folder}
-preset=${2:-local}
-minutes=${3:-8}
+minutes=${2:-8}
 out=${OUT:-/tmp/out}
 bin=target/release/treeon-train
 
@@ -28,12 +29,12 @@ export VK_DRIVER_FILES=${VK_DRIVER_FILES:-/usr/local/nvidia/share/vulkan/icd.d/n
 
 data=/tmp/train-data
 "$bin" synth --trees 3000 --seed 1 --out "$data" >/dev/null
-# The same options as the CPU run (a resumed run must match them), more epochs; stopped by
-# the clock, the last finished epoch's checkpoint is what comes back.
+# The run's own options, more epochs; stopped by the clock, the last finished epoch's
+# checkpoint is what comes back.
 read -r epochs < <(python3 -c "import json;print(json.load(open('$run/checkpoint/state.json'))['epoch'])")
-timeout --signal=INT "$((minutes * 60))" "$bin" fit --data "$data" --out "$run" --resume \
-  --preset "$preset" --epochs 700 --queries 2048 --splat-points 512 --image-size 64 --lr 1e-3 --patience 3 \
-  --augment --backend wgpu || true
+timeout --signal=INT "$((minutes * 60))" "$bin" resume --data "$data" --out "$run" --epochs 700 \
+  --backend wgpu || true
 mkdir -p "$out/run"
 cp -r "$run/log.csv" "$run/best" "$run/checkpoint" "$out/run/" 2>/dev/null || true
+[ -d "$run/epochs" ] && cp -r "$run/epochs" "$out/run/"
 echo "gpu-burst: from epoch $epochs to $(python3 -c "import json;print(json.load(open('$run/checkpoint/state.json'))['epoch'])")"

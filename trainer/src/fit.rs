@@ -593,6 +593,20 @@ fn adam(o: &FitOptions) -> ModuleOptimizer {
         .init()
 }
 
+/// The options the run in `out` was started with, from its checkpoint: what `resume`
+/// continues it with, so no flag has to be typed again.
+pub fn saved_options(out: &Path) -> Result<FitOptions, FitError> {
+    let ck = out.join(CHECKPOINT);
+    if !ck.join("options.json").exists() {
+        return Err(FitError::Options(format!(
+            "{}: no checkpoint to continue (a run's folder holds checkpoint/options.json \
+             after its first epoch)",
+            out.display()
+        )));
+    }
+    read_json(&ck.join("options.json"))
+}
+
 /// A run's network, optimiser and state: fresh, or from `out/checkpoint`.
 pub fn start_or_resume(
     out: &Path,
@@ -602,7 +616,7 @@ pub fn start_or_resume(
 ) -> Result<(Network, ModuleOptimizer, RunState), FitError> {
     let ck = out.join(CHECKPOINT);
     if resume && ck.exists() {
-        let saved: FitOptions = read_json(&ck.join("options.json"))?;
+        let saved = saved_options(out)?;
         // Only the number of epochs may change (to extend a run).
         if saved
             != (FitOptions {
@@ -1017,6 +1031,22 @@ mod tests {
             assert!(share(&inside, near..near + n) > 0.97, "tree {tree}");
             assert!(share(&plain, near..near + n) < 0.6, "tree {tree}");
         }
+    }
+
+    #[test]
+    fn saved_options_are_the_checkpoints_and_a_folder_without_one_is_named() {
+        let tmp = tempfile::tempdir().unwrap();
+        let err = saved_options(tmp.path()).unwrap_err().to_string();
+        assert!(err.contains("no checkpoint to continue"), "{err}");
+        assert!(err.contains(&tmp.path().display().to_string()), "{err}");
+        let o = FitOptions {
+            tau: 0.018,
+            weight_decay: 0.0,
+            ..FitOptions::default()
+        };
+        std::fs::create_dir_all(tmp.path().join(CHECKPOINT)).unwrap();
+        write_json(&tmp.path().join(CHECKPOINT).join("options.json"), &o).unwrap();
+        assert_eq!(saved_options(tmp.path()).unwrap(), o);
     }
 
     #[test]

@@ -31,6 +31,9 @@ enum Command {
     /// Trains the network on a synthetic dataset (checkpoints every epoch; --resume
     /// continues). The best weights by validation loss go to OUT/best.
     Fit(cli::fit::FitArgs),
+    /// Continues a run from its checkpoint with the options it was started with (read from
+    /// OUT/checkpoint/options.json), optionally for more epochs or on another backend.
+    Resume(cli::fit::ResumeArgs),
     /// The ablation study (paper Table 1): DSM only / orthophoto only / both × BCE /
     /// +shadow / +silhouettes / all, each trained with the fit options into OUT/<run>
     /// (--resume continues every run) and evaluated on the test trees; writes
@@ -71,6 +74,7 @@ fn main() -> anyhow::Result<()> {
         Command::Synth(args) => cli::synth::synth(args),
         Command::InitModel(args) => cli::network::init_model(args),
         Command::Fit(args) => cli::fit::run_fit(args),
+        Command::Resume(args) => cli::fit::resume(args),
         Command::Plot(args) => cli::network::plot(args),
         Command::Ablations(args) => cli::fit::ablations(args),
         Command::Eval(args) => cli::eval::run(args),

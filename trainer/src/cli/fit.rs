@@ -1,7 +1,7 @@
 //! `treeon-train fit` and `ablations`: training runs (checkpointed, resumable) and the
 //! paper's ablation study.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::ValueEnum;
@@ -269,10 +269,53 @@ fn run_ablations(a: FitArgs, eval_limit: Option<usize>) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `treeon-train resume` options: everything else is the run's own, from its checkpoint.
+#[derive(clap::Args)]
+pub struct ResumeArgs {
+    /// The dataset (from `treeon-train synth`; the run's, regenerated from its seed if need be).
+    #[arg(long)]
+    data: PathBuf,
+    /// The run's folder (holding checkpoint/).
+    #[arg(long)]
+    out: PathBuf,
+    /// Train until this many epochs in all [default: the run's own].
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// cpu (burn flex) or wgpu.
+    #[arg(long, default_value = "cpu")]
+    backend: String,
+    /// Keep each epoch's weights in OUT/epochs/NNN (on without the flag when the run
+    /// already keeps them).
+    #[arg(long)]
+    keep_epochs: bool,
+}
+
+/// `treeon-train resume`.
+pub fn resume(a: ResumeArgs) -> anyhow::Result<()> {
+    let mut o = treeon_trainer::fit::saved_options(&a.out)?;
+    if let Some(n) = a.epochs {
+        o.epochs = n;
+    }
+    let keep_epochs = a.keep_epochs || a.out.join("epochs").is_dir();
+    train(&a.data, &a.out, &o, true, &a.backend, keep_epochs)
+}
+
 /// `treeon-train fit`.
 pub fn run_fit(a: FitArgs) -> anyhow::Result<()> {
     let o = fit_options(&a)?;
-    let device = match a.backend.as_str() {
+    train(&a.data, &a.out, &o, a.resume, &a.backend, a.keep_epochs)
+}
+
+/// Trains into `out` with the progress bar and one printed line per epoch.
+fn train(
+    data: &Path,
+    out: &Path,
+    o: &FitOptions,
+    resume: bool,
+    backend: &str,
+    keep_epochs: bool,
+) -> anyhow::Result<()> {
+    let device = match backend {
         "cpu" => burn::prelude::Device::flex(),
         "wgpu" => treeon_model::choose_device(treeon_model::BackendChoice::Wgpu)?.0,
         other => anyhow::bail!("--backend {other}: cpu or wgpu"),
@@ -284,10 +327,10 @@ pub fn run_fit(a: FitArgs) -> anyhow::Result<()> {
             .expect("static template"),
     );
     let state = fit(
-        &a.data,
-        &a.out,
-        &o,
-        a.resume,
+        data,
+        out,
+        o,
+        resume,
         &device,
         &mut |done, total, l| {
             bar.set_length(total as u64);
@@ -303,21 +346,21 @@ pub fn run_fit(a: FitArgs) -> anyhow::Result<()> {
                 "epoch {} lr {:.2e}: train {:.4} val {:.4} (occ {:.4} col {:.4} sh {:.4} sil {:.4}); {:.2} samples/s",
                 r.state.epoch, r.state.lr, r.train[0], r.val[0], r.val[1], r.val[2], r.val[3], r.val[4], r.samples_per_s
             ));
-            if a.keep_epochs {
-                let dir = a.out.join("epochs").join(format!("{:03}", r.state.epoch));
+            if keep_epochs {
+                let dir = out.join("epochs").join(format!("{:03}", r.state.epoch));
                 save_weights(r.network, &o.config, &dir)?;
             }
             Ok(())
         },
     )
-    .with_context(|| format!("training into {}", a.out.display()))?;
+    .with_context(|| format!("training into {}", out.display()))?;
     bar.finish_and_clear();
     println!(
         "finished {} epochs in {:.0} s; best validation loss {:.4}; weights in {}",
         state.epoch,
         state.seconds,
         state.best_val,
-        a.out.join("best").display()
+        out.join("best").display()
     );
     Ok(())
 }
