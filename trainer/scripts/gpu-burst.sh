@@ -27,13 +27,15 @@ fi
 ldconfig -p | grep -q libvulkan || echo "gpu-burst: no libvulkan: wgpu will fall back or fail"
 export VK_DRIVER_FILES=${VK_DRIVER_FILES:-/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json}
 
+# The documented training set; BURST_TREES and BURST_BACKEND=cpu make a smoke test of the
+# script on a small run here.
 data=/tmp/train-data
-"$bin" synth --trees 3000 --seed 1 --out "$data" >/dev/null
+"$bin" synth --trees "${BURST_TREES:-3000}" --seed 1 --out "$data" >/dev/null
 # The run's own options, more epochs; stopped by the clock, the last finished epoch's
 # checkpoint is what comes back.
 read -r epochs < <(python3 -c "import json;print(json.load(open('$run/checkpoint/state.json'))['epoch'])")
 timeout --signal=INT "$((minutes * 60))" "$bin" resume --data "$data" --out "$run" --epochs 700 \
-  --backend wgpu || true
+  --backend "${BURST_BACKEND:-wgpu}" || true
 mkdir -p "$out/run"
 cp -r "$run/log.csv" "$run/best" "$run/checkpoint" "$out/run/" 2>/dev/null || true
 [ -d "$run/epochs" ] && cp -r "$run/epochs" "$out/run/"
